@@ -1,0 +1,1 @@
+//! fc (in progress)

@@ -1,0 +1,3 @@
+fn main() {
+    eprintln!("gril-sim: CLI in progress");
+}

@@ -1,0 +1,1 @@
+//! gril-pilot: onboard autopilot flying a quadrotor from its camera with a GRIL policy.

@@ -1,0 +1,3 @@
+fn main() {
+    eprintln!("gril-pilot: CLI in progress");
+}
