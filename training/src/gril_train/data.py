@@ -1,0 +1,312 @@
+"""Demonstration reader, validation and decoded-frame cache.
+
+Layout (the GRIL reference layout, ARCHITECTURE.md "Demonstrations"):
+``<root>/<task>_l<start>/fly<n>/rgb/rgb_<i>.png`` + ``log.csv`` + ``meta.json``, and a dataset
+``manifest.json`` at the root. ``log.csv`` starts with the columns
+``rgb_addr,gaze_x,gaze_y,act_roll,act_pitch,act_yaw,act_throttle``; extra columns are ignored.
+A gaze of -1 (or any coordinate outside [0, 1]) marks an invalid gaze sample: the frame is kept for
+the action loss and masked out of every gaze loss.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+log = logging.getLogger(__name__)
+
+REQUIRED_COLUMNS = ("rgb_addr", "gaze_x", "gaze_y", "act_roll", "act_pitch", "act_yaw", "act_throttle")
+ACTION_COLUMNS = ("act_roll", "act_pitch", "act_yaw", "act_throttle")
+ACTION_ORDER = "roll,pitch,yaw_rate,throttle"
+# Actions are normalized stick values; allow a small numeric overshoot before calling a row bad.
+ACTION_LIMIT = 1.0 + 1e-3
+
+
+class DatasetError(ValueError):
+    """The demonstration folder is missing, malformed, or has too many invalid rows."""
+
+
+@dataclass
+class Episode:
+    """One demonstration trajectory (a ``fly<n>`` folder)."""
+
+    path: Path
+    name: str  # relative to the dataset root, e.g. "stationary_l3/fly0"
+    frames: list[Path]  # valid rows only
+    actions: np.ndarray  # [n, 4] float32 roll, pitch, yaw_rate, throttle
+    gaze: np.ndarray  # [n, 2] float32 x (col), y (row) in [0, 1]; NaN where invalid
+    gaze_valid: np.ndarray  # [n] bool
+    meta: dict
+
+
+@dataclass
+class ValidationReport:
+    episodes_found: int = 0
+    episodes_used: int = 0
+    episodes_skipped_failed: int = 0
+    rows_total: int = 0
+    rows_used: int = 0
+    rows_missing_frame: int = 0
+    rows_bad_value: int = 0
+    gaze_invalid: int = 0
+    problems: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        return (f"{self.episodes_used}/{self.episodes_found} episodes used "
+                f"({self.episodes_skipped_failed} failed skipped), {self.rows_used}/{self.rows_total} rows "
+                f"({self.rows_missing_frame} missing frame, {self.rows_bad_value} bad value), "
+                f"{self.gaze_invalid} rows with invalid gaze (masked)")
+
+
+@dataclass
+class Dataset:
+    root: Path
+    dataset_id: str
+    sha256: str
+    episodes: list[Episode]
+    report: ValidationReport
+
+    @property
+    def n_frames(self) -> int:
+        return sum(len(e.frames) for e in self.episodes)
+
+
+def _parse_float(s: str) -> float:
+    return float(s.strip())
+
+
+def _is_failed(root: Path, ep_dir: Path, meta: dict) -> bool:
+    rel_parts = ep_dir.relative_to(root).parts
+    if "failed" in rel_parts:
+        return True
+    success = meta.get("success")
+    return success is False
+
+
+def _resolve_frame(ep_dir: Path, addr: str) -> Path | None:
+    addr = addr.strip()
+    if not addr:
+        return None
+    p = Path(addr)
+    candidates = [p] if p.is_absolute() else [ep_dir / p, ep_dir / "rgb" / p.name]
+    for c in candidates:
+        if c.is_file():
+            return c
+    return None
+
+
+def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode | None:
+    """Read and validate one episode; invalid rows are dropped and counted in ``report``."""
+    name = str(ep_dir.relative_to(root))
+    meta_path = ep_dir / "meta.json"
+    meta: dict = {}
+    if meta_path.is_file():
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DatasetError(f"{meta_path}: not valid JSON: {e}") from e
+        if not isinstance(meta, dict):
+            raise DatasetError(f"{meta_path}: expected a JSON object")
+    log_path = ep_dir / "log.csv"
+    try:
+        with log_path.open(newline="") as f:
+            reader = csv.reader(f)
+            try:
+                header = [h.strip() for h in next(reader)]
+            except StopIteration:
+                raise DatasetError(f"{log_path}: empty file (no header)") from None
+            missing = [c for c in REQUIRED_COLUMNS if c not in header]
+            if missing:
+                raise DatasetError(f"{log_path}: missing columns {missing}; header is {header}")
+            idx = {c: header.index(c) for c in REQUIRED_COLUMNS}
+            rows = list(reader)
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{log_path}: not UTF-8 text: {e}") from e
+
+    frames: list[Path] = []
+    actions: list[list[float]] = []
+    gaze: list[list[float]] = []
+    valid: list[bool] = []
+    for line_no, row in enumerate(rows, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        report.rows_total += 1
+        if len(row) < len(header):
+            report.rows_bad_value += 1
+            report.problems.append(f"{log_path}:{line_no}: {len(row)} fields, header has {len(header)}")
+            continue
+        try:
+            act = [_parse_float(row[idx[c]]) for c in ACTION_COLUMNS]
+            gx, gy = _parse_float(row[idx["gaze_x"]]), _parse_float(row[idx["gaze_y"]])
+        except ValueError:
+            report.rows_bad_value += 1
+            report.problems.append(f"{log_path}:{line_no}: non-numeric action or gaze")
+            continue
+        if not all(math.isfinite(a) and abs(a) <= ACTION_LIMIT for a in act):
+            report.rows_bad_value += 1
+            report.problems.append(f"{log_path}:{line_no}: action {act} not finite or outside [-1, 1]")
+            continue
+        frame = _resolve_frame(ep_dir, row[idx["rgb_addr"]])
+        if frame is None:
+            report.rows_missing_frame += 1
+            report.problems.append(f"{log_path}:{line_no}: frame {row[idx['rgb_addr']]!r} not found")
+            continue
+        g_ok = math.isfinite(gx) and math.isfinite(gy) and 0.0 <= gx <= 1.0 and 0.0 <= gy <= 1.0
+        if not g_ok:
+            report.gaze_invalid += 1
+        frames.append(frame)
+        actions.append([max(-1.0, min(1.0, a)) for a in act])
+        gaze.append([gx, gy] if g_ok else [math.nan, math.nan])
+        valid.append(g_ok)
+    report.rows_used += len(frames)
+    if not frames:
+        report.problems.append(f"{ep_dir}: no usable rows")
+        return None
+    return Episode(path=ep_dir, name=name, frames=frames,
+                   actions=np.asarray(actions, dtype=np.float32),
+                   gaze=np.asarray(gaze, dtype=np.float32),
+                   gaze_valid=np.asarray(valid, dtype=bool), meta=meta)
+
+
+def _manifest_identity(root: Path, episodes: list[Episode]) -> tuple[str, str]:
+    """Dataset id and sha256 from ``manifest.json``; without one, hash the logs and frame sizes."""
+    man = root / "manifest.json"
+    if man.is_file():
+        try:
+            m = json.loads(man.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DatasetError(f"{man}: not valid JSON: {e}") from e
+        if not isinstance(m, dict):
+            raise DatasetError(f"{man}: expected a JSON object")
+        sha = None
+        for key in ("sha256", "content_sha256", "content_hash", "hash"):
+            v = m.get(key)
+            if isinstance(v, str) and v:
+                sha = v.removeprefix("sha256:")
+                break
+        if sha is None:
+            sha = hashlib.sha256(man.read_bytes()).hexdigest()
+            log.warning("%s has no sha256/content_hash field; using the manifest file's own hash", man)
+        ds_id = None
+        for key in ("id", "dataset_id", "name"):
+            v = m.get(key)
+            if isinstance(v, str) and v:
+                ds_id = v
+                break
+        return ds_id or root.name, sha
+    h = hashlib.sha256()
+    for ep in episodes:
+        h.update(ep.name.encode())
+        h.update((ep.path / "log.csv").read_bytes())
+        for fr in ep.frames:
+            h.update(f"{fr.name}:{fr.stat().st_size}".encode())
+    log.warning("%s has no manifest.json; dataset hash computed from logs and frame sizes", root)
+    return root.name, h.hexdigest()
+
+
+def find_episode_dirs(root: Path) -> list[Path]:
+    out = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames.sort()
+        if "log.csv" in filenames:
+            out.append(Path(dirpath))
+    return sorted(out)
+
+
+def load_dataset(root: str | Path, include_failed: bool = False,
+                 max_bad_row_fraction: float = 0.05) -> Dataset:
+    """Read every episode under ``root``, validate it, and return the usable data."""
+    root = Path(root).resolve()
+    if not root.is_dir():
+        raise DatasetError(f"dataset folder not found: {root}")
+    report = ValidationReport()
+    episodes: list[Episode] = []
+    for ep_dir in find_episode_dirs(root):
+        report.episodes_found += 1
+        meta_path = ep_dir / "meta.json"
+        meta = {}
+        if meta_path.is_file():
+            try:
+                meta = json.loads(meta_path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise DatasetError(f"{meta_path}: not valid JSON: {e}") from e
+        if not include_failed and _is_failed(root, ep_dir, meta if isinstance(meta, dict) else {}):
+            report.episodes_skipped_failed += 1
+            continue
+        ep = read_episode(root, ep_dir, report)
+        if ep is not None:
+            episodes.append(ep)
+    report.episodes_used = len(episodes)
+    if not episodes:
+        raise DatasetError(f"no usable episodes under {root} ({report.summary()})")
+    bad = report.rows_missing_frame + report.rows_bad_value
+    if report.rows_total and bad / report.rows_total > max_bad_row_fraction:
+        shown = "; ".join(report.problems[:5])
+        raise DatasetError(f"{bad}/{report.rows_total} rows invalid (> {max_bad_row_fraction:.0%}) in {root}: "
+                           f"{shown}")
+    for p in report.problems[:20]:
+        log.warning("%s", p)
+    ds_id, sha = _manifest_identity(root, episodes)
+    log.info("dataset %s: %s", ds_id, report.summary())
+    return Dataset(root=root, dataset_id=ds_id, sha256=sha, episodes=episodes, report=report)
+
+
+def decode_frame(path: Path, height_px: int, width_px: int) -> np.ndarray:
+    """Decode an image to uint8 RGB [H, W, 3] at the training size (bilinear, antialiased)."""
+    try:
+        with Image.open(path) as im:
+            im = im.convert("RGB")
+            if im.size != (width_px, height_px):
+                im = im.resize((width_px, height_px), Image.Resampling.BILINEAR)
+            return np.asarray(im, dtype=np.uint8)
+    except OSError as e:
+        raise DatasetError(f"cannot decode frame {path}: {e}") from e
+
+
+def frame_cache(ds: Dataset, height_px: int, width_px: int, cache_dir: str | Path,
+                progress: bool = False) -> np.ndarray:
+    """All frames of ``ds`` (episode order) decoded into one uint8 [N, H, W, 3] ``.npy`` memmap.
+
+    The cache key covers the dataset hash, the frame list and the resolution, so a changed dataset
+    or size builds a new cache; a complete cache is reused read-only.
+    """
+    cache_dir = Path(cache_dir)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    key = hashlib.sha256()
+    key.update(f"{ds.sha256}|{height_px}x{width_px}|bilinear|".encode())
+    for ep in ds.episodes:
+        for fr in ep.frames:
+            key.update(str(fr.relative_to(ds.root)).encode())
+            key.update(b"\0")
+    digest = key.hexdigest()[:16]
+    path = cache_dir / f"frames_{ds.dataset_id}_{height_px}x{width_px}_{digest}.npy"
+    done = path.with_suffix(".done")
+    n = ds.n_frames
+    if path.is_file() and done.is_file():
+        arr = np.load(path, mmap_mode="r")
+        if arr.shape == (n, height_px, width_px, 3) and arr.dtype == np.uint8:
+            return arr
+        log.warning("cache %s has shape %s, expected %s; rebuilding", path, arr.shape, (n, height_px, width_px, 3))
+    tmp = path.with_suffix(".tmp.npy")
+    arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(n, height_px, width_px, 3))
+    frames = [fr for ep in ds.episodes for fr in ep.frames]
+    it = frames
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(frames, desc="decode frames", unit="frame")
+    for i, fr in enumerate(it):
+        arr[i] = decode_frame(fr, height_px, width_px)
+    arr.flush()
+    del arr
+    os.replace(tmp, path)
+    done.write_text(json.dumps({"dataset": ds.dataset_id, "sha256": ds.sha256, "frames": n}))
+    return np.load(path, mmap_mode="r")

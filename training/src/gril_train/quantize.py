@@ -1,0 +1,114 @@
+"""int8 static quantization (onnxruntime.quantization, QDQ format) calibrated on real frames.
+
+The recipe is configurable (``[quant]`` in the config): per-channel weights or not, which op
+types are quantized, whether depthwise convolutions stay in float, calibration method, and the
+activation/weight integer types. metadata_props of the float model are carried over, with
+``gril.quantization = int8`` and the recipe recorded in ``gril.quant_config``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnxruntime.quantization import CalibrationDataReader
+
+from .config import QuantConfig
+from .export import get_metadata, ort_outputs, set_metadata
+
+
+class QuantError(RuntimeError):
+    """Quantization failed or its inputs are unusable."""
+
+
+class _FrameReader(CalibrationDataReader):
+    """CalibrationDataReader over uint8 [n, H, W, 3] frames, one at a time (batch 1 like the contract)."""
+
+    def __init__(self, frames: np.ndarray) -> None:
+        self.frames = frames
+        self.i = 0
+
+    def get_next(self):
+        if self.i >= len(self.frames):
+            return None
+        x = np.ascontiguousarray(self.frames[self.i:self.i + 1])
+        self.i += 1
+        return {"image": x}
+
+    def rewind(self) -> None:
+        self.i = 0
+
+
+def depthwise_conv_nodes(model: onnx.ModelProto) -> list[str]:
+    """Names of Conv nodes with group > 1 (MobileNetV2's depthwise convolutions)."""
+    out = []
+    for n in model.graph.node:
+        if n.op_type == "Conv":
+            for a in n.attribute:
+                if a.name == "group" and a.i > 1:
+                    out.append(n.name)
+    return out
+
+
+def quantize_model(float_path: str | Path, out_path: str | Path, calib_frames: np.ndarray,
+                   qc: QuantConfig) -> Path:
+    """Static QDQ int8 quantization of ``float_path`` into ``out_path``, metadata preserved."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    if calib_frames.ndim != 4 or calib_frames.dtype != np.uint8 or len(calib_frames) == 0:
+        raise QuantError(f"calibration frames must be uint8 [n, H, W, 3], got {calib_frames.dtype} "
+                         f"{calib_frames.shape}")
+    float_path, out_path = Path(float_path), Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fm = onnx.load(str(float_path))
+    meta = get_metadata(fm)
+    qtype = {"uint8": QuantType.QUInt8, "int8": QuantType.QInt8}
+    method = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
+              "percentile": CalibrationMethod.Percentile}[qc.calibrate_method]
+    with tempfile.TemporaryDirectory() as td:
+        pre = Path(td) / "pre.onnx"
+        try:
+            quant_pre_process(str(float_path), str(pre), skip_symbolic_shape=True)
+        except Exception:  # pre-processing is an optimization; quantize the original if it fails
+            pre = float_path
+        exclude = depthwise_conv_nodes(onnx.load(str(pre))) if qc.exclude_depthwise else []
+        quantize_static(str(pre), str(out_path), _FrameReader(calib_frames), quant_format=QuantFormat.QDQ,
+                        op_types_to_quantize=list(qc.op_types), per_channel=qc.per_channel,
+                        activation_type=qtype[qc.activation_type], weight_type=qtype[qc.weight_type],
+                        nodes_to_exclude=exclude, calibrate_method=method)
+    qm = onnx.load(str(out_path))
+    meta["gril.quantization"] = "int8"
+    meta["gril.quant_config"] = json.dumps(dataclasses.asdict(qc), sort_keys=True, separators=(",", ":"))
+    set_metadata(qm, meta)
+    onnx.save(qm, str(out_path))
+    return out_path
+
+
+def count_quantized(model_path: str | Path) -> dict[str, int]:
+    """Number of QuantizeLinear / DequantizeLinear nodes and of float Conv/Gemm left (for the report)."""
+    m = onnx.load(str(model_path))
+    ops: dict[str, int] = {}
+    for n in m.graph.node:
+        ops[n.op_type] = ops.get(n.op_type, 0) + 1
+    return ops
+
+
+def compare_int8_float(float_path: str | Path, int8_path: str | Path, images: np.ndarray,
+                       actions: np.ndarray | None = None) -> dict[str, float]:
+    """int8-vs-float output error on ``images`` (and action MSE of each against ``actions``)."""
+    f = ort_outputs(float_path, images)
+    q = ort_outputs(int8_path, images)
+    res: dict[str, float] = {"frames": float(len(images))}
+    for k in f:
+        d = np.abs(f[k] - q[k])
+        res[f"{k}_max_abs_diff"] = float(d.max())
+        res[f"{k}_mean_abs_diff"] = float(d.mean())
+    if actions is not None:
+        res["float_action_mse"] = float(((f["action"] - actions) ** 2).mean())
+        res["int8_action_mse"] = float(((q["action"] - actions) ** 2).mean())
+    return res
