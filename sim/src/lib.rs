@@ -14,3 +14,5 @@ pub mod world;
 pub mod render;
 pub mod vehicle;
 pub mod fc;
+pub mod camera_server;
+pub mod expert;

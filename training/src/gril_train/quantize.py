@@ -43,6 +43,34 @@ class _FrameReader(CalibrationDataReader):
         self.i = 0
 
 
+def synthetic_frames(n: int, size: int, seed: int = 0) -> np.ndarray:
+    """``n`` forest-like uint8 [n, size, size, 3] RGB frames (seeded) for benchmarks and accuracy
+    checks when no rendered or recorded frames are at hand: sky gradient, a horizon at a random
+    height, textured ground, tree trunks with canopies, and a yellow "truck" blob."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / max(size - 1, 1)
+    out = np.empty((n, size, size, 3), dtype=np.uint8)
+    for i in range(n):
+        horizon = rng.uniform(0.3, 0.6)
+        img = np.zeros((size, size, 3), np.float32)
+        sky = np.stack([110 + 60 * yy, 150 + 50 * yy, 230 - 20 * yy], -1)
+        ground = np.stack([70 + 30 * yy, 100 + 40 * yy, 40 + 10 * yy], -1)
+        img[:] = np.where((yy < horizon)[..., None], sky, ground)
+        img += rng.normal(0, 12, img.shape).astype(np.float32) * (yy >= horizon)[..., None]
+        for _ in range(rng.integers(3, 9)):
+            cx, w = rng.uniform(0, 1), rng.uniform(0.01, 0.06)
+            base, top = rng.uniform(horizon, 1.0), rng.uniform(0.05, horizon)
+            trunk = (np.abs(xx - cx) < w) & (yy > top) & (yy < base)
+            img[trunk] = (70, 50, 30)
+            crown = (xx - cx) ** 2 + ((yy - top) * 1.3) ** 2 < (3 * w + 0.03) ** 2
+            img[crown] = np.array([30, 90 + rng.uniform(-20, 40), 35])
+        bx, by, r = rng.uniform(0.1, 0.9), rng.uniform(horizon, 0.95), rng.uniform(0.03, 0.08)
+        img[((xx - bx) ** 2 + (yy - by) ** 2) < r * r] = (230, 200, 20)
+        img += rng.normal(0, 4, img.shape).astype(np.float32)
+        out[i] = np.clip(img, 0, 255).astype(np.uint8)
+    return out
+
+
 def depthwise_conv_nodes(model: onnx.ModelProto) -> list[str]:
     """Names of Conv nodes with group > 1 (MobileNetV2's depthwise convolutions)."""
     out = []

@@ -1,0 +1,20 @@
+//! The expert demonstrator: a simulated pilot who flies from the first-person view through the
+//! same stick interface as the learned policy, and a model of where that pilot looks.
+//!
+//! - [`sticks`]: normalized stick commands, the human hand (delay, tremor, smoothing, dead-zone)
+//!   and the stick -> `SET_ATTITUDE_TARGET` mapping of ARCHITECTURE.md.
+//! - [`brain`]: the pilot's decisions from a [`brain::Perception`].
+//! - [`gaze`]: the gaze model with the paper's four patterns.
+//! - [`pilot`]: one camera tick of the whole expert (perceive, decide, hand, mapping, gaze).
+//! - [`perception`]: truck visibility, look-ahead probes and nearby obstacles from the world.
+
+pub mod brain;
+pub mod gaze;
+pub mod perception;
+pub mod pilot;
+pub mod sticks;
+
+pub use brain::{Brain, Decision, ExpertConfig, Perception, Phase};
+pub use gaze::{GazeConfig, GazeModel, GazePattern, GazeSample, GazeScene};
+pub use pilot::{ExpertPilot, ExpertSettings, ExpertTick, VehicleView, CAMERA_HZ};
+pub use sticks::{Hand, HandConfig, MappingConfig, SetpointMapper, Sticks};

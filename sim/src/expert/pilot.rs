@@ -1,0 +1,152 @@
+//! The expert pilot loop for one camera tick: perceive, decide, move the sticks, map them to a
+//! setpoint, and say where the eyes are.
+
+use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage, COMMAND_LONG_DATA};
+use nalgebra::{UnitQuaternion, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::brain::{Brain, Decision, ExpertConfig};
+use super::gaze::{GazeConfig, GazeModel, GazeSample};
+use super::perception::{gaze_scene, perceive, Percept, PerceptionConfig};
+use super::sticks::{AttitudeSetpoint, Hand, HandConfig, MappingConfig, SetpointMapper, Sticks};
+use crate::render::Renderer;
+use crate::world::{Task, World};
+
+/// Camera (and expert decision) rate, Hz: the demonstrations' frame rate.
+pub const CAMERA_HZ: f64 = 15.0;
+
+/// ArduCopter GUIDED_NOGPS custom mode number.
+pub const MODE_GUIDED_NOGPS: u32 = 20;
+
+/// MAVLink system id the expert's ground station uses.
+pub const EXPERT_SYSID: u8 = 255;
+/// MAVLink component id the expert's ground station uses (MAV_COMP_ID_MISSIONPLANNER).
+pub const EXPERT_COMPID: u8 = 190;
+
+/// Every setting of the expert demonstrator, recorded in each episode's `meta.json`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ExpertSettings {
+    /// Decision behaviour.
+    pub expert: ExpertConfig,
+    /// The hand on the sticks.
+    pub hand: HandConfig,
+    /// Stick to setpoint mapping.
+    pub mapping: MappingConfig,
+    /// Gaze model.
+    pub gaze: GazeConfig,
+    /// Perception probes.
+    pub perception: PerceptionConfig,
+}
+
+/// The vehicle state the expert reads (from telemetry / the simulator).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VehicleView {
+    /// Position, NED m.
+    pub pos_ned: Vector3<f64>,
+    /// Velocity, NED m/s.
+    pub vel_ned: Vector3<f64>,
+    /// Attitude body -> NED.
+    pub att: UnitQuaternion<f64>,
+    /// On the ground.
+    pub landed: bool,
+}
+
+/// Everything the expert produced at one tick.
+#[derive(Clone, Debug)]
+pub struct ExpertTick {
+    /// The stick command applied at this frame (after the hand).
+    pub sticks: Sticks,
+    /// The setpoint those sticks map to.
+    pub setpoint: AttitudeSetpoint,
+    /// The decision (intent, phase).
+    pub decision: Decision,
+    /// The gaze sample for this frame.
+    pub gaze: GazeSample,
+    /// What was perceived.
+    pub percept: Percept,
+}
+
+/// The expert demonstrator flying one episode.
+#[derive(Clone, Debug)]
+pub struct ExpertPilot {
+    settings: ExpertSettings,
+    brain: Brain,
+    hand: Hand,
+    mapper: SetpointMapper,
+    gaze: GazeModel,
+    rng: ChaCha8Rng,
+    last_t_s: Option<f64>,
+}
+
+impl ExpertPilot {
+    /// A pilot for one episode; `seed` drives every random choice (hand tremor, search, gaze).
+    pub fn new(settings: ExpertSettings, seed: u64) -> Self {
+        let dt = 1.0 / CAMERA_HZ;
+        ExpertPilot {
+            brain: Brain::new(settings.expert.clone()),
+            hand: Hand::new(settings.hand, dt),
+            mapper: SetpointMapper::new(settings.mapping),
+            gaze: GazeModel::new(settings.gaze.clone(), seed.wrapping_add(0x9e37_79b9_7f4a_7c15)),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            settings,
+            last_t_s: None,
+        }
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &ExpertSettings {
+        &self.settings
+    }
+
+    /// The messages a ground station sends before flying: GUIDED_NOGPS, then arm.
+    pub fn preflight_messages(target_system: u8, target_component: u8) -> [MavMessage; 2] {
+        let mode = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            param1: 1.0, // MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            param2: MODE_GUIDED_NOGPS as f32,
+            command: MavCmd::MAV_CMD_DO_SET_MODE,
+            target_system,
+            target_component,
+            ..COMMAND_LONG_DATA::DEFAULT
+        });
+        let arm = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            param1: 1.0,
+            command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            target_system,
+            target_component,
+            ..COMMAND_LONG_DATA::DEFAULT
+        });
+        [mode, arm]
+    }
+
+    /// One camera tick at `t_s`.
+    pub fn tick(&mut self, world: &World, renderer: &Renderer, task: Task, t_s: f64, v: &VehicleView) -> ExpertTick {
+        let percept = perceive(
+            world,
+            renderer,
+            &self.settings.perception,
+            task,
+            t_s,
+            &v.pos_ned,
+            &v.vel_ned,
+            &v.att,
+            v.landed,
+        );
+        let decision = self.brain.decide(&percept.perception, &mut self.rng);
+        let sticks = self.hand.step(decision.intent, &mut self.rng);
+        let dt = self.last_t_s.map(|t0| t_s - t0).unwrap_or(0.0);
+        self.last_t_s = Some(t_s);
+        let setpoint = self.mapper.map(sticks, percept.perception.yaw_rad, dt);
+        let gaze = self
+            .gaze
+            .sample(&gaze_scene(&percept, decision.upcoming_yaw, decision.searching));
+        ExpertTick {
+            sticks,
+            setpoint,
+            decision,
+            gaze,
+            percept,
+        }
+    }
+}

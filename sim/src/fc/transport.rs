@@ -1,0 +1,254 @@
+//! MAVLink over TCP, server side, like ArduPilot SITL's SERIAL0 on 5760: several clients, one
+//! reader thread each (MAVLink 1 and 2 frames), one writer thread each (MAVLink 2 out), and a
+//! channel of received `(MavHeader, MavMessage)` for the runtime loop to drain.
+//! Garbage, bad CRCs, unknown message ids and clients vanishing mid-frame are logged and skipped.
+
+use std::io::Write;
+use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
+use std::sync::mpsc::{self, Receiver, Sender, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use mavlink::dialects::ardupilotmega::MavMessage;
+use mavlink::error::MessageReadError;
+use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkReader};
+
+/// ArduPilot SITL's SERIAL0 address.
+pub const DEFAULT_ADDR: &str = "127.0.0.1:5760";
+/// Frames queued per client before new ones are dropped (a stalled client never blocks the sim).
+pub const CLIENT_QUEUE_FRAMES: usize = 4096;
+
+/// Transport errors.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    /// Could not bind or configure the listening socket.
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        /// Requested address.
+        addr: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+}
+
+struct Client {
+    id: u64,
+    peer: SocketAddr,
+    stream: TcpStream,
+    tx: SyncSender<Arc<Vec<u8>>>,
+    alive: Arc<AtomicBool>,
+}
+
+struct Shared {
+    clients: Mutex<Vec<Client>>,
+    shutdown: AtomicBool,
+    rx_frames: AtomicU64,
+    rx_errors: AtomicU64,
+}
+
+/// The TCP MAVLink server. Dropping it closes every connection and stops its threads.
+pub struct FcServer {
+    local: SocketAddr,
+    sysid: u8,
+    compid: u8,
+    seq: AtomicU8,
+    shared: Arc<Shared>,
+    rx: Receiver<(MavHeader, MavMessage)>,
+    accept_thread: Option<JoinHandle<()>>,
+}
+
+impl FcServer {
+    /// Listen on `addr` (e.g. [`DEFAULT_ADDR`]; port 0 picks a free one). Outgoing frames carry
+    /// system id 1 and component 1 until [`Self::set_ids`].
+    pub fn bind(addr: impl ToSocketAddrs + std::fmt::Debug) -> Result<Self, TransportError> {
+        let addr_s = format!("{addr:?}");
+        let listener = TcpListener::bind(&addr).map_err(|source| TransportError::Bind { addr: addr_s.clone(), source })?;
+        listener.set_nonblocking(true).map_err(|source| TransportError::Bind { addr: addr_s.clone(), source })?;
+        let local = listener.local_addr().map_err(|source| TransportError::Bind { addr: addr_s, source })?;
+        let shared = Arc::new(Shared {
+            clients: Mutex::new(Vec::new()),
+            shutdown: AtomicBool::new(false),
+            rx_frames: AtomicU64::new(0),
+            rx_errors: AtomicU64::new(0),
+        });
+        let (tx, rx) = mpsc::channel();
+        let sh = shared.clone();
+        let accept_thread = std::thread::Builder::new()
+            .name("fc-accept".into())
+            .spawn(move || accept_loop(listener, sh, tx))
+            .ok();
+        log::info!("MAVLink server listening on tcp:{local}");
+        Ok(Self { local, sysid: 1, compid: super::stack::COMPONENT_ID, seq: AtomicU8::new(0), shared, rx, accept_thread })
+    }
+
+    /// Set the system and component id written into outgoing frames.
+    pub fn set_ids(&mut self, sysid: u8, compid: u8) {
+        self.sysid = sysid;
+        self.compid = compid;
+    }
+
+    /// The bound address.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.local
+    }
+
+    /// Next received message, if any (non-blocking).
+    pub fn try_recv(&self) -> Option<(MavHeader, MavMessage)> {
+        self.rx.try_recv().ok()
+    }
+
+    /// Next received message, waiting at most `timeout`.
+    pub fn recv_timeout(&self, timeout: Duration) -> Option<(MavHeader, MavMessage)> {
+        self.rx.recv_timeout(timeout).ok()
+    }
+
+    /// Send `msg` as a MAVLink 2 frame to every connected client.
+    pub fn send(&self, msg: &MavMessage) {
+        let header = MavHeader {
+            system_id: self.sysid as u32,
+            component_id: self.compid,
+            sequence: self.seq.fetch_add(1, Ordering::Relaxed),
+        };
+        let mut raw = MAVLinkV2MessageRaw::new();
+        raw.serialize_message(header, msg);
+        let frame = Arc::new(raw.raw_bytes().to_vec());
+        let mut clients = match self.shared.clients.lock() {
+            Ok(c) => c,
+            Err(p) => p.into_inner(),
+        };
+        clients.retain(|c| {
+            if !c.alive.load(Ordering::Relaxed) {
+                log::info!("client {} ({}) gone", c.id, c.peer);
+                return false;
+            }
+            match c.tx.try_send(frame.clone()) {
+                Ok(()) => true,
+                Err(TrySendError::Full(_)) => {
+                    log::warn!("client {} ({}) not reading: frame dropped", c.id, c.peer);
+                    true
+                }
+                Err(TrySendError::Disconnected(_)) => false,
+            }
+        });
+    }
+
+    /// Number of connected clients.
+    pub fn client_count(&self) -> usize {
+        let clients = match self.shared.clients.lock() {
+            Ok(c) => c,
+            Err(p) => p.into_inner(),
+        };
+        clients.iter().filter(|c| c.alive.load(Ordering::Relaxed)).count()
+    }
+
+    /// Frames received and parsed so far, and frames/bytes that failed to parse.
+    pub fn rx_counts(&self) -> (u64, u64) {
+        (self.shared.rx_frames.load(Ordering::Relaxed), self.shared.rx_errors.load(Ordering::Relaxed))
+    }
+}
+
+impl Drop for FcServer {
+    fn drop(&mut self) {
+        self.shared.shutdown.store(true, Ordering::Relaxed);
+        if let Ok(mut clients) = self.shared.clients.lock() {
+            for c in clients.drain(..) {
+                let _ = c.stream.shutdown(Shutdown::Both);
+            }
+        }
+        if let Some(t) = self.accept_thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn accept_loop(listener: TcpListener, shared: Arc<Shared>, tx: Sender<(MavHeader, MavMessage)>) {
+    let mut next_id = 0u64;
+    while !shared.shutdown.load(Ordering::Relaxed) {
+        match listener.accept() {
+            Ok((stream, peer)) => {
+                next_id += 1;
+                if let Err(e) = add_client(next_id, stream, peer, &shared, tx.clone()) {
+                    log::warn!("client {peer} rejected: {e}");
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(10)),
+            Err(e) => {
+                log::warn!("accept failed: {e}");
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+    }
+}
+
+fn add_client(
+    id: u64,
+    stream: TcpStream,
+    peer: SocketAddr,
+    shared: &Arc<Shared>,
+    tx: Sender<(MavHeader, MavMessage)>,
+) -> std::io::Result<()> {
+    stream.set_nonblocking(false)?;
+    stream.set_nodelay(true)?;
+    let reader = stream.try_clone()?;
+    let mut writer = stream.try_clone()?;
+    let alive = Arc::new(AtomicBool::new(true));
+    let (ftx, frx) = mpsc::sync_channel::<Arc<Vec<u8>>>(CLIENT_QUEUE_FRAMES);
+    log::info!("client {id} connected from {peer}");
+    {
+        let alive = alive.clone();
+        std::thread::Builder::new().name(format!("fc-tx-{id}")).spawn(move || {
+            while let Ok(frame) = frx.recv() {
+                if let Err(e) = writer.write_all(&frame) {
+                    log::info!("client {id}: write failed ({e}), closing");
+                    break;
+                }
+            }
+            alive.store(false, Ordering::Relaxed);
+            let _ = writer.shutdown(Shutdown::Both);
+        })?;
+    }
+    {
+        let alive = alive.clone();
+        let shared = shared.clone();
+        std::thread::Builder::new().name(format!("fc-rx-{id}")).spawn(move || {
+            read_loop(id, reader, &shared, tx);
+            alive.store(false, Ordering::Relaxed);
+        })?;
+    }
+    let mut clients = match shared.clients.lock() {
+        Ok(c) => c,
+        Err(p) => p.into_inner(),
+    };
+    clients.push(Client { id, peer, stream, tx: ftx, alive });
+    Ok(())
+}
+
+fn read_loop(id: u64, stream: TcpStream, shared: &Shared, tx: Sender<(MavHeader, MavMessage)>) {
+    let mut reader = MavlinkReader::new(stream);
+    loop {
+        if shared.shutdown.load(Ordering::Relaxed) {
+            return;
+        }
+        match reader.read_any_message::<MavMessage>() {
+            Ok((header, msg)) => {
+                shared.rx_frames.fetch_add(1, Ordering::Relaxed);
+                if tx.send((header, msg)).is_err() {
+                    return; // server dropped
+                }
+            }
+            Err(MessageReadError::Parse(e)) => {
+                shared.rx_errors.fetch_add(1, Ordering::Relaxed);
+                log::debug!("client {id}: skipped undecodable frame: {e}");
+            }
+            Err(MessageReadError::Io(e)) => {
+                match e.kind() {
+                    std::io::ErrorKind::UnexpectedEof => log::info!("client {id} disconnected"),
+                    _ => log::info!("client {id}: read error {e}, closing"),
+                }
+                return;
+            }
+        }
+    }
+}

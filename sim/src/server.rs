@@ -1,0 +1,373 @@
+//! The SITL episode server: one episode of the world served over real sockets, MAVLink on TCP
+//! (like ArduPilot SITL's SERIAL0) and the forward camera as MJPEG over HTTP.
+//!
+//! Time runs in one of two modes:
+//! - **real time** (optionally sped up): physics steps are paced against the wall clock;
+//! - **lockstep** (ARCHITECTURE.md "Time and lockstep"): once the vehicle is armed in a guided
+//!   mode and a camera client is connected, the world does not advance past
+//!   `t_k + compute_latency_s` until the SET_ATTITUDE_TARGET answering frame `k` (its
+//!   `time_boot_ms` is frame k's capture time) has arrived; that setpoint takes effect at
+//!   `t_k + compute_latency_s`, modelling the onboard computer's latency. A wall-clock guard
+//!   lets time go on if no answer comes (a pilot in failsafe, a stopped camera client), so the
+//!   simulation never deadlocks.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use mavlink::ardupilotmega::MavMessage;
+use mavlink::MavHeader;
+
+use crate::camera_server::{CameraServer, EncodedFrame, JpegEncoder};
+use crate::episode::{Episode, EpisodeConfig, EpisodeReport};
+use crate::fc::transport::FcServer;
+use crate::render::{CameraConfig, Renderer};
+use crate::vehicle::PHYSICS_HZ;
+use crate::world::{StartPoint, Task, World};
+
+/// Which start point an episode uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StartRef {
+    /// One of the 24 training starts.
+    Train(usize),
+    /// One of the 10 evaluation starts.
+    Eval(usize),
+}
+
+impl std::str::FromStr for StartRef {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (kind, n) = s
+            .split_once(':')
+            .ok_or_else(|| format!("start '{s}': expected train:N or eval:N"))?;
+        let n: usize = n.parse().map_err(|_| format!("start '{s}': '{n}' is not an index"))?;
+        match kind {
+            "train" => Ok(StartRef::Train(n)),
+            "eval" => Ok(StartRef::Eval(n)),
+            _ => Err(format!("start '{s}': expected train:N or eval:N")),
+        }
+    }
+}
+
+impl std::fmt::Display for StartRef {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            StartRef::Train(n) => write!(f, "train:{n}"),
+            StartRef::Eval(n) => write!(f, "eval:{n}"),
+        }
+    }
+}
+
+impl StartRef {
+    /// Looks the start point up in `world`.
+    pub fn resolve(&self, world: &World) -> Result<StartPoint, ServeError> {
+        let (list, n) = match *self {
+            StartRef::Train(n) => (world.train_starts(), n),
+            StartRef::Eval(n) => (world.eval_starts(), n),
+        };
+        list.get(n).cloned().ok_or(ServeError::NoSuchStart { start: *self, count: list.len() })
+    }
+}
+
+/// Errors of the episode server.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("start {start} does not exist (this world has {count} of that kind)")]
+    NoSuchStart { start: StartRef, count: usize },
+    #[error("cannot bind {what} on {addr}: {source}")]
+    Bind { what: &'static str, addr: String, source: std::io::Error },
+    #[error("compute_latency_s = {0}: must be in [0, 1)")]
+    BadLatency(f64),
+}
+
+/// Options of one served episode.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    /// Stationary or moving truck.
+    pub task: Task,
+    /// Start point.
+    pub start: StartRef,
+    /// Initial heading override, radians (default: the start's seeded heading).
+    pub heading_rad: Option<f64>,
+    /// MAVLink TCP address (ArduPilot SITL: 5760). Port 0 picks a free port.
+    pub mavlink_addr: String,
+    /// MJPEG HTTP address. Port 0 picks a free port.
+    pub camera_addr: String,
+    /// Camera frame rate, Hz (default 15).
+    pub camera_hz: f64,
+    /// Camera geometry.
+    pub camera: CameraConfig,
+    /// JPEG quality of served frames, 1-100.
+    pub jpeg_quality: u8,
+    /// Lockstep (true) or real time (false).
+    pub lockstep: bool,
+    /// Modelled onboard compute latency in lockstep, seconds (default 0.05).
+    pub compute_latency_s: f64,
+    /// Real-time speed-up factor (1 = real time). Ignored in lockstep while gated.
+    pub speedup: f64,
+    /// Lockstep wall-clock guard: time goes on after this long without an answer, seconds.
+    pub lockstep_guard_s: f64,
+    /// Episode rules.
+    pub episode: EpisodeConfig,
+    /// Keep serving this long (sim seconds) after the outcome, so the client sees it.
+    pub linger_s: f64,
+    /// Give up when no MAVLink client has connected within this many wall seconds.
+    pub client_wait_s: f64,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        Self {
+            task: Task::Stationary,
+            start: StartRef::Eval(0),
+            heading_rad: None,
+            mavlink_addr: "127.0.0.1:5760".into(),
+            camera_addr: "127.0.0.1:5600".into(),
+            camera_hz: 15.0,
+            camera: CameraConfig::default(),
+            jpeg_quality: 90,
+            lockstep: false,
+            compute_latency_s: 0.05,
+            speedup: 1.0,
+            lockstep_guard_s: 2.0,
+            episode: EpisodeConfig::default(),
+            linger_s: 1.0,
+            client_wait_s: 120.0,
+        }
+    }
+}
+
+/// A bound (not yet running) episode server: the sockets exist, so a client can be started.
+pub struct EpisodeServer {
+    opts: ServeOptions,
+    world: Arc<World>,
+    renderer: Renderer,
+    fc: FcServer,
+    camera: CameraServer,
+    start: StartPoint,
+}
+
+/// Counters of one served episode.
+#[derive(Debug, Clone, Default)]
+pub struct ServeStats {
+    /// Frames rendered and published.
+    pub frames: u64,
+    /// Lockstep waits that ended by the wall-clock guard instead of an answer.
+    pub guard_trips: u64,
+    /// Setpoints held back to model compute latency.
+    pub held_setpoints: u64,
+    /// Wall seconds the episode took.
+    pub wall_s: f64,
+    /// Simulated seconds.
+    pub sim_s: f64,
+}
+
+/// Result of one served episode.
+#[derive(Debug, Clone)]
+pub struct ServedEpisode {
+    /// Outcome, trajectory and metrics.
+    pub report: EpisodeReport,
+    /// Server counters.
+    pub stats: ServeStats,
+}
+
+impl EpisodeServer {
+    /// Binds the MAVLink and camera sockets for one episode in `world`.
+    pub fn bind(world: Arc<World>, opts: ServeOptions) -> Result<EpisodeServer, ServeError> {
+        if !(0.0..1.0).contains(&opts.compute_latency_s) {
+            return Err(ServeError::BadLatency(opts.compute_latency_s));
+        }
+        let start = opts.start.resolve(&world)?;
+        let fc = FcServer::bind(&opts.mavlink_addr).map_err(|e| ServeError::Bind {
+            what: "MAVLink",
+            addr: opts.mavlink_addr.clone(),
+            source: std::io::Error::other(e.to_string()),
+        })?;
+        let camera = CameraServer::bind(&opts.camera_addr).map_err(|source| ServeError::Bind {
+            what: "camera",
+            addr: opts.camera_addr.clone(),
+            source,
+        })?;
+        let renderer = Renderer::new(world.clone(), opts.camera.clone());
+        Ok(EpisodeServer { opts, world, renderer, fc, camera, start })
+    }
+
+    /// The MAVLink address clients connect to.
+    pub fn mavlink_addr(&self) -> std::net::SocketAddr {
+        self.fc.local_addr()
+    }
+
+    /// The camera server address (`http://ADDR/stream`).
+    pub fn camera_addr(&self) -> std::net::SocketAddr {
+        self.camera.local_addr()
+    }
+
+    /// Runs the episode to its outcome (plus `linger_s`), or until `stop` is set.
+    pub fn run(self, stop: &AtomicBool) -> ServedEpisode {
+        let o = &self.opts;
+        let heading = o.heading_rad.unwrap_or(self.start.heading_rad);
+        let mut ep = Episode::new(self.world.clone(), o.task, &self.start, heading, o.episode.clone());
+        let dt_s = 1.0 / PHYSICS_HZ as f64;
+        let frame_period_s = 1.0 / o.camera_hz.max(0.1);
+        let (w, h) = (o.camera.width_px, o.camera.height_px);
+        let mut rgb = vec![0u8; (w * h * 3) as usize];
+        let encoder = JpegEncoder::new(o.jpeg_quality);
+        let mut stats = ServeStats::default();
+        let wall0 = Instant::now();
+
+        // Wait for the first MAVLink client before time starts: a SITL boots and waits.
+        while self.fc.client_count() == 0 && !stop.load(Ordering::Relaxed) {
+            if wall0.elapsed().as_secs_f64() > o.client_wait_s {
+                log::warn!("no MAVLink client within {} s", o.client_wait_s);
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+
+        let mut next_frame_s = 0.0;
+        let mut seq: u64 = 0;
+        // Capture times (ms) of published frames still waiting for their answer (lockstep).
+        let mut pending: VecDeque<u32> = VecDeque::new();
+        // Setpoints held back until `apply_at_s` (compute latency).
+        let mut held: VecDeque<(f64, MavHeader, MavMessage)> = VecDeque::new();
+        let mut pace_wall0 = Instant::now();
+        let mut pace_sim0 = ep.t_s();
+        let mut finished_at: Option<f64> = None;
+        let mut was_gated = false;
+
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                break;
+            }
+            let now_s = ep.t_s();
+            // 1. Incoming MAVLink.
+            while let Some((hdr, msg)) = self.fc.try_recv() {
+                self.route(&mut ep, &mut held, &mut pending, &mut stats, hdr, msg, now_s);
+            }
+            // 2. Release held setpoints whose time has come.
+            while held.front().is_some_and(|(at, _, _)| *at <= now_s + 1e-9) {
+                if let Some((_, hdr, msg)) = held.pop_front() {
+                    ep.handle(&hdr, &msg);
+                }
+            }
+            // 3. Lockstep gate.
+            let gated = o.lockstep && ep.commanded() && self.camera.stream_clients() > 0;
+            if gated {
+                if let Some(&frame_ms) = pending.front() {
+                    let gate_s = frame_ms as f64 / 1000.0 + o.compute_latency_s;
+                    if now_s + dt_s > gate_s + 1e-9 {
+                        let wait0 = Instant::now();
+                        let mut answered = false;
+                        while wait0.elapsed().as_secs_f64() < o.lockstep_guard_s && !stop.load(Ordering::Relaxed) {
+                            if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(20)) {
+                                self.route(&mut ep, &mut held, &mut pending, &mut stats, hdr, msg, now_s);
+                                if pending.front() != Some(&frame_ms) {
+                                    answered = true;
+                                    break;
+                                }
+                            }
+                        }
+                        if !answered {
+                            stats.guard_trips += 1;
+                            log::debug!("lockstep guard: no answer to frame at {frame_ms} ms");
+                            pending.pop_front();
+                        }
+                        continue;
+                    }
+                }
+            } else {
+                pending.clear();
+                // 4. Real-time pacing (re-anchored whenever the gate opens or closes).
+                if was_gated {
+                    pace_wall0 = Instant::now();
+                    pace_sim0 = now_s;
+                }
+                let target_sim = pace_sim0 + pace_wall0.elapsed().as_secs_f64() * o.speedup.max(1e-3);
+                if now_s > target_sim {
+                    let ahead_s = (now_s - target_sim) / o.speedup.max(1e-3);
+                    if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_secs_f64(ahead_s.min(0.01))) {
+                        self.route(&mut ep, &mut held, &mut pending, &mut stats, hdr, msg, now_s);
+                    }
+                    was_gated = false;
+                    continue;
+                }
+            }
+            was_gated = gated;
+
+            // 5. Physics.
+            ep.step_physics();
+            let t_s = ep.t_s();
+
+            // 6. Camera.
+            if t_s + 1e-9 >= next_frame_s {
+                let (pos, att) = ep.camera_pose();
+                self.renderer.render(&pos, &att, o.task, ep.world_time_s(), &mut rgb);
+                let mut jpeg = Vec::with_capacity(24 * 1024);
+                if let Err(e) = encoder.encode(&rgb, w, h, &mut jpeg) {
+                    log::error!("JPEG encode failed: {e}");
+                } else {
+                    let t_ms = (t_s * 1000.0).round() as u32;
+                    self.camera.publish(EncodedFrame { seq, t_s: t_ms as f64 / 1000.0, jpeg });
+                    seq += 1;
+                    stats.frames += 1;
+                    if o.lockstep && ep.commanded() && self.camera.stream_clients() > 0 {
+                        pending.push_back(t_ms);
+                    }
+                }
+                next_frame_s += frame_period_s;
+            }
+
+            // 7. Outgoing.
+            for msg in ep.drain_outgoing() {
+                self.fc.send(&msg);
+            }
+
+            // 8. Outcome.
+            if finished_at.is_none() && ep.outcome().is_some() {
+                finished_at = Some(t_s);
+            }
+            if let Some(t_end) = finished_at {
+                if t_s - t_end >= o.linger_s {
+                    break;
+                }
+            }
+        }
+        for msg in ep.drain_outgoing() {
+            self.fc.send(&msg);
+        }
+        stats.wall_s = wall0.elapsed().as_secs_f64();
+        stats.sim_s = ep.t_s();
+        ServedEpisode { report: ep.report(), stats }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn route(
+        &self,
+        ep: &mut Episode,
+        held: &mut VecDeque<(f64, MavHeader, MavMessage)>,
+        pending: &mut VecDeque<u32>,
+        stats: &mut ServeStats,
+        hdr: MavHeader,
+        msg: MavMessage,
+        now_s: f64,
+    ) {
+        if let MavMessage::SET_ATTITUDE_TARGET(sp) = &msg {
+            let answered_ms = sp.time_boot_ms;
+            // Everything captured at or before this time is answered.
+            while pending.front().is_some_and(|&f| f <= answered_ms) {
+                pending.pop_front();
+            }
+            if self.opts.lockstep {
+                let apply_at_s = answered_ms as f64 / 1000.0 + self.opts.compute_latency_s;
+                // A stamp from the future (a client on another clock) is applied at once.
+                if apply_at_s > now_s + 1e-9 && apply_at_s < now_s + 1.0 {
+                    stats.held_setpoints += 1;
+                    held.push_back((apply_at_s, hdr, msg));
+                    return;
+                }
+            }
+        }
+        ep.handle(&hdr, &msg);
+    }
+}

@@ -1,0 +1,266 @@
+use super::testmodel::{build_test_model, build_test_model_proto, encode, set_metadata, value_info, TestModelSpec};
+use super::*;
+
+fn opts() -> PolicyOptions {
+    PolicyOptions::default()
+}
+
+fn load(bytes: &[u8]) -> Result<Policy, PolicyError> {
+    Policy::from_bytes(bytes, "test.onnx", opts())
+}
+
+/// A deterministic test frame with uneven channel means.
+fn frame(h: u32, w: u32) -> Vec<u8> {
+    let mut v = Vec::with_capacity((h * w * 3) as usize);
+    for y in 0..h {
+        for x in 0..w {
+            v.push(((x * 7 + y * 3) % 256) as u8);
+            v.push(((x * 2 + 40) % 256) as u8);
+            v.push(((y * 5 + x) % 200) as u8);
+        }
+    }
+    v
+}
+
+fn mixed_spec(method: Method) -> TestModelSpec {
+    let mut s = TestModelSpec::new(method, 48, 64);
+    s.action_weights = [[0.8, -1.2, 0.3, 2.0], [-0.5, 0.7, -1.9, 0.1], [1.5, 0.2, 0.6, -2.2]];
+    s.action_bias = [0.1, -0.2, 0.05, 0.3];
+    s.gaze_weights = [[1.1, -0.4], [0.3, 2.1], [-1.7, 0.9]];
+    s.gaze_bias = [-0.3, 0.2];
+    s
+}
+
+#[test]
+fn loads_and_matches_hand_computation() {
+    for method in [Method::Gril, Method::Agil, Method::Bc, Method::Cgl] {
+        let spec = mixed_spec(method);
+        let mut p = load(&build_test_model(&spec)).unwrap();
+        assert_eq!(p.input_hw(), (48, 64));
+        assert_eq!(p.method(), method);
+        assert_eq!(p.quantization(), Quantization::None);
+        assert_eq!(p.has_gaze(), method.has_gaze());
+        assert_eq!(p.metadata().input, "rgb8_nhwc_48x64");
+        for k in 0..3u8 {
+            let mut f = frame(48, 64);
+            f.iter_mut().for_each(|b| *b = b.wrapping_add(k * 50));
+            let out = p.infer(&f).unwrap();
+            let (a, g) = spec.expected(&f);
+            for j in 0..4 {
+                assert!((out.action[j] as f64 - a[j]).abs() < 1e-5, "{method} action[{j}]: {} vs {}", out.action[j], a[j]);
+            }
+            match (out.gaze, g) {
+                (Some(og), Some(eg)) => {
+                    for j in 0..2 {
+                        assert!((og[j] as f64 - eg[j]).abs() < 1e-5, "gaze[{j}]: {} vs {}", og[j], eg[j]);
+                    }
+                }
+                (None, None) => {}
+                other => panic!("gaze presence mismatch: {other:?}"),
+            }
+            assert!(out.is_finite());
+        }
+    }
+}
+
+#[test]
+fn constant_action_model_flies_forward_and_climbs() {
+    let spec = TestModelSpec::constant_action(Method::Bc, 32, 32, [0.0, 0.4, 0.0, 0.6]);
+    let mut p = load(&build_test_model(&spec)).unwrap();
+    let out = p.infer(&frame(32, 32)).unwrap();
+    assert!(out.action[0].abs() < 1e-6 && out.action[2].abs() < 1e-6);
+    assert!((out.action[1] - 0.4f32.tanh()).abs() < 1e-6);
+    assert!((out.action[3] - 0.6f32.tanh()).abs() < 1e-6);
+    assert_eq!(out.gaze, None);
+}
+
+#[test]
+fn nan_model_outputs_non_finite_values() {
+    let mut spec = mixed_spec(Method::Gril);
+    spec.nan_output = true;
+    let mut p = load(&build_test_model(&spec)).unwrap();
+    let out = p.infer(&frame(48, 64)).unwrap();
+    assert!(out.action.iter().all(|v| v.is_nan()));
+    assert!(out.gaze.unwrap().iter().all(|v| v.is_nan()));
+    assert!(!out.is_finite());
+}
+
+#[test]
+fn tract_activations_squash_nan() {
+    // A NaN before the output activations comes out finite (-1 for tanh, 0 for sigmoid) in
+    // tract 0.23: the failsafe cannot rely on NaN reaching the outputs. This pins the behaviour.
+    let mut spec = mixed_spec(Method::Gril);
+    spec.nan_before_activation = true;
+    let mut p = load(&build_test_model(&spec)).unwrap();
+    let out = p.infer(&frame(48, 64)).unwrap();
+    assert!(out.is_finite(), "{out:?}");
+    assert!(out.action.iter().all(|v| (*v + 1.0).abs() < 1e-5), "{out:?}");
+    assert!(out.gaze.unwrap().iter().all(|v| v.abs() < 1e-5), "{out:?}");
+    let (a, g) = spec.expected(&frame(48, 64));
+    assert_eq!(a, [-1.0; 4]);
+    assert_eq!(g, Some([0.0; 2]));
+}
+
+#[test]
+fn sha256_is_verified() {
+    let bytes = build_test_model(&TestModelSpec::default());
+    let good = sha256_hex(&bytes);
+    let p = Policy::from_bytes(
+        &bytes,
+        "m.onnx",
+        PolicyOptions { expected_sha256: Some(good.to_uppercase()), ..opts() },
+    )
+    .unwrap();
+    assert_eq!(p.sha256(), good);
+    let wrong = "0".repeat(64);
+    let err = Policy::from_bytes(&bytes, "m.onnx", PolicyOptions { expected_sha256: Some(wrong.clone()), ..opts() })
+        .unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, PolicyError::HashMismatch { .. }), "{err}");
+    assert!(msg.contains(&wrong) && msg.contains(&good), "{msg}");
+    let err = Policy::from_bytes(&bytes, "m.onnx", PolicyOptions { expected_sha256: Some("abc".into()), ..opts() })
+        .unwrap_err();
+    assert!(matches!(err, PolicyError::BadExpectedHash(_)), "{err}");
+}
+
+#[test]
+fn load_from_file_and_missing_file() {
+    let dir = std::env::temp_dir().join(format!("gril-policy-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.onnx");
+    std::fs::write(&path, build_test_model(&TestModelSpec::default())).unwrap();
+    let p = Policy::load(&path, opts()).unwrap();
+    assert_eq!(p.path(), path.as_path());
+    assert!(p.load_time_s() > 0.0);
+    let err = Policy::load(dir.join("absent.onnx"), opts()).unwrap_err();
+    assert!(matches!(err, PolicyError::Io { .. }), "{err}");
+    assert!(err.to_string().contains("absent.onnx"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn truncated_or_garbage_file_is_refused() {
+    let bytes = build_test_model(&TestModelSpec::default());
+    let err = load(&bytes[..bytes.len() / 2]).unwrap_err();
+    assert!(matches!(err, PolicyError::Protobuf(_)), "{err}");
+    let err = load(b"\x00\xffnot an onnx file at all\xff\xff\xff\xff").unwrap_err();
+    assert!(matches!(err, PolicyError::Protobuf(_)), "{err}");
+    let err = load(b"").unwrap_err();
+    assert!(matches!(err, PolicyError::Protobuf(_)), "{err}");
+}
+
+#[test]
+fn wrong_input_dtype_or_layout_is_refused() {
+    use pb::tensor_proto::DataType;
+    let spec = TestModelSpec::default();
+    let mut proto = build_test_model_proto(&spec);
+    proto.graph.as_mut().unwrap().input[0] = value_info("image", DataType::Float, &[1, 64, 64, 3]);
+    let err = load(&encode(&proto)).unwrap_err();
+    assert!(matches!(err, PolicyError::Input(_)), "{err}");
+    assert!(err.to_string().contains("float, not uint8"), "{err}");
+
+    let mut proto = build_test_model_proto(&spec);
+    proto.graph.as_mut().unwrap().input[0] = value_info("image", DataType::Uint8, &[1, 3, 64, 64]);
+    let err = load(&encode(&proto)).unwrap_err();
+    assert!(matches!(err, PolicyError::Input(_)), "{err}");
+    assert!(err.to_string().contains("[1, 3, 64, 64]"), "{err}");
+
+    let mut proto = build_test_model_proto(&spec);
+    proto.graph.as_mut().unwrap().input[0].name = "input".into();
+    let err = load(&encode(&proto)).unwrap_err();
+    assert!(matches!(err, PolicyError::Input(_)), "{err}");
+}
+
+#[test]
+fn missing_or_wrong_outputs_are_refused() {
+    use pb::tensor_proto::DataType;
+    let spec = TestModelSpec::default();
+    let mut proto = build_test_model_proto(&spec);
+    proto.graph.as_mut().unwrap().output.retain(|o| o.name != "action");
+    let err = load(&encode(&proto)).unwrap_err();
+    assert!(matches!(err, PolicyError::MissingOutput("action")), "{err}");
+
+    let mut proto = build_test_model_proto(&spec);
+    proto.graph.as_mut().unwrap().output[0] = value_info("action", DataType::Double, &[1, 4]);
+    let err = load(&encode(&proto)).unwrap_err();
+    assert!(matches!(&err, PolicyError::Output { name, .. } if name == "action"), "{err}");
+
+    let mut proto = build_test_model_proto(&spec);
+    proto.graph.as_mut().unwrap().output[0] = value_info("action", DataType::Float, &[1, 3]);
+    let err = load(&encode(&proto)).unwrap_err();
+    assert!(matches!(&err, PolicyError::Output { name, .. } if name == "action"), "{err}");
+}
+
+#[test]
+fn gaze_must_match_method() {
+    let mut spec = TestModelSpec::new(Method::Bc, 32, 32);
+    spec.with_gaze = true;
+    let err = load(&build_test_model(&spec)).unwrap_err();
+    assert!(matches!(err, PolicyError::GazeContract { method: Method::Bc, has_gaze: true }), "{err}");
+    let mut spec = TestModelSpec::new(Method::Gril, 32, 32);
+    spec.with_gaze = false;
+    let err = load(&build_test_model(&spec)).unwrap_err();
+    assert!(matches!(err, PolicyError::GazeContract { method: Method::Gril, has_gaze: false }), "{err}");
+    assert!(err.to_string().contains("must have a `gaze` output"));
+}
+
+#[test]
+fn metadata_is_checked() {
+    let spec = TestModelSpec::default();
+    let tamper = |key: &str, value: &str| {
+        let mut proto = build_test_model_proto(&spec);
+        set_metadata(&mut proto, key, value);
+        load(&encode(&proto)).unwrap_err()
+    };
+    let err = tamper("gril.method", "dagger");
+    assert!(matches!(err, PolicyError::BadMetadata { key: "gril.method", .. }), "{err}");
+    let err = tamper("gril.action_order", "throttle,roll,pitch,yaw_rate");
+    assert!(matches!(err, PolicyError::BadMetadata { key: "gril.action_order", .. }), "{err}");
+    let err = tamper("gril.input", "rgb8_nhwc_224x224");
+    assert!(matches!(err, PolicyError::BadMetadata { key: "gril.input", .. }), "{err}");
+    let err = tamper("gril.quantization", "fp16");
+    assert!(matches!(err, PolicyError::BadMetadata { key: "gril.quantization", .. }), "{err}");
+    let err = tamper("gril.train_config", "not json");
+    assert!(matches!(err, PolicyError::BadMetadata { key: "gril.train_config", .. }), "{err}");
+
+    let mut proto = build_test_model_proto(&spec);
+    proto.metadata_props.retain(|e| e.key != "gril.dataset");
+    let err = load(&encode(&proto)).unwrap_err();
+    assert!(matches!(err, PolicyError::MissingMetadata("gril.dataset")), "{err}");
+
+    let mut proto = build_test_model_proto(&spec);
+    set_metadata(&mut proto, "gril.quantization", "int8");
+    set_metadata(&mut proto, "other.key", "kept");
+    let p = load(&encode(&proto)).unwrap();
+    assert_eq!(p.quantization(), Quantization::Int8);
+    assert_eq!(p.metadata().all.get("other.key").map(String::as_str), Some("kept"));
+}
+
+#[test]
+fn expected_method_is_enforced() {
+    let bytes = build_test_model(&TestModelSpec::default());
+    let err = Policy::from_bytes(&bytes, "m", PolicyOptions { expect_method: Some("bc".into()), ..opts() }).unwrap_err();
+    assert!(matches!(&err, PolicyError::MethodMismatch { expected, found } if expected == "bc" && found == "gril"), "{err}");
+    Policy::from_bytes(&bytes, "m", PolicyOptions { expect_method: Some("gril".into()), ..opts() }).unwrap();
+    let err = Policy::from_bytes(&bytes, "m", PolicyOptions { expect_method: Some("x".into()), ..opts() }).unwrap_err();
+    assert!(matches!(err, PolicyError::BadMetadata { .. }), "{err}");
+}
+
+#[test]
+fn wrong_frame_size_is_an_error() {
+    let mut p = load(&build_test_model(&TestModelSpec::default())).unwrap();
+    let err = p.infer(&[0u8; 10]).unwrap_err();
+    assert!(matches!(err, PolicyError::FrameSize { expected: 12288, got: 10 }), "{err}");
+    // Still usable afterwards.
+    p.infer(&frame(64, 64)).unwrap();
+}
+
+#[test]
+fn two_threads_give_the_same_outputs() {
+    let spec = mixed_spec(Method::Gril);
+    let bytes = build_test_model(&spec);
+    let mut a = load(&bytes).unwrap();
+    let mut b = Policy::from_bytes(&bytes, "m", PolicyOptions { threads: 2, ..opts() }).unwrap();
+    let f = frame(48, 64);
+    assert_eq!(a.infer(&f).unwrap(), b.infer(&f).unwrap());
+}

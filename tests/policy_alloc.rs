@@ -1,0 +1,128 @@
+//! Steady-state heap allocations of the per-frame path (policy inference, JPEG decode + resize,
+//! latest-frame hand-over), counted with a global allocator on the test's own thread.
+//! Run with `--nocapture` to see the figures.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use gril_pilot::camera::preprocess::{encode_jpeg, synthetic_scene};
+use gril_pilot::camera::{Frame, LatestFrame, Preprocessor};
+use gril_pilot::policy::testmodel::{build_test_model, TestModelSpec};
+use gril_pilot::policy::{Method, Policy, PolicyOptions};
+
+struct Counting;
+
+thread_local! {
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+    static BYTES: Cell<u64> = const { Cell::new(0) };
+}
+
+fn note(size: usize) {
+    // `try_with`: the thread-local may already be gone while a thread shuts down.
+    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+    let _ = BYTES.try_with(|c| c.set(c.get() + size as u64));
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note(layout.size());
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note(layout.size());
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note(new_size);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// (allocations, bytes) made on this thread by `f`.
+fn count(f: impl FnOnce()) -> (u64, u64) {
+    let (a0, b0) = (ALLOCS.with(Cell::get), BYTES.with(Cell::get));
+    f();
+    (ALLOCS.with(Cell::get) - a0, BYTES.with(Cell::get) - b0)
+}
+
+const TICKS: u64 = 300;
+
+#[test]
+fn latest_frame_hand_over_does_not_allocate() {
+    let slot = LatestFrame::new(224, 224);
+    let mut producer = Frame::new(224, 224);
+    let mut consumer = Frame::new(224, 224);
+    let (allocs, _) = count(|| {
+        for i in 0..TICKS {
+            producer.seq = i;
+            slot.publish(&mut producer);
+            if i % 3 != 0 {
+                assert!(slot.take_newer(&mut consumer));
+            }
+        }
+    });
+    assert_eq!(allocs, 0, "publish/take_newer allocated {allocs} times over {TICKS} ticks");
+}
+
+#[test]
+fn policy_inference_allocations_per_frame() {
+    for (h, w) in [(64u32, 64u32), (224, 224)] {
+        let spec = TestModelSpec::new(Method::Gril, h, w);
+        let mut policy = Policy::from_bytes(&build_test_model(&spec), "alloc-test", PolicyOptions::default()).unwrap();
+        let frame = synthetic_scene(w, h, 1);
+        for _ in 0..20 {
+            policy.infer(&frame).unwrap();
+        }
+        let (allocs, bytes) = count(|| {
+            for _ in 0..TICKS {
+                std::hint::black_box(policy.infer(&frame).unwrap());
+            }
+        });
+        let per = allocs as f64 / TICKS as f64;
+        println!(
+            "policy.infer {h}x{w} ({} plan nodes): {per:.2} allocations, {:.0} bytes per frame",
+            policy.node_count(),
+            bytes as f64 / TICKS as f64
+        );
+        // Steady state: the same small number every frame (tract allocates each node's output
+        // tensor and its Arc per run), never the thousands a rebuilt plan would cost. The bytes
+        // are those intermediates (the test model's f32 cast of the image is 4x the frame).
+        assert_eq!(allocs % TICKS, 0, "allocations vary between frames: {allocs} over {TICKS}");
+        assert!(per <= 2.0 * policy.node_count() as f64 + 2.0, "{per} allocations per frame");
+    }
+}
+
+#[test]
+fn jpeg_decode_and_resize_allocations_per_frame() {
+    let jpeg = encode_jpeg(&synthetic_scene(640, 480, 2), 640, 480, 85).unwrap();
+    let mut pre = Preprocessor::new(640, 480, 224, 224);
+    let mut out = vec![0u8; 224 * 224 * 3];
+    for _ in 0..5 {
+        pre.process(&jpeg, &mut out).unwrap();
+    }
+    let (dec_allocs, dec_bytes) = count(|| {
+        for _ in 0..50 {
+            pre.decode(&jpeg).unwrap();
+        }
+    });
+    let (res_allocs, _) = count(|| {
+        for _ in 0..50 {
+            pre.resize_decoded(&mut out).unwrap();
+        }
+    });
+    println!(
+        "jpeg decode 640x480: {:.1} allocations ({:.0} bytes) per frame inside zune-jpeg; resize to 224x224: {:.1} allocations per frame",
+        dec_allocs as f64 / 50.0,
+        dec_bytes as f64 / 50.0,
+        res_allocs as f64 / 50.0
+    );
+    assert_eq!(res_allocs, 0, "resize allocated");
+    // The decoder's own scratch (tables, one MCU row) is small next to the frame it decodes.
+    assert!((dec_bytes as f64 / 50.0) < (640 * 480 * 3) as f64, "decode copies frame-sized buffers");
+}
