@@ -16,3 +16,5 @@ pub mod vehicle;
 pub mod fc;
 pub mod camera_server;
 pub mod expert;
+pub mod episode;
+pub mod server;

@@ -1,3 +1,193 @@
-fn main() {
-    eprintln!("gril-sim: CLI in progress");
+//! `gril-sim`: the software-in-the-loop world for gril-pilot.
+//!
+//! Subcommands: `serve` (one episode over MAVLink TCP + MJPEG camera), `map`, `render`,
+//! `demos` (gaze-augmented demonstrations), `demos-view` (gaze overlay strip), `bench`.
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+
+use gril_sim::render::{CameraConfig, Renderer};
+use gril_sim::server::{EpisodeServer, ServeOptions, StartRef};
+use gril_sim::world::{Task, World};
+
+/// Default world seed: the world every shipped dataset, model and report uses.
+const DEFAULT_WORLD_SEED: u64 = 7;
+
+#[derive(Parser)]
+#[command(name = "gril-sim", version, about = "SITL world for gril-pilot: forest, truck, quadrotor, ArduCopter-like MAVLink flight stack")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Serve one episode: MAVLink 2 on TCP (like ArduPilot SITL SERIAL0) and the camera as MJPEG.
+    Serve {
+        /// stationary | moving
+        #[arg(long, default_value = "stationary")]
+        task: Task,
+        /// Start point: train:N (0-23) or eval:N (0-9).
+        #[arg(long, default_value = "eval:0")]
+        start: StartRef,
+        /// World seed.
+        #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
+        seed: u64,
+        /// Lockstep: the world waits for the setpoint answering each frame.
+        #[arg(long)]
+        lockstep: bool,
+        /// Real-time speed-up factor (real-time mode).
+        #[arg(long, default_value_t = 1.0)]
+        speedup: f64,
+        /// Modelled onboard compute latency in lockstep, seconds.
+        #[arg(long, default_value_t = 0.05)]
+        compute_latency_s: f64,
+        /// Camera frame rate, Hz.
+        #[arg(long, default_value_t = 15.0)]
+        camera_hz: f64,
+        /// MAVLink TCP listen address.
+        #[arg(long, default_value = "127.0.0.1:5760")]
+        mavlink: String,
+        /// Camera HTTP listen address.
+        #[arg(long, default_value = "127.0.0.1:5600")]
+        camera: String,
+        /// Serve episodes back to back until interrupted (a new episode after each outcome).
+        #[arg(long)]
+        repeat: bool,
+        /// Write the episode report (JSON) here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
+    /// Bird's-eye map of the world with the truck and the start points.
+    Map {
+        #[arg(long, default_value = "map.png")]
+        out: PathBuf,
+        #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
+        seed: u64,
+        #[arg(long, default_value = "stationary")]
+        task: Task,
+        /// Picture size, pixels.
+        #[arg(long, default_value_t = 800)]
+        px: u32,
+    },
+    /// The forward camera's view from a start point.
+    Render {
+        /// Start point: N (training start), train:N or eval:N.
+        #[arg(long, default_value = "train:0")]
+        start: String,
+        #[arg(long, default_value = "frame.png")]
+        out: PathBuf,
+        #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
+        seed: u64,
+        #[arg(long, default_value = "stationary")]
+        task: Task,
+        /// Height above the ground, metres.
+        #[arg(long, default_value_t = 3.0)]
+        altitude_m: f64,
+        #[arg(long, default_value_t = 224)]
+        width: u32,
+        #[arg(long, default_value_t = 224)]
+        height: u32,
+        #[arg(long, default_value_t = 90.0)]
+        hfov_deg: f64,
+    },
+    /// Benchmarks: render frames/s on one core, simulated seconds per wall second.
+    Bench {
+        #[arg(long, default_value_t = 600)]
+        frames: usize,
+        #[arg(long, default_value_t = 120.0)]
+        sim_seconds: f64,
+        #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
+        seed: u64,
+    },
+}
+
+fn parse_start_arg(s: &str) -> Result<StartRef> {
+    if let Ok(n) = s.parse::<usize>() {
+        return Ok(StartRef::Train(n));
+    }
+    s.parse::<StartRef>().map_err(anyhow::Error::msg)
+}
+
+fn main() -> Result<()> {
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Serve { task, start, seed, lockstep, speedup, compute_latency_s, camera_hz, mavlink, camera, repeat, report } => {
+            if !(speedup > 0.0 && speedup <= 1000.0) {
+                bail!("--speedup {speedup}: must be in (0, 1000]");
+            }
+            if !(camera_hz > 0.0 && camera_hz <= 120.0) {
+                bail!("--camera-hz {camera_hz}: must be in (0, 120]");
+            }
+            let world = Arc::new(World::generate(seed));
+            let stop = AtomicBool::new(false);
+            loop {
+                let opts = ServeOptions {
+                    task,
+                    start,
+                    lockstep,
+                    speedup,
+                    compute_latency_s,
+                    camera_hz,
+                    mavlink_addr: mavlink.clone(),
+                    camera_addr: camera.clone(),
+                    ..ServeOptions::default()
+                };
+                let server = EpisodeServer::bind(world.clone(), opts)?;
+                println!(
+                    "gril-sim: world seed {seed}, task {task}, start {start}; MAVLink tcp:{} camera http://{}/stream{}",
+                    server.mavlink_addr(),
+                    server.camera_addr(),
+                    if lockstep { " (lockstep)" } else { "" }
+                );
+                let served = server.run(&stop);
+                let r = &served.report;
+                println!(
+                    "gril-sim: outcome {} at t = {:.1} s, path {:.1} m, min distance to truck {:.1} m ({} frames, {:.1} s wall)",
+                    r.outcome_name(),
+                    r.duration_s,
+                    r.path_length_m,
+                    r.min_truck_distance_m,
+                    served.stats.frames,
+                    served.stats.wall_s
+                );
+                if let Some(p) = &report {
+                    std::fs::write(p, serde_json::to_string_pretty(r)?).with_context(|| format!("writing {}", p.display()))?;
+                }
+                if !repeat {
+                    break;
+                }
+            }
+        }
+        Cmd::Map { out, seed, task, px } => {
+            let world = World::generate(seed);
+            let img = gril_sim::world::render_map(&world, task, px);
+            img.save(&out).with_context(|| format!("writing {}", out.display()))?;
+            println!("map of world {seed} written to {}", out.display());
+        }
+        Cmd::Render { start, out, seed, task, altitude_m, width, height, hfov_deg } => {
+            let start = parse_start_arg(&start)?;
+            let world = Arc::new(World::generate(seed));
+            let sp = start.resolve(&world)?;
+            let cam = CameraConfig { width_px: width, height_px: height, hfov_deg, ..CameraConfig::default() };
+            cam.validate()?;
+            let r = Renderer::new(world.clone(), cam);
+            let img = r.render_start(&sp, altitude_m, task);
+            img.save(&out).with_context(|| format!("writing {}", out.display()))?;
+            println!("view from {start} ({altitude_m} m up, heading {:.0} deg) written to {}", sp.heading_rad.to_degrees(), out.display());
+        }
+        Cmd::Bench { frames, sim_seconds, seed } => {
+            let world = Arc::new(World::generate(seed));
+            let rb = gril_sim::render::bench_render(world, CameraConfig::default(), frames);
+            println!("{rb}");
+            let rate = gril_sim::fc::bench_physics(sim_seconds);
+            println!("physics + flight stack at 400 Hz: {rate:.0} simulated s per wall s (one core)");
+        }
+    }
+    Ok(())
 }

@@ -16,12 +16,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use mavlink::ardupilotmega::MavMessage;
+use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::MavHeader;
 
 use crate::camera_server::{CameraServer, EncodedFrame, JpegEncoder};
-use crate::episode::{Episode, EpisodeConfig, EpisodeReport};
-use crate::fc::transport::FcServer;
+use crate::episode::{Episode, EpisodeConfig, TrajectorySample};
+use crate::fc::mode;
+use crate::world::Outcome;
+use crate::fc::FcServer;
 use crate::render::{CameraConfig, Renderer};
 use crate::vehicle::PHYSICS_HZ;
 use crate::world::{StartPoint, Task, World};
@@ -163,6 +165,69 @@ pub struct ServeStats {
     pub sim_s: f64,
 }
 
+/// Outcome and metrics of one episode (what an evaluation records per rollout).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct EpisodeReport {
+    /// Task flown.
+    pub task: String,
+    /// Start point (`eval:N` / `train:N`).
+    pub start: String,
+    /// Initial heading, rad.
+    pub heading_rad: f64,
+    /// `reached`, `collision` or `timeout`; `none` when the server stopped first.
+    pub outcome: String,
+    /// What was hit, for a collision (`ground`, `tree`, `rock`, `truck`).
+    pub hit: Option<String>,
+    /// Simulated time at the outcome (or when stopped), s.
+    pub duration_s: f64,
+    /// Time from the first commanded setpoint (arming in a guided mode) to the outcome, s.
+    pub flight_time_s: Option<f64>,
+    /// Horizontal path length, m.
+    pub path_length_m: f64,
+    /// Minimum 3-D distance from the vehicle to the truck's centre, m.
+    pub min_truck_distance_m: f64,
+    /// Trajectory samples (10 Hz).
+    pub trajectory: Vec<TrajectorySample>,
+}
+
+impl EpisodeReport {
+    fn from_episode(ep: &Episode, start: StartRef, commanded_at_s: Option<f64>) -> EpisodeReport {
+        let (outcome, hit) = match ep.outcome() {
+            Some(Outcome::Reached) => ("reached", None),
+            Some(Outcome::Collision(k)) => ("collision", Some(k.to_string())),
+            Some(Outcome::Timeout) => ("timeout", None),
+            None => ("none", None),
+        };
+        let end_s = ep.trajectory().last().map_or(ep.t_s(), |s| s.t_s);
+        EpisodeReport {
+            task: ep.task().to_string(),
+            start: start.to_string(),
+            heading_rad: ep.heading_rad(),
+            outcome: outcome.to_string(),
+            hit,
+            duration_s: end_s,
+            flight_time_s: commanded_at_s.map(|t| end_s - t),
+            path_length_m: ep.path_length_m(),
+            min_truck_distance_m: ep.min_truck_dist_m(),
+            trajectory: ep.trajectory().to_vec(),
+        }
+    }
+
+    /// The outcome word (`reached`, `collision: tree`, `timeout`).
+    pub fn outcome_name(&self) -> String {
+        match &self.hit {
+            Some(h) => format!("{}: {h}", self.outcome),
+            None => self.outcome.clone(),
+        }
+    }
+}
+
+/// True when the vehicle is armed in a guided mode: a companion computer is commanding it.
+fn commanded(ep: &Episode) -> bool {
+    let fc = ep.flight_stack();
+    fc.armed() && (fc.mode() == mode::GUIDED || fc.mode() == mode::GUIDED_NOGPS)
+}
+
 /// Result of one served episode.
 #[derive(Debug, Clone)]
 pub struct ServedEpisode {
@@ -216,8 +281,10 @@ impl EpisodeServer {
         let mut stats = ServeStats::default();
         let wall0 = Instant::now();
 
-        // Wait for the first MAVLink client before time starts: a SITL boots and waits.
-        while self.fc.client_count() == 0 && !stop.load(Ordering::Relaxed) {
+        // In lockstep, time starts with the first MAVLink client, so that an episode does not
+        // depend on how long the client took to start. In real time the clock runs from boot,
+        // as in ArduPilot SITL.
+        while o.lockstep && self.fc.client_count() == 0 && !stop.load(Ordering::Relaxed) {
             if wall0.elapsed().as_secs_f64() > o.client_wait_s {
                 log::warn!("no MAVLink client within {} s", o.client_wait_s);
                 break;
@@ -235,6 +302,7 @@ impl EpisodeServer {
         let mut pace_sim0 = ep.t_s();
         let mut finished_at: Option<f64> = None;
         let mut was_gated = false;
+        let mut commanded_at_s: Option<f64> = None;
 
         loop {
             if stop.load(Ordering::Relaxed) {
@@ -252,7 +320,7 @@ impl EpisodeServer {
                 }
             }
             // 3. Lockstep gate.
-            let gated = o.lockstep && ep.commanded() && self.camera.stream_clients() > 0;
+            let gated = o.lockstep && commanded(&ep) && self.camera.stream_clients() > 0;
             if gated {
                 if let Some(&frame_ms) = pending.front() {
                     let gate_s = frame_ms as f64 / 1000.0 + o.compute_latency_s;
@@ -296,13 +364,16 @@ impl EpisodeServer {
             was_gated = gated;
 
             // 5. Physics.
+            if commanded_at_s.is_none() && commanded(&ep) {
+                commanded_at_s = Some(now_s);
+            }
             ep.step_physics();
             let t_s = ep.t_s();
 
             // 6. Camera.
             if t_s + 1e-9 >= next_frame_s {
-                let (pos, att) = ep.camera_pose();
-                self.renderer.render(&pos, &att, o.task, ep.world_time_s(), &mut rgb);
+                let st = ep.state();
+                self.renderer.render(&st.pos_ned, &st.att, o.task, t_s, &mut rgb);
                 let mut jpeg = Vec::with_capacity(24 * 1024);
                 if let Err(e) = encoder.encode(&rgb, w, h, &mut jpeg) {
                     log::error!("JPEG encode failed: {e}");
@@ -311,7 +382,7 @@ impl EpisodeServer {
                     self.camera.publish(EncodedFrame { seq, t_s: t_ms as f64 / 1000.0, jpeg });
                     seq += 1;
                     stats.frames += 1;
-                    if o.lockstep && ep.commanded() && self.camera.stream_clients() > 0 {
+                    if o.lockstep && commanded(&ep) && self.camera.stream_clients() > 0 {
                         pending.push_back(t_ms);
                     }
                 }
@@ -338,7 +409,7 @@ impl EpisodeServer {
         }
         stats.wall_s = wall0.elapsed().as_secs_f64();
         stats.sim_s = ep.t_s();
-        ServedEpisode { report: ep.report(), stats }
+        ServedEpisode { report: EpisodeReport::from_episode(&ep, o.start, commanded_at_s), stats }
     }
 
     #[allow(clippy::too_many_arguments)]
