@@ -19,19 +19,38 @@ fn stages(c: &mut Criterion) {
     let spec = TestModelSpec::new(Method::Gril, 224, 224);
     models.push((
         "testmodel-224".into(),
-        Policy::from_bytes(&build_test_model(&spec), "testmodel", PolicyOptions::default()).expect("test model"),
+        Policy::from_bytes(
+            &build_test_model(&spec),
+            "testmodel",
+            PolicyOptions::default(),
+        )
+        .expect("test model"),
     ));
     if let Ok(path) = std::env::var("GRIL_BENCH_MODEL") {
-        let threads = std::env::var("GRIL_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(1);
-        match Policy::load(&path, PolicyOptions { threads, ..Default::default() }) {
-            Ok(p) => models.push((format!("{}-t{threads}", path.rsplit('/').next().unwrap_or(&path)), p)),
+        let threads = std::env::var("GRIL_BENCH_THREADS")
+            .ok()
+            .and_then(|t| t.parse().ok())
+            .unwrap_or(1);
+        match Policy::load(
+            &path,
+            PolicyOptions {
+                threads,
+                ..Default::default()
+            },
+        ) {
+            Ok(p) => models.push((
+                format!("{}-t{threads}", path.rsplit('/').next().unwrap_or(&path)),
+                p,
+            )),
             Err(e) => eprintln!("GRIL_BENCH_MODEL {path}: {e}"),
         }
     }
 
     let mut g = c.benchmark_group("decode");
     let mut pre = Preprocessor::new(cw, ch, 224, 224);
-    g.bench_function("jpeg_640x480", |b| b.iter(|| pre.decode(&jpeg).expect("decode")));
+    g.bench_function("jpeg_640x480", |b| {
+        b.iter(|| pre.decode(&jpeg).expect("decode"))
+    });
     g.finish();
 
     let mut g = c.benchmark_group("resize");
@@ -70,7 +89,9 @@ fn stages(c: &mut Criterion) {
     for (name, policy) in &mut models {
         let (h, w) = policy.input_hw();
         let frame = synthetic_scene(w, h, 1);
-        g.bench_function(name.as_str(), |b| b.iter(|| policy.infer(&frame).expect("infer")));
+        g.bench_function(name.as_str(), |b| {
+            b.iter(|| policy.infer(&frame).expect("infer"))
+        });
     }
     g.finish();
 }

@@ -34,7 +34,11 @@ pub enum FrameSet {
 
 impl Default for FrameSet {
     fn default() -> Self {
-        FrameSet::Synthetic { width: 640, height: 480, count: 16 }
+        FrameSet::Synthetic {
+            width: 640,
+            height: 480,
+            count: 16,
+        }
     }
 }
 
@@ -80,7 +84,8 @@ impl StageStats {
         }
         samples_s.sort_by(|a, b| a.total_cmp(b));
         let n = samples_s.len();
-        let pct = |p: f64| samples_s[((p / 100.0 * n as f64).ceil() as usize).clamp(1, n) - 1] * 1e3;
+        let pct =
+            |p: f64| samples_s[((p / 100.0 * n as f64).ceil() as usize).clamp(1, n) - 1] * 1e3;
         Self {
             mean_ms: samples_s.iter().sum::<f64>() / n as f64 * 1e3,
             p50_ms: pct(50.0),
@@ -106,14 +111,34 @@ pub struct CpuInfo {
 /// Reads [`CpuInfo`] (empty fields where `/proc/cpuinfo` is unavailable).
 pub fn cpu_info() -> CpuInfo {
     const INTERESTING: &[&str] = &[
-        "sse4_1", "sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "avx512_bf16",
-        "avx512_fp16", "avx_vnni", "amx_tile", "amx_int8", "amx_bf16", "asimd", "asimddp", "i8mm", "sve",
+        "sse4_1",
+        "sse4_2",
+        "avx",
+        "avx2",
+        "fma",
+        "f16c",
+        "avx512f",
+        "avx512bw",
+        "avx512vl",
+        "avx512_vnni",
+        "avx512_bf16",
+        "avx512_fp16",
+        "avx_vnni",
+        "amx_tile",
+        "amx_int8",
+        "amx_bf16",
+        "asimd",
+        "asimddp",
+        "i8mm",
+        "sve",
     ];
     let text = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let mut info = CpuInfo::default();
     let mut flags_seen = false;
     for line in text.lines() {
-        let Some((k, v)) = line.split_once(':') else { continue };
+        let Some((k, v)) = line.split_once(':') else {
+            continue;
+        };
         let (k, v) = (k.trim(), v.trim());
         match k {
             "processor" => info.logical_cpus += 1,
@@ -121,7 +146,11 @@ pub fn cpu_info() -> CpuInfo {
             "flags" | "Features" if !flags_seen => {
                 flags_seen = true;
                 let have: std::collections::HashSet<&str> = v.split_whitespace().collect();
-                info.features = INTERESTING.iter().filter(|f| have.contains(*f)).map(|f| f.to_string()).collect();
+                info.features = INTERESTING
+                    .iter()
+                    .filter(|f| have.contains(*f))
+                    .map(|f| f.to_string())
+                    .collect();
             }
             _ => {}
         }
@@ -192,12 +221,40 @@ pub struct BenchReport {
 impl fmt::Display for BenchReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(f, "gril-pilot bench")?;
-        writeln!(f, "  model      {} ({} {}, input {}x{}, {} plan nodes)", self.model, self.model_method, self.model_quantization, self.model_input_hw.0, self.model_input_hw.1, self.model_plan_nodes)?;
+        writeln!(
+            f,
+            "  model      {} ({} {}, input {}x{}, {} plan nodes)",
+            self.model,
+            self.model_method,
+            self.model_quantization,
+            self.model_input_hw.0,
+            self.model_input_hw.1,
+            self.model_plan_nodes
+        )?;
         writeln!(f, "  sha256     {}", self.model_sha256)?;
-        writeln!(f, "  load       {:.1} ms   threads {}", self.model_load_s * 1e3, self.threads)?;
-        writeln!(f, "  cpu        {} ({} logical), features: {}", self.cpu.model, self.cpu.logical_cpus, self.cpu.features.join(" "))?;
-        writeln!(f, "  frames     {} distinct, {}x{} JPEG, {} timed iterations", self.distinct_frames, self.frame_size.0, self.frame_size.1, self.iterations)?;
-        writeln!(f, "  {:<12} {:>9} {:>9} {:>9} {:>9} {:>9}", "stage [ms]", "mean", "p50", "p90", "p99", "max")?;
+        writeln!(
+            f,
+            "  load       {:.1} ms   threads {}",
+            self.model_load_s * 1e3,
+            self.threads
+        )?;
+        writeln!(
+            f,
+            "  cpu        {} ({} logical), features: {}",
+            self.cpu.model,
+            self.cpu.logical_cpus,
+            self.cpu.features.join(" ")
+        )?;
+        writeln!(
+            f,
+            "  frames     {} distinct, {}x{} JPEG, {} timed iterations",
+            self.distinct_frames, self.frame_size.0, self.frame_size.1, self.iterations
+        )?;
+        writeln!(
+            f,
+            "  {:<12} {:>9} {:>9} {:>9} {:>9} {:>9}",
+            "stage [ms]", "mean", "p50", "p90", "p99", "max"
+        )?;
         for (name, s) in [
             ("decode", &self.decode),
             ("resize", &self.resize),
@@ -206,36 +263,57 @@ impl fmt::Display for BenchReport {
             ("encode", &self.encode),
             ("end-to-end", &self.end_to_end),
         ] {
-            writeln!(f, "  {:<12} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}", name, s.mean_ms, s.p50_ms, s.p90_ms, s.p99_ms, s.max_ms)?;
+            writeln!(
+                f,
+                "  {:<12} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
+                name, s.mean_ms, s.p50_ms, s.p90_ms, s.p99_ms, s.max_ms
+            )?;
         }
         writeln!(f, "  throughput {:.1} frames/s (sequential)", self.fps)?;
-        write!(f, "  memory     peak RSS {:.1} MiB, RSS after load {:.1} MiB", self.peak_rss_kb as f64 / 1024.0, self.rss_after_load_kb as f64 / 1024.0)
+        write!(
+            f,
+            "  memory     peak RSS {:.1} MiB, RSS after load {:.1} MiB",
+            self.peak_rss_kb as f64 / 1024.0,
+            self.rss_after_load_kb as f64 / 1024.0
+        )
     }
 }
 
 /// JPEG frames of a [`FrameSet`].
 pub fn prepare_frames(frames: &FrameSet) -> Result<Vec<Vec<u8>>, BenchError> {
     match frames {
-        FrameSet::Synthetic { width, height, count } => (0..(*count).max(1) as u32)
-            .map(|i| encode_jpeg(&synthetic_scene(*width, *height, i), *width, *height, 85).map_err(|e| BenchError::Frames(e.to_string())))
+        FrameSet::Synthetic {
+            width,
+            height,
+            count,
+        } => (0..(*count).max(1) as u32)
+            .map(|i| {
+                encode_jpeg(&synthetic_scene(*width, *height, i), *width, *height, 85)
+                    .map_err(|e| BenchError::Frames(e.to_string()))
+            })
             .collect(),
         FrameSet::Dir(dir) => {
             let files = list_frames(dir).map_err(|e| BenchError::Frames(e.to_string()))?;
             if files.is_empty() {
-                return Err(BenchError::Frames(format!("{} has no .jpg/.png frames", dir.display())));
+                return Err(BenchError::Frames(format!(
+                    "{} has no .jpg/.png frames",
+                    dir.display()
+                )));
             }
             files
                 .iter()
                 .take(256)
                 .map(|p| {
-                    let bytes = std::fs::read(p).map_err(|e| BenchError::Frames(format!("{}: {e}", p.display())))?;
+                    let bytes = std::fs::read(p)
+                        .map_err(|e| BenchError::Frames(format!("{}: {e}", p.display())))?;
                     if bytes.starts_with(&[0xFF, 0xD8]) {
                         return Ok(bytes);
                     }
                     let img = image::load_from_memory(&bytes)
                         .map_err(|e| BenchError::Frames(format!("{}: {e}", p.display())))?
                         .into_rgb8();
-                    encode_jpeg(img.as_raw(), img.width(), img.height(), 85).map_err(|e| BenchError::Frames(e.to_string()))
+                    encode_jpeg(img.as_raw(), img.width(), img.height(), 85)
+                        .map_err(|e| BenchError::Frames(e.to_string()))
                 })
                 .collect()
         }
@@ -245,8 +323,18 @@ pub fn prepare_frames(frames: &FrameSet) -> Result<Vec<Vec<u8>>, BenchError> {
 /// Fixed reference mapping used by [`run_bench`]: the ARCHITECTURE.md defaults (roll, pitch ×
 /// 20°, yaw rate × 90°/s integrated into the yaw target over `dt_s`, ArduPilot climb-rate thrust
 /// 0.5 + 0.5·throttle), non-finite values replaced by neutral ones and everything clamped.
-pub fn reference_mapping(inf: &Inference, yaw_target_rad: &mut f32, dt_s: f32) -> SET_ATTITUDE_TARGET_DATA {
-    let clean = |v: f32| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 };
+pub fn reference_mapping(
+    inf: &Inference,
+    yaw_target_rad: &mut f32,
+    dt_s: f32,
+) -> SET_ATTITUDE_TARGET_DATA {
+    let clean = |v: f32| {
+        if v.is_finite() {
+            v.clamp(-1.0, 1.0)
+        } else {
+            0.0
+        }
+    };
     let max_tilt_rad = 20f32.to_radians();
     let max_yaw_rate_rads = 90f32.to_radians();
     let roll = clean(inf.action[0]) * max_tilt_rad;
@@ -270,9 +358,16 @@ pub fn reference_mapping(inf: &Inference, yaw_target_rad: &mut f32, dt_s: f32) -
 
 /// Runs the pipeline `n` times (after `n / 10` warm-up iterations, at least 3) on `frames` with
 /// the model at `model` and [`reference_mapping`].
-pub fn run_bench(model: &Path, frames: FrameSet, n: usize, threads: usize) -> Result<BenchReport, BenchError> {
+pub fn run_bench(
+    model: &Path,
+    frames: FrameSet,
+    n: usize,
+    threads: usize,
+) -> Result<BenchReport, BenchError> {
     let mut yaw = 0.0f32;
-    run_bench_with_mapping(model, frames, n, threads, move |inf| reference_mapping(inf, &mut yaw, 0.05))
+    run_bench_with_mapping(model, frames, n, threads, move |inf| {
+        reference_mapping(inf, &mut yaw, 0.05)
+    })
 }
 
 /// Like [`run_bench`] with the caller's action -> setpoint mapping (e.g. the pilot's own
@@ -285,34 +380,59 @@ pub fn run_bench_with_mapping(
     mut map: impl FnMut(&Inference) -> SET_ATTITUDE_TARGET_DATA,
 ) -> Result<BenchReport, BenchError> {
     let jpegs = prepare_frames(&frames)?;
-    let policy = Policy::load(model, PolicyOptions { expected_sha256: None, expect_method: None, threads })?;
+    let policy = Policy::load(
+        model,
+        PolicyOptions {
+            expected_sha256: None,
+            expect_method: None,
+            threads,
+        },
+    )?;
     let (_, rss_after_load_kb) = memory_kb();
     let mut policy = policy;
     let (h, w) = policy.input_hw();
-    let first = crate::camera::preprocess::read_jpeg_size(&jpegs[0]).map_err(|e| BenchError::Frames(e.to_string()))?;
+    let first = crate::camera::preprocess::read_jpeg_size(&jpegs[0])
+        .map_err(|e| BenchError::Frames(e.to_string()))?;
     let mut pre = Preprocessor::new(first.0, first.1, w, h);
     let mut rgb = vec![0u8; policy.frame_len()];
     let mut wire: Vec<u8> = Vec::with_capacity(300);
-    let header = mavlink::MavHeader { system_id: 1, component_id: 191, sequence: 0 };
+    let header = mavlink::MavHeader {
+        system_id: 1,
+        component_id: 191,
+        sequence: 0,
+    };
 
     let n = n.max(1);
     let warmup = (n / 10).max(3);
     let mut samples: [Vec<f64>; 6] = std::array::from_fn(|_| Vec::with_capacity(n));
-    let stage = |name: &'static str| move |e: String| BenchError::Stage { stage: name, message: e };
+    let stage = |name: &'static str| {
+        move |e: String| BenchError::Stage {
+            stage: name,
+            message: e,
+        }
+    };
     for i in 0..warmup + n {
         let jpeg = &jpegs[i % jpegs.len()];
         let t0 = Instant::now();
-        pre.decode(jpeg).map_err(|e| stage("decode")(e.to_string()))?;
+        pre.decode(jpeg)
+            .map_err(|e| stage("decode")(e.to_string()))?;
         let t1 = Instant::now();
-        pre.resize_decoded(&mut rgb).map_err(|e| stage("resize")(e.to_string()))?;
+        pre.resize_decoded(&mut rgb)
+            .map_err(|e| stage("resize")(e.to_string()))?;
         let t2 = Instant::now();
-        let inf = policy.infer(&rgb).map_err(|e| stage("inference")(e.to_string()))?;
+        let inf = policy
+            .infer(&rgb)
+            .map_err(|e| stage("inference")(e.to_string()))?;
         let t3 = Instant::now();
         let sp = map(&inf);
         let t4 = Instant::now();
         wire.clear();
-        mavlink::write_v2_msg(&mut wire, header, &mavlink::dialects::ardupilotmega::MavMessage::SET_ATTITUDE_TARGET(sp))
-            .map_err(|e| stage("encode")(format!("{e:?}")))?;
+        mavlink::write_v2_msg(
+            &mut wire,
+            header,
+            &mavlink::dialects::ardupilotmega::MavMessage::SET_ATTITUDE_TARGET(sp),
+        )
+        .map_err(|e| stage("encode")(format!("{e:?}")))?;
         let t5 = Instant::now();
         std::hint::black_box(&wire);
         if i >= warmup {
@@ -344,10 +464,100 @@ pub fn run_bench_with_mapping(
         mapping: StageStats::from_samples(&mut s_map),
         encode: StageStats::from_samples(&mut s_enc),
         end_to_end: StageStats::from_samples(&mut s_e2e),
-        fps: if total_s > 0.0 { n as f64 / total_s } else { 0.0 },
+        fps: if total_s > 0.0 {
+            n as f64 / total_s
+        } else {
+            0.0
+        },
         cpu: cpu_info(),
         peak_rss_kb,
         rss_after_load_kb,
+    })
+}
+
+/// Where inference time goes: per-node and per-operator times of the optimized tract plan.
+#[derive(Debug, Clone)]
+pub struct ProfileReport {
+    /// Model file.
+    pub model: String,
+    /// Runs averaged.
+    pub runs: usize,
+    /// Sum of all nodes, ms per run.
+    pub total_ms: f64,
+    /// Every node, slowest first.
+    pub nodes: Vec<crate::policy::NodeTime>,
+    /// Per operator name: (op, nodes, ms per run), slowest first.
+    pub by_op: Vec<(String, usize, f64)>,
+}
+
+impl fmt::Display for ProfileReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "tract profile of {} ({} runs): {:.3} ms per run in plan nodes",
+            self.model, self.runs, self.total_ms
+        )?;
+        writeln!(f, "  by operator:")?;
+        for (op, count, ms) in &self.by_op {
+            writeln!(
+                f,
+                "    {:<28} {:>4} nodes {:>9.3} ms {:>5.1}%",
+                op,
+                count,
+                ms,
+                100.0 * ms / self.total_ms.max(1e-12)
+            )?;
+        }
+        writeln!(f, "  slowest nodes:")?;
+        for n in self.nodes.iter().take(25) {
+            let detail: String = n.detail.chars().take(90).collect();
+            writeln!(
+                f,
+                "    {:>9.3} ms  #{:<4} {:<30} {}",
+                n.mean_ms,
+                n.id,
+                n.name.chars().take(30).collect::<String>(),
+                detail
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// Profiles `model` over `runs` runs (after 5 warm-up runs) on a synthetic scene.
+pub fn profile_model(
+    model: &Path,
+    runs: usize,
+    threads: usize,
+) -> Result<ProfileReport, BenchError> {
+    let mut policy = Policy::load(
+        model,
+        PolicyOptions {
+            expected_sha256: None,
+            expect_method: None,
+            threads,
+        },
+    )?;
+    let (h, w) = policy.input_hw();
+    let frame = synthetic_scene(w, h, 0);
+    policy.profile(&frame, 5)?;
+    let nodes = policy.profile(&frame, runs)?;
+    let total_ms = nodes.iter().map(|n| n.mean_ms).sum();
+    let mut by: std::collections::BTreeMap<String, (usize, f64)> = Default::default();
+    for n in &nodes {
+        let e = by.entry(n.op.clone()).or_default();
+        e.0 += 1;
+        e.1 += n.mean_ms;
+    }
+    let mut by_op: Vec<(String, usize, f64)> =
+        by.into_iter().map(|(k, (c, t))| (k, c, t)).collect();
+    by_op.sort_by(|a, b| b.2.total_cmp(&a.2));
+    Ok(ProfileReport {
+        model: model.display().to_string(),
+        runs: runs.max(1),
+        total_ms,
+        nodes,
+        by_op,
     })
 }
 
@@ -369,11 +579,24 @@ mod tests {
     #[test]
     fn mapping_is_bounded_and_neutral_on_nan() {
         let mut yaw = 0.0;
-        let sp = reference_mapping(&Inference { action: [f32::NAN, 7.0, -7.0, f32::INFINITY], gaze: None }, &mut yaw, 0.05);
+        let sp = reference_mapping(
+            &Inference {
+                action: [f32::NAN, 7.0, -7.0, f32::INFINITY],
+                gaze: None,
+            },
+            &mut yaw,
+            0.05,
+        );
         assert!((sp.thrust - 0.5).abs() < 1e-6);
         assert!((sp.body_yaw_rate + 90f32.to_radians()).abs() < 1e-5);
-        let (r, p, _) = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(sp.q[0], sp.q[1], sp.q[2], sp.q[3])).euler_angles();
-        assert!(r.abs() < 1e-6 && (p + 20f32.to_radians()).abs() < 1e-5, "{r} {p}");
+        let (r, p, _) = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            sp.q[0], sp.q[1], sp.q[2], sp.q[3],
+        ))
+        .euler_angles();
+        assert!(
+            r.abs() < 1e-6 && (p + 20f32.to_radians()).abs() < 1e-5,
+            "{r} {p}"
+        );
     }
 
     #[test]
@@ -381,8 +604,22 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("gril-bench-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("m.onnx");
-        std::fs::write(&path, build_test_model(&TestModelSpec::new(Method::Gril, 64, 64))).unwrap();
-        let r = run_bench(&path, FrameSet::Synthetic { width: 160, height: 120, count: 3 }, 20, 1).unwrap();
+        std::fs::write(
+            &path,
+            build_test_model(&TestModelSpec::new(Method::Gril, 64, 64)),
+        )
+        .unwrap();
+        let r = run_bench(
+            &path,
+            FrameSet::Synthetic {
+                width: 160,
+                height: 120,
+                count: 3,
+            },
+            20,
+            1,
+        )
+        .unwrap();
         assert_eq!(r.iterations, 20);
         assert_eq!(r.model_input_hw, (64, 64));
         assert_eq!(r.frame_size, (160, 120));
@@ -390,6 +627,10 @@ mod tests {
         assert!(r.end_to_end.max_ms >= r.inference.max_ms);
         let text = r.to_string();
         assert!(text.contains("inference") && text.contains("p99"), "{text}");
+        let p = profile_model(&path, 5, 1).unwrap();
+        assert_eq!(p.nodes.len(), p.by_op.iter().map(|o| o.1).sum::<usize>());
+        assert!(p.total_ms > 0.0);
+        assert!(p.to_string().contains("by operator"));
         std::fs::remove_dir_all(&dir).ok();
     }
 }

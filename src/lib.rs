@@ -14,3 +14,5 @@ pub mod policy;
 pub mod camera;
 pub mod link;
 pub mod bench;
+pub mod int8;
+pub mod pilot;

@@ -1,3 +1,461 @@
-fn main() {
-    eprintln!("gril-pilot: CLI in progress");
+//! `gril-pilot`: the onboard autopilot's command line.
+//!
+//! - `fly --config F`: fly (a real vehicle, or any MAVLink + MJPEG endpoint the config names);
+//! - `check --config F [--model M]`: validate the config and the model without flying;
+//! - `bench --model M [--frames N] [--frames-dir D]`: per-stage latency of the pipeline;
+//! - `sitl [...]` (feature `sitl`): start the built-in world on loopback and fly it with the same
+//!   code path as `fly`, then print the outcome.
+//!
+//! Logging: `RUST_LOG` (default `info`).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+
+use gril_pilot::bench::{run_bench, FrameSet};
+use gril_pilot::config::PilotConfig;
+use gril_pilot::pilot::{self, ClockChoice, FlyOptions};
+
+#[derive(Parser)]
+#[command(
+    name = "gril-pilot",
+    version,
+    about = "Onboard autopilot: flies a quadrotor from its camera with a GRIL policy"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Fly: connect to the flight controller and camera of the config and run the pilot loop.
+    Fly {
+        /// Configuration file (e.g. config/pilot.toml).
+        #[arg(long)]
+        config: PathBuf,
+        /// Fly this model instead of model.path.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Expected sha256 of --model (default: looked up in MODELS.md next to it).
+        #[arg(long, requires = "model")]
+        sha256: Option<String>,
+    },
+    /// Validate the config and load + contract-check the model with its hash; nonzero exit on
+    /// any problem.
+    Check {
+        /// Configuration file.
+        #[arg(long)]
+        config: PathBuf,
+        /// Check this model instead of model.path.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Expected sha256 of --model (default: looked up in MODELS.md next to it).
+        #[arg(long, requires = "model")]
+        sha256: Option<String>,
+    },
+    /// Per-stage latency benchmark (decode, resize, inference, mapping, encode, end to end).
+    Bench {
+        /// ONNX model.
+        #[arg(long)]
+        model: PathBuf,
+        /// Timed iterations.
+        #[arg(long, default_value_t = 500)]
+        frames: usize,
+        /// Folder of recorded .jpg/.png frames (default: synthetic 640x480 JPEGs).
+        #[arg(long)]
+        frames_dir: Option<PathBuf>,
+        /// Inference threads.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+    },
+    /// Fly the built-in SITL world on loopback (same code path as `fly`) and print the outcome.
+    #[cfg(feature = "sitl")]
+    Sitl {
+        /// Configuration file.
+        #[arg(long, default_value = "config/sitl.toml")]
+        config: PathBuf,
+        /// Task: stationary or moving (default: sitl.task).
+        #[arg(long)]
+        task: Option<String>,
+        /// Start point eval:N or train:N (default: sitl.start).
+        #[arg(long)]
+        start: Option<String>,
+        /// World seed (default: sitl.seed).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Fly this model instead of model.path.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Expected sha256 of --model (default: looked up in MODELS.md next to it).
+        #[arg(long, requires = "model")]
+        sha256: Option<String>,
+        /// Free-running real time instead of lockstep.
+        #[arg(long)]
+        realtime: bool,
+    },
+}
+
+// ---------------------------------------------------------------------------------------------
+// SIGINT / SIGTERM -> stop flag (std only: the handler just stores an atomic).
+
+static SIGNALLED: AtomicBool = AtomicBool::new(false);
+
+#[cfg(unix)]
+mod signals {
+    use super::SIGNALLED;
+    use std::sync::atomic::Ordering;
+
+    const SIGINT: i32 = 2;
+    const SIGTERM: i32 = 15;
+    const SIG_DFL: usize = 0;
+
+    extern "C" {
+        fn signal(signum: i32, handler: usize) -> usize;
+    }
+
+    extern "C" fn on_signal(signum: i32) {
+        SIGNALLED.store(true, Ordering::SeqCst);
+        // A second signal kills the process the default way.
+        // SAFETY: signal() is async-signal-safe; SIG_DFL is a valid disposition.
+        unsafe {
+            signal(signum, SIG_DFL);
+        }
+    }
+
+    pub fn install() {
+        let h = on_signal as extern "C" fn(i32) as usize;
+        // SAFETY: installing a handler that only stores an atomic and calls signal().
+        unsafe {
+            signal(SIGINT, h);
+            signal(SIGTERM, h);
+        }
+    }
+}
+
+#[cfg(not(unix))]
+mod signals {
+    pub fn install() {}
+}
+
+/// A stop flag set by SIGINT/SIGTERM (polled by a small thread every 20 ms).
+fn stop_flag() -> Arc<AtomicBool> {
+    signals::install();
+    let flag = Arc::new(AtomicBool::new(false));
+    let f = Arc::clone(&flag);
+    let _ = std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || loop {
+            if SIGNALLED.load(Ordering::SeqCst) {
+                log::warn!("stop requested (signal)");
+                f.store(true, Ordering::SeqCst);
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        });
+    flag
+}
+
+// ---------------------------------------------------------------------------------------------
+
+fn main() -> ExitCode {
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
+    let cli = Cli::parse();
+    let r = match cli.cmd {
+        Cmd::Fly {
+            config,
+            model,
+            sha256,
+        } => cmd_fly(&config, model, sha256),
+        Cmd::Check {
+            config,
+            model,
+            sha256,
+        } => cmd_check(&config, model.as_deref(), sha256.as_deref()),
+        Cmd::Bench {
+            model,
+            frames,
+            frames_dir,
+            threads,
+        } => cmd_bench(&model, frames, frames_dir, threads),
+        #[cfg(feature = "sitl")]
+        Cmd::Sitl {
+            config,
+            task,
+            start,
+            seed,
+            model,
+            sha256,
+            realtime,
+        } => sitl::cmd_sitl(&config, task, start, seed, model, sha256, realtime),
+    };
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("gril-pilot: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn cmd_fly(config: &Path, model: Option<PathBuf>, sha256: Option<String>) -> Result<()> {
+    let cfg = PilotConfig::load(config)?;
+    let opts = FlyOptions {
+        clock: ClockChoice::Monotonic,
+        stop: stop_flag(),
+        model_path: model,
+        model_sha256: sha256,
+        log_prefix: "flight".into(),
+        ..FlyOptions::default()
+    };
+    let summary = pilot::fly(&cfg, opts)?;
+    println!("{summary}");
+    Ok(())
+}
+
+fn cmd_check(config: &Path, model: Option<&Path>, sha256: Option<&str>) -> Result<()> {
+    let cfg = PilotConfig::load(config)?;
+    println!("config {}: valid", config.display());
+    println!(
+        "  link     {} (FC {}/{}, we are compid {}), mode {}, auto_arm {}",
+        cfg.link.url,
+        cfg.link.fc_sysid,
+        cfg.link.fc_compid,
+        cfg.link.own_compid,
+        cfg.link.mode,
+        cfg.link.auto_arm
+    );
+    println!(
+        "  streams  setpoints {} Hz, telemetry {} Hz",
+        cfg.link.setpoint_rate_hz, cfg.link.telemetry_rate_hz
+    );
+    let cam = &cfg.camera;
+    let cam_desc = match cam.source {
+        gril_pilot::config::CameraSource::Mjpeg => format!("mjpeg {}", cam.url),
+        gril_pilot::config::CameraSource::V4l2 => format!(
+            "v4l2 {} {}x{} @ {} fps ({:?})",
+            cam.device, cam.width, cam.height, cam.fps, cam.v4l2_format
+        ),
+        gril_pilot::config::CameraSource::Replay => format!(
+            "replay {} ({} fps, loop {})",
+            cam.replay_dir, cam.replay_fps, cam.replay_loop
+        ),
+    };
+    println!("  camera   {cam_desc}");
+    println!(
+        "  mapping  {} tilt {} deg, yaw rate {} deg/s, vertical {:?}, hover thrust {}",
+        cfg.mapping.profile.as_str(),
+        cfg.mapping.max_tilt_deg,
+        cfg.mapping.max_yaw_rate_dps,
+        cfg.mapping.vertical,
+        cfg.mapping.hover_thrust
+    );
+    let s = &cfg.safety;
+    println!(
+        "  safety   tilt <= {} deg, yaw rate <= {} deg/s, thrust [{}, {}], height [{}, {}] m",
+        s.max_tilt_deg,
+        s.max_yaw_rate_dps,
+        s.thrust_min,
+        s.thrust_max,
+        s.alt_floor_m,
+        s.alt_ceiling_m
+    );
+    let f = &cfg.failsafe;
+    println!("  failsafe stale frame {} s, overrun {} s x{}, FC heartbeat {} s, hover {} s, mission limit {} s", f.stale_frame_s, f.inference_overrun_s, f.overrun_count, f.fc_heartbeat_timeout_s, f.hover_s, f.mission_max_s);
+    if cfg.camera.source == gril_pilot::config::CameraSource::V4l2 && !cfg!(feature = "v4l2") {
+        bail!("camera.source = \"v4l2\" but this build has no V4L2 support (build with --features v4l2)");
+    }
+    gril_pilot::link::LinkUrl::parse(&cfg.link.url).context("link.url")?;
+    let policy = pilot::load_policy(&cfg.model, model, sha256)
+        .with_context(|| format!("config {}", config.display()))?;
+    let (h, w) = policy.input_hw();
+    let md = policy.metadata();
+    println!("model {}: contract OK", policy.path().display());
+    println!(
+        "  sha256   {} ({})",
+        policy.sha256(),
+        if model.is_none() && cfg.model.sha256.is_empty() {
+            "NOT verified"
+        } else {
+            "verified"
+        }
+    );
+    println!(
+        "  method   {} ({}), input {}x{} RGB8, gaze output {}",
+        md.method.as_str(),
+        md.quantization.as_str(),
+        w,
+        h,
+        policy.has_gaze()
+    );
+    println!("  dataset  {}", md.dataset);
+    println!(
+        "  plan     {} nodes, loaded in {:.0} ms",
+        policy.node_count(),
+        policy.load_time_s() * 1e3
+    );
+    Ok(())
+}
+
+fn cmd_bench(
+    model: &Path,
+    frames: usize,
+    frames_dir: Option<PathBuf>,
+    threads: usize,
+) -> Result<()> {
+    let set = match frames_dir {
+        Some(d) => FrameSet::Dir(d),
+        None => FrameSet::default(),
+    };
+    let report = run_bench(model, set, frames, threads)?;
+    println!("{report}");
+    Ok(())
+}
+
+#[cfg(feature = "sitl")]
+mod sitl {
+    use super::*;
+    use gril_pilot::clock::SimClock;
+    use gril_pilot::config::{CameraSource, SitlConfig, SitlTask};
+    use gril_sim::server::{EpisodeServer, ServeOptions, StartRef};
+    use gril_sim::world::{Task, World};
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn cmd_sitl(
+        config: &Path,
+        task: Option<String>,
+        start: Option<String>,
+        seed: Option<u64>,
+        model: Option<PathBuf>,
+        sha256: Option<String>,
+        realtime: bool,
+    ) -> Result<()> {
+        let mut cfg = PilotConfig::load(config)?;
+        let mut s: SitlConfig = cfg.sitl.clone().unwrap_or_default();
+        if let Some(t) = task {
+            s.task = match t.as_str() {
+                "stationary" => SitlTask::Stationary,
+                "moving" => SitlTask::Moving,
+                other => bail!("--task {other:?}: expected stationary or moving"),
+            };
+        }
+        if let Some(st) = start {
+            s.start = st;
+        }
+        if let Some(seed) = seed {
+            s.seed = seed;
+        }
+        if realtime {
+            s.lockstep = false;
+        }
+        cfg.sitl = Some(s.clone());
+        cfg.validate().context("after command-line overrides")?;
+
+        // Refuse before starting anything when the model is not there (no fake models).
+        let (model_path, _) =
+            pilot::model_identity(&cfg.model, model.as_deref(), sha256.as_deref())?;
+        if !model_path.exists() {
+            bail!(
+                "model {} is missing: refusing to fly. Train and export the GRIL model (see training/ and models/MODELS.md), \
+                 then set model.path and model.sha256 in {} (or pass --model M [--sha256 H])",
+                model_path.display(),
+                config.display()
+            );
+        }
+
+        let start_ref: StartRef = s.start.parse().map_err(anyhow::Error::msg)?;
+        let world = Arc::new(World::generate(s.seed));
+        let server = EpisodeServer::bind(
+            world,
+            ServeOptions {
+                task: match s.task {
+                    SitlTask::Stationary => Task::Stationary,
+                    SitlTask::Moving => Task::Moving,
+                },
+                start: start_ref,
+                lockstep: s.lockstep,
+                compute_latency_s: s.compute_latency_s,
+                speedup: s.speedup,
+                mavlink_addr: "127.0.0.1:0".into(),
+                camera_addr: "127.0.0.1:0".into(),
+                ..ServeOptions::default()
+            },
+        )?;
+        cfg.link.url = format!("tcp:{}", server.mavlink_addr());
+        cfg.camera.source = CameraSource::Mjpeg;
+        cfg.camera.url = format!("http://{}/stream", server.camera_addr());
+        log::info!(
+            "SITL world seed {} task {:?} start {} ({}): MAVLink {} camera {}",
+            s.seed,
+            s.task,
+            s.start,
+            if s.lockstep { "lockstep" } else { "real time" },
+            cfg.link.url,
+            cfg.camera.url
+        );
+
+        let mission_done = Arc::new(AtomicBool::new(false));
+        let sim_stop = Arc::new(AtomicBool::new(false));
+        let (done2, stop2) = (Arc::clone(&mission_done), Arc::clone(&sim_stop));
+        let sim = std::thread::Builder::new()
+            .name("sitl-world".into())
+            .spawn(move || {
+                let served = server.run(&stop2);
+                done2.store(true, Ordering::SeqCst);
+                served
+            })
+            .context("start the SITL world thread")?;
+
+        let clock = if s.lockstep {
+            ClockChoice::Lockstep(Arc::new(SimClock::new()))
+        } else {
+            ClockChoice::Monotonic
+        };
+        let flown = pilot::fly(
+            &cfg,
+            FlyOptions {
+                clock,
+                mission_done,
+                stop: stop_flag(),
+                model_path: model,
+                model_sha256: sha256,
+                log_prefix: "sitl".into(),
+            },
+        );
+        // The pilot is done (or never started): end the episode if it is still running.
+        sim_stop.store(true, Ordering::SeqCst);
+        let served = sim
+            .join()
+            .map_err(|_| anyhow::anyhow!("the SITL world thread panicked"))?;
+        let summary = flown?;
+        println!("{summary}");
+        let r = &served.report;
+        println!(
+            "SITL episode ({} {} seed {}):",
+            if s.lockstep { "lockstep" } else { "real time" },
+            s.start,
+            s.seed
+        );
+        println!("  outcome          {}", r.outcome_name());
+        match r.flight_time_s {
+            Some(t) => println!(
+                "  time             {:.2} s ({:.2} s since the pilot took control)",
+                r.duration_s, t
+            ),
+            None => println!("  time             {:.2} s (never commanded)", r.duration_s),
+        }
+        println!("  path length      {:.1} m", r.path_length_m);
+        println!("  min truck dist   {:.2} m", r.min_truck_distance_m);
+        println!(
+            "  frames served    {} ({} lockstep guard trips), wall {:.1} s for {:.1} sim s",
+            served.stats.frames, served.stats.guard_trips, served.stats.wall_s, served.stats.sim_s
+        );
+        println!("  flight log       {}", summary.tlog_path.display());
+        Ok(())
+    }
 }

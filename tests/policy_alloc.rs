@@ -67,14 +67,22 @@ fn latest_frame_hand_over_does_not_allocate() {
             }
         }
     });
-    assert_eq!(allocs, 0, "publish/take_newer allocated {allocs} times over {TICKS} ticks");
+    assert_eq!(
+        allocs, 0,
+        "publish/take_newer allocated {allocs} times over {TICKS} ticks"
+    );
 }
 
 #[test]
 fn policy_inference_allocations_per_frame() {
     for (h, w) in [(64u32, 64u32), (224, 224)] {
         let spec = TestModelSpec::new(Method::Gril, h, w);
-        let mut policy = Policy::from_bytes(&build_test_model(&spec), "alloc-test", PolicyOptions::default()).unwrap();
+        let mut policy = Policy::from_bytes(
+            &build_test_model(&spec),
+            "alloc-test",
+            PolicyOptions::default(),
+        )
+        .unwrap();
         let frame = synthetic_scene(w, h, 1);
         for _ in 0..20 {
             policy.infer(&frame).unwrap();
@@ -93,8 +101,15 @@ fn policy_inference_allocations_per_frame() {
         // Steady state: the same small number every frame (tract allocates each node's output
         // tensor and its Arc per run), never the thousands a rebuilt plan would cost. The bytes
         // are those intermediates (the test model's f32 cast of the image is 4x the frame).
-        assert_eq!(allocs % TICKS, 0, "allocations vary between frames: {allocs} over {TICKS}");
-        assert!(per <= 2.0 * policy.node_count() as f64 + 2.0, "{per} allocations per frame");
+        assert_eq!(
+            allocs % TICKS,
+            0,
+            "allocations vary between frames: {allocs} over {TICKS}"
+        );
+        assert!(
+            per <= 2.0 * policy.node_count() as f64 + 2.0,
+            "{per} allocations per frame"
+        );
     }
 }
 
@@ -124,5 +139,8 @@ fn jpeg_decode_and_resize_allocations_per_frame() {
     );
     assert_eq!(res_allocs, 0, "resize allocated");
     // The decoder's own scratch (tables, one MCU row) is small next to the frame it decodes.
-    assert!((dec_bytes as f64 / 50.0) < (640 * 480 * 3) as f64, "decode copies frame-sized buffers");
+    assert!(
+        (dec_bytes as f64 / 50.0) < (640 * 480 * 3) as f64,
+        "decode copies frame-sized buffers"
+    );
 }

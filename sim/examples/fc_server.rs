@@ -21,7 +21,12 @@ struct Args {
 }
 
 fn parse_args() -> Result<Args> {
-    let mut a = Args { addr: DEFAULT_ADDR.to_string(), speedup: 1.0, sysid: 1, duration_s: 0.0 };
+    let mut a = Args {
+        addr: DEFAULT_ADDR.to_string(),
+        speedup: 1.0,
+        sysid: 1,
+        duration_s: 0.0,
+    };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut val = || it.next().with_context(|| format!("{flag} needs a value"));
@@ -51,7 +56,11 @@ fn main() -> Result<()> {
     let args = parse_args()?;
     let mut server = FcServer::bind(args.addr.as_str())?;
     server.set_ids(args.sysid, gril_sim::fc::COMPONENT_ID);
-    println!("fc_server: MAVLink on tcp:{} (speedup {})", server.local_addr(), args.speedup);
+    println!(
+        "fc_server: MAVLink on tcp:{} (speedup {})",
+        server.local_addr(),
+        args.speedup
+    );
     let mut fc = FlightStack::new(args.sysid, Vector3::zeros(), 0.0, 0.0);
     let ground = FlatGround::default();
     let dt = 1.0 / PHYSICS_HZ;

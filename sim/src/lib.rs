@@ -18,3 +18,4 @@ pub mod camera_server;
 pub mod expert;
 pub mod episode;
 pub mod server;
+pub mod dataset;

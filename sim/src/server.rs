@@ -303,6 +303,7 @@ impl EpisodeServer {
         let mut finished_at: Option<f64> = None;
         let mut was_gated = false;
         let mut commanded_at_s: Option<f64> = None;
+        let mut answering = false;
 
         loop {
             if stop.load(Ordering::Relaxed) {
@@ -311,7 +312,7 @@ impl EpisodeServer {
             let now_s = ep.t_s();
             // 1. Incoming MAVLink.
             while let Some((hdr, msg)) = self.fc.try_recv() {
-                self.route(&mut ep, &mut held, &mut pending, &mut stats, hdr, msg, now_s);
+                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, hdr, msg, now_s);
             }
             // 2. Release held setpoints whose time has come.
             while held.front().is_some_and(|(at, _, _)| *at <= now_s + 1e-9) {
@@ -319,8 +320,12 @@ impl EpisodeServer {
                     ep.handle(&hdr, &msg);
                 }
             }
-            // 3. Lockstep gate.
-            let gated = o.lockstep && commanded(&ep) && self.camera.stream_clients() > 0;
+            // 3. Lockstep gate: active while the vehicle is commanded, a camera client is
+            // connected and that client has started answering frames.
+            if !commanded(&ep) {
+                answering = false;
+            }
+            let gated = o.lockstep && answering && self.camera.stream_clients() > 0;
             if gated {
                 if let Some(&frame_ms) = pending.front() {
                     let gate_s = frame_ms as f64 / 1000.0 + o.compute_latency_s;
@@ -329,7 +334,7 @@ impl EpisodeServer {
                         let mut answered = false;
                         while wait0.elapsed().as_secs_f64() < o.lockstep_guard_s && !stop.load(Ordering::Relaxed) {
                             if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(20)) {
-                                self.route(&mut ep, &mut held, &mut pending, &mut stats, hdr, msg, now_s);
+                                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, hdr, msg, now_s);
                                 if pending.front() != Some(&frame_ms) {
                                     answered = true;
                                     break;
@@ -355,7 +360,7 @@ impl EpisodeServer {
                 if now_s > target_sim {
                     let ahead_s = (now_s - target_sim) / o.speedup.max(1e-3);
                     if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_secs_f64(ahead_s.min(0.01))) {
-                        self.route(&mut ep, &mut held, &mut pending, &mut stats, hdr, msg, now_s);
+                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, hdr, msg, now_s);
                     }
                     was_gated = false;
                     continue;
@@ -382,7 +387,7 @@ impl EpisodeServer {
                     self.camera.publish(EncodedFrame { seq, t_s: t_ms as f64 / 1000.0, jpeg });
                     seq += 1;
                     stats.frames += 1;
-                    if o.lockstep && commanded(&ep) && self.camera.stream_clients() > 0 {
+                    if o.lockstep && answering && self.camera.stream_clients() > 0 {
                         pending.push_back(t_ms);
                     }
                 }
@@ -419,12 +424,16 @@ impl EpisodeServer {
         held: &mut VecDeque<(f64, MavHeader, MavMessage)>,
         pending: &mut VecDeque<u32>,
         stats: &mut ServeStats,
+        answering: &mut bool,
         hdr: MavHeader,
         msg: MavMessage,
         now_s: f64,
     ) {
         if let MavMessage::SET_ATTITUDE_TARGET(sp) = &msg {
             let answered_ms = sp.time_boot_ms;
+            if commanded(ep) {
+                *answering = true;
+            }
             // Everything captured at or before this time is answered.
             while pending.front().is_some_and(|&f| f <= answered_ms) {
                 pending.pop_front();

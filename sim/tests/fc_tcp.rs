@@ -62,7 +62,11 @@ impl Client {
         Self { stream, rx, seq: 0 }
     }
     fn send(&mut self, m: &MavMessage) {
-        let h = MavHeader { system_id: 255, component_id: 190, sequence: self.seq };
+        let h = MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence: self.seq,
+        };
         self.seq = self.seq.wrapping_add(1);
         mavlink::write_v2_msg(&mut self.stream, h, m).expect("write");
     }
@@ -138,20 +142,41 @@ fn fly_over_tcp_with_mavlink_client() {
     };
 
     let mut c = Client::connect(addr);
-    let hb = c.wait(5.0, |m| if let MavMessage::HEARTBEAT(h) = m { Some(h.clone()) } else { None }).expect("heartbeat");
+    let hb = c
+        .wait(5.0, |m| {
+            if let MavMessage::HEARTBEAT(h) = m {
+                Some(h.clone())
+            } else {
+                None
+            }
+        })
+        .expect("heartbeat");
     assert_eq!(hb.mavtype, MavType::MAV_TYPE_QUADROTOR);
     assert_eq!(hb.autopilot, MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA);
 
     // Garbage, a frame with a bad CRC and a truncated frame header: skipped, link keeps working.
-    c.stream.write_all(b"\x00\xffhello garbage\xfe\x01\x02").unwrap();
+    c.stream
+        .write_all(b"\x00\xffhello garbage\xfe\x01\x02")
+        .unwrap();
     let mut raw = mavlink::MAVLinkV2MessageRaw::new();
-    raw.serialize_message(MavHeader { system_id: 255, component_id: 190, sequence: 9 }, &MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()));
+    raw.serialize_message(
+        MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence: 9,
+        },
+        &MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()),
+    );
     let mut bad = raw.raw_bytes().to_vec();
     let n = bad.len();
     bad[n - 1] ^= 0x5a;
     c.stream.write_all(&bad).unwrap();
     // an unknown message id (0xABCDE) with a plausible frame
-    c.stream.write_all(&[0xfd, 2, 0, 0, 1, 255, 190, 0xde, 0xbc, 0x0a, 1, 2, 0x11, 0x22]).unwrap();
+    c.stream
+        .write_all(&[
+            0xfd, 2, 0, 0, 1, 255, 190, 0xde, 0xbc, 0x0a, 1, 2, 0x11, 0x22,
+        ])
+        .unwrap();
 
     // A second client that vanishes in the middle of a frame.
     {
@@ -159,14 +184,23 @@ fn fly_over_tcp_with_mavlink_client() {
         c2.write_all(&raw.raw_bytes()[..7]).unwrap();
     }
 
-    assert_eq!(c.command(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, 32.0, 50_000.0), MavResult::MAV_RESULT_ACCEPTED);
-    assert_eq!(c.command(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, mode::GUIDED_NOGPS as f32), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        c.command(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, 32.0, 50_000.0),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    assert_eq!(
+        c.command(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, mode::GUIDED_NOGPS as f32),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     let hb = c.wait(3.0, |m| match m {
         MavMessage::HEARTBEAT(h) if h.custom_mode == mode::GUIDED_NOGPS => Some(h.clone()),
         _ => None,
     });
     assert!(hb.is_some(), "heartbeat shows GUIDED_NOGPS");
-    assert_eq!(c.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        c.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
 
     let (z0, _) = c.fly(0.5, 0.5, 0);
     let (z1, vz1) = c.fly(4.0, 0.8, 0);
@@ -180,7 +214,10 @@ fn fly_over_tcp_with_mavlink_client() {
     assert!(z2 < z1, "still climbing: {z1} -> {z2}");
 
     // Still alive and answering after all that.
-    assert_eq!(c.command(MavCmd::MAV_CMD_REQUEST_MESSAGE, 2.0, 0.0), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        c.command(MavCmd::MAV_CMD_REQUEST_MESSAGE, 2.0, 0.0),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     stop.store(true, Ordering::Relaxed);
     sim.join().expect("sim thread did not panic");
 }

@@ -84,8 +84,14 @@ fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
 }
 
 fn trim(s: &[u8]) -> &[u8] {
-    let start = s.iter().position(|b| !b.is_ascii_whitespace()).unwrap_or(s.len());
-    let end = s.iter().rposition(|b| !b.is_ascii_whitespace()).map_or(start, |e| e + 1);
+    let start = s
+        .iter()
+        .position(|b| !b.is_ascii_whitespace())
+        .unwrap_or(s.len());
+    let end = s
+        .iter()
+        .rposition(|b| !b.is_ascii_whitespace())
+        .map_or(start, |e| e + 1);
     &s[start..end]
 }
 
@@ -98,7 +104,12 @@ fn header_lines(block: &[u8]) -> impl Iterator<Item = (&[u8], &[u8])> {
 }
 
 fn parse_f64(v: &[u8]) -> Option<f64> {
-    std::str::from_utf8(v).ok()?.trim().parse::<f64>().ok().filter(|t| t.is_finite())
+    std::str::from_utf8(v)
+        .ok()?
+        .trim()
+        .parse::<f64>()
+        .ok()
+        .filter(|t| t.is_finite())
 }
 
 fn parse_u64(v: &[u8]) -> Option<u64> {
@@ -137,7 +148,11 @@ impl MultipartParser {
             consumed: 0,
             state: State::Response,
             delimiter: Vec::new(),
-            info: PartInfo { seq: None, timestamp_s: None, is_jpeg: true },
+            info: PartInfo {
+                seq: None,
+                timestamp_s: None,
+                is_jpeg: true,
+            },
             skipped_bytes: 0,
             bad_parts: 0,
         }
@@ -267,12 +282,17 @@ impl MultipartParser {
                         return Ok(None);
                     };
                     let block = &data[..end];
-                    let mut info = PartInfo { seq: None, timestamp_s: None, is_jpeg: true };
+                    let mut info = PartInfo {
+                        seq: None,
+                        timestamp_s: None,
+                        is_jpeg: true,
+                    };
                     let mut len: Option<usize> = None;
                     let mut bad_len = false;
                     for (k, v) in header_lines(block) {
                         if k.eq_ignore_ascii_case(b"content-type") {
-                            info.is_jpeg = v.len() >= 10 && v[..10].eq_ignore_ascii_case(b"image/jpeg")
+                            info.is_jpeg = v.len() >= 10
+                                && v[..10].eq_ignore_ascii_case(b"image/jpeg")
                                 || v.eq_ignore_ascii_case(b"image/jpg");
                         } else if k.eq_ignore_ascii_case(b"content-length") {
                             match parse_u64(v) {
@@ -342,24 +362,32 @@ impl Default for MultipartParser {
 
 /// `host`, `port`, `path` of an `http://host[:port]/path` URL.
 pub fn parse_http_url(url: &str) -> Result<(String, u16, String), CameraError> {
-    let rest = url
-        .strip_prefix("http://")
-        .ok_or_else(|| CameraError::Config(format!("camera URL {url:?} must start with http://")))?;
+    let rest = url.strip_prefix("http://").ok_or_else(|| {
+        CameraError::Config(format!("camera URL {url:?} must start with http://"))
+    })?;
     let (authority, path) = match rest.find('/') {
         Some(i) => (&rest[..i], &rest[i..]),
         None => (rest, "/"),
     };
     let (host, port) = match authority.rsplit_once(':') {
         Some((h, p)) if !h.is_empty() => {
-            let port = p.parse::<u16>().map_err(|_| CameraError::Config(format!("bad port in camera URL {url:?}")))?;
+            let port = p
+                .parse::<u16>()
+                .map_err(|_| CameraError::Config(format!("bad port in camera URL {url:?}")))?;
             (h, port)
         }
         _ => (authority, 80),
     };
     if host.is_empty() {
-        return Err(CameraError::Config(format!("no host in camera URL {url:?}")));
+        return Err(CameraError::Config(format!(
+            "no host in camera URL {url:?}"
+        )));
     }
-    Ok((host.trim_matches(['[', ']']).to_string(), port, path.to_string()))
+    Ok((
+        host.trim_matches(['[', ']']).to_string(),
+        port,
+        path.to_string(),
+    ))
 }
 
 /// Timing of an [`MjpegSource`].
@@ -377,7 +405,12 @@ pub struct MjpegTiming {
 
 impl Default for MjpegTiming {
     fn default() -> Self {
-        Self { read_timeout_s: 0.25, stall_timeout_s: 3.0, backoff_initial_s: 0.1, backoff_max_s: 2.0 }
+        Self {
+            read_timeout_s: 0.25,
+            stall_timeout_s: 3.0,
+            backoff_initial_s: 0.1,
+            backoff_max_s: 2.0,
+        }
     }
 }
 
@@ -401,7 +434,14 @@ pub struct MjpegSource {
 impl MjpegSource {
     /// A source for `url` (`http://host:port/path`) whose frames are about `src_w x src_h`
     /// (buffers adapt to other sizes), resized to `dst_w x dst_h`. Connects on first use.
-    pub fn new(url: &str, src_w: u32, src_h: u32, dst_w: u32, dst_h: u32, timing: MjpegTiming) -> Result<Self, CameraError> {
+    pub fn new(
+        url: &str,
+        src_w: u32,
+        src_h: u32,
+        dst_w: u32,
+        dst_h: u32,
+        timing: MjpegTiming,
+    ) -> Result<Self, CameraError> {
         let (host, port, path) = parse_http_url(url)?;
         Ok(Self {
             name: format!("mjpeg {url}"),
@@ -424,7 +464,8 @@ impl MjpegSource {
         let now = Instant::now();
         if now < self.next_attempt {
             // Sleep in read-timeout steps so a stop request is noticed.
-            let wait = (self.next_attempt - now).min(Duration::from_secs_f64(self.timing.read_timeout_s));
+            let wait =
+                (self.next_attempt - now).min(Duration::from_secs_f64(self.timing.read_timeout_s));
             std::thread::sleep(wait);
             return Err(CameraError::Timeout);
         }
@@ -448,11 +489,17 @@ impl MjpegSource {
             "GET {} HTTP/1.1\r\nHost: {}:{}\r\nUser-Agent: gril-pilot\r\nAccept: multipart/x-mixed-replace\r\nConnection: keep-alive\r\n\r\n",
             self.path, self.host, self.port
         );
-        s.write_all(req.as_bytes()).map_err(|e| CameraError::Disconnected(format!("send request: {e}")))?;
+        s.write_all(req.as_bytes())
+            .map_err(|e| CameraError::Disconnected(format!("send request: {e}")))?;
         self.parser.reset();
         self.stream = Some(s);
         self.last_data = Instant::now();
-        log::info!("camera connected to {}:{}{}", self.host, self.port, self.path);
+        log::info!(
+            "camera connected to {}:{}{}",
+            self.host,
+            self.port,
+            self.path
+        );
         Ok(())
     }
 
@@ -493,7 +540,9 @@ impl FrameSource for MjpegSource {
                     return Err(e);
                 }
             }
-            let Some(stream) = self.stream.as_mut() else { continue };
+            let Some(stream) = self.stream.as_mut() else {
+                continue;
+            };
             match stream.read(&mut self.read_buf) {
                 Ok(0) => {
                     self.drop_connection();
@@ -503,7 +552,12 @@ impl FrameSource for MjpegSource {
                     self.parser.feed(&self.read_buf[..n]);
                     self.last_data = Instant::now();
                 }
-                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) =>
+                {
                     if self.last_data.elapsed().as_secs_f64() > self.timing.stall_timeout_s {
                         self.drop_connection();
                         return Err(CameraError::Disconnected(format!(

@@ -153,7 +153,10 @@ impl LatestFrame {
     pub fn new(width: u32, height: u32) -> Self {
         Self {
             shared: Arc::new(Shared {
-                slot: Mutex::new(Slot { frame: Frame::new(width, height), fresh: false }),
+                slot: Mutex::new(Slot {
+                    frame: Frame::new(width, height),
+                    fresh: false,
+                }),
                 cond: Condvar::new(),
                 counters: Counters::default(),
             }),
@@ -170,12 +173,18 @@ impl LatestFrame {
     pub fn publish(&self, frame: &mut Frame) {
         let mut slot = self.lock();
         if slot.fresh {
-            self.shared.counters.superseded.fetch_add(1, Ordering::Relaxed);
+            self.shared
+                .counters
+                .superseded
+                .fetch_add(1, Ordering::Relaxed);
         }
         std::mem::swap(&mut slot.frame, frame);
         slot.fresh = true;
         drop(slot);
-        self.shared.counters.received.fetch_add(1, Ordering::Relaxed);
+        self.shared
+            .counters
+            .received
+            .fetch_add(1, Ordering::Relaxed);
         self.shared.cond.notify_all();
     }
 
@@ -215,12 +224,18 @@ impl LatestFrame {
 
     /// Counts a frame that failed to decode.
     pub fn note_decode_error(&self) {
-        self.shared.counters.decode_errors.fetch_add(1, Ordering::Relaxed);
+        self.shared
+            .counters
+            .decode_errors
+            .fetch_add(1, Ordering::Relaxed);
     }
 
     /// Counts a stream error (disconnect, framing, HTTP, device).
     pub fn note_stream_error(&self) {
-        self.shared.counters.stream_errors.fetch_add(1, Ordering::Relaxed);
+        self.shared
+            .counters
+            .stream_errors
+            .fetch_add(1, Ordering::Relaxed);
     }
 
     /// Marks the source as ended (wakes a waiting consumer).
@@ -282,39 +297,50 @@ impl Drop for CaptureHandle {
 /// Starts a thread that reads `source` into `width x height` frames and publishes each into
 /// the returned handle's [`LatestFrame`]. Errors are counted and logged, never fatal, except
 /// [`CameraError::End`] / [`CameraError::Config`], which end the thread.
-pub fn spawn_capture(mut source: Box<dyn FrameSource>, width: u32, height: u32) -> std::io::Result<CaptureHandle> {
+pub fn spawn_capture(
+    mut source: Box<dyn FrameSource>,
+    width: u32,
+    height: u32,
+) -> std::io::Result<CaptureHandle> {
     let latest = LatestFrame::new(width, height);
     let stop = Arc::new(AtomicBool::new(false));
     let name = source.name().to_string();
     let (l, s) = (latest.clone(), stop.clone());
-    let join = std::thread::Builder::new().name("camera".into()).spawn(move || {
-        let mut frame = Frame::new(width, height);
-        let mut last_error_log = Instant::now() - Duration::from_secs(60);
-        while !s.load(Ordering::Relaxed) {
-            match source.next_frame(&mut frame) {
-                Ok(()) => l.publish(&mut frame),
-                Err(CameraError::Timeout) => {}
-                Err(e @ (CameraError::End | CameraError::Config(_))) => {
-                    log::warn!("camera {}: {e}; capture stops", source.name());
-                    break;
-                }
-                Err(e) => {
-                    if matches!(e, CameraError::Decode(_)) {
-                        l.note_decode_error();
-                    } else {
-                        l.note_stream_error();
+    let join = std::thread::Builder::new()
+        .name("camera".into())
+        .spawn(move || {
+            let mut frame = Frame::new(width, height);
+            let mut last_error_log = Instant::now() - Duration::from_secs(60);
+            while !s.load(Ordering::Relaxed) {
+                match source.next_frame(&mut frame) {
+                    Ok(()) => l.publish(&mut frame),
+                    Err(CameraError::Timeout) => {}
+                    Err(e @ (CameraError::End | CameraError::Config(_))) => {
+                        log::warn!("camera {}: {e}; capture stops", source.name());
+                        break;
                     }
-                    // Rate-limited: a dead camera must not flood the log.
-                    if last_error_log.elapsed() >= Duration::from_secs(1) {
-                        log::warn!("camera {}: {e}", source.name());
-                        last_error_log = Instant::now();
+                    Err(e) => {
+                        if matches!(e, CameraError::Decode(_)) {
+                            l.note_decode_error();
+                        } else {
+                            l.note_stream_error();
+                        }
+                        // Rate-limited: a dead camera must not flood the log.
+                        if last_error_log.elapsed() >= Duration::from_secs(1) {
+                            log::warn!("camera {}: {e}", source.name());
+                            last_error_log = Instant::now();
+                        }
                     }
                 }
             }
-        }
-        l.mark_ended();
-    })?;
-    Ok(CaptureHandle { latest, stop, join: Some(join), name })
+            l.mark_ended();
+        })?;
+    Ok(CaptureHandle {
+        latest,
+        stop,
+        join: Some(join),
+        name,
+    })
 }
 
 #[cfg(test)]

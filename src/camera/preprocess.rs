@@ -121,7 +121,11 @@ impl Preprocessor {
         let len = w as usize * h as usize * 3;
         if self.decoded.len() != len {
             if (w, h) != (self.src_w, self.src_h) {
-                log::info!("camera frames are {w}x{h} (expected {}x{}); adapting", self.src_w, self.src_h);
+                log::info!(
+                    "camera frames are {w}x{h} (expected {}x{}); adapting",
+                    self.src_w,
+                    self.src_h
+                );
             }
             self.decoded.resize(len, 0);
         }
@@ -145,22 +149,44 @@ impl Preprocessor {
     }
 
     /// Resizes a raw `width x height` RGB image into `out` (copies when sizes match).
-    pub fn process_rgb(&mut self, rgb: &[u8], width: u32, height: u32, out: &mut [u8]) -> Result<(), PreprocessError> {
+    pub fn process_rgb(
+        &mut self,
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+        out: &mut [u8],
+    ) -> Result<(), PreprocessError> {
         self.check_out(out)?;
         let len = width as usize * height as usize * 3;
         if rgb.len() != len {
-            return Err(PreprocessError::BufferSize { what: "source RGB", expected: len, got: rgb.len() });
+            return Err(PreprocessError::BufferSize {
+                what: "source RGB",
+                expected: len,
+                got: rgb.len(),
+            });
         }
         if (width, height) == (self.dst_w, self.dst_h) {
             out.copy_from_slice(rgb);
             return Ok(());
         }
-        resize(&mut self.resizer, rgb, width, height, out, self.dst_w, self.dst_h)
+        resize(
+            &mut self.resizer,
+            rgb,
+            width,
+            height,
+            out,
+            self.dst_w,
+            self.dst_h,
+        )
     }
 
     fn check_out(&self, out: &[u8]) -> Result<(), PreprocessError> {
         if out.len() != self.out_len() {
-            return Err(PreprocessError::BufferSize { what: "output", expected: self.out_len(), got: out.len() });
+            return Err(PreprocessError::BufferSize {
+                what: "output",
+                expected: self.out_len(),
+                got: out.len(),
+            });
         }
         Ok(())
     }
@@ -191,12 +217,18 @@ fn resize(
 
 fn decode_into(jpeg: &[u8], out: &mut [u8]) -> Result<(), PreprocessError> {
     let mut dec = JpegDecoder::new_with_options(ZCursor::new(jpeg), decoder_options());
-    dec.decode_headers().map_err(|e| PreprocessError::Decode(format!("{e:?}")))?;
+    dec.decode_headers()
+        .map_err(|e| PreprocessError::Decode(format!("{e:?}")))?;
     let need = dec.output_buffer_size().unwrap_or(0);
     if need != out.len() {
-        return Err(PreprocessError::BufferSize { what: "decode", expected: need, got: out.len() });
+        return Err(PreprocessError::BufferSize {
+            what: "decode",
+            expected: need,
+            got: out.len(),
+        });
     }
-    dec.decode_into(out).map_err(|e| PreprocessError::Decode(format!("{e:?}")))
+    dec.decode_into(out)
+        .map_err(|e| PreprocessError::Decode(format!("{e:?}")))
 }
 
 /// Reads a JPEG's `(width, height)` from its SOF marker without decoding.
@@ -231,7 +263,10 @@ pub fn read_jpeg_size(jpeg: &[u8]) -> Result<(u32, u32), PreprocessError> {
             let h = u16::from_be_bytes([jpeg[i + 5], jpeg[i + 6]]) as u32;
             let w = u16::from_be_bytes([jpeg[i + 7], jpeg[i + 8]]) as u32;
             if w == 0 || h == 0 || w > MAX_SOURCE_SIDE_PX || h > MAX_SOURCE_SIDE_PX {
-                return Err(PreprocessError::BadSize { width: w, height: h });
+                return Err(PreprocessError::BadSize {
+                    width: w,
+                    height: h,
+                });
             }
             return Ok((w, h));
         }
@@ -244,7 +279,12 @@ pub fn read_jpeg_size(jpeg: &[u8]) -> Result<(u32, u32), PreprocessError> {
 }
 
 /// Encodes an RGB image as JPEG (test and bench support; uses `image`'s encoder).
-pub fn encode_jpeg(rgb: &[u8], width: u32, height: u32, quality: u8) -> Result<Vec<u8>, PreprocessError> {
+pub fn encode_jpeg(
+    rgb: &[u8],
+    width: u32,
+    height: u32,
+    quality: u8,
+) -> Result<Vec<u8>, PreprocessError> {
     let mut out = Vec::new();
     let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality.clamp(1, 100));
     image::ImageEncoder::write_image(enc, rgb, width, height, image::ExtendedColorType::Rgb8)
@@ -267,7 +307,10 @@ pub fn synthetic_scene(width: u32, height: u32, variant: u32) -> Vec<u8> {
                 let n = ((x * 31 + y * 17 + variant * 7) % 23) as u8;
                 [60 + n, 110 + n, 40 + n / 2]
             };
-            let in_box = x >= bx && x < bx + width / 8 && y >= horizon.saturating_sub(height / 12) && y < horizon + height / 24;
+            let in_box = x >= bx
+                && x < bx + width / 8
+                && y >= horizon.saturating_sub(height / 12)
+                && y < horizon + height / 24;
             let px = if in_box { [230, 200, 30] } else { px };
             v.extend_from_slice(&px);
         }
@@ -315,7 +358,12 @@ mod tests {
         let mut p = Preprocessor::new(64, 48, 64, 48);
         let mut out = vec![0u8; 64 * 48 * 3];
         p.process(&jpeg, &mut out).unwrap();
-        let mean_err: f64 = out.iter().zip(&rgb).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>() / out.len() as f64;
+        let mean_err: f64 = out
+            .iter()
+            .zip(&rgb)
+            .map(|(a, b)| (*a as f64 - *b as f64).abs())
+            .sum::<f64>()
+            / out.len() as f64;
         assert!(mean_err < 4.0, "{mean_err}");
     }
 
@@ -350,7 +398,10 @@ mod tests {
         let _ = p.process(&bad, &mut out);
         // Wrong output size is reported.
         let mut small = vec![0u8; 10];
-        assert!(matches!(p.process(&jpeg, &mut small), Err(PreprocessError::BufferSize { .. })));
+        assert!(matches!(
+            p.process(&jpeg, &mut small),
+            Err(PreprocessError::BufferSize { .. })
+        ));
         // Still works afterwards.
         p.process(&jpeg, &mut out).unwrap();
     }

@@ -39,17 +39,24 @@ fn natural_key(name: &str) -> Vec<(String, u64)> {
 
 /// Image files of `dir`, in natural name order.
 pub fn list_frames(dir: &Path) -> Result<Vec<PathBuf>, CameraError> {
-    let rd = std::fs::read_dir(dir).map_err(|e| CameraError::Config(format!("replay folder {}: {e}", dir.display())))?;
+    let rd = std::fs::read_dir(dir)
+        .map_err(|e| CameraError::Config(format!("replay folder {}: {e}", dir.display())))?;
     let mut files: Vec<PathBuf> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             p.is_file()
-                && p.extension()
-                    .and_then(|e| e.to_str())
-                    .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+                && p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
+                    matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")
+                })
         })
         .collect();
-    files.sort_by_cached_key(|p| natural_key(&p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()));
+    files.sort_by_cached_key(|p| {
+        natural_key(
+            &p.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+        )
+    });
     Ok(files)
 }
 
@@ -67,12 +74,21 @@ fn read_timestamps(dir: &Path) -> Result<Option<HashMap<String, f64>>, CameraErr
         if line.is_empty() {
             continue;
         }
-        let (f, t) = line
-            .split_once(',')
-            .ok_or_else(|| CameraError::Config(format!("{} line {}: expected `file,t_s`", path.display(), i + 1)))?;
-        let t: f64 = t.trim().parse().ok().filter(|t: &f64| t.is_finite()).ok_or_else(|| {
-            CameraError::Config(format!("{} line {}: bad time {t:?}", path.display(), i + 1))
+        let (f, t) = line.split_once(',').ok_or_else(|| {
+            CameraError::Config(format!(
+                "{} line {}: expected `file,t_s`",
+                path.display(),
+                i + 1
+            ))
         })?;
+        let t: f64 = t
+            .trim()
+            .parse()
+            .ok()
+            .filter(|t: &f64| t.is_finite())
+            .ok_or_else(|| {
+                CameraError::Config(format!("{} line {}: bad time {t:?}", path.display(), i + 1))
+            })?;
         map.insert(f.trim().to_string(), t);
     }
     Ok(Some(map))
@@ -95,21 +111,38 @@ pub struct ReplaySource {
 impl ReplaySource {
     /// Frames of `dir` resized to `dst_w x dst_h`, played at `fps` (> 0; `f64::INFINITY` plays
     /// as fast as they decode), from the start again at the end when `looping`.
-    pub fn new(dir: &Path, fps: f64, looping: bool, dst_w: u32, dst_h: u32) -> Result<Self, CameraError> {
+    pub fn new(
+        dir: &Path,
+        fps: f64,
+        looping: bool,
+        dst_w: u32,
+        dst_h: u32,
+    ) -> Result<Self, CameraError> {
         if !(fps > 0.0) {
-            return Err(CameraError::Config(format!("replay fps must be > 0, got {fps}")));
+            return Err(CameraError::Config(format!(
+                "replay fps must be > 0, got {fps}"
+            )));
         }
         let files = list_frames(dir)?;
         if files.is_empty() {
-            return Err(CameraError::Config(format!("replay folder {} has no .png/.jpg frames", dir.display())));
+            return Err(CameraError::Config(format!(
+                "replay folder {} has no .png/.jpg frames",
+                dir.display()
+            )));
         }
         let stamps = read_timestamps(dir)?;
         let mut times_s = Vec::with_capacity(files.len());
         for (i, f) in files.iter().enumerate() {
-            let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = f
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             times_s.push(match &stamps {
                 Some(m) => *m.get(&name).ok_or_else(|| {
-                    CameraError::Config(format!("timestamps.csv in {} has no line for {name}", dir.display()))
+                    CameraError::Config(format!(
+                        "timestamps.csv in {} has no line for {name}",
+                        dir.display()
+                    ))
                 })?,
                 None if fps.is_finite() => i as f64 / fps,
                 None => i as f64,
@@ -223,13 +256,28 @@ mod tests {
         for i in [0u32, 1, 2, 10] {
             let rgb = vec![(i * 20) as u8; 40 * 30 * 3];
             if i % 2 == 0 {
-                image::save_buffer(d.join(format!("rgb_{i}.png")), &rgb, 40, 30, image::ColorType::Rgb8).unwrap();
+                image::save_buffer(
+                    d.join(format!("rgb_{i}.png")),
+                    &rgb,
+                    40,
+                    30,
+                    image::ColorType::Rgb8,
+                )
+                .unwrap();
             } else {
-                std::fs::write(d.join(format!("rgb_{i}.jpg")), encode_jpeg(&rgb, 40, 30, 95).unwrap()).unwrap();
+                std::fs::write(
+                    d.join(format!("rgb_{i}.jpg")),
+                    encode_jpeg(&rgb, 40, 30, 95).unwrap(),
+                )
+                .unwrap();
             }
         }
         std::fs::write(d.join("notes.txt"), "ignored").unwrap();
-        std::fs::write(d.join("timestamps.csv"), "file,t_s\nrgb_0.png,1.0\nrgb_1.jpg,1.1\nrgb_2.png,1.2\nrgb_10.png,2.0\n").unwrap();
+        std::fs::write(
+            d.join("timestamps.csv"),
+            "file,t_s\nrgb_0.png,1.0\nrgb_1.jpg,1.1\nrgb_2.png,1.2\nrgb_10.png,2.0\n",
+        )
+        .unwrap();
         let mut src = ReplaySource::new(&d, f64::INFINITY, false, 20, 15).unwrap();
         assert_eq!(src.len(), 4);
         let mut f = Frame::new(20, 15);
@@ -255,7 +303,14 @@ mod tests {
     fn paces_at_fps_and_loops() {
         let d = tmpdir("fps");
         for i in 0..3 {
-            image::save_buffer(d.join(format!("{i}.png")), &synthetic_scene(16, 16, i), 16, 16, image::ColorType::Rgb8).unwrap();
+            image::save_buffer(
+                d.join(format!("{i}.png")),
+                &synthetic_scene(16, 16, i),
+                16,
+                16,
+                image::ColorType::Rgb8,
+            )
+            .unwrap();
         }
         let mut src = ReplaySource::new(&d, 50.0, true, 16, 16).unwrap();
         let mut f = Frame::new(16, 16);
@@ -273,7 +328,11 @@ mod tests {
             }
         }
         // 7 frames at 50 fps: the 7th is due at 120 ms.
-        assert!(t0.elapsed() >= Duration::from_millis(115), "{:?}", t0.elapsed());
+        assert!(
+            t0.elapsed() >= Duration::from_millis(115),
+            "{:?}",
+            t0.elapsed()
+        );
         assert!((last_t - 6.0 / 50.0).abs() < 1e-9, "{last_t}");
         assert_eq!(f.seq, 6);
         std::fs::remove_dir_all(&d).ok();
@@ -281,10 +340,19 @@ mod tests {
 
     #[test]
     fn bad_folders_are_config_errors() {
-        assert!(matches!(ReplaySource::new(Path::new("/nonexistent/gril"), 10.0, false, 8, 8), Err(CameraError::Config(_))));
+        assert!(matches!(
+            ReplaySource::new(Path::new("/nonexistent/gril"), 10.0, false, 8, 8),
+            Err(CameraError::Config(_))
+        ));
         let d = tmpdir("empty");
-        assert!(matches!(ReplaySource::new(&d, 10.0, false, 8, 8), Err(CameraError::Config(_))));
-        assert!(matches!(ReplaySource::new(&d, 0.0, false, 8, 8), Err(CameraError::Config(_))));
+        assert!(matches!(
+            ReplaySource::new(&d, 10.0, false, 8, 8),
+            Err(CameraError::Config(_))
+        ));
+        assert!(matches!(
+            ReplaySource::new(&d, 0.0, false, 8, 8),
+            Err(CameraError::Config(_))
+        ));
         std::fs::write(d.join("a.png"), b"not a png").unwrap();
         let mut src = ReplaySource::new(&d, 1000.0, false, 8, 8).unwrap();
         let mut f = Frame::new(8, 8);

@@ -16,6 +16,8 @@ struct Taps {
     lens: Vec<u32>,
     window: usize,
     weights: Vec<i32>,
+    /// Every output reads exactly `window` inputs (true unless the input is narrower).
+    full: bool,
 }
 
 impl Taps {
@@ -23,7 +25,13 @@ impl Taps {
         let scale = in_size as f64 / out_size as f64;
         let support = scale.max(1.0); // triangle radius 1, scaled when shrinking
         let window = (support.ceil() as usize) * 2 + 1;
-        let mut t = Taps { starts: Vec::new(), lens: Vec::new(), window, weights: vec![0; window * out_size as usize] };
+        let mut t = Taps {
+            starts: Vec::new(),
+            lens: Vec::new(),
+            window,
+            weights: vec![0; window * out_size as usize],
+            full: false,
+        };
         let mut w = vec![0f64; window];
         for o in 0..out_size as usize {
             let center = (o as f64 + 0.5) * scale;
@@ -46,7 +54,11 @@ impl Taps {
             let mut total = 0i32;
             let mut big = 0usize;
             for k in 0..n {
-                let q = if sum > 0.0 { (w[k] / sum * (1 << PRECISION) as f64).round() as i32 } else { 0 };
+                let q = if sum > 0.0 {
+                    (w[k] / sum * (1 << PRECISION) as f64).round() as i32
+                } else {
+                    0
+                };
                 row[k] = q;
                 total += q;
                 if q > row[big] {
@@ -56,9 +68,20 @@ impl Taps {
             if n > 0 {
                 row[big] += (1 << PRECISION) - total;
             }
+            // Shift the window left where it would run past the input's end, so that every
+            // output can read a full `window` of pixels (zero weights pad it).
+            let mut lo = lo;
+            if in_size as usize >= window && lo as usize + window > in_size as usize {
+                let shift = lo as usize + window - in_size as usize;
+                row.copy_within(0..n, shift);
+                row[..shift].fill(0);
+                lo -= shift as u32;
+                n += shift;
+            }
             t.starts.push(lo);
             t.lens.push(n as u32);
         }
+        t.full = in_size as usize >= window;
         t
     }
 }
@@ -105,7 +128,11 @@ impl RgbResizer {
     /// Resizes `src` (`src_w * src_h * 3`) into `dst` (`dst_w * dst_h * 3`). Returns false (and
     /// writes nothing) when a buffer has the wrong length.
     pub fn resize(&mut self, src: &[u8], dst: &mut [u8]) -> bool {
-        let (sw, dw, dh) = (self.src_w as usize, self.dst_w as usize, self.dst_h as usize);
+        let (sw, dw, dh) = (
+            self.src_w as usize,
+            self.dst_w as usize,
+            self.dst_h as usize,
+        );
         let row_len = sw * 3;
         if src.len() != row_len * self.src_h as usize || dst.len() != dw * dh * 3 {
             return false;
@@ -130,26 +157,75 @@ impl RgbResizer {
         }
         // Horizontal pass.
         let xw = self.xt.window;
-        for oy in 0..dh {
-            let row = &self.tmp[oy * row_len..(oy + 1) * row_len];
-            let out = &mut dst[oy * dw * 3..(oy + 1) * dw * 3];
-            for ox in 0..dw {
-                let start = self.xt.starts[ox] as usize;
-                let n = self.xt.lens[ox] as usize;
-                let weights = &self.xt.weights[ox * xw..ox * xw + n];
-                let px = &row[start * 3..(start + n) * 3];
-                let (mut r, mut g, mut b) = (0i32, 0i32, 0i32);
-                for (c, p) in weights.iter().zip(px.chunks_exact(3)) {
-                    r += c * p[0] as i32;
-                    g += c * p[1] as i32;
-                    b += c * p[2] as i32;
-                }
-                out[ox * 3] = round_u8(r);
-                out[ox * 3 + 1] = round_u8(g);
-                out[ox * 3 + 2] = round_u8(b);
+        if self.xt.full {
+            match xw {
+                3 => horizontal_fixed::<3>(&self.tmp, dst, &self.xt, row_len, dw, dh),
+                5 => horizontal_fixed::<5>(&self.tmp, dst, &self.xt, row_len, dw, dh),
+                7 => horizontal_fixed::<7>(&self.tmp, dst, &self.xt, row_len, dw, dh),
+                9 => horizontal_fixed::<9>(&self.tmp, dst, &self.xt, row_len, dw, dh),
+                _ => horizontal_any(&self.tmp, dst, &self.xt, row_len, dw, dh),
             }
+        } else {
+            horizontal_any(&self.tmp, dst, &self.xt, row_len, dw, dh);
         }
         true
+    }
+}
+
+fn horizontal_any(tmp: &[u8], dst: &mut [u8], xt: &Taps, row_len: usize, dw: usize, dh: usize) {
+    let xw = xt.window;
+    for oy in 0..dh {
+        let row = &tmp[oy * row_len..(oy + 1) * row_len];
+        let out = &mut dst[oy * dw * 3..(oy + 1) * dw * 3];
+        for ox in 0..dw {
+            let start = xt.starts[ox] as usize;
+            let n = xt.lens[ox] as usize;
+            let weights = &xt.weights[ox * xw..ox * xw + n];
+            let px = &row[start * 3..(start + n) * 3];
+            let (mut r, mut g, mut b) = (0i32, 0i32, 0i32);
+            for (c, p) in weights.iter().zip(px.chunks_exact(3)) {
+                r += c * p[0] as i32;
+                g += c * p[1] as i32;
+                b += c * p[2] as i32;
+            }
+            out[ox * 3] = round_u8(r);
+            out[ox * 3 + 1] = round_u8(g);
+            out[ox * 3 + 2] = round_u8(b);
+        }
+    }
+}
+
+/// Horizontal pass where every output reads exactly `W` inputs (unrolled by the compiler).
+fn horizontal_fixed<const W: usize>(
+    tmp: &[u8],
+    dst: &mut [u8],
+    xt: &Taps,
+    row_len: usize,
+    dw: usize,
+    dh: usize,
+) {
+    for oy in 0..dh {
+        let row = &tmp[oy * row_len..(oy + 1) * row_len];
+        let out = &mut dst[oy * dw * 3..(oy + 1) * dw * 3];
+        for (ox, o) in out.chunks_exact_mut(3).enumerate() {
+            let start = xt.starts[ox] as usize * 3;
+            let Some(px) = row.get(start..start + W * 3) else {
+                continue;
+            };
+            let Some(w) = xt.weights.get(ox * W..ox * W + W) else {
+                continue;
+            };
+            let (mut r, mut g, mut b) = (0i32, 0i32, 0i32);
+            for k in 0..W {
+                let c = w[k];
+                r += c * px[k * 3] as i32;
+                g += c * px[k * 3 + 1] as i32;
+                b += c * px[k * 3 + 2] as i32;
+            }
+            o[0] = round_u8(r);
+            o[1] = round_u8(g);
+            o[2] = round_u8(b);
+        }
     }
 }
 
@@ -159,12 +235,23 @@ mod tests {
 
     #[test]
     fn weights_sum_to_one_and_stay_in_range() {
-        for (i, o) in [(640u32, 224u32), (480, 224), (100, 100), (50, 200), (7, 3), (1, 5)] {
+        for (i, o) in [
+            (640u32, 224u32),
+            (480, 224),
+            (100, 100),
+            (50, 200),
+            (7, 3),
+            (1, 5),
+        ] {
             let t = Taps::new(i, o);
             for k in 0..o as usize {
                 let s: i32 = t.weights[k * t.window..(k + 1) * t.window].iter().sum();
                 assert_eq!(s, 1 << PRECISION, "{i}->{o} tap {k}");
                 assert!(t.starts[k] + t.lens[k] <= i);
+                assert!(t.lens[k] as usize <= t.window);
+                if t.full {
+                    assert!(t.starts[k] as usize + t.window <= i as usize);
+                }
             }
         }
     }
@@ -188,13 +275,19 @@ mod tests {
     fn halving_is_a_smooth_average() {
         // A horizontal ramp halves to (close to) the ramp sampled at pixel-pair centres.
         let (w, h) = (200u32, 10u32);
-        let src: Vec<u8> = (0..h).flat_map(|_| (0..w).flat_map(|x| [x as u8, 255 - x as u8, 128])).collect();
+        let src: Vec<u8> = (0..h)
+            .flat_map(|_| (0..w).flat_map(|x| [x as u8, 255 - x as u8, 128]))
+            .collect();
         let mut r = RgbResizer::new(w, h, 100, 5);
         let mut dst = vec![0u8; 100 * 5 * 3];
         assert!(r.resize(&src, &mut dst));
         for x in 2..98usize {
             let want = 2.0 * x as f64 + 0.5;
-            assert!((dst[x * 3] as f64 - want).abs() <= 1.0, "x {x}: {} vs {want}", dst[x * 3]);
+            assert!(
+                (dst[x * 3] as f64 - want).abs() <= 1.0,
+                "x {x}: {} vs {want}",
+                dst[x * 3]
+            );
             assert_eq!(dst[x * 3 + 2], 128);
         }
     }

@@ -47,13 +47,26 @@ pub struct V4l2Source {
 impl V4l2Source {
     /// Opens `device` (e.g. `/dev/video0`) at `width x height` and `fps` in `format` (the first
     /// one tried; the other is accepted if the driver insists), frames resized to `dst_w x dst_h`.
-    pub fn open(device: &str, width: u32, height: u32, fps: u32, format: V4l2Format, dst_w: u32, dst_h: u32) -> Result<Self, CameraError> {
-        let dev = Device::with_path(device).map_err(|e| CameraError::Config(format!("open {device}: {e}")))?;
-        let mut fmt = dev.format().map_err(|e| CameraError::Device(format!("{device}: get format: {e}")))?;
+    pub fn open(
+        device: &str,
+        width: u32,
+        height: u32,
+        fps: u32,
+        format: V4l2Format,
+        dst_w: u32,
+        dst_h: u32,
+    ) -> Result<Self, CameraError> {
+        let dev = Device::with_path(device)
+            .map_err(|e| CameraError::Config(format!("open {device}: {e}")))?;
+        let mut fmt = dev
+            .format()
+            .map_err(|e| CameraError::Device(format!("{device}: get format: {e}")))?;
         fmt.width = width;
         fmt.height = height;
         fmt.fourcc = format.fourcc();
-        let got = dev.set_format(&fmt).map_err(|e| CameraError::Device(format!("{device}: set format: {e}")))?;
+        let got = dev
+            .set_format(&fmt)
+            .map_err(|e| CameraError::Device(format!("{device}: set format: {e}")))?;
         let actual = if got.fourcc == V4l2Format::Mjpeg.fourcc() {
             V4l2Format::Mjpeg
         } else if got.fourcc == V4l2Format::Yuyv.fourcc() {
@@ -65,7 +78,11 @@ impl V4l2Source {
             )));
         };
         if actual != format || got.width != width || got.height != height {
-            log::warn!("{device}: asked for {format:?} {width}x{height}, driver gave {actual:?} {}x{}", got.width, got.height);
+            log::warn!(
+                "{device}: asked for {format:?} {width}x{height}, driver gave {actual:?} {}x{}",
+                got.width,
+                got.height
+            );
         }
         if fps > 0 {
             if let Err(e) = dev.set_params(&v4l::video::capture::Parameters::with_fps(fps)) {
@@ -95,10 +112,23 @@ impl V4l2Source {
 
 /// Converts packed YUYV (BT.601, limited range) to RGB8. `yuyv` is `width * height * 2` bytes
 /// (rows may be longer: `stride` bytes each), `rgb` is `width * height * 3`.
-pub fn yuyv_to_rgb(yuyv: &[u8], width: u32, height: u32, stride: usize, rgb: &mut [u8]) -> Result<(), CameraError> {
+pub fn yuyv_to_rgb(
+    yuyv: &[u8],
+    width: u32,
+    height: u32,
+    stride: usize,
+    rgb: &mut [u8],
+) -> Result<(), CameraError> {
     let (w, h) = (width as usize, height as usize);
-    if w % 2 != 0 || stride < w * 2 || yuyv.len() < stride * h.saturating_sub(1) + w * 2 || rgb.len() != w * h * 3 {
-        return Err(CameraError::Decode(format!("YUYV buffer of {} bytes does not hold {w}x{h}", yuyv.len())));
+    if w % 2 != 0
+        || stride < w * 2
+        || yuyv.len() < stride * h.saturating_sub(1) + w * 2
+        || rgb.len() != w * h * 3
+    {
+        return Err(CameraError::Decode(format!(
+            "YUYV buffer of {} bytes does not hold {w}x{h}",
+            yuyv.len()
+        )));
     }
     #[inline]
     fn px(y: i32, u: i32, v: i32, out: &mut [u8]) {
@@ -137,8 +167,15 @@ impl FrameSource for V4l2Source {
         match self.format {
             V4l2Format::Mjpeg => self.pre.process(data, &mut out.rgb)?,
             V4l2Format::Yuyv => {
-                yuyv_to_rgb(data, self.width, self.height, self.width as usize * 2, &mut self.rgb)?;
-                self.pre.process_rgb(&self.rgb, self.width, self.height, &mut out.rgb)?;
+                yuyv_to_rgb(
+                    data,
+                    self.width,
+                    self.height,
+                    self.width as usize * 2,
+                    &mut self.rgb,
+                )?;
+                self.pre
+                    .process_rgb(&self.rgb, self.width, self.height, &mut out.rgb)?;
             }
         }
         out.seq = meta.sequence as u64;
@@ -155,13 +192,19 @@ mod tests {
     #[test]
     fn yuyv_converts_known_colours() {
         // White, black, and mid grey pairs; then a saturated red-ish chroma.
-        let yuyv = [235u8, 128, 235, 128, 16, 128, 16, 128, 126, 128, 126, 128, 81, 90, 81, 240];
+        let yuyv = [
+            235u8, 128, 235, 128, 16, 128, 16, 128, 126, 128, 126, 128, 81, 90, 81, 240,
+        ];
         let mut rgb = [0u8; 8 * 3];
         yuyv_to_rgb(&yuyv, 8, 1, 16, &mut rgb).unwrap();
         assert_eq!(&rgb[0..6], &[255, 255, 255, 255, 255, 255]);
         assert_eq!(&rgb[6..12], &[0, 0, 0, 0, 0, 0]);
         assert!(rgb[12..18].iter().all(|&v| (v as i32 - 128).abs() <= 2));
-        assert!(rgb[18] > 200 && rgb[19] < 40 && rgb[20] < 40, "{:?}", &rgb[18..21]);
+        assert!(
+            rgb[18] > 200 && rgb[19] < 40 && rgb[20] < 40,
+            "{:?}",
+            &rgb[18..21]
+        );
         assert!(yuyv_to_rgb(&yuyv[..10], 8, 1, 16, &mut rgb).is_err());
     }
 }

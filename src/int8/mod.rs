@@ -31,6 +31,10 @@
 //! `into_optimized()`): `int8::rewrite_qdq(&mut typed, &opts)?;` then `typed.into_optimized()?`.
 //! On a float model both are no-ops (the report says 0 rewritten).
 
+mod depthwise;
+
+pub use depthwise::QDepthWiseChw;
+
 use std::fmt;
 use std::path::Path;
 
@@ -48,6 +52,9 @@ pub struct RewriteOptions {
     /// Also rewrite depthwise / grouped convolutions (group > 1) to int8. Off by default: tract's
     /// f32 depthwise kernel is faster than its int8 grouped im2col path.
     pub quantize_grouped: bool,
+    /// Run depthwise convolutions (group = channels, channel-first layout) with this crate's
+    /// int8 kernel ([`QDepthWiseChw`]) instead of f32. On by default.
+    pub int8_depthwise: bool,
     /// Largest allowed distance, in units of the per-channel weight step, between a folded float
     /// weight and the int8 grid. Weights further off mean the conv was not int8-quantized.
     pub weight_grid_tolerance: f32,
@@ -55,15 +62,17 @@ pub struct RewriteOptions {
 
 impl Default for RewriteOptions {
     fn default() -> Self {
-        RewriteOptions { quantize_grouped: false, weight_grid_tolerance: 1e-3 }
+        RewriteOptions { quantize_grouped: false, int8_depthwise: true, weight_grid_tolerance: 1e-3 }
     }
 }
 
 /// What [`rewrite_qdq`] did.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RewriteReport {
-    /// DQ -> Conv -> Q sandwiches now running as tract's quantized `Conv`.
+    /// DQ -> Conv/matmul -> Q sandwiches now running as tract's quantized `Conv` / `EinSum`.
     pub convs_rewritten: usize,
+    /// Depthwise sandwiches now running as [`QDepthWiseChw`].
+    pub depthwise_rewritten: usize,
     /// Grouped (depthwise) convolutions left in f32 because of [`RewriteOptions::quantize_grouped`].
     pub grouped_left_float: usize,
     /// Convolutions in a sandwich whose weights are not on an int8 grid (left in f32).
@@ -76,8 +85,8 @@ impl fmt::Display for RewriteReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "{} conv(s) rewritten to int8, {} grouped left in f32, {} with non-int8 weights, {} not in a QDQ sandwich",
-            self.convs_rewritten, self.grouped_left_float, self.weights_not_int8, self.not_sandwiched
+            "{} conv/matmul(s) and {} depthwise rewritten to int8, {} grouped left in f32, {} with non-int8 weights, {} not in a QDQ sandwich",
+            self.convs_rewritten, self.depthwise_rewritten, self.grouped_left_float, self.weights_not_int8, self.not_sandwiched
         )
     }
 }
@@ -107,23 +116,30 @@ fn quant_params(node: &TypedNode) -> Option<OutQ> {
     None
 }
 
-/// A 1x1, stride 1, dilation 1, unpadded, ungrouped NCHW conv on a batch of one.
-fn pointwise_nchw(conv: &Conv, x_shape: &[usize]) -> bool {
-    use tract_onnx::tract_core::ops::nn::DataFormat;
+/// A 1x1, stride 1, dilation 1, unpadded, ungrouped conv on a batch of one (any data format).
+fn pointwise(conv: &Conv, x_shape: &[usize]) -> bool {
     let ps = &conv.pool_spec;
-    x_shape.len() == 4
-        && x_shape[0] == 1
-        && ps.data_format == DataFormat::NCHW
+    let Ok(shape) = ps.data_format.shape(x_shape.iter().copied().collect::<TVec<usize>>()) else { return false };
+    shape.n().is_none_or(|n| *n == 1)
         && conv.group == 1
         && ps.kernel_shape.iter().all(|&k| k == 1)
         && ps.strides().iter().all(|&s| s == 1)
         && ps.dilations().iter().all(|&d| d == 1)
-        && ps.computed_padding(&x_shape[2..]).iter().all(|p| p.pad_before == 0 && p.pad_after == 0)
+        && ps.computed_padding(shape.hw_dims()).iter().all(|p| p.pad_before == 0 && p.pad_after == 0)
 }
 
 /// Per-output-channel symmetric int8 weights recovered from folded f32 OIHW (or any O-first)
 /// weights. `None` when some weight is further than `tol` steps off the grid.
 fn weights_to_i8(w: &Tensor, tol: f32) -> TractResult<Option<(Tensor, Tensor)>> {
+    if let Some((q, s)) = weights_to_i8_grid(w, tol, false)? {
+        return Ok(Some((q, s)));
+    }
+    weights_to_i8_grid(w, tol, true)
+}
+
+/// Symmetric int8 grid per output channel (`per_tensor == false`, scales [Co]) or for the whole
+/// tensor (scalar scale).
+fn weights_to_i8_grid(w: &Tensor, tol: f32, per_tensor: bool) -> TractResult<Option<(Tensor, Tensor)>> {
     let co = w.shape()[0];
     let per = w.len() / co.max(1);
     let data = w.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
@@ -131,7 +147,7 @@ fn weights_to_i8(w: &Tensor, tol: f32) -> TractResult<Option<(Tensor, Tensor)>> 
     let mut scales = Vec::with_capacity(co);
     for c in 0..co {
         let row = &data[c * per..(c + 1) * per];
-        let amax = row.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let amax = if per_tensor { &data[..] } else { row }.iter().fold(0f32, |m, v| m.max(v.abs()));
         let s = if amax > 0.0 { amax / 127.0 } else { 1.0 };
         for &v in row {
             let r = (v / s).round();
@@ -142,7 +158,8 @@ fn weights_to_i8(w: &Tensor, tol: f32) -> TractResult<Option<(Tensor, Tensor)>> 
         }
         scales.push(s);
     }
-    Ok(Some((tensor1(&q).into_shape(w.shape())?, tensor1(&scales))))
+    let scales = if per_tensor { tensor0(scales[0]) } else { tensor1(&scales) };
+    Ok(Some((tensor1(&q).into_shape(w.shape())?, scales)))
 }
 
 /// Rewrites every `DequantizeLinear -> Conv -> QuantizeLinear` sandwich of a typed model (as
@@ -154,23 +171,49 @@ fn weights_to_i8(w: &Tensor, tol: f32) -> TractResult<Option<(Tensor, Tensor)>> 
 pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult<RewriteReport> {
     Optimizer::prop_consts().optimize(model)?;
     let mut report = RewriteReport::default();
+    let einsums: Vec<usize> = model
+        .nodes()
+        .iter()
+        .filter(|n| n.op_as::<EinSum>().is_some_and(|e| e.q_params.is_none() && n.inputs.len() == 2))
+        .map(|n| n.id)
+        .collect();
+    for id in einsums {
+        match rewrite_einsum(model, id)? {
+            Some(true) => report.convs_rewritten += 1,
+            Some(false) => report.weights_not_int8 += 1,
+            None => report.not_sandwiched += 1,
+        }
+    }
     let candidates: Vec<usize> =
         model.nodes().iter().filter(|n| n.op_as::<Conv>().is_some_and(|c| c.q_params.is_none())).map(|n| n.id).collect();
     for id in candidates {
         let node = model.node(id).clone();
         let conv = node.op_as::<Conv>().context("conv downcast")?.clone();
-        let dq_node = model.node(node.inputs[0].node);
+        let dq_node = model.node(node.inputs[0].node).clone();
         let succ = &node.outputs[0].successors;
         let q_node = if succ.len() == 1 && !model.output_outlets()?.contains(&OutletId::new(id, 0)) {
             Some(model.node(succ[0].node))
         } else {
             None
         };
-        let (Some((x_scale, x_zp)), Some(outq)) = (dequant_params(dq_node), q_node.and_then(quant_params)) else {
+        let (Some((x_scale, x_zp)), Some(outq)) = (dequant_params(&dq_node), q_node.and_then(quant_params)) else {
             report.not_sandwiched += 1;
             continue;
         };
         let q_id = q_node.map(|n| n.id).context("q node")?;
+        if conv.group != 1 && opts.int8_depthwise {
+            match rewrite_depthwise(model, id, q_id, (x_scale, x_zp), outq, opts.weight_grid_tolerance)? {
+                Some(true) => {
+                    report.depthwise_rewritten += 1;
+                    continue;
+                }
+                Some(false) => {
+                    report.weights_not_int8 += 1;
+                    continue;
+                }
+                None => (),
+            }
+        }
         if conv.group != 1 && !opts.quantize_grouped {
             report.grouped_left_float += 1;
             continue;
@@ -202,6 +245,7 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
         };
         let co = conv.output_channels();
         let k_scales = k_scale.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+        let k_scales = if k_scales.len() == 1 { vec![k_scales[0]; co] } else { k_scales };
         let b = bias.cast_to::<f32>()?;
         let b = b.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
         let bias_i32: Vec<i32> = (0..co)
@@ -223,30 +267,32 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
         let y0 = patch.add_const(format!("{name}.int8.y0"), tensor0(outq.zero_point))?;
         let ys = patch.add_const(format!("{name}.int8.y_scale"), tensor0(outq.scale))?;
         let x_shape = model.outlet_fact(x_outlet)?.shape.as_concrete().map(|s| s.to_vec());
-        let out = match x_shape.filter(|s| pointwise_nchw(&conv, s)) {
-            // 1x1 stride-1 unpadded conv on [1, C, H, W]: one [Co, Ci] x [Ci, H*W] quantized
-            // matmul. tract's own quantized Conv would batch over H (H small matmuls).
+        let out = match x_shape.filter(|s| pointwise(&conv, s)) {
+            // 1x1 stride-1 unpadded conv on one image: a single [HW, Ci] x [Co, Ci] quantized
+            // matmul (tract's own quantized Conv batches over H: H small matmuls).
             Some(shape) => {
-                let (ci, h, w) = (shape[1], shape[2], shape[3]);
-                let x2 = patch.wire_node(
-                    format!("{name}.int8.flatten"),
-                    AxisOp::Reshape(0, tvec![1.to_dim(), ci.to_dim(), h.to_dim(), w.to_dim()], tvec![ci.to_dim(), (h * w).to_dim()]),
-                    &[x],
-                )?[0];
+                let c_last = conv.pool_spec.data_format.c_is_last();
+                let ci = if c_last { shape[shape.len() - 1] } else { shape[1] };
+                let hw: usize = shape.iter().product::<usize>() / ci;
+                let from: TVec<TDim> = shape.iter().map(|d| d.to_dim()).collect();
+                let flat: TVec<TDim> = if c_last { tvec![hw.to_dim(), ci.to_dim()] } else { tvec![ci.to_dim(), hw.to_dim()] };
+                let x2 = patch.wire_node(format!("{name}.int8.flatten"), AxisOp::Reshape(0, from.clone(), flat), &[x])?[0];
+                let k_shape: TVec<TDim> = patch.outlet_fact(k)?.shape.iter().cloned().collect();
                 let k2 = patch.wire_node(
                     format!("{name}.int8.kernel2d"),
-                    AxisOp::Reshape(0, tvec![co.to_dim(), ci.to_dim(), 1.to_dim(), 1.to_dim()], tvec![co.to_dim(), ci.to_dim()]),
+                    AxisOp::Reshape(0, k_shape, tvec![co.to_dim(), ci.to_dim()]),
                     &[k],
                 )?[0];
                 let ks_axes = if patch.outlet_fact(ks)?.rank() == 1 { "m" } else { "" };
-                let axes: AxesMapping = format!("kn,mk,m,,,,{ks_axes},,->mn").parse()?;
+                let (x_axes, y_axes) = if c_last { ("nk", "nm") } else { ("kn", "mn") };
+                let axes: AxesMapping = format!("{x_axes},mk,m,,,,{ks_axes},,->{y_axes}").parse()?;
                 let op = EinSum::newq(axes, i32::datum_type(), outq.dt);
                 let y2 = patch.wire_node(format!("{name}.int8"), op, &[x2, k2, bias, x0, xs, k0, ks, y0, ys])?[0];
-                patch.wire_node(
-                    format!("{name}.int8.unflatten"),
-                    AxisOp::Reshape(0, tvec![co.to_dim(), (h * w).to_dim()], tvec![1.to_dim(), co.to_dim(), h.to_dim(), w.to_dim()]),
-                    &[y2],
-                )?[0]
+                let y_flat: TVec<TDim> = if c_last { tvec![hw.to_dim(), co.to_dim()] } else { tvec![co.to_dim(), hw.to_dim()] };
+                let mut to = from;
+                let c_axis = if c_last { to.len() - 1 } else { 1 };
+                to[c_axis] = co.to_dim();
+                patch.wire_node(format!("{name}.int8.unflatten"), AxisOp::Reshape(0, y_flat, to), &[y2])?[0]
             }
             None => {
                 let qconv = Conv { q_params: Some(outq.dt), ..conv.clone() };
@@ -263,6 +309,209 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
     Ok(report)
 }
 
+/// A DQ -> depthwise Conv -> Q sandwich (channel-first, channel multiplier 1, no dilation)
+/// rewritten as [`QDepthWiseChw`]. `None`: not that shape of conv.
+fn rewrite_depthwise(
+    model: &mut TypedModel,
+    id: usize,
+    q_id: usize,
+    (x_scale, x_zp): (f32, i32),
+    outq: OutQ,
+    tol: f32,
+) -> TractResult<Option<bool>> {
+    use tract_onnx::tract_core::ops::cnn::KernelFormat;
+    let node = model.node(id).clone();
+    let Some(conv) = node.op_as::<Conv>() else { return Ok(None) };
+    let x_outlet = model.node(node.inputs[0].node).inputs[0];
+    let Some(x_shape) = model.outlet_fact(x_outlet)?.shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
+    let Some(y_shape) = model.outlet_fact(OutletId::new(q_id, 0))?.shape.as_concrete().map(|s| s.to_vec()) else {
+        return Ok(None);
+    };
+    let ps = &conv.pool_spec;
+    let chw = !ps.data_format.c_is_last() && (x_shape.len() == 3 || (x_shape.len() == 4 && x_shape[0] == 1));
+    if !chw
+        || ps.kernel_shape.len() != 2
+        || conv.group != ps.input_channels
+        || ps.input_channels != ps.output_channels
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || ps.dilations().iter().any(|&d| d != 1)
+        || y_shape.len() != x_shape.len()
+    {
+        return Ok(None);
+    }
+    let (Some(kernel), Some(bias)) =
+        (model.outlet_fact(node.inputs[1])?.konst.clone(), model.outlet_fact(node.inputs[2])?.konst.clone())
+    else {
+        return Ok(Some(false));
+    };
+    if kernel.datum_type() != f32::datum_type() || bias.datum_type() != f32::datum_type() {
+        return Ok(Some(false));
+    }
+    let Some((k_i8, k_scale)) = weights_to_i8(&kernel, tol)? else { return Ok(Some(false)) };
+    let c = ps.input_channels;
+    let ks = k_scale.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+    let ks = if ks.len() == 1 { vec![ks[0]; c] } else { ks };
+    let b = bias.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+    let bias_i32 = (0..c).map(|i| ((if b.len() == 1 { b[0] } else { b[i] }) / (x_scale * ks[i])).round() as i32).collect();
+    let hw = &x_shape[x_shape.len() - 2..];
+    let pad = ps.computed_padding(hw);
+    let strides = ps.strides();
+    let op = QDepthWiseChw {
+        input_shape: x_shape.iter().copied().collect(),
+        output_shape: y_shape.iter().copied().collect(),
+        kernel_hw: (ps.kernel_shape[0], ps.kernel_shape[1]),
+        strides: (strides[0], strides[1]),
+        pad_before: (pad[0].pad_before, pad[1].pad_before),
+        weights: k_i8.try_as_plain_ram()?.as_slice::<i8>()?.to_vec(),
+        bias: bias_i32,
+        x_zero_point: x_zp,
+        multiplier: ks.iter().map(|k| x_scale * k / outq.scale).collect(),
+        y_zero_point: outq.zero_point,
+        y_dt: outq.dt,
+    };
+    let mut patch = TypedModelPatch::new(format!("int8 depthwise {}", node.name));
+    let x = patch.tap_model(model, x_outlet)?;
+    let y = patch.wire_node(format!("{}.int8dw", node.name), op, &[x])?[0];
+    patch.shunt_outside(model, OutletId::new(q_id, 0), y)?;
+    patch.apply(model)?;
+    Ok(Some(true))
+}
+
+/// A float matmul-like `EinSum` (a pointwise conv or a Gemm as tract declutters them: data x
+/// const weights, optional per-output-channel bias `Add`) between a DequantizeLinear and a
+/// QuantizeLinear, rewritten as one 2-D quantized `EinSum`. `None`: not that pattern;
+/// `Some(false)`: the pattern, but weights off the int8 grid; `Some(true)`: rewritten.
+fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>> {
+    let node = model.node(id).clone();
+    let Some(op) = node.op_as::<EinSum>() else { return Ok(None) };
+    if op.operating_dt != f32::datum_type() {
+        return Ok(None);
+    }
+    let Some((x_scale, x_zp)) = dequant_params(model.node(node.inputs[0].node)) else { return Ok(None) };
+    let x_outlet = model.node(node.inputs[0].node).inputs[0];
+    let x_fact = model.outlet_fact(x_outlet)?.clone();
+    let Some(x_shape) = x_fact.shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
+    let Some(w) = model.outlet_fact(node.inputs[1])?.konst.clone() else { return Ok(None) };
+    if w.rank() != 2 || w.datum_type() != f32::datum_type() {
+        return Ok(None);
+    }
+    // Axis roles: O (weights and output), I (data and weights, contracted), spatial (data, output).
+    let (mut o_ax, mut i_ax, mut spatial) = (None, None, vec![]);
+    for ax in op.axes.iter_all_axes() {
+        match (ax.inputs[0].len(), ax.inputs[1].len(), ax.outputs[0].len()) {
+            (0, 1, 1) if o_ax.is_none() => o_ax = Some(ax.clone()),
+            (1, 1, 0) if i_ax.is_none() => i_ax = Some(ax.clone()),
+            (1, 0, 1) => spatial.push(ax.clone()),
+            _ => return Ok(None),
+        }
+    }
+    let (Some(o_ax), Some(i_ax)) = (o_ax, i_ax) else { return Ok(None) };
+    let x_rank = x_shape.len();
+    let out_rank = spatial.len() + 1;
+    let i_pos = i_ax.inputs[0][0];
+    let o_pos = o_ax.outputs[0][0];
+    // Spatial axes keep their order; I and O both first or both last (CHW/HWC/Gemm layouts).
+    let mut sp_in: Vec<_> = spatial.iter().map(|a| (a.inputs[0][0], a.outputs[0][0])).collect();
+    sp_in.sort();
+    let in_order_ok = sp_in.windows(2).all(|w| w[0].1 < w[1].1);
+    // Unit axes (a batch of one) before the channel axis do not change the memory order.
+    let Some(y_dims) = node.outputs[0].fact.shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
+    let c_first = x_shape[..i_pos].iter().all(|&d| d == 1) && y_dims[..o_pos].iter().all(|&d| d == 1);
+    let c_last = i_pos == x_rank - 1 && o_pos == out_rank - 1;
+    if !in_order_ok || !(c_first || c_last) {
+        return Ok(None);
+    }
+    // Bias: an Add of a const varying along O only.
+    let mut tail = node.id;
+    let mut bias_f: Option<Vec<f32>> = None;
+    let succ = |m: &TypedModel, n: usize| -> Option<usize> {
+        let s = &m.node(n).outputs[0].successors;
+        (s.len() == 1 && !m.output_outlets().ok()?.contains(&OutletId::new(n, 0))).then(|| s[0].node)
+    };
+    let Some(mut next) = succ(model, tail) else { return Ok(None) };
+    let co = w.shape()[o_ax.inputs[1][0]];
+    let ci = w.shape()[i_ax.inputs[1][0]];
+    if model.node(next).op.name() == "Add" {
+        let add = model.node(next);
+        let other = if add.inputs[0].node == tail { add.inputs[1] } else { add.inputs[0] };
+        let Some(b) = model.outlet_fact(other)?.konst.clone() else { return Ok(None) };
+        let bshape = b.shape().to_vec();
+        let along_o = bshape.len() == out_rank
+            && bshape.iter().enumerate().all(|(ix, &d)| d == 1 || (ix == o_pos && d == co));
+        if !along_o || b.datum_type() != f32::datum_type() {
+            return Ok(None);
+        }
+        let v = b.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+        bias_f = Some(if v.len() == co { v } else { vec![v[0]; co] });
+        tail = next;
+        let Some(n2) = succ(model, tail) else { return Ok(None) };
+        next = n2;
+    }
+    let Some(outq) = quant_params(model.node(next)) else { return Ok(None) };
+    let q_id = next;
+    // Weights as [Co, Ci].
+    let w_oi = if o_ax.inputs[1][0] == 0 { w.into_tensor() } else { w.into_tensor().permute_axes(&[1, 0])? };
+    let Some((k_i8, k_scale)) = weights_to_i8(&w_oi, 1e-3)? else { return Ok(Some(false)) };
+    let k_scales = k_scale.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+    let k_scales = if k_scales.len() == 1 { vec![k_scales[0]; co] } else { k_scales };
+    let bias_i32: Vec<i32> = (0..co)
+        .map(|c| bias_f.as_ref().map(|b| (b[c] / (x_scale * k_scales[c])).round() as i32).unwrap_or(0))
+        .collect();
+    let hw: usize = x_shape.iter().product::<usize>() / ci;
+    let name = node.name.trim_end_matches(".einsum").to_string();
+    let mut patch = TypedModelPatch::new(format!("int8 rewrite of {name}"));
+    let x = patch.tap_model(model, x_outlet)?;
+    let from: TVec<TDim> = x_shape.iter().map(|d| d.to_dim()).collect();
+    let (flat, x_axes, y_axes, y_flat) = if c_first {
+        (tvec![ci.to_dim(), hw.to_dim()], "kn", "mn", tvec![co.to_dim(), hw.to_dim()])
+    } else {
+        (tvec![hw.to_dim(), ci.to_dim()], "nk", "nm", tvec![hw.to_dim(), co.to_dim()])
+    };
+    let x2 = patch.wire_node(format!("{name}.int8.flatten"), AxisOp::Reshape(0, from, flat), &[x])?[0];
+    let k = patch.add_const(format!("{name}.int8.kernel"), k_i8)?;
+    let ks_axes = if k_scale.rank() == 1 { "m" } else { "" };
+    let ks = patch.add_const(format!("{name}.int8.k_scale"), k_scale)?;
+    let bias = patch.add_const(format!("{name}.int8.bias"), tensor1(&bias_i32))?;
+    let x0 = patch.add_const(format!("{name}.int8.x0"), tensor0(x_zp))?;
+    let xs = patch.add_const(format!("{name}.int8.x_scale"), tensor0(x_scale))?;
+    let k0 = patch.add_const(format!("{name}.int8.k0"), tensor0(0i32))?;
+    let y0 = patch.add_const(format!("{name}.int8.y0"), tensor0(outq.zero_point))?;
+    let ys = patch.add_const(format!("{name}.int8.y_scale"), tensor0(outq.scale))?;
+    let axes: AxesMapping = format!("{x_axes},mk,m,,,,{ks_axes},,->{y_axes}").parse()?;
+    let y2 = patch.wire_node(
+        format!("{name}.int8"),
+        EinSum::newq(axes, i32::datum_type(), outq.dt),
+        &[x2, k, bias, x0, xs, k0, ks, y0, ys],
+    )?[0];
+    let to: TVec<TDim> = model.outlet_fact(OutletId::new(q_id, 0))?.shape.iter().cloned().collect();
+    let y = patch.wire_node(format!("{name}.int8.unflatten"), AxisOp::Reshape(0, y_flat, to), &[y2])?[0];
+    patch.shunt_outside(model, OutletId::new(q_id, 0), y)?;
+    patch.apply(model)?;
+    Ok(Some(true))
+}
+
+/// Keeps tract's int8 matmuls off AMX-INT8 (uses AVX-512 VNNI instead) on CPUs that have both.
+///
+/// Measured on a Xeon with AMX (this project's dev machine): tract 0.23's AMX int8 kernels are
+/// 2-10x slower than its VNNI ones on MobileNetV2-sized matmuls (k = 8..320, where tile set-up
+/// dominates), which turned the int8 model slower than float. The choice is process-wide and is
+/// read once, when tract first probes the CPU: call this before loading any model (
+/// [`load_optimized`] does). An explicit `TRACT_CPU_ISA` environment variable still wins.
+pub fn prefer_vnni_over_amx() -> TractResult<()> {
+    tract_onnx::tract_core::knobs::set_config_global("TRACT_CPU_ISA", "-amx-int8")
+}
+
+/// `into_optimized()` with the int8 rewrite: declutter, [`rewrite_qdq`], then codegen.
+///
+/// The rewrite runs on the decluttered graph (tract has then settled the layout, e.g. NHWC for
+/// the contract's NHWC input), so the pointwise matmuls it writes are not split again.
+pub fn optimize(mut model: TypedModel, opts: &RewriteOptions) -> TractResult<(TypedModel, RewriteReport)> {
+    model.declutter()?;
+    let report = rewrite_qdq(&mut model, opts)?;
+    model.optimize()?;
+    Ok((model, report))
+}
+
 /// Loads an ONNX file, applies [`rewrite_qdq`] and optimizes it into a runnable plan.
 ///
 /// The input fact is taken from the model (the contract fixes `[1, H, W, 3]` u8).
@@ -271,7 +520,8 @@ pub fn load_optimized(
     opts: &RewriteOptions,
 ) -> TractResult<(Arc<TypedRunnableModel>, RewriteReport)> {
     let path = path.as_ref();
-    let mut typed = tract_onnx::onnx()
+    prefer_vnni_over_amx()?;
+    let typed = tract_onnx::onnx()
         .model_for_path(path)
         .with_context(|| format!("loading {}", path.display()))?
         .into_typed()?;
@@ -280,8 +530,8 @@ pub fn load_optimized(
     if fact.shape.as_concrete().is_none() {
         bail!("{}: input shape {:?} is not concrete", path.display(), fact.shape);
     }
-    let report = rewrite_qdq(&mut typed, opts)?;
-    let plan = typed.into_optimized()?.into_runnable()?;
+    let (typed, report) = optimize(typed, opts)?;
+    let plan = typed.into_runnable()?;
     Ok((plan, report))
 }
 
@@ -293,3 +543,6 @@ pub fn op_census(model: &TypedModel) -> std::collections::BTreeMap<String, usize
     }
     m
 }
+
+#[cfg(test)]
+mod tests;

@@ -123,7 +123,10 @@ pub enum PolicyError {
 }
 
 fn tract_err(stage: &'static str) -> impl FnOnce(TractError) -> PolicyError {
-    move |e| PolicyError::Tract { stage, message: format!("{e:#}") }
+    move |e| PolicyError::Tract {
+        stage,
+        message: format!("{e:#}"),
+    }
 }
 
 /// Training method of a model (`gril.method`).
@@ -237,7 +240,11 @@ pub struct PolicyOptions {
 
 impl Default for PolicyOptions {
     fn default() -> Self {
-        Self { expected_sha256: None, expect_method: None, threads: 1 }
+        Self {
+            expected_sha256: None,
+            expect_method: None,
+            threads: 1,
+        }
     }
 }
 
@@ -301,22 +308,32 @@ impl Policy {
     pub fn load(path: impl AsRef<Path>, options: PolicyOptions) -> Result<Policy, PolicyError> {
         let path = path.as_ref();
         let t0 = Instant::now();
-        let bytes = std::fs::read(path)
-            .map_err(|source| PolicyError::Io { path: path.to_path_buf(), source })?;
+        let bytes = std::fs::read(path).map_err(|source| PolicyError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         let mut policy = Self::from_bytes_inner(&bytes, path, &options)?;
         policy.load_time_s = t0.elapsed().as_secs_f64();
         Ok(policy)
     }
 
     /// Like [`Policy::load`] for a model already in memory (`origin` names it in errors).
-    pub fn from_bytes(bytes: &[u8], origin: &str, options: PolicyOptions) -> Result<Policy, PolicyError> {
+    pub fn from_bytes(
+        bytes: &[u8],
+        origin: &str,
+        options: PolicyOptions,
+    ) -> Result<Policy, PolicyError> {
         let t0 = Instant::now();
         let mut policy = Self::from_bytes_inner(bytes, Path::new(origin), &options)?;
         policy.load_time_s = t0.elapsed().as_secs_f64();
         Ok(policy)
     }
 
-    fn from_bytes_inner(bytes: &[u8], path: &Path, options: &PolicyOptions) -> Result<Policy, PolicyError> {
+    fn from_bytes_inner(
+        bytes: &[u8],
+        path: &Path,
+        options: &PolicyOptions,
+    ) -> Result<Policy, PolicyError> {
         let sha256 = sha256_hex(bytes);
         if let Some(expected) = &options.expected_sha256 {
             let expected = expected.trim().to_ascii_lowercase();
@@ -324,11 +341,19 @@ impl Policy {
                 return Err(PolicyError::BadExpectedHash(expected));
             }
             if expected != sha256 {
-                return Err(PolicyError::HashMismatch { path: path.to_path_buf(), expected, actual: sha256 });
+                return Err(PolicyError::HashMismatch {
+                    path: path.to_path_buf(),
+                    expected,
+                    actual: sha256,
+                });
             }
         }
-        let proto = pb::ModelProto::decode(bytes).map_err(|e| PolicyError::Protobuf(e.to_string()))?;
-        let graph = proto.graph.as_ref().ok_or_else(|| PolicyError::Protobuf("the model has no graph".into()))?;
+        let proto =
+            pb::ModelProto::decode(bytes).map_err(|e| PolicyError::Protobuf(e.to_string()))?;
+        let graph = proto
+            .graph
+            .as_ref()
+            .ok_or_else(|| PolicyError::Protobuf("the model has no graph".into()))?;
         let (h, w) = check_input(graph)?;
         let outputs = check_outputs(graph)?;
         let metadata = check_metadata(&proto, (h, w))?;
@@ -350,20 +375,30 @@ impl Policy {
         }
         let has_gaze = outputs.gaze.is_some();
         if has_gaze != metadata.method.has_gaze() {
-            return Err(PolicyError::GazeContract { method: metadata.method, has_gaze });
+            return Err(PolicyError::GazeContract {
+                method: metadata.method,
+                has_gaze,
+            });
         }
 
-        let model = tract_onnx::onnx().model_for_proto_model(&proto).map_err(tract_err("parse"))?;
+        let model = tract_onnx::onnx()
+            .model_for_proto_model(&proto)
+            .map_err(tract_err("parse"))?;
         let model = model
             .with_input_fact(0, u8::fact([1usize, h as usize, w as usize, 3]).into())
             .map_err(tract_err("fix the input shape of"))?;
         let typed = model.into_typed().map_err(tract_err("type"))?;
         let typed = typed.into_optimized().map_err(tract_err("optimize"))?;
         // Check what tract inferred, not only what the file declares.
-        for (ix, (name, len)) in
-            [(ACTION_OUTPUT, 4usize), (GAZE_OUTPUT, 2usize)].into_iter().enumerate()
+        for (ix, (name, len)) in [(ACTION_OUTPUT, 4usize), (GAZE_OUTPUT, 2usize)]
+            .into_iter()
+            .enumerate()
         {
-            let slot = if ix == 0 { Some(outputs.action) } else { outputs.gaze };
+            let slot = if ix == 0 {
+                Some(outputs.action)
+            } else {
+                outputs.gaze
+            };
             let Some(slot) = slot else { continue };
             let fact = typed.output_fact(slot).map_err(tract_err("inspect"))?;
             if fact.datum_type != f32::datum_type() {
@@ -381,11 +416,16 @@ impl Policy {
         }
         let mut run_options = RunOptions::default();
         if options.threads > 1 {
-            run_options.executor = Some(tract_linalg::multithread::Executor::multithread(options.threads));
+            run_options.executor = Some(tract_linalg::multithread::Executor::multithread(
+                options.threads,
+            ));
         }
-        let plan = typed.into_runnable_with_options(&run_options).map_err(tract_err("plan"))?;
+        let plan = typed
+            .into_runnable_with_options(&run_options)
+            .map_err(tract_err("plan"))?;
         let state = plan.spawn().map_err(tract_err("spawn a state for"))?;
-        let input = Tensor::zero::<u8>(&[1, h as usize, w as usize, 3]).map_err(tract_err("allocate the input of"))?;
+        let input = Tensor::zero::<u8>(&[1, h as usize, w as usize, 3])
+            .map_err(tract_err("allocate the input of"))?;
         let mut policy = Policy {
             state,
             input: Arc::new(input),
@@ -408,15 +448,24 @@ impl Policy {
     pub fn infer(&mut self, rgb_hwc: &[u8]) -> Result<Inference, PolicyError> {
         let expected = self.input_hw.0 as usize * self.input_hw.1 as usize * 3;
         if rgb_hwc.len() != expected {
-            return Err(PolicyError::FrameSize { expected, got: rgb_hwc.len() });
+            return Err(PolicyError::FrameSize {
+                expected,
+                got: rgb_hwc.len(),
+            });
         }
         // The state dropped its reference at the end of the previous run, so this does not copy.
         let input = Arc::make_mut(&mut self.input);
-        let mut view = input.try_as_plain_ram_mut().map_err(tract_err("write the input of"))?;
-        view.as_slice_mut::<u8>().map_err(tract_err("write the input of"))?.copy_from_slice(rgb_hwc);
+        let mut view = input
+            .try_as_plain_ram_mut()
+            .map_err(tract_err("write the input of"))?;
+        view.as_slice_mut::<u8>()
+            .map_err(tract_err("write the input of"))?
+            .copy_from_slice(rgb_hwc);
         drop(view);
-        let outputs =
-            self.state.run(tvec![TValue::from_const(Arc::clone(&self.input))]).map_err(tract_err("run"))?;
+        let outputs = self
+            .state
+            .run(tvec![TValue::from_const(Arc::clone(&self.input))])
+            .map_err(tract_err("run"))?;
         let mut action = [0f32; 4];
         read_output(&outputs, self.action_ix, ACTION_OUTPUT, &mut action)?;
         let gaze = match self.gaze_ix {
@@ -470,15 +519,91 @@ impl Policy {
     pub fn node_count(&self) -> usize {
         self.state.model().nodes().len()
     }
+
+    /// Per-node time of the optimized plan, averaged over `runs` runs on `rgb_hwc` (to find
+    /// where inference time goes; adds timing overhead, not for flight). Slowest first.
+    pub fn profile(&mut self, rgb_hwc: &[u8], runs: usize) -> Result<Vec<NodeTime>, PolicyError> {
+        let expected = self.frame_len();
+        if rgb_hwc.len() != expected {
+            return Err(PolicyError::FrameSize {
+                expected,
+                got: rgb_hwc.len(),
+            });
+        }
+        let input = Arc::make_mut(&mut self.input);
+        let mut view = input
+            .try_as_plain_ram_mut()
+            .map_err(tract_err("write the input of"))?;
+        view.as_slice_mut::<u8>()
+            .map_err(tract_err("write the input of"))?
+            .copy_from_slice(rgb_hwc);
+        drop(view);
+        let n = self.state.model().nodes().len();
+        let mut total_s = vec![0f64; n];
+        let runs = runs.max(1);
+        for _ in 0..runs {
+            let inputs = tvec![TValue::from_const(Arc::clone(&self.input))];
+            self.state
+                .run_plan_with_eval(inputs, |ctx, op_state, node, inputs| {
+                    let t0 = Instant::now();
+                    let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
+                    if let Some(t) = total_s.get_mut(node.id) {
+                        *t += t0.elapsed().as_secs_f64();
+                    }
+                    r
+                })
+                .map_err(tract_err("run"))?;
+        }
+        let model = self.state.model();
+        let mut out: Vec<NodeTime> = model
+            .nodes()
+            .iter()
+            .map(|node| NodeTime {
+                id: node.id,
+                name: node.name.clone(),
+                op: node.op().name().to_string(),
+                detail: format!("{}", node.op),
+                mean_ms: total_s[node.id] / runs as f64 * 1e3,
+            })
+            .collect();
+        out.sort_by(|a, b| b.mean_ms.total_cmp(&a.mean_ms));
+        Ok(out)
+    }
 }
 
-fn read_output(outputs: &[TValue], ix: usize, name: &'static str, out: &mut [f32]) -> Result<(), PolicyError> {
+/// Time one plan node took (see [`Policy::profile`]).
+#[derive(Debug, Clone)]
+pub struct NodeTime {
+    /// Node id in the optimized plan.
+    pub id: usize,
+    /// Node name (from the ONNX graph, as tract renamed it).
+    pub name: String,
+    /// Operator name (e.g. `OptMatMul`, `Conv`, `DepthWise`).
+    pub op: String,
+    /// Operator with its parameters.
+    pub detail: String,
+    /// Mean time per run, ms.
+    pub mean_ms: f64,
+}
+
+fn read_output(
+    outputs: &[TValue],
+    ix: usize,
+    name: &'static str,
+    out: &mut [f32],
+) -> Result<(), PolicyError> {
     let t = outputs.get(ix).ok_or(PolicyError::MissingOutput(name))?;
-    let err = |e: TractError| PolicyError::Output { name: name.into(), reason: format!("{e:#}") };
+    let err = |e: TractError| PolicyError::Output {
+        name: name.into(),
+        reason: format!("{e:#}"),
+    };
     let view = t.try_as_plain_ram().map_err(err)?;
     let s = view.as_slice::<f32>().map_err(err)?;
     if s.len() != out.len() {
-        return Err(PolicyError::Output { name: name.into(), reason: format!("has {} values, not {}", s.len(), out.len()) });
+        return Err(PolicyError::Output {
+            name: name.into(),
+            reason: format!("has {} values, not {}", s.len(), out.len()),
+        });
     }
     out.copy_from_slice(s);
     Ok(())
@@ -507,26 +632,45 @@ fn tensor_type(v: &pb::ValueInfoProto) -> Option<(i32, Option<Vec<Option<i64>>>)
 }
 
 fn fmt_dims(dims: &[Option<i64>]) -> String {
-    let parts: Vec<String> = dims.iter().map(|d| d.map_or("?".to_string(), |v| v.to_string())).collect();
+    let parts: Vec<String> = dims
+        .iter()
+        .map(|d| d.map_or("?".to_string(), |v| v.to_string()))
+        .collect();
     format!("[{}]", parts.join(", "))
 }
 
 fn check_input(graph: &pb::GraphProto) -> Result<(u32, u32), PolicyError> {
     // Old exporters list initializers among the inputs; those are not inputs to feed.
-    let inits: std::collections::HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
-    let inputs: Vec<&pb::ValueInfoProto> = graph.input.iter().filter(|i| !inits.contains(i.name.as_str())).collect();
+    let inits: std::collections::HashSet<&str> =
+        graph.initializer.iter().map(|t| t.name.as_str()).collect();
+    let inputs: Vec<&pb::ValueInfoProto> = graph
+        .input
+        .iter()
+        .filter(|i| !inits.contains(i.name.as_str()))
+        .collect();
     let names: Vec<&str> = inputs.iter().map(|i| i.name.as_str()).collect();
     if inputs.len() != 1 || inputs[0].name != INPUT_NAME {
-        return Err(PolicyError::Input(format!("expected exactly one input named `image`, found {names:?}")));
+        return Err(PolicyError::Input(format!(
+            "expected exactly one input named `image`, found {names:?}"
+        )));
     }
-    let (elem, dims) = tensor_type(inputs[0]).ok_or_else(|| PolicyError::Input("`image` is not a tensor".into()))?;
+    let (elem, dims) = tensor_type(inputs[0])
+        .ok_or_else(|| PolicyError::Input("`image` is not a tensor".into()))?;
     if elem != pb::tensor_proto::DataType::Uint8 as i32 {
-        return Err(PolicyError::Input(format!("`image` is {}, not uint8", elem_type_name(elem))));
+        return Err(PolicyError::Input(format!(
+            "`image` is {}, not uint8",
+            elem_type_name(elem)
+        )));
     }
     let dims = dims.ok_or_else(|| PolicyError::Input("`image` has no shape in the file".into()))?;
     match dims.as_slice() {
-        [Some(1), Some(h), Some(w), Some(3)] if *h > 0 && *w > 0 && *h <= 8192 && *w <= 8192 => Ok((*h as u32, *w as u32)),
-        _ => Err(PolicyError::Input(format!("`image` has shape {}, not [1, H, W, 3] with fixed H, W", fmt_dims(&dims)))),
+        [Some(1), Some(h), Some(w), Some(3)] if *h > 0 && *w > 0 && *h <= 8192 && *w <= 8192 => {
+            Ok((*h as u32, *w as u32))
+        }
+        _ => Err(PolicyError::Input(format!(
+            "`image` has shape {}, not [1, H, W, 3] with fixed H, W",
+            fmt_dims(&dims)
+        ))),
     }
 }
 
@@ -555,8 +699,10 @@ fn check_outputs(graph: &pb::GraphProto) -> Result<OutputSlots, PolicyError> {
                 })
             }
         };
-        let (elem, dims) = tensor_type(o)
-            .ok_or_else(|| PolicyError::Output { name: o.name.clone(), reason: "not a tensor".into() })?;
+        let (elem, dims) = tensor_type(o).ok_or_else(|| PolicyError::Output {
+            name: o.name.clone(),
+            reason: "not a tensor".into(),
+        })?;
         if elem != pb::tensor_proto::DataType::Float as i32 {
             return Err(PolicyError::Output {
                 name: o.name.clone(),
@@ -579,11 +725,19 @@ fn check_outputs(graph: &pb::GraphProto) -> Result<OutputSlots, PolicyError> {
     Ok(OutputSlots { action, gaze })
 }
 
-fn check_metadata(proto: &pb::ModelProto, (h, w): (u32, u32)) -> Result<ModelMetadata, PolicyError> {
-    let all: BTreeMap<String, String> =
-        proto.metadata_props.iter().map(|e| (e.key.clone(), e.value.clone())).collect();
+fn check_metadata(
+    proto: &pb::ModelProto,
+    (h, w): (u32, u32),
+) -> Result<ModelMetadata, PolicyError> {
+    let all: BTreeMap<String, String> = proto
+        .metadata_props
+        .iter()
+        .map(|e| (e.key.clone(), e.value.clone()))
+        .collect();
     let get = |key: &'static str| -> Result<String, PolicyError> {
-        all.get(key).map(|v| v.trim().to_string()).ok_or(PolicyError::MissingMetadata(key))
+        all.get(key)
+            .map(|v| v.trim().to_string())
+            .ok_or(PolicyError::MissingMetadata(key))
     };
     let method_s = get("gril.method")?;
     let method = Method::parse(&method_s).ok_or_else(|| PolicyError::BadMetadata {
@@ -633,7 +787,15 @@ fn check_metadata(proto: &pb::ModelProto, (h, w): (u32, u32)) -> Result<ModelMet
             })
         }
     }
-    Ok(ModelMetadata { method, action_order: ACTION_ORDER.into(), input, quantization, dataset, train_config, all })
+    Ok(ModelMetadata {
+        method,
+        action_order: ACTION_ORDER.into(),
+        input,
+        quantization,
+        dataset,
+        train_config,
+        all,
+    })
 }
 
 #[cfg(test)]

@@ -63,7 +63,12 @@ impl TestModelSpec {
 
     /// A model that always outputs `action = tanh(bias)` whatever the frame (zero weights):
     /// e.g. `[0, 0.3, 0, 0.5]` pre-tanh flies forward and climbs.
-    pub fn constant_action(method: Method, height: u32, width: u32, action_pre_tanh: [f32; 4]) -> Self {
+    pub fn constant_action(
+        method: Method,
+        height: u32,
+        width: u32,
+        action_pre_tanh: [f32; 4],
+    ) -> Self {
         let mut s = Self::new(method, height, width);
         s.action_bias = action_pre_tanh;
         s
@@ -84,18 +89,32 @@ impl TestModelSpec {
         let nan_out = if self.nan_output { f64::NAN } else { 1.0 };
         // tract's activations map NaN to their lower saturation value (see the field's doc).
         let tanh = |z: f64| if z.is_nan() { -1.0 } else { z.tanh() };
-        let sigmoid = |z: f64| if z.is_nan() { 0.0 } else { 1.0 / (1.0 + (-z).exp()) };
-        let nan = if self.nan_before_activation { f64::NAN } else { 1.0 };
+        let sigmoid = |z: f64| {
+            if z.is_nan() {
+                0.0
+            } else {
+                1.0 / (1.0 + (-z).exp())
+            }
+        };
+        let nan = if self.nan_before_activation {
+            f64::NAN
+        } else {
+            1.0
+        };
         let mut action = [0f64; 4];
         for (j, a) in action.iter_mut().enumerate() {
-            let z: f64 = (0..3).map(|c| mean[c] * self.action_weights[c][j] as f64).sum::<f64>()
+            let z: f64 = (0..3)
+                .map(|c| mean[c] * self.action_weights[c][j] as f64)
+                .sum::<f64>()
                 + self.action_bias[j] as f64;
             *a = tanh(z * nan) * nan_out;
         }
         let gaze = self.with_gaze.then(|| {
             let mut g = [0f64; 2];
             for (j, v) in g.iter_mut().enumerate() {
-                let z: f64 = (0..3).map(|c| mean[c] * self.gaze_weights[c][j] as f64).sum::<f64>()
+                let z: f64 = (0..3)
+                    .map(|c| mean[c] * self.gaze_weights[c][j] as f64)
+                    .sum::<f64>()
                     + self.gaze_bias[j] as f64;
                 *v = sigmoid(z * nan) * nan_out;
             }
@@ -129,7 +148,13 @@ fn attr_ints(name: &str, ints: &[i64]) -> pb::AttributeProto {
     }
 }
 
-fn node(op: &str, name: &str, inputs: &[&str], outputs: &[&str], attribute: Vec<pb::AttributeProto>) -> pb::NodeProto {
+fn node(
+    op: &str,
+    name: &str,
+    inputs: &[&str],
+    outputs: &[&str],
+    attribute: Vec<pb::AttributeProto>,
+) -> pb::NodeProto {
     pb::NodeProto {
         input: inputs.iter().map(|s| s.to_string()).collect(),
         output: outputs.iter().map(|s| s.to_string()).collect(),
@@ -151,7 +176,11 @@ fn float_tensor(name: &str, dims: &[i64], data: Vec<f32>) -> pb::TensorProto {
 }
 
 /// A tensor value info of `elem_type` (an ONNX `DataType`) and fixed `dims`.
-pub fn value_info(name: &str, elem_type: pb::tensor_proto::DataType, dims: &[i64]) -> pb::ValueInfoProto {
+pub fn value_info(
+    name: &str,
+    elem_type: pb::tensor_proto::DataType,
+    dims: &[i64],
+) -> pb::ValueInfoProto {
     use pb::tensor_shape_proto::{dimension::Value, Dimension};
     pb::ValueInfoProto {
         name: name.into(),
@@ -162,7 +191,10 @@ pub fn value_info(name: &str, elem_type: pb::tensor_proto::DataType, dims: &[i64
                 shape: Some(pb::TensorShapeProto {
                     dim: dims
                         .iter()
-                        .map(|d| Dimension { denotation: String::new(), value: Some(Value::DimValue(*d)) })
+                        .map(|d| Dimension {
+                            denotation: String::new(),
+                            value: Some(Value::DimValue(*d)),
+                        })
                         .collect(),
                 }),
             })),
@@ -176,7 +208,10 @@ pub fn set_metadata(proto: &mut pb::ModelProto, key: &str, value: &str) {
     if let Some(e) = proto.metadata_props.iter_mut().find(|e| e.key == key) {
         e.value = value.into();
     } else {
-        proto.metadata_props.push(pb::StringStringEntryProto { key: key.into(), value: value.into() });
+        proto.metadata_props.push(pb::StringStringEntryProto {
+            key: key.into(),
+            value: value.into(),
+        });
     }
 }
 
@@ -185,15 +220,43 @@ pub fn build_test_model_proto(spec: &TestModelSpec) -> pb::ModelProto {
     use pb::tensor_proto::DataType;
     let (h, w) = (spec.height as i64, spec.width as i64);
     let mut nodes = vec![
-        node("Cast", "cast", &["image"], &["image_f"], vec![attr_int("to", DataType::Float as i64)]),
+        node(
+            "Cast",
+            "cast",
+            &["image"],
+            &["image_f"],
+            vec![attr_int("to", DataType::Float as i64)],
+        ),
         node("Mul", "scale", &["image_f", "inv255"], &["image_n"], vec![]),
-        node("ReduceMean", "mean_hw", &["image_n"], &["mean"], vec![attr_ints("axes", &[1, 2]), attr_int("keepdims", 0)]),
-        node("MatMul", "action_mm", &["mean", "action_w"], &["action_mm"], vec![]),
-        node("Add", "action_bias", &["action_mm", "action_b"], &["action_z"], vec![]),
+        node(
+            "ReduceMean",
+            "mean_hw",
+            &["image_n"],
+            &["mean"],
+            vec![attr_ints("axes", &[1, 2]), attr_int("keepdims", 0)],
+        ),
+        node(
+            "MatMul",
+            "action_mm",
+            &["mean", "action_w"],
+            &["action_mm"],
+            vec![],
+        ),
+        node(
+            "Add",
+            "action_bias",
+            &["action_mm", "action_b"],
+            &["action_z"],
+            vec![],
+        ),
     ];
     let mut initializer = vec![
         float_tensor("inv255", &[], vec![1.0 / 255.0]),
-        float_tensor("action_w", &[3, 4], spec.action_weights.iter().flatten().copied().collect()),
+        float_tensor(
+            "action_w",
+            &[3, 4],
+            spec.action_weights.iter().flatten().copied().collect(),
+        ),
         float_tensor("action_b", &[4], spec.action_bias.to_vec()),
     ];
     let mut outputs = vec![value_info("action", DataType::Float, &[1, 4])];
@@ -203,28 +266,72 @@ pub fn build_test_model_proto(spec: &TestModelSpec) -> pb::ModelProto {
     // Chain: z [-> *NaN] -> Tanh [-> *NaN] -> action.
     let mut cur = "action_z".to_string();
     if spec.nan_before_activation {
-        nodes.push(node("Mul", "action_nan_pre", &[&cur, "nan"], &["action_zn"], vec![]));
+        nodes.push(node(
+            "Mul",
+            "action_nan_pre",
+            &[&cur, "nan"],
+            &["action_zn"],
+            vec![],
+        ));
         cur = "action_zn".into();
     }
-    let tanh_out = if spec.nan_output { "action_t" } else { "action" };
+    let tanh_out = if spec.nan_output {
+        "action_t"
+    } else {
+        "action"
+    };
     nodes.push(node("Tanh", "action_tanh", &[&cur], &[tanh_out], vec![]));
     if spec.nan_output {
-        nodes.push(node("Mul", "action_nan_post", &["action_t", "nan"], &["action"], vec![]));
+        nodes.push(node(
+            "Mul",
+            "action_nan_post",
+            &["action_t", "nan"],
+            &["action"],
+            vec![],
+        ));
     }
     if spec.with_gaze {
-        nodes.push(node("MatMul", "gaze_mm", &["mean", "gaze_w"], &["gaze_mm"], vec![]));
-        nodes.push(node("Add", "gaze_bias", &["gaze_mm", "gaze_b"], &["gaze_z"], vec![]));
-        initializer.push(float_tensor("gaze_w", &[3, 2], spec.gaze_weights.iter().flatten().copied().collect()));
+        nodes.push(node(
+            "MatMul",
+            "gaze_mm",
+            &["mean", "gaze_w"],
+            &["gaze_mm"],
+            vec![],
+        ));
+        nodes.push(node(
+            "Add",
+            "gaze_bias",
+            &["gaze_mm", "gaze_b"],
+            &["gaze_z"],
+            vec![],
+        ));
+        initializer.push(float_tensor(
+            "gaze_w",
+            &[3, 2],
+            spec.gaze_weights.iter().flatten().copied().collect(),
+        ));
         initializer.push(float_tensor("gaze_b", &[2], spec.gaze_bias.to_vec()));
         let mut cur = "gaze_z".to_string();
         if spec.nan_before_activation {
-            nodes.push(node("Mul", "gaze_nan_pre", &[&cur, "nan"], &["gaze_zn"], vec![]));
+            nodes.push(node(
+                "Mul",
+                "gaze_nan_pre",
+                &[&cur, "nan"],
+                &["gaze_zn"],
+                vec![],
+            ));
             cur = "gaze_zn".into();
         }
         let sig_out = if spec.nan_output { "gaze_s" } else { "gaze" };
         nodes.push(node("Sigmoid", "gaze_sigmoid", &[&cur], &[sig_out], vec![]));
         if spec.nan_output {
-            nodes.push(node("Mul", "gaze_nan_post", &["gaze_s", "nan"], &["gaze"], vec![]));
+            nodes.push(node(
+                "Mul",
+                "gaze_nan_post",
+                &["gaze_s", "nan"],
+                &["gaze"],
+                vec![],
+            ));
         }
         outputs.push(value_info("gaze", DataType::Float, &[1, 2]));
     }
@@ -238,14 +345,21 @@ pub fn build_test_model_proto(spec: &TestModelSpec) -> pb::ModelProto {
     };
     let mut proto = pb::ModelProto {
         ir_version: 8,
-        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
+        opset_import: vec![pb::OperatorSetIdProto {
+            domain: String::new(),
+            version: 17,
+        }],
         producer_name: "gril-pilot testmodel".into(),
         graph: Some(graph),
         ..Default::default()
     };
     set_metadata(&mut proto, "gril.method", spec.method.as_str());
     set_metadata(&mut proto, "gril.action_order", super::ACTION_ORDER);
-    set_metadata(&mut proto, "gril.input", &format!("rgb8_nhwc_{}x{}", spec.height, spec.width));
+    set_metadata(
+        &mut proto,
+        "gril.input",
+        &format!("rgb8_nhwc_{}x{}", spec.height, spec.width),
+    );
     set_metadata(&mut proto, "gril.quantization", &spec.quantization);
     set_metadata(&mut proto, "gril.dataset", "testmodel (no data)");
     set_metadata(&mut proto, "gril.train_config", "{\"test_model\": true}");

@@ -1,4 +1,6 @@
-use super::testmodel::{build_test_model, build_test_model_proto, encode, set_metadata, value_info, TestModelSpec};
+use super::testmodel::{
+    build_test_model, build_test_model_proto, encode, set_metadata, value_info, TestModelSpec,
+};
 use super::*;
 
 fn opts() -> PolicyOptions {
@@ -24,7 +26,11 @@ fn frame(h: u32, w: u32) -> Vec<u8> {
 
 fn mixed_spec(method: Method) -> TestModelSpec {
     let mut s = TestModelSpec::new(method, 48, 64);
-    s.action_weights = [[0.8, -1.2, 0.3, 2.0], [-0.5, 0.7, -1.9, 0.1], [1.5, 0.2, 0.6, -2.2]];
+    s.action_weights = [
+        [0.8, -1.2, 0.3, 2.0],
+        [-0.5, 0.7, -1.9, 0.1],
+        [1.5, 0.2, 0.6, -2.2],
+    ];
     s.action_bias = [0.1, -0.2, 0.05, 0.3];
     s.gaze_weights = [[1.1, -0.4], [0.3, 2.1], [-1.7, 0.9]];
     s.gaze_bias = [-0.3, 0.2];
@@ -47,12 +53,22 @@ fn loads_and_matches_hand_computation() {
             let out = p.infer(&f).unwrap();
             let (a, g) = spec.expected(&f);
             for j in 0..4 {
-                assert!((out.action[j] as f64 - a[j]).abs() < 1e-5, "{method} action[{j}]: {} vs {}", out.action[j], a[j]);
+                assert!(
+                    (out.action[j] as f64 - a[j]).abs() < 1e-5,
+                    "{method} action[{j}]: {} vs {}",
+                    out.action[j],
+                    a[j]
+                );
             }
             match (out.gaze, g) {
                 (Some(og), Some(eg)) => {
                     for j in 0..2 {
-                        assert!((og[j] as f64 - eg[j]).abs() < 1e-5, "gaze[{j}]: {} vs {}", og[j], eg[j]);
+                        assert!(
+                            (og[j] as f64 - eg[j]).abs() < 1e-5,
+                            "gaze[{j}]: {} vs {}",
+                            og[j],
+                            eg[j]
+                        );
                     }
                 }
                 (None, None) => {}
@@ -94,7 +110,10 @@ fn tract_activations_squash_nan() {
     let mut p = load(&build_test_model(&spec)).unwrap();
     let out = p.infer(&frame(48, 64)).unwrap();
     assert!(out.is_finite(), "{out:?}");
-    assert!(out.action.iter().all(|v| (*v + 1.0).abs() < 1e-5), "{out:?}");
+    assert!(
+        out.action.iter().all(|v| (*v + 1.0).abs() < 1e-5),
+        "{out:?}"
+    );
     assert!(out.gaze.unwrap().iter().all(|v| v.abs() < 1e-5), "{out:?}");
     let (a, g) = spec.expected(&frame(48, 64));
     assert_eq!(a, [-1.0; 4]);
@@ -108,18 +127,35 @@ fn sha256_is_verified() {
     let p = Policy::from_bytes(
         &bytes,
         "m.onnx",
-        PolicyOptions { expected_sha256: Some(good.to_uppercase()), ..opts() },
+        PolicyOptions {
+            expected_sha256: Some(good.to_uppercase()),
+            ..opts()
+        },
     )
     .unwrap();
     assert_eq!(p.sha256(), good);
     let wrong = "0".repeat(64);
-    let err = Policy::from_bytes(&bytes, "m.onnx", PolicyOptions { expected_sha256: Some(wrong.clone()), ..opts() })
-        .unwrap_err();
+    let err = Policy::from_bytes(
+        &bytes,
+        "m.onnx",
+        PolicyOptions {
+            expected_sha256: Some(wrong.clone()),
+            ..opts()
+        },
+    )
+    .unwrap_err();
     let msg = err.to_string();
     assert!(matches!(err, PolicyError::HashMismatch { .. }), "{err}");
     assert!(msg.contains(&wrong) && msg.contains(&good), "{msg}");
-    let err = Policy::from_bytes(&bytes, "m.onnx", PolicyOptions { expected_sha256: Some("abc".into()), ..opts() })
-        .unwrap_err();
+    let err = Policy::from_bytes(
+        &bytes,
+        "m.onnx",
+        PolicyOptions {
+            expected_sha256: Some("abc".into()),
+            ..opts()
+        },
+    )
+    .unwrap_err();
     assert!(matches!(err, PolicyError::BadExpectedHash(_)), "{err}");
 }
 
@@ -176,19 +212,30 @@ fn missing_or_wrong_outputs_are_refused() {
     use pb::tensor_proto::DataType;
     let spec = TestModelSpec::default();
     let mut proto = build_test_model_proto(&spec);
-    proto.graph.as_mut().unwrap().output.retain(|o| o.name != "action");
+    proto
+        .graph
+        .as_mut()
+        .unwrap()
+        .output
+        .retain(|o| o.name != "action");
     let err = load(&encode(&proto)).unwrap_err();
     assert!(matches!(err, PolicyError::MissingOutput("action")), "{err}");
 
     let mut proto = build_test_model_proto(&spec);
     proto.graph.as_mut().unwrap().output[0] = value_info("action", DataType::Double, &[1, 4]);
     let err = load(&encode(&proto)).unwrap_err();
-    assert!(matches!(&err, PolicyError::Output { name, .. } if name == "action"), "{err}");
+    assert!(
+        matches!(&err, PolicyError::Output { name, .. } if name == "action"),
+        "{err}"
+    );
 
     let mut proto = build_test_model_proto(&spec);
     proto.graph.as_mut().unwrap().output[0] = value_info("action", DataType::Float, &[1, 3]);
     let err = load(&encode(&proto)).unwrap_err();
-    assert!(matches!(&err, PolicyError::Output { name, .. } if name == "action"), "{err}");
+    assert!(
+        matches!(&err, PolicyError::Output { name, .. } if name == "action"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -196,11 +243,29 @@ fn gaze_must_match_method() {
     let mut spec = TestModelSpec::new(Method::Bc, 32, 32);
     spec.with_gaze = true;
     let err = load(&build_test_model(&spec)).unwrap_err();
-    assert!(matches!(err, PolicyError::GazeContract { method: Method::Bc, has_gaze: true }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PolicyError::GazeContract {
+                method: Method::Bc,
+                has_gaze: true
+            }
+        ),
+        "{err}"
+    );
     let mut spec = TestModelSpec::new(Method::Gril, 32, 32);
     spec.with_gaze = false;
     let err = load(&build_test_model(&spec)).unwrap_err();
-    assert!(matches!(err, PolicyError::GazeContract { method: Method::Gril, has_gaze: false }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PolicyError::GazeContract {
+                method: Method::Gril,
+                has_gaze: false
+            }
+        ),
+        "{err}"
+    );
     assert!(err.to_string().contains("must have a `gaze` output"));
 }
 
@@ -213,36 +278,114 @@ fn metadata_is_checked() {
         load(&encode(&proto)).unwrap_err()
     };
     let err = tamper("gril.method", "dagger");
-    assert!(matches!(err, PolicyError::BadMetadata { key: "gril.method", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PolicyError::BadMetadata {
+                key: "gril.method",
+                ..
+            }
+        ),
+        "{err}"
+    );
     let err = tamper("gril.action_order", "throttle,roll,pitch,yaw_rate");
-    assert!(matches!(err, PolicyError::BadMetadata { key: "gril.action_order", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PolicyError::BadMetadata {
+                key: "gril.action_order",
+                ..
+            }
+        ),
+        "{err}"
+    );
     let err = tamper("gril.input", "rgb8_nhwc_224x224");
-    assert!(matches!(err, PolicyError::BadMetadata { key: "gril.input", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PolicyError::BadMetadata {
+                key: "gril.input",
+                ..
+            }
+        ),
+        "{err}"
+    );
     let err = tamper("gril.quantization", "fp16");
-    assert!(matches!(err, PolicyError::BadMetadata { key: "gril.quantization", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PolicyError::BadMetadata {
+                key: "gril.quantization",
+                ..
+            }
+        ),
+        "{err}"
+    );
     let err = tamper("gril.train_config", "not json");
-    assert!(matches!(err, PolicyError::BadMetadata { key: "gril.train_config", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PolicyError::BadMetadata {
+                key: "gril.train_config",
+                ..
+            }
+        ),
+        "{err}"
+    );
 
     let mut proto = build_test_model_proto(&spec);
     proto.metadata_props.retain(|e| e.key != "gril.dataset");
     let err = load(&encode(&proto)).unwrap_err();
-    assert!(matches!(err, PolicyError::MissingMetadata("gril.dataset")), "{err}");
+    assert!(
+        matches!(err, PolicyError::MissingMetadata("gril.dataset")),
+        "{err}"
+    );
 
     let mut proto = build_test_model_proto(&spec);
     set_metadata(&mut proto, "gril.quantization", "int8");
     set_metadata(&mut proto, "other.key", "kept");
     let p = load(&encode(&proto)).unwrap();
     assert_eq!(p.quantization(), Quantization::Int8);
-    assert_eq!(p.metadata().all.get("other.key").map(String::as_str), Some("kept"));
+    assert_eq!(
+        p.metadata().all.get("other.key").map(String::as_str),
+        Some("kept")
+    );
 }
 
 #[test]
 fn expected_method_is_enforced() {
     let bytes = build_test_model(&TestModelSpec::default());
-    let err = Policy::from_bytes(&bytes, "m", PolicyOptions { expect_method: Some("bc".into()), ..opts() }).unwrap_err();
-    assert!(matches!(&err, PolicyError::MethodMismatch { expected, found } if expected == "bc" && found == "gril"), "{err}");
-    Policy::from_bytes(&bytes, "m", PolicyOptions { expect_method: Some("gril".into()), ..opts() }).unwrap();
-    let err = Policy::from_bytes(&bytes, "m", PolicyOptions { expect_method: Some("x".into()), ..opts() }).unwrap_err();
+    let err = Policy::from_bytes(
+        &bytes,
+        "m",
+        PolicyOptions {
+            expect_method: Some("bc".into()),
+            ..opts()
+        },
+    )
+    .unwrap_err();
+    assert!(
+        matches!(&err, PolicyError::MethodMismatch { expected, found } if expected == "bc" && found == "gril"),
+        "{err}"
+    );
+    Policy::from_bytes(
+        &bytes,
+        "m",
+        PolicyOptions {
+            expect_method: Some("gril".into()),
+            ..opts()
+        },
+    )
+    .unwrap();
+    let err = Policy::from_bytes(
+        &bytes,
+        "m",
+        PolicyOptions {
+            expect_method: Some("x".into()),
+            ..opts()
+        },
+    )
+    .unwrap_err();
     assert!(matches!(err, PolicyError::BadMetadata { .. }), "{err}");
 }
 
@@ -250,7 +393,16 @@ fn expected_method_is_enforced() {
 fn wrong_frame_size_is_an_error() {
     let mut p = load(&build_test_model(&TestModelSpec::default())).unwrap();
     let err = p.infer(&[0u8; 10]).unwrap_err();
-    assert!(matches!(err, PolicyError::FrameSize { expected: 12288, got: 10 }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PolicyError::FrameSize {
+                expected: 12288,
+                got: 10
+            }
+        ),
+        "{err}"
+    );
     // Still usable afterwards.
     p.infer(&frame(64, 64)).unwrap();
 }
@@ -260,7 +412,15 @@ fn two_threads_give_the_same_outputs() {
     let spec = mixed_spec(Method::Gril);
     let bytes = build_test_model(&spec);
     let mut a = load(&bytes).unwrap();
-    let mut b = Policy::from_bytes(&bytes, "m", PolicyOptions { threads: 2, ..opts() }).unwrap();
+    let mut b = Policy::from_bytes(
+        &bytes,
+        "m",
+        PolicyOptions {
+            threads: 2,
+            ..opts()
+        },
+    )
+    .unwrap();
     let f = frame(48, 64);
     assert_eq!(a.infer(&f).unwrap(), b.infer(&f).unwrap());
 }

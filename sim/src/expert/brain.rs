@@ -61,6 +61,9 @@ pub struct Perception {
     pub agl_m: f64,
     /// Height above the highest ground within the next few metres along the flight path, m.
     pub agl_ahead_m: f64,
+    /// Height above the ground below of the lowest canopy overhead or close by, m (infinite when
+    /// none): the pilot ducks under it.
+    pub ceiling_agl_m: f64,
     /// Whether the flight stack reports the vehicle on the ground.
     pub landed: bool,
     /// Whether any part of the truck is in the image and not hidden (renderer projection plus an
@@ -79,6 +82,9 @@ pub struct Perception {
     pub fan: Vec<FanRay>,
     /// Obstacles near the vehicle.
     pub obstacles: Vec<NearObstacle>,
+    /// Bearing (rad, + right) of the route through the forest toward the truck, a few metres
+    /// ahead, when a route is known (privileged: stands for the gaps the pilot sees).
+    pub route_bearing_rel_rad: Option<f64>,
 }
 
 /// Expert pilot behaviour parameters.
@@ -88,6 +94,10 @@ pub struct ExpertConfig {
     pub hfov_deg: f64,
     /// Cruise height above terrain, m (below the canopies, so trees are obstacles; default 3).
     pub cruise_agl_m: f64,
+    /// Lowest height the pilot flies at when ducking under canopies, m (default 1.0).
+    pub min_agl_m: f64,
+    /// Distance kept below a canopy's lowest point (vehicle half height + margin), m (0.6).
+    pub canopy_clearance_m: f64,
     /// Cruise speed, m/s (default 4).
     pub cruise_speed_mps: f64,
     /// Speed when arriving at the truck, m/s (default 1.5).
@@ -141,6 +151,14 @@ pub struct ExpertConfig {
     pub climb_max_mps: f64,
     /// Descent rate at zero throttle, m/s (WPNAV_SPEED_DN, default 1.5).
     pub descent_max_mps: f64,
+    /// Reflex braking: reaction time counted before braking takes hold, s (default 0.35).
+    pub reflex_reaction_s: f64,
+    /// Reflex braking: deceleration assumed, m/s^2 (default 2.5).
+    pub reflex_decel_mps2: f64,
+    /// Reflex braking: obstacles inflated by the vehicle radius plus this margin, m (0.55).
+    pub reflex_inflate_m: f64,
+    /// Reflex braking: stick per m/s of velocity opposed (default 0.35).
+    pub reflex_gain: f64,
     /// Rate of occasional over-corrections (a yaw nudge that is then corrected), per second.
     pub correction_rate_hz: f64,
 }
@@ -150,6 +168,8 @@ impl Default for ExpertConfig {
         ExpertConfig {
             hfov_deg: 90.0,
             cruise_agl_m: 2.0,
+            min_agl_m: 1.0,
+            canopy_clearance_m: 0.6,
             cruise_speed_mps: 4.0,
             arrive_speed_mps: 1.5,
             final_approach_m: 14.0,
@@ -176,6 +196,10 @@ impl Default for ExpertConfig {
             height_gain: 1.0,
             climb_max_mps: 2.5,
             descent_max_mps: 1.5,
+            reflex_reaction_s: 0.35,
+            reflex_decel_mps2: 2.5,
+            reflex_inflate_m: 0.55,
+            reflex_gain: 0.35,
             correction_rate_hz: 0.08,
         }
     }
@@ -342,7 +366,7 @@ impl Brain {
         }
         // A goal inside the fan's free part needs no detour: fly at the goal itself, not the probe.
         let goal_clear = clearance_at(&p.fan, goal_rel_rad);
-        if goal_clear.is_some_and(|c| c >= need) {
+        if goal_clear.is_none_or(|c| c >= need) {
             goal_rel_rad
         } else {
             best.1
@@ -364,6 +388,42 @@ impl Brain {
             }
         }
         roll
+    }
+
+    /// The pilot's reflex: when the current velocity would carry the vehicle into an obstacle
+    /// (inflated by the vehicle radius and a margin) within reaction plus braking distance, brake
+    /// against the velocity and push away from the obstacle. Returns (roll, pitch) sticks.
+    pub fn reflex_brake(&self, p: &Perception) -> Option<(f64, f64)> {
+        let (vf, vl) = (p.v_forward_mps, p.v_lateral_mps);
+        let speed = vf.hypot(vl);
+        if speed < 0.3 {
+            return None;
+        }
+        let (ux, uy) = (vf / speed, vl / speed);
+        let reach = speed * self.cfg.reflex_reaction_s + speed * speed / (2.0 * self.cfg.reflex_decel_mps2) + 0.3;
+        let mut worst: Option<(f64, f64, f64)> = None;
+        for o in &p.obstacles {
+            let r = o.radius_m + self.cfg.reflex_inflate_m;
+            let b = o.ahead_m * ux + o.lateral_m * uy;
+            let c = o.ahead_m * o.ahead_m + o.lateral_m * o.lateral_m - r * r;
+            let hit = if c <= 0.0 {
+                (b > 0.0).then_some(0.0)
+            } else {
+                let disc = b * b - c;
+                (b > 0.0 && disc >= 0.0).then(|| b - disc.sqrt())
+            };
+            if let Some(d) = hit {
+                if d < reach && worst.is_none_or(|w| d < w.0) {
+                    worst = Some((d, o.ahead_m, o.lateral_m));
+                }
+            }
+        }
+        let (_, a, l) = worst?;
+        let n = a.hypot(l).max(1e-6);
+        let k = self.cfg.reflex_gain;
+        let pitch = (-k * vf - 0.25 * a / n).clamp(-0.9, 0.5);
+        let roll = (-k * vl - 0.25 * l / n).clamp(-0.7, 0.7);
+        Some((roll, pitch))
     }
 
     /// One camera tick: the stick intent and its context.
@@ -429,7 +489,9 @@ impl Brain {
             self.explore_until_s = p.t_s + self.cfg.explore_s;
         }
 
-        let hold = self.height_throttle(p, cruise);
+        // Duck under low canopies nearby, never below the minimum height.
+        let target_agl = cruise.min(p.ceiling_agl_m - self.cfg.canopy_clearance_m).max(self.cfg.min_agl_m);
+        let hold = self.height_throttle(p, target_agl);
         match self.phase {
             Phase::Takeoff => {
                 // Straight up; a person eases the climb as the height comes up.
@@ -466,11 +528,15 @@ impl Brain {
                 }
             }
             Phase::Explore | Phase::Approach | Phase::Final => {
-                let goal = match (self.phase, remembered) {
+                let truck_goal = match (self.phase, remembered) {
                     (Phase::Explore, _) => p.truck_bearing_rel_rad,
                     (_, Some(b)) => b,
                     (_, None) => p.truck_bearing_rel_rad,
                 };
+                // Straight at the truck while that way is open; otherwise along the gaps.
+                let need = self.cfg.lookahead_m.min((p.truck_dist_m - 3.0).max(3.0));
+                let open = clearance_at(&p.fan, truck_goal).is_some_and(|c| c >= need);
+                let goal = if open { truck_goal } else { p.route_bearing_rel_rad.unwrap_or(truck_goal) };
                 let prev = self.last_dir_world.map(|d| wrap_pi(d - p.yaw_rad));
                 let dir = self.choose_direction_from(p, goal, prev);
                 self.last_dir_world = Some(wrap_pi(p.yaw_rad + dir));
@@ -509,8 +575,12 @@ impl Brain {
                 if turn > 25.0 {
                     v *= (1.0 - (turn - 25.0) / 40.0).clamp(0.0, 1.0);
                 }
-                let pitch = self.speed_pitch(p, v);
-                let roll = (self.sidestep_roll(p) - self.cfg.lateral_gain * p.v_lateral_mps).clamp(-0.6, 0.6);
+                let mut pitch = self.speed_pitch(p, v);
+                let mut roll = (self.sidestep_roll(p) - self.cfg.lateral_gain * p.v_lateral_mps).clamp(-0.6, 0.6);
+                if let Some((r, q)) = self.reflex_brake(p) {
+                    roll = r;
+                    pitch = q;
+                }
                 Decision {
                     intent: Sticks {
                         roll,
@@ -656,6 +726,7 @@ mod tests {
         Perception {
             agl_m: 3.0,
             agl_ahead_m: 3.0,
+            ceiling_agl_m: f64::INFINITY,
             truck_visible: true,
             truck_image_xy: Some([0.5, 0.55]),
             truck_top_xy: Some([0.5, 0.5]),

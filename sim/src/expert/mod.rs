@@ -6,15 +6,20 @@
 //! - [`brain`]: the pilot's decisions from a [`brain::Perception`].
 //! - [`gaze`]: the gaze model with the paper's four patterns.
 //! - [`pilot`]: one camera tick of the whole expert (perceive, decide, hand, mapping, gaze).
+//! - [`run`]: the expert flying an [`crate::episode::Episode`] through the flight stack.
+//! - [`route`]: routes through the gaps between trees (privileged, for choosing a gap).
 //! - [`perception`]: truck visibility, look-ahead probes and nearby obstacles from the world.
 
 pub mod brain;
 pub mod gaze;
 pub mod perception;
 pub mod pilot;
+pub mod route;
+pub mod run;
 pub mod sticks;
 
 pub use brain::{Brain, Decision, ExpertConfig, Perception, Phase};
 pub use gaze::{GazeConfig, GazeModel, GazePattern, GazeSample, GazeScene};
+pub use run::{fly_expert, ExpertRun, FrameRecord};
 pub use pilot::{ExpertPilot, ExpertSettings, ExpertTick, VehicleView, CAMERA_HZ};
 pub use sticks::{Hand, HandConfig, MappingConfig, SetpointMapper, Sticks};

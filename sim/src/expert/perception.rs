@@ -16,7 +16,7 @@ use crate::world::{HitKind, Task, TreeKind, World};
 /// Perception parameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PerceptionConfig {
-    /// Half width of the look-ahead fan, deg (default 60).
+    /// Half width of the look-ahead fan, deg (default 90).
     pub fan_half_deg: f64,
     /// Angular spacing of the fan's probes, deg (default 5).
     pub fan_step_deg: f64,
@@ -34,6 +34,8 @@ pub struct PerceptionConfig {
     pub obstacle_range_m: f64,
     /// Half width of the corridor toward the truck in which obstacles count as "in the way", m.
     pub corridor_half_m: f64,
+    /// A canopy counts as overhead within this distance beyond its radius, m (default 1.5).
+    pub ceiling_reach_m: f64,
     /// Distances ahead at which the terrain is read for height keeping, m.
     pub terrain_lookahead_m: [f64; 3],
 }
@@ -41,7 +43,7 @@ pub struct PerceptionConfig {
 impl Default for PerceptionConfig {
     fn default() -> Self {
         PerceptionConfig {
-            fan_half_deg: 60.0,
+            fan_half_deg: 90.0,
             fan_step_deg: 5.0,
             fan_range_m: 20.0,
             inflate_m: 0.85,
@@ -49,6 +51,7 @@ impl Default for PerceptionConfig {
             fan_high_offset_m: 0.6,
             obstacle_range_m: 22.0,
             corridor_half_m: 1.5,
+            ceiling_reach_m: 1.5,
             terrain_lookahead_m: [2.0, 4.0, 7.0],
         }
     }
@@ -208,7 +211,16 @@ pub fn perceive(
     } else {
         fwd
     };
+    let mut ceiling_agl = f64::INFINITY;
     for o in world.obstacles_near(pos_ned, cfg.obstacle_range_m) {
+        if o.kind == HitKind::Tree {
+            if let Some(t) = world.trees.get(o.index) {
+                let dh = (t.north_m - pos_ned.x).hypot(t.east_m - pos_ned.y);
+                if dh < t.canopy_radius_m + cfg.ceiling_reach_m && t.canopy_bottom_m > u - 0.3 {
+                    ceiling_agl = ceiling_agl.min(t.canopy_bottom_m - ground);
+                }
+            }
+        }
         let r = [u - cfg.fan_low_offset_m, u, u + cfg.fan_high_offset_m]
             .iter()
             .map(|&h| obstacle_radius_at(world, o.kind, o.index, h))
@@ -264,6 +276,7 @@ pub fn perceive(
         climb_mps: -vel_ned.z,
         agl_m: agl,
         agl_ahead_m: agl_ahead,
+        ceiling_agl_m: ceiling_agl,
         landed,
         truck_visible: sighting.visible,
         truck_image_xy: sighting.image_xy,
@@ -272,6 +285,7 @@ pub fn perceive(
         truck_dist_m: truck_dist,
         fan,
         obstacles,
+        route_bearing_rel_rad: None,
     };
     Percept {
         perception,

@@ -10,6 +10,8 @@ use serde::{Deserialize, Serialize};
 use super::brain::{Brain, Decision, ExpertConfig};
 use super::gaze::{GazeConfig, GazeModel, GazeSample};
 use super::perception::{gaze_scene, perceive, Percept, PerceptionConfig};
+use super::route::{lookahead_point, RouteConfig, RouteMap};
+use std::sync::Arc;
 use super::sticks::{AttitudeSetpoint, Hand, HandConfig, MappingConfig, SetpointMapper, Sticks};
 use crate::render::Renderer;
 use crate::world::{Task, World};
@@ -38,6 +40,8 @@ pub struct ExpertSettings {
     pub gaze: GazeConfig,
     /// Perception probes.
     pub perception: PerceptionConfig,
+    /// Route through the forest.
+    pub route: RouteConfig,
 }
 
 /// The vehicle state the expert reads (from telemetry / the simulator).
@@ -78,6 +82,9 @@ pub struct ExpertPilot {
     gaze: GazeModel,
     rng: ChaCha8Rng,
     last_t_s: Option<f64>,
+    route_map: Option<Arc<RouteMap>>,
+    route: Option<Vec<(f64, f64)>>,
+    next_plan_s: f64,
 }
 
 impl ExpertPilot {
@@ -92,7 +99,22 @@ impl ExpertPilot {
             rng: ChaCha8Rng::seed_from_u64(seed),
             settings,
             last_t_s: None,
+            route_map: None,
+            route: None,
+            next_plan_s: 0.0,
         }
+    }
+
+    /// Lets the pilot thread through the forest along routes on `map` (build it once per world
+    /// with [`ExpertPilot::route_map`] and share it between episodes).
+    pub fn with_route_map(mut self, map: Arc<RouteMap>) -> Self {
+        self.route_map = Some(map);
+        self
+    }
+
+    /// The route map for `world` at these settings' cruise height.
+    pub fn route_map(world: &World, settings: &ExpertSettings) -> RouteMap {
+        RouteMap::build(world, settings.expert.cruise_agl_m, settings.route.clone())
     }
 
     /// The settings.
@@ -133,6 +155,22 @@ impl ExpertPilot {
             &v.att,
             v.landed,
         );
+        let mut percept = percept;
+        if let Some(map) = &self.route_map {
+            if t_s >= self.next_plan_s {
+                self.next_plan_s = t_s + self.settings.route.replan_s;
+                let goal = world.truck_pose(task, t_s).center_ned;
+                let reach = (world.config.reach_radius_m - 1.5).max(1.0);
+                self.route = map.plan((v.pos_ned.x, v.pos_ned.y), (goal.x, goal.y), reach);
+            }
+            if let Some(path) = &self.route {
+                let pos = (v.pos_ned.x, v.pos_ned.y);
+                if let Some(q) = lookahead_point(path, pos, self.settings.route.lookahead_m) {
+                    let b = (q.1 - pos.1).atan2(q.0 - pos.0);
+                    percept.perception.route_bearing_rel_rad = Some(super::sticks::wrap_pi(b - percept.perception.yaw_rad));
+                }
+            }
+        }
         let decision = self.brain.decide(&percept.perception, &mut self.rng);
         let sticks = self.hand.step(decision.intent, &mut self.rng);
         let dt = self.last_t_s.map(|t0| t_s - t0).unwrap_or(0.0);

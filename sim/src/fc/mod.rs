@@ -22,7 +22,9 @@ pub use stack::{mode, FlightStack, LinkStats, SetpointReject, COMPONENT_ID};
 pub use transport::{FcServer, TransportError, DEFAULT_ADDR};
 
 use crate::vehicle::{FlatGround, PHYSICS_HZ};
-use mavlink::dialects::ardupilotmega::{AttitudeTargetTypemask, MavMessage, SET_ATTITUDE_TARGET_DATA};
+use mavlink::dialects::ardupilotmega::{
+    AttitudeTargetTypemask, MavMessage, SET_ATTITUDE_TARGET_DATA,
+};
 use mavlink::MavHeader;
 use nalgebra::Vector3;
 
@@ -33,7 +35,11 @@ pub fn bench_physics(sim_seconds: f64) -> f64 {
     let mut fc = FlightStack::new(1, Vector3::new(0.0, 0.0, -20.0), 0.0, 0.0);
     fc.start_airborne(0.0);
     let ground = FlatGround::default();
-    let header = MavHeader { system_id: 255, component_id: 191, sequence: 0 };
+    let header = MavHeader {
+        system_id: 255,
+        component_id: 191,
+        sequence: 0,
+    };
     let n = (sim_seconds.max(0.0) * PHYSICS_HZ).round() as usize;
     let dt = 1.0 / PHYSICS_HZ;
     let start = std::time::Instant::now();

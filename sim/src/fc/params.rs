@@ -21,8 +21,23 @@ pub struct ParamDef {
     pub doc: &'static str,
 }
 
-const fn def(name: &'static str, default: f32, min: f32, max: f32, ptype: MavParamType, doc: &'static str) -> ParamDef {
-    ParamDef { name, value: default, default, min, max, ptype, doc }
+const fn def(
+    name: &'static str,
+    default: f32,
+    min: f32,
+    max: f32,
+    ptype: MavParamType,
+    doc: &'static str,
+) -> ParamDef {
+    ParamDef {
+        name,
+        value: default,
+        default,
+        min,
+        max,
+        ptype,
+        doc,
+    }
 }
 
 /// Parameter table in PARAM_REQUEST_LIST order (index = position).

@@ -1,4 +1,5 @@
-#![allow(deprecated)] // SET_MODE and REQUEST_DATA_STREAM are deprecated in MAVLink but ArduPilot (and pymavlink) still use them
+#![allow(deprecated)]
+// SET_MODE and REQUEST_DATA_STREAM are deprecated in MAVLink but ArduPilot (and pymavlink) still use them
 //! [`FlightStack`]: a synchronous ArduCopter-like flight stack. It owns the [`Quadrotor`], reacts
 //! to MAVLink messages ([`FlightStack::handle`]), runs modes, control and physics
 //! ([`FlightStack::step`]) and queues its replies and telemetry ([`FlightStack::drain_outgoing`]).
@@ -7,10 +8,11 @@
 use std::collections::BTreeMap;
 
 use mavlink::dialects::ardupilotmega::{
-    AttitudeTargetTypemask, MavAutopilot, MavCmd, MavDataStream, MavMessage, MavModeFlag, MavResult,
-    MavSeverity, MavState, MavSysStatusSensor, MavType, ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA,
-    GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MESSAGE_INTERVAL_DATA, PARAM_VALUE_DATA,
-    SET_ATTITUDE_TARGET_DATA, STATUSTEXT_DATA, SYSTEM_TIME_DATA, SYS_STATUS_DATA, VFR_HUD_DATA,
+    AttitudeTargetTypemask, MavAutopilot, MavCmd, MavDataStream, MavMessage, MavModeFlag,
+    MavResult, MavSeverity, MavState, MavSysStatusSensor, MavType, ATTITUDE_DATA, COMMAND_ACK_DATA,
+    COMMAND_LONG_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA,
+    MESSAGE_INTERVAL_DATA, PARAM_VALUE_DATA, SET_ATTITUDE_TARGET_DATA, STATUSTEXT_DATA,
+    SYSTEM_TIME_DATA, SYS_STATUS_DATA, VFR_HUD_DATA,
 };
 use mavlink::MavHeader;
 use nalgebra::{UnitQuaternion, Vector3};
@@ -154,9 +156,21 @@ impl FlightStack {
     /// New flight stack, disarmed in STABILIZE, with the default airframe and seed 0.
     /// If `initial_pos_ned` is at or below the ground (`z >= -ground_height_m`) the vehicle is put
     /// on the ground, landed; otherwise it starts in the air (see [`Self::start_airborne`]).
-    pub fn new(sysid: u8, initial_pos_ned: Vector3<f64>, initial_yaw_rad: f64, ground_height_m: f64) -> Self {
-        Self::with_params(sysid, initial_pos_ned, initial_yaw_rad, ground_height_m, QuadParams::default(), 0)
-            .expect("default vehicle parameters are valid")
+    pub fn new(
+        sysid: u8,
+        initial_pos_ned: Vector3<f64>,
+        initial_yaw_rad: f64,
+        ground_height_m: f64,
+    ) -> Self {
+        Self::with_params(
+            sysid,
+            initial_pos_ned,
+            initial_yaw_rad,
+            ground_height_m,
+            QuadParams::default(),
+            0,
+        )
+        .expect("default vehicle parameters are valid")
     }
 
     /// Like [`Self::new`] with explicit vehicle parameters and a seed for the SIM_* faults.
@@ -177,7 +191,10 @@ impl FlightStack {
         quad.state.landed = on_ground;
         let mut table = ParamTable::default();
         let _ = table.set("SYSID_THISMAV", sysid as f32);
-        let _ = table.set("ANGLE_MAX", (params.control.angle_max_rad.to_degrees() * 100.0) as f32);
+        let _ = table.set(
+            "ANGLE_MAX",
+            (params.control.angle_max_rad.to_degrees() * 100.0) as f32,
+        );
         Ok(Self {
             sysid,
             quad,
@@ -199,7 +216,11 @@ impl FlightStack {
             rng: ChaCha8Rng::seed_from_u64(seed),
             now_s: 0.0,
             physics_accum_s: 0.0,
-            landed_since_s: if on_ground { Some(f64::NEG_INFINITY) } else { None },
+            landed_since_s: if on_ground {
+                Some(f64::NEG_INFINITY)
+            } else {
+                None
+            },
             auto_disarm_begin_s: 0.0,
             last_setpoint_time_boot_ms: None,
             last_reject: None,
@@ -301,7 +322,10 @@ impl FlightStack {
             end -= 1;
         }
         log::info!("STATUSTEXT {:?}: {}", severity, &text[..end]);
-        self.outgoing.push(MavMessage::STATUSTEXT(STATUSTEXT_DATA { severity, text: text[..end].into() }));
+        self.outgoing.push(MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+            severity,
+            text: text[..end].into(),
+        }));
     }
 
     /// Take everything queued for sending (SIM_LINK_DROP applied here).
@@ -325,7 +349,8 @@ impl FlightStack {
     // ----------------------------------------------------------------------------- input
 
     fn for_us(&self, target_system: u8, target_component: u8) -> bool {
-        (target_system == 0 || target_system == self.sysid) && (target_component == 0 || target_component == COMPONENT_ID)
+        (target_system == 0 || target_system == self.sysid)
+            && (target_component == 0 || target_component == COMPONENT_ID)
     }
 
     /// Process one received message at sim time `now_s`; replies are queued.
@@ -346,7 +371,11 @@ impl FlightStack {
                     return;
                 }
                 let result = self.handle_command(c);
-                self.outgoing.push(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result }));
+                self.outgoing
+                    .push(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                        command: c.command,
+                        result,
+                    }));
             }
             MavMessage::SET_MODE(m) => {
                 if !(m.target_system == 0 || m.target_system == self.sysid) {
@@ -370,7 +399,11 @@ impl FlightStack {
                     Err(r) => {
                         self.stats.setpoints_rejected += 1;
                         self.last_reject = Some(r);
-                        log::debug!("SET_ATTITUDE_TARGET from {}/{} rejected: {r:?}", header.system_id, header.component_id);
+                        log::debug!(
+                            "SET_ATTITUDE_TARGET from {}/{} rejected: {r:?}",
+                            header.system_id,
+                            header.component_id
+                        );
                     }
                 }
             }
@@ -391,11 +424,18 @@ impl FlightStack {
                 let idx = if p.param_index >= 0 {
                     Some(p.param_index as usize).filter(|&i| i < self.params.len())
                 } else {
-                    p.param_id.to_str().ok().and_then(|n| self.params.find(n).map(|(i, _)| i))
+                    p.param_id
+                        .to_str()
+                        .ok()
+                        .and_then(|n| self.params.find(n).map(|(i, _)| i))
                 };
                 match idx {
                     Some(i) => self.queue_param_value(i),
-                    None => log::debug!("PARAM_REQUEST_READ for unknown parameter {:?} / {}", p.param_id.to_str(), p.param_index),
+                    None => log::debug!(
+                        "PARAM_REQUEST_READ for unknown parameter {:?} / {}",
+                        p.param_id.to_str(),
+                        p.param_index
+                    ),
                 }
             }
             MavMessage::PARAM_SET(p) => {
@@ -448,7 +488,13 @@ impl FlightStack {
         if id == 0 {
             self.next_heartbeat_s = self.now_s;
         }
-        self.streams.insert(id, Stream { interval_s, next_due_s: self.now_s });
+        self.streams.insert(
+            id,
+            Stream {
+                interval_s,
+                next_due_s: self.now_s,
+            },
+        );
     }
 
     fn handle_command(&mut self, c: &COMMAND_LONG_DATA) -> MavResult {
@@ -500,9 +546,16 @@ impl FlightStack {
                 let interval_us = if id == 0 && !self.streams.contains_key(&0) {
                     1_000_000
                 } else {
-                    self.streams.get(&id).map(|s| (s.interval_s * 1e6).round() as i32).unwrap_or(-1)
+                    self.streams
+                        .get(&id)
+                        .map(|s| (s.interval_s * 1e6).round() as i32)
+                        .unwrap_or(-1)
                 };
-                self.outgoing.push(MavMessage::MESSAGE_INTERVAL(MESSAGE_INTERVAL_DATA { interval_us, message_id: id as u16 }));
+                self.outgoing
+                    .push(MavMessage::MESSAGE_INTERVAL(MESSAGE_INTERVAL_DATA {
+                        interval_us,
+                        message_id: id as u16,
+                    }));
                 MavResult::MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_REQUEST_MESSAGE => {
@@ -541,7 +594,10 @@ impl FlightStack {
             return true;
         }
         let Some(name) = mode::name(new_mode) else {
-            self.statustext(MavSeverity::MAV_SEVERITY_WARNING, &format!("No such mode {new_mode}"));
+            self.statustext(
+                MavSeverity::MAV_SEVERITY_WARNING,
+                &format!("No such mode {new_mode}"),
+            );
             return false;
         };
         log::info!("mode {name}");
@@ -576,8 +632,11 @@ impl FlightStack {
                 self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, "Arm: Mode not armable");
                 return false;
             }
-            let angle_max_rad = (self.params.get("ANGLE_MAX").unwrap_or(3000.0) as f64 / 100.0).to_radians();
-            let tilt = self.quad.state.att.to_rotation_matrix()[(2, 2)].clamp(-1.0, 1.0).acos();
+            let angle_max_rad =
+                (self.params.get("ANGLE_MAX").unwrap_or(3000.0) as f64 / 100.0).to_radians();
+            let tilt = self.quad.state.att.to_rotation_matrix()[(2, 2)]
+                .clamp(-1.0, 1.0)
+                .acos();
             if tilt > angle_max_rad {
                 self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, "Arm: Leaning");
                 return false;
@@ -630,7 +689,9 @@ impl FlightStack {
             if (n2 - 1.0).abs() >= 1e-3 {
                 return Err(SetpointReject::BadQuaternion);
             }
-            Some(UnitQuaternion::new_normalize(nalgebra::Quaternion::new(w, x, y, z)))
+            Some(UnitQuaternion::new_normalize(nalgebra::Quaternion::new(
+                w, x, y, z,
+            )))
         };
         let rate_bits = mask.bits()
             & (AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
@@ -638,7 +699,11 @@ impl FlightStack {
                 | AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
                 .bits();
         let ang_vel = match rate_bits {
-            0 => Vector3::new(s.body_roll_rate as f64, s.body_pitch_rate as f64, s.body_yaw_rate as f64),
+            0 => Vector3::new(
+                s.body_roll_rate as f64,
+                s.body_pitch_rate as f64,
+                s.body_yaw_rate as f64,
+            ),
             7 => Vector3::zeros(),
             _ => return Err(SetpointReject::MixedRateBits),
         };
@@ -646,13 +711,19 @@ impl FlightStack {
             return Err(SetpointReject::NotFinite);
         }
         let thrust = (s.thrust as f64).clamp(0.0, 1.0);
-        let use_thrust = (self.params.get("GUID_OPTIONS").unwrap_or(0.0) as u32) & GUID_OPTION_THRUST != 0;
+        let use_thrust =
+            (self.params.get("GUID_OPTIONS").unwrap_or(0.0) as u32) & GUID_OPTION_THRUST != 0;
         let vertical = if use_thrust {
             GuidedVertical::Thrust(thrust)
         } else {
             GuidedVertical::Climb(self.thrust_to_climb_mps(thrust))
         };
-        self.guided = GuidedTarget { q, ang_vel_body_rads: ang_vel, vertical, update_time_s: self.now_s };
+        self.guided = GuidedTarget {
+            q,
+            ang_vel_body_rads: ang_vel,
+            vertical,
+            update_time_s: self.now_s,
+        };
         self.guided_timed_out = false;
         self.last_setpoint_time_boot_ms = Some(s.time_boot_ms);
         Ok(())
@@ -766,7 +837,9 @@ impl FlightStack {
                     self.guided.ang_vel_body_rads = Vector3::zeros();
                     self.guided.vertical = GuidedVertical::Climb(0.0);
                     self.guided_timed_out = true;
-                    log::info!("guided target timed out after {timeout} s: level, holding altitude");
+                    log::info!(
+                        "guided target timed out after {timeout} s: level, holding altitude"
+                    );
                 }
                 if landed && !self.guided_positive() {
                     return AttitudeTarget::level(yaw_now, VerticalCommand::GroundIdle);
@@ -779,13 +852,31 @@ impl FlightStack {
                 match self.guided.q {
                     Some(q) => {
                         // The body-rate fields advance the target between messages.
-                        let q = if w.norm() > 0.0 { q * UnitQuaternion::from_scaled_axis(w * h) } else { q };
+                        let q = if w.norm() > 0.0 {
+                            q * UnitQuaternion::from_scaled_axis(w * h)
+                        } else {
+                            q
+                        };
                         let q = UnitQuaternion::new_normalize(q.into_inner());
                         self.guided.q = Some(q);
                         let (r, p, y) = q.euler_angles();
-                        AttitudeTarget { roll_rad: r, pitch_rad: p, yaw_rad: y, yaw_rate_rads: w.z, body_rates_rads: None, vertical }
+                        AttitudeTarget {
+                            roll_rad: r,
+                            pitch_rad: p,
+                            yaw_rad: y,
+                            yaw_rate_rads: w.z,
+                            body_rates_rads: None,
+                            vertical,
+                        }
                     }
-                    None => AttitudeTarget { roll_rad: 0.0, pitch_rad: 0.0, yaw_rad: yaw_now, yaw_rate_rads: 0.0, body_rates_rads: Some(w), vertical },
+                    None => AttitudeTarget {
+                        roll_rad: 0.0,
+                        pitch_rad: 0.0,
+                        yaw_rad: yaw_now,
+                        yaw_rate_rads: 0.0,
+                        body_rates_rads: Some(w),
+                        vertical,
+                    },
                 }
             }
             mode::LAND => {
@@ -797,18 +888,30 @@ impl FlightStack {
                 let low_alt_m = self.params.get("LAND_ALT_LOW").unwrap_or(1000.0) as f64 / 100.0;
                 let speed_cms = if height > low_alt_m {
                     let high = self.params.get("LAND_SPEED_HIGH").unwrap_or(0.0) as f64;
-                    if high > 0.0 { high } else { self.params.get("WPNAV_SPEED_DN").unwrap_or(150.0) as f64 }
+                    if high > 0.0 {
+                        high
+                    } else {
+                        self.params.get("WPNAV_SPEED_DN").unwrap_or(150.0) as f64
+                    }
                 } else {
                     self.params.get("LAND_SPEED").unwrap_or(50.0) as f64
                 };
-                AttitudeTarget::level(self.hold_yaw_rad, VerticalCommand::ClimbRate { climb_mps: -speed_cms / 100.0 })
+                AttitudeTarget::level(
+                    self.hold_yaw_rad,
+                    VerticalCommand::ClimbRate {
+                        climb_mps: -speed_cms / 100.0,
+                    },
+                )
             }
             mode::ALT_HOLD => {
                 if landed {
                     self.hold_yaw_rad = yaw_now;
                     return AttitudeTarget::level(yaw_now, VerticalCommand::GroundIdle);
                 }
-                AttitudeTarget::level(self.hold_yaw_rad, VerticalCommand::ClimbRate { climb_mps: 0.0 })
+                AttitudeTarget::level(
+                    self.hold_yaw_rad,
+                    VerticalCommand::ClimbRate { climb_mps: 0.0 },
+                )
             }
             _ => {
                 // STABILIZE with the (absent) throttle stick at minimum.
@@ -828,28 +931,42 @@ impl FlightStack {
         if !self.streams.contains_key(&0) && now >= self.next_heartbeat_s {
             let m = self.heartbeat();
             self.outgoing.push(m);
-            self.next_heartbeat_s = if now - self.next_heartbeat_s > 1.0 { now + 1.0 } else { self.next_heartbeat_s + 1.0 };
+            self.next_heartbeat_s = if now - self.next_heartbeat_s > 1.0 {
+                now + 1.0
+            } else {
+                self.next_heartbeat_s + 1.0
+            };
         }
-        let due: Vec<u32> = self.streams.iter().filter(|(_, s)| now >= s.next_due_s).map(|(&id, _)| id).collect();
+        let due: Vec<u32> = self
+            .streams
+            .iter()
+            .filter(|(_, s)| now >= s.next_due_s)
+            .map(|(&id, _)| id)
+            .collect();
         for id in due {
             if let Some(m) = self.telemetry_message(id) {
                 self.outgoing.push(m);
             }
             if let Some(s) = self.streams.get_mut(&id) {
-                s.next_due_s = if now - s.next_due_s > s.interval_s { now + s.interval_s } else { s.next_due_s + s.interval_s };
+                s.next_due_s = if now - s.next_due_s > s.interval_s {
+                    now + s.interval_s
+                } else {
+                    s.next_due_s + s.interval_s
+                };
             }
         }
     }
 
     fn queue_param_value(&mut self, index: usize) {
         if let Some(p) = self.params.by_index(index) {
-            self.outgoing.push(MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
-                param_value: p.value,
-                param_count: self.params.len() as u16,
-                param_index: index as u16,
-                param_id: p.name.into(),
-                param_type: p.ptype,
-            }));
+            self.outgoing
+                .push(MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+                    param_value: p.value,
+                    param_count: self.params.len() as u16,
+                    param_index: index as u16,
+                    param_id: p.name.into(),
+                    param_type: p.ptype,
+                }));
         }
     }
 

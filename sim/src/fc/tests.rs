@@ -1,14 +1,19 @@
 #![allow(deprecated)]
 use super::*;
-use mavlink::dialects::ardupilotmega::{
-    MavCmd, MavDataStream, MavModeFlag, MavResult, MavState, COMMAND_LONG_DATA, PARAM_REQUEST_LIST_DATA,
-    PARAM_REQUEST_READ_DATA, PARAM_SET_DATA, REQUEST_DATA_STREAM_DATA, SET_MODE_DATA,
-};
 use mavlink::dialects::ardupilotmega::MavParamType;
+use mavlink::dialects::ardupilotmega::{
+    MavCmd, MavDataStream, MavModeFlag, MavResult, MavState, COMMAND_LONG_DATA,
+    PARAM_REQUEST_LIST_DATA, PARAM_REQUEST_READ_DATA, PARAM_SET_DATA, REQUEST_DATA_STREAM_DATA,
+    SET_MODE_DATA,
+};
 use nalgebra::UnitQuaternion;
 
 const DT: f64 = 1.0 / PHYSICS_HZ;
-const GCS: MavHeader = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
+const GCS: MavHeader = MavHeader {
+    system_id: 255,
+    component_id: 190,
+    sequence: 0,
+};
 
 struct Sim {
     fc: FlightStack,
@@ -18,7 +23,11 @@ struct Sim {
 
 impl Sim {
     fn new() -> Self {
-        Self { fc: FlightStack::new(1, Vector3::new(0.0, 0.0, 0.0), 0.0, 0.0), t: 0.0, out: Vec::new() }
+        Self {
+            fc: FlightStack::new(1, Vector3::new(0.0, 0.0, 0.0), 0.0, 0.0),
+            t: 0.0,
+            out: Vec::new(),
+        }
     }
     fn run(&mut self, seconds: f64) {
         for _ in 0..(seconds * PHYSICS_HZ).round() as usize {
@@ -55,10 +64,16 @@ impl Sim {
             .expect("COMMAND_ACK")
     }
     fn set_mode(&mut self, m: u32) -> MavResult {
-        self.cmd(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, m as f32, 0.0, 0.0, 0.0, 0.0, 0.0])
+        self.cmd(
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            [1.0, m as f32, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
     }
     fn arm(&mut self, arm: bool, p2: f32) -> MavResult {
-        self.cmd(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [if arm { 1.0 } else { 0.0 }, p2, 0.0, 0.0, 0.0, 0.0, 0.0])
+        self.cmd(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [if arm { 1.0 } else { 0.0 }, p2, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
     }
     fn texts(&self) -> Vec<String> {
         self.out
@@ -70,7 +85,10 @@ impl Sim {
             .collect()
     }
     fn count(&self, name: &str) -> usize {
-        self.out.iter().filter(|m| mavlink::Message::message_name(*m) == name).count()
+        self.out
+            .iter()
+            .filter(|m| mavlink::Message::message_name(*m) == name)
+            .count()
     }
     fn alt(&self) -> f64 {
         -self.fc.state().pos_ned.z
@@ -100,7 +118,10 @@ const LEVEL: [f32; 4] = [1.0, 0.0, 0.0, 0.0];
 
 fn flying_guided_nogps() -> Sim {
     let mut s = Sim::new();
-    assert_eq!(s.set_mode(mode::GUIDED_NOGPS), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        s.set_mode(mode::GUIDED_NOGPS),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     assert_eq!(s.arm(true, 0.0), MavResult::MAV_RESULT_ACCEPTED);
     for _ in 0..40 {
         s.send(att_target(LEVEL, [0.0; 3], 1.0, 0));
@@ -114,43 +135,86 @@ fn flying_guided_nogps() -> Sim {
 fn heartbeat_at_1hz_with_arducopter_fields() {
     let mut s = Sim::new();
     s.run(3.0);
-    let hbs: Vec<_> = s.out.iter().filter_map(|m| if let MavMessage::HEARTBEAT(h) = m { Some(h.clone()) } else { None }).collect();
+    let hbs: Vec<_> = s
+        .out
+        .iter()
+        .filter_map(|m| {
+            if let MavMessage::HEARTBEAT(h) = m {
+                Some(h.clone())
+            } else {
+                None
+            }
+        })
+        .collect();
     assert!((3..=4).contains(&hbs.len()), "{}", hbs.len());
     let h = hbs[0].clone();
     assert_eq!(h.custom_mode, mode::STABILIZE);
-    assert!(h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED));
-    assert!(!h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
+    assert!(h
+        .base_mode
+        .contains(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED));
+    assert!(!h
+        .base_mode
+        .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
     assert_eq!(h.system_status, MavState::MAV_STATE_STANDBY);
     // telemetry is off by default
-    assert_eq!(s.count("ATTITUDE") + s.count("LOCAL_POSITION_NED") + s.count("SYS_STATUS"), 0);
+    assert_eq!(
+        s.count("ATTITUDE") + s.count("LOCAL_POSITION_NED") + s.count("SYS_STATUS"),
+        0
+    );
     s.set_mode(mode::GUIDED_NOGPS);
     s.arm(true, 0.0);
     s.out.clear();
     s.run(1.01);
-    let MavMessage::HEARTBEAT(h) = s.fc.heartbeat() else { unreachable!() };
+    let MavMessage::HEARTBEAT(h) = s.fc.heartbeat() else {
+        unreachable!()
+    };
     assert_eq!(h.custom_mode, 20);
-    assert!(h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
+    assert!(h
+        .base_mode
+        .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
     assert_eq!(h.system_status, MavState::MAV_STATE_ACTIVE);
     s.fc.set_failsafe(true);
-    let MavMessage::HEARTBEAT(h) = s.fc.heartbeat() else { unreachable!() };
+    let MavMessage::HEARTBEAT(h) = s.fc.heartbeat() else {
+        unreachable!()
+    };
     assert_eq!(h.system_status, MavState::MAV_STATE_CRITICAL);
 }
 
 #[test]
 fn modes_via_command_and_set_mode() {
     let mut s = Sim::new();
-    for m in [mode::ALT_HOLD, mode::GUIDED, mode::LAND, mode::GUIDED_NOGPS, mode::STABILIZE] {
+    for m in [
+        mode::ALT_HOLD,
+        mode::GUIDED,
+        mode::LAND,
+        mode::GUIDED_NOGPS,
+        mode::STABILIZE,
+    ] {
         assert_eq!(s.set_mode(m), MavResult::MAV_RESULT_ACCEPTED);
         assert_eq!(s.fc.mode(), m);
     }
     assert_eq!(s.set_mode(17), MavResult::MAV_RESULT_FAILED);
     assert!(s.texts().iter().any(|t| t == "No such mode 17"));
     // base mode without CUSTOM_MODE_ENABLED is denied
-    assert_eq!(s.cmd(MavCmd::MAV_CMD_DO_SET_MODE, [0.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0]), MavResult::MAV_RESULT_DENIED);
-    s.send(MavMessage::SET_MODE(SET_MODE_DATA { custom_mode: 2, target_system: 1, base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED }));
+    assert_eq!(
+        s.cmd(
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            [0.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        ),
+        MavResult::MAV_RESULT_DENIED
+    );
+    s.send(MavMessage::SET_MODE(SET_MODE_DATA {
+        custom_mode: 2,
+        target_system: 1,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    }));
     assert_eq!(s.fc.mode(), mode::ALT_HOLD);
     // addressed to another system: ignored
-    s.send(MavMessage::SET_MODE(SET_MODE_DATA { custom_mode: 4, target_system: 7, base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED }));
+    s.send(MavMessage::SET_MODE(SET_MODE_DATA {
+        custom_mode: 4,
+        target_system: 7,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    }));
     assert_eq!(s.fc.mode(), mode::ALT_HOLD);
     assert_eq!(s.fc.stats().rx_not_for_us, 1);
 }
@@ -160,18 +224,42 @@ fn arming_rules_follow_arducopter() {
     let mut s = Sim::new();
     s.set_mode(mode::LAND);
     assert_eq!(s.arm(true, 0.0), MavResult::MAV_RESULT_FAILED);
-    assert!(s.texts().iter().any(|t| t == "Arm: Mode not armable"), "{:?}", s.texts());
+    assert!(
+        s.texts().iter().any(|t| t == "Arm: Mode not armable"),
+        "{:?}",
+        s.texts()
+    );
     assert!(!s.fc.armed());
-    assert_eq!(s.arm(true, MAGIC_FORCE_ARM_F), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        s.arm(true, MAGIC_FORCE_ARM_F),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     assert!(s.fc.armed());
     assert_eq!(s.arm(false, 0.0), MavResult::MAV_RESULT_ACCEPTED);
     let mut s = flying_guided_nogps();
-    assert_eq!(s.arm(true, 0.0), MavResult::MAV_RESULT_ACCEPTED, "already armed is success");
-    assert_eq!(s.arm(false, 0.0), MavResult::MAV_RESULT_FAILED, "no disarm in flight");
+    assert_eq!(
+        s.arm(true, 0.0),
+        MavResult::MAV_RESULT_ACCEPTED,
+        "already armed is success"
+    );
+    assert_eq!(
+        s.arm(false, 0.0),
+        MavResult::MAV_RESULT_FAILED,
+        "no disarm in flight"
+    );
     assert!(s.fc.armed());
-    assert_eq!(s.arm(false, MAGIC_FORCE_DISARM_F), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        s.arm(false, MAGIC_FORCE_DISARM_F),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     assert!(!s.fc.armed());
-    assert_eq!(s.cmd(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]), MavResult::MAV_RESULT_UNSUPPORTED);
+    assert_eq!(
+        s.cmd(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        ),
+        MavResult::MAV_RESULT_UNSUPPORTED
+    );
 }
 
 const MAGIC_FORCE_ARM_F: f32 = stack::MAGIC_FORCE_ARM;
@@ -184,15 +272,27 @@ fn set_attitude_target_validation() {
     assert_eq!(s.fc.last_setpoint_reject(), Some(SetpointReject::WrongMode));
     s.set_mode(mode::GUIDED_NOGPS);
     s.send(att_target(LEVEL, [0.0; 3], 0.8, 0b001));
-    assert_eq!(s.fc.last_setpoint_reject(), Some(SetpointReject::MixedRateBits));
+    assert_eq!(
+        s.fc.last_setpoint_reject(),
+        Some(SetpointReject::MixedRateBits)
+    );
     s.send(att_target(LEVEL, [0.0; 3], 0.8, 0b110));
-    assert_eq!(s.fc.last_setpoint_reject(), Some(SetpointReject::MixedRateBits));
+    assert_eq!(
+        s.fc.last_setpoint_reject(),
+        Some(SetpointReject::MixedRateBits)
+    );
     s.send(att_target(LEVEL, [0.0; 3], 0.8, 64));
-    assert_eq!(s.fc.last_setpoint_reject(), Some(SetpointReject::ThrottleIgnored));
+    assert_eq!(
+        s.fc.last_setpoint_reject(),
+        Some(SetpointReject::ThrottleIgnored)
+    );
     s.send(att_target([1.0, 0.0, 0.0, 0.01], [0.0; 3], 0.8, 0)); // |q|^2 - 1 = 1e-4: accepted
     assert_eq!(s.fc.last_setpoint_reject(), None);
     s.send(att_target([1.0, 0.0, 0.0, 0.05], [0.0; 3], 0.8, 0)); // 2.5e-3: rejected
-    assert_eq!(s.fc.last_setpoint_reject(), Some(SetpointReject::BadQuaternion));
+    assert_eq!(
+        s.fc.last_setpoint_reject(),
+        Some(SetpointReject::BadQuaternion)
+    );
     s.send(att_target([f32::NAN, 0.0, 0.0, 0.0], [0.0; 3], 0.8, 0));
     assert_eq!(s.fc.last_setpoint_reject(), Some(SetpointReject::NotFinite));
     s.send(att_target(LEVEL, [0.0; 3], f32::INFINITY, 0));
@@ -224,7 +324,10 @@ fn thrust_is_climb_rate_by_default() {
         }
         let climb = -s.fc.state().vel_ned.z;
         let want = s.fc.thrust_to_climb_mps(thrust as f64);
-        assert!((climb - want).abs() < 0.1, "thrust {thrust}: climb {climb} want {want}");
+        assert!(
+            (climb - want).abs() < 0.1,
+            "thrust {thrust}: climb {climb} want {want}"
+        );
     }
 }
 
@@ -273,7 +376,12 @@ fn yaw_rate_integrates_target_between_messages() {
 fn guided_timeout_levels_and_holds_altitude_in_same_mode() {
     let mut s = flying_guided_nogps();
     let yaw = 0.7;
-    s.send(att_target(q_euler(10f64.to_radians(), 0.0, yaw), [0.0; 3], 0.9, 0));
+    s.send(att_target(
+        q_euler(10f64.to_radians(), 0.0, yaw),
+        [0.0; 3],
+        0.9,
+        0,
+    ));
     s.run(2.9);
     assert!(!s.fc.guided_timed_out());
     assert!(s.fc.state().euler_rad().0 > 8f64.to_radians());
@@ -286,7 +394,12 @@ fn guided_timeout_levels_and_holds_altitude_in_same_mode() {
     let (r, p, y) = s.fc.state().euler_rad();
     assert!(r.abs() < 0.01 && p.abs() < 0.01, "level {r} {p}");
     assert!((y - yaw).abs() < 0.02, "yaw kept {y}");
-    assert!((s.alt() - alt0).abs() < 0.1, "altitude held {} -> {}", alt0, s.alt());
+    assert!(
+        (s.alt() - alt0).abs() < 0.1,
+        "altitude held {} -> {}",
+        alt0,
+        s.alt()
+    );
     assert_eq!(s.fc.mode(), mode::GUIDED_NOGPS);
     assert!(s.fc.armed());
 }
@@ -300,14 +413,21 @@ fn takeoff_needs_positive_climb_and_auto_disarm_after_delay() {
         s.send(att_target(LEVEL, [0.0; 3], 0.5, 0));
         s.run(0.1);
     }
-    assert!(s.fc.state().landed && s.alt().abs() < 1e-9, "0.5 keeps it on the ground");
+    assert!(
+        s.fc.state().landed && s.alt().abs() < 1e-9,
+        "0.5 keeps it on the ground"
+    );
     s.run(8.5);
     assert!(!s.fc.armed(), "auto-disarm after DISARM_DELAY");
     assert!(s.texts().iter().any(|t| t == "Disarming motors"));
     s.arm(true, 0.0);
     s.send(att_target(LEVEL, [0.0; 3], 0.7, 0));
     s.run(1.0);
-    assert!(!s.fc.state().landed && s.alt() > 0.2, "takes off: alt {}", s.alt());
+    assert!(
+        !s.fc.state().landed && s.alt() > 0.2,
+        "takes off: alt {}",
+        s.alt()
+    );
     s.run(15.0); // timed out -> hovers, armed
     assert!(s.fc.armed() && s.alt() > 1.0);
 }
@@ -318,7 +438,10 @@ fn land_mode_descends_and_disarms() {
     assert_eq!(s.set_mode(mode::LAND), MavResult::MAV_RESULT_ACCEPTED);
     s.run(3.0);
     let v = s.fc.state().vel_ned.z;
-    assert!((v - 0.5).abs() < 0.05, "LAND_SPEED descent below LAND_ALT_LOW: {v}");
+    assert!(
+        (v - 0.5).abs() < 0.05,
+        "LAND_SPEED descent below LAND_ALT_LOW: {v}"
+    );
     s.run(30.0);
     assert!(s.fc.state().landed);
     assert!(!s.fc.armed());
@@ -327,16 +450,37 @@ fn land_mode_descends_and_disarms() {
 #[test]
 fn telemetry_streams_on_request() {
     let mut s = Sim::new();
-    assert_eq!(s.cmd(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, [32.0, 100_000.0, 0.0, 0.0, 0.0, 0.0, 0.0]), MavResult::MAV_RESULT_ACCEPTED);
-    assert_eq!(s.cmd(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, [30.0, 50_000.0, 0.0, 0.0, 0.0, 0.0, 0.0]), MavResult::MAV_RESULT_ACCEPTED);
-    assert_eq!(s.cmd(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, [999.0, 50_000.0, 0.0, 0.0, 0.0, 0.0, 0.0]), MavResult::MAV_RESULT_FAILED);
+    assert_eq!(
+        s.cmd(
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            [32.0, 100_000.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        ),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    assert_eq!(
+        s.cmd(
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            [30.0, 50_000.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        ),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    assert_eq!(
+        s.cmd(
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            [999.0, 50_000.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        ),
+        MavResult::MAV_RESULT_FAILED
+    );
     s.out.clear();
     s.run(2.0);
     let lp = s.count("LOCAL_POSITION_NED");
     let at = s.count("ATTITUDE");
     assert!((20..=21).contains(&lp), "{lp}");
     assert!((40..=41).contains(&at), "{at}");
-    s.cmd(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, [32.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    s.cmd(
+        MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+        [32.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
     s.out.clear();
     s.run(1.0);
     assert_eq!(s.count("LOCAL_POSITION_NED"), 0);
@@ -350,10 +494,18 @@ fn telemetry_streams_on_request() {
     s.out.clear();
     s.run(1.0);
     assert!((4..=5).contains(&s.count("GLOBAL_POSITION_INT")));
-    assert_eq!(s.cmd(MavCmd::MAV_CMD_REQUEST_MESSAGE, [2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        s.cmd(
+            MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            [2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        ),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     assert_eq!(s.count("SYSTEM_TIME"), 1);
     let gp = s.fc.telemetry_message(33).unwrap();
-    let MavMessage::GLOBAL_POSITION_INT(g) = gp else { unreachable!() };
+    let MavMessage::GLOBAL_POSITION_INT(g) = gp else {
+        unreachable!()
+    };
     assert_eq!(g.lat, (stack::HOME_LAT_DEG * 1e7).round() as i32);
     assert_eq!(g.relative_alt, 0);
 }
@@ -361,7 +513,10 @@ fn telemetry_streams_on_request() {
 #[test]
 fn parameters_over_mavlink() {
     let mut s = Sim::new();
-    s.send(MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA { target_system: 1, target_component: 1 }));
+    s.send(MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA {
+        target_system: 1,
+        target_component: 1,
+    }));
     let n = s.fc.params().len();
     assert_eq!(s.count("PARAM_VALUE"), n);
     s.out.clear();
@@ -371,7 +526,17 @@ fn parameters_over_mavlink() {
         target_component: 0,
         param_id: "WPNAV_SPEED_UP".into(),
     }));
-    let v = s.out.iter().find_map(|m| if let MavMessage::PARAM_VALUE(p) = m { Some(p.clone()) } else { None }).unwrap();
+    let v = s
+        .out
+        .iter()
+        .find_map(|m| {
+            if let MavMessage::PARAM_VALUE(p) = m {
+                Some(p.clone())
+            } else {
+                None
+            }
+        })
+        .unwrap();
     assert_eq!(v.param_id.to_str().unwrap(), "WPNAV_SPEED_UP");
     assert_eq!(v.param_value, 250.0);
     assert_eq!(v.param_count as usize, n);
@@ -414,7 +579,11 @@ fn sim_faults_link_drop_and_wind() {
         s.send(att_target(LEVEL, [0.0; 3], 0.5, 0));
         s.run(0.1);
     }
-    assert!(s.fc.state().pos_ned.x < x0 - 1.0, "wind drift {}", s.fc.state().pos_ned.x - x0);
+    assert!(
+        s.fc.state().pos_ned.x < x0 - 1.0,
+        "wind drift {}",
+        s.fc.state().pos_ned.x - x0
+    );
 }
 
 #[test]
@@ -423,7 +592,12 @@ fn deterministic_for_same_inputs() {
         let mut s = flying_guided_nogps();
         s.fc.set_param("SIM_LINK_DROP", 0.3).unwrap();
         for i in 0..50 {
-            s.send(att_target(q_euler(0.1, -0.05, i as f64 * 0.01), [0.0, 0.0, 0.2], 0.6, 0));
+            s.send(att_target(
+                q_euler(0.1, -0.05, i as f64 * 0.01),
+                [0.0, 0.0, 0.2],
+                0.6,
+                0,
+            ));
             s.run(0.05);
         }
         (s.fc.state().pos_ned, s.out.len())
@@ -433,7 +607,7 @@ fn deterministic_for_same_inputs() {
 
 #[test]
 fn bench_physics_runs() {
-    let rate = bench_physics(1.0);
+    let rate = bench_physics(30.0);
     eprintln!("bench_physics: {rate:.0} simulated s per wall s (informational, not asserted)");
     assert!(rate.is_finite() && rate > 0.0);
 }

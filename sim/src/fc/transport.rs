@@ -64,9 +64,22 @@ impl FcServer {
     /// system id 1 and component 1 until [`Self::set_ids`].
     pub fn bind(addr: impl ToSocketAddrs + std::fmt::Debug) -> Result<Self, TransportError> {
         let addr_s = format!("{addr:?}");
-        let listener = TcpListener::bind(&addr).map_err(|source| TransportError::Bind { addr: addr_s.clone(), source })?;
-        listener.set_nonblocking(true).map_err(|source| TransportError::Bind { addr: addr_s.clone(), source })?;
-        let local = listener.local_addr().map_err(|source| TransportError::Bind { addr: addr_s, source })?;
+        let listener = TcpListener::bind(&addr).map_err(|source| TransportError::Bind {
+            addr: addr_s.clone(),
+            source,
+        })?;
+        listener
+            .set_nonblocking(true)
+            .map_err(|source| TransportError::Bind {
+                addr: addr_s.clone(),
+                source,
+            })?;
+        let local = listener
+            .local_addr()
+            .map_err(|source| TransportError::Bind {
+                addr: addr_s,
+                source,
+            })?;
         let shared = Arc::new(Shared {
             clients: Mutex::new(Vec::new()),
             shutdown: AtomicBool::new(false),
@@ -80,7 +93,15 @@ impl FcServer {
             .spawn(move || accept_loop(listener, sh, tx))
             .ok();
         log::info!("MAVLink server listening on tcp:{local}");
-        Ok(Self { local, sysid: 1, compid: super::stack::COMPONENT_ID, seq: AtomicU8::new(0), shared, rx, accept_thread })
+        Ok(Self {
+            local,
+            sysid: 1,
+            compid: super::stack::COMPONENT_ID,
+            seq: AtomicU8::new(0),
+            shared,
+            rx,
+            accept_thread,
+        })
     }
 
     /// Set the system and component id written into outgoing frames.
@@ -140,12 +161,18 @@ impl FcServer {
             Ok(c) => c,
             Err(p) => p.into_inner(),
         };
-        clients.iter().filter(|c| c.alive.load(Ordering::Relaxed)).count()
+        clients
+            .iter()
+            .filter(|c| c.alive.load(Ordering::Relaxed))
+            .count()
     }
 
     /// Frames received and parsed so far, and frames/bytes that failed to parse.
     pub fn rx_counts(&self) -> (u64, u64) {
-        (self.shared.rx_frames.load(Ordering::Relaxed), self.shared.rx_errors.load(Ordering::Relaxed))
+        (
+            self.shared.rx_frames.load(Ordering::Relaxed),
+            self.shared.rx_errors.load(Ordering::Relaxed),
+        )
     }
 }
 
@@ -173,7 +200,9 @@ fn accept_loop(listener: TcpListener, shared: Arc<Shared>, tx: Sender<(MavHeader
                     log::warn!("client {peer} rejected: {e}");
                 }
             }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(10)),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                std::thread::sleep(Duration::from_millis(10))
+            }
             Err(e) => {
                 log::warn!("accept failed: {e}");
                 std::thread::sleep(Duration::from_millis(50));
@@ -198,30 +227,40 @@ fn add_client(
     log::info!("client {id} connected from {peer}");
     {
         let alive = alive.clone();
-        std::thread::Builder::new().name(format!("fc-tx-{id}")).spawn(move || {
-            while let Ok(frame) = frx.recv() {
-                if let Err(e) = writer.write_all(&frame) {
-                    log::info!("client {id}: write failed ({e}), closing");
-                    break;
+        std::thread::Builder::new()
+            .name(format!("fc-tx-{id}"))
+            .spawn(move || {
+                while let Ok(frame) = frx.recv() {
+                    if let Err(e) = writer.write_all(&frame) {
+                        log::info!("client {id}: write failed ({e}), closing");
+                        break;
+                    }
                 }
-            }
-            alive.store(false, Ordering::Relaxed);
-            let _ = writer.shutdown(Shutdown::Both);
-        })?;
+                alive.store(false, Ordering::Relaxed);
+                let _ = writer.shutdown(Shutdown::Both);
+            })?;
     }
     {
         let alive = alive.clone();
         let shared = shared.clone();
-        std::thread::Builder::new().name(format!("fc-rx-{id}")).spawn(move || {
-            read_loop(id, reader, &shared, tx);
-            alive.store(false, Ordering::Relaxed);
-        })?;
+        std::thread::Builder::new()
+            .name(format!("fc-rx-{id}"))
+            .spawn(move || {
+                read_loop(id, reader, &shared, tx);
+                alive.store(false, Ordering::Relaxed);
+            })?;
     }
     let mut clients = match shared.clients.lock() {
         Ok(c) => c,
         Err(p) => p.into_inner(),
     };
-    clients.push(Client { id, peer, stream, tx: ftx, alive });
+    clients.push(Client {
+        id,
+        peer,
+        stream,
+        tx: ftx,
+        alive,
+    });
     Ok(())
 }
 

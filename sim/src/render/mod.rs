@@ -9,7 +9,9 @@
 
 mod noise;
 
-use crate::world::{HitKind, StartPoint, Task, TreeKind, TruckFrame, World, PART_CAB, PART_CARGO, PART_CHASSIS};
+use crate::world::{
+    HitKind, StartPoint, Task, TreeKind, TruckFrame, World, PART_CAB, PART_CARGO, PART_CHASSIS,
+};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use noise::{hash3, vnoise2, vnoise3};
 use std::sync::Arc;
@@ -31,7 +33,12 @@ pub struct CameraConfig {
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        CameraConfig { width_px: 224, height_px: 224, hfov_deg: 90.0, mount_pitch_deg: 0.0 }
+        CameraConfig {
+            width_px: 224,
+            height_px: 224,
+            hfov_deg: 90.0,
+            mount_pitch_deg: 0.0,
+        }
     }
 }
 
@@ -60,7 +67,12 @@ impl CameraConfig {
         ];
         for (field, value, lo, hi) in f {
             if !(value.is_finite() && value >= lo && value <= hi) {
-                return Err(CameraConfigError { field, value, lo, hi });
+                return Err(CameraConfigError {
+                    field,
+                    value,
+                    lo,
+                    hi,
+                });
             }
         }
         Ok(())
@@ -88,7 +100,11 @@ type C3 = [f32; 3];
 
 #[inline(always)]
 fn mix(a: C3, b: C3, t: f32) -> C3 {
-    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+    [
+        a[0] + (b[0] - a[0]) * t,
+        a[1] + (b[1] - a[1]) * t,
+        a[2] + (b[2] - a[2]) * t,
+    ]
 }
 #[inline(always)]
 fn mul(a: C3, b: C3) -> C3 {
@@ -108,10 +124,8 @@ const SKY_HORIZON: C3 = [0.76, 0.83, 0.91];
 const SUN_RGB: C3 = [1.05, 0.98, 0.86];
 const AMBIENT_RGB: C3 = [0.34, 0.38, 0.46];
 const GLARE_RGB: C3 = [1.0, 0.92, 0.75];
-/// Haze scale distance (m): haze = 1 - exp(-(d / FOG_M)^2).
-const FOG_M: f64 = 135.0;
-/// Rays end here (m).
-const MAX_DIST_M: f64 = 260.0;
+/// Rays end here (m); distance haze is smoothstep(d / MAX_DIST_M), full at this range.
+const MAX_DIST_M: f64 = 220.0;
 /// Cosine of the sun disc's angular radius (0.9 deg).
 const SUN_DISC_COS: f64 = 0.999_877;
 /// Ground shadow map resolution (m per texel).
@@ -194,20 +208,40 @@ impl Renderer {
         let shadow_n = (2.0 * half / SHADOW_CELL_M).ceil() as usize + 1;
         let shadow_x0 = -half;
         let mut shadow = vec![255u8; shadow_n * shadow_n];
-        let reach = (world.config.tree_height_max_m + world.config.relief_m * 2.0 + 5.0) / (-sun.z).max(0.05);
+        let reach = (world.config.tree_height_max_m + world.config.relief_m * 2.0 + 5.0)
+            / (-sun.z).max(0.05);
         for i in 0..shadow_n {
             for j in 0..shadow_n {
                 let x = shadow_x0 + i as f64 * SHADOW_CELL_M;
                 let y = shadow_x0 + j as f64 * SHADOW_CELL_M;
                 let o = Vector3::new(x, y, -(world.ground_height_m(x, y) + 0.05));
-                let blocked = world.trace_obstacles(&o, &sun, reach).map(|h| if h.kind == HitKind::Tree && h.part == 1 { 0.8 } else { 1.0 });
-                let terrain = world.terrain.raymarch(&(o - Vector3::new(0.0, 0.0, 0.1)), &sun, reach).is_some();
+                let blocked = world.trace_obstacles(&o, &sun, reach).map(|h| {
+                    if h.kind == HitKind::Tree && h.part == 1 {
+                        0.8
+                    } else {
+                        1.0
+                    }
+                });
+                let terrain = world
+                    .terrain
+                    .raymarch(&(o - Vector3::new(0.0, 0.0, 0.1)), &sun, reach)
+                    .is_some();
                 let b: f64 = if terrain { 1.0 } else { blocked.unwrap_or(0.0) };
                 shadow[i * shadow_n + j] = ((1.0 - b) * 255.0).round() as u8;
             }
         }
         let ((cn, ce), r) = world.truck_path();
-        Renderer { world, cam, focal_px, sun, shadow, shadow_n, shadow_x0, path_center: (cn, ce), path_radius_m: r }
+        Renderer {
+            world,
+            cam,
+            focal_px,
+            sun,
+            shadow,
+            shadow_n,
+            shadow_x0,
+            path_center: (cn, ce),
+            path_radius_m: r,
+        }
     }
 
     /// The camera configuration in use.
@@ -221,14 +255,20 @@ impl Renderer {
     }
 
     fn camera_matrix(&self, att: &UnitQuaternion<f64>) -> Matrix3<f64> {
-        let mount = UnitQuaternion::from_euler_angles(0.0, self.cam.mount_pitch_deg.to_radians(), 0.0);
+        let mount =
+            UnitQuaternion::from_euler_angles(0.0, self.cam.mount_pitch_deg.to_radians(), 0.0);
         (att * mount).to_rotation_matrix().into_inner()
     }
 
     /// Normalized image coordinates (x = column, y = row, in [0, 1], origin top-left) of
     /// `point_ned` seen from a camera at `pos_ned` with attitude `att`; `None` when the point is
     /// behind the camera or outside the frame.
-    pub fn project(&self, pos_ned: &Vector3<f64>, att: &UnitQuaternion<f64>, point_ned: &Vector3<f64>) -> Option<(f64, f64)> {
+    pub fn project(
+        &self,
+        pos_ned: &Vector3<f64>,
+        att: &UnitQuaternion<f64>,
+        point_ned: &Vector3<f64>,
+    ) -> Option<(f64, f64)> {
         let m = self.camera_matrix(att);
         let c = m.transpose() * (point_ned - pos_ned);
         if !(c.x > 1e-6) {
@@ -247,7 +287,13 @@ impl Renderer {
         // Sun visibility: 5 rays over the disc.
         let (a, b) = orthonormal(&self.sun);
         let mut vis = 0.0;
-        for (da, db) in [(0.0, 0.0), (0.006, 0.0), (-0.006, 0.0), (0.0, 0.006), (0.0, -0.006)] {
+        for (da, db) in [
+            (0.0, 0.0),
+            (0.006, 0.0),
+            (-0.006, 0.0),
+            (0.0, 0.006),
+            (0.0, -0.006),
+        ] {
             let d = (self.sun + a * da + b * db).normalize();
             if self.world.trace(pos, &d, MAX_DIST_M, &truck).is_none() {
                 vis += 0.2;
@@ -255,35 +301,69 @@ impl Renderer {
         }
         let facing = m.column(0).dot(&self.sun).max(0.0) as f32;
         let veil = scale(GLARE_RGB, vis * 0.22 * facing.powi(4));
-        Frame { pos: *pos, m, truck, sun_vis: vis, veil }
+        Frame {
+            pos: *pos,
+            m,
+            truck,
+            sun_vis: vis,
+            veil,
+        }
     }
 
     /// Renders one frame into `out_rgb` (width * height * 3 bytes, row-major, top row first) on
     /// the calling thread, without allocating. A short buffer is filled as far as it goes.
-    pub fn render(&self, pos_ned: &Vector3<f64>, att: &UnitQuaternion<f64>, task: Task, t_s: f64, out_rgb: &mut [u8]) {
+    pub fn render(
+        &self,
+        pos_ned: &Vector3<f64>,
+        att: &UnitQuaternion<f64>,
+        task: Task,
+        t_s: f64,
+        out_rgb: &mut [u8],
+    ) {
         let f = self.frame(pos_ned, att, task, t_s);
         let row_len = self.cam.width_px as usize * 3;
-        for (r, row) in out_rgb.chunks_mut(row_len).take(self.cam.height_px as usize).enumerate() {
+        for (r, row) in out_rgb
+            .chunks_mut(row_len)
+            .take(self.cam.height_px as usize)
+            .enumerate()
+        {
             self.render_row(&f, r, row);
         }
         self.flare(&f, out_rgb);
     }
 
     /// Like [`Renderer::render`] but splits rows over rayon's thread pool.
-    pub fn render_par(&self, pos_ned: &Vector3<f64>, att: &UnitQuaternion<f64>, task: Task, t_s: f64, out_rgb: &mut [u8]) {
+    pub fn render_par(
+        &self,
+        pos_ned: &Vector3<f64>,
+        att: &UnitQuaternion<f64>,
+        task: Task,
+        t_s: f64,
+        out_rgb: &mut [u8],
+    ) {
         use rayon::prelude::*;
         let f = self.frame(pos_ned, att, task, t_s);
         let row_len = self.cam.width_px as usize * 3;
         let n = self.cam.frame_len().min(out_rgb.len() / row_len * row_len);
-        out_rgb[..n].par_chunks_mut(row_len).enumerate().for_each(|(r, row)| self.render_row(&f, r, row));
+        out_rgb[..n]
+            .par_chunks_mut(row_len)
+            .enumerate()
+            .for_each(|(r, row)| self.render_row(&f, r, row));
         self.flare(&f, out_rgb);
     }
 
     /// Renders one frame into a new image.
-    pub fn render_image(&self, pos_ned: &Vector3<f64>, att: &UnitQuaternion<f64>, task: Task, t_s: f64) -> image::RgbImage {
+    pub fn render_image(
+        &self,
+        pos_ned: &Vector3<f64>,
+        att: &UnitQuaternion<f64>,
+        task: Task,
+        t_s: f64,
+    ) -> image::RgbImage {
         let mut buf = vec![0u8; self.cam.frame_len()];
         self.render(pos_ned, att, task, t_s, &mut buf);
-        image::RgbImage::from_raw(self.cam.width_px, self.cam.height_px, buf).unwrap_or_else(|| image::RgbImage::new(1, 1))
+        image::RgbImage::from_raw(self.cam.width_px, self.cam.height_px, buf)
+            .unwrap_or_else(|| image::RgbImage::new(1, 1))
     }
 
     /// Renders the view from a start point at `altitude_m` above the ground, level, facing the
@@ -354,7 +434,8 @@ impl Renderer {
             HitKind::Tree => {
                 let t = &self.world.trees[hit.id as usize];
                 if hit.part == 0 {
-                    let k = vnoise3(p.x * 9.0, p.y * 9.0, p.z * 0.9) * 0.7 + vnoise3(p.x * 3.0, p.y * 3.0, p.z * 3.0) * 0.3;
+                    let k = vnoise3(p.x * 9.0, p.y * 9.0, p.z * 0.9) * 0.7
+                        + vnoise3(p.x * 3.0, p.y * 3.0, p.z * 3.0) * 0.3;
                     let alb = scale([0.30, 0.22, 0.15], 0.55 + 0.7 * k);
                     mul(alb, add(scale(SUN_RGB, lam * 0.8), scale(amb, 0.8)))
                 } else {
@@ -364,18 +445,32 @@ impl Renderer {
                         TreeKind::Broadleaf => mix([0.18, 0.34, 0.10], [0.28, 0.38, 0.12], tint),
                     };
                     let clump = vnoise3(p.x * 1.1, p.y * 1.1, p.z * 1.1);
-                    let fine = if hit.t < 60.0 { vnoise3(p.x * 4.5, p.y * 4.5, p.z * 4.5) } else { 0.5 };
+                    let fine = if hit.t < 60.0 {
+                        vnoise3(p.x * 4.5, p.y * 4.5, p.z * 4.5)
+                    } else {
+                        0.5
+                    };
                     let k = 0.45 + 0.6 * clump + 0.45 * (fine - 0.5);
-                    let k = if fine > 0.78 && clump < 0.5 { k * 0.45 } else { k };
+                    let k = if fine > 0.78 && clump < 0.5 {
+                        k * 0.45
+                    } else {
+                        k
+                    };
                     // Deeper canopy and the underside are darker.
-                    let hfrac = (((-p.z) - t.canopy_bottom_m) / (t.canopy_top_m - t.canopy_bottom_m)).clamp(0.0, 1.0) as f32;
+                    let hfrac = (((-p.z) - t.canopy_bottom_m)
+                        / (t.canopy_top_m - t.canopy_bottom_m))
+                        .clamp(0.0, 1.0) as f32;
                     let occl = 0.6 + 0.4 * hfrac;
                     let wrap = (n.dot(&self.sun) as f32 * 0.7 + 0.3).max(0.0);
-                    mul(scale(base, k), add(scale(SUN_RGB, wrap * 0.95 * occl), scale(amb, occl)))
+                    mul(
+                        scale(base, k),
+                        add(scale(SUN_RGB, wrap * 0.95 * occl), scale(amb, occl)),
+                    )
                 }
             }
             HitKind::Rock => {
-                let k = vnoise3(p.x * 2.3, p.y * 2.3, p.z * 2.3) * 0.6 + vnoise3(p.x * 7.0, p.y * 7.0, p.z * 7.0) * 0.4;
+                let k = vnoise3(p.x * 2.3, p.y * 2.3, p.z * 2.3) * 0.6
+                    + vnoise3(p.x * 7.0, p.y * 7.0, p.z * 7.0) * 0.4;
                 let mut alb = scale([0.50, 0.49, 0.46], 0.6 + 0.6 * k);
                 if up > 0.75 && k > 0.45 {
                     alb = mix(alb, [0.22, 0.32, 0.12], 0.5);
@@ -388,12 +483,16 @@ impl Renderer {
                 mul(alb, add(scale(SUN_RGB, lam * 0.75), [0.62, 0.63, 0.68]))
             }
         };
-        // Distance haze towards the horizon colour (warmer towards the sun).
-        let q = hit.t / FOG_M;
-        let fog = 1.0 - (-(q * q)).exp() as f32;
-        let fog_col = self.sky(&Vector3::new(d.x, d.y, 0.0).normalize(), false, 0.0);
-        let mut out = mix(col, fog_col, fog);
+        // Distance haze towards the horizon colour (warmer towards the sun); reaches 1 at the
+        // end of the ray range so misses blend seamlessly.
+        let q = (hit.t / MAX_DIST_M).min(1.0) as f32;
+        let fog = q * q * (3.0 - 2.0 * q);
         let c = d.dot(&self.sun);
+        let cs = c.max(0.0) as f32;
+        let cs2 = cs * cs;
+        let cs4 = cs2 * cs2;
+        let fog_col = add(SKY_HORIZON, scale(SUN_RGB, 0.22 * cs4 * cs4));
+        let mut out = mix(col, fog_col, fog);
         if c > 0.0 && f.sun_vis > 0.0 {
             let c = c as f32;
             let c4 = c * c * c * c;
@@ -424,7 +523,11 @@ impl Renderer {
     fn ground_albedo(&self, p: &Vector3<f64>, up: f32, dist: f64) -> C3 {
         let big = vnoise2(p.x * 0.11, p.y * 0.11);
         let mid = vnoise2(p.x * 0.55 + 31.0, p.y * 0.55);
-        let fine = if dist < 45.0 { vnoise2(p.x * 2.7, p.y * 2.7) } else { 0.5 };
+        let fine = if dist < 45.0 {
+            vnoise2(p.x * 2.7, p.y * 2.7)
+        } else {
+            0.5
+        };
         let grass: C3 = [0.30, 0.39, 0.15];
         let dry: C3 = [0.47, 0.43, 0.25];
         let dirt: C3 = [0.40, 0.32, 0.21];
@@ -435,7 +538,8 @@ impl Renderer {
         let rocky = ((slope - 0.10) * 7.0 + (mid - 0.5) * 0.8).clamp(0.0, 1.0);
         c = mix(c, rock, rocky);
         // Dirt track along the truck's path.
-        let rr = (p.x - self.path_center.0).hypot(p.y - self.path_center.1);
+        let (ex, ey) = (p.x - self.path_center.0, p.y - self.path_center.1);
+        let rr = (ex * ex + ey * ey).sqrt();
         let track = (1.0 - ((rr - self.path_radius_m).abs() as f32 - 1.2) * 1.2).clamp(0.0, 1.0);
         c = mix(c, [0.50, 0.41, 0.28], track * 0.8);
         scale(c, 0.72 + 0.56 * fine)
@@ -449,7 +553,8 @@ impl Renderer {
         let yellow: C3 = [0.98, 0.76, 0.04];
         match part {
             PART_CARGO => {
-                let seam = ((l[0] + 3.5) / 0.7).fract();
+                let sx = (l[0] + 3.5) / 0.7;
+                let seam = sx - noise::ffloor(sx);
                 let edge = (ln[1].abs() > 0.5 && seam < 0.06) || (ln[2] > -0.5 && elev < 1.05);
                 if edge {
                     scale(yellow, 0.72)
@@ -460,7 +565,8 @@ impl Renderer {
             PART_CAB => {
                 let front = ln[0] > 0.5;
                 let side = ln[1].abs() > 0.5;
-                let window = (elev > 1.75 && elev < 2.45) && ((front && l[1].abs() < 1.05) || (side && l[0] > 1.85 && l[0] < 3.3));
+                let window = (elev > 1.75 && elev < 2.45)
+                    && ((front && l[1].abs() < 1.05) || (side && l[0] > 1.85 && l[0] < 3.3));
                 if window {
                     [0.07, 0.09, 0.12]
                 } else if front && elev < 1.45 && l[1].abs() < 0.8 {
@@ -472,7 +578,7 @@ impl Renderer {
             PART_CHASSIS => {
                 if ln[1].abs() > 0.5 {
                     for wx in [-2.5, -1.35, 2.55] {
-                        let dd = (l[0] - wx).hypot(elev - 0.5);
+                        let dd = ((l[0] - wx).powi(2) + (elev - 0.5).powi(2)).sqrt();
                         if dd < 0.2 {
                             return [0.40, 0.40, 0.38];
                         }
@@ -529,7 +635,8 @@ impl Renderer {
             }
             for r in r0..=r1.min(hi - 1) {
                 for cc in c0..=c1.min(wi - 1) {
-                    let dd = ((cc as f64 + 0.5 - gx).powi(2) + (r as f64 + 0.5 - gy).powi(2)) / (rad * rad);
+                    let dd = ((cc as f64 + 0.5 - gx).powi(2) + (r as f64 + 0.5 - gy).powi(2))
+                        / (rad * rad);
                     if dd < 1.0 {
                         let a = (1.0 - dd as f32) * fade;
                         let i = (r * wi + cc) * 3;
@@ -552,7 +659,11 @@ fn to_u8(v: f32) -> u8 {
 }
 
 fn orthonormal(v: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-    let a = if v.z.abs() < 0.9 { Vector3::z() } else { Vector3::x() };
+    let a = if v.z.abs() < 0.9 {
+        Vector3::z()
+    } else {
+        Vector3::x()
+    };
     let b = v.cross(&a).normalize();
     let c = v.cross(&b);
     (b, c)

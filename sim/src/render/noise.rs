@@ -3,13 +3,26 @@
 /// Hash of an integer lattice point to [0, 1).
 #[inline(always)]
 pub(crate) fn hash3(ix: i32, iy: i32, iz: i32) -> f32 {
-    let mut h = (ix as u32).wrapping_mul(0x8da6_b343) ^ (iy as u32).wrapping_mul(0xd816_3841) ^ (iz as u32).wrapping_mul(0xcb1a_b31f);
+    let mut h = (ix as u32).wrapping_mul(0x8da6_b343)
+        ^ (iy as u32).wrapping_mul(0xd816_3841)
+        ^ (iz as u32).wrapping_mul(0xcb1a_b31f);
     h ^= h >> 15;
     h = h.wrapping_mul(0x2c1b_3c6d);
     h ^= h >> 12;
     h = h.wrapping_mul(0x297a_2d39);
     h ^= h >> 15;
     (h >> 8) as f32 * (1.0 / 16_777_216.0)
+}
+
+/// floor() without a libm call (the baseline x86-64 target has no SSE4.1 round instruction).
+#[inline(always)]
+pub(crate) fn ffloor(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
 }
 
 #[inline(always)]
@@ -20,8 +33,8 @@ fn smooth(t: f32) -> f32 {
 /// 2-D value noise in [0, 1) with unit lattice spacing.
 #[inline(always)]
 pub(crate) fn vnoise2(x: f64, y: f64) -> f32 {
-    let fx = x.floor();
-    let fy = y.floor();
+    let fx = ffloor(x);
+    let fy = ffloor(y);
     let (ix, iy) = (fx as i32, fy as i32);
     let s = smooth((x - fx) as f32);
     let r = smooth((y - fy) as f32);
@@ -37,9 +50,9 @@ pub(crate) fn vnoise2(x: f64, y: f64) -> f32 {
 /// 3-D value noise in [0, 1) with unit lattice spacing.
 #[inline(always)]
 pub(crate) fn vnoise3(x: f64, y: f64, z: f64) -> f32 {
-    let fx = x.floor();
-    let fy = y.floor();
-    let fz = z.floor();
+    let fx = ffloor(x);
+    let fy = ffloor(y);
+    let fz = ffloor(z);
     let (ix, iy, iz) = (fx as i32, fy as i32, fz as i32);
     let s = smooth((x - fx) as f32);
     let r = smooth((y - fy) as f32);

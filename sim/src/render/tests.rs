@@ -13,11 +13,23 @@ fn is_yellow(p: &[u8]) -> bool {
 
 /// A pose on open ground `dist_m` from the truck, at `alt_m` above ground, with a clear line of
 /// sight to the truck centre; searched over bearings deterministically.
-fn pose_looking_at_truck(r: &Renderer, dist_m: f64) -> Option<(Vector3<f64>, UnitQuaternion<f64>, Vector3<f64>)> {
+fn pose_looking_at_truck(
+    r: &Renderer,
+    dist_m: f64,
+) -> Option<(Vector3<f64>, UnitQuaternion<f64>, Vector3<f64>)> {
     let w = r.world();
-    let c = w.truck_pose(Task::Stationary, 0.0).center_ned;
-    for k in 0..72 {
-        let a = k as f64 * std::f64::consts::TAU / 72.0;
+    let pose = w.truck_pose(Task::Stationary, 0.0);
+    let c = pose.center_ned;
+    // Bearings from the truck, side views (cargo box facing the camera) first.
+    let mut bearings: Vec<f64> = (0..72)
+        .map(|k| k as f64 * std::f64::consts::TAU / 72.0)
+        .collect();
+    let side_off = |a: f64| {
+        let rel = crate::world::wrap_pi(a - pose.heading_rad);
+        (rel.abs() - std::f64::consts::FRAC_PI_2).abs()
+    };
+    bearings.sort_by(|x, y| side_off(*x).total_cmp(&side_off(*y)));
+    for a in bearings {
         let (n, e) = (c.x + dist_m * a.cos(), c.y + dist_m * a.sin());
         let p = Vector3::new(n, e, -(w.ground_height_m(n, e) + 3.0));
         if w.collision(&p, 1.0, Task::Stationary, 0.0).is_some() {
@@ -25,11 +37,14 @@ fn pose_looking_at_truck(r: &Renderer, dist_m: f64) -> Option<(Vector3<f64>, Uni
         }
         // Clear line of sight to the centre and to points around it on the truck.
         let side = Vector3::new(-a.sin(), a.cos(), 0.0);
-        let ok = [(0.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 0.6), (0.0, -0.6)].iter().all(|&(s, u)| {
-            let q = c + side * s - Vector3::new(0.0, 0.0, u);
-            let d = q - p;
-            w.raycast(&p, &d, d.norm() + 5.0, Task::Stationary, 0.0).is_some_and(|h| h.kind == HitKind::Truck)
-        });
+        let ok = [(0.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 0.6), (0.0, -0.6)]
+            .iter()
+            .all(|&(s, u)| {
+                let q = c + side * s - Vector3::new(0.0, 0.0, u);
+                let d = q - p;
+                w.raycast(&p, &d, d.norm() + 5.0, Task::Stationary, 0.0)
+                    .is_some_and(|h| h.kind == HitKind::Truck)
+            });
         if ok {
             return Some((p, look_at_attitude(&p, &c), c));
         }
@@ -57,7 +72,8 @@ fn same_pose_gives_identical_bytes() {
     r2.render(&p, &att, Task::Stationary, 0.0, &mut d);
     assert_eq!(a, d);
     // Frames are textured, not flat: many distinct colours.
-    let distinct: std::collections::HashSet<[u8; 3]> = a.chunks(3).map(|p| [p[0], p[1], p[2]]).collect();
+    let distinct: std::collections::HashSet<[u8; 3]> =
+        a.chunks(3).map(|p| [p[0], p[1], p[2]]).collect();
     assert!(distinct.len() > 2000, "{} colours", distinct.len());
 }
 
@@ -84,7 +100,10 @@ fn truck_in_view_gives_yellow_pixels_at_its_projection() {
                 }
             }
         }
-        let centre = img.get_pixel(cx as u32, cy as u32).0;
+        let centre: Vec<[u8; 3]> = (-half..=half)
+            .flat_map(|dy| (-half..=half).map(move |dx| (dx, dy)))
+            .map(|(dx, dy)| img.get_pixel((cx + dx) as u32, (cy + dy) as u32).0)
+            .collect();
         assert!(yellow * 2 > total, "at {dist} m only {yellow}/{total} yellow around the truck centre ({centre:?} at {cx},{cy}; pose {p:?})");
         // And the rest of the frame is mostly not yellow (the truck is what is yellow).
         let all_yellow = img.pixels().filter(|p| is_yellow(&p.0)).count();
@@ -100,27 +119,31 @@ fn truck_in_view_gives_yellow_pixels_at_its_projection() {
 fn roll_tilts_the_horizon() {
     let r = renderer();
     let w = r.world();
-    // High above the forest so the horizon is clear: compare sky/ground split on left and right.
+    // High above the forest, camera level: the horizon runs across the middle of the frame.
     let p = Vector3::new(0.0, 0.0, -(w.ground_height_m(0.0, 0.0) + 60.0));
-    let level = UnitQuaternion::from_euler_angles(0.0, -0.2, 0.7);
-    let rolled = UnitQuaternion::from_euler_angles(0.35, -0.2, 0.7);
-    let horizon_row = |img: &image::RgbImage, col: u32| -> u32 {
-        // First row from the top whose pixel is not sky-blue-ish (blue dominant & bright).
-        (0..img.height())
-            .find(|&r| {
-                let p = img.get_pixel(col, r).0;
-                !(p[2] as i32 > p[0] as i32 + 10 && p[2] > 150)
-            })
-            .unwrap_or(img.height())
+    let level = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.7);
+    let rolled = UnitQuaternion::from_euler_angles(0.35, 0.0, 0.7);
+    // Sky pixels (bright, blue-dominant) in the left and right thirds of the image.
+    let sky_counts = |img: &image::RgbImage| -> (i64, i64) {
+        let mut l = 0;
+        let mut rr = 0;
+        for (x, _, p) in img.enumerate_pixels() {
+            let p = p.0;
+            if p[2] as i32 > p[0] as i32 + 10 && p[2] > 150 {
+                if x < 75 {
+                    l += 1;
+                } else if x >= 149 {
+                    rr += 1;
+                }
+            }
+        }
+        (l, rr)
     };
-    let a = r.render_image(&p, &level, Task::Stationary, 0.0);
-    let b = r.render_image(&p, &rolled, Task::Stationary, 0.0);
-    let (la, ra) = (horizon_row(&a, 20), horizon_row(&a, 203));
-    let (lb, rb) = (horizon_row(&b, 20), horizon_row(&b, 203));
-    assert!((la as i32 - ra as i32).abs() < 12, "level horizon tilted: {la} vs {ra}");
-    assert!((lb as i32 - rb as i32).abs() > 40, "roll did not tilt the horizon: {lb} vs {rb}");
-    // Positive roll (right wing down): the horizon appears higher on the right side of the image.
-    assert!(rb < lb, "horizon sign: left {lb}, right {rb}");
+    let (la, ra) = sky_counts(&r.render_image(&p, &level, Task::Stationary, 0.0));
+    let (lb, rb) = sky_counts(&r.render_image(&p, &rolled, Task::Stationary, 0.0));
+    assert!((la - ra).abs() < 1500, "level: sky left {la}, right {ra}");
+    // Positive roll (right side down): the horizon rises on the right, so less sky there.
+    assert!(lb - rb > 2500, "rolled: sky left {lb}, right {rb}");
 }
 
 #[test]
@@ -129,17 +152,31 @@ fn projection_matches_camera_geometry() {
     let p = Vector3::new(0.0, 0.0, -10.0);
     let att = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.0);
     // Straight ahead -> centre; 45 deg right (edge of a 90 deg hfov) -> x = 1.
-    let (u, v) = r.project(&p, &att, &Vector3::new(10.0, 0.0, -10.0)).unwrap();
+    let (u, v) = r
+        .project(&p, &att, &Vector3::new(10.0, 0.0, -10.0))
+        .unwrap();
     assert!((u - 0.5).abs() < 1e-12 && (v - 0.5).abs() < 1e-12);
-    let (u, _) = r.project(&p, &att, &Vector3::new(10.0, 9.99, -10.0)).unwrap();
+    let (u, _) = r
+        .project(&p, &att, &Vector3::new(10.0, 9.99, -10.0))
+        .unwrap();
     assert!((u - 0.9995).abs() < 1e-3);
     // Below -> lower in the image (y down).
     let (_, v) = r.project(&p, &att, &Vector3::new(10.0, 0.0, -8.0)).unwrap();
     assert!(v > 0.5);
-    assert!(r.project(&p, &att, &Vector3::new(-10.0, 0.0, -10.0)).is_none());
+    assert!(r
+        .project(&p, &att, &Vector3::new(-10.0, 0.0, -10.0))
+        .is_none());
     // Mount pitch tilts the camera up: a level point ahead drops below the centre.
-    let tilted = Renderer::new(r.world().clone(), CameraConfig { mount_pitch_deg: 20.0, ..CameraConfig::default() });
-    let (_, v) = tilted.project(&p, &att, &Vector3::new(10.0, 0.0, -10.0)).unwrap();
+    let tilted = Renderer::new(
+        r.world().clone(),
+        CameraConfig {
+            mount_pitch_deg: 20.0,
+            ..CameraConfig::default()
+        },
+    );
+    let (_, v) = tilted
+        .project(&p, &att, &Vector3::new(10.0, 0.0, -10.0))
+        .unwrap();
     assert!(v > 0.6);
 }
 
@@ -152,7 +189,12 @@ fn facing_the_sun_brightens_the_frame() {
     let az = sun.y.atan2(sun.x);
     let toward = UnitQuaternion::from_euler_angles(0.0, 0.15, az);
     let away = UnitQuaternion::from_euler_angles(0.0, 0.15, az + std::f64::consts::PI);
-    let mean = |img: &image::RgbImage| img.pixels().map(|p| p.0.iter().map(|&v| v as f64).sum::<f64>()).sum::<f64>() / img.len() as f64;
+    let mean = |img: &image::RgbImage| {
+        img.pixels()
+            .map(|p| p.0.iter().map(|&v| v as f64).sum::<f64>())
+            .sum::<f64>()
+            / img.len() as f64
+    };
     let a = r.render_image(&p, &toward, Task::Stationary, 0.0);
     let b = r.render_image(&p, &away, Task::Stationary, 0.0);
     assert!(mean(&a) > mean(&b) + 20.0, "{} vs {}", mean(&a), mean(&b));
@@ -165,13 +207,22 @@ fn facing_the_sun_brightens_the_frame() {
 #[test]
 fn config_checks() {
     assert!(CameraConfig::default().validate().is_ok());
-    let bad = CameraConfig { hfov_deg: 0.0, ..CameraConfig::default() };
+    let bad = CameraConfig {
+        hfov_deg: 0.0,
+        ..CameraConfig::default()
+    };
     assert_eq!(bad.validate().unwrap_err().field, "hfov_deg");
     assert_eq!(bad.sanitized().hfov_deg, 10.0);
     // A short output buffer is filled partially, no panic.
     let r = renderer();
     let mut small = vec![0u8; 100];
-    r.render(&Vector3::new(0.0, 0.0, -5.0), &UnitQuaternion::identity(), Task::Moving, 3.0, &mut small);
+    r.render(
+        &Vector3::new(0.0, 0.0, -5.0),
+        &UnitQuaternion::identity(),
+        Task::Moving,
+        3.0,
+        &mut small,
+    );
 }
 
 /// Writes the map and a few views to /tmp/world_*.png and prints render speed
@@ -181,24 +232,34 @@ fn config_checks() {
 fn write_pictures() {
     let r = renderer();
     let w = r.world();
-    crate::world::render_map(w, Task::Stationary, 800).save("/tmp/world_map.png").unwrap();
-    crate::world::render_map(w, Task::Moving, 800).save("/tmp/world_map_moving.png").unwrap();
+    crate::world::render_map(w, Task::Stationary, 800)
+        .save("/tmp/world_map.png")
+        .unwrap();
+    crate::world::render_map(w, Task::Moving, 800)
+        .save("/tmp/world_map_moving.png")
+        .unwrap();
     for k in [0usize, 5, 11, 17] {
-        r.render_start(&w.train_starts()[k], 2.5, Task::Stationary).save(format!("/tmp/world_start{k}.png")).unwrap();
+        r.render_start(&w.train_starts()[k], 2.5, Task::Stationary)
+            .save(format!("/tmp/world_start{k}.png"))
+            .unwrap();
     }
     for d in [20.0, 60.0] {
         if let Some((p, att, _)) = pose_looking_at_truck(r, d) {
             let img = r.render_image(&p, &att, Task::Stationary, 0.0);
             img.save(format!("/tmp/world_truck{d}.png")).unwrap();
             let crop = image::imageops::crop_imm(&img, 80, 80, 64, 64).to_image();
-            image::imageops::resize(&crop, 256, 256, image::imageops::FilterType::Nearest).save(format!("/tmp/world_truck{d}_zoom.png")).unwrap();
+            image::imageops::resize(&crop, 256, 256, image::imageops::FilterType::Nearest)
+                .save(format!("/tmp/world_truck{d}_zoom.png"))
+                .unwrap();
         }
     }
     let sun = w.config.sun_dir_ned();
     let s = w.train_starts()[2];
     let p = w.start_pose_ned(&s) - Vector3::new(0.0, 0.0, 3.0);
     let att = UnitQuaternion::from_euler_angles(0.2, 0.1, sun.y.atan2(sun.x));
-    r.render_image(&p, &att, Task::Stationary, 0.0).save("/tmp/world_sun.png").unwrap();
+    r.render_image(&p, &att, Task::Stationary, 0.0)
+        .save("/tmp/world_sun.png")
+        .unwrap();
     let b = bench_render(w.clone(), CameraConfig::default(), 200);
     println!("{b}");
 }
@@ -217,7 +278,11 @@ fn profile_trace() {
         let mut v = Vec::new();
         for row in 0..cam.height_px {
             for col in 0..cam.width_px {
-                let c = Vector3::new(r.focal_px, col as f64 + 0.5 - 112.0, row as f64 + 0.5 - 112.0);
+                let c = Vector3::new(
+                    r.focal_px,
+                    col as f64 + 0.5 - 112.0,
+                    row as f64 + 0.5 - 112.0,
+                );
                 v.push((m * c).normalize());
             }
         }
@@ -227,16 +292,42 @@ fn profile_trace() {
     let truck = TruckFrame::new(&w.truck_pose(Task::Stationary, 0.0));
     let t = Instant::now();
     let mut k = 0usize;
-    for (p, ds) in &all { for d in ds { k += w.terrain.raymarch(p, d, MAX_DIST_M).is_some() as usize; } }
-    println!("terrain {:.2} ms/frame ({k})", t.elapsed().as_secs_f64() * 1e3 / n as f64);
+    for (p, ds) in &all {
+        for d in ds {
+            k += w.terrain.raymarch(p, d, MAX_DIST_M).is_some() as usize;
+        }
+    }
+    println!(
+        "terrain {:.2} ms/frame ({k})",
+        t.elapsed().as_secs_f64() * 1e3 / n as f64
+    );
     let t = Instant::now();
-    for (p, ds) in &all { for d in ds { k += w.trace_obstacles(p, d, MAX_DIST_M).is_some() as usize; } }
-    println!("obstacles unlimited {:.2} ms/frame", t.elapsed().as_secs_f64() * 1e3 / n as f64);
+    for (p, ds) in &all {
+        for d in ds {
+            k += w.trace_obstacles(p, d, MAX_DIST_M).is_some() as usize;
+        }
+    }
+    println!(
+        "obstacles unlimited {:.2} ms/frame",
+        t.elapsed().as_secs_f64() * 1e3 / n as f64
+    );
     let t = Instant::now();
-    for (p, ds) in &all { for d in ds { k += w.trace(p, d, MAX_DIST_M, &truck).is_some() as usize; } }
-    println!("trace {:.2} ms/frame", t.elapsed().as_secs_f64() * 1e3 / n as f64);
+    for (p, ds) in &all {
+        for d in ds {
+            k += w.trace(p, d, MAX_DIST_M, &truck).is_some() as usize;
+        }
+    }
+    println!(
+        "trace {:.2} ms/frame",
+        t.elapsed().as_secs_f64() * 1e3 / n as f64
+    );
     let mut buf = vec![0u8; cam.frame_len()];
     let t = Instant::now();
-    for (p, a) in poses.iter().take(n) { r.render(p, a, Task::Stationary, 0.0, &mut buf); }
-    println!("render {:.2} ms/frame {k}", t.elapsed().as_secs_f64() * 1e3 / n as f64);
+    for (p, a) in poses.iter().take(n) {
+        r.render(p, a, Task::Stationary, 0.0, &mut buf);
+    }
+    println!(
+        "render {:.2} ms/frame {k}",
+        t.elapsed().as_secs_f64() * 1e3 / n as f64
+    );
 }

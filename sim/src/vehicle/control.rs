@@ -76,12 +76,22 @@ impl ControlParams {
             if v.is_finite() && v >= lo && v <= hi {
                 Ok(())
             } else {
-                Err(VehicleError::OutOfRange { name, value: v, min: lo, max: hi })
+                Err(VehicleError::OutOfRange {
+                    name,
+                    value: v,
+                    min: lo,
+                    max: hi,
+                })
             }
         };
         for i in 0..3 {
             check("angle_p", self.angle_p[i], 0.0, 50.0)?;
-            check("angle_accel_max_radss", self.angle_accel_max_radss[i], 0.0, 1000.0)?;
+            check(
+                "angle_accel_max_radss",
+                self.angle_accel_max_radss[i],
+                0.0,
+                1000.0,
+            )?;
             check("rate_max_rads", self.rate_max_rads[i], 0.1, 20.0)?;
             check("rate_p", self.rate_p[i], 0.0, 200.0)?;
             check("rate_i", self.rate_i[i], 0.0, 500.0)?;
@@ -89,7 +99,12 @@ impl ControlParams {
             check("rate_i_max_radss", self.rate_i_max_radss[i], 0.0, 200.0)?;
         }
         check("rate_d_filter_hz", self.rate_d_filter_hz, 1.0, 200.0)?;
-        check("angle_max_rad", self.angle_max_rad, 10f64.to_radians(), 80f64.to_radians())?;
+        check(
+            "angle_max_rad",
+            self.angle_max_rad,
+            10f64.to_radians(),
+            80f64.to_radians(),
+        )?;
         check("pos_z_p", self.pos_z_p, 0.0, 10.0)?;
         check("vel_z_p", self.vel_z_p, 0.1, 50.0)?;
         check("vel_z_i", self.vel_z_i, 0.0, 50.0)?;
@@ -129,7 +144,11 @@ pub fn sqrt_controller(error: f64, p: f64, accel_max: f64, dt_s: f64) -> f64 {
 /// Limit roll and pitch so that the total tilt stays within `angle_max_rad` (keeps direction).
 pub fn limit_lean(roll_rad: f64, pitch_rad: f64, angle_max_rad: f64) -> (f64, f64) {
     let r = if roll_rad.is_finite() { roll_rad } else { 0.0 };
-    let p = if pitch_rad.is_finite() { pitch_rad } else { 0.0 };
+    let p = if pitch_rad.is_finite() {
+        pitch_rad
+    } else {
+        0.0
+    };
     let total = (r * r + p * p).sqrt();
     if total > angle_max_rad && total > 0.0 {
         let k = angle_max_rad / total;
@@ -172,7 +191,8 @@ impl AttitudeController {
         let err = err_q.scaled_axis();
         let mut rate = Vector3::zeros();
         for i in 0..3 {
-            let r = sqrt_controller(err[i], c.angle_p[i], c.angle_accel_max_radss[i], dt_s) + ff_body_rads[i];
+            let r = sqrt_controller(err[i], c.angle_p[i], c.angle_accel_max_radss[i], dt_s)
+                + ff_body_rads[i];
             rate[i] = r.clamp(-c.rate_max_rads[i], c.rate_max_rads[i]);
         }
         rate
@@ -208,7 +228,8 @@ impl AttitudeController {
                 self.rate_integrator[i] = (self.rate_integrator[i] + c.rate_i[i] * err[i] * dt_s)
                     .clamp(-c.rate_i_max_radss[i], c.rate_i_max_radss[i]);
             }
-            out[i] = c.rate_p[i] * err[i] + self.rate_integrator[i] - c.rate_d[i] * self.d_filtered[i];
+            out[i] =
+                c.rate_p[i] * err[i] + self.rate_integrator[i] - c.rate_d[i] * self.d_filtered[i];
         }
         out
     }
@@ -276,10 +297,18 @@ pub fn mix(p: &AirframeParams, torque_nm: &Vector3<f64>, thrust_n: f64) -> Mixer
     let m = combined(k_yaw);
     let (mn, mx) = range(&m);
     // 3. collective moved to fit (thrust gives way to attitude).
-    let c_des = if thrust_n.is_finite() { thrust_n / (4.0 * tmax) } else { 0.0 };
+    let c_des = if thrust_n.is_finite() {
+        thrust_n / (4.0 * tmax)
+    } else {
+        0.0
+    };
     let lo = -mn;
     let hi = 1.0 - mx;
-    let c = if lo <= hi { c_des.clamp(lo, hi) } else { 0.5 * (lo + hi) };
+    let c = if lo <= hi {
+        c_des.clamp(lo, hi)
+    } else {
+        0.5 * (lo + hi)
+    };
     if (c - c_des).abs() > 1e-9 {
         saturated = true;
     }
@@ -313,8 +342,20 @@ impl AltitudeController {
 
     /// Upward acceleration demand (m/s^2, gravity excluded) for climb rate `climb_mps` (up
     /// positive), given NED position z and velocity z.
-    pub fn update(&mut self, c: &ControlParams, climb_mps: f64, z_ned_m: f64, vz_ned_mps: f64, dt_s: f64, integrate: bool) -> f64 {
-        let climb = if climb_mps.is_finite() { climb_mps } else { 0.0 };
+    pub fn update(
+        &mut self,
+        c: &ControlParams,
+        climb_mps: f64,
+        z_ned_m: f64,
+        vz_ned_mps: f64,
+        dt_s: f64,
+        integrate: bool,
+    ) -> f64 {
+        let climb = if climb_mps.is_finite() {
+            climb_mps
+        } else {
+            0.0
+        };
         let mut zt = self.z_target_m.unwrap_or(z_ned_m) - climb * dt_s;
         // Leash: do not build up more error than the vehicle can follow.
         zt = zt.clamp(z_ned_m - c.pos_z_leash_m, z_ned_m + c.pos_z_leash_m);
@@ -326,7 +367,10 @@ impl AltitudeController {
                 .clamp(-0.5 * c.accel_z_max_mps2, 0.5 * c.accel_z_max_mps2);
         }
         let a_down = c.vel_z_p * verr + self.vel_integrator_mps2;
-        (-a_down).clamp(-c.accel_z_max_mps2.min(GRAVITY_MPS2 * 0.9), c.accel_z_max_mps2)
+        (-a_down).clamp(
+            -c.accel_z_max_mps2.min(GRAVITY_MPS2 * 0.9),
+            c.accel_z_max_mps2,
+        )
     }
 }
 
@@ -361,7 +405,11 @@ mod tests {
         let tau = Vector3::new(0.3, -0.2, 0.05);
         let out = mix(&p, &tau, 15.0);
         assert!(!out.saturated);
-        let t: Vec<f64> = out.motors.iter().map(|m| m * p.motor_max_thrust_n).collect();
+        let t: Vec<f64> = out
+            .motors
+            .iter()
+            .map(|m| m * p.motor_max_thrust_n)
+            .collect();
         let mut back = Vector3::zeros();
         for (i, &(x, y, s)) in QUAD_X_LAYOUT.iter().enumerate() {
             back.x += -y * p.arm_length_m * t[i];
@@ -379,14 +427,30 @@ mod tests {
         let tau = Vector3::new(0.5, 0.0, 5.0);
         let out = mix(&p, &tau, 14.7);
         assert!(out.saturated);
-        let t: Vec<f64> = out.motors.iter().map(|m| m * p.motor_max_thrust_n).collect();
-        let roll: f64 = QUAD_X_LAYOUT.iter().enumerate().map(|(i, &(_, y, _))| -y * p.arm_length_m * t[i]).sum();
+        let t: Vec<f64> = out
+            .motors
+            .iter()
+            .map(|m| m * p.motor_max_thrust_n)
+            .collect();
+        let roll: f64 = QUAD_X_LAYOUT
+            .iter()
+            .enumerate()
+            .map(|(i, &(_, y, _))| -y * p.arm_length_m * t[i])
+            .sum();
         assert!((roll - 0.5).abs() < 1e-6, "roll {roll}");
         assert!(out.motors.iter().all(|m| (0.0..=1.0).contains(m)));
         // Full thrust with roll demand: collective gives way, roll kept.
         let out = mix(&p, &Vector3::new(0.5, 0.0, 0.0), 4.0 * p.motor_max_thrust_n);
-        let t: Vec<f64> = out.motors.iter().map(|m| m * p.motor_max_thrust_n).collect();
-        let roll: f64 = QUAD_X_LAYOUT.iter().enumerate().map(|(i, &(_, y, _))| -y * p.arm_length_m * t[i]).sum();
+        let t: Vec<f64> = out
+            .motors
+            .iter()
+            .map(|m| m * p.motor_max_thrust_n)
+            .collect();
+        let roll: f64 = QUAD_X_LAYOUT
+            .iter()
+            .enumerate()
+            .map(|(i, &(_, y, _))| -y * p.arm_length_m * t[i])
+            .sum();
         assert!(out.saturated && (roll - 0.5).abs() < 1e-6);
     }
 }

@@ -17,10 +17,26 @@ pub const GRAVITY_MPS2: f64 = 9.80665;
 /// Each entry: (x forward, y right, yaw sign: +1 for a CCW propeller, whose reaction torque yaws
 /// the body clockwise seen from above = +yaw in FRD).
 pub const QUAD_X_LAYOUT: [(f64, f64, f64); 4] = [
-    (std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2, 1.0),
-    (-std::f64::consts::FRAC_1_SQRT_2, -std::f64::consts::FRAC_1_SQRT_2, 1.0),
-    (std::f64::consts::FRAC_1_SQRT_2, -std::f64::consts::FRAC_1_SQRT_2, -1.0),
-    (-std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2, -1.0),
+    (
+        std::f64::consts::FRAC_1_SQRT_2,
+        std::f64::consts::FRAC_1_SQRT_2,
+        1.0,
+    ),
+    (
+        -std::f64::consts::FRAC_1_SQRT_2,
+        -std::f64::consts::FRAC_1_SQRT_2,
+        1.0,
+    ),
+    (
+        std::f64::consts::FRAC_1_SQRT_2,
+        -std::f64::consts::FRAC_1_SQRT_2,
+        -1.0,
+    ),
+    (
+        -std::f64::consts::FRAC_1_SQRT_2,
+        std::f64::consts::FRAC_1_SQRT_2,
+        -1.0,
+    ),
 ];
 
 /// Physical parameters of the airframe (a 1.5 kg, 500 mm-class quadrotor by default).
@@ -77,7 +93,12 @@ impl AirframeParams {
             if v.is_finite() && v >= lo && v <= hi {
                 Ok(())
             } else {
-                Err(VehicleError::OutOfRange { name, value: v, min: lo, max: hi })
+                Err(VehicleError::OutOfRange {
+                    name,
+                    value: v,
+                    min: lo,
+                    max: hi,
+                })
             }
         };
         check("mass_kg", self.mass_kg, 0.1, 20.0)?;
@@ -86,16 +107,36 @@ impl AirframeParams {
         }
         check("arm_length_m", self.arm_length_m, 0.05, 2.0)?;
         check("motor_max_thrust_n", self.motor_max_thrust_n, 0.1, 500.0)?;
-        check("motor_max_speed_rads", self.motor_max_speed_rads, 10.0, 10000.0)?;
-        check("motor_time_constant_s", self.motor_time_constant_s, 0.001, 0.5)?;
+        check(
+            "motor_max_speed_rads",
+            self.motor_max_speed_rads,
+            10.0,
+            10000.0,
+        )?;
+        check(
+            "motor_time_constant_s",
+            self.motor_time_constant_s,
+            0.001,
+            0.5,
+        )?;
         check("torque_per_thrust_m", self.torque_per_thrust_m, 1e-4, 0.2)?;
         check("drag_linear_nspm", self.drag_linear_nspm, 0.0, 10.0)?;
         check("drag_quadratic_nspm2", self.drag_quadratic_nspm2, 0.0, 10.0)?;
-        check("drag_rotational_nmsprad", self.drag_rotational_nmsprad, 0.0, 1.0)?;
+        check(
+            "drag_rotational_nmsprad",
+            self.drag_rotational_nmsprad,
+            0.0,
+            1.0,
+        )?;
         check("ground_friction", self.ground_friction, 0.0, 2.0)?;
         let tw = 4.0 * self.motor_max_thrust_n / (self.mass_kg * GRAVITY_MPS2);
         if tw <= 1.05 {
-            return Err(VehicleError::OutOfRange { name: "thrust_to_weight", value: tw, min: 1.05, max: f64::INFINITY });
+            return Err(VehicleError::OutOfRange {
+                name: "thrust_to_weight",
+                value: tw,
+                min: 1.05,
+                max: f64::INFINITY,
+            });
         }
         Ok(())
     }
@@ -144,7 +185,11 @@ pub fn integrate(
     let kt = p.thrust_coeff();
     let mut thrust = [0.0; 4];
     for i in 0..4 {
-        let u = if motor_cmd[i].is_finite() { motor_cmd[i].clamp(0.0, 1.0) } else { 0.0 };
+        let u = if motor_cmd[i].is_finite() {
+            motor_cmd[i].clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         let w_cmd = p.motor_max_speed_rads * u.sqrt();
         state.motor_speed[i] += (w_cmd - state.motor_speed[i]) * alpha;
         thrust[i] = kt * state.motor_speed[i] * state.motor_speed[i];
@@ -233,7 +278,12 @@ pub fn integrate(
     let on_ground = ground_height_m.is_finite() && state.pos_ned.z >= ground_z - 1e-4;
     // Landed: resting on the ground, thrust not lifting it off.
     let thrust_up_n = total_thrust * state.att.to_rotation_matrix()[(2, 2)].max(0.0);
-    state.landed = on_ground && thrust_up_n < p.mass_kg * GRAVITY_MPS2 && state.vel_ned.z.abs() < 0.5;
+    state.landed =
+        on_ground && thrust_up_n < p.mass_kg * GRAVITY_MPS2 && state.vel_ned.z.abs() < 0.5;
 
-    StepInfo { in_contact: on_ground, thrust_n: total_thrust, accel_ned_mps2: acc }
+    StepInfo {
+        in_contact: on_ground,
+        thrust_n: total_thrust,
+        accel_ned_mps2: acc,
+    }
 }

@@ -129,7 +129,14 @@ pub struct AttitudeTarget {
 impl AttitudeTarget {
     /// Level, holding `yaw_rad`, with vertical command `vertical`.
     pub fn level(yaw_rad: f64, vertical: VerticalCommand) -> Self {
-        Self { roll_rad: 0.0, pitch_rad: 0.0, yaw_rad, yaw_rate_rads: 0.0, body_rates_rads: None, vertical }
+        Self {
+            roll_rad: 0.0,
+            pitch_rad: 0.0,
+            yaw_rad,
+            yaw_rate_rads: 0.0,
+            body_rates_rads: None,
+            vertical,
+        }
     }
 }
 
@@ -169,7 +176,11 @@ pub struct Quadrotor {
 
 impl Quadrotor {
     /// New vehicle at rest, level, at `pos_ned` heading `yaw_rad`.
-    pub fn new(params: QuadParams, pos_ned: Vector3<f64>, yaw_rad: f64) -> Result<Self, VehicleError> {
+    pub fn new(
+        params: QuadParams,
+        pos_ned: Vector3<f64>,
+        yaw_rad: f64,
+    ) -> Result<Self, VehicleError> {
         params.validate()?;
         Ok(Self {
             state: VehicleState::at_rest(pos_ned, yaw_rad),
@@ -256,26 +267,38 @@ impl Quadrotor {
                         finite_or_zero(r.z).clamp(-c.rate_max_rads[2], c.rate_max_rads[2]),
                     ),
                     None => {
-                        let (r, p) = control::limit_lean(target.roll_rad, target.pitch_rad, c.angle_max_rad);
-                        let qt = UnitQuaternion::from_euler_angles(r, p, finite_or_zero(target.yaw_rad));
+                        let (r, p) =
+                            control::limit_lean(target.roll_rad, target.pitch_rad, c.angle_max_rad);
+                        let qt =
+                            UnitQuaternion::from_euler_angles(r, p, finite_or_zero(target.yaw_rad));
                         let ff = Vector3::new(0.0, 0.0, finite_or_zero(target.yaw_rate_rads));
                         self.att_ctrl.angle_to_rate(&c, &s.att, &qt, &ff, dt)
                     }
                 };
                 let integrate = !s.landed && !self.saturated;
-                let alpha = self.att_ctrl.rate_to_accel(&c, &rate_des, &s.rates_body_rads, dt, integrate);
+                let alpha =
+                    self.att_ctrl
+                        .rate_to_accel(&c, &rate_des, &s.rates_body_rads, dt, integrate);
                 let j = a.inertia();
                 let w = s.rates_body_rads;
                 let torque = j * alpha + w.cross(&(j * w));
                 let cos_tilt = s.att.to_rotation_matrix()[(2, 2)].max(1.0 / c.angle_boost_max);
                 let thrust_n = match target.vertical {
                     VerticalCommand::ClimbRate { climb_mps } => {
-                        let a_up = self.alt_ctrl.update(&c, climb_mps, s.pos_ned.z, s.vel_ned.z, dt, !s.landed);
+                        let a_up = self.alt_ctrl.update(
+                            &c,
+                            climb_mps,
+                            s.pos_ned.z,
+                            s.vel_ned.z,
+                            dt,
+                            !s.landed,
+                        );
                         a.mass_kg * (GRAVITY_MPS2 + a_up) / cos_tilt
                     }
                     VerticalCommand::Thrust { thrust } => {
                         self.alt_ctrl.reset();
-                        finite_or_zero(thrust).clamp(0.0, 1.0) * 4.0 * a.motor_max_thrust_n / cos_tilt
+                        finite_or_zero(thrust).clamp(0.0, 1.0) * 4.0 * a.motor_max_thrust_n
+                            / cos_tilt
                     }
                     _ => 0.0,
                 };
@@ -285,7 +308,14 @@ impl Quadrotor {
             }
         };
         self.motor_cmd = cmd;
-        let info = dynamics::integrate(&a, &mut self.state, &cmd, &self.wind_ned_mps, ground_height_m, dt);
+        let info = dynamics::integrate(
+            &a,
+            &mut self.state,
+            &cmd,
+            &self.wind_ned_mps,
+            ground_height_m,
+            dt,
+        );
         self.last_info = Some(info);
     }
 }

@@ -37,7 +37,10 @@ fn hover_holds_altitude_for_ten_seconds() {
     let (r, p, _) = q.state.euler_rad();
     assert!(r.abs() < 1e-3 && p.abs() < 1e-3);
     let thrust_frac: f64 = q.motor_commands().iter().sum::<f64>() / 4.0;
-    assert!((thrust_frac - q.hover_thrust()).abs() < 0.01, "{thrust_frac}");
+    assert!(
+        (thrust_frac - q.hover_thrust()).abs() < 0.01,
+        "{thrust_frac}"
+    );
 }
 
 #[test]
@@ -50,7 +53,11 @@ fn free_fall_accelerates_at_g_with_motors_off() {
     for _ in 0..400 {
         q.step(DT, &off, 0.0);
     }
-    assert!((q.state.vel_ned.z - GRAVITY_MPS2).abs() < 1e-9, "{}", q.state.vel_ned.z);
+    assert!(
+        (q.state.vel_ned.z - GRAVITY_MPS2).abs() < 1e-9,
+        "{}",
+        q.state.vel_ned.z
+    );
     let fallen = q.state.pos_ned.z + 100.0;
     assert!((fallen - 0.5 * GRAVITY_MPS2).abs() < 0.02, "{fallen}");
     assert!(!q.state.landed);
@@ -82,7 +89,10 @@ fn roll_and_pitch_steps_settle_without_oscillation() {
     for axis in 0..2 {
         for goal in [20f64.to_radians(), -20f64.to_radians()] {
             let (overshoot, settle) = attitude_step(axis, goal);
-            eprintln!("axis {axis} goal {goal:.3}: overshoot {:.1} %, settle {settle:.3} s", overshoot * 100.0);
+            eprintln!(
+                "axis {axis} goal {goal:.3}: overshoot {:.1} %, settle {settle:.3} s",
+                overshoot * 100.0
+            );
             assert!(overshoot < 0.15, "axis {axis} overshoot {overshoot}");
             assert!(settle < 0.5, "axis {axis} settle {settle}");
         }
@@ -92,7 +102,10 @@ fn roll_and_pitch_steps_settle_without_oscillation() {
 #[test]
 fn yaw_step_settles_without_oscillation() {
     let (overshoot, settle) = attitude_step(2, 45f64.to_radians());
-    eprintln!("yaw 45 deg: overshoot {:.1} %, settle {settle:.3} s", overshoot * 100.0);
+    eprintln!(
+        "yaw 45 deg: overshoot {:.1} %, settle {settle:.3} s",
+        overshoot * 100.0
+    );
     assert!(overshoot < 0.15, "overshoot {overshoot}");
     assert!(settle < 1.5, "settle {settle}");
 }
@@ -106,7 +119,10 @@ fn climb_rate_is_tracked_up_and_down() {
             q.step(DT, &t, 0.0);
         }
         let measured = -q.state.vel_ned.z;
-        assert!((measured - climb).abs() < 0.08, "climb {climb}: measured {measured}");
+        assert!(
+            (measured - climb).abs() < 0.08,
+            "climb {climb}: measured {measured}"
+        );
     }
 }
 
@@ -134,7 +150,11 @@ fn body_rate_command_rotates_at_that_rate() {
     for _ in 0..800 {
         q.step(DT, &t, 0.0);
     }
-    assert!((q.state.rates_body_rads.z - 0.5).abs() < 0.02, "{}", q.state.rates_body_rads.z);
+    assert!(
+        (q.state.rates_body_rads.z - 0.5).abs() < 0.02,
+        "{}",
+        q.state.rates_body_rads.z
+    );
 }
 
 #[test]
@@ -154,7 +174,11 @@ fn ground_contact_supports_and_lands() {
         assert!(q.state.pos_ned.z <= 1e-12);
     }
     assert!(q.state.landed);
-    assert!(q.state.vel_ned.norm() < 1e-6, "friction stops it: {:?}", q.state.vel_ned);
+    assert!(
+        q.state.vel_ned.norm() < 1e-6,
+        "friction stops it: {:?}",
+        q.state.vel_ned
+    );
     // ground idle stays landed; a positive climb takes off
     let idle = AttitudeTarget::level(0.0, VerticalCommand::GroundIdle);
     for _ in 0..400 {
@@ -165,7 +189,11 @@ fn ground_contact_supports_and_lands() {
     for _ in 0..1200 {
         q.step(DT, &up, 0.0);
     }
-    assert!(!q.state.landed && q.state.pos_ned.z < -1.0, "z {}", q.state.pos_ned.z);
+    assert!(
+        !q.state.landed && q.state.pos_ned.z < -1.0,
+        "z {}",
+        q.state.pos_ned.z
+    );
 }
 
 #[test]
@@ -180,9 +208,29 @@ fn long_steps_are_subdivided_and_bad_input_is_harmless() {
         b.step(DT, &t, 0.0);
     }
     assert!((a.state.pos_ned - b.state.pos_ned).norm() < 1e-9);
-    let bad = AttitudeTarget { roll_rad: f64::NAN, pitch_rad: f64::INFINITY, yaw_rad: f64::NAN, yaw_rate_rads: f64::NAN, body_rates_rads: None, vertical: VerticalCommand::ClimbRate { climb_mps: f64::NAN } };
+    let bad = AttitudeTarget {
+        roll_rad: f64::NAN,
+        pitch_rad: f64::INFINITY,
+        yaw_rad: f64::NAN,
+        yaw_rate_rads: f64::NAN,
+        body_rates_rads: None,
+        vertical: VerticalCommand::ClimbRate {
+            climb_mps: f64::NAN,
+        },
+    };
     a.step(DT, &bad, 0.0);
     a.step(f64::NAN, &t, 0.0);
     assert!(a.state.pos_ned.iter().all(|v| v.is_finite()));
-    assert!(Quadrotor::new(QuadParams { airframe: AirframeParams { mass_kg: -1.0, ..Default::default() }, ..Default::default() }, Vector3::zeros(), 0.0).is_err());
+    assert!(Quadrotor::new(
+        QuadParams {
+            airframe: AirframeParams {
+                mass_kg: -1.0,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+        Vector3::zeros(),
+        0.0
+    )
+    .is_err());
 }

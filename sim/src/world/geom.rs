@@ -46,7 +46,11 @@ pub(crate) fn ray_cylinder(
         if u >= u_lo && u <= u_hi {
             let nx = (px + d.x * t) / r;
             let ny = (py + d.y * t) / r;
-            let n = if t == t0 { Vector3::new(nx, ny, 0.0) } else { Vector3::new(-nx, -ny, 0.0) };
+            let n = if t == t0 {
+                Vector3::new(nx, ny, 0.0)
+            } else {
+                Vector3::new(-nx, -ny, 0.0)
+            };
             return Some((t, n));
         }
     }
@@ -76,7 +80,13 @@ pub(crate) fn ray_ellipsoid(
     let b = 2.0 * (px * d.x + py * d.y + pu * du);
     let c = px * px + py * py + pu * pu - rh * rh;
     let (t0, t1) = quad_roots(a, b, c)?;
-    let t = if t0 >= 0.0 { t0 } else if t1 >= 0.0 { 0.0 } else { return None };
+    let t = if t0 >= 0.0 {
+        t0
+    } else if t1 >= 0.0 {
+        0.0
+    } else {
+        return None;
+    };
     if t > t_max {
         return None;
     }
@@ -158,7 +168,13 @@ pub(crate) fn ray_sphere(
     let b = 2.0 * p.dot(d);
     let cc = p.norm_squared() - r * r;
     let (t0, t1) = quad_roots(a, b, cc)?;
-    let t = if t0 >= 0.0 { t0 } else if t1 >= 0.0 { 0.0 } else { return None };
+    let t = if t0 >= 0.0 {
+        t0
+    } else if t1 >= 0.0 {
+        0.0
+    } else {
+        return None;
+    };
     if t > t_max {
         return None;
     }
@@ -167,7 +183,13 @@ pub(crate) fn ray_sphere(
 
 /// Ray vs axis-aligned box (local frame). Returns `(t, local normal)`.
 #[inline(always)]
-pub(crate) fn ray_box(o: &[f64; 3], d: &[f64; 3], lo: &[f64; 3], hi: &[f64; 3], t_max: f64) -> Option<(f64, [f64; 3])> {
+pub(crate) fn ray_box(
+    o: &[f64; 3],
+    d: &[f64; 3],
+    lo: &[f64; 3],
+    hi: &[f64; 3],
+    t_max: f64,
+) -> Option<(f64, [f64; 3])> {
     let mut t_near = f64::NEG_INFINITY;
     let mut t_far = f64::INFINITY;
     let mut axis = 0;
@@ -239,21 +261,68 @@ mod tests {
         let (t, n) = ray_cone(&o, &d, 0.0, 0.0, 0.0, 4.0, 2.0, 100.0).unwrap();
         assert!((t - 3.0).abs() < 1e-9);
         assert_eq!(n, Vector3::new(0.0, 0.0, 1.0));
-        assert!(ray_cone(&o, &Vector3::new(1.0, 0.0, 0.0), 0.0, 0.0, 0.0, 4.0, 2.0, 100.0).is_none());
+        assert!(ray_cone(
+            &o,
+            &Vector3::new(1.0, 0.0, 0.0),
+            0.0,
+            0.0,
+            0.0,
+            4.0,
+            2.0,
+            100.0
+        )
+        .is_none());
     }
 
     #[test]
     fn box_and_cylinder_hits() {
-        let (t, n) = ray_box(&[-5.0, 0.0, 0.0], &[1.0, 0.0, 0.0], &[-1.0; 3], &[1.0; 3], 100.0).unwrap();
+        let (t, n) = ray_box(
+            &[-5.0, 0.0, 0.0],
+            &[1.0, 0.0, 0.0],
+            &[-1.0; 3],
+            &[1.0; 3],
+            100.0,
+        )
+        .unwrap();
         assert!((t - 4.0).abs() < 1e-12);
         assert_eq!(n, [-1.0, 0.0, 0.0]);
         let o = Vector3::new(-5.0, 0.0, -1.0);
-        let (t, _) = ray_cylinder(&o, &Vector3::new(1.0, 0.0, 0.0), 0.0, 0.0, 0.5, 0.0, 3.0, 100.0).unwrap();
+        let (t, _) = ray_cylinder(
+            &o,
+            &Vector3::new(1.0, 0.0, 0.0),
+            0.0,
+            0.0,
+            0.5,
+            0.0,
+            3.0,
+            100.0,
+        )
+        .unwrap();
         assert!((t - 4.5).abs() < 1e-9);
         // Above the trunk top: miss.
         let o = Vector3::new(-5.0, 0.0, -4.0);
-        assert!(ray_cylinder(&o, &Vector3::new(1.0, 0.0, 0.0), 0.0, 0.0, 0.5, 0.0, 3.0, 100.0).is_none());
-        let (t, _) = ray_ellipsoid(&Vector3::new(0.0, 0.0, 10.0), &Vector3::new(0.0, 0.0, -1.0), 0.0, 0.0, 0.0, 3.0, 2.0, 100.0).unwrap();
+        assert!(ray_cylinder(
+            &o,
+            &Vector3::new(1.0, 0.0, 0.0),
+            0.0,
+            0.0,
+            0.5,
+            0.0,
+            3.0,
+            100.0
+        )
+        .is_none());
+        let (t, _) = ray_ellipsoid(
+            &Vector3::new(0.0, 0.0, 10.0),
+            &Vector3::new(0.0, 0.0, -1.0),
+            0.0,
+            0.0,
+            0.0,
+            3.0,
+            2.0,
+            100.0,
+        )
+        .unwrap();
         assert!((t - 8.0).abs() < 1e-9);
     }
 }

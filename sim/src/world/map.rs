@@ -32,7 +32,10 @@ struct Canvas {
 impl Canvas {
     /// (north, east) -> pixel (col, row) as floats.
     fn to_px(&self, n: f64, e: f64) -> (f64, f64) {
-        ((e + self.half_m) / self.m_per_px, (self.half_m - n) / self.m_per_px)
+        (
+            (e + self.half_m) / self.m_per_px,
+            (self.half_m - n) / self.m_per_px,
+        )
     }
     fn put(&mut self, c: i64, r: i64, rgb: [u8; 3]) {
         if c >= 0 && r >= 0 && (c as u32) < self.img.width() && (r as u32) < self.img.height() {
@@ -113,9 +116,16 @@ impl Canvas {
 pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
     let px = px.clamp(64, 8192);
     let half = world.config.half_extent_m;
-    let mut cv = Canvas { img: RgbImage::new(px, px), half_m: half, m_per_px: 2.0 * half / px as f64 };
+    let mut cv = Canvas {
+        img: RgbImage::new(px, px),
+        half_m: half,
+        m_per_px: 2.0 * half / px as f64,
+    };
     let light = nalgebra::Vector3::new(0.5, -0.5, -0.7071).normalize(); // from the north-west, up
-    let (hmin, hmax) = (world.terrain.min_h, world.terrain.max_h.max(world.terrain.min_h + 1e-6));
+    let (hmin, hmax) = (
+        world.terrain.min_h,
+        world.terrain.max_h.max(world.terrain.min_h + 1e-6),
+    );
     for r in 0..px {
         for c in 0..px {
             let e = -half + (c as f64 + 0.5) * cv.m_per_px;
@@ -135,7 +145,11 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
         cv.disc(x, y, rad, [150, 148, 142], Some([95, 95, 90]));
     }
     let mut order: Vec<usize> = (0..world.trees.len()).collect();
-    order.sort_by(|&a, &b| world.trees[a].canopy_top_m.total_cmp(&world.trees[b].canopy_top_m));
+    order.sort_by(|&a, &b| {
+        world.trees[a]
+            .canopy_top_m
+            .total_cmp(&world.trees[b].canopy_top_m)
+    });
     for &k in &order {
         let t = &world.trees[k];
         let (x, y) = cv.to_px(t.north_m, t.east_m);
@@ -158,14 +172,21 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
                 let d = (dx * dx + dy * dy).sqrt();
                 if d <= rad {
                     // Lit from the north-west: brighter towards the upper-left.
-                    let lit = 1.0 + 0.35 * (-(dx + dy) / (rad * 1.414 + 1e-9)) - 0.25 * (d / (rad + 1e-9)).powi(2);
+                    let lit = 1.0 + 0.35 * (-(dx + dy) / (rad * 1.414 + 1e-9))
+                        - 0.25 * (d / (rad + 1e-9)).powi(2);
                     let rgb = base.map(|v| (v * lit).clamp(0.0, 255.0) as u8);
                     let edge = if d > rad - 1.0 { [15, 45, 20] } else { rgb };
                     cv.put(cc, rr, edge);
                 }
             }
         }
-        cv.disc(x, y, (t.trunk_radius_m / cv.m_per_px).max(0.7), [90, 60, 35], None);
+        cv.disc(
+            x,
+            y,
+            (t.trunk_radius_m / cv.m_per_px).max(0.7),
+            [90, 60, 35],
+            None,
+        );
     }
     // Truck path and reach ring.
     let pose = world.truck_pose(task, 0.0);
@@ -187,7 +208,12 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
     let ring = world.config.reach_radius_m / cv.m_per_px;
     for k in 0..360 {
         let a = (k as f64).to_radians();
-        cv.blend((tx + ring * a.cos()).floor() as i64, (ty + ring * a.sin()).floor() as i64, [255, 230, 0], 0.9);
+        cv.blend(
+            (tx + ring * a.cos()).floor() as i64,
+            (ty + ring * a.sin()).floor() as i64,
+            [255, 230, 0],
+            0.9,
+        );
     }
     let (ch, sh) = (pose.heading_rad.cos(), pose.heading_rad.sin());
     let ext = 0.5 * TRUCK_LENGTH_M.hypot(TRUCK_WIDTH_M) / cv.m_per_px + 2.0;
@@ -214,14 +240,22 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
     // Starts.
     let dot = (px as f64 / 140.0).max(3.0);
     let scale = ((px as f64) / 420.0).round().max(1.0) as i64;
-    for (set, rgb) in [(world.train_starts(), TRAIN_START_RGB), (world.eval_starts(), EVAL_START_RGB)] {
+    for (set, rgb) in [
+        (world.train_starts(), TRAIN_START_RGB),
+        (world.eval_starts(), EVAL_START_RGB),
+    ] {
         for s in set {
             let (x, y) = cv.to_px(s.north_m, s.east_m);
             let tick = dot * 2.6;
             let (hx, hy) = (s.heading_rad.sin() * tick, -s.heading_rad.cos() * tick);
             cv.line(x, y, x + hx, y + hy, (dot * 0.45).max(1.0), [255, 255, 255]);
             cv.disc(x, y, dot, rgb, Some([0, 0, 0]));
-            cv.label((x + dot + 1.0) as i64, (y - dot - 5.0 * scale as f64) as i64, &s.index.to_string(), scale);
+            cv.label(
+                (x + dot + 1.0) as i64,
+                (y - dot - 5.0 * scale as f64) as i64,
+                &s.index.to_string(),
+                scale,
+            );
         }
     }
     // 20 m scale bar, bottom left.
@@ -229,6 +263,11 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
     let (bx, by) = (10.0, px as f64 - 12.0);
     cv.line(bx, by, bx + bar, by, 3.0, [0, 0, 0]);
     cv.line(bx, by, bx + bar, by, 1.0, [255, 255, 255]);
-    cv.label((bx + bar + 4.0) as i64, (by - 2.5 * scale as f64) as i64, "20", scale);
+    cv.label(
+        (bx + bar + 4.0) as i64,
+        (by - 2.5 * scale as f64) as i64,
+        "20",
+        scale,
+    );
     cv.img
 }

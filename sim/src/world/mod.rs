@@ -205,20 +205,45 @@ impl WorldConfig {
             ("rock_area_m2", &mut self.rock_area_m2, 20.0, 100000.0),
             ("tree_height_min_m", &mut self.tree_height_min_m, 2.0, 40.0),
             ("tree_height_max_m", &mut self.tree_height_max_m, 2.0, 40.0),
-            ("trunk_radius_min_m", &mut self.trunk_radius_min_m, 0.05, 2.0),
-            ("trunk_radius_max_m", &mut self.trunk_radius_max_m, 0.05, 2.0),
+            (
+                "trunk_radius_min_m",
+                &mut self.trunk_radius_min_m,
+                0.05,
+                2.0,
+            ),
+            (
+                "trunk_radius_max_m",
+                &mut self.trunk_radius_max_m,
+                0.05,
+                2.0,
+            ),
             ("conifer_fraction", &mut self.conifer_fraction, 0.0, 1.0),
             ("truck_north_m", &mut self.truck_north_m, -400.0, 400.0),
             ("truck_east_m", &mut self.truck_east_m, -400.0, 400.0),
-            ("truck_heading_deg", &mut self.truck_heading_deg, -360.0, 360.0),
-            ("truck_path_radius_m", &mut self.truck_path_radius_m, 5.0, 50.0),
+            (
+                "truck_heading_deg",
+                &mut self.truck_heading_deg,
+                -360.0,
+                360.0,
+            ),
+            (
+                "truck_path_radius_m",
+                &mut self.truck_path_radius_m,
+                5.0,
+                50.0,
+            ),
             ("truck_speed_mps", &mut self.truck_speed_mps, 0.0, 10.0),
             ("path_clearance_m", &mut self.path_clearance_m, 0.0, 30.0),
             ("start_min_dist_m", &mut self.start_min_dist_m, 5.0, 400.0),
             ("start_max_dist_m", &mut self.start_max_dist_m, 5.0, 400.0),
             ("start_clearance_m", &mut self.start_clearance_m, 0.5, 20.0),
             ("reach_radius_m", &mut self.reach_radius_m, 0.5, 50.0),
-            ("episode_timeout_s", &mut self.episode_timeout_s, 1.0, 3600.0),
+            (
+                "episode_timeout_s",
+                &mut self.episode_timeout_s,
+                1.0,
+                3600.0,
+            ),
             ("vehicle_radius_m", &mut self.vehicle_radius_m, 0.01, 3.0),
             ("sun_azimuth_deg", &mut self.sun_azimuth_deg, -360.0, 360.0),
             ("sun_elevation_deg", &mut self.sun_elevation_deg, 1.0, 90.0),
@@ -231,23 +256,53 @@ impl WorldConfig {
         let mut c = self.clone();
         for (field, v, lo, hi) in c.ranges() {
             if !(v.is_finite() && *v >= lo && *v <= hi) {
-                return Err(WorldConfigError { field, value: *v, lo, hi });
+                return Err(WorldConfigError {
+                    field,
+                    value: *v,
+                    lo,
+                    hi,
+                });
             }
         }
-        let counts = [("train_starts", self.train_starts), ("eval_starts", self.eval_starts)];
+        let counts = [
+            ("train_starts", self.train_starts),
+            ("eval_starts", self.eval_starts),
+        ];
         for (field, n) in counts {
             if !(1..=200).contains(&n) {
-                return Err(WorldConfigError { field, value: n as f64, lo: 1.0, hi: 200.0 });
+                return Err(WorldConfigError {
+                    field,
+                    value: n as f64,
+                    lo: 1.0,
+                    hi: 200.0,
+                });
             }
         }
         let pairs = [
-            ("tree_height_max_m", self.tree_height_min_m, self.tree_height_max_m),
-            ("trunk_radius_max_m", self.trunk_radius_min_m, self.trunk_radius_max_m),
-            ("start_max_dist_m", self.start_min_dist_m, self.start_max_dist_m),
+            (
+                "tree_height_max_m",
+                self.tree_height_min_m,
+                self.tree_height_max_m,
+            ),
+            (
+                "trunk_radius_max_m",
+                self.trunk_radius_min_m,
+                self.trunk_radius_max_m,
+            ),
+            (
+                "start_max_dist_m",
+                self.start_min_dist_m,
+                self.start_max_dist_m,
+            ),
         ];
         for (field, lo, hi) in pairs {
             if hi < lo {
-                return Err(WorldConfigError { field, value: hi, lo, hi: f64::INFINITY });
+                return Err(WorldConfigError {
+                    field,
+                    value: hi,
+                    lo,
+                    hi: f64::INFINITY,
+                });
             }
         }
         Ok(())
@@ -437,11 +492,19 @@ pub(crate) struct TruckFrame {
 
 impl TruckFrame {
     pub fn new(p: &TruckPose) -> TruckFrame {
-        TruckFrame { center: p.center_ned, cos: p.heading_rad.cos(), sin: p.heading_rad.sin() }
+        TruckFrame {
+            center: p.center_ned,
+            cos: p.heading_rad.cos(),
+            sin: p.heading_rad.sin(),
+        }
     }
     #[inline(always)]
     pub fn dir_to_local(&self, v: &Vector3<f64>) -> [f64; 3] {
-        [self.cos * v.x + self.sin * v.y, -self.sin * v.x + self.cos * v.y, v.z]
+        [
+            self.cos * v.x + self.sin * v.y,
+            -self.sin * v.x + self.cos * v.y,
+            v.z,
+        ]
     }
     #[inline(always)]
     pub fn to_local(&self, p: &Vector3<f64>) -> [f64; 3] {
@@ -449,7 +512,11 @@ impl TruckFrame {
     }
     #[inline(always)]
     pub fn dir_to_world(&self, l: &[f64; 3]) -> Vector3<f64> {
-        Vector3::new(self.cos * l[0] - self.sin * l[1], self.sin * l[0] + self.cos * l[1], l[2])
+        Vector3::new(
+            self.cos * l[0] - self.sin * l[1],
+            self.sin * l[0] + self.cos * l[1],
+            l[2],
+        )
     }
 }
 
@@ -513,6 +580,7 @@ pub struct World {
     truck_base_h: f64,
     path_center: (f64, f64),
     max_top_h: f64,
+    min_obstacle_h: f64,
 }
 
 /// Smoothstep value noise on a random lattice (for terrain generation).
@@ -526,7 +594,9 @@ struct Lattice {
 impl Lattice {
     fn new(rng: &mut ChaCha8Rng, x0: f64, extent: f64, spacing: f64) -> Lattice {
         let n = (extent / spacing).ceil() as usize + 2;
-        let v = (0..n * n).map(|_| rng.random::<f64>() * 2.0 - 1.0).collect();
+        let v = (0..n * n)
+            .map(|_| rng.random::<f64>() * 2.0 - 1.0)
+            .collect();
         Lattice { n, spacing, x0, v }
     }
     fn sample(&self, x: f64, y: f64) -> f64 {
@@ -580,10 +650,19 @@ impl World {
         let octaves = [(45.0, 0.50), (18.0, 0.27), (7.0, 0.15), (3.0, 0.08)];
         let lattices: Vec<(Lattice, f64)> = octaves
             .iter()
-            .map(|&(sp, amp)| (Lattice::new(&mut rng, x0 - sp, 2.0 * world_half + 2.0 * sp, sp), amp))
+            .map(|&(sp, amp)| {
+                (
+                    Lattice::new(&mut rng, x0 - sp, 2.0 * world_half + 2.0 * sp, sp),
+                    amp,
+                )
+            })
             .collect();
         let natural = |x: f64, y: f64| -> f64 {
-            cfg.relief_m * lattices.iter().map(|(l, a)| a * l.sample(x, y)).sum::<f64>()
+            cfg.relief_m
+                * lattices
+                    .iter()
+                    .map(|(l, a)| a * l.sample(x, y))
+                    .sum::<f64>()
         };
         let flat_h = natural(path_center.0, path_center.1);
         let flat_r = radius + TRUCK_WIDTH_M + cfg.path_clearance_m;
@@ -611,7 +690,11 @@ impl World {
             for k in 0..count {
                 let mut chosen = None;
                 for attempt in 0..4000 {
-                    let frac = if attempt < 2000 { 0.1 + 0.8 * rng.random::<f64>() } else { rng.random::<f64>() * count as f64 };
+                    let frac = if attempt < 2000 {
+                        0.1 + 0.8 * rng.random::<f64>()
+                    } else {
+                        rng.random::<f64>() * count as f64
+                    };
                     let ang = offset + TAU * (k as f64 + frac) / count as f64;
                     let (d2lo, d2hi) = (cfg.start_min_dist_m.powi(2), cfg.start_max_dist_m.powi(2));
                     let dist = (d2lo + (d2hi - d2lo) * rng.random::<f64>()).sqrt();
@@ -619,17 +702,32 @@ impl World {
                     if x.abs() > lim || y.abs() > lim {
                         continue;
                     }
-                    if ((x - path_center.0).powi(2) + (y - path_center.1).powi(2)).sqrt() < path_excl {
+                    if ((x - path_center.0).powi(2) + (y - path_center.1).powi(2)).sqrt()
+                        < path_excl
+                    {
                         continue;
                     }
-                    let spacing = if attempt < 3000 { 8.0 } else { 2.0 * cfg.start_clearance_m };
+                    let spacing = if attempt < 3000 {
+                        8.0
+                    } else {
+                        2.0 * cfg.start_clearance_m
+                    };
                     if all.iter().any(|&(ax, ay)| (ax - x).hypot(ay - y) < spacing) {
                         continue;
                     }
                     // Moderate slope for take-off.
                     let c = cfg.start_clearance_m;
-                    let hs = [terrain.height(x + c, y), terrain.height(x - c, y), terrain.height(x, y + c), terrain.height(x, y - c)];
-                    let (lo, hi) = hs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+                    let hs = [
+                        terrain.height(x + c, y),
+                        terrain.height(x - c, y),
+                        terrain.height(x, y + c),
+                        terrain.height(x, y - c),
+                    ];
+                    let (lo, hi) = hs
+                        .iter()
+                        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
+                            (l.min(v), h.max(v))
+                        });
                     if hi - lo > 1.2 && attempt < 3500 {
                         continue;
                     }
@@ -643,7 +741,12 @@ impl World {
                     (tn + dist * ang.cos(), te + dist * ang.sin())
                 });
                 all.push((x, y));
-                out.push(StartPoint { index: k, north_m: x, east_m: y, heading_rad: rng.random::<f64>() * TAU });
+                out.push(StartPoint {
+                    index: k,
+                    north_m: x,
+                    east_m: y,
+                    heading_rad: rng.random::<f64>() * TAU,
+                });
             }
             out
         };
@@ -654,9 +757,14 @@ impl World {
         let mut rng = stream_rng(seed, 3);
         let area = (2.0 * world_half).powi(2);
         let target = (area / cfg.tree_area_m2).round() as usize;
-        let path_dist = |x: f64, y: f64| ((x - path_center.0).hypot(y - path_center.1) - radius).abs();
+        let path_dist =
+            |x: f64, y: f64| ((x - path_center.0).hypot(y - path_center.1) - radius).abs();
         let path_keep = 0.5 * TRUCK_WIDTH_M + cfg.path_clearance_m;
-        let start_dist = |x: f64, y: f64| all.iter().map(|&(ax, ay)| (ax - x).hypot(ay - y)).fold(f64::INFINITY, f64::min);
+        let start_dist = |x: f64, y: f64| {
+            all.iter()
+                .map(|&(ax, ay)| (ax - x).hypot(ay - y))
+                .fold(f64::INFINITY, f64::min)
+        };
         let mut trees: Vec<Tree> = Vec::with_capacity(target);
         let mut tries = 0;
         while trees.len() < target && tries < target * 30 {
@@ -664,25 +772,44 @@ impl World {
             let x = x0 + rng.random::<f64>() * 2.0 * world_half;
             let y = x0 + rng.random::<f64>() * 2.0 * world_half;
             let u: f64 = rng.random();
-            let hgt = cfg.tree_height_min_m + (cfg.tree_height_max_m - cfg.tree_height_min_m) * u.powf(0.8);
+            let hgt = cfg.tree_height_min_m
+                + (cfg.tree_height_max_m - cfg.tree_height_min_m) * u.powf(0.8);
             let conifer = rng.random::<f64>() < cfg.conifer_fraction;
-            let size = (hgt - cfg.tree_height_min_m) / (cfg.tree_height_max_m - cfg.tree_height_min_m).max(1e-9);
+            let size = (hgt - cfg.tree_height_min_m)
+                / (cfg.tree_height_max_m - cfg.tree_height_min_m).max(1e-9);
             let trunk_r = cfg.trunk_radius_min_m
-                + (cfg.trunk_radius_max_m - cfg.trunk_radius_min_m) * (0.25 + 0.75 * size) * rng.random_range(0.75..1.0);
+                + (cfg.trunk_radius_max_m - cfg.trunk_radius_min_m)
+                    * (0.25 + 0.75 * size)
+                    * rng.random_range(0.75..1.0);
             let (canopy_r, bottom_frac) = if conifer {
-                (hgt * rng.random_range(0.17..0.24), rng.random_range(0.05..0.22))
+                (
+                    hgt * rng.random_range(0.17..0.24),
+                    rng.random_range(0.05..0.22),
+                )
             } else {
-                (hgt * rng.random_range(0.22..0.30), rng.random_range(0.25..0.45))
+                (
+                    hgt * rng.random_range(0.22..0.30),
+                    rng.random_range(0.25..0.45),
+                )
             };
             let foot = canopy_r.max(trunk_r);
-            if path_dist(x, y) < path_keep + foot || start_dist(x, y) < cfg.start_clearance_m + foot + 0.5 {
+            if path_dist(x, y) < path_keep + foot
+                || start_dist(x, y) < cfg.start_clearance_m + foot + 0.5
+            {
                 continue;
             }
-            if trees.iter().any(|t| (t.north_m - x).hypot(t.east_m - y) < t.trunk_radius_m + trunk_r + 1.8) {
+            if trees
+                .iter()
+                .any(|t| (t.north_m - x).hypot(t.east_m - y) < t.trunk_radius_m + trunk_r + 1.8)
+            {
                 continue;
             }
             let base = terrain.height(x, y);
-            let trunk_h = if conifer { 0.75 * hgt } else { hgt * (bottom_frac + 0.5 * (1.0 - bottom_frac)) };
+            let trunk_h = if conifer {
+                0.75 * hgt
+            } else {
+                hgt * (bottom_frac + 0.5 * (1.0 - bottom_frac))
+            };
             trees.push(Tree {
                 north_m: x,
                 east_m: y,
@@ -692,7 +819,11 @@ impl World {
                 canopy_radius_m: canopy_r,
                 canopy_bottom_m: base + hgt * bottom_frac,
                 canopy_top_m: base + hgt,
-                kind: if conifer { TreeKind::Conifer } else { TreeKind::Broadleaf },
+                kind: if conifer {
+                    TreeKind::Conifer
+                } else {
+                    TreeKind::Broadleaf
+                },
             });
         }
 
@@ -708,17 +839,27 @@ impl World {
             let u: f64 = rng.random();
             let r = 0.3 + 1.3 * u * u;
             let bury = rng.random_range(-0.45..0.15);
-            if path_dist(x, y) < path_keep + r || start_dist(x, y) < cfg.start_clearance_m + r + 0.5 {
+            if path_dist(x, y) < path_keep + r || start_dist(x, y) < cfg.start_clearance_m + r + 0.5
+            {
                 continue;
             }
-            if trees.iter().any(|t| (t.north_m - x).hypot(t.east_m - y) < t.trunk_radius_m + r + 0.3) {
+            if trees
+                .iter()
+                .any(|t| (t.north_m - x).hypot(t.east_m - y) < t.trunk_radius_m + r + 0.3)
+            {
                 continue;
             }
-            if rocks.iter().any(|k| (k.center_ned.x - x).hypot(k.center_ned.y - y) < k.radius_m + r) {
+            if rocks
+                .iter()
+                .any(|k| (k.center_ned.x - x).hypot(k.center_ned.y - y) < k.radius_m + r)
+            {
                 continue;
             }
             let elev = terrain.height(x, y) + bury * r;
-            rocks.push(Rock { center_ned: Vector3::new(x, y, -elev), radius_m: r });
+            rocks.push(Rock {
+                center_ned: Vector3::new(x, y, -elev),
+                radius_m: r,
+            });
         }
 
         // --- obstacle grid ---
@@ -726,7 +867,15 @@ impl World {
         let gcell = 2.0 * world_half / gn as f64;
         let mut lists: Vec<Vec<u32>> = vec![Vec::new(); gn * gn];
         let mut top = vec![f64::NEG_INFINITY; gn * gn];
-        let mut grid = ObstacleGrid { x0, y0: x0, cell_m: gcell, n: gn, start: Vec::new(), items: Vec::new(), top: Vec::new() };
+        let mut grid = ObstacleGrid {
+            x0,
+            y0: x0,
+            cell_m: gcell,
+            n: gn,
+            start: Vec::new(),
+            items: Vec::new(),
+            top: Vec::new(),
+        };
         let mut insert = |id: u32, x: f64, y: f64, r: f64, top_h: f64, grid: &ObstacleGrid| {
             if let Some((i0, i1, j0, j1)) = grid.range(x, y, r) {
                 for i in i0..=i1 {
@@ -743,11 +892,25 @@ impl World {
             }
         };
         for (k, t) in trees.iter().enumerate() {
-            insert(k as u32, t.north_m, t.east_m, t.canopy_radius_m.max(t.trunk_radius_m), t.canopy_top_m, &grid);
+            insert(
+                k as u32,
+                t.north_m,
+                t.east_m,
+                t.canopy_radius_m.max(t.trunk_radius_m),
+                t.canopy_top_m,
+                &grid,
+            );
         }
         let nt = trees.len() as u32;
         for (k, r) in rocks.iter().enumerate() {
-            insert(nt + k as u32, r.center_ned.x, r.center_ned.y, r.radius_m, -r.center_ned.z + r.radius_m, &grid);
+            insert(
+                nt + k as u32,
+                r.center_ned.x,
+                r.center_ned.y,
+                r.radius_m,
+                -r.center_ned.z + r.radius_m,
+                &grid,
+            );
         }
         let mut start = Vec::with_capacity(gn * gn + 1);
         let mut items = Vec::new();
@@ -760,9 +923,28 @@ impl World {
         grid.items = items;
         grid.top = top;
         let max_top_h = grid.top.iter().cloned().fold(terrain.max_h, f64::max);
+        let min_obstacle_h = trees
+            .iter()
+            .map(|t| t.base_height_m - 0.5)
+            .chain(rocks.iter().map(|r| -r.center_ned.z - r.radius_m))
+            .fold(terrain.min_h, f64::min)
+            - 0.01;
 
         let truck_base_h = terrain.height(tn, te);
-        World { seed, config: cfg, trees, rocks, train, eval, terrain, grid, truck_base_h, path_center, max_top_h }
+        World {
+            seed,
+            config: cfg,
+            trees,
+            rocks,
+            train,
+            eval,
+            terrain,
+            grid,
+            truck_base_h,
+            path_center,
+            max_top_h,
+            min_obstacle_h,
+        }
     }
 
     /// Terrain elevation (up-positive, m) at (north, east); the ground is at NED z = -this.
@@ -800,7 +982,10 @@ impl World {
                 let psi = h0 + self.config.truck_speed_mps / r * t;
                 let (c_n, c_e) = self.path_center;
                 // Position = centre - r * right(psi), right(psi) = (-sin, cos).
-                TruckPose { center_ned: Vector3::new(c_n + r * psi.sin(), c_e - r * psi.cos(), -up), heading_rad: psi.rem_euclid(TAU) }
+                TruckPose {
+                    center_ned: Vector3::new(c_n + r * psi.sin(), c_e - r * psi.cos(), -up),
+                    heading_rad: psi.rem_euclid(TAU),
+                }
             }
         }
     }
@@ -822,7 +1007,11 @@ impl World {
 
     /// The start point's position on the ground (NED).
     pub fn start_pose_ned(&self, s: &StartPoint) -> Vector3<f64> {
-        Vector3::new(s.north_m, s.east_m, -self.ground_height_m(s.north_m, s.east_m))
+        Vector3::new(
+            s.north_m,
+            s.east_m,
+            -self.ground_height_m(s.north_m, s.east_m),
+        )
     }
 
     /// Sphere of `radius_m` at `pos` vs trees and rocks.
@@ -855,11 +1044,19 @@ impl World {
     fn truck_hit(&self, p: &Vector3<f64>, r: f64, task: Task, t_s: f64) -> bool {
         let f = TruckFrame::new(&self.truck_pose(task, t_s));
         let l = f.to_local(p);
-        TRUCK_PARTS.iter().any(|(lo, hi)| geom::point_box_dist(&l, lo, hi) < r)
+        TRUCK_PARTS
+            .iter()
+            .any(|(lo, hi)| geom::point_box_dist(&l, lo, hi) < r)
     }
 
     /// Contact of a sphere (`radius_m` at `pos_ned`) with the ground, a tree, a rock or the truck.
-    pub fn collision(&self, pos_ned: &Vector3<f64>, radius_m: f64, task: Task, t_s: f64) -> Option<HitKind> {
+    pub fn collision(
+        &self,
+        pos_ned: &Vector3<f64>,
+        radius_m: f64,
+        task: Task,
+        t_s: f64,
+    ) -> Option<HitKind> {
         if !(pos_ned.iter().all(|v| v.is_finite()) && radius_m.is_finite()) {
             return Some(HitKind::Ground);
         }
@@ -879,7 +1076,13 @@ impl World {
     /// Per-step outcome for a vehicle at `pos_ned` (radius `config.vehicle_radius_m`) at `t_s`.
     /// Order: tree/rock contact, ground contact (ignored while `takeoff_or_landing`), reached
     /// (3-D distance to the truck centre below `reach_radius_m`), truck contact, timeout.
-    pub fn classify(&self, pos_ned: &Vector3<f64>, task: Task, t_s: f64, takeoff_or_landing: bool) -> Option<Outcome> {
+    pub fn classify(
+        &self,
+        pos_ned: &Vector3<f64>,
+        task: Task,
+        t_s: f64,
+        takeoff_or_landing: bool,
+    ) -> Option<Outcome> {
         let r = self.config.vehicle_radius_m;
         if !pos_ned.iter().all(|v| v.is_finite()) {
             return Some(Outcome::Collision(HitKind::Ground));
@@ -905,9 +1108,15 @@ impl World {
     /// Trees and rocks whose footprint comes within `range_m` (horizontally) of `pos_ned`.
     pub fn obstacles_near(&self, pos_ned: &Vector3<f64>, range_m: f64) -> Vec<Obstacle> {
         let mut out = Vec::new();
-        let range = if range_m.is_finite() { range_m.max(0.0) } else { return out };
+        let range = if range_m.is_finite() {
+            range_m.max(0.0)
+        } else {
+            return out;
+        };
         let max_r = 6.0_f64.max(self.config.tree_height_max_m * 0.3);
-        let Some((i0, i1, j0, j1)) = self.grid.range(pos_ned.x, pos_ned.y, range + max_r) else { return out };
+        let Some((i0, i1, j0, j1)) = self.grid.range(pos_ned.x, pos_ned.y, range + max_r) else {
+            return out;
+        };
         let mut seen = std::collections::HashSet::new();
         let nt = self.trees.len() as u32;
         for i in i0..=i1 {
@@ -922,13 +1131,23 @@ impl World {
                         Obstacle {
                             kind: HitKind::Tree,
                             index: id as usize,
-                            center_ned: Vector3::new(t.north_m, t.east_m, -(t.base_height_m + half)),
+                            center_ned: Vector3::new(
+                                t.north_m,
+                                t.east_m,
+                                -(t.base_height_m + half),
+                            ),
                             radius_m: t.canopy_radius_m.max(t.trunk_radius_m),
                             half_height_m: half,
                         }
                     } else {
                         let r = &self.rocks[(id - nt) as usize];
-                        Obstacle { kind: HitKind::Rock, index: (id - nt) as usize, center_ned: r.center_ned, radius_m: r.radius_m, half_height_m: r.radius_m }
+                        Obstacle {
+                            kind: HitKind::Rock,
+                            index: (id - nt) as usize,
+                            center_ned: r.center_ned,
+                            radius_m: r.radius_m,
+                            half_height_m: r.radius_m,
+                        }
                     };
                     let dh = (o.center_ned.x - pos_ned.x).hypot(o.center_ned.y - pos_ned.y);
                     if dh - o.radius_m <= range {
@@ -943,7 +1162,14 @@ impl World {
 
     /// Casts a ray from `origin` along `dir` (any length) up to `max_m`; first hit of ground,
     /// tree, rock or truck.
-    pub fn raycast(&self, origin: &Vector3<f64>, dir: &Vector3<f64>, max_m: f64, task: Task, t_s: f64) -> Option<RayHit> {
+    pub fn raycast(
+        &self,
+        origin: &Vector3<f64>,
+        dir: &Vector3<f64>,
+        max_m: f64,
+        task: Task,
+        t_s: f64,
+    ) -> Option<RayHit> {
         let n = dir.norm();
         if !(n > 1e-12 && n.is_finite() && origin.iter().all(|v| v.is_finite()) && max_m > 0.0) {
             return None;
@@ -951,12 +1177,23 @@ impl World {
         let d = dir / n;
         let truck = TruckFrame::new(&self.truck_pose(task, t_s));
         let h = self.trace(origin, &d, max_m.min(1e6), &truck)?;
-        Some(RayHit { distance_m: h.t, kind: h.kind, point_ned: origin + d * h.t, normal_ned: h.normal })
+        Some(RayHit {
+            distance_m: h.t,
+            kind: h.kind,
+            point_ned: origin + d * h.t,
+            normal_ned: h.normal,
+        })
     }
 
     /// Ray vs truck boxes.
     #[inline]
-    pub(crate) fn trace_truck(&self, o: &Vector3<f64>, d: &Vector3<f64>, t_max: f64, truck: &TruckFrame) -> Option<SurfHit> {
+    pub(crate) fn trace_truck(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        t_max: f64,
+        truck: &TruckFrame,
+    ) -> Option<SurfHit> {
         // Bounding-sphere reject (half diagonal of 7 x 2.5 x 3 is 4.0 m).
         let oc = o - truck.center;
         let b = oc.dot(d);
@@ -975,16 +1212,28 @@ impl World {
                 }
             }
         }
-        best.map(|(t, n, k)| SurfHit { t, kind: HitKind::Truck, id: k, part: 0, normal: truck.dir_to_world(&n) })
+        best.map(|(t, n, k)| SurfHit {
+            t,
+            kind: HitKind::Truck,
+            id: k,
+            part: 0,
+            normal: truck.dir_to_world(&n),
+        })
     }
 
     /// Nearest hit among trees and rocks in `[0, t_max]` (grid DDA).
     #[inline]
-    pub(crate) fn trace_obstacles(&self, o: &Vector3<f64>, d: &Vector3<f64>, t_max: f64) -> Option<SurfHit> {
+    pub(crate) fn trace_obstacles(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        t_max: f64,
+    ) -> Option<SurfHit> {
         let u0 = -o.z;
         let du = -d.z;
         let mut t0 = 0.0;
         let mut t1 = t_max;
+        let lo = self.min_obstacle_h;
         if u0 > self.max_top_h {
             if du >= 0.0 {
                 return None;
@@ -993,48 +1242,104 @@ impl World {
         } else if du > 0.0 {
             t1 = t1.min((self.max_top_h - u0) / du);
         }
+        // Nothing lies below the lowest obstacle bottom.
+        if u0 < lo {
+            if du <= 0.0 {
+                return None;
+            }
+            t0 = t0.max((lo - u0) / du);
+        } else if du < 0.0 {
+            t1 = t1.min((u0 - lo) / -du);
+        }
+        if !(t0 < t1) {
+            return None;
+        }
         let mut best: Option<SurfHit> = None;
         let mut best_t = t1;
         let g = &self.grid;
         let nt = self.trees.len() as u32;
-        dda2d(o.x, o.y, d.x, d.y, g.x0, g.y0, g.cell_m, g.n, g.n, t0, t1, |i, j, ta, tb| {
-            let k = i * g.n + j;
-            let umin = (u0 + du * ta).min(u0 + du * tb);
-            if umin <= g.top[k] {
-                for &id in g.cell(i, j) {
-                    if id < nt {
-                        if let Some(h) = ray_tree(&self.trees[id as usize], o, d, best_t) {
-                            best_t = h.0;
-                            best = Some(SurfHit { t: h.0, kind: HitKind::Tree, id, part: h.2, normal: h.1 });
+        // Mailbox of recently tested ids: an obstacle spans several cells along a ray.
+        let mut recent = [u32::MAX; 8];
+        let mut slot = 0;
+        dda2d(
+            o.x,
+            o.y,
+            d.x,
+            d.y,
+            g.x0,
+            g.y0,
+            g.cell_m,
+            g.n,
+            g.n,
+            t0,
+            t1,
+            |i, j, ta, tb| {
+                let k = i * g.n + j;
+                let umin = (u0 + du * ta).min(u0 + du * tb);
+                if umin <= g.top[k] {
+                    for &id in g.cell(i, j) {
+                        if recent.contains(&id) {
+                            continue;
                         }
-                    } else {
-                        let rk = &self.rocks[(id - nt) as usize];
-                        if let Some((t, n)) = geom::ray_sphere(o, d, &rk.center_ned, rk.radius_m, best_t) {
-                            best_t = t;
-                            best = Some(SurfHit { t, kind: HitKind::Rock, id: id - nt, part: 0, normal: n });
+                        recent[slot] = id;
+                        slot = (slot + 1) & 7;
+                        if id < nt {
+                            if let Some(h) = ray_tree(&self.trees[id as usize], o, d, best_t) {
+                                best_t = h.0;
+                                best = Some(SurfHit {
+                                    t: h.0,
+                                    kind: HitKind::Tree,
+                                    id,
+                                    part: h.2,
+                                    normal: h.1,
+                                });
+                            }
+                        } else {
+                            let rk = &self.rocks[(id - nt) as usize];
+                            if let Some((t, n)) =
+                                geom::ray_sphere(o, d, &rk.center_ned, rk.radius_m, best_t)
+                            {
+                                best_t = t;
+                                best = Some(SurfHit {
+                                    t,
+                                    kind: HitKind::Rock,
+                                    id: id - nt,
+                                    part: 0,
+                                    normal: n,
+                                });
+                            }
                         }
                     }
                 }
-            }
-            best.is_some() && best_t <= tb
-        });
+                best.is_some() && best_t <= tb
+            },
+        );
         best
     }
 
-    /// Full trace: ground, then trees/rocks before the ground hit, then the truck.
+    /// Full trace: the truck, then trees/rocks before it, then the ground before those.
     #[inline]
-    pub(crate) fn trace(&self, o: &Vector3<f64>, d: &Vector3<f64>, t_max: f64, truck: &TruckFrame) -> Option<SurfHit> {
-        let mut best = self
-            .terrain
-            .raymarch(o, d, t_max)
-            .map(|(t, n)| SurfHit { t, kind: HitKind::Ground, id: 0, part: 0, normal: n });
+    pub(crate) fn trace(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        t_max: f64,
+        truck: &TruckFrame,
+    ) -> Option<SurfHit> {
+        let mut best = self.trace_truck(o, d, t_max, truck);
         let lim = best.map_or(t_max, |b| b.t);
         if let Some(h) = self.trace_obstacles(o, d, lim) {
             best = Some(h);
         }
         let lim = best.map_or(t_max, |b| b.t);
-        if let Some(h) = self.trace_truck(o, d, lim, truck) {
-            best = Some(h);
+        if let Some((t, n)) = self.terrain.raymarch(o, d, lim) {
+            best = Some(SurfHit {
+                t,
+                kind: HitKind::Ground,
+                id: 0,
+                part: 0,
+                normal: n,
+            });
         }
         best
     }
@@ -1045,7 +1350,10 @@ fn tree_sphere(t: &Tree, p: &Vector3<f64>, r: f64) -> bool {
     let u = -p.z;
     let dh = (p.x - t.north_m).hypot(p.y - t.east_m);
     // Trunk.
-    if dh < t.trunk_radius_m + r && u > t.base_height_m - 0.5 - r && u < t.base_height_m + t.trunk_height_m + r {
+    if dh < t.trunk_radius_m + r
+        && u > t.base_height_m - 0.5 - r
+        && u < t.base_height_m + t.trunk_height_m + r
+    {
         return true;
     }
     match t.kind {
@@ -1072,32 +1380,82 @@ fn tree_sphere(t: &Tree, p: &Vector3<f64>, r: f64) -> bool {
 
 /// Ray vs tree: `(t, normal, part)` with part 0 = trunk, 1 = canopy.
 #[inline(always)]
-fn ray_tree(t: &Tree, o: &Vector3<f64>, d: &Vector3<f64>, t_max: f64) -> Option<(f64, Vector3<f64>, u8)> {
-    // Quick reject: horizontal distance from the trunk axis to the ray's horizontal line.
+fn ray_tree(
+    t: &Tree,
+    o: &Vector3<f64>,
+    d: &Vector3<f64>,
+    t_max: f64,
+) -> Option<(f64, Vector3<f64>, u8)> {
+    // Horizontal geometry of the ray relative to the trunk axis: perpendicular distance and the
+    // parameter of closest approach decide which parts can be hit at all.
     let px = t.north_m - o.x;
     let py = t.east_m - o.y;
-    let foot = t.canopy_radius_m.max(t.trunk_radius_m);
     let a = d.x * d.x + d.y * d.y;
-    if a > 1e-12 {
+    let rc2 = t.canopy_radius_m * t.canopy_radius_m;
+    let rt2 = t.trunk_radius_m * t.trunk_radius_m;
+    let (cross2, tc, inv_a) = if a > 1e-12 {
         let cross = px * d.y - py * d.x;
-        if cross * cross > foot * foot * a {
-            return None;
-        }
-    } else if px * px + py * py > foot * foot {
+        let inv_a = 1.0 / a;
+        (cross * cross * inv_a, (px * d.x + py * d.y) * inv_a, inv_a)
+    } else {
+        (px * px + py * py, 0.0, 0.0)
+    };
+    if cross2 > rc2 && cross2 > rt2 {
         return None;
     }
-    let mut best = geom::ray_cylinder(o, d, t.north_m, t.east_m, t.trunk_radius_m, t.base_height_m - 0.5, t.base_height_m + t.trunk_height_m, t_max)
+    let mut best = None;
+    if cross2 <= rt2 {
+        best = geom::ray_cylinder(
+            o,
+            d,
+            t.north_m,
+            t.east_m,
+            t.trunk_radius_m,
+            t.base_height_m - 0.5,
+            t.base_height_m + t.trunk_height_m,
+            t_max,
+        )
         .map(|(tt, n)| (tt, n, 0u8));
-    let lim = best.map_or(t_max, |b| b.0);
-    let canopy = match t.kind {
-        TreeKind::Conifer => geom::ray_cone(o, d, t.north_m, t.east_m, t.canopy_bottom_m, t.canopy_top_m, t.canopy_radius_m, lim),
-        TreeKind::Broadleaf => {
-            let rv = 0.5 * (t.canopy_top_m - t.canopy_bottom_m);
-            geom::ray_ellipsoid(o, d, t.north_m, t.east_m, t.canopy_bottom_m + rv, t.canopy_radius_m, rv, lim)
+    }
+    if cross2 <= rc2 {
+        // Elevation range of the ray while inside the canopy's vertical cylinder.
+        if a > 1e-12 {
+            let hl = ((rc2 - cross2) * inv_a).sqrt();
+            let u_a = -o.z - d.z * (tc - hl);
+            let u_b = -o.z - d.z * (tc + hl);
+            if u_a.max(u_b) < t.canopy_bottom_m || u_a.min(u_b) > t.canopy_top_m || tc + hl < 0.0 {
+                return best;
+            }
         }
-    };
-    if let Some((tt, n)) = canopy {
-        best = Some((tt, n, 1));
+        let lim = best.map_or(t_max, |b: (f64, Vector3<f64>, u8)| b.0);
+        let canopy = match t.kind {
+            TreeKind::Conifer => geom::ray_cone(
+                o,
+                d,
+                t.north_m,
+                t.east_m,
+                t.canopy_bottom_m,
+                t.canopy_top_m,
+                t.canopy_radius_m,
+                lim,
+            ),
+            TreeKind::Broadleaf => {
+                let rv = 0.5 * (t.canopy_top_m - t.canopy_bottom_m);
+                geom::ray_ellipsoid(
+                    o,
+                    d,
+                    t.north_m,
+                    t.east_m,
+                    t.canopy_bottom_m + rv,
+                    t.canopy_radius_m,
+                    rv,
+                    lim,
+                )
+            }
+        };
+        if let Some((tt, n)) = canopy {
+            best = Some((tt, n, 1));
+        }
     }
     best
 }

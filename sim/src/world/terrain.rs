@@ -4,7 +4,7 @@
 use nalgebra::Vector3;
 
 /// Cells per side of one coarse block of the max-height pyramid.
-const BLOCK: usize = 8;
+const BLOCK: usize = 4;
 
 /// Bilinear heightfield over a square `[x0, x0 + n*cell] x [y0, y0 + n*cell]` (x north, y east).
 /// Elevations are up-positive metres. Outside the grid the edge values continue.
@@ -75,8 +75,8 @@ pub(crate) fn dda2d(
     let inv = 1.0 / cell;
     let px = ox + dx * t0;
     let py = oy + dy * t0;
-    let mut ix = (((px - x0) * inv).floor() as isize).clamp(0, nx as isize - 1);
-    let mut iy = (((py - y0) * inv).floor() as isize).clamp(0, ny as isize - 1);
+    let mut ix = (((px - x0) * inv) as isize).clamp(0, nx as isize - 1);
+    let mut iy = (((py - y0) * inv) as isize).clamp(0, ny as isize - 1);
     let (step_x, mut tnx, dtx) = if dx > 1e-12 {
         (1, (x0 + (ix + 1) as f64 * cell - ox) / dx, cell / dx)
     } else if dx < -1e-12 {
@@ -168,8 +168,8 @@ impl Terrain {
         let n = self.n as f64;
         let gx = ((x - self.x0) * self.inv_cell).clamp(0.0, n);
         let gy = ((y - self.y0) * self.inv_cell).clamp(0.0, n);
-        let i = (gx.floor() as usize).min(self.n - 1);
-        let j = (gy.floor() as usize).min(self.n - 1);
+        let i = (gx as usize).min(self.n - 1);
+        let j = (gy as usize).min(self.n - 1);
         (i, j, gx - i as f64, gy - j as f64)
     }
 
@@ -208,7 +208,12 @@ impl Terrain {
 
     /// First intersection of the ray `o + d t` (NED, `d` need not be unit) with the terrain for
     /// `t` in `[0, t_max]`: returns `(t, normal_ned)`.
-    pub fn raymarch(&self, o: &Vector3<f64>, d: &Vector3<f64>, t_max: f64) -> Option<(f64, Vector3<f64>)> {
+    pub fn raymarch(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        t_max: f64,
+    ) -> Option<(f64, Vector3<f64>)> {
         let u0 = -o.z;
         let du = -d.z;
         let mut t0 = 0.0;
@@ -227,42 +232,78 @@ impl Terrain {
         let bcell = self.cell_m * BLOCK as f64;
         let mut best: Option<(f64, usize, usize)> = None;
         let n = self.n;
-        dda2d(o.x, o.y, d.x, d.y, self.x0, self.y0, bcell, self.nb, self.nb, t0, t1, |bx, by, ta, tb| {
-            let umin = (u0 + du * ta).min(u0 + du * tb);
-            if umin > self.block_max[bx * self.nb + by] {
-                return false;
-            }
-            let cx0 = bx * BLOCK;
-            let cy0 = by * BLOCK;
-            let nbx = BLOCK.min(n - cx0);
-            let nby = BLOCK.min(n - cy0);
-            let sx0 = self.x0 + cx0 as f64 * self.cell_m;
-            let sy0 = self.y0 + cy0 as f64 * self.cell_m;
-            // Widen the sub-walk a hair so boundary rounding never drops a cell.
-            dda2d(o.x, o.y, d.x, d.y, sx0, sy0, self.cell_m, nbx, nby, ta - 1e-9, tb + 1e-9, |cx, cy, ca, cb| {
-                let i = cx0 + cx;
-                let j = cy0 + cy;
-                let umin = (u0 + du * ca).min(u0 + du * cb);
-                if umin > self.cell_max[i * n + j] {
+        dda2d(
+            o.x,
+            o.y,
+            d.x,
+            d.y,
+            self.x0,
+            self.y0,
+            bcell,
+            self.nb,
+            self.nb,
+            t0,
+            t1,
+            |bx, by, ta, tb| {
+                let umin = (u0 + du * ta).min(u0 + du * tb);
+                if umin > self.block_max[bx * self.nb + by] {
                     return false;
                 }
-                if let Some(t) = self.cell_hit(i, j, o, d, ca.max(0.0), cb) {
-                    best = Some((t, i, j));
-                    return true;
-                }
-                false
-            })
-        });
+                let cx0 = bx * BLOCK;
+                let cy0 = by * BLOCK;
+                let nbx = BLOCK.min(n - cx0);
+                let nby = BLOCK.min(n - cy0);
+                let sx0 = self.x0 + cx0 as f64 * self.cell_m;
+                let sy0 = self.y0 + cy0 as f64 * self.cell_m;
+                // Widen the sub-walk a hair so boundary rounding never drops a cell.
+                dda2d(
+                    o.x,
+                    o.y,
+                    d.x,
+                    d.y,
+                    sx0,
+                    sy0,
+                    self.cell_m,
+                    nbx,
+                    nby,
+                    ta - 1e-9,
+                    tb + 1e-9,
+                    |cx, cy, ca, cb| {
+                        let i = cx0 + cx;
+                        let j = cy0 + cy;
+                        let umin = (u0 + du * ca).min(u0 + du * cb);
+                        if umin > self.cell_max[i * n + j] {
+                            return false;
+                        }
+                        if let Some(t) = self.cell_hit(i, j, o, d, ca.max(0.0), cb) {
+                            best = Some((t, i, j));
+                            return true;
+                        }
+                        false
+                    },
+                )
+            },
+        );
         best.map(|(t, i, j)| {
-            let s = ((o.x + d.x * t - (self.x0 + i as f64 * self.cell_m)) * self.inv_cell).clamp(0.0, 1.0);
-            let r = ((o.y + d.y * t - (self.y0 + j as f64 * self.cell_m)) * self.inv_cell).clamp(0.0, 1.0);
+            let s = ((o.x + d.x * t - (self.x0 + i as f64 * self.cell_m)) * self.inv_cell)
+                .clamp(0.0, 1.0);
+            let r = ((o.y + d.y * t - (self.y0 + j as f64 * self.cell_m)) * self.inv_cell)
+                .clamp(0.0, 1.0);
             (t, self.cell_normal(i, j, s, r))
         })
     }
 
     /// Exact ray / bilinear-patch intersection in cell (i, j) for t in [ca, cb].
     #[inline(always)]
-    fn cell_hit(&self, i: usize, j: usize, o: &Vector3<f64>, d: &Vector3<f64>, ca: f64, cb: f64) -> Option<f64> {
+    fn cell_hit(
+        &self,
+        i: usize,
+        j: usize,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        ca: f64,
+        cb: f64,
+    ) -> Option<f64> {
         let h00 = self.node(i, j);
         let h10 = self.node(i + 1, j);
         let h01 = self.node(i, j + 1);

@@ -14,11 +14,17 @@ fn generation_is_deterministic_and_seed_dependent() {
     assert_eq!(a.rocks, b.rocks);
     assert_eq!(a.train_starts(), b.train_starts());
     assert_eq!(a.eval_starts(), b.eval_starts());
-    assert_eq!(a.ground_height_m(12.3, -40.1), b.ground_height_m(12.3, -40.1));
+    assert_eq!(
+        a.ground_height_m(12.3, -40.1),
+        b.ground_height_m(12.3, -40.1)
+    );
     let c = World::generate(8);
     assert_ne!(a.trees, c.trees);
     assert_ne!(a.train_starts(), c.train_starts());
-    assert_ne!(a.ground_height_m(12.3, -40.1), c.ground_height_m(12.3, -40.1));
+    assert_ne!(
+        a.ground_height_m(12.3, -40.1),
+        c.ground_height_m(12.3, -40.1)
+    );
 }
 
 #[test]
@@ -62,10 +68,23 @@ fn starts_are_clear_distinct_and_in_range() {
         // Column above the start: free of trees/rocks within the clearance radius.
         for k in 0..12 {
             let q = p - Vector3::new(0.0, 0.0, 0.5 + 0.5 * k as f64);
-            assert_eq!(w.static_hit(&q, w.config.start_clearance_m), None, "start {} blocked", s.index);
+            assert_eq!(
+                w.static_hit(&q, w.config.start_clearance_m),
+                None,
+                "start {} blocked",
+                s.index
+            );
         }
-        assert!(w.collision(&(p - Vector3::new(0.0, 0.0, 1.0)), 0.3, Task::Stationary, 0.0).is_none());
-        sectors.insert(((s.east_m - truck.y).atan2(s.north_m - truck.x) / (PI / 2.0)).floor() as i32);
+        assert!(w
+            .collision(
+                &(p - Vector3::new(0.0, 0.0, 1.0)),
+                0.3,
+                Task::Stationary,
+                0.0
+            )
+            .is_none());
+        sectors
+            .insert(((s.east_m - truck.y).atan2(s.north_m - truck.x) / (PI / 2.0)).floor() as i32);
     }
     assert_eq!(sectors.len(), 4, "starts should surround the truck");
     for e in w.eval_starts() {
@@ -82,40 +101,91 @@ fn ground_collision_and_takeoff_exemption() {
     let w = world();
     let s = w.train_starts()[0];
     let p = w.start_pose_ned(&s);
-    assert_eq!(w.collision(&p, 0.3, Task::Stationary, 0.0), Some(HitKind::Ground));
-    assert_eq!(w.classify(&p, Task::Stationary, 0.0, false), Some(Outcome::Collision(HitKind::Ground)));
+    assert_eq!(
+        w.collision(&p, 0.3, Task::Stationary, 0.0),
+        Some(HitKind::Ground)
+    );
+    assert_eq!(
+        w.classify(&p, Task::Stationary, 0.0, false),
+        Some(Outcome::Collision(HitKind::Ground))
+    );
     assert_eq!(w.classify(&p, Task::Stationary, 0.0, true), None);
     let up = p - Vector3::new(0.0, 0.0, 2.0);
     assert_eq!(w.classify(&up, Task::Stationary, 0.0, false), None);
-    assert_eq!(w.collision(&Vector3::new(f64::NAN, 0.0, 0.0), 0.3, Task::Stationary, 0.0), Some(HitKind::Ground));
+    assert_eq!(
+        w.collision(
+            &Vector3::new(f64::NAN, 0.0, 0.0),
+            0.3,
+            Task::Stationary,
+            0.0
+        ),
+        Some(HitKind::Ground)
+    );
 }
 
 #[test]
 fn tree_and_rock_collisions() {
     let w = world();
-    let t = w.trees.iter().find(|t| t.north_m.abs() < 90.0 && t.east_m.abs() < 90.0).unwrap();
+    let t = w
+        .trees
+        .iter()
+        .find(|t| t.north_m.abs() < 90.0 && t.east_m.abs() < 90.0)
+        .unwrap();
     // Against the trunk at 1 m above ground, from the side.
-    let p = Vector3::new(t.north_m + t.trunk_radius_m + 0.2, t.east_m, -(t.base_height_m + 1.0));
-    assert_eq!(w.collision(&p, 0.3, Task::Stationary, 0.0), Some(HitKind::Tree));
-    assert_eq!(w.classify(&p, Task::Stationary, 0.0, false), Some(Outcome::Collision(HitKind::Tree)));
+    let p = Vector3::new(
+        t.north_m + t.trunk_radius_m + 0.2,
+        t.east_m,
+        -(t.base_height_m + 1.0),
+    );
+    assert_eq!(
+        w.collision(&p, 0.3, Task::Stationary, 0.0),
+        Some(HitKind::Tree)
+    );
+    assert_eq!(
+        w.classify(&p, Task::Stationary, 0.0, false),
+        Some(Outcome::Collision(HitKind::Tree))
+    );
     // Inside the canopy, half way up it.
     let mid = 0.5 * (t.canopy_bottom_m + t.canopy_top_m);
     let q = Vector3::new(t.north_m + 0.3 * t.canopy_radius_m, t.east_m, -mid);
-    assert_eq!(w.collision(&q, 0.1, Task::Stationary, 0.0), Some(HitKind::Tree));
+    assert_eq!(
+        w.collision(&q, 0.1, Task::Stationary, 0.0),
+        Some(HitKind::Tree)
+    );
     // Above the tree top: free.
     let q = Vector3::new(t.north_m, t.east_m, -(t.canopy_top_m + 1.0));
-    assert_ne!(w.collision(&q, 0.3, Task::Stationary, 0.0), Some(HitKind::Tree));
+    assert_ne!(
+        w.collision(&q, 0.3, Task::Stationary, 0.0),
+        Some(HitKind::Tree)
+    );
     let r = w
         .rocks
         .iter()
         .find(|r| {
-            let clear = w.trees.iter().all(|t| (t.north_m - r.center_ned.x).hypot(t.east_m - r.center_ned.y) > t.canopy_radius_m + r.radius_m + 1.0);
-            clear && r.radius_m > 0.8 && -r.center_ned.z + r.radius_m > w.ground_height_m(r.center_ned.x, r.center_ned.y) + 0.5
+            let clear = w.trees.iter().all(|t| {
+                (t.north_m - r.center_ned.x).hypot(t.east_m - r.center_ned.y)
+                    > t.canopy_radius_m + r.radius_m + 1.0
+            });
+            clear
+                && r.radius_m > 0.8
+                && -r.center_ned.z + r.radius_m
+                    > w.ground_height_m(r.center_ned.x, r.center_ned.y) + 0.5
         })
         .unwrap();
     let top = r.center_ned - Vector3::new(0.0, 0.0, r.radius_m + 0.1);
-    assert_eq!(w.collision(&top, 0.3, Task::Stationary, 0.0), Some(HitKind::Rock));
-    let ray = w.raycast(&(top - Vector3::new(0.0, 0.0, 5.0)), &Vector3::new(0.0, 0.0, 1.0), 20.0, Task::Stationary, 0.0).unwrap();
+    assert_eq!(
+        w.collision(&top, 0.3, Task::Stationary, 0.0),
+        Some(HitKind::Rock)
+    );
+    let ray = w
+        .raycast(
+            &(top - Vector3::new(0.0, 0.0, 5.0)),
+            &Vector3::new(0.0, 0.0, 1.0),
+            20.0,
+            Task::Stationary,
+            0.0,
+        )
+        .unwrap();
     assert_eq!(ray.kind, HitKind::Rock);
     assert!((ray.distance_m - 5.1).abs() < 1e-6, "{}", ray.distance_m);
 }
@@ -128,24 +198,51 @@ fn truck_collision_and_reach_rules() {
     // Touching the cargo box side: a collision, but within 5 m of the centre -> reached first.
     let right = Vector3::new(-pose.heading_rad.sin(), pose.heading_rad.cos(), 0.0);
     let side = c + right * 1.4;
-    assert_eq!(w.collision(&side, 0.3, Task::Stationary, 0.0), Some(HitKind::Truck));
-    assert_eq!(w.classify(&side, Task::Stationary, 0.0, false), Some(Outcome::Reached));
+    assert_eq!(
+        w.collision(&side, 0.3, Task::Stationary, 0.0),
+        Some(HitKind::Truck)
+    );
+    assert_eq!(
+        w.classify(&side, Task::Stationary, 0.0, false),
+        Some(Outcome::Reached)
+    );
     // 4.9 m out: reached; 5.1 m out: not yet.
-    assert_eq!(w.classify(&(c + right * 4.9), Task::Stationary, 10.0, false), Some(Outcome::Reached));
-    assert_eq!(w.classify(&(c + right * 5.1), Task::Stationary, 10.0, false), None);
+    assert_eq!(
+        w.classify(&(c + right * 4.9), Task::Stationary, 10.0, false),
+        Some(Outcome::Reached)
+    );
+    assert_eq!(
+        w.classify(&(c + right * 5.1), Task::Stationary, 10.0, false),
+        None
+    );
     // Vertical distance counts too (3-D).
-    assert_eq!(w.classify(&(c - Vector3::new(0.0, 0.0, 5.1)), Task::Stationary, 0.0, false), None);
+    assert_eq!(
+        w.classify(
+            &(c - Vector3::new(0.0, 0.0, 5.1)),
+            Task::Stationary,
+            0.0,
+            false
+        ),
+        None
+    );
     // Timeout at 60 s.
     let free = c + right * 8.0 - Vector3::new(0.0, 0.0, 1.0);
     assert_eq!(w.classify(&free, Task::Stationary, 59.9, false), None);
-    assert_eq!(w.classify(&free, Task::Stationary, 60.0, false), Some(Outcome::Timeout));
+    assert_eq!(
+        w.classify(&free, Task::Stationary, 60.0, false),
+        Some(Outcome::Timeout)
+    );
     // A ray from the side hits the truck.
-    let hit = w.raycast(&(c + right * 20.0), &(-right), 50.0, Task::Stationary, 0.0).unwrap();
+    let hit = w
+        .raycast(&(c + right * 20.0), &(-right), 50.0, Task::Stationary, 0.0)
+        .unwrap();
     assert_eq!(hit.kind, HitKind::Truck);
     assert!((hit.distance_m - 18.75).abs() < 1e-6, "{}", hit.distance_m);
     assert!(hit.normal_ned.dot(&right) > 0.99);
     // The roof centre is 1.5 m above the box centre.
-    assert!((w.truck_top_ned(Task::Stationary, 0.0) - (c - Vector3::new(0.0, 0.0, 1.5))).norm() < 1e-12);
+    assert!(
+        (w.truck_top_ned(Task::Stationary, 0.0) - (c - Vector3::new(0.0, 0.0, 1.5))).norm() < 1e-12
+    );
 }
 
 #[test]
@@ -157,7 +254,10 @@ fn moving_truck_path_is_closed_tangent_and_clear() {
     let s0 = w.truck_pose(Task::Stationary, 0.0);
     assert!((p0.center_ned - s0.center_ned).norm() < 1e-9);
     let p1 = w.truck_pose(Task::Moving, lap);
-    assert!((p1.center_ned - p0.center_ned).norm() < 1e-6, "path not closed");
+    assert!(
+        (p1.center_ned - p0.center_ned).norm() < 1e-6,
+        "path not closed"
+    );
     let mut t = 0.0;
     while t < lap {
         let a = w.truck_pose(Task::Moving, t);
@@ -165,7 +265,10 @@ fn moving_truck_path_is_closed_tangent_and_clear() {
         let v = (b.center_ned - a.center_ned) / 0.01;
         assert!((v.norm() - w.config.truck_speed_mps).abs() < 1e-2);
         let fwd = Vector3::new(a.heading_rad.cos(), a.heading_rad.sin(), 0.0);
-        assert!(v.normalize().dot(&fwd) > 0.999, "heading not tangent at t={t}");
+        assert!(
+            v.normalize().dot(&fwd) > 0.999,
+            "heading not tangent at t={t}"
+        );
         // Truck footprint and a margin clear of trees and rocks.
         let f = TruckFrame::new(&a);
         for lx in [-3.5, -1.75, 0.0, 1.75, 3.5] {
@@ -186,7 +289,15 @@ fn raycast_hits_ground_and_trees() {
     let w = world();
     let s = w.train_starts()[3];
     let p = w.start_pose_ned(&s) - Vector3::new(0.0, 0.0, 3.0);
-    let down = w.raycast(&p, &Vector3::new(0.3, 0.0, 1.0), 100.0, Task::Stationary, 0.0).unwrap();
+    let down = w
+        .raycast(
+            &p,
+            &Vector3::new(0.3, 0.0, 1.0),
+            100.0,
+            Task::Stationary,
+            0.0,
+        )
+        .unwrap();
     assert_eq!(down.kind, HitKind::Ground);
     let g = w.ground_height_m(down.point_ned.x, down.point_ned.y);
     assert!((-down.point_ned.z - g).abs() < 1e-6);
@@ -195,15 +306,25 @@ fn raycast_hits_ground_and_trees() {
     let mut trees = 0;
     for k in 0..36 {
         let a = k as f64 * TAU / 36.0;
-        if let Some(h) = w.raycast(&p, &Vector3::new(a.cos(), a.sin(), 0.0), 100.0, Task::Stationary, 0.0) {
+        if let Some(h) = w.raycast(
+            &p,
+            &Vector3::new(a.cos(), a.sin(), 0.0),
+            100.0,
+            Task::Stationary,
+            0.0,
+        ) {
             if h.kind == HitKind::Tree {
                 trees += 1;
-                assert!(w.collision(&h.point_ned, 0.05, Task::Stationary, 0.0) == Some(HitKind::Tree));
+                assert!(
+                    w.collision(&h.point_ned, 0.05, Task::Stationary, 0.0) == Some(HitKind::Tree)
+                );
             }
         }
     }
     assert!(trees > 18, "only {trees}/36 horizontal rays hit trees");
-    assert!(w.raycast(&p, &Vector3::zeros(), 10.0, Task::Stationary, 0.0).is_none());
+    assert!(w
+        .raycast(&p, &Vector3::zeros(), 10.0, Task::Stationary, 0.0)
+        .is_none());
 }
 
 #[test]
@@ -229,7 +350,9 @@ fn obstacles_near_and_task_parsing() {
     let t = &w.trees[10];
     let p = Vector3::new(t.north_m + 2.0, t.east_m, -(t.base_height_m + 2.0));
     let near = w.obstacles_near(&p, 3.0);
-    assert!(near.iter().any(|o| o.kind == HitKind::Tree && o.index == 10));
+    assert!(near
+        .iter()
+        .any(|o| o.kind == HitKind::Tree && o.index == 10));
     for o in &near {
         let dh = (o.center_ned.x - p.x).hypot(o.center_ned.y - p.y);
         assert!(dh - o.radius_m <= 3.0);
@@ -238,18 +361,32 @@ fn obstacles_near_and_task_parsing() {
     assert_eq!("Stationary".parse::<Task>().unwrap(), Task::Stationary);
     assert!("flying".parse::<Task>().is_err());
     assert_eq!(Task::Moving.to_string(), "moving");
-    assert_eq!(Outcome::Collision(HitKind::Rock).to_string(), "collision:rock");
+    assert_eq!(
+        Outcome::Collision(HitKind::Rock).to_string(),
+        "collision:rock"
+    );
 }
 
 #[test]
 fn config_validation() {
     assert!(WorldConfig::default().validate().is_ok());
-    let bad = WorldConfig { tree_area_m2: -1.0, ..WorldConfig::default() };
+    let bad = WorldConfig {
+        tree_area_m2: -1.0,
+        ..WorldConfig::default()
+    };
     assert_eq!(bad.validate().unwrap_err().field, "tree_area_m2");
-    let nan = WorldConfig { relief_m: f64::NAN, ..WorldConfig::default() };
+    let nan = WorldConfig {
+        relief_m: f64::NAN,
+        ..WorldConfig::default()
+    };
     assert!(nan.validate().is_err());
     assert_eq!(nan.sanitized().relief_m, 3.0);
-    let small = WorldConfig { half_extent_m: 60.0, margin_m: 10.0, tree_area_m2: 400.0, ..WorldConfig::default() };
+    let small = WorldConfig {
+        half_extent_m: 60.0,
+        margin_m: 10.0,
+        tree_area_m2: 400.0,
+        ..WorldConfig::default()
+    };
     let w = World::with_config(3, small);
     assert_eq!(w.train_starts().len(), 24);
 }

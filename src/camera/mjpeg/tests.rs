@@ -19,13 +19,22 @@ fn part(seq: u64, t: &str, body: &[u8], with_len: bool) -> Vec<u8> {
 
 fn bodies() -> Vec<Vec<u8>> {
     // Bodies that contain CR/LF, dashes and bytes that look like a boundary prefix.
-    vec![b"\xff\xd8first\r\n--grilfram\xff\xd9".to_vec(), b"second body\r\n\r\n-".to_vec(), vec![0xAB; 3000]]
+    vec![
+        b"\xff\xd8first\r\n--grilfram\xff\xd9".to_vec(),
+        b"second body\r\n\r\n-".to_vec(),
+        vec![0xAB; 3000],
+    ]
 }
 
 fn stream(with_len: bool) -> Vec<u8> {
     let mut s = HEAD.to_vec();
     for (i, b) in bodies().iter().enumerate() {
-        s.extend(part(10 + i as u64, &format!("{}.{:06}", 5 + i, 250_000), b, with_len));
+        s.extend(part(
+            10 + i as u64,
+            &format!("{}.{:06}", 5 + i, 250_000),
+            b,
+            with_len,
+        ));
     }
     s
 }
@@ -98,7 +107,9 @@ fn skips_garbage_between_parts() {
 fn bad_content_length_drops_the_part_only() {
     let b = bodies();
     let mut data = HEAD.to_vec();
-    data.extend_from_slice(b"--grilframe\r\nContent-Type: image/jpeg\r\nContent-Length: lots\r\n\r\nxxxx\r\n");
+    data.extend_from_slice(
+        b"--grilframe\r\nContent-Type: image/jpeg\r\nContent-Length: lots\r\n\r\nxxxx\r\n",
+    );
     data.extend(part(10, "5.250000", &b[0], true));
     let (parts, p) = parse_in_chunks(&data, 9);
     assert_eq!(parts.len(), 1);
@@ -141,9 +152,18 @@ fn http_errors() {
 
 #[test]
 fn boundary_variants() {
-    assert_eq!(boundary_of(b"multipart/x-mixed-replace; boundary=grilframe").unwrap(), b"grilframe");
-    assert_eq!(boundary_of(b"multipart/x-mixed-replace;boundary=\"--myboundary\"").unwrap(), b"myboundary");
-    assert_eq!(boundary_of(b"Multipart/X-Mixed-Replace; charset=x; BOUNDARY=b1").unwrap(), b"b1");
+    assert_eq!(
+        boundary_of(b"multipart/x-mixed-replace; boundary=grilframe").unwrap(),
+        b"grilframe"
+    );
+    assert_eq!(
+        boundary_of(b"multipart/x-mixed-replace;boundary=\"--myboundary\"").unwrap(),
+        b"myboundary"
+    );
+    assert_eq!(
+        boundary_of(b"Multipart/X-Mixed-Replace; charset=x; BOUNDARY=b1").unwrap(),
+        b"b1"
+    );
     assert!(boundary_of(b"image/jpeg").is_none());
     assert!(boundary_of(b"multipart/x-mixed-replace").is_none());
     // A body that uses the declared-with-dashes boundary.
@@ -156,10 +176,22 @@ fn boundary_variants() {
 
 #[test]
 fn urls() {
-    assert_eq!(parse_http_url("http://127.0.0.1:5600/stream").unwrap(), ("127.0.0.1".into(), 5600, "/stream".into()));
-    assert_eq!(parse_http_url("http://cam.local").unwrap(), ("cam.local".into(), 80, "/".into()));
-    assert!(matches!(parse_http_url("rtsp://x/y"), Err(CameraError::Config(_))));
-    assert!(matches!(parse_http_url("http://x:notaport/"), Err(CameraError::Config(_))));
+    assert_eq!(
+        parse_http_url("http://127.0.0.1:5600/stream").unwrap(),
+        ("127.0.0.1".into(), 5600, "/stream".into())
+    );
+    assert_eq!(
+        parse_http_url("http://cam.local").unwrap(),
+        ("cam.local".into(), 80, "/".into())
+    );
+    assert!(matches!(
+        parse_http_url("rtsp://x/y"),
+        Err(CameraError::Config(_))
+    ));
+    assert!(matches!(
+        parse_http_url("http://x:notaport/"),
+        Err(CameraError::Config(_))
+    ));
 }
 
 /// A one-shot server: serves `conns` connections, each with `frames` parts (the second part of
@@ -171,12 +203,18 @@ fn serve(conns: usize, frames: u64) -> (String, std::thread::JoinHandle<()>) {
     let h = std::thread::spawn(move || {
         let mut seq = 0u64;
         for c in 0..conns {
-            let Ok((mut s, _)) = listener.accept() else { return };
+            let Ok((mut s, _)) = listener.accept() else {
+                return;
+            };
             let mut req = [0u8; 1024];
             let _ = s.read(&mut req);
             let _ = s.write_all(HEAD);
             for f in 0..frames {
-                let body: &[u8] = if c == 0 && f == 1 { b"\xff\xd8\xff\xe0 broken jpeg" } else { &good };
+                let body: &[u8] = if c == 0 && f == 1 {
+                    b"\xff\xd8\xff\xe0 broken jpeg"
+                } else {
+                    &good
+                };
                 let _ = s.write_all(&part(seq, &format!("{}.{:06}", seq, 500_000), body, true));
                 seq += 1;
                 std::thread::sleep(Duration::from_millis(5));
@@ -189,7 +227,12 @@ fn serve(conns: usize, frames: u64) -> (String, std::thread::JoinHandle<()>) {
 #[test]
 fn source_reads_frames_skips_bad_jpeg_and_reconnects() {
     let (url, server) = serve(2, 4);
-    let timing = MjpegTiming { read_timeout_s: 0.05, stall_timeout_s: 1.0, backoff_initial_s: 0.02, backoff_max_s: 0.1 };
+    let timing = MjpegTiming {
+        read_timeout_s: 0.05,
+        stall_timeout_s: 1.0,
+        backoff_initial_s: 0.02,
+        backoff_max_s: 0.1,
+    };
     let mut src = MjpegSource::new(&url, 96, 72, 48, 36, timing).unwrap();
     let mut frame = Frame::new(48, 36);
     let mut seqs = Vec::new();
@@ -218,14 +261,22 @@ fn source_reads_frames_skips_bad_jpeg_and_reconnects() {
 #[test]
 fn capture_thread_over_tcp() {
     let (url, server) = serve(1, 3);
-    let timing = MjpegTiming { read_timeout_s: 0.05, stall_timeout_s: 1.0, backoff_initial_s: 0.02, backoff_max_s: 0.05 };
+    let timing = MjpegTiming {
+        read_timeout_s: 0.05,
+        stall_timeout_s: 1.0,
+        backoff_initial_s: 0.02,
+        backoff_max_s: 0.05,
+    };
     let src = MjpegSource::new(&url, 96, 72, 32, 32, timing).unwrap();
     let cap = spawn_capture(Box::new(src), 32, 32).unwrap();
     let mut frame = Frame::new(32, 32);
     let t0 = Instant::now();
     let mut last = None;
     while t0.elapsed() < Duration::from_secs(5) {
-        if cap.latest().wait_newer(&mut frame, Duration::from_millis(100)) {
+        if cap
+            .latest()
+            .wait_newer(&mut frame, Duration::from_millis(100))
+        {
             last = Some(frame.seq);
             if frame.seq == 2 {
                 break;
@@ -250,14 +301,21 @@ fn reads_the_simulator_camera_server() {
     let server = CameraServer::bind("127.0.0.1:0").unwrap();
     let url = format!("http://{}/stream", server.local_addr());
     let jpeg = encode_jpeg(&synthetic_scene(64, 48, 5), 64, 48, 85).unwrap();
-    let timing = MjpegTiming { read_timeout_s: 0.05, ..Default::default() };
+    let timing = MjpegTiming {
+        read_timeout_s: 0.05,
+        ..Default::default()
+    };
     let mut src = MjpegSource::new(&url, 64, 48, 64, 48, timing).unwrap();
     let mut frame = Frame::new(64, 48);
     let t0 = Instant::now();
     let mut got = None;
     let mut k = 0u64;
     while got.is_none() && t0.elapsed() < Duration::from_secs(5) {
-        server.publish(EncodedFrame { seq: k, t_s: 1.25 + k as f64, jpeg: jpeg.clone() });
+        server.publish(EncodedFrame {
+            seq: k,
+            t_s: 1.25 + k as f64,
+            jpeg: jpeg.clone(),
+        });
         k += 1;
         match src.next_frame(&mut frame) {
             Ok(()) => got = Some((frame.seq, frame.capture_time_s)),

@@ -4,7 +4,26 @@ The recipe is configurable (``[quant]`` in the config): per-channel weights or n
 types are quantized, whether depthwise convolutions stay in float, calibration method, and the
 activation/weight integer types. metadata_props of the float model are carried over, with
 ``gril.quantization = int8`` and the recipe recorded in ``gril.quant_config``.
+
+Recipe for the pilot's tract runtime (issue 7, measured in tools/bench_compare.sh):
+
+- QDQ format, uint8 activations (asymmetric), int8 symmetric weights, MinMax calibration on
+  real frames, batch 1.
+- ``Clip`` and ``Relu`` are always added to the quantized op types when ``Conv`` is: onnxruntime
+  then *removes* MobileNetV2's ReLU6 and folds it into the conv's output range (a u8 output with
+  zero point 0 saturates at 0 and at the top of the calibrated range). Without this every conv
+  output is quantized twice (Conv -> Q -> DQ -> Clip -> Q -> DQ), which also cost onnxruntime
+  ~30% at 96x96.
+- ``per_channel = false`` (per-tensor weights) for tract: gril_pilot's int8 rewrite
+  (src/int8) then gets a scalar requantization scale that tract fuses into its int8 matmul
+  epilogue; with per-channel weights tract runs the per-channel rescale, clamp and cast as
+  four separate passes over i32 tensors (slower than float). Accuracy cost: see
+  tools/bench_compare.sh's int8-vs-float error.
+- ``exclude_depthwise = false``: depthwise convolutions are quantized too; the pilot runs them
+  with its own int8 depthwise kernel, which saves the dequantize/quantize of the largest
+  tensors.
 """
+
 
 from __future__ import annotations
 
@@ -19,6 +38,10 @@ from onnxruntime.quantization import CalibrationDataReader
 
 from .config import QuantConfig
 from .export import get_metadata, ort_outputs, set_metadata
+
+#: Activations that onnxruntime's QDQ quantizer removes (folds into the producer's output
+#: range) when they are in the quantized op types.
+REMOVABLE_ACTIVATIONS = ("Clip", "Relu")
 
 
 class QuantError(RuntimeError):
@@ -82,6 +105,15 @@ def depthwise_conv_nodes(model: onnx.ModelProto) -> list[str]:
     return out
 
 
+def op_types_for(qc: QuantConfig) -> list[str]:
+    """The op types handed to quantize_static: the configured ones plus, when convolutions are
+    quantized, the removable activations (so ReLU/ReLU6 fold into the conv's quantized output)."""
+    ops = list(qc.op_types)
+    if "Conv" in ops:
+        ops += [a for a in REMOVABLE_ACTIVATIONS if a not in ops]
+    return ops
+
+
 def quantize_model(float_path: str | Path, out_path: str | Path, calib_frames: np.ndarray,
                    qc: QuantConfig) -> Path:
     """Static QDQ int8 quantization of ``float_path`` into ``out_path``, metadata preserved."""
@@ -106,7 +138,7 @@ def quantize_model(float_path: str | Path, out_path: str | Path, calib_frames: n
             pre = float_path
         exclude = depthwise_conv_nodes(onnx.load(str(pre))) if qc.exclude_depthwise else []
         quantize_static(str(pre), str(out_path), _FrameReader(calib_frames), quant_format=QuantFormat.QDQ,
-                        op_types_to_quantize=list(qc.op_types), per_channel=qc.per_channel,
+                        op_types_to_quantize=op_types_for(qc), per_channel=qc.per_channel,
                         activation_type=qtype[qc.activation_type], weight_type=qtype[qc.weight_type],
                         nodes_to_exclude=exclude, calibrate_method=method)
     qm = onnx.load(str(out_path))

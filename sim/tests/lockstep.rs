@@ -1,0 +1,161 @@
+//! Lockstep episode server over real sockets: a MAVLink client (the mavlink crate) and an MJPEG
+//! client answer every frame with a setpoint stamped with the frame's capture time. The world
+//! must wait for each answer (no guard trips), deliver every frame once the client answers, and
+//! apply each setpoint after the modelled compute latency.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::thread;
+use std::time::Duration;
+
+use gril_sim::episode::EpisodeConfig;
+use gril_sim::server::{EpisodeServer, ServeOptions, ServedEpisode, StartRef};
+use gril_sim::world::{Task, World};
+use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
+use mavlink::{MavConnection, MavHeader};
+
+/// Reads one multipart part; returns (X-Timestamp seconds, X-Frame-Seq, jpeg length).
+fn read_part(r: &mut BufReader<TcpStream>) -> Option<(f64, u64, usize)> {
+    let mut ts = None;
+    let mut seq = None;
+    let mut len = None;
+    let mut line = String::new();
+    loop {
+        line.clear();
+        if r.read_line(&mut line).ok()? == 0 {
+            return None;
+        }
+        let l = line.trim_end();
+        if l.is_empty() {
+            if len.is_some() {
+                break;
+            }
+            continue;
+        }
+        if let Some(v) = l.strip_prefix("X-Timestamp: ") {
+            ts = v.parse().ok();
+        } else if let Some(v) = l.strip_prefix("X-Frame-Seq: ") {
+            seq = v.parse().ok();
+        } else if let Some(v) = l.strip_prefix("Content-Length: ") {
+            len = v.parse().ok();
+        }
+    }
+    let n: usize = len?;
+    let mut body = vec![0u8; n];
+    r.read_exact(&mut body).ok()?;
+    Some((ts?, seq?, n))
+}
+
+fn command(conn: &impl MavConnection<MavMessage>, hdr: MavHeader, cmd: apm::MavCmd, p1: f32, p2: f32) {
+    let msg = MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
+        target_system: 1,
+        target_component: 1,
+        command: cmd,
+        confirmation: 0,
+        param1: p1,
+        param2: p2,
+        param3: 0.0,
+        param4: 0.0,
+        param5: 0.0,
+        param6: 0.0,
+        param7: 0.0,
+    });
+    conn.send(&hdr, &msg).expect("send command");
+}
+
+/// Flies one lockstep episode: climb for `frames` frames, then stop answering.
+fn fly(world: Arc<World>, frames: usize) -> (ServedEpisode, Vec<(u64, f64)>) {
+    let opts = ServeOptions {
+        task: Task::Stationary,
+        start: StartRef::Eval(1),
+        lockstep: true,
+        mavlink_addr: "127.0.0.1:0".into(),
+        camera_addr: "127.0.0.1:0".into(),
+        episode: EpisodeConfig { max_time_s: 8.0, ..EpisodeConfig::default() },
+        linger_s: 0.0,
+        lockstep_guard_s: 5.0,
+        ..ServeOptions::default()
+    };
+    let server = EpisodeServer::bind(world, opts).expect("bind");
+    let mav = server.mavlink_addr();
+    let cam = server.camera_addr();
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let runner = thread::spawn(move || server.run(&stop2));
+
+    let mut conn = mavlink::connect::<MavMessage>(&format!("tcpout:{mav}")).expect("connect");
+    conn.set_protocol_version(mavlink::MavlinkVersion::V2);
+    let hdr = MavHeader { system_id: 1, component_id: 191, sequence: 0 };
+    // Heartbeat from the FC (time runs in real time until commanding starts).
+    loop {
+        if let Ok((_, MavMessage::HEARTBEAT(_))) = conn.recv() {
+            break;
+        }
+    }
+    let mut http = TcpStream::connect(cam).expect("camera");
+    http.write_all(b"GET /stream HTTP/1.1\r\n\r\n").unwrap();
+    http.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut reader = BufReader::new(http);
+
+    command(&conn, hdr, apm::MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 20.0);
+    command(&conn, hdr, apm::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0);
+    // Wait until the heartbeat shows armed.
+    loop {
+        if let Ok((_, MavMessage::HEARTBEAT(h))) = conn.recv() {
+            if h.base_mode.contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED) && h.custom_mode == 20 {
+                break;
+            }
+        }
+    }
+    // Drain the telemetry on a thread so the socket never backs up.
+    let conn = Arc::new(conn);
+    let reader_conn = conn.clone();
+    thread::spawn(move || while reader_conn.recv().is_ok() {});
+
+    let mut stamps = Vec::new();
+    while stamps.len() < frames {
+        let Some((ts, seq, _)) = read_part(&mut reader) else { break };
+        stamps.push((seq, ts));
+        let sp = MavMessage::SET_ATTITUDE_TARGET(apm::SET_ATTITUDE_TARGET_DATA {
+            time_boot_ms: (ts * 1000.0).round() as u32,
+            target_system: 1,
+            target_component: 1,
+            type_mask: apm::AttitudeTargetTypemask::empty(),
+            q: [1.0, 0.0, 0.0, 0.0],
+            body_roll_rate: 0.0,
+            body_pitch_rate: 0.0,
+            body_yaw_rate: 0.0,
+            thrust: 0.8,
+            ..Default::default()
+        });
+        conn.send(&hdr, &sp).expect("send setpoint");
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let served = runner.join().expect("server thread");
+    (served, stamps)
+}
+
+#[test]
+fn lockstep_waits_for_every_answer() {
+    let world = Arc::new(World::generate(7));
+    let (a, stamps) = fly(world, 60);
+    assert_eq!(stamps.len(), 60);
+    // Before the client's first answer time runs in real time and a frame may be superseded;
+    // once it answers, every frame is delivered, one per 1/15 s of simulated time.
+    let tail = &stamps[stamps.len() - 30..];
+    for w in tail.windows(2) {
+        assert_eq!(w[1].0, w[0].0 + 1, "lockstep must deliver every frame: {w:?}");
+        let gap = w[1].1 - w[0].1;
+        assert!((gap - 1.0 / 15.0).abs() < 0.0026, "frame gap {gap}");
+    }
+    assert_eq!(a.stats.guard_trips, 0, "every frame was answered, the guard must not trip");
+    assert!(a.stats.held_setpoints >= 30, "setpoints are held for the compute latency: {}", a.stats.held_setpoints);
+    // Climbing at 1.5 m/s (thrust 0.8) for the answered frames.
+    let z_end = a.report.trajectory.last().unwrap().pos_ned[2];
+    let z_start = a.report.trajectory.first().unwrap().pos_ned[2];
+    assert!(z_start - z_end > 2.0, "vehicle climbed: {z_start} -> {z_end}");
+    // Lockstep runs faster than real time here: 60 frames = 4 s of sim time.
+    println!("lockstep: {} frames, {:.2} s sim in {:.2} s wall", a.stats.frames, a.stats.sim_s, a.stats.wall_s);
+}
