@@ -61,6 +61,18 @@ enum Cmd {
         /// Write the episode report (JSON) here.
         #[arg(long)]
         report: Option<PathBuf>,
+        /// Time limit of the episode, simulated seconds.
+        #[arg(long, default_value_t = 60.0)]
+        max_time_s: f64,
+        /// Fault: stop the camera this long after the vehicle is first commanded, s.
+        #[arg(long)]
+        fault_camera_stop_s: Option<f64>,
+        /// Fault: cut the MAVLink link this long after the vehicle is first commanded, s.
+        #[arg(long)]
+        fault_link_cut_s: Option<f64>,
+        /// Fault: inject this many garbage bytes into the MAVLink stream with every frame.
+        #[arg(long, default_value_t = 0)]
+        fault_garbage_bytes: usize,
     },
     /// Bird's-eye map of the world with the truck and the start points.
     Map {
@@ -117,7 +129,26 @@ fn main() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
     let cli = Cli::parse();
     match cli.cmd {
-        Cmd::Serve { task, start, seed, lockstep, speedup, compute_latency_s, camera_hz, mavlink, camera, repeat, report } => {
+        Cmd::Serve {
+            task,
+            start,
+            seed,
+            lockstep,
+            speedup,
+            compute_latency_s,
+            camera_hz,
+            mavlink,
+            camera,
+            repeat,
+            report,
+            max_time_s,
+            fault_camera_stop_s,
+            fault_link_cut_s,
+            fault_garbage_bytes,
+        } => {
+            if !(max_time_s > 0.0 && max_time_s <= 3600.0) {
+                bail!("--max-time-s {max_time_s}: must be in (0, 3600]");
+            }
             if !(speedup > 0.0 && speedup <= 1000.0) {
                 bail!("--speedup {speedup}: must be in (0, 1000]");
             }
@@ -136,15 +167,23 @@ fn main() -> Result<()> {
                     camera_hz,
                     mavlink_addr: mavlink.clone(),
                     camera_addr: camera.clone(),
+                    episode: gril_sim::episode::EpisodeConfig { max_time_s, ..Default::default() },
+                    faults: gril_sim::server::Faults {
+                        camera_stop_s: fault_camera_stop_s,
+                        link_cut_s: fault_link_cut_s,
+                        garbage_bytes_per_frame: fault_garbage_bytes,
+                    },
                     ..ServeOptions::default()
                 };
                 let server = EpisodeServer::bind(world.clone(), opts)?;
+                use std::io::Write as _;
                 println!(
                     "gril-sim: world seed {seed}, task {task}, start {start}; MAVLink tcp:{} camera http://{}/stream{}",
                     server.mavlink_addr(),
                     server.camera_addr(),
                     if lockstep { " (lockstep)" } else { "" }
                 );
+                let _ = std::io::stdout().flush();
                 let served = server.run(&stop);
                 let r = &served.report;
                 println!(

@@ -116,6 +116,20 @@ pub struct ServeOptions {
     pub linger_s: f64,
     /// Give up when no MAVLink client has connected within this many wall seconds.
     pub client_wait_s: f64,
+    /// Injected faults (tests of the onboard pilot's failsafes).
+    pub faults: Faults,
+}
+
+/// Faults the server can inject, timed from the moment the vehicle is first commanded (armed
+/// in a guided mode). These exercise the companion computer's failsafes over real sockets.
+#[derive(Debug, Clone, Default)]
+pub struct Faults {
+    /// Stop publishing camera frames this long after commanding starts, s.
+    pub camera_stop_s: Option<f64>,
+    /// Cut the MAVLink link (nothing in, nothing out) this long after commanding starts, s.
+    pub link_cut_s: Option<f64>,
+    /// Inject this many garbage bytes into the MAVLink stream at every camera frame.
+    pub garbage_bytes_per_frame: usize,
 }
 
 impl Default for ServeOptions {
@@ -136,6 +150,7 @@ impl Default for ServeOptions {
             episode: EpisodeConfig::default(),
             linger_s: 1.0,
             client_wait_s: 120.0,
+            faults: Faults::default(),
         }
     }
 }
@@ -310,9 +325,11 @@ impl EpisodeServer {
                 break;
             }
             let now_s = ep.t_s();
-            // 1. Incoming MAVLink.
+            let since_cmd = commanded_at_s.map(|t0| now_s - t0);
+            let link_cut = matches!((o.faults.link_cut_s, since_cmd), (Some(c), Some(s)) if s >= c);
+            // 1. Incoming MAVLink (a cut link loses everything).
             while let Some((hdr, msg)) = self.fc.try_recv() {
-                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, hdr, msg, now_s);
+                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, hdr, msg, now_s);
             }
             // 2. Release held setpoints whose time has come.
             while held.front().is_some_and(|(at, _, _)| *at <= now_s + 1e-9) {
@@ -325,7 +342,8 @@ impl EpisodeServer {
             if !commanded(&ep) {
                 answering = false;
             }
-            let gated = o.lockstep && answering && self.camera.stream_clients() > 0;
+            let camera_stopped = matches!((o.faults.camera_stop_s, since_cmd), (Some(c), Some(s)) if s >= c);
+            let gated = o.lockstep && answering && !link_cut && !camera_stopped && self.camera.stream_clients() > 0;
             if gated {
                 if let Some(&frame_ms) = pending.front() {
                     let gate_s = frame_ms as f64 / 1000.0 + o.compute_latency_s;
@@ -334,7 +352,7 @@ impl EpisodeServer {
                         let mut answered = false;
                         while wait0.elapsed().as_secs_f64() < o.lockstep_guard_s && !stop.load(Ordering::Relaxed) {
                             if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(20)) {
-                                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, hdr, msg, now_s);
+                                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, hdr, msg, now_s);
                                 if pending.front() != Some(&frame_ms) {
                                     answered = true;
                                     break;
@@ -360,7 +378,7 @@ impl EpisodeServer {
                 if now_s > target_sim {
                     let ahead_s = (now_s - target_sim) / o.speedup.max(1e-3);
                     if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_secs_f64(ahead_s.min(0.01))) {
-                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, hdr, msg, now_s);
+                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, hdr, msg, now_s);
                     }
                     was_gated = false;
                     continue;
@@ -376,7 +394,15 @@ impl EpisodeServer {
             let t_s = ep.t_s();
 
             // 6. Camera.
-            if t_s + 1e-9 >= next_frame_s {
+            if t_s + 1e-9 >= next_frame_s && camera_stopped {
+                next_frame_s += frame_period_s;
+            } else if t_s + 1e-9 >= next_frame_s {
+                if o.faults.garbage_bytes_per_frame > 0 && !link_cut {
+                    let g: Vec<u8> = (0..o.faults.garbage_bytes_per_frame)
+                        .map(|i| (seq.wrapping_mul(2654435761).wrapping_add(i as u64 * 40503) >> 7) as u8)
+                        .collect();
+                    self.fc.send_raw(&g);
+                }
                 let st = ep.state();
                 self.renderer.render(&st.pos_ned, &st.att, o.task, t_s, &mut rgb);
                 let mut jpeg = Vec::with_capacity(24 * 1024);
@@ -396,7 +422,9 @@ impl EpisodeServer {
 
             // 7. Outgoing.
             for msg in ep.drain_outgoing() {
-                self.fc.send(&msg);
+                if !link_cut {
+                    self.fc.send(&msg);
+                }
             }
 
             // 8. Outcome.
@@ -425,10 +453,14 @@ impl EpisodeServer {
         pending: &mut VecDeque<u32>,
         stats: &mut ServeStats,
         answering: &mut bool,
+        link_cut: bool,
         hdr: MavHeader,
         msg: MavMessage,
         now_s: f64,
     ) {
+        if link_cut {
+            return;
+        }
         if let MavMessage::SET_ATTITUDE_TARGET(sp) = &msg {
             let answered_ms = sp.time_boot_ms;
             if commanded(ep) {

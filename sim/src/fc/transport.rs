@@ -134,7 +134,13 @@ impl FcServer {
         };
         let mut raw = MAVLinkV2MessageRaw::new();
         raw.serialize_message(header, msg);
-        let frame = Arc::new(raw.raw_bytes().to_vec());
+        self.send_raw(raw.raw_bytes());
+    }
+
+    /// Send raw bytes (a frame built elsewhere, or deliberate garbage for fault injection) to
+    /// every connected client.
+    pub fn send_raw(&self, bytes: &[u8]) {
+        let frame = Arc::new(bytes.to_vec());
         let mut clients = match self.shared.clients.lock() {
             Ok(c) => c,
             Err(p) => p.into_inner(),
