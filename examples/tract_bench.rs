@@ -2,12 +2,14 @@
 //!
 //! ```text
 //! target/release/examples/tract_bench MODEL.onnx [--mode plain|int8|both] [--runs 200] [--warmup 20] [--threads 1]
-//!             [--frames FRAMES.npy] [--profile] [--grouped-int8]
+//!             [--frames FRAMES.npy] [--reference FLOAT.onnx] [--profile] [--grouped-int8]
 //! ```
 //!
-//! `plain` = tract-onnx as is (`into_typed().into_optimized()`); `int8` = with
-//! `gril_pilot::int8::rewrite_qdq` applied between the two. `--frames` takes a uint8
-//! [n, H, W, 3] .npy file (input frames; outputs of the modes are compared on them).
+//! `plain` = tract-onnx as is (`into_typed().into_optimized()`); `int8` =
+//! `gril_pilot::int8::optimize` instead of `into_optimized()` (declutter, int8 rewrite, codegen).
+//! tract's int8 matmuls are kept off AMX (`prefer_vnni_over_amx`) unless GRIL_KEEP_AMX is set.
+//! `--frames` takes a uint8 [n, H, W, 3] .npy file (input frames; outputs are compared on them).
+//! `--threads N` uses tract's multithreaded matmul executor.
 //! `--reference FLOAT.onnx` compares every mode's outputs with that (float) model's on the
 //! same frames (`max_abs_diff_vs_ref`, and `ref_std`, the spread of the reference outputs);
 //! without it the first mode is the reference.
@@ -76,15 +78,26 @@ fn read_npy_u8(path: &str) -> Result<(Vec<usize>, Vec<u8>)> {
     let (hlen, off) = if bytes[6] == 1 {
         (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10)
     } else {
-        (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+        (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        )
     };
     let header = std::str::from_utf8(&bytes[off..off + hlen])?;
     if !header.contains("'|u1'") || header.contains("'fortran_order': True") {
         bail!("{path}: expected a C-order uint8 array, header {header}");
     }
-    let shape_s = header.split("'shape': (").nth(1).and_then(|s| s.split(')').next()).context("npy shape")?;
-    let shape: Vec<usize> =
-        shape_s.split(',').map(str::trim).filter(|s| !s.is_empty()).map(|s| s.parse()).collect::<Result<_, _>>()?;
+    let shape_s = header
+        .split("'shape': (")
+        .nth(1)
+        .and_then(|s| s.split(')').next())
+        .context("npy shape")?;
+    let shape: Vec<usize> = shape_s
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse())
+        .collect::<Result<_, _>>()?;
     let data = bytes[off + hlen..].to_vec();
     if data.len() != shape.iter().product::<usize>() {
         bail!("{path}: data length {} does not match shape {shape:?}", data.len());
@@ -118,7 +131,13 @@ fn build(a: &Args, int8: bool) -> Result<Built> {
     let t0 = Instant::now();
     let typed = tract_onnx::onnx().model_for_path(&a.model)?.into_typed()?;
     let (opt, report) = if int8 {
-        let (m, r) = optimize(typed, &RewriteOptions { quantize_grouped: a.grouped, ..Default::default() })?;
+        let (m, r) = optimize(
+            typed,
+            &RewriteOptions {
+                quantize_grouped: a.grouped,
+                ..Default::default()
+            },
+        )?;
         (m, Some(r))
     } else {
         (typed.into_optimized()?, None)
@@ -129,7 +148,12 @@ fn build(a: &Args, int8: bool) -> Result<Built> {
         ro.executor = Some(tract_linalg::multithread::Executor::multithread(a.threads));
     }
     let plan = opt.into_runnable_with_options(&ro)?;
-    Ok(Built { plan, load_ms: t0.elapsed().as_secs_f64() * 1e3, report, census })
+    Ok(Built {
+        plan,
+        load_ms: t0.elapsed().as_secs_f64() * 1e3,
+        report,
+        census,
+    })
 }
 
 fn main() -> Result<()> {
@@ -145,7 +169,13 @@ fn main() -> Result<()> {
     };
     let mut first_outputs: Option<Vec<Vec<Tensor>>> = None;
     if let Some(r) = &a.reference {
-        let ra = Args { model: r.clone(), mode: "plain".into(), frames: a.frames.clone(), reference: None, ..a.clone() };
+        let ra = Args {
+            model: r.clone(),
+            mode: "plain".into(),
+            frames: a.frames.clone(),
+            reference: None,
+            ..a.clone()
+        };
         let b = build(&ra, false)?;
         let frames = load_frames(&ra, &b)?;
         let mut state = b.plan.spawn()?;
@@ -219,7 +249,11 @@ fn main() -> Result<()> {
             }
             let mut v: Vec<_> = by_op.into_iter().collect();
             v.sort_by(|a, b| b.1.partial_cmp(&a.1).unwrap_or(std::cmp::Ordering::Equal));
-            eprintln!("profile ({} runs, {:.3} ms/run in nodes):", a.runs, total * 1e3 / a.runs as f64);
+            eprintln!(
+                "profile ({} runs, {:.3} ms/run in nodes):",
+                a.runs,
+                total * 1e3 / a.runs as f64
+            );
             for (k, t) in &v {
                 eprintln!("  {:>7.3} ms {:>5.1}%  {k}", t * 1e3 / a.runs as f64, 100.0 * t / total);
             }
@@ -228,7 +262,13 @@ fn main() -> Result<()> {
             for (id, t) in nodes.iter().take(12) {
                 let n = model.node(**id);
                 let f = model.outlet_fact(OutletId::new(n.id, 0))?;
-                eprintln!("  {:>7.3} ms  {} {} -> {:?}", **t * 1e3 / a.runs as f64, n.op.name(), n.name, f.shape);
+                eprintln!(
+                    "  {:>7.3} ms  {} {} -> {:?}",
+                    **t * 1e3 / a.runs as f64,
+                    n.op.name(),
+                    n.name,
+                    f.shape
+                );
             }
         }
     }
@@ -251,7 +291,9 @@ fn load_frames(a: &Args, b: &Built) -> Result<Vec<Tensor>> {
         let n: usize = shape.iter().product();
         (0..4u32)
             .map(|s| {
-                let v: Vec<u8> = (0..n as u32).map(|i| (i.wrapping_mul(2654435761).wrapping_add(s * 97) >> 13) as u8).collect();
+                let v: Vec<u8> = (0..n as u32)
+                    .map(|i| (i.wrapping_mul(2654435761).wrapping_add(s * 97) >> 13) as u8)
+                    .collect();
                 Tensor::from_shape(&shape, &v)
             })
             .collect::<TractResult<_>>()?
@@ -266,14 +308,20 @@ fn serde_like_diff(first: &Option<Vec<Vec<Tensor>>>, outs: &[Vec<Tensor>]) -> St
     let mut d = vec![0f32; n_out];
     for (fa, fb) in first.iter().zip(outs) {
         for (k, (ta, tb)) in fa.iter().zip(fb).enumerate() {
-            if let (Ok(a), Ok(b)) = (ta.try_as_plain_ram().and_then(|r| Ok(r.as_slice::<f32>()?.to_vec())), tb.try_as_plain_ram().and_then(|r| Ok(r.as_slice::<f32>()?.to_vec()))) {
+            if let (Ok(a), Ok(b)) = (
+                ta.try_as_plain_ram().and_then(|r| Ok(r.as_slice::<f32>()?.to_vec())),
+                tb.try_as_plain_ram().and_then(|r| Ok(r.as_slice::<f32>()?.to_vec())),
+            ) {
                 for (x, y) in a.iter().zip(b) {
                     d[k] = d[k].max((x - y).abs());
                 }
             }
         }
     }
-    format!("[{}]", d.iter().map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(","))
+    format!(
+        "[{}]",
+        d.iter().map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(",")
+    )
 }
 
 /// Standard deviation over frames of each f32 output element, averaged per output, as JSON.
@@ -283,7 +331,11 @@ fn output_std(outs: &[Vec<Tensor>]) -> String {
     for k in 0..n_out {
         let vals: Vec<Vec<f32>> = outs
             .iter()
-            .filter_map(|o| o[k].try_as_plain_ram().ok().and_then(|r| r.as_slice::<f32>().ok().map(|s| s.to_vec())))
+            .filter_map(|o| {
+                o[k].try_as_plain_ram()
+                    .ok()
+                    .and_then(|r| r.as_slice::<f32>().ok().map(|s| s.to_vec()))
+            })
             .collect();
         if vals.len() < 2 {
             res.push(0.0);
@@ -297,5 +349,8 @@ fn output_std(outs: &[Vec<Tensor>]) -> String {
         }
         res.push(acc / len as f64);
     }
-    format!("[{}]", res.iter().map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(","))
+    format!(
+        "[{}]",
+        res.iter().map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(",")
+    )
 }

@@ -1028,7 +1028,7 @@ pub struct SitlConfig {
     pub task: SitlTask,
     /// Start point: `eval:<n>` (n in [0, 9]) or `train:<n>` (n in [0, 23]). Default `eval:0`.
     pub start: String,
-    /// World and rollout seed. Default 0.
+    /// World and rollout seed. Default 7 (the world of the shipped dataset, models and reports).
     pub seed: u64,
     /// Lockstep: the world waits for each frame's setpoint. Default true.
     pub lockstep: bool,
@@ -1047,7 +1047,7 @@ impl Default for SitlConfig {
         SitlConfig {
             task: SitlTask::Stationary,
             start: "eval:0".into(),
-            seed: 0,
+            seed: 7,
             lockstep: true,
             compute_latency_s: 0.05,
             speedup: 1.0,

@@ -872,6 +872,8 @@ pub struct FlightSummary {
     pub ticks: u64,
     /// New frames processed.
     pub frames: u64,
+    /// Frames received again with the same sequence number and stamp (ignored).
+    pub duplicate_frames: u64,
     /// Inferences run.
     pub inferences: u64,
     /// Inferences that failed (counted as non-finite outputs).
@@ -952,9 +954,10 @@ impl fmt::Display for FlightSummary {
         }
         writeln!(
             f,
-            "  ticks      {} ticks, {} frames, {} inferences ({} failed), {} setpoints posted ({} refused)",
+            "  ticks      {} ticks, {} frames ({} duplicates ignored), {} inferences ({} failed), {} setpoints posted ({} refused)",
             self.ticks,
             self.frames,
+            self.duplicate_frames,
             self.inferences,
             self.inference_errors,
             self.setpoints_posted,
@@ -1138,11 +1141,13 @@ impl Timebase {
         }
     }
 
-    fn frame_age_s(&self, frame: &Frame) -> f64 {
+    /// Age of the newest image: from its capture stamp in lockstep, from its first arrival here
+    /// otherwise (the stamp is on the sender's clock).
+    fn frame_age_s(&self, capture_s: f64, first_rx_mono_s: f64) -> f64 {
         if self.lockstep {
-            (self.now_s() - frame.capture_time_s).max(0.0)
+            (self.now_s() - capture_s).max(0.0)
         } else {
-            (mono_now_s() - frame.received_mono_s).max(0.0)
+            (mono_now_s() - first_rx_mono_s).max(0.0)
         }
     }
 }
@@ -1334,6 +1339,8 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
     );
     let mut n_ticks = 0u64;
     let mut n_frames = 0u64;
+    let mut n_dup = 0u64;
+    let (mut cur_seq, mut cur_capture_s, mut cur_rx_mono_s) = (0u64, f64::NAN, f64::NAN);
     let mut n_infer = 0u64;
     let mut n_infer_err = 0u64;
     let mut n_posted = 0u64;
@@ -1362,7 +1369,7 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
         loop {
             // Wait for the newest frame, at most until this tick's deadline.
             let now = Instant::now();
-            let got = latest.wait_newer(&mut frame, deadline.saturating_duration_since(now));
+            let mut got = latest.wait_newer(&mut frame, deadline.saturating_duration_since(now));
             if !got {
                 // An ended source returns at once: keep the tick rate, do not spin.
                 let left = deadline.saturating_duration_since(Instant::now());
@@ -1373,9 +1380,18 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
             let work0 = Instant::now();
             deadline = work0 + tick_period;
             n_ticks += 1;
+            if got && have_frame && frame.seq == cur_seq && frame.capture_time_s == cur_capture_s {
+                // The same image again (e.g. a camera server resending its last frame to a
+                // reconnecting client): not new, and it must not make a frozen camera look fresh.
+                got = false;
+                n_dup += 1;
+            }
             if got {
                 n_frames += 1;
                 have_frame = true;
+                cur_seq = frame.seq;
+                cur_capture_s = frame.capture_time_s;
+                cur_rx_mono_s = frame.received_mono_s;
                 if timebase.lockstep {
                     if let ClockChoice::Lockstep(sim) = &opts.clock {
                         sim.advance_to_s(frame.capture_time_s);
@@ -1425,7 +1441,7 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
             let map0 = Instant::now();
             let inputs = TickInputs {
                 now_s,
-                frame_age_s: have_frame.then(|| timebase.frame_age_s(&frame)),
+                frame_age_s: have_frame.then(|| timebase.frame_age_s(cur_capture_s, cur_rx_mono_s)),
                 inference,
                 fc_heartbeat_age_s: timebase.heartbeat_age_s(&tel, link_mono),
                 fc_mode: tel.fc_heartbeat_mono_s.map(|_| tel.custom_mode),
@@ -1586,8 +1602,8 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
             // Flight log: one record per tick.
             let record = TickRecord {
                 t_s: now_s,
-                frame_seq: have_frame.then_some(frame.seq),
-                frame_capture_s: have_frame.then_some(frame.capture_time_s),
+                frame_seq: have_frame.then_some(cur_seq),
+                frame_capture_s: have_frame.then_some(cur_capture_s),
                 frame_age_s: inputs.frame_age_s,
                 action: inference.map(|x| x.action),
                 gaze: inference.and_then(|x| x.gaze),
@@ -1662,6 +1678,7 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
         final_state: core.state(),
         ticks: n_ticks,
         frames: n_frames,
+        duplicate_frames: n_dup,
         inferences: n_infer,
         inference_errors: n_infer_err,
         setpoints_posted: n_posted,

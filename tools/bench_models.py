@@ -50,12 +50,33 @@ def main() -> None:
     np.save(out / f"frames_{a.size}.npy", test)
     model = build_model("gril", cfg)
     # BatchNorm recalibration: a few train-mode passes (no grad) so running stats match the frames.
+    for mod in model.modules():
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.reset_running_stats()
+            mod.momentum = None  # cumulative average: the stats of exactly these frames
     model.train()
     with torch.no_grad():
         x = torch.from_numpy(calib).permute(0, 3, 1, 2).float() / 255.0
-        for _ in range(3):
-            model(x)
+        model(x)
     model.eval()
+    # Head calibration: random heads on random features give outputs that barely depend on the
+    # image, which would make the int8-vs-float error meaningless. Whiten the first layer of
+    # each head on the calibration features, so that the outputs move by O(0.1-1) across frames.
+    with torch.no_grad():
+        f = torch.flatten(model.trunk(model.norm(x)), 1)
+        # One scale for all features (per-feature whitening would amplify near-constant
+        # features, i.e. quantization noise, far beyond what a trained head does).
+        mean, std = f.mean(0), f.std(0).mean().clamp(min=1e-6)
+        g = torch.Generator().manual_seed(a.seed + 1)
+        for head in (model.action_head, model.gaze_head):
+            if head is None:
+                continue
+            l1, l2 = head[0], head[3]
+            r = torch.randn(l1.out_features, l1.in_features, generator=g) / l1.in_features ** 0.5
+            l1.weight.copy_(r / std)
+            l1.bias.copy_(-(r / std) @ mean)
+            l2.weight.copy_(torch.randn(l2.out_features, l2.in_features, generator=g) * (2.0 / l2.in_features) ** 0.5)
+            l2.bias.zero_()
     tag = f"gril_{a.width:g}_{a.size}"
     fp = export_onnx(model, "gril", cfg, "bench-random", "0" * 64, out / f"{tag}_fp32.onnx")
     qp = quantize_model(fp, out / f"{tag}_int8.onnx", calib, cfg.quant)

@@ -86,11 +86,21 @@ pub struct Episode {
 
 impl Episode {
     /// A new episode: the flight stack disarmed on the ground at `start`, heading `heading_rad`.
-    pub fn new(world: Arc<World>, task: Task, start: &StartPoint, heading_rad: f64, cfg: EpisodeConfig) -> Self {
+    pub fn new(
+        world: Arc<World>,
+        task: Task,
+        start: &StartPoint,
+        heading_rad: f64,
+        cfg: EpisodeConfig,
+    ) -> Self {
         let pos = world.start_pose_ned(start);
         let ground = world.ground_height_m(pos.x, pos.y);
         let fc = FlightStack::new(cfg.sysid, pos, heading_rad, ground);
-        let hz = if cfg.trajectory_hz.is_finite() && cfg.trajectory_hz > 0.0 { cfg.trajectory_hz } else { 10.0 };
+        let hz = if cfg.trajectory_hz.is_finite() && cfg.trajectory_hz > 0.0 {
+            cfg.trajectory_hz
+        } else {
+            10.0
+        };
         let traj_every = ((PHYSICS_HZ / hz).round() as u64).max(1);
         let mut ep = Episode {
             world,
@@ -116,7 +126,7 @@ impl Episode {
         let s = self.fc.state();
         let truck = self.world.truck_pose(self.task, t).center_ned;
         self.min_truck_dist_m = self.min_truck_dist_m.min((s.pos_ned - truck).norm());
-        if self.steps % self.traj_every == 0 {
+        if self.steps.is_multiple_of(self.traj_every) {
             let (_, _, yaw) = s.att.euler_angles();
             self.trajectory.push(TrajectorySample {
                 t_s: t,
@@ -241,7 +251,8 @@ impl Episode {
         if !p.iter().all(|v| v.is_finite()) {
             return Some(Outcome::Collision(HitKind::Ground));
         }
-        let ground_ok = !self.airborne || (self.cfg.land_mode_ground_ok && self.fc.mode() == mode::LAND);
+        let ground_ok =
+            !self.airborne || (self.cfg.land_mode_ground_ok && self.fc.mode() == mode::LAND);
         let r = self.cfg.collision_radius_m;
         let mut hit = self.world.collision(p, r, self.task, t);
         if hit == Some(HitKind::Ground) && ground_ok {
@@ -253,7 +264,9 @@ impl Episode {
         }
         match hit {
             Some(k @ (HitKind::Tree | HitKind::Rock)) => return Some(Outcome::Collision(k)),
-            Some(HitKind::Ground) if !ground_ok => return Some(Outcome::Collision(HitKind::Ground)),
+            Some(HitKind::Ground) if !ground_ok => {
+                return Some(Outcome::Collision(HitKind::Ground))
+            }
             _ => {}
         }
         if (p - self.world.truck_pose(self.task, t).center_ned).norm() < self.cfg.reach_radius_m {
@@ -262,6 +275,8 @@ impl Episode {
         if hit == Some(HitKind::Truck) {
             return Some(Outcome::Collision(HitKind::Truck));
         }
+        // Written so that a NaN time limit also ends the episode.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(t < self.cfg.max_time_s) {
             return Some(Outcome::Timeout);
         }
@@ -272,12 +287,15 @@ impl Episode {
         self.outcome = Some(o);
         let (sev, text) = match o {
             Outcome::Reached => (MavSeverity::MAV_SEVERITY_INFO, "Target reached".to_string()),
-            Outcome::Collision(k) => (MavSeverity::MAV_SEVERITY_CRITICAL, format!("Collision: {k}")),
+            Outcome::Collision(k) => (
+                MavSeverity::MAV_SEVERITY_CRITICAL,
+                format!("Collision: {k}"),
+            ),
             Outcome::Timeout => (MavSeverity::MAV_SEVERITY_WARNING, "Timeout".to_string()),
         };
         self.fc.statustext(sev, &text);
         // Always keep the final state in the trajectory.
-        if self.steps % self.traj_every != 0 {
+        if !self.steps.is_multiple_of(self.traj_every) {
             let t = self.t_s();
             let s = self.fc.state();
             let (_, _, yaw) = s.att.euler_angles();
@@ -298,7 +316,11 @@ mod tests {
     use mavlink::dialects::ardupilotmega::{MavCmd, COMMAND_LONG_DATA};
 
     fn header() -> MavHeader {
-        MavHeader { system_id: 255, component_id: 190, sequence: 0 }
+        MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence: 0,
+        }
     }
 
     fn world() -> Arc<World> {
@@ -309,7 +331,10 @@ mod tests {
     fn sitting_on_the_pad_is_no_collision_and_times_out() {
         let w = world();
         let start = w.train_starts()[0];
-        let cfg = EpisodeConfig { max_time_s: 2.0, ..Default::default() };
+        let cfg = EpisodeConfig {
+            max_time_s: 2.0,
+            ..Default::default()
+        };
         let mut ep = Episode::new(w, Task::Stationary, &start, 0.3, cfg);
         assert!(ep.state().landed);
         let mut out = None;
@@ -348,22 +373,34 @@ mod tests {
         assert_eq!(ep.flight_stack().mode(), mode::GUIDED_NOGPS);
         assert!(ep.flight_stack().armed());
         let sp = |thrust: f32| {
-            MavMessage::SET_ATTITUDE_TARGET(mavlink::dialects::ardupilotmega::SET_ATTITUDE_TARGET_DATA {
-                q: [1.0, 0.0, 0.0, 0.0],
-                thrust,
-                target_system: 1,
-                target_component: 1,
-                ..mavlink::dialects::ardupilotmega::SET_ATTITUDE_TARGET_DATA::DEFAULT
-            })
+            MavMessage::SET_ATTITUDE_TARGET(
+                mavlink::dialects::ardupilotmega::SET_ATTITUDE_TARGET_DATA {
+                    q: [1.0, 0.0, 0.0, 0.0],
+                    thrust,
+                    target_system: 1,
+                    target_component: 1,
+                    type_mask: mavlink::dialects::ardupilotmega::AttitudeTargetTypemask::empty(),
+                    ..mavlink::dialects::ardupilotmega::SET_ATTITUDE_TARGET_DATA::DEFAULT
+                },
+            )
         };
-        // Climb at full rate for 1.5 s: clears 1 m, no outcome.
-        for i in 0..(1.5 * PHYSICS_HZ) as usize {
+        // Climb at full rate for 3 s: clears 1 m, no outcome.
+        for i in 0..(3.0 * PHYSICS_HZ) as usize {
             if i % 27 == 0 {
                 ep.handle(&header(), &sp(1.0));
             }
             assert_eq!(ep.step_physics(), None);
         }
-        assert!(ep.airborne());
+        assert!(
+            ep.airborne(),
+            "reject {:?} mode {} armed {} agl {}",
+            ep.flight_stack().last_setpoint_reject(),
+            ep.flight_stack().mode(),
+            ep.flight_stack().armed(),
+            -ep.state().pos_ned.z
+                - ep.world()
+                    .ground_height_m(ep.state().pos_ned.x, ep.state().pos_ned.y)
+        );
         // Cut to full descent rate: the ground is now a collision.
         let mut out = None;
         for i in 0..(6.0 * PHYSICS_HZ) as usize {
@@ -378,16 +415,26 @@ mod tests {
         assert_eq!(out, Some(Outcome::Collision(HitKind::Ground)));
         // The same descent in LAND mode is a landing, not a collision.
         let w = world();
-        let mut ep = Episode::new(w, Task::Stationary, &start, 0.0, EpisodeConfig { max_time_s: 12.0, ..Default::default() });
+        let mut ep = Episode::new(
+            w,
+            Task::Stationary,
+            &start,
+            0.0,
+            EpisodeConfig {
+                max_time_s: 12.0,
+                ..Default::default()
+            },
+        );
         for m in crate::expert::ExpertPilot::preflight_messages(1, 1) {
             ep.handle(&header(), &m);
         }
-        for i in 0..(1.5 * PHYSICS_HZ) as usize {
+        for i in 0..(3.0 * PHYSICS_HZ) as usize {
             if i % 27 == 0 {
                 ep.handle(&header(), &sp(1.0));
             }
             ep.step_physics();
         }
+        assert!(ep.airborne());
         let land = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
             param1: 1.0,
             param2: mode::LAND as f32,

@@ -112,7 +112,7 @@ pub struct ServeOptions {
     pub lockstep_guard_s: f64,
     /// Episode rules.
     pub episode: EpisodeConfig,
-    /// Keep serving this long (sim seconds) after the outcome, so the client sees it.
+    /// Keep the sockets open this long (wall seconds) after the outcome, so the client sees it.
     pub linger_s: f64,
     /// Give up when no MAVLink client has connected within this many wall seconds.
     pub client_wait_s: f64,
@@ -148,7 +148,7 @@ impl Default for ServeOptions {
             speedup: 1.0,
             lockstep_guard_s: 2.0,
             episode: EpisodeConfig::default(),
-            linger_s: 1.0,
+            linger_s: 0.5,
             client_wait_s: 120.0,
             faults: Faults::default(),
         }
@@ -315,7 +315,6 @@ impl EpisodeServer {
         let mut held: VecDeque<(f64, MavHeader, MavMessage)> = VecDeque::new();
         let mut pace_wall0 = Instant::now();
         let mut pace_sim0 = ep.t_s();
-        let mut finished_at: Option<f64> = None;
         let mut was_gated = false;
         let mut commanded_at_s: Option<f64> = None;
         let mut answering = false;
@@ -427,14 +426,20 @@ impl EpisodeServer {
                 }
             }
 
-            // 8. Outcome.
-            if finished_at.is_none() && ep.outcome().is_some() {
-                finished_at = Some(t_s);
+            // 8. Outcome: the episode's time stops there.
+            if ep.outcome().is_some() {
+                break;
             }
-            if let Some(t_end) = finished_at {
-                if t_s - t_end >= o.linger_s {
-                    break;
-                }
+        }
+        // Keep the sockets open for `linger_s` of wall time so the client sees the final
+        // STATUSTEXT (and may still command, e.g. LAND, which the frozen world ignores).
+        let linger0 = Instant::now();
+        while ep.outcome().is_some() && linger0.elapsed().as_secs_f64() < o.linger_s && !stop.load(Ordering::Relaxed) {
+            for msg in ep.drain_outgoing() {
+                self.fc.send(&msg);
+            }
+            if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(10)) {
+                ep.handle(&hdr, &msg);
             }
         }
         for msg in ep.drain_outgoing() {

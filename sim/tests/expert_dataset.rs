@@ -1,7 +1,8 @@
 //! Demonstration writer tests: read-back with the reference columns, byte-for-byte determinism,
 //! and (ignored) the full 90-episode dataset with its timing.
 use gril_sim::dataset::{
-    demos_view, read_log, read_manifest, write_demos, DemosOptions, StartSet, ViewOptions, LOG_COLUMNS,
+    demos_view, read_log, read_manifest, write_demos, DemosOptions, StartSet, ViewOptions,
+    LOG_COLUMNS,
 };
 use gril_sim::episode::EpisodeConfig;
 use std::path::{Path, PathBuf};
@@ -13,7 +14,10 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn env<T: std::str::FromStr>(k: &str, d: T) -> T {
-    std::env::var(k).ok().and_then(|s| s.parse().ok()).unwrap_or(d)
+    std::env::var(k)
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(d)
 }
 
 fn files(root: &Path) -> Vec<(String, Vec<u8>)> {
@@ -44,7 +48,10 @@ fn writer_output_reads_back_and_is_deterministic() {
         out_dir: out.to_path_buf(),
         threads: 2,
         // Short episodes keep the test fast; they end in a timeout, so they are failed ones.
-        episode: EpisodeConfig { max_time_s: 2.5, ..Default::default() },
+        episode: EpisodeConfig {
+            max_time_s: 2.5,
+            ..Default::default()
+        },
         progress: false,
         ..Default::default()
     };
@@ -59,7 +66,11 @@ fn writer_output_reads_back_and_is_deterministic() {
     }
     // A different seed gives a different dataset.
     let c = tmp("c");
-    let sc = write_demos(&DemosOptions { seed: 12, ..opts(&c) }).unwrap();
+    let sc = write_demos(&DemosOptions {
+        seed: 12,
+        ..opts(&c)
+    })
+    .unwrap();
     assert_ne!(sc.dataset_id, sa.dataset_id);
 
     // Layout and read-back.
@@ -83,21 +94,38 @@ fn writer_output_reads_back_and_is_deterministic() {
             assert_eq!(r.rgb_addr, format!("rgb/rgb_{i}.png"));
             assert!((r.t_s - i as f64 / 15.0).abs() < 1.0 / 400.0);
             let valid = (0.0..=1.0).contains(&r.gaze_x) && (0.0..=1.0).contains(&r.gaze_y);
-            assert!(valid || (r.gaze_x == -1.0 && r.gaze_y == -1.0), "gaze {:?}", (r.gaze_x, r.gaze_y));
+            assert!(
+                valid || (r.gaze_x == -1.0 && r.gaze_y == -1.0),
+                "gaze {:?}",
+                (r.gaze_x, r.gaze_y)
+            );
             assert!(r.act.iter().all(|v| (-1.0..=1.0).contains(v)));
         }
         // Take-off: the first frames command a climb.
-        assert!(rows[10].act[3] > 0.3, "throttle up during take-off: {:?}", rows[10].act);
+        assert!(
+            rows[10].act[3] > 0.3,
+            "throttle up during take-off: {:?}",
+            rows[10].act
+        );
         let img = image::open(dir.join(&rows[5].rgb_addr)).unwrap();
         assert_eq!((img.width(), img.height()), (224, 224));
-        let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("meta.json")).unwrap()).unwrap();
+        let meta: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("meta.json")).unwrap()).unwrap();
         assert_eq!(meta["world_seed"], 0);
         assert_eq!(meta["success"], false);
         assert!(meta["expert"]["gaze"]["tracker_noise_deg"].is_number());
     }
     // The overlay strip.
     let png = a.join("overlay.png");
-    let picks = demos_view(&a.join(&m.episodes[0].dir), &png, &ViewOptions { n_frames: 3, ..Default::default() }).unwrap();
+    let picks = demos_view(
+        &a.join(&m.episodes[0].dir),
+        &png,
+        &ViewOptions {
+            n_frames: 3,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     assert_eq!(picks.len(), 3);
     let strip = image::open(&png).unwrap();
     assert_eq!((strip.width(), strip.height()), (3 * 448 + 2 * 8, 448));
@@ -136,6 +164,13 @@ fn full_dataset() {
 fn view() {
     let ep = PathBuf::from(env("VIEW_EP", String::new()));
     let out = PathBuf::from(env("VIEW_OUT", "/tmp/overlay.png".to_string()));
-    let picks = demos_view(&ep, &out, &ViewOptions { n_frames: env("VIEW_N", 6), ..Default::default() }).unwrap();
+    let last: usize = env("VIEW_LAST", usize::MAX);
+    let vo = ViewOptions {
+        n_frames: env("VIEW_N", 6),
+        first: env("VIEW_FIRST", 0),
+        last: (last != usize::MAX).then_some(last),
+        ..Default::default()
+    };
+    let picks = demos_view(&ep, &out, &vo).unwrap();
     eprintln!("frames {picks:?} -> {}", out.display());
 }

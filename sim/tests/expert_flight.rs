@@ -31,8 +31,15 @@ fn expert_flies_to_the_truck_with_human_like_gaze() {
     for (k, &si) in starts.iter().enumerate() {
         let start = world.train_starts()[si];
         let heading = (k as f64 * 1.9).rem_euclid(std::f64::consts::TAU);
-        let mut ep = Episode::new(world.clone(), Task::Stationary, &start, heading, EpisodeConfig::default());
-        let mut pilot = ExpertPilot::new(settings.clone(), 100 + k as u64).with_route_map(map.clone());
+        let mut ep = Episode::new(
+            world.clone(),
+            Task::Stationary,
+            &start,
+            heading,
+            EpisodeConfig::default(),
+        );
+        let mut pilot =
+            ExpertPilot::new(settings.clone(), 100 + k as u64).with_route_map(map.clone());
         let mut frames = Vec::new();
         let run = fly_expert(&mut ep, &mut pilot, &renderer, |r| -> Result<(), ()> {
             let p = &r.tick.percept.perception;
@@ -42,13 +49,20 @@ fn expert_flies_to_the_truck_with_human_like_gaze() {
                 in_saccade: r.tick.gaze.in_saccade,
                 blink: r.tick.gaze.blink,
                 gaze: r.tick.gaze.xy,
-                truck_top: if p.truck_visible { p.truck_top_xy } else { None },
+                truck_top: if p.truck_visible {
+                    p.truck_top_xy
+                } else {
+                    None
+                },
                 yaw: r.tick.sticks.yaw_rate,
             });
             Ok(())
         })
         .unwrap();
-        eprintln!("start {si}: {} at {:.1} s, {} frames, path {:.0} m", run.outcome, run.t_s, run.frames, run.path_length_m);
+        eprintln!(
+            "start {si}: {} at {:.1} s, {} frames, path {:.0} m",
+            run.outcome, run.t_s, run.frames, run.path_length_m
+        );
         // The flight really went through the flight stack: it is armed in GUIDED_NOGPS.
         assert_eq!(ep.flight_stack().mode(), gril_sim::fc::mode::GUIDED_NOGPS);
         reached += (run.outcome == Outcome::Reached) as usize;
@@ -57,13 +71,27 @@ fn expert_flies_to_the_truck_with_human_like_gaze() {
     let all: Vec<&Frame> = episodes.iter().flatten().collect();
     let zero = all.iter().filter(|f| f.yaw == 0.0).count();
     let zero_share = zero as f64 / all.len() as f64;
-    eprintln!("expert: reached {reached}/{}; zero-yaw share {zero_share:.3} of {} frames", starts.len(), all.len());
-    assert_eq!(reached, starts.len(), "the expert reaches the truck from every tested start");
-    assert!(zero_share > 0.3, "most steps fly straight (zero yaw): {zero_share:.3}");
+    eprintln!(
+        "expert: reached {reached}/{}; zero-yaw share {zero_share:.3} of {} frames",
+        starts.len(),
+        all.len()
+    );
+    assert_eq!(
+        reached,
+        starts.len(),
+        "the expert reaches the truck from every tested start"
+    );
+    assert!(
+        zero_share > 0.3,
+        "most steps fly straight (zero yaw): {zero_share:.3}"
+    );
 
     // Target fixation: in the final approach with the truck in view, gaze is on the truck's top
     // (within 4 degrees: landing error + drift + 1 degree tracker noise) in most frames.
-    let fin: Vec<&&Frame> = all.iter().filter(|f| f.phase == Phase::Final && f.truck_top.is_some() && !f.blink).collect();
+    let fin: Vec<&&Frame> = all
+        .iter()
+        .filter(|f| f.phase == Phase::Final && f.truck_top.is_some() && !f.blink)
+        .collect();
     let on = fin
         .iter()
         .filter(|f| {
@@ -72,8 +100,15 @@ fn expert_flies_to_the_truck_with_human_like_gaze() {
         })
         .count();
     let share = on as f64 / fin.len().max(1) as f64;
-    eprintln!("final approach: gaze on the truck in {on}/{} frames ({share:.2})", fin.len());
-    assert!(fin.len() > 30, "enough final-approach frames ({})", fin.len());
+    eprintln!(
+        "final approach: gaze on the truck in {on}/{} frames ({share:.2})",
+        fin.len()
+    );
+    assert!(
+        fin.len() > 30,
+        "enough final-approach frames ({})",
+        fin.len()
+    );
     assert!(share > 0.7, "target fixation share {share:.2}");
 
     // Motion leading: a leading fixation's side matches the next yaw the pilot makes (the first
@@ -84,7 +119,11 @@ fn expert_flies_to_the_truck_with_human_like_gaze() {
             if f.pattern != GazePattern::MotionLeading || f.in_saccade || f.blink {
                 continue;
             }
-            let Some(next) = frames[i..frames.len().min(i + 15)].iter().map(|g| g.yaw).find(|&y| y != 0.0) else {
+            let Some(next) = frames[i..frames.len().min(i + 15)]
+                .iter()
+                .map(|g| g.yaw)
+                .find(|&y| y != 0.0)
+            else {
                 continue;
             };
             total += 1;
@@ -92,7 +131,9 @@ fn expert_flies_to_the_truck_with_human_like_gaze() {
         }
     }
     let share = agree as f64 / total.max(1) as f64;
-    eprintln!("motion leading: side matches the upcoming yaw in {agree}/{total} frames ({share:.2})");
+    eprintln!(
+        "motion leading: side matches the upcoming yaw in {agree}/{total} frames ({share:.2})"
+    );
     assert!(total > 30, "enough motion-leading frames ({total})");
     assert!(share > 0.8, "motion-leading sign agreement {share:.2}");
 }

@@ -7,7 +7,10 @@ use gril_sim::world::{Outcome, Task, World};
 use std::sync::Arc;
 
 fn env<T: std::str::FromStr>(k: &str, d: T) -> T {
-    std::env::var(k).ok().and_then(|s| s.parse().ok()).unwrap_or(d)
+    std::env::var(k)
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(d)
 }
 
 #[test]
@@ -28,7 +31,17 @@ fn tune() {
         }
         let start = world.train_starts()[ep % world.train_starts().len()];
         let heading = (ep as f64 * 2.399963).rem_euclid(std::f64::consts::TAU);
-        let mut e = Episode::new(world.clone(), Task::Stationary, &start, heading, EpisodeConfig::default());
+        let task: Task = std::env::var("TASK")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(Task::Stationary);
+        let mut e = Episode::new(
+            world.clone(),
+            task,
+            &start,
+            heading,
+            EpisodeConfig::default(),
+        );
         let mut pilot = ExpertPilot::new(settings.clone(), ep as u64).with_route_map(map.clone());
         let run = fly_expert(&mut e, &mut pilot, &renderer, |r| -> Result<(), ()> {
             if r.t_s > tv || (only.is_some() && r.index % 5 == 0) {
@@ -43,10 +56,19 @@ fn tune() {
         zero += run.zero_yaw_frames;
         frames += run.frames;
         if run.outcome != Outcome::Reached || only.is_some() {
-            eprintln!("ep {ep} start {} heading {:.0} -> {} at {:.1}s", start.index, heading.to_degrees(), run.outcome, run.t_s);
+            eprintln!(
+                "ep {ep} start {} heading {:.0} -> {} at {:.1}s",
+                start.index,
+                heading.to_degrees(),
+                run.outcome,
+                run.t_s
+            );
         }
     }
-    eprintln!("success {ok}/{runs}, zero-yaw share {:.3}, frames {frames}", zero as f64 / frames.max(1) as f64);
+    eprintln!(
+        "success {ok}/{runs}, zero-yaw share {:.3}, frames {frames}",
+        zero as f64 / frames.max(1) as f64
+    );
 }
 
 #[test]
@@ -76,8 +98,24 @@ fn costs() {
     let settings = ExpertSettings::default();
     for i in 0..n {
         let att = nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, i as f64 * 0.05);
-        let _ = gril_sim::expert::perception::perceive(&world, &renderer, &settings.perception, Task::Stationary, 0.0, &p, &nalgebra::Vector3::zeros(), &att, false);
+        let _ = gril_sim::expert::perception::perceive(
+            &world,
+            &renderer,
+            &settings.perception,
+            Task::Stationary,
+            0.0,
+            &p,
+            &nalgebra::Vector3::zeros(),
+            &att,
+            false,
+        );
     }
     let tp = t0.elapsed().as_secs_f64() / n as f64;
-    eprintln!("render {:.2} ms, png {:.2} ms ({} B), perceive {:.3} ms", tr * 1e3, te * 1e3, bytes / n, tp * 1e3);
+    eprintln!(
+        "render {:.2} ms, png {:.2} ms ({} B), perceive {:.3} ms",
+        tr * 1e3,
+        te * 1e3,
+        bytes / n,
+        tp * 1e3
+    );
 }

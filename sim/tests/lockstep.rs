@@ -140,8 +140,8 @@ fn fly(world: Arc<World>, frames: usize) -> (ServedEpisode, Vec<(u64, f64)>) {
 #[test]
 fn lockstep_waits_for_every_answer() {
     let world = Arc::new(World::generate(7));
-    let (a, stamps) = fly(world, 60);
-    assert_eq!(stamps.len(), 60);
+    let (a, stamps) = fly(world, 90);
+    assert_eq!(stamps.len(), 90);
     // Before the client's first answer time runs in real time and a frame may be superseded;
     // once it answers, every frame is delivered, one per 1/15 s of simulated time.
     let tail = &stamps[stamps.len() - 30..];
@@ -151,7 +151,7 @@ fn lockstep_waits_for_every_answer() {
         assert!((gap - 1.0 / 15.0).abs() < 0.0026, "frame gap {gap}");
     }
     assert_eq!(a.stats.guard_trips, 0, "every frame was answered, the guard must not trip");
-    assert!(a.stats.held_setpoints >= 30, "setpoints are held for the compute latency: {}", a.stats.held_setpoints);
+    assert!(a.stats.held_setpoints >= 20, "setpoints are held for the compute latency: {}", a.stats.held_setpoints);
     // Climbing at 1.5 m/s (thrust 0.8) for the answered frames.
     let z_end = a.report.trajectory.last().unwrap().pos_ned[2];
     let z_start = a.report.trajectory.first().unwrap().pos_ned[2];

@@ -149,7 +149,12 @@ impl EvalOp for QDepthWiseChw {
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let x = &inputs[0];
-        ensure!(x.shape() == &*self.input_shape, "GrilQDepthWise: input {:?}, expected {:?}", x.shape(), self.input_shape);
+        ensure!(
+            x.shape() == &*self.input_shape,
+            "GrilQDepthWise: input {:?}, expected {:?}",
+            x.shape(),
+            self.input_shape
+        );
         let mut out = unsafe { Tensor::uninitialized_dt(self.y_dt, &self.output_shape)? };
         let (xdt, ydt) = (x.datum_type().unquantized(), self.y_dt.unquantized());
         let xr = x.try_as_plain_ram()?;

@@ -5,31 +5,39 @@
 //! `QuantizeLinear` (output). tract-onnx 0.23 imports that literally: the convolution runs in f32
 //! and every tensor pays for a quantize and a dequantize pass, so int8 is *slower* than float.
 //!
-//! [`rewrite_qdq`] is a graph pass over the typed (not yet decluttered) model that replaces each
-//! `DequantizeLinear(u8/i8) -> Conv(f32) -> QuantizeLinear(u8/i8)` sandwich by tract-core's
-//! quantized `Conv` (`q_params = Some(u8)`), whose codegen runs the i8 x i8 -> i32 matrix kernels
-//! (AVX-512 VNNI / AMX-INT8 / AVX2 on x86_64, dot-product kernels on arm64). The int8 weights and
-//! i32 bias are recovered exactly from the folded float weights (per output channel:
-//! `scale = max|w| / 127`, `q = round(w / scale)`), and the pass refuses (leaves in float) any
-//! convolution whose weights are not int8 values on that grid, so it cannot silently quantize a
-//! float model. Depthwise convolutions stay in float by default: tract has fast f32 depthwise
-//! kernels but runs int8 depthwise as im2col plus one small matmul per group, which is slower.
+//! [`rewrite_qdq`] is a graph pass over the *decluttered* typed model (tract has then settled
+//! the layout and turned 1x1 convs and Gemms into `EinSum`) that replaces each
+//! `DequantizeLinear(u8/i8) -> Conv/EinSum(f32) [-> bias Add] -> QuantizeLinear(u8/i8)` sandwich:
 //!
-//! How the policy loader uses it (one call instead of `into_optimized`):
+//! - pointwise convs and Gemm heads by one 2-D quantized `EinSum` (i8 x i8 -> i32 matmul with
+//!   the zero-point compensation and requantization fused by tract's codegen when the weight
+//!   scale is per-tensor),
+//! - full convs (the 3x3 stem, the extra 3x3 conv) by tract-core's quantized `Conv`,
+//! - depthwise convs by this crate's int8 kernel [`QDepthWiseChw`] (tract runs a quantized
+//!   depthwise conv as im2col + one matmul per channel: 440 ms at 224x224).
+//!
+//! The int8 weights and i32 bias are recovered exactly from the folded float weights (per
+//! output channel or per tensor: `scale = max|w| / 127`, `q = round(w / scale)`), and the pass
+//! leaves in float any op whose weights are not int8 values on that grid, so it cannot silently
+//! quantize a float model. Outputs match the unrewritten QDQ model to about one quantization
+//! step per layer (tests in `tests.rs`).
+//!
+//! How the policy loader uses it: replace `typed.into_optimized()` with
 //!
 //! ```no_run
 //! # fn main() -> tract_onnx::prelude::TractResult<()> {
-//! use tract_onnx::prelude::*;
-//! let (plan, report) = gril_pilot::int8::load_optimized("models/gril_int8.onnx", &Default::default())?;
+//! # use tract_onnx::prelude::*;
+//! # let typed = TypedModel::default();
+//! gril_pilot::int8::prefer_vnni_over_amx()?; // once, before the first model is loaded
+//! let (typed, report) = gril_pilot::int8::optimize(typed, &Default::default())?;
 //! log::info!("int8: {report}");
-//! let image = Tensor::zero::<u8>(&[1, 96, 96, 3])?;
-//! let outputs = plan.run(tvec!(image.into()))?;
 //! # Ok(()) }
 //! ```
 //!
-//! or, when the loader already holds the typed model (after `into_typed()`, before
-//! `into_optimized()`): `int8::rewrite_qdq(&mut typed, &opts)?;` then `typed.into_optimized()?`.
-//! On a float model both are no-ops (the report says 0 rewritten).
+//! or call [`load_optimized`] for a file. On a float model both are no-ops (0 rewritten).
+//! Measured (tools/bench_compare.sh): on tract 0.23.10 the rewritten int8 model is still not
+//! faster than float on this CPU, so the policy should apply it behind a config switch
+//! (default off) until it is; see the module's report in issue 7.
 
 mod depthwise;
 
@@ -49,8 +57,9 @@ use tract_onnx::tract_core::optim::Optimizer;
 /// Choices of the QDQ rewrite.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RewriteOptions {
-    /// Also rewrite depthwise / grouped convolutions (group > 1) to int8. Off by default: tract's
-    /// f32 depthwise kernel is faster than its int8 grouped im2col path.
+    /// Rewrite grouped convolutions that [`QDepthWiseChw`] does not cover to tract's quantized
+    /// `Conv`. Off by default: tract runs those as im2col plus one matmul per group, far slower
+    /// than its f32 depthwise kernel.
     pub quantize_grouped: bool,
     /// Run depthwise convolutions (group = channels, channel-first layout) with this crate's
     /// int8 kernel ([`QDepthWiseChw`]) instead of f32. On by default.
@@ -62,7 +71,11 @@ pub struct RewriteOptions {
 
 impl Default for RewriteOptions {
     fn default() -> Self {
-        RewriteOptions { quantize_grouped: false, int8_depthwise: true, weight_grid_tolerance: 1e-3 }
+        RewriteOptions {
+            quantize_grouped: false,
+            int8_depthwise: true,
+            weight_grid_tolerance: 1e-3,
+        }
     }
 }
 
@@ -108,10 +121,18 @@ fn dequant_params(node: &TypedNode) -> Option<(f32, i32)> {
 fn quant_params(node: &TypedNode) -> Option<OutQ> {
     let ew = node.op_as::<ElementWiseOp>()?;
     if let Some(q) = ew.0.downcast_ref::<QuantizeLinearU8>() {
-        return Some(OutQ { scale: q.scale.recip(), zero_point: q.zero_point as i32, dt: u8::datum_type() });
+        return Some(OutQ {
+            scale: q.scale.recip(),
+            zero_point: q.zero_point as i32,
+            dt: u8::datum_type(),
+        });
     }
     if let Some(q) = ew.0.downcast_ref::<QuantizeLinearI8>() {
-        return Some(OutQ { scale: q.scale.recip(), zero_point: q.zero_point as i32, dt: i8::datum_type() });
+        return Some(OutQ {
+            scale: q.scale.recip(),
+            zero_point: q.zero_point as i32,
+            dt: i8::datum_type(),
+        });
     }
     None
 }
@@ -119,13 +140,18 @@ fn quant_params(node: &TypedNode) -> Option<OutQ> {
 /// A 1x1, stride 1, dilation 1, unpadded, ungrouped conv on a batch of one (any data format).
 fn pointwise(conv: &Conv, x_shape: &[usize]) -> bool {
     let ps = &conv.pool_spec;
-    let Ok(shape) = ps.data_format.shape(x_shape.iter().copied().collect::<TVec<usize>>()) else { return false };
+    let Ok(shape) = ps.data_format.shape(x_shape.iter().copied().collect::<TVec<usize>>()) else {
+        return false;
+    };
     shape.n().is_none_or(|n| *n == 1)
         && conv.group == 1
         && ps.kernel_shape.iter().all(|&k| k == 1)
         && ps.strides().iter().all(|&s| s == 1)
         && ps.dilations().iter().all(|&d| d == 1)
-        && ps.computed_padding(shape.hw_dims()).iter().all(|p| p.pad_before == 0 && p.pad_after == 0)
+        && ps
+            .computed_padding(shape.hw_dims())
+            .iter()
+            .all(|p| p.pad_before == 0 && p.pad_after == 0)
 }
 
 /// Per-output-channel symmetric int8 weights recovered from folded f32 OIHW (or any O-first)
@@ -147,7 +173,9 @@ fn weights_to_i8_grid(w: &Tensor, tol: f32, per_tensor: bool) -> TractResult<Opt
     let mut scales = Vec::with_capacity(co);
     for c in 0..co {
         let row = &data[c * per..(c + 1) * per];
-        let amax = if per_tensor { &data[..] } else { row }.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let amax = if per_tensor { &data[..] } else { row }
+            .iter()
+            .fold(0f32, |m, v| m.max(v.abs()));
         let s = if amax > 0.0 { amax / 127.0 } else { 1.0 };
         for &v in row {
             let r = (v / s).round();
@@ -158,23 +186,30 @@ fn weights_to_i8_grid(w: &Tensor, tol: f32, per_tensor: bool) -> TractResult<Opt
         }
         scales.push(s);
     }
-    let scales = if per_tensor { tensor0(scales[0]) } else { tensor1(&scales) };
+    let scales = if per_tensor {
+        tensor0(scales[0])
+    } else {
+        tensor1(&scales)
+    };
     Ok(Some((tensor1(&q).into_shape(w.shape())?, scales)))
 }
 
-/// Rewrites every `DequantizeLinear -> Conv -> QuantizeLinear` sandwich of a typed model (as
-/// `into_typed()` leaves it, before `into_optimized()`) into tract's quantized `Conv`.
+/// Rewrites the QDQ sandwiches of a decluttered typed model into int8 ops (see the module
+/// docs); run tract's codegen (`model.optimize()`) afterwards. [`optimize`] does all three steps.
 ///
 /// Constants are propagated first (the weights' DequantizeLinear folds to f32). Outputs then
-/// match the QDQ model up to one quantization step of each rewritten tensor (tract rounds the
-/// i32 accumulator once instead of f32 math then rounding).
+/// match the QDQ model up to one quantization step of each rewritten tensor (the i32
+/// accumulator is rounded once instead of f32 math then rounding).
 pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult<RewriteReport> {
     Optimizer::prop_consts().optimize(model)?;
     let mut report = RewriteReport::default();
     let einsums: Vec<usize> = model
         .nodes()
         .iter()
-        .filter(|n| n.op_as::<EinSum>().is_some_and(|e| e.q_params.is_none() && n.inputs.len() == 2))
+        .filter(|n| {
+            n.op_as::<EinSum>()
+                .is_some_and(|e| e.q_params.is_none() && n.inputs.len() == 2)
+        })
         .map(|n| n.id)
         .collect();
     for id in einsums {
@@ -184,8 +219,12 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
             None => report.not_sandwiched += 1,
         }
     }
-    let candidates: Vec<usize> =
-        model.nodes().iter().filter(|n| n.op_as::<Conv>().is_some_and(|c| c.q_params.is_none())).map(|n| n.id).collect();
+    let candidates: Vec<usize> = model
+        .nodes()
+        .iter()
+        .filter(|n| n.op_as::<Conv>().is_some_and(|c| c.q_params.is_none()))
+        .map(|n| n.id)
+        .collect();
     for id in candidates {
         let node = model.node(id).clone();
         let conv = node.op_as::<Conv>().context("conv downcast")?.clone();
@@ -220,9 +259,10 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
         }
         let x_outlet = dq_node.inputs[0];
         let x_dt = model.outlet_fact(x_outlet)?.datum_type.unquantized();
-        let (Some(kernel), Some(bias)) =
-            (model.outlet_fact(node.inputs[1])?.konst.clone(), model.outlet_fact(node.inputs[2])?.konst.clone())
-        else {
+        let (Some(kernel), Some(bias)) = (
+            model.outlet_fact(node.inputs[1])?.konst.clone(),
+            model.outlet_fact(node.inputs[2])?.konst.clone(),
+        ) else {
             report.weights_not_int8 += 1;
             continue;
         };
@@ -245,7 +285,11 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
         };
         let co = conv.output_channels();
         let k_scales = k_scale.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
-        let k_scales = if k_scales.len() == 1 { vec![k_scales[0]; co] } else { k_scales };
+        let k_scales = if k_scales.len() == 1 {
+            vec![k_scales[0]; co]
+        } else {
+            k_scales
+        };
         let b = bias.cast_to::<f32>()?;
         let b = b.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
         let bias_i32: Vec<i32> = (0..co)
@@ -275,8 +319,16 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
                 let ci = if c_last { shape[shape.len() - 1] } else { shape[1] };
                 let hw: usize = shape.iter().product::<usize>() / ci;
                 let from: TVec<TDim> = shape.iter().map(|d| d.to_dim()).collect();
-                let flat: TVec<TDim> = if c_last { tvec![hw.to_dim(), ci.to_dim()] } else { tvec![ci.to_dim(), hw.to_dim()] };
-                let x2 = patch.wire_node(format!("{name}.int8.flatten"), AxisOp::Reshape(0, from.clone(), flat), &[x])?[0];
+                let flat: TVec<TDim> = if c_last {
+                    tvec![hw.to_dim(), ci.to_dim()]
+                } else {
+                    tvec![ci.to_dim(), hw.to_dim()]
+                };
+                let x2 = patch.wire_node(
+                    format!("{name}.int8.flatten"),
+                    AxisOp::Reshape(0, from.clone(), flat),
+                    &[x],
+                )?[0];
                 let k_shape: TVec<TDim> = patch.outlet_fact(k)?.shape.iter().cloned().collect();
                 let k2 = patch.wire_node(
                     format!("{name}.int8.kernel2d"),
@@ -288,14 +340,21 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
                 let axes: AxesMapping = format!("{x_axes},mk,m,,,,{ks_axes},,->{y_axes}").parse()?;
                 let op = EinSum::newq(axes, i32::datum_type(), outq.dt);
                 let y2 = patch.wire_node(format!("{name}.int8"), op, &[x2, k2, bias, x0, xs, k0, ks, y0, ys])?[0];
-                let y_flat: TVec<TDim> = if c_last { tvec![hw.to_dim(), co.to_dim()] } else { tvec![co.to_dim(), hw.to_dim()] };
+                let y_flat: TVec<TDim> = if c_last {
+                    tvec![hw.to_dim(), co.to_dim()]
+                } else {
+                    tvec![co.to_dim(), hw.to_dim()]
+                };
                 let mut to = from;
                 let c_axis = if c_last { to.len() - 1 } else { 1 };
                 to[c_axis] = co.to_dim();
                 patch.wire_node(format!("{name}.int8.unflatten"), AxisOp::Reshape(0, y_flat, to), &[y2])?[0]
             }
             None => {
-                let qconv = Conv { q_params: Some(outq.dt), ..conv.clone() };
+                let qconv = Conv {
+                    q_params: Some(outq.dt),
+                    ..conv.clone()
+                };
                 patch.wire_node(format!("{name}.int8"), qconv, &[x, k, bias, x0, xs, k0, ks, y0, ys])?[0]
             }
         };
@@ -321,10 +380,19 @@ fn rewrite_depthwise(
 ) -> TractResult<Option<bool>> {
     use tract_onnx::tract_core::ops::cnn::KernelFormat;
     let node = model.node(id).clone();
-    let Some(conv) = node.op_as::<Conv>() else { return Ok(None) };
+    let Some(conv) = node.op_as::<Conv>() else {
+        return Ok(None);
+    };
     let x_outlet = model.node(node.inputs[0].node).inputs[0];
-    let Some(x_shape) = model.outlet_fact(x_outlet)?.shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
-    let Some(y_shape) = model.outlet_fact(OutletId::new(q_id, 0))?.shape.as_concrete().map(|s| s.to_vec()) else {
+    let Some(x_shape) = model.outlet_fact(x_outlet)?.shape.as_concrete().map(|s| s.to_vec()) else {
+        return Ok(None);
+    };
+    let Some(y_shape) = model
+        .outlet_fact(OutletId::new(q_id, 0))?
+        .shape
+        .as_concrete()
+        .map(|s| s.to_vec())
+    else {
         return Ok(None);
     };
     let ps = &conv.pool_spec;
@@ -339,20 +407,25 @@ fn rewrite_depthwise(
     {
         return Ok(None);
     }
-    let (Some(kernel), Some(bias)) =
-        (model.outlet_fact(node.inputs[1])?.konst.clone(), model.outlet_fact(node.inputs[2])?.konst.clone())
-    else {
+    let (Some(kernel), Some(bias)) = (
+        model.outlet_fact(node.inputs[1])?.konst.clone(),
+        model.outlet_fact(node.inputs[2])?.konst.clone(),
+    ) else {
         return Ok(Some(false));
     };
     if kernel.datum_type() != f32::datum_type() || bias.datum_type() != f32::datum_type() {
         return Ok(Some(false));
     }
-    let Some((k_i8, k_scale)) = weights_to_i8(&kernel, tol)? else { return Ok(Some(false)) };
+    let Some((k_i8, k_scale)) = weights_to_i8(&kernel, tol)? else {
+        return Ok(Some(false));
+    };
     let c = ps.input_channels;
     let ks = k_scale.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
     let ks = if ks.len() == 1 { vec![ks[0]; c] } else { ks };
     let b = bias.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
-    let bias_i32 = (0..c).map(|i| ((if b.len() == 1 { b[0] } else { b[i] }) / (x_scale * ks[i])).round() as i32).collect();
+    let bias_i32 = (0..c)
+        .map(|i| ((if b.len() == 1 { b[0] } else { b[i] }) / (x_scale * ks[i])).round() as i32)
+        .collect();
     let hw = &x_shape[x_shape.len() - 2..];
     let pad = ps.computed_padding(hw);
     let strides = ps.strides();
@@ -383,15 +456,23 @@ fn rewrite_depthwise(
 /// `Some(false)`: the pattern, but weights off the int8 grid; `Some(true)`: rewritten.
 fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>> {
     let node = model.node(id).clone();
-    let Some(op) = node.op_as::<EinSum>() else { return Ok(None) };
+    let Some(op) = node.op_as::<EinSum>() else {
+        return Ok(None);
+    };
     if op.operating_dt != f32::datum_type() {
         return Ok(None);
     }
-    let Some((x_scale, x_zp)) = dequant_params(model.node(node.inputs[0].node)) else { return Ok(None) };
+    let Some((x_scale, x_zp)) = dequant_params(model.node(node.inputs[0].node)) else {
+        return Ok(None);
+    };
     let x_outlet = model.node(node.inputs[0].node).inputs[0];
     let x_fact = model.outlet_fact(x_outlet)?.clone();
-    let Some(x_shape) = x_fact.shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
-    let Some(w) = model.outlet_fact(node.inputs[1])?.konst.clone() else { return Ok(None) };
+    let Some(x_shape) = x_fact.shape.as_concrete().map(|s| s.to_vec()) else {
+        return Ok(None);
+    };
+    let Some(w) = model.outlet_fact(node.inputs[1])?.konst.clone() else {
+        return Ok(None);
+    };
     if w.rank() != 2 || w.datum_type() != f32::datum_type() {
         return Ok(None);
     }
@@ -405,7 +486,9 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
             _ => return Ok(None),
         }
     }
-    let (Some(o_ax), Some(i_ax)) = (o_ax, i_ax) else { return Ok(None) };
+    let (Some(o_ax), Some(i_ax)) = (o_ax, i_ax) else {
+        return Ok(None);
+    };
     let x_rank = x_shape.len();
     let out_rank = spatial.len() + 1;
     let i_pos = i_ax.inputs[0][0];
@@ -415,7 +498,9 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
     sp_in.sort();
     let in_order_ok = sp_in.windows(2).all(|w| w[0].1 < w[1].1);
     // Unit axes (a batch of one) before the channel axis do not change the memory order.
-    let Some(y_dims) = node.outputs[0].fact.shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
+    let Some(y_dims) = node.outputs[0].fact.shape.as_concrete().map(|s| s.to_vec()) else {
+        return Ok(None);
+    };
     let c_first = x_shape[..i_pos].iter().all(|&d| d == 1) && y_dims[..o_pos].iter().all(|&d| d == 1);
     let c_last = i_pos == x_rank - 1 && o_pos == out_rank - 1;
     if !in_order_ok || !(c_first || c_last) {
@@ -428,16 +513,27 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
         let s = &m.node(n).outputs[0].successors;
         (s.len() == 1 && !m.output_outlets().ok()?.contains(&OutletId::new(n, 0))).then(|| s[0].node)
     };
-    let Some(mut next) = succ(model, tail) else { return Ok(None) };
+    let Some(mut next) = succ(model, tail) else {
+        return Ok(None);
+    };
     let co = w.shape()[o_ax.inputs[1][0]];
     let ci = w.shape()[i_ax.inputs[1][0]];
     if model.node(next).op.name() == "Add" {
         let add = model.node(next);
-        let other = if add.inputs[0].node == tail { add.inputs[1] } else { add.inputs[0] };
-        let Some(b) = model.outlet_fact(other)?.konst.clone() else { return Ok(None) };
+        let other = if add.inputs[0].node == tail {
+            add.inputs[1]
+        } else {
+            add.inputs[0]
+        };
+        let Some(b) = model.outlet_fact(other)?.konst.clone() else {
+            return Ok(None);
+        };
         let bshape = b.shape().to_vec();
         let along_o = bshape.len() == out_rank
-            && bshape.iter().enumerate().all(|(ix, &d)| d == 1 || (ix == o_pos && d == co));
+            && bshape
+                .iter()
+                .enumerate()
+                .all(|(ix, &d)| d == 1 || (ix == o_pos && d == co));
         if !along_o || b.datum_type() != f32::datum_type() {
             return Ok(None);
         }
@@ -447,15 +543,32 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
         let Some(n2) = succ(model, tail) else { return Ok(None) };
         next = n2;
     }
-    let Some(outq) = quant_params(model.node(next)) else { return Ok(None) };
+    let Some(outq) = quant_params(model.node(next)) else {
+        return Ok(None);
+    };
     let q_id = next;
     // Weights as [Co, Ci].
-    let w_oi = if o_ax.inputs[1][0] == 0 { w.into_tensor() } else { w.into_tensor().permute_axes(&[1, 0])? };
-    let Some((k_i8, k_scale)) = weights_to_i8(&w_oi, 1e-3)? else { return Ok(Some(false)) };
+    let w_oi = if o_ax.inputs[1][0] == 0 {
+        w.into_tensor()
+    } else {
+        w.into_tensor().permute_axes(&[1, 0])?
+    };
+    let Some((k_i8, k_scale)) = weights_to_i8(&w_oi, 1e-3)? else {
+        return Ok(Some(false));
+    };
     let k_scales = k_scale.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
-    let k_scales = if k_scales.len() == 1 { vec![k_scales[0]; co] } else { k_scales };
+    let k_scales = if k_scales.len() == 1 {
+        vec![k_scales[0]; co]
+    } else {
+        k_scales
+    };
     let bias_i32: Vec<i32> = (0..co)
-        .map(|c| bias_f.as_ref().map(|b| (b[c] / (x_scale * k_scales[c])).round() as i32).unwrap_or(0))
+        .map(|c| {
+            bias_f
+                .as_ref()
+                .map(|b| (b[c] / (x_scale * k_scales[c])).round() as i32)
+                .unwrap_or(0)
+        })
         .collect();
     let hw: usize = x_shape.iter().product::<usize>() / ci;
     let name = node.name.trim_end_matches(".einsum").to_string();
@@ -463,9 +576,19 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
     let x = patch.tap_model(model, x_outlet)?;
     let from: TVec<TDim> = x_shape.iter().map(|d| d.to_dim()).collect();
     let (flat, x_axes, y_axes, y_flat) = if c_first {
-        (tvec![ci.to_dim(), hw.to_dim()], "kn", "mn", tvec![co.to_dim(), hw.to_dim()])
+        (
+            tvec![ci.to_dim(), hw.to_dim()],
+            "kn",
+            "mn",
+            tvec![co.to_dim(), hw.to_dim()],
+        )
     } else {
-        (tvec![hw.to_dim(), ci.to_dim()], "nk", "nm", tvec![hw.to_dim(), co.to_dim()])
+        (
+            tvec![hw.to_dim(), ci.to_dim()],
+            "nk",
+            "nm",
+            tvec![hw.to_dim(), co.to_dim()],
+        )
     };
     let x2 = patch.wire_node(format!("{name}.int8.flatten"), AxisOp::Reshape(0, from, flat), &[x])?[0];
     let k = patch.add_const(format!("{name}.int8.kernel"), k_i8)?;
@@ -483,7 +606,12 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
         EinSum::newq(axes, i32::datum_type(), outq.dt),
         &[x2, k, bias, x0, xs, k0, ks, y0, ys],
     )?[0];
-    let to: TVec<TDim> = model.outlet_fact(OutletId::new(q_id, 0))?.shape.iter().cloned().collect();
+    let to: TVec<TDim> = model
+        .outlet_fact(OutletId::new(q_id, 0))?
+        .shape
+        .iter()
+        .cloned()
+        .collect();
     let y = patch.wire_node(format!("{name}.int8.unflatten"), AxisOp::Reshape(0, y_flat, to), &[y2])?[0];
     patch.shunt_outside(model, OutletId::new(q_id, 0), y)?;
     patch.apply(model)?;

@@ -12,7 +12,10 @@ use tract_onnx::tract_core::ops::quant::{quantize_linear_u8, DequantizeLinearF32
 struct Lcg(u64);
 impl Lcg {
     fn next(&mut self) -> f32 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((self.0 >> 40) as f32) / (1u64 << 24) as f32
     }
 }
@@ -26,7 +29,11 @@ fn grid_weights(rng: &mut Lcg, shape: &[usize], step: f32) -> Tensor {
         let s = step * (1.0 + c as f32 * 0.1);
         for i in 0..per {
             // The first weight of each channel hits +-127 so that max|w| / 127 is the step.
-            let q = if i == 0 { 127.0 } else { (rng.next() * 254.0 - 127.0).round() };
+            let q = if i == 0 {
+                127.0
+            } else {
+                (rng.next() * 254.0 - 127.0).round()
+            };
             v.push(q * s);
         }
     }
@@ -53,7 +60,12 @@ fn conv(
         input_channels: ci_g * group,
         output_channels: co,
     };
-    let op = Conv { pool_spec, kernel_fmt: KernelFormat::OIHW, group, q_params: None };
+    let op = Conv {
+        pool_spec,
+        kernel_fmt: KernelFormat::OIHW,
+        group,
+        q_params: None,
+    };
     let w = m.add_const(format!("{name}.w"), w).unwrap();
     let b = m.add_const(format!("{name}.b"), bias).unwrap();
     m.wire_node(name, op, &[x, w, b]).unwrap()[0]
@@ -105,7 +117,11 @@ fn inputs() -> Vec<Tensor> {
     let smooth: Vec<u8> = (0..3 * 12 * 12)
         .map(|i| {
             let (c, y, x) = (i / 144, (i / 12) % 12, i % 12);
-            let blob = if (y as i32 - 6).pow(2) + (x as i32 - 4).pow(2) < 6 { 120 } else { 0 };
+            let blob = if (y as i32 - 6).pow(2) + (x as i32 - 4).pow(2) < 6 {
+                120
+            } else {
+                0
+            };
             (20 * c + 10 * y + 5 * x + blob).min(255) as u8
         })
         .collect();
@@ -151,7 +167,10 @@ fn rewritten_model_matches_qdq_and_runs_int8_ops() {
     }
     // Integer requantization against f32-then-round may differ by one step per layer; three
     // quantized layers in a row: at most 3 output steps.
-    assert!(worst <= 3.0 * out_scale + 1e-6, "max diff {worst} > 3 steps of {out_scale}");
+    assert!(
+        worst <= 3.0 * out_scale + 1e-6,
+        "max diff {worst} > 3 steps of {out_scale}"
+    );
 }
 
 #[test]
@@ -162,7 +181,16 @@ fn float_weights_are_left_alone() {
     let a = dq(&mut m, "dq0", x, 0.02, 128);
     // Off-grid weights: a float model with Q/DQ around, must not be re-quantized silently.
     let w: Vec<f32> = (0..4 * 3 * 3 * 3).map(|_| rng.next() - 0.5).collect();
-    let a = conv(&mut m, "conv0", a, tensor1(&w).into_shape(&[4, 3, 3, 3]).unwrap(), tensor1(&[0f32; 4]), 1, 1, 1);
+    let a = conv(
+        &mut m,
+        "conv0",
+        a,
+        tensor1(&w).into_shape(&[4, 3, 3, 3]).unwrap(),
+        tensor1(&[0f32; 4]),
+        1,
+        1,
+        1,
+    );
     let a = q(&mut m, "q0", a, 0.03, 100);
     let y = dq(&mut m, "out", a, 0.03, 100);
     m.select_output_outlets(&[y]).unwrap();

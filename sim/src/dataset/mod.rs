@@ -95,7 +95,9 @@ impl std::str::FromStr for StartSet {
         match s.trim().to_ascii_lowercase().as_str() {
             "train" => Ok(StartSet::Train),
             "eval" => Ok(StartSet::Eval),
-            _ => Err(DatasetError::Options(format!("unknown start set {s:?} (expected \"train\" or \"eval\")"))),
+            _ => Err(DatasetError::Options(format!(
+                "unknown start set {s:?} (expected \"train\" or \"eval\")"
+            ))),
         }
     }
 }
@@ -155,7 +157,10 @@ pub enum DatasetError {
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
-    move |source| DatasetError::Io { path: path.to_path_buf(), source }
+    move |source| DatasetError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// Options of [`write_demos`].
@@ -359,7 +364,13 @@ fn plans(opts: &DemosOptions, starts: &[StartPoint]) -> Vec<Plan> {
             let seed = rng.random::<u64>();
             let fly_n = per_start[k];
             per_start[k] += 1;
-            Plan { index, start: starts[k], heading_rad, seed, fly_n }
+            Plan {
+                index,
+                start: starts[k],
+                heading_rad,
+                seed,
+                fly_n,
+            }
         })
         .collect()
 }
@@ -395,10 +406,19 @@ fn prepare_out_dir(opts: &DemosOptions) -> Result<(), DatasetError> {
 }
 
 /// Writes `bytes` to `root/rel` and records its hash.
-fn put(root: &Path, rel: &str, bytes: &[u8], files: &mut Vec<(String, String, u64)>) -> Result<(), DatasetError> {
+fn put(
+    root: &Path,
+    rel: &str,
+    bytes: &[u8],
+    files: &mut Vec<(String, String, u64)>,
+) -> Result<(), DatasetError> {
     let path = root.join(rel);
     fs::write(&path, bytes).map_err(io_err(&path))?;
-    files.push((rel.to_string(), hex(&Sha256::digest(bytes)), bytes.len() as u64));
+    files.push((
+        rel.to_string(),
+        hex(&Sha256::digest(bytes)),
+        bytes.len() as u64,
+    ));
     Ok(())
 }
 
@@ -409,12 +429,8 @@ fn hex(b: &[u8]) -> String {
 /// Deterministic PNG of an RGB buffer.
 pub fn encode_png(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, image::ImageError> {
     let mut out = Vec::with_capacity(rgb.len() / 2);
-    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive).write_image(
-        rgb,
-        width,
-        height,
-        ExtendedColorType::Rgb8,
-    )?;
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
+        .write_image(rgb, width, height, ExtendedColorType::Rgb8)?;
     Ok(out)
 }
 
@@ -437,7 +453,13 @@ fn log_row(rec: &FrameRecord, rel_png: &str, truck: &nalgebra::Vector3<f64>) -> 
     let (roll, pitch, yaw) = s.att.euler_angles();
     let p = &tick.percept.perception;
     let g = tick.gaze.xy;
-    let gaze = |v: f64| if tick.gaze.blink { "-1".to_string() } else { f6(v) };
+    let gaze = |v: f64| {
+        if tick.gaze.blink {
+            "-1".to_string()
+        } else {
+            f6(v)
+        }
+    };
     let img = p.truck_image_xy.filter(|_| p.truck_visible);
     let cols: [String; 29] = [
         rel_png.to_string(),
@@ -465,7 +487,11 @@ fn log_row(rec: &FrameRecord, rel_png: &str, truck: &nalgebra::Vector3<f64>) -> 
         img.map_or("-1".to_string(), |xy| f6(xy[0])),
         img.map_or("-1".to_string(), |xy| f6(xy[1])),
         tick.decision.phase.as_str().to_string(),
-        if tick.gaze.blink { "blink".to_string() } else { tick.gaze.pattern.as_str().to_string() },
+        if tick.gaze.blink {
+            "blink".to_string()
+        } else {
+            tick.gaze.pattern.as_str().to_string()
+        },
         (tick.gaze.in_saccade as u8).to_string(),
         f6(tick.decision.intent.yaw_rate),
         f6(p.truck_dist_m),
@@ -485,8 +511,15 @@ fn fly_and_write(
     staging: &Path,
 ) -> Result<Written, DatasetError> {
     let task = opts.task;
-    let mut episode = Episode::new(world.clone(), task, &plan.start, plan.heading_rad, opts.episode.clone());
-    let mut pilot = ExpertPilot::new(opts.settings.clone(), plan.seed).with_route_map(route.clone());
+    let mut episode = Episode::new(
+        world.clone(),
+        task,
+        &plan.start,
+        plan.heading_rad,
+        opts.episode.clone(),
+    );
+    let mut pilot =
+        ExpertPilot::new(opts.settings.clone(), plan.seed).with_route_map(route.clone());
     let dir = staging.join(format!("ep{:05}", plan.index));
     if dir.exists() {
         fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
@@ -499,16 +532,24 @@ fn fly_and_write(
     log.push_str(&LOG_COLUMNS.join(","));
     log.push('\n');
     let mut frame_files: Vec<(String, String, u64)> = Vec::new();
-    let run = fly_expert(&mut episode, &mut pilot, renderer, |rec: &FrameRecord| -> Result<(), DatasetError> {
-        let s = rec.state;
-        renderer.render(&s.pos_ned, &s.att, task, rec.t_s, &mut buf);
-        let rel = format!("rgb/rgb_{}.png", rec.index);
-        let png = encode_png(&buf, w, h).map_err(|source| DatasetError::Image { path: dir.join(&rel), source })?;
-        put(&dir, &rel, &png, &mut frame_files)?;
-        let truck = world.truck_pose(task, rec.t_s).center_ned;
-        log.push_str(&log_row(rec, &rel, &truck));
-        Ok(())
-    })?;
+    let run = fly_expert(
+        &mut episode,
+        &mut pilot,
+        renderer,
+        |rec: &FrameRecord| -> Result<(), DatasetError> {
+            let s = rec.state;
+            renderer.render(&s.pos_ned, &s.att, task, rec.t_s, &mut buf);
+            let rel = format!("rgb/rgb_{}.png", rec.index);
+            let png = encode_png(&buf, w, h).map_err(|source| DatasetError::Image {
+                path: dir.join(&rel),
+                source,
+            })?;
+            put(&dir, &rel, &png, &mut frame_files)?;
+            let truck = world.truck_pose(task, rec.t_s).center_ned;
+            log.push_str(&log_row(rec, &rel, &truck));
+            Ok(())
+        },
+    )?;
 
     let success = run.outcome == Outcome::Reached;
     let mut files = frame_files;
@@ -551,20 +592,34 @@ fn fly_and_write(
         min_truck_dist_m: run.min_truck_dist_m,
     };
     let meta_path = dir.join("meta.json");
-    let mut meta_json =
-        serde_json::to_vec_pretty(&meta).map_err(|source| DatasetError::Json { path: meta_path.clone(), source })?;
+    let mut meta_json = serde_json::to_vec_pretty(&meta).map_err(|source| DatasetError::Json {
+        path: meta_path.clone(),
+        source,
+    })?;
     meta_json.push(b'\n');
     put(&dir, "meta.json", &meta_json, &mut files)?;
 
     // Move into place.
-    let rel_dir = format!("{}_l{}/fly{}", task_name(task), plan.start.index, plan.fly_n);
-    let rel_dir = if success { rel_dir } else { format!("{FAILED_DIR}/{rel_dir}") };
+    let rel_dir = format!(
+        "{}_l{}/fly{}",
+        task_name(task),
+        plan.start.index,
+        plan.fly_n
+    );
+    let rel_dir = if success {
+        rel_dir
+    } else {
+        format!("{FAILED_DIR}/{rel_dir}")
+    };
     let final_dir = opts.out_dir.join(&rel_dir);
     if let Some(parent) = final_dir.parent() {
         fs::create_dir_all(parent).map_err(io_err(parent))?;
     }
     fs::rename(&dir, &final_dir).map_err(io_err(&final_dir))?;
-    let files = files.into_iter().map(|(rel, hash, n)| (format!("{rel_dir}/{rel}"), hash, n)).collect();
+    let files = files
+        .into_iter()
+        .map(|(rel, hash, n)| (format!("{rel_dir}/{rel}"), hash, n))
+        .collect();
     Ok(Written {
         entry: ManifestEpisode {
             index: plan.index,
@@ -615,24 +670,34 @@ pub fn write_demos(opts: &DemosOptions) -> Result<DemosSummary, DatasetError> {
         StartSet::Eval => world.eval_starts().to_vec(),
     };
     if starts.is_empty() {
-        return Err(DatasetError::Options("the world has no start points in that set".into()));
+        return Err(DatasetError::Options(
+            "the world has no start points in that set".into(),
+        ));
     }
     let mut settings = opts.settings.clone();
     settings.expert.hfov_deg = opts.camera.hfov_deg;
     settings.gaze.hfov_deg = opts.camera.hfov_deg;
     let vfov = 2.0
-        * ((opts.camera.hfov_deg.to_radians() * 0.5).tan() * opts.camera.height_px as f64 / opts.camera.width_px as f64)
+        * ((opts.camera.hfov_deg.to_radians() * 0.5).tan() * opts.camera.height_px as f64
+            / opts.camera.width_px as f64)
             .atan()
             .to_degrees();
     settings.gaze.vfov_deg = vfov;
-    let opts = &DemosOptions { settings, ..opts.clone() };
+    let opts = &DemosOptions {
+        settings,
+        ..opts.clone()
+    };
     let renderer = Renderer::new(world.clone(), opts.camera.clone());
     let route = Arc::new(ExpertPilot::route_map(&world, &opts.settings));
     let plans = plans(opts, &starts);
     let staging = opts.out_dir.join(".staging");
     fs::create_dir_all(&staging).map_err(io_err(&staging))?;
 
-    let threads = if opts.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { opts.threads };
+    let threads = if opts.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        opts.threads
+    };
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
@@ -669,12 +734,19 @@ pub fn write_demos(opts: &DemosOptions) -> Result<DemosSummary, DatasetError> {
     }
     fs::remove_dir_all(&staging).map_err(io_err(&staging))?;
 
-    let all_files: Vec<(String, String, u64)> = written.iter().flat_map(|w| w.files.iter().cloned()).collect();
+    let all_files: Vec<(String, String, u64)> = written
+        .iter()
+        .flat_map(|w| w.files.iter().cloned())
+        .collect();
     let id = dataset_id(&all_files);
     let bytes: u64 = all_files.iter().map(|f| f.2).sum();
     let episodes: Vec<ManifestEpisode> = written.into_iter().map(|w| w.entry).collect();
     let succeeded = episodes.iter().filter(|e| e.success).count();
-    let frames: usize = episodes.iter().filter(|e| e.success).map(|e| e.frames).sum();
+    let frames: usize = episodes
+        .iter()
+        .filter(|e| e.success)
+        .map(|e| e.frames)
+        .sum();
     let frames_all: usize = episodes.iter().map(|e| e.frames).sum();
     let zero: usize = episodes.iter().map(|e| e.zero_yaw_frames).sum();
     let manifest = Manifest {
@@ -694,7 +766,10 @@ pub fn write_demos(opts: &DemosOptions) -> Result<DemosSummary, DatasetError> {
         episodes,
     };
     let mpath = opts.out_dir.join("manifest.json");
-    let mut mj = serde_json::to_vec_pretty(&manifest).map_err(|source| DatasetError::Json { path: mpath.clone(), source })?;
+    let mut mj = serde_json::to_vec_pretty(&manifest).map_err(|source| DatasetError::Json {
+        path: mpath.clone(),
+        source,
+    })?;
     mj.push(b'\n');
     let f = fs::File::create(&mpath).map_err(io_err(&mpath))?;
     let mut wtr = BufWriter::new(f);
@@ -707,7 +782,11 @@ pub fn write_demos(opts: &DemosOptions) -> Result<DemosSummary, DatasetError> {
         failed: manifest.failed,
         frames,
         frames_all,
-        zero_yaw_share: if frames_all > 0 { zero as f64 / frames_all as f64 } else { 0.0 },
+        zero_yaw_share: if frames_all > 0 {
+            zero as f64 / frames_all as f64
+        } else {
+            0.0
+        },
         bytes,
         elapsed_s: t0.elapsed().as_secs_f64(),
         manifest: mpath,
@@ -741,7 +820,10 @@ mod tests {
 
     #[test]
     fn dataset_id_is_order_independent_and_content_sensitive() {
-        let a = vec![("x/b".to_string(), "11".to_string(), 1), ("x/a".to_string(), "22".to_string(), 2)];
+        let a = vec![
+            ("x/b".to_string(), "11".to_string(), 1),
+            ("x/a".to_string(), "22".to_string(), 2),
+        ];
         let mut b = a.clone();
         b.reverse();
         assert_eq!(dataset_id(&a), dataset_id(&b));
@@ -763,17 +845,27 @@ mod tests {
     fn plans_are_seeded_and_numbered_per_start() {
         let world = World::generate(0);
         let starts = world.train_starts().to_vec();
-        let opts = DemosOptions { episodes: 90, seed: 5, ..Default::default() };
+        let opts = DemosOptions {
+            episodes: 90,
+            seed: 5,
+            ..Default::default()
+        };
         let p = plans(&opts, &starts);
         let q = plans(&opts, &starts);
         assert_eq!(p.len(), 90);
         for (a, b) in p.iter().zip(&q) {
-            assert_eq!((a.start.index, a.seed, a.fly_n), (b.start.index, b.seed, b.fly_n));
+            assert_eq!(
+                (a.start.index, a.seed, a.fly_n),
+                (b.start.index, b.seed, b.fly_n)
+            );
             assert!((0.0..std::f64::consts::TAU).contains(&a.heading_rad));
         }
         // fly<n> counts the episodes of each start in dataset order.
         for (i, a) in p.iter().enumerate() {
-            let before = p[..i].iter().filter(|b| b.start.index == a.start.index).count();
+            let before = p[..i]
+                .iter()
+                .filter(|b| b.start.index == a.start.index)
+                .count();
             assert_eq!(a.fly_n, before);
         }
         // 90 draws over 24 starts use most of them.

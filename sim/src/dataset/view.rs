@@ -33,10 +33,17 @@ pub fn read_log(path: &Path) -> Result<Vec<LogRow>, DatasetError> {
     let text = fs::read_to_string(path).map_err(io_err(path))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-    let bad = |line: usize, msg: String| DatasetError::Log { path: path.to_path_buf(), line, msg };
+    let bad = |line: usize, msg: String| DatasetError::Log {
+        path: path.to_path_buf(),
+        line,
+        msg,
+    };
     for (i, want) in LOG_COLUMNS.iter().take(7).enumerate() {
         if header.get(i) != Some(want) {
-            return Err(bad(1, format!("column {i} is {:?}, expected {want:?}", header.get(i))));
+            return Err(bad(
+                1,
+                format!("column {i} is {:?}, expected {want:?}", header.get(i)),
+            ));
         }
     }
     let col = |name: &str| header.iter().position(|h| *h == name);
@@ -49,10 +56,14 @@ pub fn read_log(path: &Path) -> Result<Vec<LogRow>, DatasetError> {
         }
         let f: Vec<&str> = line.split(',').collect();
         if f.len() != header.len() {
-            return Err(bad(lineno, format!("{} fields, header has {}", f.len(), header.len())));
+            return Err(bad(
+                lineno,
+                format!("{} fields, header has {}", f.len(), header.len()),
+            ));
         }
         let num = |i: usize| -> Result<f64, DatasetError> {
-            f[i].parse::<f64>().map_err(|_| bad(lineno, format!("{}: not a number: {:?}", header[i], f[i])))
+            f[i].parse::<f64>()
+                .map_err(|_| bad(lineno, format!("{}: not a number: {:?}", header[i], f[i])))
         };
         rows.push(LogRow {
             rgb_addr: f[0].to_string(),
@@ -76,11 +87,21 @@ pub struct ViewOptions {
     pub history: usize,
     /// Upscaling of each frame (default 2, so circles are legible).
     pub scale: u32,
+    /// First frame of the span the strip is drawn from (default 0).
+    pub first: usize,
+    /// Last frame of the span (default: the episode's last).
+    pub last: Option<usize>,
 }
 
 impl Default for ViewOptions {
     fn default() -> Self {
-        ViewOptions { n_frames: 6, history: 8, scale: 2 }
+        ViewOptions {
+            n_frames: 6,
+            history: 8,
+            scale: 2,
+            first: 0,
+            last: None,
+        }
     }
 }
 
@@ -127,20 +148,35 @@ pub fn draw_disc(img: &mut RgbImage, cx: f64, cy: f64, r: f64, c: [u8; 3], alpha
 }
 
 /// Writes a strip of `opts.n_frames` frames of the episode at `episode_dir` (evenly spread over
-/// the episode) to `out_png`, each with the gaze point (magenta ring) and its recent history
+/// the frames `first..=last`) to `out_png`, each with the gaze point (magenta ring) and its recent history
 /// (smaller, fading rings joined in time order); blinks are skipped. Returns the frame indices.
-pub fn demos_view(episode_dir: &Path, out_png: &Path, opts: &ViewOptions) -> Result<Vec<usize>, DatasetError> {
+pub fn demos_view(
+    episode_dir: &Path,
+    out_png: &Path,
+    opts: &ViewOptions,
+) -> Result<Vec<usize>, DatasetError> {
     let rows = read_log(&episode_dir.join("log.csv"))?;
     if rows.is_empty() {
-        return Err(DatasetError::Options(format!("{}: log.csv has no frames", episode_dir.display())));
+        return Err(DatasetError::Options(format!(
+            "{}: log.csv has no frames",
+            episode_dir.display()
+        )));
     }
-    let n = opts.n_frames.clamp(1, rows.len());
+    let last = opts.last.unwrap_or(rows.len() - 1).min(rows.len() - 1);
+    let first = opts.first.min(last);
+    let span = last - first + 1;
+    let n = opts.n_frames.clamp(1, span);
     let picks: Vec<usize> = (0..n)
         .map(|i| {
-            // Spread over the episode, nudged to the nearest frame with a valid gaze sample.
-            let base = if n == 1 { rows.len() / 2 } else { i * (rows.len() - 1) / (n - 1) };
-            (0..rows.len())
-                .flat_map(|d| [base.saturating_sub(d), (base + d).min(rows.len() - 1)])
+            // Spread over the span, nudged to the nearest frame with a valid gaze sample.
+            let base = first
+                + if n == 1 {
+                    span / 2
+                } else {
+                    i * (span - 1) / (n - 1)
+                };
+            (0..span)
+                .flat_map(|d| [base.saturating_sub(d).max(first), (base + d).min(last)])
                 .find(|&k| rows[k].gaze_x >= 0.0)
                 .unwrap_or(base)
         })
@@ -149,7 +185,12 @@ pub fn demos_view(episode_dir: &Path, out_png: &Path, opts: &ViewOptions) -> Res
     let mut tiles: Vec<RgbImage> = Vec::with_capacity(n);
     for &k in &picks {
         let path: PathBuf = episode_dir.join(&rows[k].rgb_addr);
-        let img = image::open(&path).map_err(|source| DatasetError::Image { path: path.clone(), source })?.to_rgb8();
+        let img = image::open(&path)
+            .map_err(|source| DatasetError::Image {
+                path: path.clone(),
+                source,
+            })?
+            .to_rgb8();
         let mut img = image::imageops::resize(
             &img,
             img.width() * scale,
@@ -169,7 +210,15 @@ pub fn demos_view(episode_dir: &Path, out_png: &Path, opts: &ViewOptions) -> Res
             let age = (m - 1 - j) as f32 / (opts.history.max(1) as f32);
             if j + 1 < m {
                 // Older samples: cyan rings, fading with age.
-                draw_ring(&mut img, x, y, 3.5 * s, 1.0 * s, [0, 230, 255], 0.9 * (1.0 - 0.7 * age));
+                draw_ring(
+                    &mut img,
+                    x,
+                    y,
+                    3.5 * s,
+                    1.0 * s,
+                    [0, 230, 255],
+                    0.9 * (1.0 - 0.7 * age),
+                );
             }
         }
         if rows[k].gaze_x >= 0.0 {
@@ -178,7 +227,11 @@ pub fn demos_view(episode_dir: &Path, out_png: &Path, opts: &ViewOptions) -> Res
             draw_disc(&mut img, x, y, 1.2 * s, [255, 0, 255], 1.0);
         }
         // A thin bar at the bottom: green when the truck is visible.
-        let bar = if rows[k].target_visible { [40, 200, 60] } else { [90, 90, 90] };
+        let bar = if rows[k].target_visible {
+            [40, 200, 60]
+        } else {
+            [90, 90, 90]
+        };
         for y in (img.height() - 3 * scale)..img.height() {
             for x in 0..img.width() {
                 img.put_pixel(x, y, Rgb(bar));
@@ -189,10 +242,17 @@ pub fn demos_view(episode_dir: &Path, out_png: &Path, opts: &ViewOptions) -> Res
     let gap = 4 * scale;
     let tw = tiles[0].width();
     let th = tiles[0].height();
-    let mut strip = RgbImage::from_pixel(tw * n as u32 + gap * (n as u32 - 1), th, Rgb([255, 255, 255]));
+    let mut strip = RgbImage::from_pixel(
+        tw * n as u32 + gap * (n as u32 - 1),
+        th,
+        Rgb([255, 255, 255]),
+    );
     for (i, t) in tiles.iter().enumerate() {
         image::imageops::replace(&mut strip, t, (i as u32 * (tw + gap)) as i64, 0);
     }
-    strip.save(out_png).map_err(|source| DatasetError::Image { path: out_png.to_path_buf(), source })?;
+    strip.save(out_png).map_err(|source| DatasetError::Image {
+        path: out_png.to_path_buf(),
+        source,
+    })?;
     Ok(picks)
 }

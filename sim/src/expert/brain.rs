@@ -45,7 +45,7 @@ pub struct NearObstacle {
 }
 
 /// What the expert knows at a camera tick.
-#[derive(Clone, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Perception {
     /// Time, s.
     pub t_s: f64,
@@ -78,6 +78,8 @@ pub struct Perception {
     pub truck_bearing_rel_rad: f64,
     /// Horizontal distance to the truck's centre, m.
     pub truck_dist_m: f64,
+    /// The truck's ground speed, m/s (0 for the stationary task; a pilot sees it drive).
+    pub truck_speed_mps: f64,
     /// Horizontal look-ahead probes (privileged, stand-in for what the pilot sees ahead).
     pub fan: Vec<FanRay>,
     /// Obstacles near the vehicle.
@@ -85,6 +87,32 @@ pub struct Perception {
     /// Bearing (rad, + right) of the route through the forest toward the truck, a few metres
     /// ahead, when a route is known (privileged: stands for the gaps the pilot sees).
     pub route_bearing_rel_rad: Option<f64>,
+}
+
+impl Default for Perception {
+    /// Level, at rest on open ground, nothing in sight, no canopy overhead.
+    fn default() -> Self {
+        Perception {
+            t_s: 0.0,
+            yaw_rad: 0.0,
+            v_forward_mps: 0.0,
+            v_lateral_mps: 0.0,
+            climb_mps: 0.0,
+            agl_m: 0.0,
+            agl_ahead_m: 0.0,
+            ceiling_agl_m: f64::INFINITY,
+            landed: false,
+            truck_visible: false,
+            truck_image_xy: None,
+            truck_top_xy: None,
+            truck_bearing_rel_rad: 0.0,
+            truck_dist_m: 0.0,
+            truck_speed_mps: 0.0,
+            fan: Vec::new(),
+            obstacles: Vec::new(),
+            route_bearing_rel_rad: None,
+        }
+    }
 }
 
 /// Expert pilot behaviour parameters.
@@ -308,8 +336,8 @@ impl Brain {
     /// Throttle stick for a wanted height above terrain (climb-rate semantics).
     pub fn height_throttle(&self, p: &Perception, target_agl_m: f64) -> f64 {
         let agl = p.agl_m.min(p.agl_ahead_m);
-        let climb =
-            (self.cfg.height_gain * (target_agl_m - agl)).clamp(-self.cfg.descent_max_mps, self.cfg.climb_max_mps);
+        let climb = (self.cfg.height_gain * (target_agl_m - agl))
+            .clamp(-self.cfg.descent_max_mps, self.cfg.climb_max_mps);
         if climb >= 0.0 {
             climb / self.cfg.climb_max_mps
         } else {
@@ -319,7 +347,8 @@ impl Brain {
 
     /// Pitch stick for a wanted forward speed (P on the error plus drag feed-forward).
     pub fn speed_pitch(&self, p: &Perception, v_des_mps: f64) -> f64 {
-        let u = self.cfg.speed_gain * (v_des_mps - p.v_forward_mps) + self.cfg.speed_ff_per_mps * v_des_mps;
+        let u = self.cfg.speed_gain * (v_des_mps - p.v_forward_mps)
+            + self.cfg.speed_ff_per_mps * v_des_mps;
         u.clamp(-0.6, self.cfg.pitch_max)
     }
 
@@ -350,7 +379,12 @@ impl Brain {
 
     /// [`Brain::choose_direction`] with a preference for the previously chosen direction
     /// `prev_rel_rad` (relative to the current heading), so the pilot commits to one side.
-    pub fn choose_direction_from(&self, p: &Perception, goal_rel_rad: f64, prev_rel_rad: Option<f64>) -> f64 {
+    pub fn choose_direction_from(
+        &self,
+        p: &Perception,
+        goal_rel_rad: f64,
+        prev_rel_rad: Option<f64>,
+    ) -> f64 {
         if p.fan.is_empty() {
             return goal_rel_rad;
         }
@@ -359,7 +393,8 @@ impl Brain {
         for r in &p.fan {
             let block = ((need - r.clear_m) / need).max(0.0);
             let stick = prev_rel_rad.map_or(0.0, |q| 0.5 * (r.rel_rad - q).abs());
-            let cost = (r.rel_rad - goal_rel_rad).abs() + 0.3 * r.rel_rad.abs() + stick + 6.0 * block;
+            let cost =
+                (r.rel_rad - goal_rel_rad).abs() + 0.3 * r.rel_rad.abs() + stick + 6.0 * block;
             if cost < best.0 {
                 best = (cost, r.rel_rad);
             }
@@ -379,7 +414,10 @@ impl Brain {
         let mut nearest = f64::INFINITY;
         for o in &p.obstacles {
             let edge = o.lateral_m.abs() - o.radius_m;
-            if o.ahead_m > -0.5 && o.dist_m < self.cfg.sidestep_ahead_m && edge < self.cfg.pass_margin_m + 0.4 {
+            if o.ahead_m > -0.5
+                && o.dist_m < self.cfg.sidestep_ahead_m
+                && edge < self.cfg.pass_margin_m + 0.4
+            {
                 if o.dist_m < nearest {
                     nearest = o.dist_m;
                     let away = if o.lateral_m > 0.0 { -1.0 } else { 1.0 };
@@ -400,7 +438,9 @@ impl Brain {
             return None;
         }
         let (ux, uy) = (vf / speed, vl / speed);
-        let reach = speed * self.cfg.reflex_reaction_s + speed * speed / (2.0 * self.cfg.reflex_decel_mps2) + 0.3;
+        let reach = speed * self.cfg.reflex_reaction_s
+            + speed * speed / (2.0 * self.cfg.reflex_decel_mps2)
+            + 0.3;
         let mut worst: Option<(f64, f64, f64)> = None;
         for o in &p.obstacles {
             let r = o.radius_m + self.cfg.reflex_inflate_m;
@@ -476,7 +516,11 @@ impl Brain {
             };
             self.begin_search(p.t_s, dir, rng);
         } else if self.phase == Phase::Explore && p.t_s >= self.explore_until_s {
-            let dir = if p.truck_bearing_rel_rad < 0.0 { -1.0 } else { 1.0 };
+            let dir = if p.truck_bearing_rel_rad < 0.0 {
+                -1.0
+            } else {
+                1.0
+            };
             self.begin_search(p.t_s, dir, rng);
         } else if self.phase == Phase::Search
             && (self.search_turned_rad.to_degrees() > self.cfg.search_give_up_deg
@@ -490,12 +534,18 @@ impl Brain {
         }
 
         // Duck under low canopies nearby, never below the minimum height.
-        let target_agl = cruise.min(p.ceiling_agl_m - self.cfg.canopy_clearance_m).max(self.cfg.min_agl_m);
+        let target_agl = cruise
+            .min(p.ceiling_agl_m - self.cfg.canopy_clearance_m)
+            .max(self.cfg.min_agl_m);
         let hold = self.height_throttle(p, target_agl);
         match self.phase {
             Phase::Takeoff => {
                 // Straight up; a person eases the climb as the height comes up.
-                let throttle = if p.agl_m < cruise - 1.5 { 0.75 } else { hold.max(0.3) };
+                let throttle = if p.agl_m < cruise - 1.5 {
+                    0.75
+                } else {
+                    hold.max(0.3)
+                };
                 Decision {
                     intent: Sticks {
                         throttle,
@@ -536,7 +586,11 @@ impl Brain {
                 // Straight at the truck while that way is open; otherwise along the gaps.
                 let need = self.cfg.lookahead_m.min((p.truck_dist_m - 3.0).max(3.0));
                 let open = clearance_at(&p.fan, truck_goal).is_some_and(|c| c >= need);
-                let goal = if open { truck_goal } else { p.route_bearing_rel_rad.unwrap_or(truck_goal) };
+                let goal = if open {
+                    truck_goal
+                } else {
+                    p.route_bearing_rel_rad.unwrap_or(truck_goal)
+                };
                 let prev = self.last_dir_world.map(|d| wrap_pi(d - p.yaw_rad));
                 let dir = self.choose_direction_from(p, goal, prev);
                 self.last_dir_world = Some(wrap_pi(p.yaw_rad + dir));
@@ -546,7 +600,8 @@ impl Brain {
                     && yaw != 0.0
                     && rng.random::<f64>() < self.cfg.correction_rate_hz / 15.0 * 4.0
                 {
-                    self.correction = Some((p.t_s + rng.random_range(0.2..0.45), yaw.signum() * 0.25));
+                    self.correction =
+                        Some((p.t_s + rng.random_range(0.2..0.45), yaw.signum() * 0.25));
                 }
                 if let Some((until, extra)) = self.correction {
                     if p.t_s < until {
@@ -565,7 +620,10 @@ impl Brain {
                 if self.phase == Phase::Final {
                     let span = (self.cfg.final_approach_m - 5.0).max(1.0);
                     let f = ((p.truck_dist_m - 5.0) / span).clamp(0.0, 1.0);
-                    v = self.cfg.arrive_speed_mps + f * (self.cfg.cruise_speed_mps - self.cfg.arrive_speed_mps);
+                    // Arrive slowly relative to the truck: a driving truck has to be caught up with.
+                    let arrive = self.cfg.arrive_speed_mps + p.truck_speed_mps;
+                    let cruise = self.cfg.cruise_speed_mps.max(arrive);
+                    v = arrive + f * (cruise - arrive);
                 } else if self.phase == Phase::Explore {
                     v = 0.7 * self.cfg.cruise_speed_mps;
                 }
@@ -576,7 +634,8 @@ impl Brain {
                     v *= (1.0 - (turn - 25.0) / 40.0).clamp(0.0, 1.0);
                 }
                 let mut pitch = self.speed_pitch(p, v);
-                let mut roll = (self.sidestep_roll(p) - self.cfg.lateral_gain * p.v_lateral_mps).clamp(-0.6, 0.6);
+                let mut roll = (self.sidestep_roll(p) - self.cfg.lateral_gain * p.v_lateral_mps)
+                    .clamp(-0.6, 0.6);
                 if let Some((r, q)) = self.reflex_brake(p) {
                     roll = r;
                     pitch = q;
@@ -600,7 +659,11 @@ impl Brain {
     /// probability `search_right_way_prob`.
     fn believed_dir(&mut self, p: &Perception, rng: &mut ChaCha8Rng) -> f64 {
         if !self.dir_chosen {
-            let right_way = if p.truck_bearing_rel_rad >= 0.0 { 1.0 } else { -1.0 };
+            let right_way = if p.truck_bearing_rel_rad >= 0.0 {
+                1.0
+            } else {
+                -1.0
+            };
             self.search_dir = if rng.random::<f64>() < self.cfg.search_right_way_prob {
                 right_way
             } else {
@@ -617,16 +680,21 @@ impl Brain {
         self.search_dir = dir;
         self.search_turned_rad = 0.0;
         let pause = rng.random_range(self.cfg.search_pause_s[0]..=self.cfg.search_pause_s[1]);
-        self.search_step = Some(SearchStep::Pause { until_s: t_s + pause });
+        self.search_step = Some(SearchStep::Pause {
+            until_s: t_s + pause,
+        });
     }
 
     /// Advances the sweep/pause pattern; returns (yaw intent now, upcoming yaw for gaze).
     fn search_tick(&mut self, t_s: f64, rng: &mut ChaCha8Rng) -> (f64, f64) {
         let step = match self.search_step {
-            Some(SearchStep::Sweep { until_s, .. }) | Some(SearchStep::Pause { until_s }) if t_s >= until_s => {
+            Some(SearchStep::Sweep { until_s, .. }) | Some(SearchStep::Pause { until_s })
+                if t_s >= until_s =>
+            {
                 match self.search_step {
                     Some(SearchStep::Sweep { .. }) => {
-                        let d = rng.random_range(self.cfg.search_pause_s[0]..=self.cfg.search_pause_s[1]);
+                        let d = rng
+                            .random_range(self.cfg.search_pause_s[0]..=self.cfg.search_pause_s[1]);
                         SearchStep::Pause { until_s: t_s + d }
                     }
                     _ => self.new_sweep(t_s, rng),
@@ -657,7 +725,13 @@ impl Brain {
 /// -half_deg to +half_deg (relative to the heading) in steps of `step_deg`, the free distance
 /// before the vehicle's path enters an inflated obstacle circle, capped at `range_m`. A direction
 /// leaving a circle the vehicle is already inside counts as free; one entering it as blocked.
-pub fn fan_from_obstacles(obstacles: &[NearObstacle], half_deg: f64, step_deg: f64, range_m: f64, inflate_m: f64) -> Vec<FanRay> {
+pub fn fan_from_obstacles(
+    obstacles: &[NearObstacle],
+    half_deg: f64,
+    step_deg: f64,
+    range_m: f64,
+    inflate_m: f64,
+) -> Vec<FanRay> {
     let n = (half_deg / step_deg.max(0.5)).round() as i32;
     (-n..=n)
         .map(|i| {
@@ -681,7 +755,10 @@ pub fn fan_from_obstacles(obstacles: &[NearObstacle], half_deg: f64, step_deg: f
                     clear = clear.min(b - disc.sqrt());
                 }
             }
-            FanRay { rel_rad: a, clear_m: clear.max(0.0) }
+            FanRay {
+                rel_rad: a,
+                clear_m: clear.max(0.0),
+            }
         })
         .collect()
 }
@@ -726,7 +803,6 @@ mod tests {
         Perception {
             agl_m: 3.0,
             agl_ahead_m: 3.0,
-            ceiling_agl_m: f64::INFINITY,
             truck_visible: true,
             truck_image_xy: Some([0.5, 0.55]),
             truck_top_xy: Some([0.5, 0.5]),
@@ -777,9 +853,19 @@ mod tests {
         let b = Brain::new(ExpertConfig::default());
         let mut p = cruising();
         // A tree dead ahead at 6 m blocks +-10 degrees; the goal is slightly right.
-        p.fan = fan(|a| if a.abs() < 11f64.to_radians() { 6.0 } else { 20.0 });
+        p.fan = fan(|a| {
+            if a.abs() < 11f64.to_radians() {
+                6.0
+            } else {
+                20.0
+            }
+        });
         let d = b.choose_direction(&p, 3f64.to_radians());
-        assert!(d > 10f64.to_radians() && d < 25f64.to_radians(), "{}", d.to_degrees());
+        assert!(
+            d > 10f64.to_radians() && d < 25f64.to_radians(),
+            "{}",
+            d.to_degrees()
+        );
         let d = b.choose_direction(&p, -3f64.to_radians());
         assert!(d < -10f64.to_radians(), "{}", d.to_degrees());
         // Free path: fly at the goal.
@@ -800,7 +886,10 @@ mod tests {
             image_xy: None,
             in_path: true,
         }];
-        assert!(b.sidestep_roll(&p) < 0.0, "obstacle right of the line: roll left");
+        assert!(
+            b.sidestep_roll(&p) < 0.0,
+            "obstacle right of the line: roll left"
+        );
         p.obstacles[0].lateral_m = -0.6;
         assert!(b.sidestep_roll(&p) > 0.0);
         p.obstacles[0].lateral_m = 4.0;
@@ -859,6 +948,54 @@ mod tests {
     }
 
     #[test]
+    fn ducks_under_a_low_canopy() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut b = Brain::new(ExpertConfig::default());
+        let mut p = cruising();
+        p.agl_m = 2.0;
+        p.agl_ahead_m = 2.0;
+        let level = b.decide(&p, &mut rng);
+        assert_eq!(level.intent.throttle, 0.0, "at cruise height");
+        p.ceiling_agl_m = 2.2;
+        let duck = b.decide(&p, &mut rng);
+        assert!(duck.intent.throttle < -0.2, "{}", duck.intent.throttle);
+        // Never below the minimum height.
+        p.ceiling_agl_m = 0.5;
+        p.agl_m = 1.0;
+        p.agl_ahead_m = 1.0;
+        assert_eq!(b.decide(&p, &mut rng).intent.throttle, 0.0);
+    }
+
+    #[test]
+    fn reflex_brakes_before_an_obstacle_in_the_velocity_path() {
+        let b = Brain::new(ExpertConfig::default());
+        let mut p = cruising();
+        let trunk = |ahead_m: f64, lateral_m: f64| NearObstacle {
+            id: 1,
+            ahead_m,
+            lateral_m,
+            radius_m: 0.3,
+            dist_m: ahead_m.hypot(lateral_m) - 0.3,
+            image_xy: None,
+            in_path: false,
+        };
+        // Sliding right at 3 m/s toward a trunk 2 m to the right: roll left, hard.
+        p.v_lateral_mps = 3.0;
+        p.obstacles = vec![trunk(0.0, 2.0)];
+        let (roll, _) = b.reflex_brake(&p).expect("brakes");
+        assert!(roll < -0.5, "{roll}");
+        // Flying forward at 4 m/s with the trunk 3 m ahead: pitch back.
+        p.v_lateral_mps = 0.0;
+        p.v_forward_mps = 4.0;
+        p.obstacles = vec![trunk(3.0, 0.1)];
+        let (_, pitch) = b.reflex_brake(&p).expect("brakes");
+        assert!(pitch < -0.9 + 1e-9, "{pitch}");
+        // The same trunk well to the side of the path: no reflex.
+        p.obstacles = vec![trunk(3.0, 2.5)];
+        assert!(b.reflex_brake(&p).is_none());
+    }
+
+    #[test]
     fn fan_sees_inflated_obstacles() {
         let obs = |ahead_m: f64, lateral_m: f64, radius_m: f64| NearObstacle {
             id: 0,
@@ -876,7 +1013,13 @@ mod tests {
         assert!(centre > 8.5 && centre < 10.0, "{centre}");
         assert_eq!(clearance_at(&f, 30f64.to_radians()), Some(20.0));
         // Two canopies leaving a 1.2 m gap: too narrow once inflated.
-        let f = fan_from_obstacles(&[obs(5.0, 1.6, 1.0), obs(5.0, -1.6, 1.0)], 60.0, 5.0, 20.0, 0.8);
+        let f = fan_from_obstacles(
+            &[obs(5.0, 1.6, 1.0), obs(5.0, -1.6, 1.0)],
+            60.0,
+            5.0,
+            20.0,
+            0.8,
+        );
         assert!(clearance_at(&f, 0.0).unwrap() < 5.0);
         // Inside an inflated circle: moving away is free, toward is blocked.
         let f = fan_from_obstacles(&[obs(0.8, 0.0, 0.3)], 60.0, 5.0, 20.0, 0.8);

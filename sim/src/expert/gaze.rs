@@ -255,13 +255,20 @@ impl GazeModel {
     }
 
     fn deg_to_img(&self) -> [f64; 2] {
-        [1.0 / self.cfg.hfov_deg.max(1.0), 1.0 / self.cfg.vfov_deg.max(1.0)]
+        [
+            1.0 / self.cfg.hfov_deg.max(1.0),
+            1.0 / self.cfg.vfov_deg.max(1.0),
+        ]
     }
 
     fn resolve(&self, anchor: Anchor, scene: &GazeScene) -> Option<[f64; 2]> {
         match anchor {
             Anchor::Truck => scene.truck_top_xy,
-            Anchor::Obstacle(id) => scene.obstacles.iter().find(|o| o.id == id).map(|o| o.image_xy),
+            Anchor::Obstacle(id) => scene
+                .obstacles
+                .iter()
+                .find(|o| o.id == id)
+                .map(|o| o.image_xy),
             Anchor::Image(p) => Some(p),
         }
     }
@@ -320,7 +327,9 @@ impl GazeModel {
             } else {
                 -1.0
             };
-            let off = self.rng.random_range(cfg.lead_offset[0]..=cfg.lead_offset[1]);
+            let off = self
+                .rng
+                .random_range(cfg.lead_offset[0]..=cfg.lead_offset[1]);
             let p = [0.5 + side * off, cfg.lead_row + 0.05 * gauss(&mut self.rng)];
             return (Anchor::Image(clamp01(p)), GazePattern::MotionLeading);
         }
@@ -345,7 +354,10 @@ impl GazeModel {
                 let mut cands: Vec<&GazeObstacle> = in_path.iter().collect();
                 cands.sort_by(|a, b| a.dist_m.total_cmp(&b.dist_m));
                 cands.truncate(4);
-                let others: Vec<&&GazeObstacle> = cands.iter().filter(|o| Some(o.id) != self.last_obstacle).collect();
+                let others: Vec<&&GazeObstacle> = cands
+                    .iter()
+                    .filter(|o| Some(o.id) != self.last_obstacle)
+                    .collect();
                 let pick = if others.is_empty() {
                     cands[0].id
                 } else {
@@ -373,8 +385,10 @@ impl GazeModel {
         let (anchor, pattern) = self.choose(scene);
         let to = self.resolve(anchor, scene).unwrap_or(from);
         let d2i = self.deg_to_img();
-        let amp_deg = (((to[0] - from[0]) / d2i[0]).powi(2) + ((to[1] - from[1]) / d2i[1]).powi(2)).sqrt();
-        let saccade_s = (self.cfg.saccade_base_s + self.cfg.saccade_per_deg_s * amp_deg).min(self.cfg.saccade_max_s);
+        let amp_deg =
+            (((to[0] - from[0]) / d2i[0]).powi(2) + ((to[1] - from[1]) / d2i[1]).powi(2)).sqrt();
+        let saccade_s = (self.cfg.saccade_base_s + self.cfg.saccade_per_deg_s * amp_deg)
+            .min(self.cfg.saccade_max_s);
         let mean = self.fixation_mean_s(pattern);
         let dur = gamma_sample(
             &mut self.rng,
@@ -383,7 +397,10 @@ impl GazeModel {
         )
         .max(self.cfg.fixation_min_s);
         let le = self.cfg.landing_error_deg;
-        let offset = [le * d2i[0] * gauss(&mut self.rng), le * d2i[1] * gauss(&mut self.rng)];
+        let offset = [
+            le * d2i[0] * gauss(&mut self.rng),
+            le * d2i[1] * gauss(&mut self.rng),
+        ];
         self.fix = Some(Fixation {
             anchor,
             pattern,
@@ -398,7 +415,9 @@ impl GazeModel {
 
     /// Eye position (before tracker noise) at time `t` within the current fixation.
     fn eye_at(&mut self, t: f64, scene: &GazeScene) -> ([f64; 2], bool) {
-        let Some(f) = self.fix else { return ([0.5, 0.5], false) };
+        let Some(f) = self.fix else {
+            return ([0.5, 0.5], false);
+        };
         if let Some(p) = self.resolve(f.anchor, scene) {
             self.last_anchor_xy = p;
         }
@@ -420,7 +439,10 @@ impl GazeModel {
             ];
             (p, true)
         } else {
-            ([target[0] + self.drift[0], target[1] + self.drift[1]], false)
+            (
+                [target[0] + self.drift[0], target[1] + self.drift[1]],
+                false,
+            )
         }
     }
 
@@ -443,12 +465,9 @@ impl GazeModel {
             self.start_fixation(t, [0.5, 0.5], scene);
         }
         let mut guard = 0;
-        loop {
-            let f = match self.fix {
-                Some(f) => f,
-                None => break,
-            };
-            let anchor_lost = self.resolve(f.anchor, scene).is_none() && t > f.start_s + f.saccade_s;
+        while let Some(f) = self.fix {
+            let anchor_lost =
+                self.resolve(f.anchor, scene).is_none() && t > f.start_s + f.saccade_s;
             if f.end_s > t && !anchor_lost {
                 break;
             }
@@ -466,7 +485,8 @@ impl GazeModel {
         // Blinks: Poisson onsets, each hiding the eye for a while.
         while self.next_blink_s <= t {
             let d = self.rng.random_range(
-                self.cfg.blink_duration_s[0]..=self.cfg.blink_duration_s[1].max(self.cfg.blink_duration_s[0]),
+                self.cfg.blink_duration_s[0]
+                    ..=self.cfg.blink_duration_s[1].max(self.cfg.blink_duration_s[0]),
             );
             self.blink_end_s = self.next_blink_s + d;
             self.next_blink_s += d + exp_sample(&mut self.rng, self.cfg.blink_rate_hz);
@@ -701,7 +721,9 @@ mod tests {
         assert!(blinks > 3 && blinks < 60, "blinks {blinks}");
         let valid: Vec<[f64; 2]> = a.iter().filter(|s| !s.blink).map(|s| s.xy).collect();
         let mean_x = valid.iter().map(|p| p[0]).sum::<f64>() / valid.len() as f64;
-        let sd_x = (valid.iter().map(|p| (p[0] - mean_x).powi(2)).sum::<f64>() / valid.len() as f64).sqrt();
+        let sd_x = (valid.iter().map(|p| (p[0] - mean_x).powi(2)).sum::<f64>()
+            / valid.len() as f64)
+            .sqrt();
         // Tracker noise 1 deg + drift + landing error: about 1.2 deg = 0.013; never zero.
         assert!(sd_x > 0.006 && sd_x < 0.04, "jitter sd {sd_x}");
     }

@@ -50,7 +50,7 @@ impl Default for PerceptionConfig {
             fan_low_offset_m: 0.6,
             fan_high_offset_m: 0.6,
             obstacle_range_m: 22.0,
-            corridor_half_m: 1.5,
+            corridor_half_m: 2.5,
             ceiling_reach_m: 1.5,
             terrain_lookahead_m: [2.0, 4.0, 7.0],
         }
@@ -75,7 +75,9 @@ pub const ROCK_ID_OFFSET: u32 = 1_000_000;
 pub fn obstacle_radius_at(world: &World, kind: HitKind, index: usize, u_m: f64) -> f64 {
     match kind {
         HitKind::Tree => {
-            let Some(t) = world.trees.get(index) else { return 0.0 };
+            let Some(t) = world.trees.get(index) else {
+                return 0.0;
+            };
             let mut r: f64 = 0.0;
             if u_m > t.base_height_m - 0.5 && u_m < t.base_height_m + t.trunk_height_m {
                 r = t.trunk_radius_m;
@@ -94,7 +96,9 @@ pub fn obstacle_radius_at(world: &World, kind: HitKind, index: usize, u_m: f64) 
             r
         }
         HitKind::Rock => {
-            let Some(rk) = world.rocks.get(index) else { return 0.0 };
+            let Some(rk) = world.rocks.get(index) else {
+                return 0.0;
+            };
             let dz = u_m - (-rk.center_ned.z);
             (rk.radius_m * rk.radius_m - dz * dz).max(0.0).sqrt()
         }
@@ -125,7 +129,9 @@ pub fn sight_truck(
 ) -> TruckSighting {
     let pose = world.truck_pose(task, t_s);
     let (s, c) = pose.heading_rad.sin_cos();
-    let to_world = |l: &[f64; 3]| pose.center_ned + Vector3::new(c * l[0] - s * l[1], s * l[0] + c * l[1], l[2]);
+    let to_world = |l: &[f64; 3]| {
+        pose.center_ned + Vector3::new(c * l[0] - s * l[1], s * l[0] + c * l[1], l[2])
+    };
     let mut out = TruckSighting::default();
     let mut first_visible: Option<[f64; 2]> = None;
     for probe in TRUCK_PROBES.iter() {
@@ -147,7 +153,9 @@ pub fn sight_truck(
         }
     }
     if out.visible {
-        let centre = renderer.project(pos_ned, att, &pose.center_ned).map(|(x, y)| [x, y]);
+        let centre = renderer
+            .project(pos_ned, att, &pose.center_ned)
+            .map(|(x, y)| [x, y]);
         let top = renderer
             .project(pos_ned, att, &world.truck_top_ned(task, t_s))
             .map(|(x, y)| [x, y]);
@@ -200,6 +208,8 @@ pub fn perceive(
     let pose = world.truck_pose(task, t_s);
     let to_truck = pose.center_ned - pos_ned;
     let truck_dist = to_truck.x.hypot(to_truck.y);
+    let ahead = world.truck_pose(task, t_s + 0.1).center_ned - pose.center_ned;
+    let truck_speed = ahead.x.hypot(ahead.y) / 0.1;
     let truck_bearing_rel = super::sticks::wrap_pi(to_truck.y.atan2(to_truck.x) - yaw);
     let sighting = sight_truck(world, renderer, task, t_s, pos_ned, att);
 
@@ -266,7 +276,13 @@ pub fn perceive(
     }
 
     // Look-ahead fan over the obstacles inflated by the vehicle's radius and a margin.
-    let fan = fan_from_obstacles(&obstacles, cfg.fan_half_deg, cfg.fan_step_deg, cfg.fan_range_m, cfg.inflate_m);
+    let fan = fan_from_obstacles(
+        &obstacles,
+        cfg.fan_half_deg,
+        cfg.fan_step_deg,
+        cfg.fan_range_m,
+        cfg.inflate_m,
+    );
 
     let perception = Perception {
         t_s,
@@ -283,6 +299,7 @@ pub fn perceive(
         truck_top_xy: sighting.top_xy,
         truck_bearing_rel_rad: truck_bearing_rel,
         truck_dist_m: truck_dist,
+        truck_speed_mps: truck_speed,
         fan,
         obstacles,
         route_bearing_rel_rad: None,

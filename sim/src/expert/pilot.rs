@@ -11,10 +11,10 @@ use super::brain::{Brain, Decision, ExpertConfig};
 use super::gaze::{GazeConfig, GazeModel, GazeSample};
 use super::perception::{gaze_scene, perceive, Percept, PerceptionConfig};
 use super::route::{lookahead_point, RouteConfig, RouteMap};
-use std::sync::Arc;
 use super::sticks::{AttitudeSetpoint, Hand, HandConfig, MappingConfig, SetpointMapper, Sticks};
 use crate::render::Renderer;
 use crate::world::{Task, World};
+use std::sync::Arc;
 
 /// Camera (and expert decision) rate, Hz: the demonstrations' frame rate.
 pub const CAMERA_HZ: f64 = 15.0;
@@ -95,7 +95,10 @@ impl ExpertPilot {
             brain: Brain::new(settings.expert.clone()),
             hand: Hand::new(settings.hand, dt),
             mapper: SetpointMapper::new(settings.mapping),
-            gaze: GazeModel::new(settings.gaze.clone(), seed.wrapping_add(0x9e37_79b9_7f4a_7c15)),
+            gaze: GazeModel::new(
+                settings.gaze.clone(),
+                seed.wrapping_add(0x9e37_79b9_7f4a_7c15),
+            ),
             rng: ChaCha8Rng::seed_from_u64(seed),
             settings,
             last_t_s: None,
@@ -143,7 +146,14 @@ impl ExpertPilot {
     }
 
     /// One camera tick at `t_s`.
-    pub fn tick(&mut self, world: &World, renderer: &Renderer, task: Task, t_s: f64, v: &VehicleView) -> ExpertTick {
+    pub fn tick(
+        &mut self,
+        world: &World,
+        renderer: &Renderer,
+        task: Task,
+        t_s: f64,
+        v: &VehicleView,
+    ) -> ExpertTick {
         let percept = perceive(
             world,
             renderer,
@@ -167,7 +177,8 @@ impl ExpertPilot {
                 let pos = (v.pos_ned.x, v.pos_ned.y);
                 if let Some(q) = lookahead_point(path, pos, self.settings.route.lookahead_m) {
                     let b = (q.1 - pos.1).atan2(q.0 - pos.0);
-                    percept.perception.route_bearing_rel_rad = Some(super::sticks::wrap_pi(b - percept.perception.yaw_rad));
+                    percept.perception.route_bearing_rel_rad =
+                        Some(super::sticks::wrap_pi(b - percept.perception.yaw_rad));
                 }
             }
         }
@@ -176,9 +187,11 @@ impl ExpertPilot {
         let dt = self.last_t_s.map(|t0| t_s - t0).unwrap_or(0.0);
         self.last_t_s = Some(t_s);
         let setpoint = self.mapper.map(sticks, percept.perception.yaw_rad, dt);
-        let gaze = self
-            .gaze
-            .sample(&gaze_scene(&percept, decision.upcoming_yaw, decision.searching));
+        let gaze = self.gaze.sample(&gaze_scene(
+            &percept,
+            decision.upcoming_yaw,
+            decision.searching,
+        ));
         ExpertTick {
             sticks,
             setpoint,

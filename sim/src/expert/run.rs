@@ -62,7 +62,11 @@ pub fn fly_expert<E>(
     let mut seq: u8 = 0;
     let mut header = || {
         seq = seq.wrapping_add(1);
-        MavHeader { system_id: EXPERT_SYSID as u32, component_id: EXPERT_COMPID, sequence: seq }
+        MavHeader {
+            system_id: EXPERT_SYSID as u32,
+            component_id: EXPERT_COMPID,
+            sequence: seq,
+        }
     };
     for m in ExpertPilot::preflight_messages(sysid, COMPONENT_ID) {
         episode.handle(&header(), &m);
@@ -76,13 +80,25 @@ pub fn fly_expert<E>(
         if episode.steps() == frame_step(k) {
             let t = episode.t_s();
             let s = *episode.state();
-            let view = VehicleView { pos_ned: s.pos_ned, vel_ned: s.vel_ned, att: s.att, landed: s.landed };
+            let view = VehicleView {
+                pos_ned: s.pos_ned,
+                vel_ned: s.vel_ned,
+                att: s.att,
+                landed: s.landed,
+            };
             let tick = pilot.tick(&world, renderer, task, t, &view);
-            let msg = tick.setpoint.to_mavlink(FlightStack::time_boot_ms(t), sysid, COMPONENT_ID);
+            let msg = tick
+                .setpoint
+                .to_mavlink(FlightStack::time_boot_ms(t), sysid, COMPONENT_ID);
             episode.handle(&header(), &msg);
             zero_yaw += (tick.sticks.yaw_rate == 0.0) as usize;
             visible += tick.percept.perception.truck_visible as usize;
-            on_frame(&FrameRecord { index: k as usize, t_s: t, tick: &tick, state: &s })?;
+            on_frame(&FrameRecord {
+                index: k as usize,
+                t_s: t,
+                tick: &tick,
+                state: &s,
+            })?;
             k += 1;
         }
         let out = episode.step_physics();

@@ -2,7 +2,9 @@
 //! hand that shapes it (reaction delay, tremor, smoothing, joystick dead-zone), and the mapping to a
 //! MAVLink `SET_ATTITUDE_TARGET` exactly as ARCHITECTURE.md "Actions to setpoints" specifies.
 
-use mavlink::dialects::ardupilotmega::{AttitudeTargetTypemask, MavMessage, SET_ATTITUDE_TARGET_DATA};
+use mavlink::dialects::ardupilotmega::{
+    AttitudeTargetTypemask, MavMessage, SET_ATTITUDE_TARGET_DATA,
+};
 use nalgebra::UnitQuaternion;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -40,7 +42,13 @@ impl Sticks {
 
     /// Every axis clamped to [-1, 1]; a non-finite axis becomes 0.
     pub fn clamped(self) -> Self {
-        let c = |v: f64| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 };
+        let c = |v: f64| {
+            if v.is_finite() {
+                v.clamp(-1.0, 1.0)
+            } else {
+                0.0
+            }
+        };
         Sticks {
             roll: c(self.roll),
             pitch: c(self.pitch),
@@ -90,7 +98,12 @@ impl AttitudeSetpoint {
     }
 
     /// The `SET_ATTITUDE_TARGET` message: type_mask 0, q, body rates (0, 0, yaw_rate), thrust.
-    pub fn to_mavlink(&self, time_boot_ms: u32, target_system: u8, target_component: u8) -> MavMessage {
+    pub fn to_mavlink(
+        &self,
+        time_boot_ms: u32,
+        target_system: u8,
+        target_component: u8,
+    ) -> MavMessage {
         let q = self.quaternion();
         let q = q.quaternion();
         MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
@@ -347,7 +360,10 @@ mod tests {
             3.0,
             0.5,
         );
-        assert_eq!(sp.yaw_target_rad, 3.0, "first call seeds from the vehicle yaw");
+        assert_eq!(
+            sp.yaw_target_rad, 3.0,
+            "first call seeds from the vehicle yaw"
+        );
         assert!((sp.yaw_rate_rads - 90f64.to_radians()).abs() < 1e-12);
         let sp = m.map(
             Sticks {
@@ -437,7 +453,11 @@ mod tests {
         for _ in 0..20 {
             outs.push(hand.step(step, &mut rng).yaw_rate);
         }
-        assert_eq!(&outs[..3], &[0.0, 0.0, 0.0], "nothing moves during the reaction delay");
+        assert_eq!(
+            &outs[..3],
+            &[0.0, 0.0, 0.0],
+            "nothing moves during the reaction delay"
+        );
         assert!(
             outs[3] > 0.0 && outs[3] < 0.6,
             "smoothing: no instant jump ({})",

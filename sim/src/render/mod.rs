@@ -7,13 +7,19 @@
 //! when the sun is behind trees), and value-noise textures on ground, bark, leaves and rocks.
 //! Deterministic: a pure function of world, pose, task and time.
 
+mod accel;
+mod ground;
 mod noise;
+mod prims;
 
 use crate::world::{
     HitKind, StartPoint, Task, TreeKind, TruckFrame, World, PART_CAB, PART_CARGO, PART_CHASSIS,
 };
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use accel::{Accel, HeightGrid, View};
+use ground::GroundTex;
 use noise::{hash3, vnoise2, vnoise3};
+use std::cell::RefCell;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -128,6 +134,8 @@ const GLARE_RGB: C3 = [1.0, 0.92, 0.75];
 const MAX_DIST_M: f64 = 220.0;
 /// Cosine of the sun disc's angular radius (0.9 deg).
 const SUN_DISC_COS: f64 = 0.999_877;
+/// Baked ground colour resolution (m per texel).
+const GROUND_TEXEL_M: f64 = 0.5;
 /// Ground shadow map resolution (m per texel).
 const SHADOW_CELL_M: f64 = 1.0;
 
@@ -155,6 +163,17 @@ pub struct Renderer {
     shadow_x0: f64,
     path_center: (f64, f64),
     path_radius_m: f64,
+    /// f32 terrain copy for the per-frame ground profiles.
+    hgrid: Arc<HeightGrid>,
+    /// Horizontal sample distances of the ground profiles (m).
+    samples: Arc<Vec<f32>>,
+    /// Baked lit ground colour.
+    gtex: Arc<GroundTex>,
+}
+
+thread_local! {
+    /// Per-thread reusable frame buffers of [`Renderer::render`].
+    static SCRATCH: RefCell<Accel> = RefCell::new(Accel::default());
 }
 
 /// Result of [`bench_render`].
@@ -231,7 +250,8 @@ impl Renderer {
             }
         }
         let ((cn, ce), r) = world.truck_path();
-        Renderer {
+        let hgrid = Arc::new(HeightGrid::from_world(&world));
+        let mut r = Renderer {
             world,
             cam,
             focal_px,
@@ -241,7 +261,18 @@ impl Renderer {
             shadow_x0,
             path_center: (cn, ce),
             path_radius_m: r,
-        }
+            hgrid,
+            samples: Arc::new(accel::profile_samples(MAX_DIST_M)),
+            gtex: Arc::new(GroundTex::default()),
+        };
+        let (x0, y0, ext) = {
+            let t = &r.world.terrain;
+            (t.x0, t.y0, t.n as f64 * t.cell_m)
+        };
+        r.gtex = Arc::new(GroundTex::bake(x0, y0, ext, GROUND_TEXEL_M, |x, y| {
+            r.ground_lit(x, y)
+        }));
+        r
     }
 
     /// The camera configuration in use.
@@ -311,7 +342,8 @@ impl Renderer {
     }
 
     /// Renders one frame into `out_rgb` (width * height * 3 bytes, row-major, top row first) on
-    /// the calling thread, without allocating. A short buffer is filled as far as it goes.
+    /// the calling thread. Per-frame buffers are reused per thread, so steady-state rendering
+    /// does not allocate. A short buffer is filled as far as it goes.
     pub fn render(
         &self,
         pos_ned: &Vector3<f64>,
@@ -321,15 +353,23 @@ impl Renderer {
         out_rgb: &mut [u8],
     ) {
         let f = self.frame(pos_ned, att, task, t_s);
-        let row_len = self.cam.width_px as usize * 3;
-        for (r, row) in out_rgb
-            .chunks_mut(row_len)
-            .take(self.cam.height_px as usize)
-            .enumerate()
-        {
-            self.render_row(&f, r, row);
-        }
-        self.flare(&f, out_rgb);
+        let mut go = |acc: &mut Accel| {
+            acc.build(&self.view(&f));
+            let row_len = self.cam.width_px as usize * 3;
+            for (r, row) in out_rgb
+                .chunks_mut(row_len)
+                .take(self.cam.height_px as usize)
+                .enumerate()
+            {
+                self.render_row(&f, acc, r, row);
+            }
+            self.flare(&f, out_rgb);
+        };
+        SCRATCH.with(|cell| match cell.try_borrow_mut() {
+            Ok(mut acc) => go(&mut acc),
+            // Re-entered on this thread (e.g. from a rayon job): use fresh buffers.
+            Err(_) => go(&mut Accel::default()),
+        });
     }
 
     /// Like [`Renderer::render`] but splits rows over rayon's thread pool.
@@ -343,13 +383,29 @@ impl Renderer {
     ) {
         use rayon::prelude::*;
         let f = self.frame(pos_ned, att, task, t_s);
+        let mut acc = Accel::default();
+        acc.build(&self.view(&f));
         let row_len = self.cam.width_px as usize * 3;
         let n = self.cam.frame_len().min(out_rgb.len() / row_len * row_len);
         out_rgb[..n]
             .par_chunks_mut(row_len)
             .enumerate()
-            .for_each(|(r, row)| self.render_row(&f, r, row));
+            .for_each(|(r, row)| self.render_row(&f, &acc, r, row));
         self.flare(&f, out_rgb);
+    }
+
+    fn view(&self, f: &Frame) -> View<'_> {
+        View {
+            world: &self.world,
+            grid: &self.hgrid,
+            samples: &self.samples,
+            pos: f.pos,
+            m: f.m,
+            focal_px: self.focal_px,
+            width_px: self.cam.width_px as usize,
+            height_px: self.cam.height_px as usize,
+            max_dist_m: MAX_DIST_M,
+        }
     }
 
     /// Renders one frame into a new image.
@@ -374,16 +430,17 @@ impl Renderer {
         self.render_image(&p, &att, task, 0.0)
     }
 
-    fn render_row(&self, f: &Frame, r: usize, row: &mut [u8]) {
+    fn render_row(&self, f: &Frame, acc: &Accel, r: usize, row: &mut [u8]) {
         let w = self.cam.width_px as usize;
         let inv_f = 1.0 / self.focal_px;
         let yc = (r as f64 + 0.5 - 0.5 * self.cam.height_px as f64) * inv_f;
         let base = f.m.column(0) + f.m.column(2) * yc;
         let right = f.m.column(1) * inv_f;
         let x0 = 0.5 - 0.5 * w as f64;
+        let mut hint = 0usize;
         for (c, px) in row.chunks_exact_mut(3).take(w).enumerate() {
             let d = (base + right * (x0 + c as f64)).normalize();
-            let col = add(self.shade(f, &d), f.veil);
+            let col = add(self.shade(f, acc, &d, c, r, &mut hint), f.veil);
             px[0] = to_u8(col[0]);
             px[1] = to_u8(col[1]);
             px[2] = to_u8(col[2]);
@@ -413,8 +470,29 @@ impl Renderer {
     }
 
     #[inline(always)]
-    fn shade(&self, f: &Frame, d: &Vector3<f64>) -> C3 {
-        let Some(hit) = self.world.trace(&f.pos, d, MAX_DIST_M, &f.truck) else {
+    #[allow(clippy::too_many_arguments)]
+    fn shade(
+        &self,
+        f: &Frame,
+        acc: &Accel,
+        d: &Vector3<f64>,
+        col: usize,
+        row: usize,
+        hint: &mut usize,
+    ) -> C3 {
+        let hit = accel::trace(
+            acc,
+            &self.world,
+            &self.samples,
+            &f.truck,
+            &f.pos,
+            d,
+            col,
+            row,
+            MAX_DIST_M,
+            hint,
+        );
+        let Some(hit) = hit else {
             if d.z > 0.0 {
                 return self.sky(&Vector3::new(d.x, d.y, 0.0).normalize(), false, f.sun_vis);
             }
@@ -427,9 +505,13 @@ impl Renderer {
         let amb = scale(AMBIENT_RGB, 0.7 + 0.3 * up);
         let col = match hit.kind {
             HitKind::Ground => {
-                let alb = self.ground_albedo(&p, up, hit.t);
-                let sh = self.shadow_at(p.x, p.y);
-                mul(alb, add(scale(SUN_RGB, lam * sh), amb))
+                // Baked lit albedo (0.5 m texels) times the fine near-field grain.
+                let fine = if hit.t < 45.0 {
+                    vnoise2(p.x * 2.7, p.y * 2.7)
+                } else {
+                    0.5
+                };
+                scale(self.gtex.sample(p.x, p.y), 0.72 + 0.56 * fine)
             }
             HitKind::Tree => {
                 let t = &self.world.trees[hit.id as usize];
@@ -520,14 +602,10 @@ impl Renderer {
     }
 
     #[inline(always)]
-    fn ground_albedo(&self, p: &Vector3<f64>, up: f32, dist: f64) -> C3 {
-        let big = vnoise2(p.x * 0.11, p.y * 0.11);
-        let mid = vnoise2(p.x * 0.55 + 31.0, p.y * 0.55);
-        let fine = if dist < 45.0 {
-            vnoise2(p.x * 2.7, p.y * 2.7)
-        } else {
-            0.5
-        };
+    /// Ground albedo without the fine grain (baked into [`GroundTex`]).
+    fn ground_albedo(&self, x: f64, y: f64, up: f32) -> C3 {
+        let big = vnoise2(x * 0.11, y * 0.11);
+        let mid = vnoise2(x * 0.55 + 31.0, y * 0.55);
         let grass: C3 = [0.30, 0.39, 0.15];
         let dry: C3 = [0.47, 0.43, 0.25];
         let dirt: C3 = [0.40, 0.32, 0.21];
@@ -538,11 +616,22 @@ impl Renderer {
         let rocky = ((slope - 0.10) * 7.0 + (mid - 0.5) * 0.8).clamp(0.0, 1.0);
         c = mix(c, rock, rocky);
         // Dirt track along the truck's path.
-        let (ex, ey) = (p.x - self.path_center.0, p.y - self.path_center.1);
+        let (ex, ey) = (x - self.path_center.0, y - self.path_center.1);
         let rr = (ex * ex + ey * ey).sqrt();
         let track = (1.0 - ((rr - self.path_radius_m).abs() as f32 - 1.2) * 1.2).clamp(0.0, 1.0);
         c = mix(c, [0.50, 0.41, 0.28], track * 0.8);
-        scale(c, 0.72 + 0.56 * fine)
+        c
+    }
+
+    /// Lit ground colour at (x, y) without the fine grain: what [`GroundTex`] stores.
+    fn ground_lit(&self, x: f64, y: f64) -> C3 {
+        let n = self.world.ground_normal_ned(x, y);
+        let lam = n.dot(&self.sun).max(0.0) as f32;
+        let up = (-n.z) as f32;
+        let amb = scale(AMBIENT_RGB, 0.7 + 0.3 * up);
+        let alb = self.ground_albedo(x, y, up);
+        let sh = self.shadow_at(x, y);
+        mul(alb, add(scale(SUN_RGB, lam * sh), amb))
     }
 
     #[inline(always)]

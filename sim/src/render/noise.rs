@@ -1,4 +1,5 @@
-//! Hash-based value noise for procedural textures (deterministic, no RNG state).
+//! Value noise for procedural textures (deterministic, no RNG state): a hash for per-object
+//! tints and table-driven (permutation) lattice noise for textures.
 
 /// Hash of an integer lattice point to [0, 1).
 #[inline(always)]
@@ -30,41 +31,87 @@ fn smooth(t: f32) -> f32 {
     t * t * (3.0 - 2.0 * t)
 }
 
-/// 2-D value noise in [0, 1) with unit lattice spacing.
-#[inline(always)]
-pub(crate) fn vnoise2(x: f64, y: f64) -> f32 {
-    let fx = ffloor(x);
-    let fy = ffloor(y);
-    let (ix, iy) = (fx as i32, fy as i32);
-    let s = smooth((x - fx) as f32);
-    let r = smooth((y - fy) as f32);
-    let a = hash3(ix, iy, 0);
-    let b = hash3(ix + 1, iy, 0);
-    let c = hash3(ix, iy + 1, 0);
-    let d = hash3(ix + 1, iy + 1, 0);
-    let ab = a + (b - a) * s;
-    let cd = c + (d - c) * s;
-    ab + (cd - ab) * r
+/// Lattice period of the table noise (cells).
+const PERIOD: usize = 256;
+
+/// A fixed permutation of 0..256, repeated twice (Fisher-Yates driven by [`hash3`]'s mixer).
+const fn make_perm() -> [u8; 2 * PERIOD] {
+    let mut p = [0u8; PERIOD];
+    let mut i = 0;
+    while i < PERIOD {
+        p[i] = i as u8;
+        i += 1;
+    }
+    let mut k = PERIOD - 1;
+    let mut state: u32 = 0x9e37_79b9;
+    while k > 0 {
+        state = state.wrapping_mul(0x2c1b_3c6d).wrapping_add(0x297a_2d39);
+        let mut h = state;
+        h ^= h >> 15;
+        h = h.wrapping_mul(0x8da6_b343);
+        h ^= h >> 13;
+        let j = (h as usize) % (k + 1);
+        let t = p[k];
+        p[k] = p[j];
+        p[j] = t;
+        k -= 1;
+    }
+    let mut out = [0u8; 2 * PERIOD];
+    let mut i = 0;
+    while i < 2 * PERIOD {
+        out[i] = p[i % PERIOD];
+        i += 1;
+    }
+    out
 }
 
-/// 3-D value noise in [0, 1) with unit lattice spacing.
+static PERM: [u8; 2 * PERIOD] = make_perm();
+
+/// Lattice value in [0, 1) for a permuted index.
+#[inline(always)]
+fn val(i: usize) -> f32 {
+    PERM[i] as f32 * (1.0 / 256.0) + PERM[(i + 97) & (2 * PERIOD - 1)] as f32 * (1.0 / 65_536.0)
+}
+
+/// Integer part (floor) and fraction of `x`, without a libm call.
+#[inline(always)]
+fn split(x: f64) -> (usize, f32) {
+    let f = ffloor(x);
+    (((f as i64) & (PERIOD as i64 - 1)) as usize, (x - f) as f32)
+}
+
+/// 2-D value noise in [0, 1) with unit lattice spacing (period 256 cells; table-driven).
+#[inline(always)]
+pub(crate) fn vnoise2(x: f64, y: f64) -> f32 {
+    let (ix, fx) = split(x);
+    let (iy, fy) = split(y);
+    let s = smooth(fx);
+    let r = smooth(fy);
+    let a = PERM[ix] as usize + iy;
+    let b = PERM[ix + 1] as usize + iy;
+    let (v00, v01, v10, v11) = (val(a), val(a + 1), val(b), val(b + 1));
+    let lo = v00 + (v10 - v00) * s;
+    let hi = v01 + (v11 - v01) * s;
+    lo + (hi - lo) * r
+}
+
+/// 3-D value noise in [0, 1) with unit lattice spacing (period 256 cells; table-driven).
 #[inline(always)]
 pub(crate) fn vnoise3(x: f64, y: f64, z: f64) -> f32 {
-    let fx = ffloor(x);
-    let fy = ffloor(y);
-    let fz = ffloor(z);
-    let (ix, iy, iz) = (fx as i32, fy as i32, fz as i32);
-    let s = smooth((x - fx) as f32);
-    let r = smooth((y - fy) as f32);
-    let q = smooth((z - fz) as f32);
-    let l = |dz: i32| {
-        let a = hash3(ix, iy, iz + dz);
-        let b = hash3(ix + 1, iy, iz + dz);
-        let c = hash3(ix, iy + 1, iz + dz);
-        let d = hash3(ix + 1, iy + 1, iz + dz);
-        let ab = a + (b - a) * s;
-        let cd = c + (d - c) * s;
-        ab + (cd - ab) * r
+    let (ix, fx) = split(x);
+    let (iy, fy) = split(y);
+    let (iz, fz) = split(z);
+    let s = smooth(fx);
+    let r = smooth(fy);
+    let q = smooth(fz);
+    let a = PERM[ix] as usize + iy;
+    let b = PERM[ix + 1] as usize + iy;
+    let (aa, ab) = (PERM[a] as usize + iz, PERM[a + 1] as usize + iz);
+    let (ba, bb) = (PERM[b] as usize + iz, PERM[b + 1] as usize + iz);
+    let l = |dz: usize| {
+        let x0 = val(aa + dz) + (val(ba + dz) - val(aa + dz)) * s;
+        let x1 = val(ab + dz) + (val(bb + dz) - val(ab + dz)) * s;
+        x0 + (x1 - x0) * r
     };
     let lo = l(0);
     let hi = l(1);

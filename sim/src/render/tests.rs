@@ -264,70 +264,177 @@ fn write_pictures() {
     println!("{b}");
 }
 
-/// Time breakdown of the trace (`-- --ignored --nocapture profile_trace`).
+/// CPU time of the calling thread (s), so timings hold up on a loaded machine.
+fn thread_cpu_s() -> f64 {
+    #[repr(C)]
+    struct Timespec {
+        sec: i64,
+        nsec: i64,
+    }
+    extern "C" {
+        fn clock_gettime(clk: i32, ts: *mut Timespec) -> i32;
+    }
+    const CLOCK_THREAD_CPUTIME_ID: i32 = 3;
+    let mut ts = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: valid pointer to a properly laid out timespec (Linux x86-64 / aarch64).
+    let rc = unsafe { clock_gettime(CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    assert_eq!(rc, 0);
+    ts.sec as f64 + ts.nsec as f64 * 1e-9
+}
+
+fn pixel_dirs(r: &Renderer, att: &UnitQuaternion<f64>) -> Vec<Vector3<f64>> {
+    let cam = r.camera();
+    let m = r.camera_matrix(att);
+    let mut v = Vec::new();
+    for row in 0..cam.height_px {
+        for col in 0..cam.width_px {
+            let c = Vector3::new(
+                r.focal_px,
+                col as f64 + 0.5 - 0.5 * cam.width_px as f64,
+                row as f64 + 0.5 - 0.5 * cam.height_px as f64,
+            );
+            v.push((m * c).normalize());
+        }
+    }
+    v
+}
+
+fn ds_len(all: &[(Vector3<f64>, UnitQuaternion<f64>, Vec<Vector3<f64>>)]) -> f64 {
+    all[0].2.len() as f64
+}
+
+#[test]
+fn accelerated_trace_matches_world_trace() {
+    let r = renderer();
+    let w = r.world();
+    let truck = TruckFrame::new(&w.truck_pose(Task::Stationary, 0.0));
+    let poses = bench_poses(w);
+    let (mut same_kind, mut total, mut far_off) = (0usize, 0usize, 0usize);
+    let mut acc = Accel::default();
+    for (p, a) in poses.iter().step_by(7) {
+        let f = r.frame(p, a, Task::Stationary, 0.0);
+        acc.build(&r.view(&f));
+        let w_px = r.camera().width_px as usize;
+        for (k, d) in pixel_dirs(r, a).iter().enumerate() {
+            let fast = accel::trace(&acc, w, &r.samples, &truck, p, d, k % w_px, k / w_px, MAX_DIST_M, &mut 0);
+            let exact = w.trace(p, d, MAX_DIST_M, &truck);
+            total += 1;
+            match (fast, exact) {
+                (None, None) => same_kind += 1,
+                (Some(x), Some(y)) => {
+                    if x.kind == y.kind && x.id == y.id {
+                        same_kind += 1;
+                    }
+                    if (x.t - y.t).abs() > 0.02 * y.t + 0.05 {
+                        far_off += 1;
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    // Obstacles are exact; ground hits come from azimuth profiles (sub-pixel azimuth error).
+    assert!(same_kind as f64 > 0.995 * total as f64, "{same_kind}/{total} agree");
+    assert!((far_off as f64) < 0.01 * total as f64, "{far_off}/{total} off in distance");
+}
+
+/// Time breakdown of a frame on one thread, in thread CPU time
+/// (`-- --ignored --nocapture profile_trace`).
 #[test]
 #[ignore]
 fn profile_trace() {
     let r = renderer();
     let w = r.world();
     let poses = bench_poses(w);
-    let n = 60;
+    let n = poses.len();
     let cam = r.camera();
-    let dirs = |att: &UnitQuaternion<f64>| {
-        let m = r.camera_matrix(att);
-        let mut v = Vec::new();
-        for row in 0..cam.height_px {
-            for col in 0..cam.width_px {
-                let c = Vector3::new(
-                    r.focal_px,
-                    col as f64 + 0.5 - 112.0,
-                    row as f64 + 0.5 - 112.0,
-                );
-                v.push((m * c).normalize());
-            }
-        }
-        v
-    };
-    let all: Vec<_> = poses.iter().take(n).map(|(p, a)| (*p, dirs(a))).collect();
+    let w_px = cam.width_px as usize;
+    let all: Vec<_> = poses.iter().map(|(p, a)| (*p, *a, pixel_dirs(r, a))).collect();
     let truck = TruckFrame::new(&w.truck_pose(Task::Stationary, 0.0));
-    let t = Instant::now();
+    let mut acc = Accel::default();
+    let ms = |t: f64| t * 1e3 / n as f64;
+    let t = thread_cpu_s();
+    for (p, a, _) in &all {
+        let f = r.frame(p, a, Task::Stationary, 0.0);
+        std::hint::black_box(&f);
+    }
+    let t_frame = thread_cpu_s() - t;
+    let t = thread_cpu_s();
+    for (p, a, _) in &all {
+        let f = r.frame(p, a, Task::Stationary, 0.0);
+        acc.build(&r.view(&f));
+    }
+    let t_build = thread_cpu_s() - t - t_frame;
     let mut k = 0usize;
-    for (p, ds) in &all {
-        for d in ds {
-            k += w.terrain.raymarch(p, d, MAX_DIST_M).is_some() as usize;
+    let mut kinds = [0usize; 5];
+    let t = thread_cpu_s();
+    for (p, a, ds) in &all {
+        let f = r.frame(p, a, Task::Stationary, 0.0);
+        acc.build(&r.view(&f));
+        let mut hint = 0;
+        for (i, d) in ds.iter().enumerate() {
+            match acc.ground(&r.samples, d, MAX_DIST_M, &mut hint) {
+                accel::Ground::Hit(_) => k += 1,
+                accel::Ground::Miss => {}
+                accel::Ground::Exact => k += w.terrain.raymarch(p, d, MAX_DIST_M).is_some() as usize,
+            }
+            std::hint::black_box(i);
         }
     }
-    println!(
-        "terrain {:.2} ms/frame ({k})",
-        t.elapsed().as_secs_f64() * 1e3 / n as f64
-    );
-    let t = Instant::now();
-    for (p, ds) in &all {
-        for d in ds {
-            k += w.trace_obstacles(p, d, MAX_DIST_M).is_some() as usize;
+    let t_ground = thread_cpu_s() - t - t_frame - t_build;
+    let t = thread_cpu_s();
+    for (p, a, ds) in &all {
+        let f = r.frame(p, a, Task::Stationary, 0.0);
+        acc.build(&r.view(&f));
+        for (i, d) in ds.iter().enumerate() {
+            let h = accel::trace(&acc, w, &r.samples, &truck, p, d, i % w_px, i / w_px, MAX_DIST_M, &mut 0);
+            let kk = h.map_or(4, |h| match h.kind {
+                HitKind::Ground => 0,
+                HitKind::Tree => 1,
+                HitKind::Rock => 2,
+                HitKind::Truck => 3,
+            });
+            kinds[kk] += 1;
         }
     }
-    println!(
-        "obstacles unlimited {:.2} ms/frame",
-        t.elapsed().as_secs_f64() * 1e3 / n as f64
-    );
-    let t = Instant::now();
-    for (p, ds) in &all {
-        for d in ds {
-            k += w.trace(p, d, MAX_DIST_M, &truck).is_some() as usize;
+    let t_trace = thread_cpu_s() - t - t_frame - t_build;
+    let mut st = [0usize; 4];
+    for (p, a, ds) in all.iter().take(20) {
+        let f = r.frame(p, a, Task::Stationary, 0.0);
+        acc.build(&r.view(&f));
+        for (i, d) in ds.iter().enumerate() {
+            let h = accel::trace(&acc, w, &r.samples, &truck, p, d, i % w_px, i / w_px, MAX_DIST_M, &mut 0);
+            let s = acc.stats(i % w_px, i / w_px, h.map_or(MAX_DIST_M, |h| h.t));
+            st[2] += s.2;
+            st[3] += s.3;
         }
+        st[0] += acc.stats(0, 0, 0.0).0;
+        st[1] += acc.stats(0, 0, 0.0).1;
     }
+    let np = 20.0 * ds_len(&all);
     println!(
-        "trace {:.2} ms/frame",
-        t.elapsed().as_secs_f64() * 1e3 / n as f64
+        "prims/frame {:.0}, tile entries/frame {:.0}, rect checks/px {:.2}, exact tests/px {:.2}",
+        st[0] as f64 / 20.0,
+        st[1] as f64 / 20.0,
+        st[2] as f64 / np,
+        st[3] as f64 / np
     );
     let mut buf = vec![0u8; cam.frame_len()];
-    let t = Instant::now();
-    for (p, a) in poses.iter().take(n) {
+    let t = thread_cpu_s();
+    for (p, a, _) in &all {
         r.render(p, a, Task::Stationary, 0.0, &mut buf);
     }
+    let t_render = thread_cpu_s() - t;
     println!(
-        "render {:.2} ms/frame {k}",
-        t.elapsed().as_secs_f64() * 1e3 / n as f64
+        "per frame (thread CPU ms) over {n} poses: frame setup {:.3}, accel build {:.3}, ground {:.3}, \
+         full trace {:.3}, shading+rest {:.3}, render {:.3} => {:.0} frames/s; \
+         pixels ground/tree/rock/truck/sky {kinds:?} ({k})",
+        ms(t_frame),
+        ms(t_build),
+        ms(t_ground),
+        ms(t_trace),
+        ms(t_render - t_trace - t_build - t_frame),
+        ms(t_render),
+        n as f64 / t_render
     );
 }

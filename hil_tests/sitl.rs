@@ -1,0 +1,416 @@
+//! SITL tests: the real `gril-sim serve` (simulated ArduCopter-like flight stack + world +
+//! MJPEG camera) and the real `gril-pilot fly` binary, as separate processes over real sockets.
+//!
+//! Each scenario flies a small contract-conforming model built here (no model file is shipped
+//! for tests) and checks the pilot's flight log (.tlog parsed with the mavlink crate, and the
+//! per-tick CSV), the episode report of the simulator and, once, the .tlog with pymavlink.
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use gril_pilot::policy::testmodel::{build_test_model, TestModelSpec};
+use gril_pilot::policy::{sha256_hex, Method};
+use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
+use mavlink::{MavConnection, MavHeader};
+
+fn bin(name: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/release").join(name);
+    assert!(p.exists(), "{} missing: cargo build --release --workspace --bins", p.display());
+    p
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+struct Sim {
+    child: Child,
+    mav: String,
+    cam: String,
+    report: PathBuf,
+}
+
+/// Starts `gril-sim serve` on free ports; returns once it printed its addresses.
+fn start_sim(dir: &Path, extra: &[&str]) -> Sim {
+    let report = dir.join("episode.json");
+    let mut child = Command::new(bin("gril-sim"))
+        .args(["serve", "--mavlink", "127.0.0.1:0", "--camera", "127.0.0.1:0", "--seed", "7"])
+        .args(extra)
+        .arg("--report")
+        .arg(&report)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn gril-sim");
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).expect("gril-sim banner");
+    // "gril-sim: world seed 7, ...; MAVLink tcp:127.0.0.1:P camera http://127.0.0.1:Q/stream"
+    let mav = line.split("MAVLink tcp:").nth(1).and_then(|s| s.split_whitespace().next()).expect(&line).to_string();
+    let cam = line.split("camera http://").nth(1).and_then(|s| s.split('/').next()).expect(&line).to_string();
+    std::thread::spawn(move || {
+        let mut sink = String::new();
+        let _ = out.read_to_string(&mut sink);
+    });
+    Sim { child, mav, cam, report }
+}
+
+/// Writes a model and a pilot config pointing at `sim`; returns the config path.
+fn pilot_config(dir: &Path, sim: &Sim, spec: &TestModelSpec, extra: &str) -> (PathBuf, PathBuf, String) {
+    let model = dir.join("model.onnx");
+    let bytes = build_test_model(spec);
+    std::fs::write(&model, &bytes).unwrap();
+    let sha = sha256_hex(&bytes);
+    let base = std::fs::read_to_string(root().join("config/sitl.toml")).unwrap();
+    let mut cfg = String::new();
+    let mut section = String::new();
+    for l in base.lines() {
+        if l.starts_with('[') {
+            section = l.to_string();
+        }
+        let l2 = match (section.as_str(), l.split('=').next().unwrap_or("").trim()) {
+            ("[link]", "url") => format!("url = \"tcp:{}\"", sim.mav),
+            ("[camera]", "url") => format!("url = \"http://{}/stream\"", sim.cam),
+            ("[model]", "path") => format!("path = {:?}", model.display().to_string()),
+            ("[model]", "sha256") => format!("sha256 = \"{sha}\""),
+            ("[log]", "dir") => format!("dir = {:?}", dir.join("logs").display().to_string()),
+            _ => l.to_string(),
+        };
+        cfg.push_str(&l2);
+        cfg.push('\n');
+    }
+    cfg.push_str(extra);
+    let path = dir.join("pilot.toml");
+    std::fs::write(&path, cfg).unwrap();
+    (path, model, sha)
+}
+
+fn start_pilot(cfg: &Path) -> Child {
+    Command::new(bin("gril-pilot"))
+        .args(["fly", "--config"])
+        .arg(cfg)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn gril-pilot")
+}
+
+/// Waits for `child` at most `limit`; returns its exit status (None when it had to be killed).
+fn wait(child: &mut Child, limit: Duration) -> Option<std::process::ExitStatus> {
+    let t0 = Instant::now();
+    while t0.elapsed() < limit {
+        if let Ok(Some(st)) = child.try_wait() {
+            return Some(st);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    None
+}
+
+fn sigterm(child: &Child) {
+    let _ = Command::new("kill").arg("-TERM").arg(child.id().to_string()).status();
+}
+
+struct Outputs {
+    pilot_status: Option<std::process::ExitStatus>,
+    pilot_out: String,
+    episode: serde_json::Value,
+    tlog: Vec<(bool, MavMessage)>,
+    ticks: Vec<std::collections::HashMap<String, String>>,
+    tlog_path: PathBuf,
+}
+
+fn collect(dir: &Path, mut sim: Sim, mut pilot: Child, limit: Duration) -> Outputs {
+    let sim_status = wait(&mut sim.child, limit);
+    assert!(sim_status.is_some(), "gril-sim serve did not finish within {limit:?}");
+    // The episode is over; a pilot still running (e.g. link lost, no mission end) is stopped
+    // the way an operator stops the service.
+    std::thread::sleep(Duration::from_millis(300));
+    if pilot.try_wait().ok().flatten().is_none() {
+        sigterm(&pilot);
+    }
+    let pilot_status = wait(&mut pilot, Duration::from_secs(20));
+    let mut pilot_out = String::new();
+    if let Some(mut o) = pilot.stdout.take() {
+        let _ = o.read_to_string(&mut pilot_out);
+    }
+    if let Some(mut e) = pilot.stderr.take() {
+        let _ = e.read_to_string(&mut pilot_out);
+    }
+    let episode: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&sim.report).expect("episode report")).unwrap();
+    let logs = dir.join("logs");
+    let find = |ext: &str| -> PathBuf {
+        std::fs::read_dir(&logs)
+            .unwrap_or_else(|e| panic!("no log dir {}: {e}\n{pilot_out}", logs.display()))
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .find(|p| p.to_string_lossy().ends_with(ext))
+            .unwrap_or_else(|| panic!("no {ext} in {}", logs.display()))
+    };
+    let tlog_path = find(".tlog");
+    let tlog = read_tlog(&tlog_path);
+    let ticks = read_ticks(&find(".ticks.csv"));
+    Outputs { pilot_status, pilot_out, episode, tlog, ticks, tlog_path }
+}
+
+/// Parses a .tlog (8-byte big-endian µs timestamp + MAVLink frame, repeated) with the mavlink
+/// crate's resynchronising reader; `true` = sent by the flight controller (compid 1).
+fn read_tlog(path: &Path) -> Vec<(bool, MavMessage)> {
+    let bytes = std::fs::read(path).unwrap();
+    let mut reader = mavlink::MavlinkReader::new(&bytes[..]);
+    let mut out = Vec::new();
+    loop {
+        match reader.read_any_message::<MavMessage>() {
+            Ok((hdr, msg)) => out.push((hdr.component_id == 1, msg)),
+            Err(mavlink::error::MessageReadError::Io(_)) => break,
+            Err(_) => continue,
+        }
+    }
+    out
+}
+
+fn read_ticks(path: &Path) -> Vec<std::collections::HashMap<String, String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    lines
+        .map(|l| header.iter().cloned().zip(l.split(',').map(String::from)).collect())
+        .collect()
+}
+
+fn states(o: &Outputs) -> Vec<String> {
+    let mut v: Vec<String> = Vec::new();
+    for t in &o.ticks {
+        let s = format!("{}:{}", t["failsafe_state"], t["failsafe_reason"]);
+        if v.last() != Some(&s) {
+            v.push(s);
+        }
+    }
+    v
+}
+
+fn fc_modes(o: &Outputs) -> Vec<u32> {
+    let mut v = Vec::new();
+    for (from_fc, m) in &o.tlog {
+        if let (true, MavMessage::HEARTBEAT(h)) = (from_fc, m) {
+            if v.last() != Some(&h.custom_mode) {
+                v.push(h.custom_mode);
+            }
+        }
+    }
+    v
+}
+
+fn forward_model() -> TestModelSpec {
+    // Constant sticks: pitch forward 0.2 (4 deg nose down), no roll/yaw, hold altitude.
+    TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.2027, 0.0, 0.0])
+}
+
+/// Scenarios run one at a time: each one is two processes in lockstep, and timing guards
+/// (heartbeat backstop, lockstep guard) should not be starved by a parallel scenario.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = root().join("target/hil").join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn nominal_flight_realtime_handshake_stream_rate_and_attitude_following() {
+    let _serial = serial();
+    let dir = tmpdir("nominal");
+    let sim = start_sim(&dir, &["--start", "eval:0", "--max-time-s", "14"]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), "");
+    let pilot = start_pilot(&cfg);
+    let o = collect(&dir, sim, pilot, Duration::from_secs(60));
+    let st = states(&o);
+    assert!(st.iter().any(|s| s.starts_with("NOMINAL")), "states {st:?}\n{}", o.pilot_out);
+    // Handshake: SET_MESSAGE_INTERVAL, PARAM_REQUEST_READ GUID_OPTIONS, DO_SET_MODE 20, ARM.
+    let sent = |f: &dyn Fn(&MavMessage) -> bool| o.tlog.iter().filter(|(fc, m)| !fc && f(m)).count();
+    assert!(sent(&|m| matches!(m, MavMessage::COMMAND_LONG(c) if c.command == apm::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL)) >= 2);
+    assert!(sent(&|m| matches!(m, MavMessage::PARAM_REQUEST_READ(_))) >= 1);
+    assert!(sent(&|m| matches!(m, MavMessage::COMMAND_LONG(c) if c.command == apm::MavCmd::MAV_CMD_DO_SET_MODE && c.param2 == 20.0)) >= 1);
+    assert!(sent(&|m| matches!(m, MavMessage::COMMAND_LONG(c) if c.command == apm::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM && c.param1 == 1.0)) >= 1);
+    assert!(fc_modes(&o).contains(&20), "FC modes {:?}", fc_modes(&o));
+    // Heartbeat of the pilot: ONBOARD_CONTROLLER from compid 191.
+    assert!(sent(&|m| matches!(m, MavMessage::HEARTBEAT(h) if h.mavtype == apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER)) >= 5);
+    // Setpoint stream: ~50 Hz over the flight (real time here).
+    let n_sp = sent(&|m| matches!(m, MavMessage::SET_ATTITUDE_TARGET(_)));
+    let flight_s = o.episode["flight_time_s"].as_f64().unwrap_or(0.0);
+    let rate = n_sp as f64 / flight_s.max(1e-3);
+    println!("setpoints: {n_sp} over {flight_s:.1} s = {rate:.1} Hz");
+    assert!(rate > 35.0 && rate < 70.0, "setpoint rate {rate} Hz");
+    // Take-off happened and the vehicle pitched forward as commanded (ATTITUDE while NOMINAL).
+    let traj = o.episode["trajectory"].as_array().unwrap();
+    let z_min = traj.iter().map(|p| p["pos_ned"][2].as_f64().unwrap()).fold(f64::INFINITY, f64::min);
+    let z0 = traj[0]["pos_ned"][2].as_f64().unwrap();
+    assert!(z0 - z_min > 2.0, "took off: z {z0} -> {z_min}");
+    let pitches: Vec<f64> = o
+        .tlog
+        .iter()
+        .filter_map(|(fc, m)| match (fc, m) {
+            (true, MavMessage::ATTITUDE(a)) => Some(a.pitch as f64),
+            _ => None,
+        })
+        .collect();
+    let nose_down = pitches.iter().filter(|p| (**p + 4f64.to_radians()).abs() < 1.5f64.to_radians()).count();
+    assert!(nose_down > pitches.len() / 4, "vehicle should follow the 4 deg nose-down command: {nose_down}/{}", pitches.len());
+    assert!(o.pilot_status.is_some_and(|s| s.success()), "pilot exit {:?}\n{}", o.pilot_status, o.pilot_out);
+    // The flight log opens with pymavlink (a tool nobody here wrote).
+    let py = std::env::var("GRIL_PYTHON").unwrap_or_else(|_| root().join("training/.venv/bin/python").display().to_string());
+    let status = Command::new(&py)
+        .arg(root().join("hil_tests/check_tlog.py"))
+        .arg(&o.tlog_path)
+        .args(["--require", "HEARTBEAT", "--require", "SET_ATTITUDE_TARGET", "--require", "ATTITUDE"])
+        .status()
+        .unwrap_or_else(|e| panic!("cannot run {py}: {e} (scripts/test.sh sets GRIL_PYTHON)"));
+    assert!(status.success(), "pymavlink could not read {}", o.tlog_path.display());
+}
+
+/// Runs a lockstep scenario; returns the outputs.
+fn lockstep(name: &str, spec: &TestModelSpec, sim_args: &[&str]) -> Outputs {
+    let _serial = serial();
+    let dir = tmpdir(name);
+    let mut args = vec!["--lockstep", "--start", "eval:2"];
+    args.extend_from_slice(sim_args);
+    let sim = start_sim(&dir, &args);
+    let (cfg, _, _) = pilot_config(&dir, &sim, spec, "");
+    let pilot = start_pilot(&cfg);
+    collect(&dir, sim, pilot, Duration::from_secs(120))
+}
+
+fn no_panic(o: &Outputs) {
+    assert!(!o.pilot_out.contains("panicked"), "pilot panicked:\n{}", o.pilot_out);
+    assert!(o.pilot_status.is_some_and(|s| s.success()), "pilot exit {:?}\n{}", o.pilot_status, o.pilot_out);
+}
+
+#[test]
+fn camera_stopped_holds_level_then_lands() {
+    let o = lockstep("camera_stop", &forward_model(), &["--max-time-s", "25", "--fault-camera-stop-s", "3"]);
+    let st = states(&o);
+    let i_hold = st.iter().position(|s| s == "HOLD:stale_frame").unwrap_or_else(|| panic!("states {st:?}"));
+    assert!(st[i_hold..].iter().any(|s| s.starts_with("LAND")), "states {st:?}");
+    assert!(fc_modes(&o).contains(&9), "the FC was put in LAND: {:?}", fc_modes(&o));
+    assert_ne!(o.episode["outcome"], "collision", "{}", o.episode["outcome"]);
+    no_panic(&o);
+}
+
+#[test]
+fn nan_output_holds_level_then_lands() {
+    let mut spec = forward_model();
+    spec.nan_output = true;
+    let o = lockstep("nan", &spec, &["--max-time-s", "25"]);
+    let st = states(&o);
+    assert!(st.iter().any(|s| s == "HOLD:nonfinite_output"), "states {st:?}");
+    assert!(st.iter().any(|s| s.starts_with("LAND")), "states {st:?}");
+    assert!(fc_modes(&o).contains(&9), "FC modes {:?}", fc_modes(&o));
+    // Never a non-finite setpoint on the wire.
+    for (fc, m) in &o.tlog {
+        if let (false, MavMessage::SET_ATTITUDE_TARGET(s)) = (fc, m) {
+            assert!(s.q.iter().all(|v| v.is_finite()) && s.thrust.is_finite() && s.body_yaw_rate.is_finite());
+        }
+    }
+    assert_ne!(o.episode["outcome"], "collision");
+    no_panic(&o);
+}
+
+#[test]
+fn link_cut_is_detected_and_the_vehicle_holds_by_guid_timeout() {
+    let o = lockstep("link_cut", &forward_model(), &["--max-time-s", "16", "--fault-link-cut-s", "4"]);
+    let st = states(&o);
+    assert!(st.iter().any(|s| s.starts_with("LINK_LOST")), "states {st:?}");
+    // After the cut the flight stack's GUID_TIMEOUT levels the vehicle and holds altitude: no
+    // collision, no runaway climb or descent.
+    assert_ne!(o.episode["outcome"], "collision", "{}", o.episode["outcome"]);
+    let traj = o.episode["trajectory"].as_array().unwrap();
+    let last = traj.last().unwrap()["pos_ned"][2].as_f64().unwrap();
+    let mid = traj[traj.len() * 3 / 4]["pos_ned"][2].as_f64().unwrap();
+    assert!((last - mid).abs() < 1.0, "altitude held after GUID_TIMEOUT: {mid} -> {last}");
+    no_panic(&o);
+}
+
+#[test]
+fn garbage_bytes_on_the_link_do_not_disturb_the_flight() {
+    let o = lockstep("garbage", &forward_model(), &["--max-time-s", "10", "--fault-garbage-bytes", "96"]);
+    // States while the episode ran (when it ends the camera stops, which is a stale frame): by the frames' capture time, i.e. simulated time.
+    let end_s = o.episode["duration_s"].as_f64().unwrap();
+    let during = Outputs { ticks: o.ticks.iter().filter(|t| t["frame_capture_s"].parse::<f64>().unwrap_or(0.0) < end_s - 0.2).cloned().collect(), ..o };
+    let st = states(&during);
+    assert!(st.iter().any(|s| s.starts_with("NOMINAL")), "states {st:?}");
+    assert!(!st.iter().any(|s| s.starts_with("HOLD") || s.starts_with("LINK_LOST")), "states {st:?}");
+    no_panic(&during);
+}
+
+#[test]
+fn mode_change_by_someone_else_stops_commanding_for_good() {
+    let _serial = serial();
+    let dir = tmpdir("override");
+    let sim = start_sim(&dir, &["--lockstep", "--start", "eval:2", "--max-time-s", "20"]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), "");
+    let pilot = start_pilot(&cfg);
+    // A ground station (sysid 255) watches and, once the vehicle is commanded, switches to
+    // ALT_HOLD: a pilot taking over.
+    let gcs = mavlink::connect::<MavMessage>(&format!("tcpout:{}", sim.mav)).expect("gcs connect");
+    let hdr = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
+    let t0 = Instant::now();
+    let mut armed_guided_since: Option<Instant> = None;
+    while t0.elapsed() < Duration::from_secs(60) {
+        if let Ok((_, MavMessage::HEARTBEAT(h))) = gcs.recv() {
+            let armed = h.base_mode.contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+            if armed && h.custom_mode == 20 {
+                let since = *armed_guided_since.get_or_insert_with(Instant::now);
+                if since.elapsed() > Duration::from_secs(2) {
+                    break;
+                }
+            }
+        }
+    }
+    assert!(armed_guided_since.is_some(), "the pilot never armed in GUIDED_NOGPS");
+    let set_mode = MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
+        target_system: 1,
+        target_component: 1,
+        command: apm::MavCmd::MAV_CMD_DO_SET_MODE,
+        confirmation: 0,
+        param1: 1.0,
+        param2: 2.0,
+        param3: 0.0,
+        param4: 0.0,
+        param5: 0.0,
+        param6: 0.0,
+        param7: 0.0,
+    });
+    gcs.send(&hdr, &set_mode).unwrap();
+    std::thread::spawn(move || while gcs.recv().is_ok() {});
+    let o = collect(&dir, sim, pilot, Duration::from_secs(120));
+    let st = states(&o);
+    assert!(st.iter().any(|s| s.starts_with("PILOT_OVERRIDE")), "states {st:?}");
+    // In the pilot's own log order: after it received the first heartbeat showing ALT_HOLD, it
+    // sent no setpoint and no mode command, ever.
+    let first_alt_hold = o
+        .tlog
+        .iter()
+        .position(|(fc, m)| *fc && matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == 2))
+        .expect("heartbeat with ALT_HOLD");
+    let after: Vec<_> = o.tlog[first_alt_hold..]
+        .iter()
+        .filter(|(fc, m)| {
+            !fc && matches!(m, MavMessage::SET_ATTITUDE_TARGET(_))
+                || !fc && matches!(m, MavMessage::COMMAND_LONG(c) if c.command == apm::MavCmd::MAV_CMD_DO_SET_MODE)
+        })
+        .collect();
+    assert!(after.is_empty(), "{} commands after the takeover", after.len());
+    assert_eq!(*fc_modes(&o).last().unwrap(), 2, "the mode stays the pilot's: {:?}", fc_modes(&o));
+    assert!(!o.pilot_out.contains("panicked"));
+}

@@ -1,0 +1,699 @@
+//! Per-frame acceleration structures for the camera's primary rays.
+//!
+//! * Ground: per-frame terrain profiles along a fan of azimuths covering the view. Along each
+//!   profile the running maximum of the terrain's elevation tangent seen from the camera is
+//!   monotone, so a pixel's first ground hit is a binary search in its nearest profile plus a
+//!   linear refinement between two samples. Frames whose view contains the vertical (or steep
+//!   rays that hit right below the camera) fall back to the world's exact terrain ray march.
+//! * Trees and rocks: every primitive (trunk cylinder, canopy, rock sphere) within the ray range
+//!   is projected to a screen rectangle, sorted by its nearest possible distance and binned into
+//!   16 x 16 pixel tiles. A pixel tests only the primitives of its tile whose rectangle covers it,
+//!   near to far, and stops at the first one that cannot be closer than the best hit so far
+//!   (which starts at the ground hit). Intersections are exact (same shapes as the world's).
+
+use super::prims;
+use crate::world::{HitKind, SurfHit, TreeKind, TruckFrame, World};
+use nalgebra::{Matrix3, Vector3};
+
+/// Tile size of the primitive bins (px).
+const TILE: usize = 16;
+/// Most profiles per frame (azimuth fan resolution cap).
+const MAX_PROFILES: usize = 2048;
+/// Pixel margin around projected primitive rectangles (covers rounding).
+const RECT_MARGIN_PX: f32 = 1.0;
+
+/// f32 copy of the world's terrain nodes for fast profile sampling.
+#[derive(Debug, Clone)]
+pub(super) struct HeightGrid {
+    x0: f32,
+    y0: f32,
+    inv_cell: f32,
+    n: usize,
+    h: Vec<f32>,
+}
+
+impl HeightGrid {
+    pub(super) fn from_world(w: &World) -> HeightGrid {
+        let t = &w.terrain;
+        let n = t.n;
+        let mut h = Vec::with_capacity((n + 1) * (n + 1));
+        for i in 0..=n {
+            for j in 0..=n {
+                let x = t.x0 + i as f64 * t.cell_m;
+                let y = t.y0 + j as f64 * t.cell_m;
+                h.push(w.ground_height_m(x, y) as f32);
+            }
+        }
+        HeightGrid {
+            x0: t.x0 as f32,
+            y0: t.y0 as f32,
+            inv_cell: (1.0 / t.cell_m) as f32,
+            n,
+            h,
+        }
+    }
+
+    /// Bilinear elevation, edge values continued outside the grid (as the world's terrain).
+    #[inline(always)]
+    pub(super) fn height(&self, x: f32, y: f32) -> f32 {
+        let nf = self.n as f32;
+        let gx = ((x - self.x0) * self.inv_cell).clamp(0.0, nf);
+        let gy = ((y - self.y0) * self.inv_cell).clamp(0.0, nf);
+        let i = (gx as usize).min(self.n - 1);
+        let j = (gy as usize).min(self.n - 1);
+        let s = gx - i as f32;
+        let r = gy - j as f32;
+        let w = self.n + 1;
+        let k = i * w + j;
+        let h00 = self.h[k];
+        let h01 = self.h[k + 1];
+        let h10 = self.h[k + w];
+        let h11 = self.h[k + w + 1];
+        let a = h00 + (h01 - h00) * r;
+        let b = h10 + (h11 - h10) * r;
+        a + (b - a) * s
+    }
+}
+
+/// Horizontal sample distances along a profile (m): fine near the camera, growing with range.
+pub(super) fn profile_samples(max_dist_m: f64) -> Vec<f32> {
+    let mut s = 0.3f64;
+    let mut v = Vec::new();
+    while s < max_dist_m + 2.0 {
+        v.push(s as f32);
+        s += (0.02 * s).max(0.4);
+    }
+    v.push(s as f32);
+    v
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Prim {
+    t_near: f32,
+    x0: f32,
+    x1: f32,
+    y0: f32,
+    y1: f32,
+    /// 0 trunk, 1 canopy, 2 rock.
+    kind: u8,
+    id: u32,
+}
+
+/// Ground lookup result for one ray.
+pub(super) enum Ground {
+    /// Hit at this ray distance (m).
+    Hit(f64),
+    /// No ground within range.
+    Miss,
+    /// The profiles cannot answer; use the exact march.
+    Exact,
+}
+
+/// Reusable per-frame buffers.
+#[derive(Debug, Default)]
+pub(super) struct Accel {
+    // Ground profiles.
+    profiles_ok: bool,
+    fh: [f64; 2],
+    rh: [f64; 2],
+    u_min: f64,
+    inv_du: f64,
+    n_prof: usize,
+    hcam: f32,
+    amax: Vec<f32>,
+    gap: Vec<f32>,
+    // Primitive bins.
+    prims: Vec<Prim>,
+    order: Vec<u32>,
+    tiles_x: usize,
+    tile_start: Vec<u32>,
+    tile_items: Vec<u32>,
+}
+
+/// What the per-frame build needs from the renderer.
+pub(super) struct View<'a> {
+    pub world: &'a World,
+    pub grid: &'a HeightGrid,
+    pub samples: &'a [f32],
+    pub pos: Vector3<f64>,
+    pub m: Matrix3<f64>,
+    pub focal_px: f64,
+    pub width_px: usize,
+    pub height_px: usize,
+    pub max_dist_m: f64,
+}
+
+impl Accel {
+    /// Rebuilds everything for one frame.
+    pub(super) fn build(&mut self, v: &View) {
+        self.build_profiles(v);
+        self.build_bins(v);
+    }
+
+    fn pixel_dir(v: &View, col: f64, row: f64) -> Vector3<f64> {
+        let c = Vector3::new(
+            v.focal_px,
+            col - 0.5 * v.width_px as f64,
+            row - 0.5 * v.height_px as f64,
+        );
+        v.m * c
+    }
+
+    fn build_profiles(&mut self, v: &View) {
+        self.profiles_ok = false;
+        let f = v.m.column(0);
+        let fhn = f.x.hypot(f.y);
+        if fhn < 0.1 {
+            return;
+        }
+        let fh = [f.x / fhn, f.y / fhn];
+        let rh = [-fh[1], fh[0]];
+        let (w, h) = (v.width_px as f64, v.height_px as f64);
+        let mut u_min = f64::INFINITY;
+        let mut u_max = f64::NEG_INFINITY;
+        for (c, r) in [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)] {
+            let d = Self::pixel_dir(v, c, r);
+            let dhf = d.x * fh[0] + d.y * fh[1];
+            let dhr = d.x * rh[0] + d.y * rh[1];
+            if dhf <= 0.1 * d.x.hypot(d.y) {
+                return;
+            }
+            let u = dhr / dhf;
+            u_min = u_min.min(u);
+            u_max = u_max.max(u);
+        }
+        // About 1 px spacing at the image centre (finer towards the edges).
+        let du0 = 1.0 / v.focal_px;
+        let n = (((u_max - u_min) / du0).ceil() as usize + 1).clamp(2, MAX_PROFILES);
+        let du = (u_max - u_min).max(1e-9) / (n - 1) as f64;
+        let ns = v.samples.len();
+        self.amax.resize(n * ns, 0.0);
+        self.gap.resize(n * ns, 0.0);
+        let hcam = (-v.pos.z) as f32;
+        let (px, py) = (v.pos.x as f32, v.pos.y as f32);
+        for k in 0..n {
+            let u = u_min + du * k as f64;
+            let ex = fh[0] + u * rh[0];
+            let ey = fh[1] + u * rh[1];
+            let en = ex.hypot(ey);
+            let (ex, ey) = ((ex / en) as f32, (ey / en) as f32);
+            let am = &mut self.amax[k * ns..(k + 1) * ns];
+            let gp = &mut self.gap[k * ns..(k + 1) * ns];
+            let mut run = f32::NEG_INFINITY;
+            for (j, &s) in v.samples.iter().enumerate() {
+                let dh = v.grid.height(px + ex * s, py + ey * s) - hcam;
+                gp[j] = dh;
+                run = run.max(dh / s);
+                am[j] = run;
+            }
+        }
+        self.fh = fh;
+        self.rh = rh;
+        self.u_min = u_min;
+        self.inv_du = 1.0 / du;
+        self.n_prof = n;
+        self.hcam = hcam;
+        self.profiles_ok = true;
+    }
+
+    /// Ground hit of the unit ray `d` from the camera.
+    #[inline(always)]
+    /// `hint` is the sample index found for the previous (neighbouring) pixel; it speeds up the
+    /// search and is updated.
+    pub(super) fn ground(
+        &self,
+        samples: &[f32],
+        d: &Vector3<f64>,
+        max_dist_m: f64,
+        hint: &mut usize,
+    ) -> Ground {
+        if !self.profiles_ok {
+            return Ground::Exact;
+        }
+        let dhf = d.x * self.fh[0] + d.y * self.fh[1];
+        let dhr = d.x * self.rh[0] + d.y * self.rh[1];
+        let dh = (d.x * d.x + d.y * d.y).sqrt();
+        if !(dhf > 0.05 * dh) || dh < 1e-6 {
+            return Ground::Exact;
+        }
+        let kf = (dhr / dhf - self.u_min) * self.inv_du + 0.5;
+        if !(kf >= -0.5 && kf < self.n_prof as f64 + 0.5) {
+            return Ground::Exact;
+        }
+        let k = (kf.max(0.0) as usize).min(self.n_prof - 1);
+        let tau = (-d.z / dh) as f32;
+        let ns = samples.len();
+        let am = &self.amax[k * ns..(k + 1) * ns];
+        // First sample whose running tangent maximum reaches the ray's tangent.
+        if am[ns - 1] < tau {
+            return Ground::Miss;
+        }
+        let j = search_from(am, tau, *hint);
+        *hint = j;
+        if j == 0 {
+            return Ground::Exact;
+        }
+        let gp = &self.gap[k * ns..(k + 1) * ns];
+        let (s0, s1) = (samples[j - 1], samples[j]);
+        let g0 = gp[j - 1] - tau * s0; // < 0: ray above the ground
+        let g1 = gp[j] - tau * s1; // >= 0
+        let den = g1 - g0;
+        let s = if den > 1e-12 {
+            s0 + (s1 - s0) * (-g0 / den)
+        } else {
+            s1
+        };
+        let t = s as f64 / dh;
+        if t > max_dist_m {
+            Ground::Miss
+        } else {
+            Ground::Hit(t)
+        }
+    }
+
+    fn build_bins(&mut self, v: &View) {
+        let world = v.world;
+        let (w, h) = (v.width_px, v.height_px);
+        let (wf, hf) = (w as f32, h as f32);
+        let mt = v.m.transpose();
+        let f = v.focal_px;
+        let pos = v.pos;
+        let maxd = v.max_dist_m;
+        // Cosine of the largest angle between the optical axis and a pixel ray (with slack).
+        let (hw, hh) = (0.5 * w as f64 / f, 0.5 * h as f64 / f);
+        let cos_edge = 0.99 / (1.0 + hw * hw + hh * hh).sqrt();
+        self.prims.clear();
+        let push = |lo: [f64; 3], hi: [f64; 3], kind: u8, id: u32, prims: &mut Vec<Prim>| {
+            // Nearest point of the box.
+            let q = Vector3::new(
+                pos.x.clamp(lo[0], hi[0]),
+                pos.y.clamp(lo[1], hi[1]),
+                pos.z.clamp(lo[2], hi[2]),
+            );
+            let t_near = (q - pos).norm();
+            if t_near > maxd {
+                return;
+            }
+            let mut x0 = f32::INFINITY;
+            let mut x1 = f32::NEG_INFINITY;
+            let mut y0 = f32::INFINITY;
+            let mut y1 = f32::NEG_INFINITY;
+            // Camera-space corners. Any in-view ray point on the box has a forward coordinate of
+            // at least t_near * cos_edge, so the box is clipped at that plane (exact bound).
+            let eps = t_near * cos_edge;
+            let mut k = [Vector3::zeros(); 8];
+            let mut front = 0;
+            for (c, kc) in k.iter_mut().enumerate() {
+                let p = Vector3::new(
+                    if c & 1 == 0 { lo[0] } else { hi[0] },
+                    if c & 2 == 0 { lo[1] } else { hi[1] },
+                    if c & 4 == 0 { lo[2] } else { hi[2] },
+                );
+                *kc = mt * (p - pos);
+                if kc.x >= eps {
+                    front += 1;
+                }
+            }
+            if front == 0 {
+                return;
+            }
+            if eps < 1e-3 {
+                x0 = f32::NEG_INFINITY;
+                y0 = f32::NEG_INFINITY;
+                x1 = f32::INFINITY;
+                y1 = f32::INFINITY;
+            } else {
+                let mut add = |q: &Vector3<f64>| {
+                    let cx = (0.5 * w as f64 + f * q.y / q.x) as f32;
+                    let cy = (0.5 * h as f64 + f * q.z / q.x) as f32;
+                    x0 = x0.min(cx);
+                    x1 = x1.max(cx);
+                    y0 = y0.min(cy);
+                    y1 = y1.max(cy);
+                };
+                for kc in &k {
+                    if kc.x >= eps {
+                        add(kc);
+                    }
+                }
+                if front < 8 {
+                    // Edges crossing the clip plane.
+                    for a in 0..8usize {
+                        for bit in [1usize, 2, 4] {
+                            let b = a | bit;
+                            if b == a {
+                                continue;
+                            }
+                            let (ka, kb) = (&k[a], &k[b]);
+                            if (ka.x >= eps) != (kb.x >= eps) {
+                                let s = (eps - ka.x) / (kb.x - ka.x);
+                                let mut q = ka + (kb - ka) * s;
+                                q.x = eps;
+                                add(&q);
+                            }
+                        }
+                    }
+                }
+                x0 -= RECT_MARGIN_PX;
+                y0 -= RECT_MARGIN_PX;
+                x1 += RECT_MARGIN_PX;
+                y1 += RECT_MARGIN_PX;
+                if x1 < 0.0 || y1 < 0.0 || x0 > wf || y0 > hf {
+                    return;
+                }
+            }
+            prims.push(Prim {
+                t_near: t_near as f32,
+                x0,
+                x1,
+                y0,
+                y1,
+                kind,
+                id,
+            });
+        };
+        for (k, t) in world.trees.iter().enumerate() {
+            let (x, y) = (t.north_m, t.east_m);
+            // Quick range cull on the horizontal distance.
+            let rr = t.canopy_radius_m.max(t.trunk_radius_m);
+            let dx = (x - pos.x).abs() - rr;
+            let dy = (y - pos.y).abs() - rr;
+            if dx > maxd || dy > maxd {
+                continue;
+            }
+            let tr = t.trunk_radius_m;
+            push(
+                [x - tr, y - tr, -(t.base_height_m + t.trunk_height_m)],
+                [x + tr, y + tr, -(t.base_height_m - 0.5)],
+                0,
+                k as u32,
+                &mut self.prims,
+            );
+            let cr = t.canopy_radius_m;
+            push(
+                [x - cr, y - cr, -t.canopy_top_m],
+                [x + cr, y + cr, -t.canopy_bottom_m],
+                1,
+                k as u32,
+                &mut self.prims,
+            );
+        }
+        for (k, r) in world.rocks.iter().enumerate() {
+            let c = r.center_ned;
+            let rr = r.radius_m;
+            push(
+                [c.x - rr, c.y - rr, c.z - rr],
+                [c.x + rr, c.y + rr, c.z + rr],
+                2,
+                k as u32,
+                &mut self.prims,
+            );
+        }
+        // Sort near to far (ties by index: deterministic).
+        let prims = &self.prims;
+        self.order.clear();
+        self.order.extend(0..prims.len() as u32);
+        self.order.sort_unstable_by(|&a, &b| {
+            prims[a as usize]
+                .t_near
+                .total_cmp(&prims[b as usize].t_near)
+                .then(a.cmp(&b))
+        });
+        let tx = w.div_ceil(TILE);
+        let ty = h.div_ceil(TILE);
+        self.tiles_x = tx;
+        let tile_range = |p: &Prim| -> (usize, usize, usize, usize) {
+            let c0 = (p.x0.max(0.0) as usize / TILE).min(tx - 1);
+            let c1 = (p.x1.min(wf - 1.0).max(0.0) as usize / TILE).min(tx - 1);
+            let r0 = (p.y0.max(0.0) as usize / TILE).min(ty - 1);
+            let r1 = (p.y1.min(hf - 1.0).max(0.0) as usize / TILE).min(ty - 1);
+            (c0, c1, r0, r1)
+        };
+        self.tile_start.clear();
+        self.tile_start.resize(tx * ty + 1, 0);
+        for p in &self.prims {
+            let (c0, c1, r0, r1) = tile_range(p);
+            for r in r0..=r1 {
+                for c in c0..=c1 {
+                    self.tile_start[r * tx + c + 1] += 1;
+                }
+            }
+        }
+        for k in 0..tx * ty {
+            self.tile_start[k + 1] += self.tile_start[k];
+        }
+        let total = self.tile_start[tx * ty] as usize;
+        self.tile_items.clear();
+        self.tile_items.resize(total, 0);
+        // Fill in sorted order so each tile's list is sorted too.
+        let mut fill: Vec<u32> = self.tile_start[..tx * ty].to_vec();
+        for &pi in &self.order {
+            let (c0, c1, r0, r1) = tile_range(&self.prims[pi as usize]);
+            for r in r0..=r1 {
+                for c in c0..=c1 {
+                    let slot = &mut fill[r * tx + c];
+                    self.tile_items[*slot as usize] = pi;
+                    *slot += 1;
+                }
+            }
+        }
+    }
+
+    /// Nearest tree/rock hit of pixel (`col`, `row`)'s unit ray `d` closer than `t_max`.
+    #[inline(always)]
+    pub(super) fn obstacles(
+        &self,
+        world: &World,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        col: usize,
+        row: usize,
+        t_max: f64,
+    ) -> Option<SurfHit> {
+        let tile = (row / TILE) * self.tiles_x + col / TILE;
+        let (a, b) = (
+            self.tile_start[tile] as usize,
+            self.tile_start[tile + 1] as usize,
+        );
+        let (cx, cy) = (col as f32 + 0.5, row as f32 + 0.5);
+        let mut best_t = t_max;
+        let mut best: Option<SurfHit> = None;
+        for &pi in &self.tile_items[a..b] {
+            let p = &self.prims[pi as usize];
+            if p.t_near as f64 >= best_t {
+                break;
+            }
+            if cx < p.x0 || cx > p.x1 || cy < p.y0 || cy > p.y1 {
+                continue;
+            }
+            match p.kind {
+                0 => {
+                    let t = &world.trees[p.id as usize];
+                    if let Some((tt, n)) = prims::ray_cylinder(
+                        o,
+                        d,
+                        t.north_m,
+                        t.east_m,
+                        t.trunk_radius_m,
+                        t.base_height_m - 0.5,
+                        t.base_height_m + t.trunk_height_m,
+                        best_t,
+                    ) {
+                        best_t = tt;
+                        best = Some(SurfHit {
+                            t: tt,
+                            kind: HitKind::Tree,
+                            id: p.id,
+                            part: 0,
+                            normal: n,
+                        });
+                    }
+                }
+                1 => {
+                    let t = &world.trees[p.id as usize];
+                    let hit = match t.kind {
+                        TreeKind::Conifer => prims::ray_cone(
+                            o,
+                            d,
+                            t.north_m,
+                            t.east_m,
+                            t.canopy_bottom_m,
+                            t.canopy_top_m,
+                            t.canopy_radius_m,
+                            best_t,
+                        ),
+                        TreeKind::Broadleaf => {
+                            let rv = 0.5 * (t.canopy_top_m - t.canopy_bottom_m);
+                            prims::ray_ellipsoid(
+                                o,
+                                d,
+                                t.north_m,
+                                t.east_m,
+                                t.canopy_bottom_m + rv,
+                                t.canopy_radius_m,
+                                rv,
+                                best_t,
+                            )
+                        }
+                    };
+                    if let Some((tt, n)) = hit {
+                        if tt < best_t {
+                            best_t = tt;
+                            best = Some(SurfHit {
+                                t: tt,
+                                kind: HitKind::Tree,
+                                id: p.id,
+                                part: 1,
+                                normal: n,
+                            });
+                        }
+                    }
+                }
+                _ => {
+                    let rk = &world.rocks[p.id as usize];
+                    if let Some((tt, n)) =
+                        prims::ray_sphere(o, d, &rk.center_ned, rk.radius_m, best_t)
+                    {
+                        best_t = tt;
+                        best = Some(SurfHit {
+                            t: tt,
+                            kind: HitKind::Rock,
+                            id: p.id,
+                            part: 0,
+                            normal: n,
+                        });
+                    }
+                }
+            }
+        }
+        best
+    }
+}
+
+/// First index `j` with `a[j] >= tau` in the non-decreasing `a` (whose last element is
+/// `>= tau`), galloping out from `start`.
+#[inline(always)]
+fn search_from(a: &[f32], tau: f32, start: usize) -> usize {
+    let n = a.len();
+    let j = start.min(n - 1);
+    let (lo, hi) = if a[j] >= tau {
+        if j == 0 || a[j - 1] < tau {
+            return j;
+        }
+        // Answer in [0, j - 1]: gallop down.
+        let mut hi = j - 1;
+        let mut step = 1;
+        loop {
+            if hi < step {
+                break (0, hi);
+            }
+            let probe = hi - step;
+            if a[probe] < tau {
+                break (probe + 1, hi);
+            }
+            hi = probe;
+            step *= 2;
+        }
+    } else {
+        // Answer in [j + 1, n - 1]: gallop up.
+        let mut lo = j + 1;
+        let mut step = 1;
+        loop {
+            let probe = lo + step;
+            if probe >= n - 1 {
+                break (lo, n - 1);
+            }
+            if a[probe] >= tau {
+                break (lo, probe);
+            }
+            lo = probe + 1;
+            step *= 2;
+        }
+    };
+    lo + a[lo..=hi].partition_point(|&v| v < tau)
+}
+
+#[cfg(test)]
+impl Accel {
+    /// (primitives, tile entries, rect checks, exact tests) for one pixel ray, for profiling.
+    pub(super) fn stats(&self, col: usize, row: usize, t_max: f64) -> (usize, usize, usize, usize) {
+        let tile = (row / TILE) * self.tiles_x + col / TILE;
+        let (a, b) = (self.tile_start[tile] as usize, self.tile_start[tile + 1] as usize);
+        let (cx, cy) = (col as f32 + 0.5, row as f32 + 0.5);
+        let (mut checks, mut tests) = (0, 0);
+        for &pi in &self.tile_items[a..b] {
+            let p = &self.prims[pi as usize];
+            if p.t_near as f64 >= t_max {
+                break;
+            }
+            checks += 1;
+            if cx < p.x0 || cx > p.x1 || cy < p.y0 || cy > p.y1 {
+                continue;
+            }
+            tests += 1;
+        }
+        (self.prims.len(), self.tile_items.len(), checks, tests)
+    }
+}
+
+/// Full primary-ray trace: ground (profiles or exact), truck, then trees/rocks before those.
+/// Ground hits carry a straight-up normal (the renderer bakes the ground's lighting).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(super) fn trace(
+    acc: &Accel,
+    world: &World,
+    samples: &[f32],
+    truck: &TruckFrame,
+    o: &Vector3<f64>,
+    d: &Vector3<f64>,
+    col: usize,
+    row: usize,
+    max_dist_m: f64,
+    hint: &mut usize,
+) -> Option<SurfHit> {
+    let ground = match acc.ground(samples, d, max_dist_m, hint) {
+        Ground::Hit(t) => Some(t),
+        Ground::Miss => None,
+        Ground::Exact => world.terrain.raymarch(o, d, max_dist_m).map(|(t, _)| t),
+    };
+    let lim = ground.unwrap_or(max_dist_m);
+    let mut best = world.trace_truck(o, d, lim, truck);
+    let lim = best.map_or(lim, |b| b.t);
+    if let Some(h) = acc.obstacles(world, o, d, col, row, lim) {
+        best = Some(h);
+    }
+    if best.is_none() {
+        if let Some(t) = ground {
+            // The ground's shading is baked per position: its normal is not needed here.
+            return Some(SurfHit {
+                t,
+                kind: HitKind::Ground,
+                id: 0,
+                part: 0,
+                normal: Vector3::new(0.0, 0.0, -1.0),
+            });
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::search_from;
+
+    #[test]
+    fn galloping_search_matches_partition_point() {
+        let a: Vec<f32> = (0..200).map(|k| ((k / 3) as f32).sqrt()).collect();
+        for tau_k in 0..120 {
+            let tau = tau_k as f32 * 0.07;
+            let want = a.partition_point(|&v| v < tau);
+            if want == a.len() {
+                continue;
+            }
+            for start in [0usize, 1, 5, 50, 120, 199, 500] {
+                assert_eq!(search_from(&a, tau, start), want, "tau {tau} start {start}");
+            }
+        }
+    }
+}
