@@ -16,3 +16,5 @@ pub mod link;
 pub mod bench;
 pub mod int8;
 pub mod pilot;
+#[cfg(feature = "sitl")]
+pub mod eval;

@@ -99,6 +99,44 @@ enum Cmd {
         #[arg(long)]
         realtime: bool,
     },
+    /// Closed-loop evaluation: every model x task x eval start x rollout flown in lockstep SITL
+    /// (same code path as `fly`); writes results.csv, table.md (Table 1), figures, config.json.
+    #[cfg(feature = "sitl")]
+    Eval {
+        /// Models, comma-separated (each hash from --sha256 or its folder's MODELS.md).
+        #[arg(long, value_delimiter = ',', required = true)]
+        models: Vec<PathBuf>,
+        /// sha256 of each model, comma-separated, same order (default: MODELS.md).
+        #[arg(long, value_delimiter = ',')]
+        sha256: Vec<String>,
+        /// stationary, moving or both.
+        #[arg(long, default_value = "both")]
+        task: String,
+        /// Evaluation starts 0..N (at most 10).
+        #[arg(long, default_value_t = 10)]
+        starts: usize,
+        /// Rollouts per start.
+        #[arg(long, default_value_t = 5)]
+        rollouts: usize,
+        /// World seed (default: sitl.seed of the config, 7).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Parallel rollouts (default: number of cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Episode time limit, s (the paper's 60).
+        #[arg(long, default_value_t = 60.0)]
+        max_time_s: f64,
+        /// Start drawn in the trajectory figures.
+        #[arg(long, default_value_t = 0)]
+        plot_start: usize,
+        /// Report folder (default reports/<UTC date>-eval).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Pilot configuration file.
+        #[arg(long, default_value = "config/sitl.toml")]
+        config: PathBuf,
+    },
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -193,6 +231,32 @@ fn main() -> ExitCode {
             sha256,
             realtime,
         } => sitl::cmd_sitl(&config, task, start, seed, model, sha256, realtime),
+        #[cfg(feature = "sitl")]
+        Cmd::Eval {
+            models,
+            sha256,
+            task,
+            starts,
+            rollouts,
+            seed,
+            jobs,
+            max_time_s,
+            plot_start,
+            out,
+            config,
+        } => sitl::cmd_eval(sitl::EvalArgs {
+            models,
+            sha256,
+            task,
+            starts,
+            rollouts,
+            seed,
+            jobs,
+            max_time_s,
+            plot_start,
+            out,
+            config,
+        }),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,
@@ -320,9 +384,9 @@ fn cmd_bench(
 #[cfg(feature = "sitl")]
 mod sitl {
     use super::*;
-    use gril_pilot::clock::SimClock;
-    use gril_pilot::config::{CameraSource, SitlConfig, SitlTask};
-    use gril_sim::server::{EpisodeServer, ServeOptions, StartRef};
+    use gril_pilot::config::{SitlConfig, SitlTask};
+    use gril_pilot::eval::{self, EvalOptions, ModelEntry};
+    use gril_sim::server::{ServeOptions, StartRef};
     use gril_sim::world::{Task, World};
 
     #[allow(clippy::too_many_arguments)]
@@ -370,68 +434,37 @@ mod sitl {
 
         let start_ref: StartRef = s.start.parse().map_err(anyhow::Error::msg)?;
         let world = Arc::new(World::generate(s.seed));
-        let server = EpisodeServer::bind(
-            world,
-            ServeOptions {
-                task: match s.task {
-                    SitlTask::Stationary => Task::Stationary,
-                    SitlTask::Moving => Task::Moving,
-                },
-                start: start_ref,
-                lockstep: s.lockstep,
-                compute_latency_s: s.compute_latency_s,
-                speedup: s.speedup,
-                mavlink_addr: "127.0.0.1:0".into(),
-                camera_addr: "127.0.0.1:0".into(),
-                ..ServeOptions::default()
+        let serve = ServeOptions {
+            task: match s.task {
+                SitlTask::Stationary => Task::Stationary,
+                SitlTask::Moving => Task::Moving,
             },
-        )?;
-        cfg.link.url = format!("tcp:{}", server.mavlink_addr());
-        cfg.camera.source = CameraSource::Mjpeg;
-        cfg.camera.url = format!("http://{}/stream", server.camera_addr());
+            start: start_ref,
+            lockstep: s.lockstep,
+            compute_latency_s: s.compute_latency_s,
+            speedup: s.speedup,
+            ..ServeOptions::default()
+        };
         log::info!(
-            "SITL world seed {} task {:?} start {} ({}): MAVLink {} camera {}",
+            "SITL world seed {} task {:?} start {} ({}) on ephemeral loopback ports",
             s.seed,
             s.task,
             s.start,
             if s.lockstep { "lockstep" } else { "real time" },
-            cfg.link.url,
-            cfg.camera.url
         );
-
-        let mission_done = Arc::new(AtomicBool::new(false));
-        let sim_stop = Arc::new(AtomicBool::new(false));
-        let (done2, stop2) = (Arc::clone(&mission_done), Arc::clone(&sim_stop));
-        let sim = std::thread::Builder::new()
-            .name("sitl-world".into())
-            .spawn(move || {
-                let served = server.run(&stop2);
-                done2.store(true, Ordering::SeqCst);
-                served
-            })
-            .context("start the SITL world thread")?;
-
-        let clock = if s.lockstep {
-            ClockChoice::Lockstep(Arc::new(SimClock::new()))
-        } else {
-            ClockChoice::Monotonic
-        };
-        let flown = pilot::fly(
+        let (flown, served) = eval::fly_episode(
             &cfg,
+            world,
+            serve,
             FlyOptions {
-                clock,
-                mission_done,
+                clock: ClockChoice::Monotonic, // lockstep gets a SimClock in fly_episode
                 stop: stop_flag(),
                 model_path: model,
                 model_sha256: sha256,
                 log_prefix: "sitl".into(),
+                ..FlyOptions::default()
             },
-        );
-        // The pilot is done (or never started): end the episode if it is still running.
-        sim_stop.store(true, Ordering::SeqCst);
-        let served = sim
-            .join()
-            .map_err(|_| anyhow::anyhow!("the SITL world thread panicked"))?;
+        )?;
         let summary = flown?;
         println!("{summary}");
         let r = &served.report;
@@ -456,6 +489,67 @@ mod sitl {
             served.stats.frames, served.stats.guard_trips, served.stats.wall_s, served.stats.sim_s
         );
         println!("  flight log       {}", summary.tlog_path.display());
+        Ok(())
+    }
+
+    /// Arguments of `gril-pilot eval`.
+    pub struct EvalArgs {
+        pub models: Vec<PathBuf>,
+        pub sha256: Vec<String>,
+        pub task: String,
+        pub starts: usize,
+        pub rollouts: usize,
+        pub seed: Option<u64>,
+        pub jobs: Option<usize>,
+        pub max_time_s: f64,
+        pub plot_start: usize,
+        pub out: Option<PathBuf>,
+        pub config: PathBuf,
+    }
+
+    pub fn cmd_eval(a: EvalArgs) -> Result<()> {
+        let cfg = PilotConfig::load(&a.config)?;
+        let tasks = match a.task.as_str() {
+            "stationary" => vec![Task::Stationary],
+            "moving" => vec![Task::Moving],
+            "both" => vec![Task::Stationary, Task::Moving],
+            other => bail!("--task {other:?}: expected stationary, moving or both"),
+        };
+        if !a.sha256.is_empty() && a.sha256.len() != a.models.len() {
+            bail!("--sha256 has {} hashes for {} models", a.sha256.len(), a.models.len());
+        }
+        let mut models = Vec::new();
+        for (i, m) in a.models.iter().enumerate() {
+            let entry = ModelEntry::load(&cfg, m, a.sha256.get(i).map(String::as_str))
+                .with_context(|| format!("model {}", m.display()))?;
+            models.push(entry);
+        }
+        eval::disambiguate_labels(&mut models);
+        let jobs = a
+            .jobs
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let out_dir = a
+            .out
+            .unwrap_or_else(|| PathBuf::from(format!("reports/{}-eval", eval::report::utc_date())));
+        let opts = EvalOptions {
+            models,
+            tasks,
+            starts: a.starts,
+            rollouts: a.rollouts,
+            world_seed: a.seed.unwrap_or_else(|| cfg.sitl.as_ref().map_or(7, |s| s.seed)),
+            jobs,
+            max_time_s: a.max_time_s,
+            plot_start: a.plot_start,
+            out_dir: out_dir.clone(),
+            command: std::env::args().collect(),
+            config_path: a.config.clone(),
+            progress: true,
+        };
+        let n = eval::rollout_plan(&opts).len();
+        eprintln!("evaluating {n} rollouts over {jobs} jobs -> {}", out_dir.display());
+        let results = eval::run_eval(&cfg, &opts, stop_flag())?;
+        print!("{}", eval::report::table_markdown(&opts, &results));
+        println!("report: {}", out_dir.display());
         Ok(())
     }
 }

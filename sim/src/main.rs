@@ -107,6 +107,43 @@ enum Cmd {
         #[arg(long, default_value_t = 90.0)]
         hfov_deg: f64,
     },
+    /// Record gaze-augmented expert demonstrations (the GRIL reference layout).
+    Demos {
+        /// stationary | moving
+        #[arg(long, default_value = "stationary")]
+        task: Task,
+        /// Start set: train (the paper's 24 demonstration starts) or eval.
+        #[arg(long, default_value = "train")]
+        starts: String,
+        /// Number of episodes (the paper: 90).
+        #[arg(long, default_value_t = 90)]
+        episodes: usize,
+        /// Dataset seed (starts, headings, per-episode seeds).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// World seed.
+        #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
+        world_seed: u64,
+        /// Output folder (must not exist, be empty, or hold a dataset with --overwrite).
+        #[arg(long)]
+        out: PathBuf,
+        /// Worker threads (0 = all cores).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Replace an existing dataset at --out.
+        #[arg(long)]
+        overwrite: bool,
+    },
+    /// Draw a strip of frames of one episode with the gaze point and its recent history.
+    DemosView {
+        /// Episode folder (`<root>/<task>_l<start>/fly<n>`).
+        episode: PathBuf,
+        #[arg(long, default_value = "overlay.png")]
+        out: PathBuf,
+        /// Frames in the strip.
+        #[arg(long, default_value_t = 6)]
+        frames: usize,
+    },
     /// Benchmarks: render frames/s on one core, simulated seconds per wall second.
     Bench {
         #[arg(long, default_value_t = 600)]
@@ -219,6 +256,40 @@ fn main() -> Result<()> {
             let img = r.render_start(&sp, altitude_m, task);
             img.save(&out).with_context(|| format!("writing {}", out.display()))?;
             println!("view from {start} ({altitude_m} m up, heading {:.0} deg) written to {}", sp.heading_rad.to_degrees(), out.display());
+        }
+        Cmd::Demos { task, starts, episodes, seed, world_seed, out, threads, overwrite } => {
+            let opts = gril_sim::dataset::DemosOptions {
+                task,
+                starts: starts.parse()?,
+                episodes,
+                seed,
+                world_seed,
+                out_dir: out,
+                threads,
+                overwrite,
+                progress: true,
+                ..Default::default()
+            };
+            let s = gril_sim::dataset::write_demos(&opts)?;
+            println!(
+                "dataset {} at {}: {} episodes ({} succeeded, {} failed: expert success {:.1}%), {} frames ({} in successful episodes), zero-yaw share {:.1}%, {:.1} MB, {:.1} s",
+                s.dataset_id,
+                s.manifest.display(),
+                s.episodes,
+                s.succeeded,
+                s.failed,
+                100.0 * s.succeeded as f64 / s.episodes.max(1) as f64,
+                s.frames_all,
+                s.frames,
+                100.0 * s.zero_yaw_share,
+                s.bytes as f64 / 1e6,
+                s.elapsed_s
+            );
+        }
+        Cmd::DemosView { episode, out, frames } => {
+            let opts = gril_sim::dataset::ViewOptions { n_frames: frames, ..Default::default() };
+            let idx = gril_sim::dataset::demos_view(&episode, &out, &opts)?;
+            println!("gaze overlay of frames {idx:?} written to {}", out.display());
         }
         Cmd::Bench { frames, sim_seconds, seed } => {
             let world = Arc::new(World::generate(seed));

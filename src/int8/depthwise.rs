@@ -64,6 +64,7 @@ impl QDepthWiseChw {
         let phase_w = pw.div_ceil(sx);
         let mut plane = vec![0i32; sx * rows * phase_w];
         let mut acc = vec![0i32; ow];
+        let mut flat = vec![0i32; if sx == 1 && sy == 1 { rows * pw } else { 0 }];
         for c in 0..c_n {
             let src = &x[c * h * w..(c + 1) * h * w];
             plane.iter_mut().for_each(|v| *v = 0);
@@ -90,6 +91,30 @@ impl QDepthWiseChw {
             let k = &self.weights[c * kh * kw..(c + 1) * kh * kw];
             let m = self.multiplier[c];
             let dst = &mut out[c * oh * ow..(c + 1) * oh * ow];
+            const MAGIC: f32 = 12_582_912.0;
+            let zy = self.y_zero_point;
+            if sx == 1 && sy == 1 {
+                // Stride 1: each tap is one long contiguous multiply-add over the padded plane
+                // (row pitch pw; the pw - ow columns past each row's end are discarded).
+                let len = (oh - 1) * pw + ow;
+                flat.iter_mut().take(len).for_each(|a| *a = self.bias[c]);
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        let wv = k[ky * kw + kx] as i32;
+                        let off = ky * pw + kx;
+                        for (a, p) in flat[..len].iter_mut().zip(&plane[off..off + len]) {
+                            *a += wv * *p;
+                        }
+                    }
+                }
+                for oy in 0..oh {
+                    for (o, a) in dst[oy * ow..(oy + 1) * ow].iter_mut().zip(&flat[oy * pw..oy * pw + ow]) {
+                        let v = (*a as f32 * m).clamp(-4_000_000.0, 4_000_000.0);
+                        *o = sat(((v + MAGIC) - MAGIC) as i32 + zy);
+                    }
+                }
+                continue;
+            }
             for oy in 0..oh {
                 acc.iter_mut().for_each(|a| *a = self.bias[c]);
                 for ky in 0..kh {
@@ -103,8 +128,6 @@ impl QDepthWiseChw {
                 }
                 // Round half to even with the 1.5 * 2^23 trick (exact for |v| < 2^22, the
                 // saturated range is far inside it): vectorizes, unlike f32::round_ties_even.
-                const MAGIC: f32 = 12_582_912.0;
-                let zy = self.y_zero_point;
                 for (o, a) in dst[oy * ow..(oy + 1) * ow].iter_mut().zip(&acc) {
                     let v = (*a as f32 * m).clamp(-4_000_000.0, 4_000_000.0);
                     *o = sat(((v + MAGIC) - MAGIC) as i32 + zy);

@@ -201,14 +201,21 @@ fn float_weights_are_left_alone() {
 
 #[test]
 fn depthwise_op_matches_reference_arithmetic() {
-    // 2 channels, 5x5, 3x3 stride 2 pad 1, against a direct loop.
+    for stride in [1usize, 2] {
+        depthwise_case(stride);
+    }
+}
+
+fn depthwise_case(stride: usize) {
+    // 2 channels, 5x5, 3x3 pad 1, against a direct loop.
+    let o = (5 + 2 - 3) / stride + 1;
     let x: Vec<u8> = (0..50).map(|i| (i * 37 % 256) as u8).collect();
     let weights: Vec<i8> = (0..18).map(|i| (i * 29 % 255) as i8).collect();
     let op = QDepthWiseChw {
         input_shape: tvec![2, 5, 5],
-        output_shape: tvec![2, 3, 3],
+        output_shape: tvec![2, o, o],
         kernel_hw: (3, 3),
-        strides: (2, 2),
+        strides: (stride, stride),
         pad_before: (1, 1),
         weights: weights.clone(),
         bias: vec![100, -50],
@@ -222,12 +229,12 @@ fn depthwise_op_matches_reference_arithmetic() {
     let got = out[0].try_as_plain_ram().unwrap().as_slice::<u8>().unwrap().to_vec();
     let mut want = vec![];
     for c in 0..2 {
-        for oy in 0..3i32 {
-            for ox in 0..3i32 {
+        for oy in 0..o as i32 {
+            for ox in 0..o as i32 {
                 let mut acc = op.bias[c];
                 for ky in 0..3i32 {
                     for kx in 0..3i32 {
-                        let (iy, ix) = (oy * 2 + ky - 1, ox * 2 + kx - 1);
+                        let (iy, ix) = (oy * stride as i32 + ky - 1, ox * stride as i32 + kx - 1);
                         if (0..5).contains(&iy) && (0..5).contains(&ix) {
                             let xv = x[c * 25 + (iy * 5 + ix) as usize] as i32 - 120;
                             acc += weights[c * 9 + (ky * 3 + kx) as usize] as i32 * xv;
@@ -239,5 +246,5 @@ fn depthwise_op_matches_reference_arithmetic() {
             }
         }
     }
-    assert_eq!(got, want);
+    assert_eq!(got, want, "stride {stride}");
 }

@@ -81,7 +81,7 @@ pub(super) fn profile_samples(max_dist_m: f64) -> Vec<f32> {
     let mut v = Vec::new();
     while s < max_dist_m + 2.0 {
         v.push(s as f32);
-        s += (0.02 * s).max(0.4);
+        s += (0.03 * s).max(0.4);
     }
     v.push(s as f32);
     v
@@ -120,8 +120,9 @@ pub(super) struct Accel {
     inv_du: f64,
     n_prof: usize,
     hcam: f32,
-    amax: Vec<f32>,
-    gap: Vec<f32>,
+    /// Sample-major profile table `prof[j * n_prof + k] = (running max tangent, height gap)`
+    /// of sample `j` in profile `k` (neighbouring pixels share cache lines).
+    prof: Vec<[f32; 2]>,
     // Primitive bins.
     prims: Vec<Prim>,
     order: Vec<u32>,
@@ -182,13 +183,12 @@ impl Accel {
             u_min = u_min.min(u);
             u_max = u_max.max(u);
         }
-        // About 1 px spacing at the image centre (finer towards the edges).
-        let du0 = 1.0 / v.focal_px;
+        // About 1.3 px spacing at the image centre (finer towards the edges).
+        let du0 = 1.3 / v.focal_px;
         let n = (((u_max - u_min) / du0).ceil() as usize + 1).clamp(2, MAX_PROFILES);
         let du = (u_max - u_min).max(1e-9) / (n - 1) as f64;
         let ns = v.samples.len();
-        self.amax.resize(n * ns, 0.0);
-        self.gap.resize(n * ns, 0.0);
+        self.prof.resize(n * ns, [0.0; 2]);
         let hcam = (-v.pos.z) as f32;
         let (px, py) = (v.pos.x as f32, v.pos.y as f32);
         for k in 0..n {
@@ -197,14 +197,11 @@ impl Accel {
             let ey = fh[1] + u * rh[1];
             let en = ex.hypot(ey);
             let (ex, ey) = ((ex / en) as f32, (ey / en) as f32);
-            let am = &mut self.amax[k * ns..(k + 1) * ns];
-            let gp = &mut self.gap[k * ns..(k + 1) * ns];
             let mut run = f32::NEG_INFINITY;
             for (j, &s) in v.samples.iter().enumerate() {
                 let dh = v.grid.height(px + ex * s, py + ey * s) - hcam;
-                gp[j] = dh;
                 run = run.max(dh / s);
-                am[j] = run;
+                self.prof[j * n + k] = [run, dh];
             }
         }
         self.fh = fh;
@@ -243,20 +240,20 @@ impl Accel {
         let k = (kf.max(0.0) as usize).min(self.n_prof - 1);
         let tau = (-d.z / dh) as f32;
         let ns = samples.len();
-        let am = &self.amax[k * ns..(k + 1) * ns];
+        let np = self.n_prof;
+        let at = |j: usize| self.prof[j * np + k];
         // First sample whose running tangent maximum reaches the ray's tangent.
-        if am[ns - 1] < tau {
+        if at(ns - 1)[0] < tau {
             return Ground::Miss;
         }
-        let j = search_from(am, tau, *hint);
+        let j = search_from(ns, |j| at(j)[0], tau, *hint);
         *hint = j;
         if j == 0 {
             return Ground::Exact;
         }
-        let gp = &self.gap[k * ns..(k + 1) * ns];
         let (s0, s1) = (samples[j - 1], samples[j]);
-        let g0 = gp[j - 1] - tau * s0; // < 0: ray above the ground
-        let g1 = gp[j] - tau * s1; // >= 0
+        let g0 = at(j - 1)[1] - tau * s0; // < 0: ray above the ground
+        let g1 = at(j)[1] - tau * s1; // >= 0
         let den = g1 - g0;
         let s = if den > 1e-12 {
             s0 + (s1 - s0) * (-g0 / den)
@@ -570,14 +567,13 @@ impl Accel {
     }
 }
 
-/// First index `j` with `a[j] >= tau` in the non-decreasing `a` (whose last element is
-/// `>= tau`), galloping out from `start`.
+/// First index `j` with `a(j) >= tau` in the non-decreasing sequence `a(0..n)` (whose last
+/// element is `>= tau`), galloping out from `start`.
 #[inline(always)]
-fn search_from(a: &[f32], tau: f32, start: usize) -> usize {
-    let n = a.len();
+fn search_from(n: usize, a: impl Fn(usize) -> f32, tau: f32, start: usize) -> usize {
     let j = start.min(n - 1);
-    let (lo, hi) = if a[j] >= tau {
-        if j == 0 || a[j - 1] < tau {
+    let (lo, hi) = if a(j) >= tau {
+        if j == 0 || a(j - 1) < tau {
             return j;
         }
         // Answer in [0, j - 1]: gallop down.
@@ -588,7 +584,7 @@ fn search_from(a: &[f32], tau: f32, start: usize) -> usize {
                 break (0, hi);
             }
             let probe = hi - step;
-            if a[probe] < tau {
+            if a(probe) < tau {
                 break (probe + 1, hi);
             }
             hi = probe;
@@ -603,14 +599,24 @@ fn search_from(a: &[f32], tau: f32, start: usize) -> usize {
             if probe >= n - 1 {
                 break (lo, n - 1);
             }
-            if a[probe] >= tau {
+            if a(probe) >= tau {
                 break (lo, probe);
             }
             lo = probe + 1;
             step *= 2;
         }
     };
-    lo + a[lo..=hi].partition_point(|&v| v < tau)
+    // Binary search in [lo, hi] (a(hi) >= tau).
+    let (mut lo, mut hi) = (lo, hi);
+    while lo < hi {
+        let mid = (lo + hi) / 2;
+        if a(mid) < tau {
+            lo = mid + 1;
+        } else {
+            hi = mid;
+        }
+    }
+    lo
 }
 
 #[cfg(test)]
@@ -692,7 +698,7 @@ mod tests {
                 continue;
             }
             for start in [0usize, 1, 5, 50, 120, 199, 500] {
-                assert_eq!(search_from(&a, tau, start), want, "tau {tau} start {start}");
+                assert_eq!(search_from(a.len(), |j| a[j], tau, start), want, "tau {tau} start {start}");
             }
         }
     }

@@ -42,6 +42,40 @@ impl GroundTex {
         }
     }
 
+    /// Half-resolution copy (each texel the 3 x 3 tent-weighted mean around it).
+    pub(super) fn downsampled(&self) -> GroundTex {
+        let w = self.n + 1;
+        let n2 = (self.n / 2).max(1);
+        let mut rgb = Vec::with_capacity((n2 + 1) * (n2 + 1));
+        for i in 0..=n2 {
+            for j in 0..=n2 {
+                let mut acc = [0.0f32; 3];
+                let mut wsum = 0.0f32;
+                for di in -1i64..=1 {
+                    for dj in -1i64..=1 {
+                        let a = (2 * i as i64 + di).clamp(0, self.n as i64) as usize;
+                        let b = (2 * j as i64 + dj).clamp(0, self.n as i64) as usize;
+                        let wt = ((2 - di.abs()) * (2 - dj.abs())) as f32;
+                        let t = self.rgb[a * w + b];
+                        for ch in 0..3 {
+                            acc[ch] += wt * t[ch] as f32;
+                        }
+                        wsum += wt;
+                    }
+                }
+                let q = |v: f32| (v / wsum + 0.5).min(255.0) as u8;
+                rgb.push([q(acc[0]), q(acc[1]), q(acc[2]), 0]);
+            }
+        }
+        GroundTex {
+            x0: self.x0,
+            y0: self.y0,
+            inv_texel: self.inv_texel * 0.5,
+            n: n2,
+            rgb,
+        }
+    }
+
     /// Bilinear colour at (x, y).
     #[inline(always)]
     pub(super) fn sample(&self, x: f64, y: f64) -> [f32; 3] {

@@ -167,8 +167,10 @@ pub struct Renderer {
     hgrid: Arc<HeightGrid>,
     /// Horizontal sample distances of the ground profiles (m).
     samples: Arc<Vec<f32>>,
-    /// Baked lit ground colour.
+    /// Baked lit ground colour (fine texels, near the camera).
     gtex: Arc<GroundTex>,
+    /// The same at coarser texels for distant ground (fewer cache misses, less aliasing).
+    gtex_far: Arc<GroundTex>,
 }
 
 thread_local! {
@@ -264,6 +266,7 @@ impl Renderer {
             hgrid,
             samples: Arc::new(accel::profile_samples(MAX_DIST_M)),
             gtex: Arc::new(GroundTex::default()),
+            gtex_far: Arc::new(GroundTex::default()),
         };
         let (x0, y0, ext) = {
             let t = &r.world.terrain;
@@ -272,6 +275,7 @@ impl Renderer {
         r.gtex = Arc::new(GroundTex::bake(x0, y0, ext, GROUND_TEXEL_M, |x, y| {
             r.ground_lit(x, y)
         }));
+        r.gtex_far = Arc::new(r.gtex.downsampled());
         r
     }
 
@@ -511,7 +515,8 @@ impl Renderer {
                 } else {
                     0.5
                 };
-                scale(self.gtex.sample(p.x, p.y), 0.72 + 0.56 * fine)
+                let tex = if hit.t < 40.0 { &self.gtex } else { &self.gtex_far };
+                scale(tex.sample(p.x, p.y), 0.72 + 0.56 * fine)
             }
             HitKind::Tree => {
                 let t = &self.world.trees[hit.id as usize];

@@ -67,10 +67,31 @@ const fn make_perm() -> [u8; 2 * PERIOD] {
 
 static PERM: [u8; 2 * PERIOD] = make_perm();
 
+const fn make_vals() -> [f32; 2 * PERIOD] {
+    let mut v = [0f32; 2 * PERIOD];
+    let mut i = 0;
+    while i < 2 * PERIOD {
+        v[i] = PERM[i] as f32 * (1.0 / 256.0)
+            + PERM[(i + 97) & (2 * PERIOD - 1)] as f32 * (1.0 / 65_536.0);
+        i += 1;
+    }
+    v
+}
+
+/// Lattice values in [0, 1) per permuted index.
+static VALS: [f32; 2 * PERIOD] = make_vals();
+
+const MASK: usize = 2 * PERIOD - 1;
+
+#[inline(always)]
+fn perm(i: usize) -> usize {
+    PERM[i & MASK] as usize
+}
+
 /// Lattice value in [0, 1) for a permuted index.
 #[inline(always)]
 fn val(i: usize) -> f32 {
-    PERM[i] as f32 * (1.0 / 256.0) + PERM[(i + 97) & (2 * PERIOD - 1)] as f32 * (1.0 / 65_536.0)
+    VALS[i & MASK]
 }
 
 /// Integer part (floor) and fraction of `x`, without a libm call.
@@ -87,8 +108,8 @@ pub(crate) fn vnoise2(x: f64, y: f64) -> f32 {
     let (iy, fy) = split(y);
     let s = smooth(fx);
     let r = smooth(fy);
-    let a = PERM[ix] as usize + iy;
-    let b = PERM[ix + 1] as usize + iy;
+    let a = perm(ix) + iy;
+    let b = perm(ix + 1) + iy;
     let (v00, v01, v10, v11) = (val(a), val(a + 1), val(b), val(b + 1));
     let lo = v00 + (v10 - v00) * s;
     let hi = v01 + (v11 - v01) * s;
@@ -104,10 +125,10 @@ pub(crate) fn vnoise3(x: f64, y: f64, z: f64) -> f32 {
     let s = smooth(fx);
     let r = smooth(fy);
     let q = smooth(fz);
-    let a = PERM[ix] as usize + iy;
-    let b = PERM[ix + 1] as usize + iy;
-    let (aa, ab) = (PERM[a] as usize + iz, PERM[a + 1] as usize + iz);
-    let (ba, bb) = (PERM[b] as usize + iz, PERM[b + 1] as usize + iz);
+    let a = perm(ix) + iy;
+    let b = perm(ix + 1) + iy;
+    let (aa, ab) = (perm(a) + iz, perm(a + 1) + iz);
+    let (ba, bb) = (perm(b) + iz, perm(b + 1) + iz);
     let l = |dz: usize| {
         let x0 = val(aa + dz) + (val(ba + dz) - val(aa + dz)) * s;
         let x1 = val(ab + dz) + (val(bb + dz) - val(ab + dz)) * s;

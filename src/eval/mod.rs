@@ -1,0 +1,447 @@
+//! Closed-loop evaluation (feature `sitl`): every model x task x start x rollout is flown in
+//! lockstep SITL through the same code path as `fly` (MAVLink over TCP, MJPEG over HTTP, on
+//! ephemeral loopback ports), and the results are written as the paper's Table 1.
+//!
+//! [`fly_episode`] is the one place that binds an [`EpisodeServer`], points a pilot config at
+//! it and flies it; `gril-pilot sitl` and [`run_eval`] both use it.
+//!
+//! Determinism: the world (seed), starts and headings are fixed and physics, rendering and the
+//! policy are deterministic; in lockstep the world waits for each frame's answer, so a rollout
+//! is reproducible except where wall-clock time leaks in: the few pre-arm steps before the
+//! gate opens (paced in real time) and lockstep guard trips (a setpoint that took longer than
+//! the guard, counted per rollout in `results.csv`). Repeated rollouts of one start therefore
+//! differ only by that timing noise.
+
+pub mod report;
+pub mod stats;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+
+use gril_sim::episode::TrajectorySample;
+use gril_sim::server::{EpisodeServer, ServeError, ServeOptions, ServedEpisode, StartRef};
+use gril_sim::world::{Task, World};
+
+use crate::clock::SimClock;
+use crate::config::{CameraSource, PilotConfig};
+use crate::pilot::{self, ClockChoice, FlightSummary, FlyOptions, PilotError};
+use crate::policy::sha256_hex;
+
+pub use stats::{classify, mean_se, rate_stats, time_to_reach_s, RateStats, RolloutOutcome};
+
+/// Errors of the evaluation harness.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// The episode server could not start.
+    #[error("SITL world: {0}")]
+    Serve(#[from] ServeError),
+    /// The pilot failed.
+    #[error(transparent)]
+    Pilot(#[from] PilotError),
+    /// The world thread panicked.
+    #[error("the SITL world thread panicked")]
+    WorldPanicked,
+    /// A thread could not be started.
+    #[error("cannot start a thread: {0}")]
+    Thread(std::io::Error),
+    /// Reading or writing a file.
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// Writing a figure.
+    #[error("{path}: {source}")]
+    Image {
+        path: PathBuf,
+        source: image::ImageError,
+    },
+    /// Bad options.
+    #[error("{0}")]
+    BadOptions(String),
+    /// Stopped by request before all rollouts were flown.
+    #[error("evaluation stopped after {done} of {total} rollouts")]
+    Stopped { done: usize, total: usize },
+}
+
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> EvalError + '_ {
+    move |source| EvalError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Binds an episode server for `serve` (addresses forced to ephemeral loopback ports), points
+/// a copy of `cfg` (link, camera) at it, runs the world in a thread and [`pilot::fly`] in this
+/// one, and returns both results. `fly.mission_done` is set when the episode ends; the world is
+/// stopped when the pilot returns. Lockstep uses a [`SimClock`], real time the monotonic clock.
+pub fn fly_episode(
+    cfg: &PilotConfig,
+    world: Arc<World>,
+    mut serve: ServeOptions,
+    mut fly: FlyOptions,
+) -> Result<(Result<FlightSummary, PilotError>, ServedEpisode), EvalError> {
+    serve.mavlink_addr = "127.0.0.1:0".into();
+    serve.camera_addr = "127.0.0.1:0".into();
+    let lockstep = serve.lockstep;
+    let server = EpisodeServer::bind(world, serve)?;
+    let mut cfg = cfg.clone();
+    cfg.link.url = format!("tcp:{}", server.mavlink_addr());
+    cfg.camera.source = CameraSource::Mjpeg;
+    cfg.camera.url = format!("http://{}/stream", server.camera_addr());
+    log::debug!(
+        "SITL episode: MAVLink {} camera {}",
+        cfg.link.url,
+        cfg.camera.url
+    );
+
+    let sim_stop = Arc::new(AtomicBool::new(false));
+    let (done2, stop2) = (Arc::clone(&fly.mission_done), Arc::clone(&sim_stop));
+    let sim = std::thread::Builder::new()
+        .name("sitl-world".into())
+        .spawn(move || {
+            let served = server.run(&stop2);
+            done2.store(true, Ordering::SeqCst);
+            served
+        })
+        .map_err(EvalError::Thread)?;
+    fly.clock = if lockstep {
+        ClockChoice::Lockstep(Arc::new(SimClock::new()))
+    } else {
+        ClockChoice::Monotonic
+    };
+    let flown = pilot::fly(&cfg, fly);
+    // The pilot is done (or never started): end the episode if it is still running.
+    sim_stop.store(true, Ordering::SeqCst);
+    let served = sim.join().map_err(|_| EvalError::WorldPanicked)?;
+    Ok((flown, served))
+}
+
+/// A model under evaluation.
+#[derive(Debug, Clone)]
+pub struct ModelEntry {
+    /// The ONNX file.
+    pub path: PathBuf,
+    /// Its sha256 (verified against the file and, through the pilot, at every load).
+    pub sha256: String,
+    /// `gril.method` from its metadata.
+    pub method: String,
+    /// `gril.quantization`.
+    pub quantization: String,
+    /// Row label in the table: the method, plus the file stem when two models share a method.
+    pub label: String,
+}
+
+impl ModelEntry {
+    /// Loads and contract-checks `path` with the hash from `sha256` or from its folder's
+    /// MODELS.md (as `fly` does), and reads its method.
+    pub fn load(
+        cfg: &PilotConfig,
+        path: &Path,
+        sha256: Option<&str>,
+    ) -> Result<ModelEntry, EvalError> {
+        let policy = pilot::load_policy(&cfg.model, Some(path), sha256)?;
+        let bytes = std::fs::read(path).map_err(io_err(path))?;
+        let md = policy.metadata();
+        Ok(ModelEntry {
+            path: path.to_path_buf(),
+            sha256: sha256_hex(&bytes),
+            method: md.method.as_str().to_string(),
+            quantization: md.quantization.as_str().to_string(),
+            label: md.method.as_str().to_string(),
+        })
+    }
+
+    /// The file stem (`gril_int8`).
+    pub fn stem(&self) -> String {
+        self.path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    }
+}
+
+/// Gives models that share a method distinct labels (`gril (gril_int8)`).
+pub fn disambiguate_labels(models: &mut [ModelEntry]) {
+    let methods: Vec<String> = models.iter().map(|m| m.method.clone()).collect();
+    for m in models.iter_mut() {
+        let dup = methods.iter().filter(|x| **x == m.method).count() > 1;
+        m.label = if dup {
+            format!("{} ({})", m.method, m.stem())
+        } else {
+            m.method.clone()
+        };
+    }
+    // The same file (stem) given twice: number the repeats.
+    let labels: Vec<String> = models.iter().map(|m| m.label.clone()).collect();
+    for (i, m) in models.iter_mut().enumerate() {
+        if labels.iter().filter(|x| **x == m.label).count() > 1 {
+            m.label = format!("{} #{}", m.label, i + 1);
+        }
+    }
+}
+
+/// File-name stem of a rollout's outputs: `m<model>_<stem>_<task>_s<start>_r<rollout>`.
+pub fn rollout_file_stem(o: &EvalOptions, spec: &RolloutSpec) -> String {
+    let m = &o.models[spec.model];
+    format!(
+        "m{}_{}_{}_s{}_r{}",
+        spec.model,
+        m.stem(),
+        spec.task,
+        spec.start,
+        spec.rollout
+    )
+}
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// Models (with verified hashes and labels).
+    pub models: Vec<ModelEntry>,
+    /// Tasks.
+    pub tasks: Vec<Task>,
+    /// Evaluation starts `0..starts` (at most 10).
+    pub starts: usize,
+    /// Rollouts per start.
+    pub rollouts: usize,
+    /// World seed (7 is canonical).
+    pub world_seed: u64,
+    /// Parallel rollouts (each is a world thread plus a pilot).
+    pub jobs: usize,
+    /// Episode time limit, s (default 60, the paper's).
+    pub max_time_s: f64,
+    /// Start whose rollouts are drawn in `trajectories_<task>.png`.
+    pub plot_start: usize,
+    /// Report folder.
+    pub out_dir: PathBuf,
+    /// The command line, recorded in `config.json`.
+    pub command: Vec<String>,
+    /// The pilot config file it was read from, recorded in `config.json`.
+    pub config_path: PathBuf,
+    /// Print a progress line on stderr.
+    pub progress: bool,
+}
+
+/// One rollout to fly.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RolloutSpec {
+    /// Index into [`EvalOptions::models`].
+    pub model: usize,
+    /// Task.
+    pub task: Task,
+    /// Evaluation start index.
+    pub start: usize,
+    /// Rollout index at that start.
+    pub rollout: usize,
+}
+
+/// Result of one rollout.
+#[derive(Debug, Clone)]
+pub struct RolloutResult {
+    /// What was flown.
+    pub spec: RolloutSpec,
+    /// How it ended.
+    pub outcome: RolloutOutcome,
+    /// Initial heading, rad (the start's seeded heading).
+    pub heading_rad: f64,
+    /// Time from the pilot taking control to reaching the truck, s.
+    pub time_to_reach_s: Option<f64>,
+    /// Time from the pilot taking control to the outcome, s.
+    pub flight_time_s: Option<f64>,
+    /// Simulated episode time, s.
+    pub duration_s: f64,
+    /// Horizontal path length, m.
+    pub path_length_m: f64,
+    /// Minimum distance to the truck's centre, m.
+    pub min_truck_distance_m: f64,
+    /// Failsafe state transitions during the flight (kept + dropped).
+    pub failsafe_transitions: u64,
+    /// Final failsafe state and why the pilot loop ended.
+    pub pilot_exit: String,
+    /// Lockstep guard trips (wall-clock leaks into the rollout).
+    pub guard_trips: u64,
+    /// Frames served.
+    pub frames: u64,
+    /// Wall time of the rollout, s.
+    pub wall_s: f64,
+    /// Trajectory (10 Hz).
+    pub trajectory: Vec<TrajectorySample>,
+}
+
+/// All rollouts, in a fixed order: model, task, start, rollout.
+pub fn rollout_plan(o: &EvalOptions) -> Vec<RolloutSpec> {
+    let mut v = Vec::new();
+    for model in 0..o.models.len() {
+        for &task in &o.tasks {
+            for start in 0..o.starts {
+                for rollout in 0..o.rollouts {
+                    v.push(RolloutSpec {
+                        model,
+                        task,
+                        start,
+                        rollout,
+                    });
+                }
+            }
+        }
+    }
+    v
+}
+
+/// Flies one rollout.
+pub fn fly_rollout(
+    cfg: &PilotConfig,
+    world: &Arc<World>,
+    o: &EvalOptions,
+    spec: &RolloutSpec,
+    stop: &Arc<AtomicBool>,
+) -> Result<RolloutResult, EvalError> {
+    let m = &o.models[spec.model];
+    let start = StartRef::Eval(spec.start);
+    let heading = start.resolve(world)?.heading_rad;
+    let mut serve = ServeOptions {
+        task: spec.task,
+        start,
+        heading_rad: Some(heading),
+        lockstep: true,
+        ..ServeOptions::default()
+    };
+    if let Some(s) = &cfg.sitl {
+        serve.compute_latency_s = s.compute_latency_s;
+    }
+    serve.episode.max_time_s = o.max_time_s;
+    let fly = FlyOptions {
+        clock: ClockChoice::Monotonic, // replaced by fly_episode (lockstep)
+        mission_done: Arc::new(AtomicBool::new(false)),
+        stop: Arc::clone(stop),
+        model_path: Some(m.path.clone()),
+        model_sha256: Some(m.sha256.clone()),
+        log_prefix: rollout_file_stem(o, spec),
+    };
+    let (flown, served) = fly_episode(cfg, Arc::clone(world), serve, fly)?;
+    let r = &served.report;
+    let (outcome, transitions, exit) = match &flown {
+        Ok(s) => (
+            classify(r),
+            s.transitions.len() as u64 + s.transitions_dropped,
+            format!("{} ({:?})", s.exit.as_str(), s.final_state),
+        ),
+        Err(e) => (
+            RolloutOutcome::Error(e.to_string()),
+            0,
+            format!("error: {e}"),
+        ),
+    };
+    Ok(RolloutResult {
+        spec: spec.clone(),
+        time_to_reach_s: if outcome.is_reached() {
+            r.flight_time_s
+        } else {
+            None
+        },
+        outcome,
+        heading_rad: r.heading_rad,
+        flight_time_s: r.flight_time_s,
+        duration_s: r.duration_s,
+        path_length_m: r.path_length_m,
+        min_truck_distance_m: r.min_truck_distance_m,
+        failsafe_transitions: transitions,
+        pilot_exit: exit,
+        guard_trips: served.stats.guard_trips,
+        frames: served.stats.frames,
+        wall_s: served.stats.wall_s,
+        trajectory: r.trajectory.clone(),
+    })
+}
+
+/// Flies every rollout of `o` over `o.jobs` worker threads (results in plan order) and writes
+/// the report folder. `cfg` is the pilot config (its link/camera are replaced per rollout; its
+/// log dir is moved into the report folder). Returns the results.
+pub fn run_eval(
+    cfg: &PilotConfig,
+    o: &EvalOptions,
+    stop: Arc<AtomicBool>,
+) -> Result<Vec<RolloutResult>, EvalError> {
+    if o.models.is_empty() || o.tasks.is_empty() {
+        return Err(EvalError::BadOptions(
+            "nothing to evaluate: no models or no tasks".into(),
+        ));
+    }
+    if !(1..=10).contains(&o.starts) || o.rollouts == 0 || o.jobs == 0 {
+        return Err(EvalError::BadOptions(format!(
+            "starts {} (1..=10), rollouts {} and jobs {} (>= 1)",
+            o.starts, o.rollouts, o.jobs
+        )));
+    }
+    if !(o.max_time_s.is_finite() && o.max_time_s > 0.0 && o.max_time_s <= 600.0) {
+        return Err(EvalError::BadOptions(format!(
+            "max time {} s: must be in (0, 600]",
+            o.max_time_s
+        )));
+    }
+    if o.plot_start >= o.starts {
+        return Err(EvalError::BadOptions(format!(
+            "plot start {} is not among the {} starts",
+            o.plot_start, o.starts
+        )));
+    }
+    std::fs::create_dir_all(&o.out_dir).map_err(io_err(&o.out_dir))?;
+    let mut cfg = cfg.clone();
+    cfg.log.dir = o.out_dir.join("flightlogs").to_string_lossy().into_owned();
+    let world = Arc::new(World::generate(o.world_seed));
+    let plan = rollout_plan(o);
+    let total = plan.len();
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<RolloutResult, EvalError>>>> =
+        Mutex::new((0..total).map(|_| None).collect());
+    let t0 = std::time::Instant::now();
+    std::thread::scope(|scope| {
+        for _ in 0..o.jobs.min(total) {
+            scope.spawn(|| loop {
+                if stop.load(Ordering::SeqCst) {
+                    return;
+                }
+                let i = next.fetch_add(1, Ordering::SeqCst);
+                let Some(spec) = plan.get(i) else { return };
+                let r = fly_rollout(&cfg, &world, o, spec, &stop);
+                let k = done.fetch_add(1, Ordering::SeqCst) + 1;
+                if o.progress {
+                    let what = match &r {
+                        Ok(x) => x.outcome.as_str().to_string(),
+                        Err(e) => format!("failed: {e}"),
+                    };
+                    eprintln!(
+                        "[{k:>4}/{total}] {:>5.0} s  {} {} eval:{} #{}: {}",
+                        t0.elapsed().as_secs_f64(),
+                        o.models[spec.model].label,
+                        spec.task,
+                        spec.start,
+                        spec.rollout,
+                        what
+                    );
+                }
+                if let Ok(mut g) = results.lock() {
+                    g[i] = Some(r);
+                }
+            });
+        }
+    });
+    let results = results.into_inner().unwrap_or_else(|p| p.into_inner());
+    let mut out = Vec::with_capacity(total);
+    for r in results {
+        match r {
+            Some(r) => out.push(r?),
+            None => {
+                return Err(EvalError::Stopped {
+                    done: done.load(Ordering::SeqCst),
+                    total,
+                })
+            }
+        }
+    }
+    report::write_report(&world, o, &out)?;
+    Ok(out)
+}

@@ -1,0 +1,366 @@
+//! The report folder: `results.csv`, `table.md`, `trajectories_<task>.png`, `config.json`
+//! and one trajectory CSV per rollout under `trajectories/`.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use gril_sim::world::{render_map, Task, World};
+use image::{Rgb, RgbImage};
+
+use super::stats::rate_stats;
+use super::{io_err, EvalError, EvalOptions, RolloutResult};
+
+/// Columns of `results.csv`, in order.
+pub const CSV_HEADER: &str = "method,model,task,start,rollout,heading_rad,outcome,hit,time_to_reach_s,flight_time_s,duration_s,path_length_m,min_truck_distance_m,failsafe_transitions,pilot_exit,guard_trips,frames,wall_s,trajectory";
+
+/// Distinct trajectory colours, one per model (cycled).
+pub const PALETTE: [[u8; 3]; 8] = [
+    [0, 200, 255],
+    [255, 60, 40],
+    [255, 255, 255],
+    [150, 60, 255],
+    [255, 150, 0],
+    [0, 90, 255],
+    [255, 0, 160],
+    [0, 0, 0],
+];
+
+/// Size of the trajectory figures, px.
+pub const MAP_PX: u32 = 800;
+
+fn opt(v: Option<f64>, prec: usize) -> String {
+    v.map_or(String::new(), |x| format!("{x:.prec$}"))
+}
+
+/// Quotes a CSV field when it needs it.
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+fn traj_name(o: &EvalOptions, r: &RolloutResult) -> String {
+    format!("trajectories/{}.csv", super::rollout_file_stem(o, &r.spec))
+}
+
+fn write(path: &Path, text: &str) -> Result<(), EvalError> {
+    std::fs::write(path, text).map_err(io_err(path))
+}
+
+/// Writes the whole report folder.
+pub fn write_report(
+    world: &World,
+    o: &EvalOptions,
+    results: &[RolloutResult],
+) -> Result<(), EvalError> {
+    let dir = &o.out_dir;
+    let tdir = dir.join("trajectories");
+    std::fs::create_dir_all(&tdir).map_err(io_err(&tdir))?;
+    let mut csv = String::from(CSV_HEADER);
+    csv.push('\n');
+    for r in results {
+        let m = &o.models[r.spec.model];
+        let hit = match &r.outcome {
+            super::RolloutOutcome::Collision(h) => h.clone(),
+            super::RolloutOutcome::Error(e) => e.clone(),
+            _ => String::new(),
+        };
+        let tname = traj_name(o, r);
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{},{:.4},{},{},{},{},{:.2},{:.2},{:.3},{},{},{},{},{:.2},{}",
+            csv_field(&m.label),
+            csv_field(&m.path.display().to_string()),
+            r.spec.task,
+            r.spec.start,
+            r.spec.rollout,
+            r.heading_rad,
+            r.outcome.as_str(),
+            csv_field(&hit),
+            opt(r.time_to_reach_s, 2),
+            opt(r.flight_time_s, 2),
+            r.duration_s,
+            r.path_length_m,
+            r.min_truck_distance_m,
+            r.failsafe_transitions,
+            csv_field(&r.pilot_exit),
+            r.guard_trips,
+            r.frames,
+            r.wall_s,
+            tname
+        );
+        let mut t = String::from(
+            "t_s,north_m,east_m,down_m,yaw_rad,truck_north_m,truck_east_m,truck_down_m\n",
+        );
+        for s in &r.trajectory {
+            let _ = writeln!(
+                t,
+                "{:.2},{:.3},{:.3},{:.3},{:.4},{:.3},{:.3},{:.3}",
+                s.t_s,
+                s.pos_ned[0],
+                s.pos_ned[1],
+                s.pos_ned[2],
+                s.yaw_rad,
+                s.truck_ned[0],
+                s.truck_ned[1],
+                s.truck_ned[2]
+            );
+        }
+        write(&dir.join(&tname), &t)?;
+    }
+    write(&dir.join("results.csv"), &csv)?;
+    write(&dir.join("table.md"), &table_markdown(o, results))?;
+    for &task in &o.tasks {
+        let img = trajectory_figure(world, task, o, results);
+        let p = dir.join(format!("trajectories_{task}.png"));
+        img.save(&p).map_err(|source| EvalError::Image {
+            path: p.clone(),
+            source,
+        })?;
+    }
+    let cfg = config_json(o, world);
+    let text = serde_json::to_string_pretty(&cfg).unwrap_or_else(|_| "{}".into());
+    write(&dir.join("config.json"), &text)?;
+    Ok(())
+}
+
+/// `table.md`: the paper's Table 1 form (TCR and CR, %, mean ± SE over the starts) per method
+/// and task, plus mean time to reach and the rollouts that failed to fly.
+pub fn table_markdown(o: &EvalOptions, results: &[RolloutResult]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "# Closed-loop evaluation (lockstep SITL, world seed {})\n",
+        o.world_seed
+    );
+    let _ = writeln!(
+        s,
+        "{} start(s) x {} rollout(s) per method and task, time limit {} s. TCR: task completion rate, \
+         CR: collision rate, in %, mean ± standard error over the starts (per start the rate over its \
+         rollouts; SE = sample std / sqrt(n_starts)).\n",
+        o.starts, o.rollouts, o.max_time_s
+    );
+    let _ = write!(s, "| Method |");
+    for t in &o.tasks {
+        let _ = write!(s, " {t} TCR (%) | {t} CR (%) |");
+    }
+    let _ = write!(s, "\n|---|");
+    for _ in &o.tasks {
+        let _ = write!(s, "---|---|");
+    }
+    s.push('\n');
+    for (mi, m) in o.models.iter().enumerate() {
+        let _ = write!(s, "| {} |", m.label);
+        for &t in &o.tasks {
+            let it = results
+                .iter()
+                .filter(|r| r.spec.model == mi && r.spec.task == t)
+                .map(|r| (r.spec.start, &r.outcome));
+            match rate_stats(it) {
+                Some(st) => {
+                    let _ = write!(
+                        s,
+                        " {:.1} ± {:.1} | {:.1} ± {:.1} |",
+                        st.tcr_mean_pct, st.tcr_se_pct, st.cr_mean_pct, st.cr_se_pct
+                    );
+                }
+                None => {
+                    let _ = write!(s, " - | - |");
+                }
+            }
+        }
+        s.push('\n');
+    }
+    let _ = writeln!(s, "\n## Details\n");
+    let _ = writeln!(s, "| Method | Task | Rollouts | Reached | Collisions | Timeouts | Aborted/errors | Mean time to reach (s) | Mean min truck distance (m) | Guard trips |");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
+    for (mi, m) in o.models.iter().enumerate() {
+        for &t in &o.tasks {
+            let rs: Vec<&RolloutResult> = results
+                .iter()
+                .filter(|r| r.spec.model == mi && r.spec.task == t)
+                .collect();
+            let count = |f: &dyn Fn(&RolloutResult) -> bool| rs.iter().filter(|r| f(r)).count();
+            let reach: Vec<f64> = rs.iter().filter_map(|r| r.time_to_reach_s).collect();
+            let mean_reach =
+                (!reach.is_empty()).then(|| reach.iter().sum::<f64>() / reach.len() as f64);
+            let mind =
+                rs.iter().map(|r| r.min_truck_distance_m).sum::<f64>() / rs.len().max(1) as f64;
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {:.2} | {} |",
+                m.label,
+                t,
+                rs.len(),
+                count(&|r| r.outcome.is_reached()),
+                count(&|r| r.outcome.is_collision()),
+                count(&|r| matches!(r.outcome, super::RolloutOutcome::Timeout)),
+                count(&|r| matches!(
+                    r.outcome,
+                    super::RolloutOutcome::Aborted | super::RolloutOutcome::Error(_)
+                )),
+                mean_reach.map_or("-".into(), |x| format!("{x:.2}")),
+                mind,
+                rs.iter().map(|r| r.guard_trips).sum::<u64>()
+            );
+        }
+    }
+    let _ = writeln!(s, "\n## Models\n");
+    let _ = writeln!(
+        s,
+        "| Method | Trajectory colour | File | Quantization | sha256 |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|");
+    for (mi, m) in o.models.iter().enumerate() {
+        let c = PALETTE[mi % PALETTE.len()];
+        let _ = writeln!(
+            s,
+            "| {} | #{:02x}{:02x}{:02x} | `{}` | {} | `{}` |",
+            m.label,
+            c[0],
+            c[1],
+            c[2],
+            m.path.display(),
+            m.quantization,
+            m.sha256
+        );
+    }
+    let _ = writeln!(s);
+    for t in &o.tasks {
+        let _ = writeln!(
+            s,
+            "![{t}: rollouts from eval start {}](trajectories_{t}.png)",
+            o.plot_start
+        );
+    }
+    s
+}
+
+/// The bird's-eye map of `task` with every rollout from `o.plot_start` drawn, one colour per
+/// model, the start marked by a white ring and each rollout's end by a dot.
+pub fn trajectory_figure(
+    world: &World,
+    task: Task,
+    o: &EvalOptions,
+    results: &[RolloutResult],
+) -> RgbImage {
+    let mut img = render_map(world, task, MAP_PX);
+    let px = img.width();
+    let half = world.config.half_extent_m;
+    let m_per_px = 2.0 * half / px as f64;
+    let to_px = |n: f64, e: f64| ((e + half) / m_per_px, (half - n) / m_per_px);
+    for r in results
+        .iter()
+        .filter(|r| r.spec.task == task && r.spec.start == o.plot_start)
+    {
+        let c = PALETTE[r.spec.model % PALETTE.len()];
+        let pts: Vec<(f64, f64)> = r
+            .trajectory
+            .iter()
+            .map(|s| to_px(s.pos_ned[0], s.pos_ned[1]))
+            .collect();
+        for w in pts.windows(2) {
+            draw_line(&mut img, w[0], w[1], 2.5, c);
+        }
+        if let Some(&p) = pts.last() {
+            draw_disc(&mut img, p, 4.0, c);
+        }
+    }
+    if let Some(s) = world.eval_starts().get(o.plot_start) {
+        let (x, y) = to_px(s.north_m, s.east_m);
+        for k in 0..64 {
+            let a = k as f64 / 64.0 * std::f64::consts::TAU;
+            put(
+                &mut img,
+                x + 9.0 * a.cos(),
+                y + 9.0 * a.sin(),
+                [255, 255, 255],
+            );
+        }
+    }
+    img
+}
+
+fn put(img: &mut RgbImage, x: f64, y: f64, c: [u8; 3]) {
+    if x >= 0.0 && y >= 0.0 && (x as u32) < img.width() && (y as u32) < img.height() {
+        img.put_pixel(x as u32, y as u32, Rgb(c));
+    }
+}
+
+fn draw_disc(img: &mut RgbImage, (cx, cy): (f64, f64), rad: f64, c: [u8; 3]) {
+    let r = rad.ceil() as i64;
+    for dy in -r..=r {
+        for dx in -r..=r {
+            if ((dx * dx + dy * dy) as f64) <= rad * rad {
+                put(img, cx + dx as f64, cy + dy as f64, c);
+            }
+        }
+    }
+}
+
+fn draw_line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), w: f64, c: [u8; 3]) {
+    let len = (b.0 - a.0).hypot(b.1 - a.1);
+    let steps = (len * 2.0).ceil().max(1.0) as usize;
+    for k in 0..=steps {
+        let t = k as f64 / steps as f64;
+        draw_disc(
+            img,
+            (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t),
+            0.5 * w,
+            c,
+        );
+    }
+}
+
+/// `config.json`: the command, models with sha256, seeds and settings.
+pub fn config_json(o: &EvalOptions, world: &World) -> serde_json::Value {
+    serde_json::json!({
+        "command": o.command,
+        "pilot_config": o.config_path.display().to_string(),
+        "world_seed": o.world_seed,
+        "world_generated_seed": world.seed,
+        "tasks": o.tasks.iter().map(|t| t.to_string()).collect::<Vec<_>>(),
+        "starts": (0..o.starts).map(|i| {
+            let s = world.eval_starts().get(i);
+            serde_json::json!({
+                "start": format!("eval:{i}"),
+                "north_m": s.map(|s| s.north_m),
+                "east_m": s.map(|s| s.east_m),
+                "heading_rad": s.map(|s| s.heading_rad),
+            })
+        }).collect::<Vec<_>>(),
+        "rollouts_per_start": o.rollouts,
+        "jobs": o.jobs,
+        "max_time_s": o.max_time_s,
+        "plot_start": o.plot_start,
+        "lockstep": true,
+        "determinism": "lockstep SITL: fixed world seed, start and heading; rollouts of a start differ only by wall-clock leaks (pre-arm real-time steps, lockstep guard trips, counted in results.csv)",
+        "models": o.models.iter().map(|m| serde_json::json!({
+            "label": m.label,
+            "path": m.path.display().to_string(),
+            "sha256": m.sha256,
+            "method": m.method,
+            "quantization": m.quantization,
+        })).collect::<Vec<_>>(),
+        "gril_pilot_version": env!("CARGO_PKG_VERSION"),
+    })
+}
+
+/// Today's UTC date as `YYYY-MM-DD` (for the default report folder name).
+pub fn utc_date() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let z = (secs / 86_400) as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02}")
+}

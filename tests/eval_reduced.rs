@@ -1,0 +1,271 @@
+//! Reduced closed-loop evaluation through the real `gril-pilot eval` binary (one test model,
+//! 2 starts x 1 rollout, 10 s episodes), and the Table 1 arithmetic and outcome
+//! classification on scripted episode reports.
+#![cfg(feature = "sitl")]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use gril_pilot::eval::{classify, mean_se, rate_stats, time_to_reach_s, RolloutOutcome};
+use gril_pilot::policy::testmodel::{build_test_model, TestModelSpec};
+use gril_pilot::policy::{sha256_hex, Method};
+use gril_sim::episode::TrajectorySample;
+use gril_sim::server::EpisodeReport;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn report(outcome: &str, hit: Option<&str>, flight_time_s: Option<f64>) -> EpisodeReport {
+    EpisodeReport {
+        task: "stationary".into(),
+        start: "eval:0".into(),
+        heading_rad: 0.3,
+        outcome: outcome.into(),
+        hit: hit.map(str::to_string),
+        duration_s: 20.0,
+        flight_time_s,
+        path_length_m: 40.0,
+        min_truck_distance_m: 4.0,
+        trajectory: vec![TrajectorySample {
+            t_s: 0.0,
+            pos_ned: [0.0; 3],
+            yaw_rad: 0.0,
+            truck_ned: [10.0, 0.0, 0.0],
+        }],
+    }
+}
+
+#[test]
+fn outcome_classification_of_scripted_reports() {
+    assert_eq!(
+        classify(&report("reached", None, Some(12.5))),
+        RolloutOutcome::Reached
+    );
+    assert_eq!(
+        time_to_reach_s(&report("reached", None, Some(12.5))),
+        Some(12.5)
+    );
+    assert_eq!(
+        classify(&report("collision", Some("tree"), Some(3.0))),
+        RolloutOutcome::Collision("tree".into())
+    );
+    assert_eq!(
+        classify(&report("collision", None, Some(3.0))),
+        RolloutOutcome::Collision("unknown".into())
+    );
+    assert_eq!(
+        time_to_reach_s(&report("collision", Some("tree"), Some(3.0))),
+        None
+    );
+    assert_eq!(
+        classify(&report("timeout", None, Some(60.0))),
+        RolloutOutcome::Timeout
+    );
+    assert_eq!(time_to_reach_s(&report("timeout", None, Some(60.0))), None);
+    // Stopped before an outcome, or an unknown word: never a success, never a collision.
+    for w in ["none", "", "REACHED", "bogus"] {
+        let o = classify(&report(w, None, None));
+        assert_eq!(o, RolloutOutcome::Aborted, "{w:?}");
+        assert!(!o.is_reached() && !o.is_collision());
+    }
+    assert!(RolloutOutcome::Collision("rock".into()).is_collision());
+    assert!(!RolloutOutcome::Error("x".into()).is_reached());
+}
+
+#[test]
+fn mean_and_standard_error_over_starts() {
+    assert_eq!(mean_se(&[]), None);
+    assert_eq!(mean_se(&[40.0]), Some((40.0, 0.0)));
+    let (m, se) = mean_se(&[100.0, 0.0]).unwrap();
+    assert!(
+        (m - 50.0).abs() < 1e-12 && (se - 50.0).abs() < 1e-12,
+        "{m} {se}"
+    );
+    let (m, se) = mean_se(&[2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]).unwrap();
+    // sample std = sqrt(32/7)
+    assert!((m - 5.0).abs() < 1e-12);
+    assert!(
+        (se - (32.0f64 / 7.0).sqrt() / 8f64.sqrt()).abs() < 1e-12,
+        "{se}"
+    );
+}
+
+#[test]
+fn rates_are_per_start_then_averaged() {
+    use RolloutOutcome::*;
+    let col = Collision("tree".into());
+    // start 0: 1 of 2 reached, 1 collision; start 1: 0 of 2 reached, 0 collisions;
+    // start 2: 4 of 4 reached (unequal rollout counts weigh starts equally).
+    let v: Vec<(usize, RolloutOutcome)> = vec![
+        (0, Reached),
+        (0, col.clone()),
+        (1, Timeout),
+        (1, Aborted),
+        (2, Reached),
+        (2, Reached),
+        (2, Reached),
+        (2, Reached),
+    ];
+    let s = rate_stats(v.iter().map(|(s, o)| (*s, o))).unwrap();
+    assert_eq!((s.n_starts, s.n_rollouts), (3, 8));
+    assert!((s.tcr_mean_pct - 50.0).abs() < 1e-9, "{s:?}");
+    assert!((s.tcr_se_pct - 50.0 / 3f64.sqrt()).abs() < 1e-9, "{s:?}");
+    let cr_mean = 50.0 / 3.0;
+    assert!((s.cr_mean_pct - cr_mean).abs() < 1e-9, "{s:?}");
+    let cr_std = (((50.0 - cr_mean).powi(2) + 2.0 * cr_mean.powi(2)) / 2.0f64).sqrt();
+    assert!((s.cr_se_pct - cr_std / 3f64.sqrt()).abs() < 1e-9, "{s:?}");
+    assert!(rate_stats(std::iter::empty()).is_none());
+}
+
+/// Splits one CSV line (double-quoted fields may hold commas).
+fn split_csv(line: &str) -> Vec<String> {
+    let (mut out, mut cur, mut q) = (Vec::new(), String::new(), false);
+    let mut it = line.chars().peekable();
+    while let Some(c) = it.next() {
+        match (c, q) {
+            ('"', true) if it.peek() == Some(&'"') => {
+                cur.push('"');
+                it.next();
+            }
+            ('"', _) => q = !q,
+            (',', false) => out.push(std::mem::take(&mut cur)),
+            _ => cur.push(c),
+        }
+    }
+    out.push(cur);
+    out
+}
+
+fn write_model(dir: &Path) -> (PathBuf, String) {
+    std::fs::create_dir_all(dir).unwrap();
+    // Constant sticks: pitch forward (about 4 deg nose down), hold altitude.
+    let spec = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.2027, 0.0, 0.0]);
+    let bytes = build_test_model(&spec);
+    let sha = sha256_hex(&bytes);
+    let path = dir.join("test_gril.onnx");
+    std::fs::write(&path, &bytes).unwrap();
+    // A model card, as models/MODELS.md: the pilot verifies the hash from it.
+    std::fs::write(
+        dir.join("MODELS.md"),
+        format!("| test_gril.onnx | {sha} |\n"),
+    )
+    .unwrap();
+    (path, sha)
+}
+
+#[test]
+fn reduced_evaluation_writes_consistent_report() {
+    let base = root().join("target/eval_test");
+    let _ = std::fs::remove_dir_all(&base);
+    let (model, sha) = write_model(&base.join("models"));
+    let out = base.join("report");
+    let o = Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
+        .current_dir(root())
+        .env("RUST_LOG", "warn")
+        .args(["eval", "--models"])
+        .arg(&model)
+        .args([
+            "--task",
+            "stationary",
+            "--starts",
+            "2",
+            "--rollouts",
+            "1",
+            "--jobs",
+            "2",
+            "--max-time-s",
+            "10",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .expect("run gril-pilot eval");
+    let text = format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "eval failed:\n{text}");
+    assert!(!text.contains("panicked"), "{text}");
+
+    for f in [
+        "results.csv",
+        "table.md",
+        "trajectories_stationary.png",
+        "config.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing\n{text}");
+    }
+    // Figure: the map at its size, decodable.
+    let img = image::open(out.join("trajectories_stationary.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (800, 800));
+
+    // results.csv: header + one row per rollout, plausible values.
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header = split_csv(lines.next().unwrap());
+    let col = |n: &str| {
+        header
+            .iter()
+            .position(|h| h == n)
+            .unwrap_or_else(|| panic!("column {n}"))
+    };
+    let rows: Vec<Vec<String>> = lines.map(split_csv).collect();
+    assert_eq!(rows.len(), 2, "{csv}");
+    let mut starts: Vec<usize> = Vec::new();
+    let mut outcomes = Vec::new();
+    for r in &rows {
+        assert_eq!(r.len(), header.len(), "{r:?}");
+        assert_eq!(r[col("method")], "gril");
+        assert_eq!(r[col("task")], "stationary");
+        let oc = r[col("outcome")].clone();
+        assert!(
+            ["reached", "collision", "timeout"].contains(&oc.as_str()),
+            "rollout not flown: {r:?}\n{text}"
+        );
+        let dur: f64 = r[col("duration_s")].parse().unwrap();
+        assert!(dur > 0.0 && dur <= 10.0 + 0.2, "duration {dur}");
+        let path_m: f64 = r[col("path_length_m")].parse().unwrap();
+        assert!(path_m > 1.0, "the forward model should move: {path_m} m");
+        let dmin: f64 = r[col("min_truck_distance_m")].parse().unwrap();
+        assert!(dmin.is_finite() && dmin >= 0.0);
+        assert_eq!(r[col("time_to_reach_s")].is_empty(), oc != "reached");
+        let traj = std::fs::read_to_string(out.join(&r[col("trajectory")])).unwrap();
+        assert!(
+            traj.lines().count() > 10,
+            "trajectory {}",
+            r[col("trajectory")]
+        );
+        starts.push(r[col("start")].parse().unwrap());
+        outcomes.push(oc);
+    }
+    starts.sort();
+    assert_eq!(starts, vec![0, 1]);
+
+    // table.md: the Table 1 cell recomputed from results.csv (1 rollout per start).
+    let tcr: Vec<f64> = outcomes
+        .iter()
+        .map(|o| if o == "reached" { 100.0 } else { 0.0 })
+        .collect();
+    let cr: Vec<f64> = outcomes
+        .iter()
+        .map(|o| if o == "collision" { 100.0 } else { 0.0 })
+        .collect();
+    let (tm, ts) = mean_se(&tcr).unwrap();
+    let (cm, cs) = mean_se(&cr).unwrap();
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    let row = format!("| gril | {tm:.1} ± {ts:.1} | {cm:.1} ± {cs:.1} |");
+    assert!(table.contains(&row), "expected {row} in\n{table}");
+
+    // config.json: model hash, seed, plan.
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["models"][0]["sha256"], sha.as_str());
+    assert_eq!(cfg["world_seed"], 7);
+    assert_eq!(cfg["rollouts_per_start"], 1);
+    assert_eq!(cfg["starts"].as_array().map(Vec::len), Some(2));
+    assert!(cfg["command"]
+        .as_array()
+        .is_some_and(|c| c.iter().any(|a| a == "eval")));
+}
