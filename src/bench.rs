@@ -386,6 +386,7 @@ pub fn run_bench_with_mapping(
             expected_sha256: None,
             expect_method: None,
             threads,
+            int8_rewrite: true,
         },
     )?;
     let (_, rss_after_load_kb) = memory_kb();
@@ -536,6 +537,7 @@ pub fn profile_model(
             expected_sha256: None,
             expect_method: None,
             threads,
+            int8_rewrite: true,
         },
     )?;
     let (h, w) = policy.input_hw();

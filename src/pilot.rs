@@ -256,6 +256,7 @@ pub fn load_policy(
             expected_sha256: hash,
             expect_method: cfg.expect_method.clone(),
             threads: cfg.threads as usize,
+            int8_rewrite: true,
         },
     )?;
     Ok(policy)

@@ -10,7 +10,9 @@ use image::{Rgb, RgbImage};
 use super::stats::rate_stats;
 use super::{io_err, EvalError, EvalOptions, RolloutResult};
 
-/// Columns of `results.csv`, in order.
+/// Columns of `results.csv`, in order. `hit`: what a collision hit, or the error text of an
+/// `error` rollout; `time_to_reach_s` is empty unless reached; `trajectory`: the rollout's
+/// trajectory CSV, relative to the report folder.
 pub const CSV_HEADER: &str = "method,model,task,start,rollout,heading_rad,outcome,hit,time_to_reach_s,flight_time_s,duration_s,path_length_m,min_truck_distance_m,failsafe_transitions,pilot_exit,guard_trips,frames,wall_s,trajectory";
 
 /// Distinct trajectory colours, one per model (cycled).

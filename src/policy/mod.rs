@@ -236,6 +236,10 @@ pub struct PolicyOptions {
     pub expect_method: Option<String>,
     /// Threads for tract's matmul executor; 0 and 1 mean single-threaded.
     pub threads: usize,
+    /// For an int8 model (`gril.quantization = int8`), rewrite its QDQ sandwiches into real int8
+    /// kernels ([`crate::int8::optimize`]) instead of letting tract run them as float convs
+    /// wrapped in quantize/dequantize. Default true.
+    pub int8_rewrite: bool,
 }
 
 impl Default for PolicyOptions {
@@ -244,6 +248,7 @@ impl Default for PolicyOptions {
             expected_sha256: None,
             expect_method: None,
             threads: 1,
+            int8_rewrite: true,
         }
     }
 }
@@ -388,7 +393,18 @@ impl Policy {
             .with_input_fact(0, u8::fact([1usize, h as usize, w as usize, 3]).into())
             .map_err(tract_err("fix the input shape of"))?;
         let typed = model.into_typed().map_err(tract_err("type"))?;
-        let typed = typed.into_optimized().map_err(tract_err("optimize"))?;
+        let typed = if options.int8_rewrite && metadata.quantization == Quantization::Int8 {
+            // tract's AMX int8 kernels are slower than its VNNI ones on these shapes.
+            if let Err(e) = crate::int8::prefer_vnni_over_amx() {
+                log::debug!("could not prefer VNNI over AMX: {e}");
+            }
+            let (typed, report) = crate::int8::optimize(typed, &crate::int8::RewriteOptions::default())
+                .map_err(tract_err("rewrite to int8"))?;
+            log::info!("int8 rewrite of {}: {report}", path.display());
+            typed
+        } else {
+            typed.into_optimized().map_err(tract_err("optimize"))?
+        };
         // Check what tract inferred, not only what the file declares.
         for (ix, (name, len)) in [(ACTION_OUTPUT, 4usize), (GAZE_OUTPUT, 2usize)]
             .into_iter()

@@ -21,6 +21,8 @@ const TILE: usize = 16;
 const MAX_PROFILES: usize = 2048;
 /// Pixel margin around projected primitive rectangles (covers rounding).
 const RECT_MARGIN_PX: f32 = 1.0;
+/// Radius of a sphere around the truck's centre that holds the whole truck (m).
+const TRUCK_BOUND_M: f64 = 4.1;
 
 /// f32 copy of the world's terrain nodes for fast profile sampling.
 #[derive(Debug, Clone)]
@@ -94,7 +96,7 @@ struct Prim {
     x1: f32,
     y0: f32,
     y1: f32,
-    /// 0 trunk, 1 canopy, 2 rock.
+    /// 0 trunk, 1 canopy, 2 rock, 3 truck.
     kind: u8,
     id: u32,
 }
@@ -120,6 +122,8 @@ pub(super) struct Accel {
     inv_du: f64,
     n_prof: usize,
     hcam: f32,
+    /// Largest running tangent maximum over all profiles.
+    tau_max: f32,
     /// Sample-major profile table `prof[j * n_prof + k] = (running max tangent, height gap)`
     /// of sample `j` in profile `k` (neighbouring pixels share cache lines).
     prof: Vec<[f32; 2]>,
@@ -127,6 +131,7 @@ pub(super) struct Accel {
     prims: Vec<Prim>,
     order: Vec<u32>,
     tiles_x: usize,
+    truck: Option<TruckFrame>,
     tile_start: Vec<u32>,
     tile_items: Vec<u32>,
 }
@@ -142,6 +147,7 @@ pub(super) struct View<'a> {
     pub width_px: usize,
     pub height_px: usize,
     pub max_dist_m: f64,
+    pub truck: TruckFrame,
 }
 
 impl Accel {
@@ -191,6 +197,7 @@ impl Accel {
         self.prof.resize(n * ns, [0.0; 2]);
         let hcam = (-v.pos.z) as f32;
         let (px, py) = (v.pos.x as f32, v.pos.y as f32);
+        let mut tau_max = f32::NEG_INFINITY;
         for k in 0..n {
             let u = u_min + du * k as f64;
             let ex = fh[0] + u * rh[0];
@@ -203,7 +210,9 @@ impl Accel {
                 run = run.max(dh / s);
                 self.prof[j * n + k] = [run, dh];
             }
+            tau_max = tau_max.max(run);
         }
+        self.tau_max = tau_max;
         self.fh = fh;
         self.rh = rh;
         self.u_min = u_min;
@@ -227,10 +236,18 @@ impl Accel {
         if !self.profiles_ok {
             return Ground::Exact;
         }
+        let dh = (d.x * d.x + d.y * d.y).sqrt();
+        if dh < 1e-6 {
+            return Ground::Exact;
+        }
+        let tau = (-d.z / dh) as f32;
+        // Above every profile's horizon: sky (cheap exit for the upper image).
+        if tau > self.tau_max {
+            return Ground::Miss;
+        }
         let dhf = d.x * self.fh[0] + d.y * self.fh[1];
         let dhr = d.x * self.rh[0] + d.y * self.rh[1];
-        let dh = (d.x * d.x + d.y * d.y).sqrt();
-        if !(dhf > 0.05 * dh) || dh < 1e-6 {
+        if !(dhf > 0.05 * dh) {
             return Ground::Exact;
         }
         let kf = (dhr / dhf - self.u_min) * self.inv_du + 0.5;
@@ -238,7 +255,6 @@ impl Accel {
             return Ground::Exact;
         }
         let k = (kf.max(0.0) as usize).min(self.n_prof - 1);
-        let tau = (-d.z / dh) as f32;
         let ns = samples.len();
         let np = self.n_prof;
         let at = |j: usize| self.prof[j * np + k];
@@ -406,6 +422,19 @@ impl Accel {
                 &mut self.prims,
             );
         }
+        // The truck, by its bounding sphere (as the world's truck test).
+        {
+            let c = v.truck.center;
+            let rr = TRUCK_BOUND_M;
+            push(
+                [c.x - rr, c.y - rr, c.z - rr],
+                [c.x + rr, c.y + rr, c.z + rr],
+                3,
+                0,
+                &mut self.prims,
+            );
+        }
+        self.truck = Some(v.truck);
         // Sort near to far (ties by index: deterministic).
         let prims = &self.prims;
         self.order.clear();
@@ -546,6 +575,15 @@ impl Accel {
                         }
                     }
                 }
+                3 => {
+                    let hit = self.truck.and_then(|tr| world.trace_truck(o, d, best_t, &tr));
+                    if let Some(hh) = hit {
+                        if hh.t < best_t {
+                            best_t = hh.t;
+                            best = Some(hh);
+                        }
+                    }
+                }
                 _ => {
                     let rk = &world.rocks[p.id as usize];
                     if let Some((tt, n)) =
@@ -642,7 +680,7 @@ impl Accel {
     }
 }
 
-/// Full primary-ray trace: ground (profiles or exact), truck, then trees/rocks before those.
+/// Full primary-ray trace: ground (profiles or exact), then truck, trees and rocks before it.
 /// Ground hits carry a straight-up normal (the renderer bakes the ground's lighting).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -650,7 +688,6 @@ pub(super) fn trace(
     acc: &Accel,
     world: &World,
     samples: &[f32],
-    truck: &TruckFrame,
     o: &Vector3<f64>,
     d: &Vector3<f64>,
     col: usize,
@@ -664,11 +701,7 @@ pub(super) fn trace(
         Ground::Exact => world.terrain.raymarch(o, d, max_dist_m).map(|(t, _)| t),
     };
     let lim = ground.unwrap_or(max_dist_m);
-    let mut best = world.trace_truck(o, d, lim, truck);
-    let lim = best.map_or(lim, |b| b.t);
-    if let Some(h) = acc.obstacles(world, o, d, col, row, lim) {
-        best = Some(h);
-    }
+    let best = acc.obstacles(world, o, d, col, row, lim);
     if best.is_none() {
         if let Some(t) = ground {
             // The ground's shading is baked per position: its normal is not needed here.

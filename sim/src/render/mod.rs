@@ -409,6 +409,7 @@ impl Renderer {
             width_px: self.cam.width_px as usize,
             height_px: self.cam.height_px as usize,
             max_dist_m: MAX_DIST_M,
+            truck: f.truck,
         }
     }
 
@@ -488,7 +489,6 @@ impl Renderer {
             acc,
             &self.world,
             &self.samples,
-            &f.truck,
             &f.pos,
             d,
             col,

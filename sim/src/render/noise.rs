@@ -95,10 +95,14 @@ fn val(i: usize) -> f32 {
 }
 
 /// Integer part (floor) and fraction of `x`, without a libm call.
+/// Works in f32 (texture coordinates stay well below 2^20 cells here; beyond that the grain only
+/// gets coarser).
 #[inline(always)]
 fn split(x: f64) -> (usize, f32) {
-    let f = ffloor(x);
-    (((f as i64) & (PERIOD as i64 - 1)) as usize, (x - f) as f32)
+    let xf = x as f32;
+    let t = xf as i32;
+    let i = t - ((t as f32) > xf) as i32;
+    ((i as usize) & (PERIOD - 1), xf - i as f32)
 }
 
 /// 2-D value noise in [0, 1) with unit lattice spacing (period 256 cells; table-driven).

@@ -316,7 +316,7 @@ fn accelerated_trace_matches_world_trace() {
         acc.build(&r.view(&f));
         let w_px = r.camera().width_px as usize;
         for (k, d) in pixel_dirs(r, a).iter().enumerate() {
-            let fast = accel::trace(&acc, w, &r.samples, &truck, p, d, k % w_px, k / w_px, MAX_DIST_M, &mut 0);
+            let fast = accel::trace(&acc, w, &r.samples, p, d, k % w_px, k / w_px, MAX_DIST_M, &mut 0);
             let exact = w.trace(p, d, MAX_DIST_M, &truck);
             total += 1;
             match (fast, exact) {
@@ -387,7 +387,7 @@ fn profile_trace() {
         let f = r.frame(p, a, Task::Stationary, 0.0);
         acc.build(&r.view(&f));
         for (i, d) in ds.iter().enumerate() {
-            let h = accel::trace(&acc, w, &r.samples, &truck, p, d, i % w_px, i / w_px, MAX_DIST_M, &mut 0);
+            let h = accel::trace(&acc, w, &r.samples, p, d, i % w_px, i / w_px, MAX_DIST_M, &mut 0);
             let kk = h.map_or(4, |h| match h.kind {
                 HitKind::Ground => 0,
                 HitKind::Tree => 1,
@@ -403,7 +403,7 @@ fn profile_trace() {
         let f = r.frame(p, a, Task::Stationary, 0.0);
         acc.build(&r.view(&f));
         for (i, d) in ds.iter().enumerate() {
-            let h = accel::trace(&acc, w, &r.samples, &truck, p, d, i % w_px, i / w_px, MAX_DIST_M, &mut 0);
+            let h = accel::trace(&acc, w, &r.samples, p, d, i % w_px, i / w_px, MAX_DIST_M, &mut 0);
             let s = acc.stats(i % w_px, i / w_px, h.map_or(MAX_DIST_M, |h| h.t));
             st[2] += s.2;
             st[3] += s.3;

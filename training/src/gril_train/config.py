@@ -99,7 +99,10 @@ class QuantConfig:
     # Frames drawn (seeded) from the training split for calibration.
     calibration_frames: int = 300
     calibration_seed: int = 7
-    per_channel: bool = True
+    # Per-tensor weight scales: tract fuses a per-tensor rescale into its int8 matmul, not a
+    # per-channel one (issue 7 profile: 4 extra passes per conv), so the pilot's int8 rewrite
+    # (src/int8) is fastest with per-tensor weights.
+    per_channel: bool = False
     # Operator types to quantize (onnxruntime op names).
     op_types: list[str] = field(default_factory=lambda: ["Conv", "Gemm", "MatMul", "ConvTranspose"])
     # Leave depthwise convolutions (group == in_channels > 1) in float.
