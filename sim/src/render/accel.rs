@@ -67,10 +67,9 @@ impl HeightGrid {
         let r = gy - j as f32;
         let w = self.n + 1;
         let k = i * w + j;
-        let h00 = self.h[k];
-        let h01 = self.h[k + 1];
-        let h10 = self.h[k + w];
-        let h11 = self.h[k + w + 1];
+        let r0 = &self.h[k..k + 2];
+        let r1 = &self.h[k + w..k + w + 2];
+        let (h00, h01, h10, h11) = (r0[0], r0[1], r1[0], r1[1]);
         let a = h00 + (h01 - h00) * r;
         let b = h10 + (h11 - h10) * r;
         a + (b - a) * s
@@ -127,6 +126,8 @@ pub(super) struct Accel {
     /// Sample-major profile table `prof[j * n_prof + k] = (running max tangent, height gap)`
     /// of sample `j` in profile `k` (neighbouring pixels share cache lines).
     prof: Vec<[f32; 2]>,
+    inv_samples: Vec<f32>,
+    dirs: Vec<[f32; 3]>,
     // Primitive bins.
     prims: Vec<Prim>,
     order: Vec<u32>,
@@ -198,19 +199,30 @@ impl Accel {
         let hcam = (-v.pos.z) as f32;
         let (px, py) = (v.pos.x as f32, v.pos.y as f32);
         let mut tau_max = f32::NEG_INFINITY;
+        self.inv_samples.clear();
+        self.inv_samples.extend(v.samples.iter().map(|s| 1.0 / s));
+        let inv_samples = &self.inv_samples;
+        self.dirs.clear();
         for k in 0..n {
             let u = u_min + du * k as f64;
             let ex = fh[0] + u * rh[0];
             let ey = fh[1] + u * rh[1];
             let en = ex.hypot(ey);
-            let (ex, ey) = ((ex / en) as f32, (ey / en) as f32);
-            let mut run = f32::NEG_INFINITY;
-            for (j, &s) in v.samples.iter().enumerate() {
-                let dh = v.grid.height(px + ex * s, py + ey * s) - hcam;
-                run = run.max(dh / s);
-                self.prof[j * n + k] = [run, dh];
+            // (direction x, direction y, running max tangent)
+            self.dirs
+                .push([(ex / en) as f32, (ey / en) as f32, f32::NEG_INFINITY]);
+        }
+        // Sample-major so the table is written contiguously.
+        for (j, (&s, &inv_s)) in v.samples.iter().zip(inv_samples).enumerate() {
+            let row = &mut self.prof[j * n..(j + 1) * n];
+            for (cell, dir) in row.iter_mut().zip(self.dirs.iter_mut()) {
+                let dh = v.grid.height(px + dir[0] * s, py + dir[1] * s) - hcam;
+                dir[2] = dir[2].max(dh * inv_s);
+                *cell = [dir[2], dh];
             }
-            tau_max = tau_max.max(run);
+        }
+        for dir in &self.dirs {
+            tau_max = tau_max.max(dir[2]);
         }
         self.tau_max = tau_max;
         self.fh = fh;
@@ -576,7 +588,9 @@ impl Accel {
                     }
                 }
                 3 => {
-                    let hit = self.truck.and_then(|tr| world.trace_truck(o, d, best_t, &tr));
+                    let hit = self
+                        .truck
+                        .and_then(|tr| world.trace_truck(o, d, best_t, &tr));
                     if let Some(hh) = hit {
                         if hh.t < best_t {
                             best_t = hh.t;
@@ -662,7 +676,10 @@ impl Accel {
     /// (primitives, tile entries, rect checks, exact tests) for one pixel ray, for profiling.
     pub(super) fn stats(&self, col: usize, row: usize, t_max: f64) -> (usize, usize, usize, usize) {
         let tile = (row / TILE) * self.tiles_x + col / TILE;
-        let (a, b) = (self.tile_start[tile] as usize, self.tile_start[tile + 1] as usize);
+        let (a, b) = (
+            self.tile_start[tile] as usize,
+            self.tile_start[tile + 1] as usize,
+        );
         let (cx, cy) = (col as f32 + 0.5, row as f32 + 0.5);
         let (mut checks, mut tests) = (0, 0);
         for &pi in &self.tile_items[a..b] {
@@ -731,7 +748,11 @@ mod tests {
                 continue;
             }
             for start in [0usize, 1, 5, 50, 120, 199, 500] {
-                assert_eq!(search_from(a.len(), |j| a[j], tau, start), want, "tau {tau} start {start}");
+                assert_eq!(
+                    search_from(a.len(), |j| a[j], tau, start),
+                    want,
+                    "tau {tau} start {start}"
+                );
             }
         }
     }

@@ -91,7 +91,12 @@ impl GroundTex {
         let r = gy - j as f32;
         let w = self.n + 1;
         let k = i * w + j;
-        let (a, b, c, d) = (self.rgb[k], self.rgb[k + 1], self.rgb[k + w], self.rgb[k + w + 1]);
+        let (a, b, c, d) = (
+            self.rgb[k],
+            self.rgb[k + 1],
+            self.rgb[k + w],
+            self.rgb[k + w + 1],
+        );
         let mut out = [0.0f32; 3];
         for ch in 0..3 {
             let ab = a[ch] as f32 + (b[ch] as f32 - a[ch] as f32) * r;

@@ -1,9 +1,11 @@
 //! CPU ray-caster of the vehicle's forward camera.
 //!
-//! One primary ray per pixel through the world's acceleration structures: a two-level max-height
-//! pyramid over the bilinear terrain and a uniform 2-D DDA over the obstacle grid. Shading: sky
-//! gradient, sun disc, Lambert diffuse with the sun plus sky ambient, precomputed tree shadows on
-//! the ground, distance haze, sun glare (halo, veiling glare and lens-flare ghosts, attenuated
+//! One primary ray per pixel through per-frame acceleration structures (see `accel`): terrain
+//! profiles along a fan of azimuths (ground hit = a search in a monotone array) and screen-space
+//! tiles of the trees, rocks and truck sorted near to far (exact intersections, early exit at the
+//! ground hit). Shading: sky gradient, sun disc, Lambert diffuse with the sun plus sky ambient,
+//! precomputed tree shadows on the ground (the lit ground colour is baked into a 0.5 m texture,
+//! 1 m far away), distance haze, sun glare (halo, veiling glare and lens-flare ghosts, attenuated
 //! when the sun is behind trees), and value-noise textures on ground, bark, leaves and rocks.
 //! Deterministic: a pure function of world, pose, task and time.
 
@@ -15,9 +17,9 @@ mod prims;
 use crate::world::{
     HitKind, StartPoint, Task, TreeKind, TruckFrame, World, PART_CAB, PART_CARGO, PART_CHASSIS,
 };
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use accel::{Accel, HeightGrid, View};
 use ground::GroundTex;
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use noise::{hash3, vnoise2, vnoise3};
 use std::cell::RefCell;
 use std::sync::Arc;
@@ -515,7 +517,11 @@ impl Renderer {
                 } else {
                     0.5
                 };
-                let tex = if hit.t < 40.0 { &self.gtex } else { &self.gtex_far };
+                let tex = if hit.t < 40.0 {
+                    &self.gtex
+                } else {
+                    &self.gtex_far
+                };
                 scale(tex.sample(p.x, p.y), 0.72 + 0.56 * fine)
             }
             HitKind::Tree => {
@@ -749,7 +755,8 @@ impl Renderer {
 
 #[inline(always)]
 fn to_u8(v: f32) -> u8 {
-    (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
+    // max/min (not clamp): plain minss/maxss, NaN maps to 0 as before.
+    (v.max(0.0).min(1.0) * 255.0 + 0.5) as u8
 }
 
 fn orthonormal(v: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {

@@ -181,4 +181,3 @@ pub(super) fn ray_sphere(
     }
     Some((t, (p + d * t) / r))
 }
-

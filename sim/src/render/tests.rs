@@ -316,7 +316,17 @@ fn accelerated_trace_matches_world_trace() {
         acc.build(&r.view(&f));
         let w_px = r.camera().width_px as usize;
         for (k, d) in pixel_dirs(r, a).iter().enumerate() {
-            let fast = accel::trace(&acc, w, &r.samples, p, d, k % w_px, k / w_px, MAX_DIST_M, &mut 0);
+            let fast = accel::trace(
+                &acc,
+                w,
+                &r.samples,
+                p,
+                d,
+                k % w_px,
+                k / w_px,
+                MAX_DIST_M,
+                &mut 0,
+            );
             let exact = w.trace(p, d, MAX_DIST_M, &truck);
             total += 1;
             match (fast, exact) {
@@ -334,8 +344,14 @@ fn accelerated_trace_matches_world_trace() {
         }
     }
     // Obstacles are exact; ground hits come from azimuth profiles (sub-pixel azimuth error).
-    assert!(same_kind as f64 > 0.995 * total as f64, "{same_kind}/{total} agree");
-    assert!((far_off as f64) < 0.01 * total as f64, "{far_off}/{total} off in distance");
+    assert!(
+        same_kind as f64 > 0.995 * total as f64,
+        "{same_kind}/{total} agree"
+    );
+    assert!(
+        (far_off as f64) < 0.01 * total as f64,
+        "{far_off}/{total} off in distance"
+    );
 }
 
 /// Time breakdown of a frame on one thread, in thread CPU time
@@ -349,8 +365,10 @@ fn profile_trace() {
     let n = poses.len();
     let cam = r.camera();
     let w_px = cam.width_px as usize;
-    let all: Vec<_> = poses.iter().map(|(p, a)| (*p, *a, pixel_dirs(r, a))).collect();
-    let truck = TruckFrame::new(&w.truck_pose(Task::Stationary, 0.0));
+    let all: Vec<_> = poses
+        .iter()
+        .map(|(p, a)| (*p, *a, pixel_dirs(r, a)))
+        .collect();
     let mut acc = Accel::default();
     let ms = |t: f64| t * 1e3 / n as f64;
     let t = thread_cpu_s();
@@ -376,7 +394,9 @@ fn profile_trace() {
             match acc.ground(&r.samples, d, MAX_DIST_M, &mut hint) {
                 accel::Ground::Hit(_) => k += 1,
                 accel::Ground::Miss => {}
-                accel::Ground::Exact => k += w.terrain.raymarch(p, d, MAX_DIST_M).is_some() as usize,
+                accel::Ground::Exact => {
+                    k += w.terrain.raymarch(p, d, MAX_DIST_M).is_some() as usize
+                }
             }
             std::hint::black_box(i);
         }
@@ -387,7 +407,17 @@ fn profile_trace() {
         let f = r.frame(p, a, Task::Stationary, 0.0);
         acc.build(&r.view(&f));
         for (i, d) in ds.iter().enumerate() {
-            let h = accel::trace(&acc, w, &r.samples, p, d, i % w_px, i / w_px, MAX_DIST_M, &mut 0);
+            let h = accel::trace(
+                &acc,
+                w,
+                &r.samples,
+                p,
+                d,
+                i % w_px,
+                i / w_px,
+                MAX_DIST_M,
+                &mut 0,
+            );
             let kk = h.map_or(4, |h| match h.kind {
                 HitKind::Ground => 0,
                 HitKind::Tree => 1,
@@ -403,7 +433,17 @@ fn profile_trace() {
         let f = r.frame(p, a, Task::Stationary, 0.0);
         acc.build(&r.view(&f));
         for (i, d) in ds.iter().enumerate() {
-            let h = accel::trace(&acc, w, &r.samples, p, d, i % w_px, i / w_px, MAX_DIST_M, &mut 0);
+            let h = accel::trace(
+                &acc,
+                w,
+                &r.samples,
+                p,
+                d,
+                i % w_px,
+                i / w_px,
+                MAX_DIST_M,
+                &mut 0,
+            );
             let s = acc.stats(i % w_px, i / w_px, h.map_or(MAX_DIST_M, |h| h.t));
             st[2] += s.2;
             st[3] += s.3;
@@ -419,6 +459,16 @@ fn profile_trace() {
         st[2] as f64 / np,
         st[3] as f64 / np
     );
+    // The world's general-purpose trace (grid DDA + terrain pyramid) over the same rays.
+    let truck = TruckFrame::new(&w.truck_pose(Task::Stationary, 0.0));
+    let t = thread_cpu_s();
+    for (p, _, ds) in all.iter().step_by(4) {
+        for d in ds {
+            k += w.trace(p, d, MAX_DIST_M, &truck).is_some() as usize;
+        }
+    }
+    let t_world = (thread_cpu_s() - t) * 4.0;
+    println!("world trace (reference) {:.3} ms/frame", ms(t_world));
     let mut buf = vec![0u8; cam.frame_len()];
     let t = thread_cpu_s();
     for (p, a, _) in &all {
