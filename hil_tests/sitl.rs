@@ -414,3 +414,27 @@ fn mode_change_by_someone_else_stops_commanding_for_good() {
     assert_eq!(*fc_modes(&o).last().unwrap(), 2, "the mode stays the pilot's: {:?}", fc_modes(&o));
     assert!(!o.pilot_out.contains("panicked"));
 }
+
+/// The README's main job: `gril-pilot sitl` flies the shipped GRIL model (config/sitl.toml, hash
+/// pinned) in the built-in world and prints the outcome and the flight log.
+#[test]
+fn main_job_flies_the_shipped_model_and_prints_the_outcome() {
+    let _serial = serial();
+    let out = Command::new(bin("gril-pilot"))
+        .current_dir(root())
+        .args(["sitl", "--task", "stationary", "--start", "eval:0"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run gril-pilot sitl");
+    let text = String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "gril-pilot sitl failed:\n{text}");
+    let outcome = text.lines().find(|l| l.trim_start().starts_with("outcome")).unwrap_or_else(|| panic!("no outcome line:\n{text}"));
+    assert!(
+        ["reached", "collision", "timeout"].iter().any(|o| outcome.contains(o)),
+        "outcome must be one of the episode outcomes: {outcome}"
+    );
+    let log = text.lines().find(|l| l.trim_start().starts_with("flight log")).expect("flight log line");
+    let path = root().join(log.split_whitespace().last().unwrap());
+    assert!(path.exists(), "{} missing", path.display());
+    assert!(!read_tlog(&path).is_empty());
+}

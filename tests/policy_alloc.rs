@@ -2,53 +2,22 @@
 //! latest-frame hand-over), counted with a global allocator on the test's own thread.
 //! Run with `--nocapture` to see the figures.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 
 use gril_pilot::camera::preprocess::{encode_jpeg, synthetic_scene};
 use gril_pilot::camera::{Frame, LatestFrame, Preprocessor};
 use gril_pilot::policy::testmodel::{build_test_model, TestModelSpec};
 use gril_pilot::policy::{Method, Policy, PolicyOptions};
 
-struct Counting;
-
-thread_local! {
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-    static BYTES: Cell<u64> = const { Cell::new(0) };
-}
-
-fn note(size: usize) {
-    // `try_with`: the thread-local may already be gone while a thread shuts down.
-    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-    let _ = BYTES.try_with(|c| c.set(c.get() + size as u64));
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note(layout.size());
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note(layout.size());
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note(new_size);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+#[path = "common/counting_alloc.rs"]
+mod counting_alloc;
+use counting_alloc::counts;
 
 /// (allocations, bytes) made on this thread by `f`.
 fn count(f: impl FnOnce()) -> (u64, u64) {
-    let (a0, b0) = (ALLOCS.with(Cell::get), BYTES.with(Cell::get));
+    let (a0, b0) = counts();
     f();
-    (ALLOCS.with(Cell::get) - a0, BYTES.with(Cell::get) - b0)
+    let (a1, b1) = counts();
+    (a1 - a0, b1 - b0)
 }
 
 const TICKS: u64 = 300;

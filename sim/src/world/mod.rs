@@ -7,7 +7,7 @@
 //! All queries (collision, ray casts, neighbourhood lookups) go through one uniform 2-D obstacle
 //! grid that the renderer shares. Everything is a pure function of the seed and the config.
 
-mod geom;
+pub(crate) mod geom;
 mod map;
 pub(crate) mod terrain;
 
