@@ -10,6 +10,7 @@
 //! `_dps2` = degrees per second squared). The shipped files `config/pilot.toml` and
 //! `config/sitl.toml` document every key with unit, default and range.
 
+pub use crate::link::LinkUrl;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -359,8 +360,8 @@ fn check_unknown_keys(
 #[serde(deny_unknown_fields, default)]
 pub struct LinkConfig {
     /// Connection: `serial:<device>:<baud>`, `tcp:<host>:<port>` (client; also `tcpout:`),
-    /// `tcpin:<addr>:<port>`, `udpin:<addr>:<port>`, `udpout:<host>:<port>`.
-    /// Default `serial:/dev/ttyAMA0:921600`. See [`LinkEndpoint`].
+    /// `udpin:<addr>:<port>`, `udpout:<host>:<port>`.
+    /// Default `serial:/dev/ttyAMA0:921600`. See [`LinkUrl`].
     pub url: String,
     /// Flight controller system id; only its messages are accepted. Default 1, range [1, 255].
     pub fc_sysid: u8,
@@ -412,8 +413,7 @@ impl Default for LinkConfig {
 
 impl LinkConfig {
     fn validate(&self) -> Result<(), ConfigError> {
-        LinkEndpoint::parse(&self.url)
-            .map_err(|reason| invalid("link.url", quoted(&self.url), reason))?;
+        self.endpoint()?;
         for (key, v) in [
             ("link.fc_sysid", self.fc_sysid),
             ("link.fc_compid", self.fc_compid),
@@ -437,121 +437,10 @@ impl LinkConfig {
         Ok(())
     }
 
-    /// The parsed connection endpoint (valid after [`PilotConfig::validate`]).
-    pub fn endpoint(&self) -> Result<LinkEndpoint, ConfigError> {
-        LinkEndpoint::parse(&self.url)
-            .map_err(|reason| invalid("link.url", quoted(&self.url), reason))
-    }
-}
-
-/// A parsed `link.url`.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum LinkEndpoint {
-    /// `serial:<device>:<baud>`.
-    Serial {
-        /// Device path, e.g. `/dev/ttyAMA0`.
-        device: String,
-        /// Baud rate.
-        baud: u32,
-    },
-    /// `tcp:` / `tcpout:` — connect to a listening flight stack (ArduPilot SITL's 5760).
-    TcpOut {
-        /// Host name or address.
-        host: String,
-        /// Port.
-        port: u16,
-    },
-    /// `tcpin:` — listen for the flight stack.
-    TcpIn {
-        /// Bind address.
-        host: String,
-        /// Port.
-        port: u16,
-    },
-    /// `udpin:` — listen (bind) for datagrams, reply to the sender.
-    UdpIn {
-        /// Bind address.
-        host: String,
-        /// Port.
-        port: u16,
-    },
-    /// `udpout:` — send datagrams to host:port.
-    UdpOut {
-        /// Destination host.
-        host: String,
-        /// Port.
-        port: u16,
-    },
-}
-
-impl LinkEndpoint {
-    /// Parses the `link.url` forms; the error says what is wrong.
-    pub fn parse(url: &str) -> Result<LinkEndpoint, String> {
-        let (scheme, rest) = url.split_once(':').ok_or_else(|| {
-            "expected <scheme>:..., scheme one of serial, tcp, tcpout, tcpin, udpin, udpout"
-                .to_string()
-        })?;
-        let (head, tail) = rest.rsplit_once(':').ok_or_else(|| {
-            format!(
-                "expected {scheme}:<{}>:<{}>",
-                if scheme == "serial" { "device" } else { "host" },
-                if scheme == "serial" { "baud" } else { "port" }
-            )
-        })?;
-        if head.is_empty() {
-            return Err(format!(
-                "missing {} before ':{tail}'",
-                if scheme == "serial" { "device" } else { "host" }
-            ));
-        }
-        let port = || -> Result<u16, String> {
-            match tail.parse::<u16>() {
-                Ok(p) if p > 0 => Ok(p),
-                _ => Err(format!("port '{tail}' must be an integer in [1, 65535]")),
-            }
-        };
-        let host = head.to_string();
-        match scheme {
-            "serial" => {
-                let baud: u32 = tail
-                    .parse()
-                    .map_err(|_| format!("baud '{tail}' must be an integer"))?;
-                if !(1200..=12_000_000).contains(&baud) {
-                    return Err(format!("baud {baud} must be in [1200, 12000000]"));
-                }
-                Ok(LinkEndpoint::Serial { device: host, baud })
-            }
-            "tcp" | "tcpout" => Ok(LinkEndpoint::TcpOut {
-                host,
-                port: port()?,
-            }),
-            "tcpin" => Ok(LinkEndpoint::TcpIn {
-                host,
-                port: port()?,
-            }),
-            "udpin" => Ok(LinkEndpoint::UdpIn {
-                host,
-                port: port()?,
-            }),
-            "udpout" => Ok(LinkEndpoint::UdpOut {
-                host,
-                port: port()?,
-            }),
-            other => Err(format!(
-                "unknown scheme '{other}': use serial, tcp, tcpout, tcpin, udpin or udpout"
-            )),
-        }
-    }
-
-    /// The address string for `mavlink::connect` (`tcp:` becomes `tcpout:`).
-    pub fn mavlink_address(&self) -> String {
-        match self {
-            LinkEndpoint::Serial { device, baud } => format!("serial:{device}:{baud}"),
-            LinkEndpoint::TcpOut { host, port } => format!("tcpout:{host}:{port}"),
-            LinkEndpoint::TcpIn { host, port } => format!("tcpin:{host}:{port}"),
-            LinkEndpoint::UdpIn { host, port } => format!("udpin:{host}:{port}"),
-            LinkEndpoint::UdpOut { host, port } => format!("udpout:{host}:{port}"),
-        }
+    /// The parsed connection endpoint, with the link's own parser (valid after
+    /// [`PilotConfig::validate`]).
+    pub fn endpoint(&self) -> Result<LinkUrl, ConfigError> {
+        LinkUrl::parse(&self.url).map_err(|e| invalid("link.url", quoted(&self.url), e.to_string()))
     }
 }
 
@@ -1144,8 +1033,8 @@ mod tests {
         let c = PilotConfig::load(manifest("config/pilot.toml")).unwrap();
         assert_eq!(
             c.link.endpoint().unwrap(),
-            LinkEndpoint::Serial {
-                device: "/dev/ttyAMA0".into(),
+            LinkUrl::Serial {
+                path: "/dev/ttyAMA0".into(),
                 baud: 921600
             }
         );
@@ -1161,7 +1050,7 @@ mod tests {
         let c = PilotConfig::load(manifest("config/sitl.toml")).unwrap();
         assert_eq!(
             c.link.endpoint().unwrap(),
-            LinkEndpoint::TcpOut {
+            LinkUrl::Tcp {
                 host: "127.0.0.1".into(),
                 port: 5760
             }
@@ -1312,9 +1201,8 @@ mod tests {
             "tcp:127.0.0.1:5760",
             "udpin:0.0.0.0:14550",
             "udpout:gcs.local:14550",
-            "tcpin:0.0.0.0:5760",
         ] {
-            assert!(LinkEndpoint::parse(url).is_ok(), "{url}");
+            assert!(PilotConfig::from_toml_str(&with_hash(&format!("[link]\nurl = \"{url}\"\n"))).is_ok(), "{url}");
         }
         let e = PilotConfig::from_toml_str(&with_hash("[camera]\nurl = \"rtsp://cam/stream\"\n"))
             .unwrap_err();
