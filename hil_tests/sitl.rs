@@ -59,7 +59,7 @@ fn start_sim(dir: &Path, extra: &[&str]) -> Sim {
 }
 
 /// Writes a model and a pilot config pointing at `sim`; returns the config path.
-fn pilot_config(dir: &Path, sim: &Sim, spec: &TestModelSpec, extra: &str) -> (PathBuf, PathBuf, String) {
+fn pilot_config(dir: &Path, sim: &Sim, spec: &TestModelSpec, lockstep: bool) -> (PathBuf, PathBuf, String) {
     let model = dir.join("model.onnx");
     let bytes = build_test_model(spec);
     std::fs::write(&model, &bytes).unwrap();
@@ -77,12 +77,13 @@ fn pilot_config(dir: &Path, sim: &Sim, spec: &TestModelSpec, extra: &str) -> (Pa
             ("[model]", "path") => format!("path = {:?}", model.display().to_string()),
             ("[model]", "sha256") => format!("sha256 = \"{sha}\""),
             ("[log]", "dir") => format!("dir = {:?}", dir.join("logs").display().to_string()),
+            // The pilot takes its clock from a lockstep simulator, the monotonic one otherwise.
+            ("[sitl]", "lockstep") => format!("lockstep = {lockstep}"),
             _ => l.to_string(),
         };
         cfg.push_str(&l2);
         cfg.push('\n');
     }
-    cfg.push_str(extra);
     let path = dir.join("pilot.toml");
     std::fs::write(&path, cfg).unwrap();
     (path, model, sha)
@@ -232,7 +233,7 @@ fn nominal_flight_realtime_handshake_stream_rate_and_attitude_following() {
     let _serial = serial();
     let dir = tmpdir("nominal");
     let sim = start_sim(&dir, &["--start", "eval:0", "--max-time-s", "14"]);
-    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), "");
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), false);
     let pilot = start_pilot(&cfg);
     let o = collect(&dir, sim, pilot, Duration::from_secs(60));
     let st = states(&o);
@@ -286,7 +287,7 @@ fn lockstep(name: &str, spec: &TestModelSpec, sim_args: &[&str]) -> Outputs {
     let mut args = vec!["--lockstep", "--start", "eval:2"];
     args.extend_from_slice(sim_args);
     let sim = start_sim(&dir, &args);
-    let (cfg, _, _) = pilot_config(&dir, &sim, spec, "");
+    let (cfg, _, _) = pilot_config(&dir, &sim, spec, true);
     let pilot = start_pilot(&cfg);
     collect(&dir, sim, pilot, Duration::from_secs(120))
 }
@@ -358,26 +359,25 @@ fn mode_change_by_someone_else_stops_commanding_for_good() {
     let _serial = serial();
     let dir = tmpdir("override");
     let sim = start_sim(&dir, &["--lockstep", "--start", "eval:2", "--max-time-s", "20"]);
-    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), "");
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), true);
     let pilot = start_pilot(&cfg);
     // A ground station (sysid 255) watches and, once the vehicle is commanded, switches to
     // ALT_HOLD: a pilot taking over.
     let gcs = mavlink::connect::<MavMessage>(&format!("tcpout:{}", sim.mav)).expect("gcs connect");
     let hdr = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
+    // Heartbeats come at 1 Hz of simulated time, so counting them measures time in the
+    // (lockstep, faster than real time) world: take over 4 s after the pilot engaged.
     let t0 = Instant::now();
-    let mut armed_guided_since: Option<Instant> = None;
-    while t0.elapsed() < Duration::from_secs(60) {
+    let mut armed_guided_beats = 0;
+    while t0.elapsed() < Duration::from_secs(60) && armed_guided_beats < 4 {
         if let Ok((_, MavMessage::HEARTBEAT(h))) = gcs.recv() {
             let armed = h.base_mode.contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
             if armed && h.custom_mode == 20 {
-                let since = *armed_guided_since.get_or_insert_with(Instant::now);
-                if since.elapsed() > Duration::from_secs(2) {
-                    break;
-                }
+                armed_guided_beats += 1;
             }
         }
     }
-    assert!(armed_guided_since.is_some(), "the pilot never armed in GUIDED_NOGPS");
+    assert_eq!(armed_guided_beats, 4, "the pilot never armed in GUIDED_NOGPS");
     let set_mode = MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
         target_system: 1,
         target_component: 1,
@@ -396,21 +396,25 @@ fn mode_change_by_someone_else_stops_commanding_for_good() {
     let o = collect(&dir, sim, pilot, Duration::from_secs(120));
     let st = states(&o);
     assert!(st.iter().any(|s| s.starts_with("PILOT_OVERRIDE")), "states {st:?}");
-    // In the pilot's own log order: after it received the first heartbeat showing ALT_HOLD, it
-    // sent no setpoint and no mode command, ever.
+    // In the pilot's own log order, after it received the first heartbeat showing ALT_HOLD: no
+    // mode command ever, and at most the one setpoint that the link's sender thread may have had
+    // in flight while the loop was reading that heartbeat (the loop latches the stream within a
+    // tick), then none.
     let first_alt_hold = o
         .tlog
         .iter()
         .position(|(fc, m)| *fc && matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == 2))
         .expect("heartbeat with ALT_HOLD");
-    let after: Vec<_> = o.tlog[first_alt_hold..]
+    let after = &o.tlog[first_alt_hold..];
+    let setpoints = after.iter().filter(|(fc, m)| !fc && matches!(m, MavMessage::SET_ATTITUDE_TARGET(_))).count();
+    let mode_cmds = after
         .iter()
-        .filter(|(fc, m)| {
-            !fc && matches!(m, MavMessage::SET_ATTITUDE_TARGET(_))
-                || !fc && matches!(m, MavMessage::COMMAND_LONG(c) if c.command == apm::MavCmd::MAV_CMD_DO_SET_MODE)
-        })
-        .collect();
-    assert!(after.is_empty(), "{} commands after the takeover", after.len());
+        .filter(|(fc, m)| !fc && matches!(m, MavMessage::COMMAND_LONG(c) if c.command == apm::MavCmd::MAV_CMD_DO_SET_MODE))
+        .count();
+    assert_eq!(mode_cmds, 0, "the pilot must never switch the mode back");
+    assert!(setpoints <= 1, "{setpoints} setpoints after the takeover");
+    let received_after = after.iter().filter(|(fc, _)| *fc).count();
+    assert!(received_after > 20, "the log goes on after the takeover ({received_after} messages), so the check means something");
     assert_eq!(*fc_modes(&o).last().unwrap(), 2, "the mode stays the pilot's: {:?}", fc_modes(&o));
     assert!(!o.pilot_out.contains("panicked"));
 }

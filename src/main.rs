@@ -269,8 +269,15 @@ fn main() -> ExitCode {
 
 fn cmd_fly(config: &Path, model: Option<PathBuf>, sha256: Option<String>) -> Result<()> {
     let cfg = PilotConfig::load(config)?;
+    // Against a lockstep simulator the flight stack's time is the pilot's clock (ARCHITECTURE.md
+    // "Time and lockstep"); a deployment config has no [sitl] section and flies on the
+    // monotonic clock.
+    let clock = match &cfg.sitl {
+        Some(s) if s.lockstep => ClockChoice::Lockstep(Arc::new(gril_pilot::clock::SimClock::new())),
+        _ => ClockChoice::Monotonic,
+    };
     let opts = FlyOptions {
-        clock: ClockChoice::Monotonic,
+        clock,
         stop: stop_flag(),
         model_path: model,
         model_sha256: sha256,
