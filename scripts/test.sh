@@ -20,4 +20,4 @@ echo "== rust tests =="
 cargo test --release --workspace -j "$jobs" -- --test-threads=2
 
 echo "== python tests =="
-"$GRIL_PYTHON" -m pytest -q -p no:cacheprovider training/tests hil_tests
+"$GRIL_PYTHON" -m pytest -p no:cacheprovider training/tests hil_tests
