@@ -460,16 +460,16 @@ impl Policy {
         Ok(policy)
     }
 
-    /// Runs the model on one model-sized RGB frame (`H * W * 3` bytes, row-major, top row first).
-    pub fn infer(&mut self, rgb_hwc: &[u8]) -> Result<Inference, PolicyError> {
-        let expected = self.input_hw.0 as usize * self.input_hw.1 as usize * 3;
+    /// Copies one model-sized RGB frame into the reused input tensor (no allocation: the state
+    /// dropped its reference at the end of the previous run, so `make_mut` does not copy).
+    fn load_input(&mut self, rgb_hwc: &[u8]) -> Result<(), PolicyError> {
+        let expected = self.frame_len();
         if rgb_hwc.len() != expected {
             return Err(PolicyError::FrameSize {
                 expected,
                 got: rgb_hwc.len(),
             });
         }
-        // The state dropped its reference at the end of the previous run, so this does not copy.
         let input = Arc::make_mut(&mut self.input);
         let mut view = input
             .try_as_plain_ram_mut()
@@ -477,7 +477,12 @@ impl Policy {
         view.as_slice_mut::<u8>()
             .map_err(tract_err("write the input of"))?
             .copy_from_slice(rgb_hwc);
-        drop(view);
+        Ok(())
+    }
+
+    /// Runs the model on one model-sized RGB frame (`H * W * 3` bytes, row-major, top row first).
+    pub fn infer(&mut self, rgb_hwc: &[u8]) -> Result<Inference, PolicyError> {
+        self.load_input(rgb_hwc)?;
         let outputs = self
             .state
             .run(tvec![TValue::from_const(Arc::clone(&self.input))])
@@ -539,21 +544,7 @@ impl Policy {
     /// Per-node time of the optimized plan, averaged over `runs` runs on `rgb_hwc` (to find
     /// where inference time goes; adds timing overhead, not for flight). Slowest first.
     pub fn profile(&mut self, rgb_hwc: &[u8], runs: usize) -> Result<Vec<NodeTime>, PolicyError> {
-        let expected = self.frame_len();
-        if rgb_hwc.len() != expected {
-            return Err(PolicyError::FrameSize {
-                expected,
-                got: rgb_hwc.len(),
-            });
-        }
-        let input = Arc::make_mut(&mut self.input);
-        let mut view = input
-            .try_as_plain_ram_mut()
-            .map_err(tract_err("write the input of"))?;
-        view.as_slice_mut::<u8>()
-            .map_err(tract_err("write the input of"))?
-            .copy_from_slice(rgb_hwc);
-        drop(view);
+        self.load_input(rgb_hwc)?;
         let n = self.state.model().nodes().len();
         let mut total_s = vec![0f64; n];
         let runs = runs.max(1);

@@ -72,18 +72,7 @@ impl Default for ControlParams {
 impl ControlParams {
     /// Check ranges; a clear error names the bad field.
     pub fn validate(&self) -> Result<(), VehicleError> {
-        let check = |name: &'static str, v: f64, lo: f64, hi: f64| {
-            if v.is_finite() && v >= lo && v <= hi {
-                Ok(())
-            } else {
-                Err(VehicleError::OutOfRange {
-                    name,
-                    value: v,
-                    min: lo,
-                    max: hi,
-                })
-            }
-        };
+        let check = VehicleError::check_range;
         for i in 0..3 {
             check("angle_p", self.angle_p[i], 0.0, 50.0)?;
             check(

@@ -89,18 +89,7 @@ impl Default for AirframeParams {
 impl AirframeParams {
     /// Check ranges; a clear error names the bad field.
     pub fn validate(&self) -> Result<(), VehicleError> {
-        let check = |name: &'static str, v: f64, lo: f64, hi: f64| {
-            if v.is_finite() && v >= lo && v <= hi {
-                Ok(())
-            } else {
-                Err(VehicleError::OutOfRange {
-                    name,
-                    value: v,
-                    min: lo,
-                    max: hi,
-                })
-            }
-        };
+        let check = VehicleError::check_range;
         check("mass_kg", self.mass_kg, 0.1, 20.0)?;
         for (i, n) in ["inertia_x", "inertia_y", "inertia_z"].iter().enumerate() {
             check(n, self.inertia_kgm2[i], 1e-5, 10.0)?;

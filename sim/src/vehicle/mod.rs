@@ -29,6 +29,17 @@ pub enum VehicleError {
     },
 }
 
+impl VehicleError {
+    /// `Ok` when `v` is finite and in `[lo, hi]`, else [`VehicleError::OutOfRange`] naming it.
+    pub fn check_range(name: &'static str, v: f64, lo: f64, hi: f64) -> Result<(), VehicleError> {
+        if v.is_finite() && v >= lo && v <= hi {
+            Ok(())
+        } else {
+            Err(VehicleError::OutOfRange { name, value: v, min: lo, max: hi })
+        }
+    }
+}
+
 /// Terrain elevation under the vehicle. The runtime implements it for the world; tests use
 /// [`FlatGround`].
 pub trait Terrain {
