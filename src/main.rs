@@ -104,8 +104,18 @@ enum Cmd {
     #[cfg(feature = "sitl")]
     Eval {
         /// Models, comma-separated (each hash from --sha256 or its folder's MODELS.md).
-        #[arg(long, value_delimiter = ',', required = true)]
+        #[arg(long, value_delimiter = ',', required_unless_present = "expert")]
         models: Vec<PathBuf>,
+        /// Also evaluate the built-in expert (the demonstrator; the table's ceiling).
+        #[arg(long)]
+        expert: bool,
+        /// Largest seeded steady wind per rollout, m/s (0 = calm; the rollouts of a start then
+        /// differ only by timing noise).
+        #[arg(long, default_value_t = 1.0)]
+        wind_max_mps: f64,
+        /// Skip the gaze strips.
+        #[arg(long)]
+        no_gaze_strips: bool,
         /// sha256 of each model, comma-separated, same order (default: MODELS.md).
         #[arg(long, value_delimiter = ',')]
         sha256: Vec<String>,
@@ -234,6 +244,9 @@ fn main() -> ExitCode {
         #[cfg(feature = "sitl")]
         Cmd::Eval {
             models,
+            expert,
+            wind_max_mps,
+            no_gaze_strips,
             sha256,
             task,
             starts,
@@ -246,6 +259,9 @@ fn main() -> ExitCode {
             config,
         } => sitl::cmd_eval(sitl::EvalArgs {
             models,
+            expert,
+            wind_max_mps,
+            gaze_strips: !no_gaze_strips,
             sha256,
             task,
             starts,
@@ -502,6 +518,9 @@ mod sitl {
     /// Arguments of `gril-pilot eval`.
     pub struct EvalArgs {
         pub models: Vec<PathBuf>,
+        pub expert: bool,
+        pub wind_max_mps: f64,
+        pub gaze_strips: bool,
         pub sha256: Vec<String>,
         pub task: String,
         pub starts: usize,
@@ -531,6 +550,12 @@ mod sitl {
                 .with_context(|| format!("model {}", m.display()))?;
             models.push(entry);
         }
+        if a.expert {
+            models.push(ModelEntry::expert());
+        }
+        if !(a.wind_max_mps.is_finite() && (0.0..=10.0).contains(&a.wind_max_mps)) {
+            bail!("--wind-max-mps {}: must be in [0, 10]", a.wind_max_mps);
+        }
         eval::disambiguate_labels(&mut models);
         let jobs = a
             .jobs
@@ -551,6 +576,8 @@ mod sitl {
             command: std::env::args().collect(),
             config_path: a.config.clone(),
             progress: true,
+            wind_max_mps: a.wind_max_mps,
+            gaze_strips: a.gaze_strips,
         };
         let n = eval::rollout_plan(&opts).len();
         eprintln!("evaluating {n} rollouts over {jobs} jobs -> {}", out_dir.display());

@@ -163,7 +163,7 @@ fn reduced_evaluation_writes_consistent_report() {
     let o = Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
         .current_dir(root())
         .env("RUST_LOG", "warn")
-        .args(["eval", "--models"])
+        .args(["eval", "--expert", "--models"])
         .arg(&model)
         .args([
             "--task",
@@ -194,12 +194,20 @@ fn reduced_evaluation_writes_consistent_report() {
         "table.md",
         "trajectories_stationary.png",
         "config.json",
+        "gaze_test_gril.png",
     ] {
         assert!(out.join(f).is_file(), "{f} missing\n{text}");
     }
     // Figure: the map at its size, decodable.
     let img = image::open(out.join("trajectories_stationary.png")).unwrap();
     assert_eq!((img.width(), img.height()), (800, 800));
+    // Gaze strip: six 224 px frames side by side (4 px gaps), with the expert's magenta ring
+    // and the model's cyan disc drawn on them.
+    let strip = image::open(out.join("gaze_test_gril.png")).unwrap().to_rgb8();
+    assert_eq!((strip.width(), strip.height()), (6 * 228 - 4, 224));
+    let has = |c: [u8; 3]| strip.pixels().any(|p| p.0 == c);
+    assert!(has([0, 255, 255]), "no predicted-gaze (cyan) pixels");
+    assert!(has([255, 0, 255]), "no expert-gaze (magenta) pixels");
 
     // results.csv: header + one row per rollout, plausible values.
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
@@ -211,8 +219,24 @@ fn reduced_evaluation_writes_consistent_report() {
             .position(|h| h == n)
             .unwrap_or_else(|| panic!("column {n}"))
     };
-    let rows: Vec<Vec<String>> = lines.map(split_csv).collect();
-    assert_eq!(rows.len(), 2, "{csv}");
+    let all: Vec<Vec<String>> = lines.map(split_csv).collect();
+    assert_eq!(all.len(), 4, "{csv}");
+    let (rows, expert): (Vec<Vec<String>>, Vec<Vec<String>>) =
+        all.into_iter().partition(|r| r[col("method")] != "expert");
+    assert_eq!((rows.len(), expert.len()), (2, 2), "{csv}");
+    // The expert flies the same starts in the same wind (seeded per start and rollout).
+    for (m, e) in rows.iter().zip(&expert) {
+        assert_eq!(m[col("start")], e[col("start")]);
+        assert_eq!(m[col("wind_mps")], e[col("wind_mps")]);
+        assert_eq!(m[col("wind_from_deg")], e[col("wind_from_deg")]);
+        let w: f64 = m[col("wind_mps")].parse().unwrap();
+        assert!((0.0..=1.0).contains(&w), "wind {w}");
+        assert!(
+            ["reached", "collision", "timeout"].contains(&e[col("outcome")].as_str()),
+            "{e:?}"
+        );
+    }
+    assert_ne!(rows[0][col("wind_from_deg")], rows[1][col("wind_from_deg")]);
     let mut starts: Vec<usize> = Vec::new();
     let mut outcomes = Vec::new();
     for r in &rows {
@@ -257,6 +281,8 @@ fn reduced_evaluation_writes_consistent_report() {
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     let row = format!("| gril | {tm:.1} ± {ts:.1} | {cm:.1} ± {cs:.1} |");
     assert!(table.contains(&row), "expected {row} in\n{table}");
+    assert!(table.contains("| expert |"), "{table}");
+    assert!(table.contains("](gaze_test_gril.png)"), "{table}");
 
     // config.json: model hash, seed, plan.
     let cfg: serde_json::Value =

@@ -118,6 +118,27 @@ pub struct ServeOptions {
     pub client_wait_s: f64,
     /// Injected faults (tests of the onboard pilot's failsafes).
     pub faults: Faults,
+    /// Steady wind for the episode (the flight stack's SIM_WIND_SPD / SIM_WIND_DIR), if any.
+    pub wind: Option<Wind>,
+}
+
+/// A steady horizontal wind.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Wind {
+    /// Speed, m/s (0 to 30, the flight stack's SIM_WIND_SPD range).
+    pub speed_mps: f64,
+    /// Direction the wind blows from, degrees (0 = from north, 90 = from east).
+    pub from_deg: f64,
+}
+
+impl Wind {
+    /// Sets the wind on `ep`'s flight stack (as a GCS would through PARAM_SET).
+    pub fn apply(&self, ep: &mut Episode) {
+        let fc = ep.flight_stack_mut();
+        // Both parameters exist in every flight stack and take any value in range (clamped).
+        let _ = fc.set_param("SIM_WIND_SPD", self.speed_mps as f32);
+        let _ = fc.set_param("SIM_WIND_DIR", self.from_deg.rem_euclid(360.0) as f32);
+    }
 }
 
 /// Faults the server can inject, timed from the moment the vehicle is first commanded (armed
@@ -151,6 +172,7 @@ impl Default for ServeOptions {
             linger_s: 0.5,
             client_wait_s: 120.0,
             faults: Faults::default(),
+            wind: None,
         }
     }
 }
@@ -206,7 +228,8 @@ pub struct EpisodeReport {
 }
 
 impl EpisodeReport {
-    fn from_episode(ep: &Episode, start: StartRef, commanded_at_s: Option<f64>) -> EpisodeReport {
+    /// The report of `ep` (flight time counted from `commanded_at_s`, when it was commanded).
+    pub fn from_episode(ep: &Episode, start: StartRef, commanded_at_s: Option<f64>) -> EpisodeReport {
         let (outcome, hit) = match ep.outcome() {
             Some(Outcome::Reached) => ("reached", None),
             Some(Outcome::Collision(k)) => ("collision", Some(k.to_string())),
@@ -288,6 +311,9 @@ impl EpisodeServer {
         let o = &self.opts;
         let heading = o.heading_rad.unwrap_or(self.start.heading_rad);
         let mut ep = Episode::new(self.world.clone(), o.task, &self.start, heading, o.episode.clone());
+        if let Some(w) = &o.wind {
+            w.apply(&mut ep);
+        }
         let dt_s = 1.0 / PHYSICS_HZ as f64;
         let frame_period_s = 1.0 / o.camera_hz.max(0.1);
         let (w, h) = (o.camera.width_px, o.camera.height_px);

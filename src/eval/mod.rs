@@ -12,6 +12,7 @@
 //! the guard, counted per rollout in `results.csv`). Repeated rollouts of one start therefore
 //! differ only by that timing noise.
 
+pub mod expert;
 pub mod report;
 pub mod stats;
 
@@ -20,7 +21,9 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use gril_sim::episode::TrajectorySample;
-use gril_sim::server::{EpisodeServer, ServeError, ServeOptions, ServedEpisode, StartRef};
+use gril_sim::server::{
+    EpisodeReport, EpisodeServer, ServeError, ServeOptions, ServedEpisode, StartRef, Wind,
+};
 use gril_sim::world::{Task, World};
 
 use crate::clock::SimClock;
@@ -131,6 +134,8 @@ pub struct ModelEntry {
     pub quantization: String,
     /// Row label in the table: the method, plus the file stem when two models share a method.
     pub label: String,
+    /// The built-in expert demonstrator (no file): flown in process, the table's ceiling.
+    pub expert: bool,
 }
 
 impl ModelEntry {
@@ -150,7 +155,20 @@ impl ModelEntry {
             method: md.method.as_str().to_string(),
             quantization: md.quantization.as_str().to_string(),
             label: md.method.as_str().to_string(),
+            expert: false,
         })
+    }
+
+    /// The built-in expert (the demonstrator that recorded the training data).
+    pub fn expert() -> ModelEntry {
+        ModelEntry {
+            path: PathBuf::from("expert"),
+            sha256: "-".into(),
+            method: "expert".into(),
+            quantization: "-".into(),
+            label: "expert".into(),
+            expert: true,
+        }
     }
 
     /// The file stem (`gril_int8`).
@@ -222,6 +240,38 @@ pub struct EvalOptions {
     pub config_path: PathBuf,
     /// Print a progress line on stderr.
     pub progress: bool,
+    /// Largest steady wind of a rollout, m/s (0: calm). Each rollout of a start flies in its own
+    /// seeded wind (speed uniform in [0, max], direction uniform), the same for every model.
+    pub wind_max_mps: f64,
+    /// Draw gaze strips (`gaze_<model>.png`) for the models that predict gaze.
+    pub gaze_strips: bool,
+}
+
+/// A 64-bit mix of `parts` (splitmix64 over the sequence): seeds derived from rollout ids.
+pub(crate) fn mix(parts: &[u64]) -> u64 {
+    let mut h: u64 = 0x9E37_79B9_7F4A_7C15;
+    for &p in parts {
+        let mut z = h ^ p.wrapping_mul(0xD6E8_FEB8_6659_FD93);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        h = z ^ (z >> 31);
+    }
+    h
+}
+
+/// The wind of a rollout (`None` when `o.wind_max_mps` is 0): a function of the world seed,
+/// task, start and rollout only, so every model (and the expert) meets the same conditions.
+pub fn rollout_wind(o: &EvalOptions, spec: &RolloutSpec) -> Option<Wind> {
+    if o.wind_max_mps <= 0.0 {
+        return None;
+    }
+    let h = mix(&[o.world_seed, spec.task as u64, spec.start as u64, spec.rollout as u64]);
+    let u1 = (h >> 11) as f64 / (1u64 << 53) as f64;
+    let u2 = ((h.rotate_left(29)) >> 11) as f64 / (1u64 << 53) as f64;
+    Some(Wind {
+        speed_mps: o.wind_max_mps * u1,
+        from_deg: 360.0 * u2,
+    })
 }
 
 /// One rollout to fly.
@@ -268,6 +318,8 @@ pub struct RolloutResult {
     pub wall_s: f64,
     /// Trajectory (10 Hz).
     pub trajectory: Vec<TrajectorySample>,
+    /// The rollout's steady wind.
+    pub wind: Option<Wind>,
 }
 
 /// All rollouts, in a fixed order: model, task, start, rollout.
@@ -299,6 +351,10 @@ pub fn fly_rollout(
     stop: &Arc<AtomicBool>,
 ) -> Result<RolloutResult, EvalError> {
     let m = &o.models[spec.model];
+    let wind = rollout_wind(o, spec);
+    if m.expert {
+        return fly_expert_rollout(world, o, spec, wind);
+    }
     let start = StartRef::Eval(spec.start);
     let heading = start.resolve(world)?.heading_rad;
     let mut serve = ServeOptions {
@@ -306,6 +362,7 @@ pub fn fly_rollout(
         start,
         heading_rad: Some(heading),
         lockstep: true,
+        wind,
         ..ServeOptions::default()
     };
     if let Some(s) = &cfg.sitl {
@@ -328,31 +385,90 @@ pub fn fly_rollout(
             s.transitions.len() as u64 + s.transitions_dropped,
             format!("{} ({:?})", s.exit.as_str(), s.final_state),
         ),
-        Err(e) => (
-            RolloutOutcome::Error(e.to_string()),
-            0,
-            format!("error: {e}"),
-        ),
+        Err(e) => {
+            let text = error_chain(e);
+            (RolloutOutcome::Error(text.clone()), 0, format!("error: {text}"))
+        }
     };
     Ok(RolloutResult {
-        spec: spec.clone(),
-        time_to_reach_s: if outcome.is_reached() {
-            r.flight_time_s
-        } else {
-            None
-        },
-        outcome,
-        heading_rad: r.heading_rad,
-        flight_time_s: r.flight_time_s,
-        duration_s: r.duration_s,
-        path_length_m: r.path_length_m,
-        min_truck_distance_m: r.min_truck_distance_m,
         failsafe_transitions: transitions,
         pilot_exit: exit,
         guard_trips: served.stats.guard_trips,
         frames: served.stats.frames,
         wall_s: served.stats.wall_s,
-        trajectory: r.trajectory.clone(),
+        ..RolloutResult::from_report(spec, outcome, r, wind)
+    })
+}
+
+impl RolloutResult {
+    /// The episode report's part of a result (`outcome` as classified by the caller, who fills
+    /// in the pilot's and the server's figures).
+    fn from_report(
+        spec: &RolloutSpec,
+        outcome: RolloutOutcome,
+        r: &EpisodeReport,
+        wind: Option<Wind>,
+    ) -> RolloutResult {
+        RolloutResult {
+            spec: spec.clone(),
+            time_to_reach_s: if outcome.is_reached() {
+                r.flight_time_s
+            } else {
+                None
+            },
+            outcome,
+            heading_rad: r.heading_rad,
+            flight_time_s: r.flight_time_s,
+            duration_s: r.duration_s,
+            path_length_m: r.path_length_m,
+            min_truck_distance_m: r.min_truck_distance_m,
+            failsafe_transitions: 0,
+            pilot_exit: String::new(),
+            guard_trips: 0,
+            frames: 0,
+            wall_s: 0.0,
+            trajectory: r.trajectory.clone(),
+            wind,
+        }
+    }
+}
+
+/// `e` and its sources, joined by ": " (what failed and why, for results.csv).
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cur = c.source();
+    }
+    s
+}
+
+/// Flies the built-in expert for one rollout (in process, same flight stack and wind).
+fn fly_expert_rollout(
+    world: &Arc<World>,
+    o: &EvalOptions,
+    spec: &RolloutSpec,
+    wind: Option<Wind>,
+) -> Result<RolloutResult, EvalError> {
+    let t0 = std::time::Instant::now();
+    let seed = expert::expert_seed(o.world_seed, spec.task, spec.start, spec.rollout);
+    let mut frames = 0u64;
+    let r = expert::fly_expert_episode(
+        world,
+        spec.task,
+        spec.start,
+        seed,
+        wind,
+        o.max_time_s,
+        |_, _| frames += 1,
+    )?;
+    Ok(RolloutResult {
+        pilot_exit: format!("expert (seed {seed})"),
+        frames,
+        wall_s: t0.elapsed().as_secs_f64(),
+        ..RolloutResult::from_report(spec, classify(&r), &r, wind)
     })
 }
 
@@ -442,6 +558,13 @@ pub fn run_eval(
             }
         }
     }
-    report::write_report(&world, o, &out)?;
+    let mut strips = Vec::new();
+    if o.gaze_strips && o.models.iter().any(|m| !m.expert) {
+        let frames = expert::strip_frames(&world, o.plot_start, o.world_seed, 6)?;
+        for p in expert::write_gaze_strips(&o.out_dir, &o.models, &frames)? {
+            strips.push(p.file_name().map_or(String::new(), |f| f.to_string_lossy().into_owned()));
+        }
+    }
+    report::write_report(&world, o, &out, &strips)?;
     Ok(out)
 }

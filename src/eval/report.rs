@@ -13,7 +13,7 @@ use super::{io_err, EvalError, EvalOptions, RolloutResult};
 /// Columns of `results.csv`, in order. `hit`: what a collision hit, or the error text of an
 /// `error` rollout; `time_to_reach_s` is empty unless reached; `trajectory`: the rollout's
 /// trajectory CSV, relative to the report folder.
-pub const CSV_HEADER: &str = "method,model,task,start,rollout,heading_rad,outcome,hit,time_to_reach_s,flight_time_s,duration_s,path_length_m,min_truck_distance_m,failsafe_transitions,pilot_exit,guard_trips,frames,wall_s,trajectory";
+pub const CSV_HEADER: &str = "method,model,task,start,rollout,heading_rad,outcome,hit,time_to_reach_s,flight_time_s,duration_s,path_length_m,min_truck_distance_m,failsafe_transitions,pilot_exit,guard_trips,frames,wall_s,wind_mps,wind_from_deg,trajectory";
 
 /// Distinct trajectory colours, one per model (cycled).
 pub const PALETTE: [[u8; 3]; 8] = [
@@ -56,6 +56,7 @@ pub fn write_report(
     world: &World,
     o: &EvalOptions,
     results: &[RolloutResult],
+    gaze_strips: &[String],
 ) -> Result<(), EvalError> {
     let dir = &o.out_dir;
     let tdir = dir.join("trajectories");
@@ -72,7 +73,7 @@ pub fn write_report(
         let tname = traj_name(o, r);
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{:.4},{},{},{},{},{:.2},{:.2},{:.3},{},{},{},{},{:.2},{}",
+            "{},{},{},{},{},{:.4},{},{},{},{},{:.2},{:.2},{:.3},{},{},{},{},{:.2},{},{},{}",
             csv_field(&m.label),
             csv_field(&m.path.display().to_string()),
             r.spec.task,
@@ -91,6 +92,8 @@ pub fn write_report(
             r.guard_trips,
             r.frames,
             r.wall_s,
+            opt(r.wind.map(|w| w.speed_mps), 2),
+            opt(r.wind.map(|w| w.from_deg), 1),
             tname
         );
         let mut t = String::from(
@@ -113,7 +116,19 @@ pub fn write_report(
         write(&dir.join(&tname), &t)?;
     }
     write(&dir.join("results.csv"), &csv)?;
-    write(&dir.join("table.md"), &table_markdown(o, results))?;
+    let mut table = table_markdown(o, results);
+    if !gaze_strips.is_empty() {
+        let _ = writeln!(
+            table,
+            "\n## Gaze\n\nFrames of the expert's flight from eval start {} (stationary task): expert gaze \
+             as a magenta ring, the model's predicted gaze as a cyan disc.\n",
+            o.plot_start
+        );
+        for f in gaze_strips {
+            let _ = writeln!(table, "![{f}]({f})\n");
+        }
+    }
+    write(&dir.join("table.md"), &table)?;
     for &task in &o.tasks {
         let img = trajectory_figure(world, task, o, results);
         let p = dir.join(format!("trajectories_{task}.png"));
@@ -337,8 +352,10 @@ pub fn config_json(o: &EvalOptions, world: &World) -> serde_json::Value {
         "jobs": o.jobs,
         "max_time_s": o.max_time_s,
         "plot_start": o.plot_start,
+        "wind_max_mps": o.wind_max_mps,
+        "wind": "per rollout: steady wind, speed uniform in [0, wind_max_mps], direction uniform; seeded by (world seed, task, start, rollout), the same for every model",
         "lockstep": true,
-        "determinism": "lockstep SITL: fixed world seed, start and heading; rollouts of a start differ only by wall-clock leaks (pre-arm real-time steps, lockstep guard trips, counted in results.csv)",
+        "determinism": "lockstep SITL: fixed world seed, start and heading; rollouts of a start differ by their seeded wind, and by wall-clock leaks (pre-arm real-time steps, lockstep guard trips, counted in results.csv)",
         "models": o.models.iter().map(|m| serde_json::json!({
             "label": m.label,
             "path": m.path.display().to_string(),

@@ -674,17 +674,8 @@ pub fn write_demos(opts: &DemosOptions) -> Result<DemosSummary, DatasetError> {
             "the world has no start points in that set".into(),
         ));
     }
-    let mut settings = opts.settings.clone();
-    settings.expert.hfov_deg = opts.camera.hfov_deg;
-    settings.gaze.hfov_deg = opts.camera.hfov_deg;
-    let vfov = 2.0
-        * ((opts.camera.hfov_deg.to_radians() * 0.5).tan() * opts.camera.height_px as f64
-            / opts.camera.width_px as f64)
-            .atan()
-            .to_degrees();
-    settings.gaze.vfov_deg = vfov;
     let opts = &DemosOptions {
-        settings,
+        settings: opts.settings.for_camera(&opts.camera),
         ..opts.clone()
     };
     let renderer = Renderer::new(world.clone(), opts.camera.clone());

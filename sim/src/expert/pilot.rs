@@ -44,6 +44,22 @@ pub struct ExpertSettings {
     pub route: RouteConfig,
 }
 
+impl ExpertSettings {
+    /// These settings with the expert's and the gaze model's fields of view set to `camera`'s
+    /// (horizontal from the camera, vertical from its aspect ratio).
+    pub fn for_camera(&self, camera: &crate::render::CameraConfig) -> ExpertSettings {
+        let mut s = self.clone();
+        s.expert.hfov_deg = camera.hfov_deg;
+        s.gaze.hfov_deg = camera.hfov_deg;
+        s.gaze.vfov_deg = 2.0
+            * ((camera.hfov_deg.to_radians() * 0.5).tan() * camera.height_px as f64
+                / camera.width_px as f64)
+                .atan()
+                .to_degrees();
+        s
+    }
+}
+
 /// The vehicle state the expert reads (from telemetry / the simulator).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct VehicleView {

@@ -5,6 +5,7 @@
     quantize   --run RUN_DIR --data DIR --float FILE.onnx --out FILE_int8.onnx
     regenerate --data DIR [--models DIR] [--methods gril,bc,agil,cgl]
     check      FILE.onnx --method M
+    diagnose   --data DIR --models A.onnx,B.onnx --out FILE.md   (offline per-phase diagnosis)
 """
 
 from __future__ import annotations
@@ -58,6 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("model")
     p.add_argument("--method", required=True, choices=METHODS)
     p.add_argument("-v", "--verbose", action="store_true")
+    p = sub.add_parser("diagnose")
+    common(p)
+    p.add_argument("--data", required=True)
+    p.add_argument("--models", required=True, help="comma-separated ONNX files")
+    p.add_argument("--out", required=True, help="Markdown report to write")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -94,6 +100,10 @@ def main(argv: list[str] | None = None) -> int:
             recs = regenerate(args.data, _cfg(args), args.models, args.runs, methods)
             for r in recs:
                 print(f"{r['method']}: {', '.join(r['files'])} ({r['total_time_s']:.0f} s)")
+        elif args.cmd == "diagnose":
+            from .diagnose import diagnose
+            models = [m.strip() for m in args.models.split(",") if m.strip()]
+            print(diagnose(args.data, models, _cfg(args), args.out))
         elif args.cmd == "check":
             from .export import check_contract
             meta = check_contract(args.model, args.method)

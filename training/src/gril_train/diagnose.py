@@ -1,0 +1,134 @@
+"""Offline diagnosis of shipped policies on the held-out validation episodes (issue 6: why a policy
+does or does not fly).
+
+    python -m gril_train diagnose --data DIR --models models/gril_fp32.onnx,... --out FILE.md
+
+For every model (run with onnxruntime on the same uint8 frames the pilot would feed it) and every
+expert phase (takeoff, search, explore, approach, final, from the demonstrations' ``phase``
+column) it reports the action MSE per component next to the variance of the expert's actions in
+that phase (a model that only predicts the mean scores MSE = variance), the correlation between
+predicted and expert yaw rate, and the mean predicted vs expert pitch (forward speed).
+
+It also measures how much of the expert's yaw the image could explain at all: on frames where the
+truck is visible, a linear fit of the yaw stick on the truck's horizontal image position (from the
+log's ``truck_img_x``), and on the yellow-pixel centroid of the model-sized frame. A low R^2 means
+the demonstrator's yaw is mostly driven by what the image does not show (route memory, hysteresis,
+hand delay), which bounds what any reactive image-to-action policy can imitate.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from .config import Config
+from .train import Prepared, prepare_data
+
+COMPONENTS = ("roll", "pitch", "yaw_rate", "throttle")
+
+
+def _phases(p: Prepared, data_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per validation sample: phase, truck visible, truck image x (NaN if not visible)."""
+    phase, vis, tx = [], [], []
+    for name in p.val_episodes:
+        ep = next(e for e in p.ds.episodes if e.name == name)
+        keep = {f.name for f in ep.frames}
+        with open(data_dir / name / "log.csv", newline="") as f:
+            for r in csv.DictReader(f):
+                if Path(r["rgb_addr"]).name not in keep:
+                    continue
+                phase.append(r.get("phase", ""))
+                v = r.get("target_visible", "0") == "1"
+                vis.append(v)
+                tx.append(float(r.get("truck_img_x", "nan")) if v else np.nan)
+    return np.array(phase), np.array(vis), np.array(tx, dtype=np.float64)
+
+
+def _r2(x: np.ndarray, y: np.ndarray) -> float:
+    if len(x) < 3 or np.var(y) == 0:
+        return float("nan")
+    a = np.c_[x, np.ones(len(x))]
+    coef = np.linalg.lstsq(a, y, rcond=None)[0]
+    return float(1.0 - np.mean((y - a @ coef) ** 2) / np.var(y))
+
+
+def yellow_centroid_x(frames: np.ndarray, min_px: int = 3) -> np.ndarray:
+    """Horizontal centroid (0..1) of truck-yellow pixels per uint8 [n, H, W, 3] frame (NaN if
+    fewer than ``min_px``)."""
+    f = frames.astype(np.int16)
+    m = (f[..., 0] > 150) & (f[..., 1] > 120) & (f[..., 2] < 90) & (f[..., 0] - f[..., 2] > 100)
+    cnt = m.sum(axis=(1, 2))
+    xs = (np.arange(frames.shape[2]) + 0.5) / frames.shape[2]
+    cx = (m * xs[None, None, :]).sum(axis=(1, 2)) / np.maximum(cnt, 1)
+    return np.where(cnt >= min_px, cx, np.nan)
+
+
+def predict(model_path: str, frames: np.ndarray) -> np.ndarray:
+    import onnxruntime as ort
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    sess = ort.InferenceSession(model_path, so, providers=["CPUExecutionProvider"])
+    out = np.zeros((len(frames), 4), dtype=np.float32)
+    for i in range(len(frames)):
+        out[i] = sess.run(["action"], {"image": frames[i:i + 1]})[0][0]
+    return out
+
+
+def diagnose(data_dir: str | Path, models: list[str], cfg: Config, out_md: str | Path) -> str:
+    data_dir = Path(data_dir)
+    p = prepare_data(data_dir, cfg)
+    s = p.val
+    frames = p.frames[s.frame]
+    act = s.action
+    phase, vis, tx = _phases(p, data_dir)
+    if len(phase) != len(s):
+        raise RuntimeError(f"phase column has {len(phase)} rows for {len(s)} validation samples")
+    lines = ["# Offline diagnosis on the validation episodes", "",
+             f"Dataset `{p.ds.dataset_id}`: {len(p.val_episodes)} held-out episodes, {len(s)} frames "
+             f"({cfg.data.height_px}x{cfg.data.width_px}, unaugmented). Regenerate with "
+             "`training/.venv/bin/python -m gril_train diagnose --data DIR --models ... --out FILE`.", "",
+             "## How much of the expert's yaw the image explains", ""]
+    yaw = act[:, 2]
+    m = vis & np.isfinite(tx)
+    cx = yellow_centroid_x(frames)
+    mc = np.isfinite(cx)
+    lines += [f"- Frames with the truck visible: {m.mean() * 100:.0f}%; zero yaw stick on "
+              f"{np.mean(yaw == 0) * 100:.0f}% of all frames.",
+              f"- Yaw vs truck image x (log's projection), truck visible: R^2 = {_r2(tx[m] - 0.5, yaw[m]):.3f}, "
+              f"corr = {np.corrcoef(tx[m], yaw[m])[0, 1]:.3f} (n = {m.sum()}).",
+              f"- Yaw vs yellow-pixel centroid of the {cfg.data.width_px} px frame: "
+              f"R^2 = {_r2(cx[mc] - 0.5, yaw[mc]):.3f} (n = {mc.sum()}).", ""]
+    for lo, hi in ((0.0, 0.05), (0.05, 0.1), (0.1, 0.2), (0.2, 0.5)):
+        k = m & (np.abs(tx - 0.5) >= lo) & (np.abs(tx - 0.5) < hi)
+        if k.sum() == 0:
+            continue
+        sg = np.sign(tx[k] - 0.5) * yaw[k]
+        lines.append(f"- Truck {lo:.2f}-{hi:.2f} of the width off centre (n = {k.sum()}): expert yaws "
+                     f"toward it {np.mean(sg > 0) * 100:.0f}%, not at all {np.mean(sg == 0) * 100:.0f}%, "
+                     f"away {np.mean(sg < 0) * 100:.0f}%.")
+    lines += ["", "## Per model and phase", "",
+              "MSE per component next to the expert's variance in that phase (predicting the phase mean "
+              "scores MSE = variance); yaw corr: correlation of predicted and expert yaw; pitch: mean "
+              "expert / predicted pitch stick (forward speed).", "",
+              "| model | phase | frames | MSE roll / pitch / yaw / thr | variance roll / pitch / yaw / thr "
+              "| yaw corr | pitch expert / pred |", "|---|---|---|---|---|---|---|"]
+    for path in models:
+        pred = predict(path, frames)
+        for ph in ["all"] + sorted(set(phase)):
+            k = np.ones(len(s), bool) if ph == "all" else phase == ph
+            if k.sum() < 2:
+                continue
+            mse = ((pred[k] - act[k]) ** 2).mean(0)
+            var = act[k].var(0)
+            c = (np.corrcoef(pred[k, 2], act[k, 2])[0, 1]
+                 if act[k, 2].std() > 0 and pred[k, 2].std() > 0 else float("nan"))
+            lines.append(f"| `{Path(path).name}` | {ph} | {k.sum()} | "
+                         f"{' / '.join(f'{v:.4f}' for v in mse)} | {' / '.join(f'{v:.4f}' for v in var)} | "
+                         f"{c:.2f} | {act[k, 1].mean():.3f} / {pred[k, 1].mean():.3f} |")
+    text = "\n".join(lines) + "\n"
+    out_md = Path(out_md)
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    out_md.write_text(text)
+    return text
