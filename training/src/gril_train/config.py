@@ -78,7 +78,7 @@ class TrainConfig:
     # Training samples seen per method (epochs x train samples), 0 = off. When set, the epoch count
     # is min(epochs, max(1, round(sample_budget / n_train))): this is what keeps all four methods
     # within the CPU time budget whatever the dataset size (see configs/default.toml).
-    sample_budget: int = 30_000
+    sample_budget: int = 116_000
     channels_last: bool = True
     # Cap on training steps per epoch (0 = full epoch); used by smoke tests.
     max_steps_per_epoch: int = 0
