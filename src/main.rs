@@ -116,6 +116,10 @@ enum Cmd {
         /// Skip the gaze strips.
         #[arg(long)]
         no_gaze_strips: bool,
+        /// Times after the first command (s, ascending) at which the frames of the plotted
+        /// start's rollouts are kept and drawn with the predicted gaze (gaze_rollouts/).
+        #[arg(long, value_delimiter = ',', default_value = "2,6,12,20")]
+        rollout_gaze_s: Vec<f64>,
         /// sha256 of each model, comma-separated, same order (default: MODELS.md).
         #[arg(long, value_delimiter = ',')]
         sha256: Vec<String>,
@@ -247,6 +251,7 @@ fn main() -> ExitCode {
             expert,
             wind_max_mps,
             no_gaze_strips,
+            rollout_gaze_s,
             sha256,
             task,
             starts,
@@ -262,6 +267,7 @@ fn main() -> ExitCode {
             expert,
             wind_max_mps,
             gaze_strips: !no_gaze_strips,
+            rollout_gaze_s: if no_gaze_strips { Vec::new() } else { rollout_gaze_s },
             sha256,
             task,
             starts,
@@ -521,6 +527,7 @@ mod sitl {
         pub expert: bool,
         pub wind_max_mps: f64,
         pub gaze_strips: bool,
+        pub rollout_gaze_s: Vec<f64>,
         pub sha256: Vec<String>,
         pub task: String,
         pub starts: usize,
@@ -556,6 +563,11 @@ mod sitl {
         if !(a.wind_max_mps.is_finite() && (0.0..=10.0).contains(&a.wind_max_mps)) {
             bail!("--wind-max-mps {}: must be in [0, 10]", a.wind_max_mps);
         }
+        if a.rollout_gaze_s.iter().any(|t| !(t.is_finite() && *t >= 0.0))
+            || a.rollout_gaze_s.windows(2).any(|w| w[1] <= w[0])
+        {
+            bail!("--rollout-gaze-s {:?}: times must be finite, >= 0 and ascending", a.rollout_gaze_s);
+        }
         eval::disambiguate_labels(&mut models);
         let jobs = a
             .jobs
@@ -578,6 +590,7 @@ mod sitl {
             progress: true,
             wind_max_mps: a.wind_max_mps,
             gaze_strips: a.gaze_strips,
+            rollout_gaze_times_s: a.rollout_gaze_s.clone(),
         };
         let n = eval::rollout_plan(&opts).len();
         eprintln!("evaluating {n} rollouts over {jobs} jobs -> {}", out_dir.display());

@@ -208,6 +208,18 @@ fn reduced_evaluation_writes_consistent_report() {
     let has = |c: [u8; 3]| strip.pixels().any(|p| p.0 == c);
     assert!(has([0, 255, 255]), "no predicted-gaze (cyan) pixels");
     assert!(has([255, 0, 255]), "no expert-gaze (magenta) pixels");
+    // The plotted start's rollout keeps the frames served at 2, 6, 12, 20 s after the first
+    // command (those it lived to) with the predicted gaze; start 1 keeps none.
+    let rg = out.join("gaze_rollouts/m0_test_gril_stationary_s0_r0.png");
+    let rs = image::open(&rg).unwrap_or_else(|e| panic!("{}: {e}", rg.display())).to_rgb8();
+    assert!(
+        (1..=4).any(|k| rs.width() == k * 228 - 4) && rs.height() == 224,
+        "{}x{}",
+        rs.width(),
+        rs.height()
+    );
+    assert!(rs.pixels().any(|p| p.0 == [0, 255, 255]), "no predicted gaze drawn");
+    assert!(!out.join("gaze_rollouts/m0_test_gril_stationary_s1_r0.png").exists());
 
     // results.csv: header + one row per rollout, plausible values.
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
@@ -283,6 +295,10 @@ fn reduced_evaluation_writes_consistent_report() {
     assert!(table.contains(&row), "expected {row} in\n{table}");
     assert!(table.contains("| expert |"), "{table}");
     assert!(table.contains("](gaze_test_gril.png)"), "{table}");
+    assert!(
+        table.contains("](gaze_rollouts/m0_test_gril_stationary_s0_r0.png)"),
+        "{table}"
+    );
 
     // config.json: model hash, seed, plan.
     let cfg: serde_json::Value =

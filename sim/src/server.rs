@@ -120,6 +120,24 @@ pub struct ServeOptions {
     pub faults: Faults,
     /// Steady wind for the episode (the flight stack's SIM_WIND_SPD / SIM_WIND_DIR), if any.
     pub wind: Option<Wind>,
+    /// Keep the served frame (before JPEG) at these times after the vehicle is first commanded,
+    /// s, ascending (for reports; default none).
+    pub snapshot_times_s: Vec<f64>,
+}
+
+/// A served camera frame kept for a report (see [`ServeOptions::snapshot_times_s`]).
+#[derive(Debug, Clone)]
+pub struct Snapshot {
+    /// Episode time, s.
+    pub t_s: f64,
+    /// Time since the vehicle was first commanded, s.
+    pub since_command_s: f64,
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
+    /// RGB8 pixels.
+    pub rgb: Vec<u8>,
 }
 
 /// A steady horizontal wind.
@@ -173,6 +191,7 @@ impl Default for ServeOptions {
             client_wait_s: 120.0,
             faults: Faults::default(),
             wind: None,
+            snapshot_times_s: Vec::new(),
         }
     }
 }
@@ -273,6 +292,8 @@ pub struct ServedEpisode {
     pub report: EpisodeReport,
     /// Server counters.
     pub stats: ServeStats,
+    /// Frames kept at [`ServeOptions::snapshot_times_s`] (those the episode lived to).
+    pub snapshots: Vec<Snapshot>,
 }
 
 impl EpisodeServer {
@@ -343,6 +364,7 @@ impl EpisodeServer {
         let mut pace_sim0 = ep.t_s();
         let mut was_gated = false;
         let mut commanded_at_s: Option<f64> = None;
+        let mut snapshots: Vec<Snapshot> = Vec::new();
         let mut answering = false;
 
         loop {
@@ -430,6 +452,11 @@ impl EpisodeServer {
                 }
                 let st = ep.state();
                 self.renderer.render(&st.pos_ned, &st.att, o.task, t_s, &mut rgb);
+                if let (Some(c), Some(&due)) = (commanded_at_s, o.snapshot_times_s.get(snapshots.len())) {
+                    if t_s - c + 1e-9 >= due {
+                        snapshots.push(Snapshot { t_s, since_command_s: t_s - c, width: w, height: h, rgb: rgb.clone() });
+                    }
+                }
                 let mut jpeg = Vec::with_capacity(24 * 1024);
                 if let Err(e) = encoder.encode(&rgb, w, h, &mut jpeg) {
                     log::error!("JPEG encode failed: {e}");
@@ -473,7 +500,7 @@ impl EpisodeServer {
         }
         stats.wall_s = wall0.elapsed().as_secs_f64();
         stats.sim_s = ep.t_s();
-        ServedEpisode { report: EpisodeReport::from_episode(&ep, o.start, commanded_at_s), stats }
+        ServedEpisode { report: EpisodeReport::from_episode(&ep, o.start, commanded_at_s), stats, snapshots }
     }
 
     #[allow(clippy::too_many_arguments)]

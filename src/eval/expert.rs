@@ -101,6 +101,59 @@ pub fn strip_frames(world: &Arc<World>, start: usize, world_seed: u64, n: usize)
     Ok(out)
 }
 
+/// Loads `m`'s policy (hash verified).
+fn load(m: &ModelEntry) -> Result<Policy, EvalError> {
+    Policy::load(
+        &m.path,
+        PolicyOptions {
+            expected_sha256: Some(m.sha256.clone()),
+            ..PolicyOptions::default()
+        },
+    )
+    .map_err(|e| crate::pilot::PilotError::from(e).into())
+}
+
+/// Frames side by side (4 px white gaps), each with the expert's gaze as a magenta ring where
+/// given and `policy`'s predicted gaze on that frame as a cyan disc.
+fn gaze_strip(policy: &mut Policy, frames: &[(&RgbImage, Option<[f64; 2]>)]) -> Result<RgbImage, EvalError> {
+    let (fw, fh) = frames.first().map_or((1, 1), |f| f.0.dimensions());
+    let (ih, iw) = policy.input_hw();
+    let mut resizer = RgbResizer::new(fw, fh, iw, ih);
+    let mut input = vec![0u8; policy.frame_len()];
+    let gap = 4u32;
+    let mut strip = RgbImage::from_pixel(
+        (frames.len() as u32 * (fw + gap)).saturating_sub(gap).max(1),
+        fh,
+        Rgb([255, 255, 255]),
+    );
+    for (i, (frame, expert_gaze)) in frames.iter().enumerate() {
+        let mut img = (*frame).clone();
+        resizer.resize(frame.as_raw(), &mut input);
+        let inf = policy.infer(&input).map_err(crate::pilot::PilotError::from)?;
+        if let Some([x, y]) = expert_gaze {
+            draw_ring(&mut img, x * fw as f64, y * fh as f64, 9.0, 2.5, [255, 0, 255], 1.0);
+        }
+        if let Some([x, y]) = inf.gaze {
+            if x.is_finite() && y.is_finite() {
+                draw_disc(&mut img, x as f64 * fw as f64, y as f64 * fh as f64, 5.0, [0, 255, 255], 1.0);
+            }
+        }
+        image::imageops::overlay(&mut strip, &img, (i as u32 * (fw + gap)) as i64, 0);
+    }
+    Ok(strip)
+}
+
+fn save(img: &RgbImage, p: PathBuf) -> Result<PathBuf, EvalError> {
+    if let Some(d) = p.parent() {
+        std::fs::create_dir_all(d).map_err(super::io_err(d))?;
+    }
+    img.save(&p).map_err(|source| EvalError::Image {
+        path: p.clone(),
+        source,
+    })?;
+    Ok(p)
+}
+
 /// Draws one gaze strip per model that predicts gaze: `gaze_<stem>.png` in `dir`, the frames
 /// side by side, expert gaze as a magenta ring, the model's prediction as a cyan disc.
 /// Returns the files written.
@@ -113,48 +166,45 @@ pub fn write_gaze_strips(
     if frames.is_empty() {
         return Ok(written);
     }
-    let (fw, fh) = frames[0].rgb.dimensions();
-    for m in models.iter().filter(|m| !m.expert) {
-        let mut policy = Policy::load(
-            &m.path,
-            PolicyOptions {
-                expected_sha256: Some(m.sha256.clone()),
-                ..PolicyOptions::default()
-            },
-        )
-        .map_err(crate::pilot::PilotError::from)?;
-        if !policy.has_gaze() {
+    let pairs: Vec<(&RgbImage, Option<[f64; 2]>)> =
+        frames.iter().map(|f| (&f.rgb, f.expert_gaze)).collect();
+    for m in models.iter().filter(|m| m.has_gaze) {
+        let mut policy = load(m)?;
+        let strip = gaze_strip(&mut policy, &pairs)?;
+        written.push(save(&strip, dir.join(format!("gaze_{}.png", m.stem())))?);
+    }
+    Ok(written)
+}
+
+/// For every rollout that kept frames (the plotted start, gaze models): the frames the pilot
+/// was served in flight (before JPEG), with the model's predicted gaze on each, in
+/// `dir/gaze_rollouts/<rollout>.png`. Returns the files written.
+pub fn write_rollout_gaze(
+    dir: &std::path::Path,
+    o: &super::EvalOptions,
+    results: &[super::RolloutResult],
+) -> Result<Vec<PathBuf>, EvalError> {
+    let mut written = Vec::new();
+    for (mi, m) in o.models.iter().enumerate().filter(|(_, m)| m.has_gaze) {
+        let rs: Vec<&super::RolloutResult> = results
+            .iter()
+            .filter(|r| r.spec.model == mi && !r.snapshots.is_empty())
+            .collect();
+        if rs.is_empty() {
             continue;
         }
-        let (ih, iw) = policy.input_hw();
-        let mut resizer = RgbResizer::new(fw, fh, iw, ih);
-        let mut input = vec![0u8; policy.frame_len()];
-        let gap = 4u32;
-        let mut strip = RgbImage::from_pixel(
-            frames.len() as u32 * (fw + gap) - gap,
-            fh,
-            Rgb([255, 255, 255]),
-        );
-        for (i, f) in frames.iter().enumerate() {
-            let mut img = f.rgb.clone();
-            resizer.resize(f.rgb.as_raw(), &mut input);
-            let inf = policy.infer(&input).map_err(crate::pilot::PilotError::from)?;
-            if let Some([x, y]) = f.expert_gaze {
-                draw_ring(&mut img, x * fw as f64, y * fh as f64, 9.0, 2.5, [255, 0, 255], 1.0);
-            }
-            if let Some([x, y]) = inf.gaze {
-                if x.is_finite() && y.is_finite() {
-                    draw_disc(&mut img, x as f64 * fw as f64, y as f64 * fh as f64, 5.0, [0, 255, 255], 1.0);
-                }
-            }
-            image::imageops::overlay(&mut strip, &img, (i as u32 * (fw + gap)) as i64, 0);
+        let mut policy = load(m)?;
+        for r in rs {
+            let imgs: Vec<RgbImage> = r
+                .snapshots
+                .iter()
+                .filter_map(|s| RgbImage::from_raw(s.width, s.height, s.rgb.clone()))
+                .collect();
+            let pairs: Vec<(&RgbImage, Option<[f64; 2]>)> = imgs.iter().map(|i| (i, None)).collect();
+            let strip = gaze_strip(&mut policy, &pairs)?;
+            let name = format!("{}.png", super::rollout_file_stem(o, &r.spec));
+            written.push(save(&strip, dir.join("gaze_rollouts").join(name))?);
         }
-        let p = dir.join(format!("gaze_{}.png", m.stem()));
-        strip.save(&p).map_err(|source| EvalError::Image {
-            path: p.clone(),
-            source,
-        })?;
-        written.push(p);
     }
     Ok(written)
 }

@@ -22,7 +22,7 @@ use std::sync::{Arc, Mutex};
 
 use gril_sim::episode::TrajectorySample;
 use gril_sim::server::{
-    EpisodeReport, EpisodeServer, ServeError, ServeOptions, ServedEpisode, StartRef, Wind,
+    EpisodeReport, EpisodeServer, ServeError, ServeOptions, ServedEpisode, Snapshot, StartRef, Wind,
 };
 use gril_sim::world::{Task, World};
 
@@ -136,6 +136,8 @@ pub struct ModelEntry {
     pub label: String,
     /// The built-in expert demonstrator (no file): flown in process, the table's ceiling.
     pub expert: bool,
+    /// The model has a `gaze` output.
+    pub has_gaze: bool,
 }
 
 impl ModelEntry {
@@ -156,6 +158,7 @@ impl ModelEntry {
             quantization: md.quantization.as_str().to_string(),
             label: md.method.as_str().to_string(),
             expert: false,
+            has_gaze: policy.has_gaze(),
         })
     }
 
@@ -168,6 +171,7 @@ impl ModelEntry {
             quantization: "-".into(),
             label: "expert".into(),
             expert: true,
+            has_gaze: false,
         }
     }
 
@@ -245,6 +249,10 @@ pub struct EvalOptions {
     pub wind_max_mps: f64,
     /// Draw gaze strips (`gaze_<model>.png`) for the models that predict gaze.
     pub gaze_strips: bool,
+    /// For the rollouts from `plot_start` of models that predict gaze: keep the frames served
+    /// at these times after take-off command, s, and draw the predicted gaze on them
+    /// (`gaze_rollouts/`). Empty: none.
+    pub rollout_gaze_times_s: Vec<f64>,
 }
 
 /// A 64-bit mix of `parts` (splitmix64 over the sequence): seeds derived from rollout ids.
@@ -320,6 +328,8 @@ pub struct RolloutResult {
     pub trajectory: Vec<TrajectorySample>,
     /// The rollout's steady wind.
     pub wind: Option<Wind>,
+    /// Frames kept for the report (see [`EvalOptions::rollout_gaze_times_s`]).
+    pub snapshots: Vec<Snapshot>,
 }
 
 /// All rollouts, in a fixed order: model, task, start, rollout.
@@ -363,6 +373,11 @@ pub fn fly_rollout(
         heading_rad: Some(heading),
         lockstep: true,
         wind,
+        snapshot_times_s: if spec.start == o.plot_start && m.has_gaze {
+            o.rollout_gaze_times_s.clone()
+        } else {
+            Vec::new()
+        },
         ..ServeOptions::default()
     };
     if let Some(s) = &cfg.sitl {
@@ -396,6 +411,7 @@ pub fn fly_rollout(
         guard_trips: served.stats.guard_trips,
         frames: served.stats.frames,
         wall_s: served.stats.wall_s,
+        snapshots: served.snapshots.clone(),
         ..RolloutResult::from_report(spec, outcome, r, wind)
     })
 }
@@ -429,6 +445,7 @@ impl RolloutResult {
             wall_s: 0.0,
             trajectory: r.trajectory.clone(),
             wind,
+            snapshots: Vec::new(),
         }
     }
 }
@@ -559,11 +576,14 @@ pub fn run_eval(
         }
     }
     let mut strips = Vec::new();
-    if o.gaze_strips && o.models.iter().any(|m| !m.expert) {
+    if o.gaze_strips && o.models.iter().any(|m| m.has_gaze) {
         let frames = expert::strip_frames(&world, o.plot_start, o.world_seed, 6)?;
         for p in expert::write_gaze_strips(&o.out_dir, &o.models, &frames)? {
-            strips.push(p.file_name().map_or(String::new(), |f| f.to_string_lossy().into_owned()));
+            strips.push(p.strip_prefix(&o.out_dir).unwrap_or(&p).to_string_lossy().into_owned());
         }
+    }
+    for p in expert::write_rollout_gaze(&o.out_dir, o, &out)? {
+        strips.push(p.strip_prefix(&o.out_dir).unwrap_or(&p).to_string_lossy().into_owned());
     }
     report::write_report(&world, o, &out, &strips)?;
     Ok(out)
