@@ -102,55 +102,7 @@ enum Cmd {
     /// Closed-loop evaluation: every model x task x eval start x rollout flown in lockstep SITL
     /// (same code path as `fly`); writes results.csv, table.md (Table 1), figures, config.json.
     #[cfg(feature = "sitl")]
-    Eval {
-        /// Models, comma-separated (each hash from --sha256 or its folder's MODELS.md).
-        #[arg(long, value_delimiter = ',', required_unless_present = "expert")]
-        models: Vec<PathBuf>,
-        /// Also evaluate the built-in expert (the demonstrator; the table's ceiling).
-        #[arg(long)]
-        expert: bool,
-        /// Largest seeded steady wind per rollout, m/s (0 = calm; the rollouts of a start then
-        /// differ only by timing noise).
-        #[arg(long, default_value_t = 1.0)]
-        wind_max_mps: f64,
-        /// Skip the gaze strips.
-        #[arg(long)]
-        no_gaze_strips: bool,
-        /// Times after the first command (s, ascending) at which the frames of the plotted
-        /// start's rollouts are kept and drawn with the predicted gaze (gaze_rollouts/).
-        #[arg(long, value_delimiter = ',', default_value = "2,6,12,20")]
-        rollout_gaze_s: Vec<f64>,
-        /// sha256 of each model, comma-separated, same order (default: MODELS.md).
-        #[arg(long, value_delimiter = ',')]
-        sha256: Vec<String>,
-        /// stationary, moving or both.
-        #[arg(long, default_value = "both")]
-        task: String,
-        /// Evaluation starts 0..N (at most 10).
-        #[arg(long, default_value_t = 10)]
-        starts: usize,
-        /// Rollouts per start.
-        #[arg(long, default_value_t = 5)]
-        rollouts: usize,
-        /// World seed (default: sitl.seed of the config, 7).
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Parallel rollouts (default: number of cores).
-        #[arg(long)]
-        jobs: Option<usize>,
-        /// Episode time limit, s (the paper's 60).
-        #[arg(long, default_value_t = 60.0)]
-        max_time_s: f64,
-        /// Start drawn in the trajectory figures.
-        #[arg(long, default_value_t = 0)]
-        plot_start: usize,
-        /// Report folder (default reports/<UTC date>-eval).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Pilot configuration file.
-        #[arg(long, default_value = "config/sitl.toml")]
-        config: PathBuf,
-    },
+    Eval(sitl::EvalArgs),
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -246,39 +198,7 @@ fn main() -> ExitCode {
             realtime,
         } => sitl::cmd_sitl(&config, task, start, seed, model, sha256, realtime),
         #[cfg(feature = "sitl")]
-        Cmd::Eval {
-            models,
-            expert,
-            wind_max_mps,
-            no_gaze_strips,
-            rollout_gaze_s,
-            sha256,
-            task,
-            starts,
-            rollouts,
-            seed,
-            jobs,
-            max_time_s,
-            plot_start,
-            out,
-            config,
-        } => sitl::cmd_eval(sitl::EvalArgs {
-            models,
-            expert,
-            wind_max_mps,
-            gaze_strips: !no_gaze_strips,
-            rollout_gaze_s: if no_gaze_strips { Vec::new() } else { rollout_gaze_s },
-            sha256,
-            task,
-            starts,
-            rollouts,
-            seed,
-            jobs,
-            max_time_s,
-            plot_start,
-            out,
-            config,
-        }),
+        Cmd::Eval(args) => sitl::cmd_eval(args),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,
@@ -522,21 +442,54 @@ mod sitl {
     }
 
     /// Arguments of `gril-pilot eval`.
+    #[derive(clap::Args)]
     pub struct EvalArgs {
+        /// Models, comma-separated (each hash from --sha256 or its folder's MODELS.md).
+        #[arg(long, value_delimiter = ',', required_unless_present = "expert")]
         pub models: Vec<PathBuf>,
+        /// Also evaluate the built-in expert (the demonstrator; the table's ceiling).
+        #[arg(long)]
         pub expert: bool,
+        /// Largest seeded steady wind per rollout, m/s (0 = calm; the rollouts of a start then
+        /// differ only by timing noise).
+        #[arg(long, default_value_t = 1.0)]
         pub wind_max_mps: f64,
-        pub gaze_strips: bool,
+        /// Skip the gaze strips.
+        #[arg(long)]
+        pub no_gaze_strips: bool,
+        /// Times after the first command (s, ascending) at which the frames of the plotted
+        /// start's rollouts are kept and drawn with the predicted gaze (gaze_rollouts/).
+        #[arg(long, value_delimiter = ',', default_value = "2,6,12,20")]
         pub rollout_gaze_s: Vec<f64>,
+        /// sha256 of each model, comma-separated, same order (default: MODELS.md).
+        #[arg(long, value_delimiter = ',')]
         pub sha256: Vec<String>,
+        /// stationary, moving or both.
+        #[arg(long, default_value = "both")]
         pub task: String,
+        /// Evaluation starts 0..N (at most 10).
+        #[arg(long, default_value_t = 10)]
         pub starts: usize,
+        /// Rollouts per start.
+        #[arg(long, default_value_t = 5)]
         pub rollouts: usize,
+        /// World seed (default: sitl.seed of the config, 7).
+        #[arg(long)]
         pub seed: Option<u64>,
+        /// Parallel rollouts (default: number of cores).
+        #[arg(long)]
         pub jobs: Option<usize>,
+        /// Episode time limit, s (the paper's 60).
+        #[arg(long, default_value_t = 60.0)]
         pub max_time_s: f64,
+        /// Start drawn in the trajectory figures.
+        #[arg(long, default_value_t = 0)]
         pub plot_start: usize,
+        /// Report folder (default reports/<UTC date>-eval).
+        #[arg(long)]
         pub out: Option<PathBuf>,
+        /// Pilot configuration file.
+        #[arg(long, default_value = "config/sitl.toml")]
         pub config: PathBuf,
     }
 
@@ -589,8 +542,12 @@ mod sitl {
             config_path: a.config.clone(),
             progress: true,
             wind_max_mps: a.wind_max_mps,
-            gaze_strips: a.gaze_strips,
-            rollout_gaze_times_s: a.rollout_gaze_s.clone(),
+            gaze_strips: !a.no_gaze_strips,
+            rollout_gaze_times_s: if a.no_gaze_strips {
+                Vec::new()
+            } else {
+                a.rollout_gaze_s.clone()
+            },
         };
         let n = eval::rollout_plan(&opts).len();
         eprintln!("evaluating {n} rollouts over {jobs} jobs -> {}", out_dir.display());

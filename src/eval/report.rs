@@ -4,8 +4,8 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use gril_sim::world::{render_map, Task, World};
-use image::{Rgb, RgbImage};
+use gril_sim::world::{MapCanvas, Task, World};
+use image::RgbImage;
 
 use super::stats::rate_stats;
 use super::{io_err, EvalError, EvalOptions, RolloutResult};
@@ -266,11 +266,7 @@ pub fn trajectory_figure(
     o: &EvalOptions,
     results: &[RolloutResult],
 ) -> RgbImage {
-    let mut img = render_map(world, task, MAP_PX);
-    let px = img.width();
-    let half = world.config.half_extent_m;
-    let m_per_px = 2.0 * half / px as f64;
-    let to_px = |n: f64, e: f64| ((e + half) / m_per_px, (half - n) / m_per_px);
+    let mut cv = MapCanvas::new(world, task, MAP_PX);
     for r in results
         .iter()
         .filter(|r| r.spec.task == task && r.spec.start == o.plot_start)
@@ -279,59 +275,25 @@ pub fn trajectory_figure(
         let pts: Vec<(f64, f64)> = r
             .trajectory
             .iter()
-            .map(|s| to_px(s.pos_ned[0], s.pos_ned[1]))
+            .map(|s| cv.to_px(s.pos_ned[0], s.pos_ned[1]))
             .collect();
         for w in pts.windows(2) {
-            draw_line(&mut img, w[0], w[1], 2.5, c);
+            cv.line(w[0].0, w[0].1, w[1].0, w[1].1, 2.5, c);
         }
-        if let Some(&p) = pts.last() {
-            draw_disc(&mut img, p, 4.0, c);
+        if let Some(&(x, y)) = pts.last() {
+            cv.disc(x, y, 4.0, c, None);
         }
     }
     if let Some(s) = world.eval_starts().get(o.plot_start) {
-        let (x, y) = to_px(s.north_m, s.east_m);
+        let (x, y) = cv.to_px(s.north_m, s.east_m);
+        // The start: a white ring.
         for k in 0..64 {
             let a = k as f64 / 64.0 * std::f64::consts::TAU;
-            put(
-                &mut img,
-                x + 9.0 * a.cos(),
-                y + 9.0 * a.sin(),
-                [255, 255, 255],
-            );
+            let (px, py) = (x + 9.0 * a.cos(), y + 9.0 * a.sin());
+            cv.line(px, py, px, py, 1.0, [255, 255, 255]);
         }
     }
-    img
-}
-
-fn put(img: &mut RgbImage, x: f64, y: f64, c: [u8; 3]) {
-    if x >= 0.0 && y >= 0.0 && (x as u32) < img.width() && (y as u32) < img.height() {
-        img.put_pixel(x as u32, y as u32, Rgb(c));
-    }
-}
-
-fn draw_disc(img: &mut RgbImage, (cx, cy): (f64, f64), rad: f64, c: [u8; 3]) {
-    let r = rad.ceil() as i64;
-    for dy in -r..=r {
-        for dx in -r..=r {
-            if ((dx * dx + dy * dy) as f64) <= rad * rad {
-                put(img, cx + dx as f64, cy + dy as f64, c);
-            }
-        }
-    }
-}
-
-fn draw_line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), w: f64, c: [u8; 3]) {
-    let len = (b.0 - a.0).hypot(b.1 - a.1);
-    let steps = (len * 2.0).ceil().max(1.0) as usize;
-    for k in 0..=steps {
-        let t = k as f64 / steps as f64;
-        draw_disc(
-            img,
-            (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t),
-            0.5 * w,
-            c,
-        );
-    }
+    cv.into_image()
 }
 
 /// `config.json`: the command, models with sha256, seeds and settings.

@@ -23,15 +23,27 @@ const DIGITS: [[u8; 5]; 10] = [
     [0b111, 0b101, 0b111, 0b001, 0b111],
 ];
 
-struct Canvas {
+/// A bird's-eye map ([`render_map`]) to draw on in world coordinates (trajectory figures).
+pub struct MapCanvas {
     img: RgbImage,
     half_m: f64,
     m_per_px: f64,
 }
 
-impl Canvas {
+impl MapCanvas {
+    /// [`render_map`]'s picture of `world` for `task`, `px` x `px`.
+    pub fn new(world: &World, task: Task, px: u32) -> MapCanvas {
+        let img = render_map(world, task, px);
+        let half_m = world.config.half_extent_m;
+        let m_per_px = 2.0 * half_m / img.width() as f64;
+        MapCanvas { img, half_m, m_per_px }
+    }
+    /// The picture.
+    pub fn into_image(self) -> RgbImage {
+        self.img
+    }
     /// (north, east) -> pixel (col, row) as floats.
-    fn to_px(&self, n: f64, e: f64) -> (f64, f64) {
+    pub fn to_px(&self, n: f64, e: f64) -> (f64, f64) {
         (
             (e + self.half_m) / self.m_per_px,
             (self.half_m - n) / self.m_per_px,
@@ -50,7 +62,8 @@ impl Canvas {
             }
         }
     }
-    fn disc(&mut self, cx: f64, cy: f64, rad: f64, rgb: [u8; 3], outline: Option<[u8; 3]>) {
+    /// A filled disc of radius `rad` px at pixel (cx, cy), with a 1.2 px `outline` if given.
+    pub fn disc(&mut self, cx: f64, cy: f64, rad: f64, rgb: [u8; 3], outline: Option<[u8; 3]>) {
         let r0 = (cy - rad - 1.0).floor() as i64;
         let r1 = (cy + rad + 1.0).ceil() as i64;
         let c0 = (cx - rad - 1.0).floor() as i64;
@@ -68,7 +81,8 @@ impl Canvas {
             }
         }
     }
-    fn line(&mut self, x0: f64, y0: f64, x1: f64, y1: f64, w: f64, rgb: [u8; 3]) {
+    /// A line `w` px wide between two pixel positions.
+    pub fn line(&mut self, x0: f64, y0: f64, x1: f64, y1: f64, w: f64, rgb: [u8; 3]) {
         let len = (x1 - x0).hypot(y1 - y0);
         let steps = (len * 2.0).ceil().max(1.0) as usize;
         for k in 0..=steps {
@@ -116,7 +130,7 @@ impl Canvas {
 pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
     let px = px.clamp(64, 8192);
     let half = world.config.half_extent_m;
-    let mut cv = Canvas {
+    let mut cv = MapCanvas {
         img: RgbImage::new(px, px),
         half_m: half,
         m_per_px: 2.0 * half / px as f64,

@@ -11,7 +11,7 @@ pub(crate) mod geom;
 mod map;
 pub(crate) mod terrain;
 
-pub use map::{render_map, EVAL_START_RGB, TRAIN_START_RGB};
+pub use map::{render_map, MapCanvas, EVAL_START_RGB, TRAIN_START_RGB};
 
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
