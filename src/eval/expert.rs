@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use gril_sim::episode::{Episode, EpisodeConfig};
-use gril_sim::expert::{fly_expert, ExpertPilot, ExpertSettings, FrameRecord};
+use gril_sim::expert::{fly_expert, DisturbanceConfig, ExpertPilot, ExpertSettings, FrameRecord};
 use gril_sim::render::{CameraConfig, Renderer};
 use gril_sim::server::{EpisodeReport, StartRef, Wind};
 use gril_sim::world::{Task, World};
@@ -39,7 +39,10 @@ pub fn fly_expert_episode(
     let start_ref = StartRef::Eval(start);
     let sp = start_ref.resolve(world)?;
     let camera = CameraConfig::default();
-    let settings = ExpertSettings::default().for_camera(&camera);
+    // The clean expert: the demonstrations' disturbances (recovery data) would only lower the
+    // ceiling this row stands for.
+    let mut settings = ExpertSettings::default().for_camera(&camera);
+    settings.disturbance = DisturbanceConfig::none();
     let renderer = Renderer::new(Arc::clone(world), camera);
     let route = Arc::new(ExpertPilot::route_map(world, &settings));
     let mut ep = Episode::new(

@@ -90,3 +90,18 @@ def test_graph_does_the_normalization(regenerated):
     got = ort_outputs(f"{rec['run_dir']}/gril_fp32.onnx", img)
     assert np.max(np.abs(got["action"] - ref["action"].numpy())) < 1e-4
     assert np.max(np.abs(got["gaze"] - ref["gaze"].numpy())) < 1e-4
+
+
+def test_regenerating_one_method_keeps_the_others_records(tmp_path):
+    from gril_train.pipeline import _kept_records, _merge_records
+    path = tmp_path / "models.json"
+    old = [{"method": m, "dataset": {"id": "d1"}} for m in METHODS]
+    path.write_text(json.dumps(old))
+    kept = _kept_records(path, ("bc",))
+    assert [r["method"] for r in kept] == [m for m in METHODS if m != "bc"]
+    merged = _merge_records(kept, [{"method": "bc", "dataset": {"id": "d2"}}])
+    assert [r["method"] for r in merged] == list(METHODS)
+    assert merged[list(METHODS).index("bc")]["dataset"]["id"] == "d2"
+    path.write_text("not json")
+    assert _kept_records(path, ("bc",)) == []
+    assert _kept_records(tmp_path / "missing.json", ("bc",)) == []

@@ -4,11 +4,20 @@
 //!
 //! Behaviour after the paper's human demonstrator:
 //! take off to a cruise height below the canopies; while the truck is not in view, search by
-//! yawing in sweeps with pauses (hesitation), turning the way the pilot believes the truck to be
-//! (usually right, sometimes wrong); if a full turn finds nothing (the truck is hidden), fly a few
-//! seconds toward where it should be and search again; once the truck is seen, approach it keeping
-//! it roughly centred, steer around trees and rocks by yawing toward a free gap and side-stepping
-//! when close, hold the height above terrain, and slow down in the final approach.
+//! yawing in sweeps with pauses (hesitation), turning the short way round to where the pilot knows
+//! the truck to be (`search_right_way_prob` can make the first turn wrong at times); if a full
+//! turn finds nothing (the truck is hidden), fly a few seconds toward where it should be and
+//! search again; once the truck is seen, approach it keeping it centred, steer around trees and
+//! rocks by yawing toward a free gap and side-stepping when close, hold the height above terrain,
+//! and slow down in the final approach.
+//!
+//! The defaults are chosen so that, as far as a scripted pilot can, the sticks are a function of
+//! what the camera shows, since that is all a learned policy can imitate: the yaw stick is
+//! proportional to the heading error with a 2-degree dead band and no hysteresis, there are no
+//! random over-corrections, and while the truck is in view the pilot steers at it and around what
+//! blocks the way ahead rather than along the planned route (`route_when_visible`). On the
+//! demonstrations this raised the share of the expert's yaw that the truck's image position
+//! explains (linear R^2, approach and final frames) from 0.08 to 0.28.
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -132,12 +141,18 @@ pub struct ExpertConfig {
     pub arrive_speed_mps: f64,
     /// Distance at which the final-approach slow-down starts, m (default 14).
     pub final_approach_m: f64,
-    /// Heading error that makes the pilot start a yaw correction, deg (default 7).
+    /// Heading error that makes the pilot start a yaw correction, deg (default 2). Equal to
+    /// `yaw_stop_deg` by default: no hysteresis, so the yaw stick is a function of what the image
+    /// shows (the heading error), not of the pilot's hidden state; a learned policy can only
+    /// imitate the former.
     pub yaw_start_deg: f64,
-    /// Heading error below which the pilot releases the yaw stick, deg (default 3).
+    /// Heading error below which the pilot releases the yaw stick, deg (default 2).
     pub yaw_stop_deg: f64,
-    /// Yaw stick per degree of heading error (default 1/55).
+    /// Yaw stick per degree of heading error beyond `yaw_stop_deg` (default 1/50).
     pub yaw_gain_per_deg: f64,
+    /// Smallest deliberate yaw stick (at `yaw_stop_deg`): just past the joystick's yaw dead-zone,
+    /// so the joystick reading grows continuously from 0 with the heading error (default 0.11).
+    pub yaw_min: f64,
     /// Largest yaw stick while approaching (default 0.7).
     pub yaw_max: f64,
     /// Search yaw stick range (a sweep draws its speed from it; default 0.45 to 0.7).
@@ -146,7 +161,9 @@ pub struct ExpertConfig {
     pub search_sweep_s: [f64; 2],
     /// Pause between sweeps, s (hesitation; default 0.3 to 0.9).
     pub search_pause_s: [f64; 2],
-    /// Probability that the first search turn goes the right way (default 0.8).
+    /// Probability that the first search turn goes the right way, the short way round to the
+    /// truck (default 1.0: the demonstrator knows the map, and a wrong first turn is a choice
+    /// the image cannot explain).
     pub search_right_way_prob: f64,
     /// After this much turning without a sighting, fly toward the remembered truck, deg (default 380).
     pub search_give_up_deg: f64,
@@ -157,8 +174,13 @@ pub struct ExpertConfig {
     pub hidden_facing_deg: f64,
     /// How long the truck is remembered after losing sight of it, s (default 2).
     pub memory_s: f64,
-    /// Look-ahead distance for choosing a free direction, m (default 14).
+    /// Look-ahead distance for choosing a free direction, m (default 8).
     pub lookahead_m: f64,
+    /// Whether the route through the forest (privileged, planned on the map) also steers while
+    /// the truck is in view. Default false: in view, the pilot steers at the truck and around
+    /// what blocks the way ahead (the look-ahead fan), which is what the image shows; the route
+    /// is followed only while the truck is hidden (explore) or no direction near it is free.
+    pub route_when_visible: bool,
     /// Clearance the pilot wants from an obstacle's surface when passing, m (default 1.2).
     pub pass_margin_m: f64,
     /// Side-step: an obstacle this close ahead (surface, m) and near the flight line triggers roll.
@@ -187,7 +209,9 @@ pub struct ExpertConfig {
     pub reflex_inflate_m: f64,
     /// Reflex braking: stick per m/s of velocity opposed (default 0.35).
     pub reflex_gain: f64,
-    /// Rate of occasional over-corrections (a yaw nudge that is then corrected), per second.
+    /// Rate of occasional over-corrections (a yaw nudge that is then corrected), per second
+    /// (default 0: such nudges are label noise that no image explains; recovery data comes from
+    /// the demonstrations' disturbances instead, see `DisturbanceConfig`).
     pub correction_rate_hz: f64,
 }
 
@@ -201,19 +225,21 @@ impl Default for ExpertConfig {
             cruise_speed_mps: 4.0,
             arrive_speed_mps: 1.5,
             final_approach_m: 14.0,
-            yaw_start_deg: 7.0,
-            yaw_stop_deg: 3.0,
-            yaw_gain_per_deg: 1.0 / 55.0,
+            yaw_start_deg: 2.0,
+            yaw_stop_deg: 2.0,
+            yaw_gain_per_deg: 1.0 / 50.0,
+            yaw_min: 0.11,
             yaw_max: 0.7,
             search_yaw: [0.45, 0.7],
             search_sweep_s: [0.9, 2.4],
             search_pause_s: [0.3, 0.9],
-            search_right_way_prob: 0.8,
+            search_right_way_prob: 1.0,
             search_give_up_deg: 380.0,
             explore_s: 8.0,
             hidden_facing_deg: 20.0,
             memory_s: 2.0,
-            lookahead_m: 14.0,
+            lookahead_m: 8.0,
+            route_when_visible: false,
             pass_margin_m: 1.2,
             sidestep_ahead_m: 4.0,
             sidestep_roll: 0.35,
@@ -228,7 +254,7 @@ impl Default for ExpertConfig {
             reflex_decel_mps2: 2.5,
             reflex_inflate_m: 0.55,
             reflex_gain: 0.35,
-            correction_rate_hz: 0.08,
+            correction_rate_hz: 0.0,
         }
     }
 }
@@ -352,8 +378,9 @@ impl Brain {
         u.clamp(-0.6, self.cfg.pitch_max)
     }
 
-    /// Yaw stick for a heading error, with the pilot's start/stop hysteresis: small errors are left
-    /// alone (exact zero), which is why most demonstration steps have zero yaw.
+    /// Yaw stick for a heading error: errors inside the dead band are left alone (exact zero),
+    /// larger ones get `yaw_min` plus a proportional part, up to `yaw_max`. With
+    /// `yaw_start_deg > yaw_stop_deg` the pilot also has start/stop hysteresis.
     pub fn heading_yaw(&mut self, err_rad: f64) -> f64 {
         let e = err_rad.to_degrees();
         if self.yaw_active {
@@ -366,8 +393,12 @@ impl Brain {
         if !self.yaw_active {
             return 0.0;
         }
-        // A deliberate stick deflection: at least clear of the joystick dead-zone.
-        let mag = (e.abs() * self.cfg.yaw_gain_per_deg).clamp(0.16, self.cfg.yaw_max);
+        // A deliberate stick deflection: at least clear of the joystick dead-zone, then
+        // proportional, so the reading after the dead-zone starts near 0 at the band's edge.
+        let over = (e.abs() - self.cfg.yaw_stop_deg).max(0.0);
+        let mag = (self.cfg.yaw_min + over * self.cfg.yaw_gain_per_deg)
+            .min(self.cfg.yaw_max)
+            .max(0.0);
         mag * e.signum()
     }
 
@@ -406,6 +437,15 @@ impl Brain {
         } else {
             best.1
         }
+    }
+
+    /// Whether some fan direction within 60 degrees of `goal_rel_rad` is clear for the look-ahead
+    /// distance (so steering around what blocks the goal needs no map).
+    fn free_near(&self, p: &Perception, goal_rel_rad: f64) -> bool {
+        let need = self.cfg.lookahead_m.min((p.truck_dist_m - 3.0).max(3.0));
+        p.fan
+            .iter()
+            .any(|r| (r.rel_rad - goal_rel_rad).abs() <= 60f64.to_radians() && r.clear_m >= need)
     }
 
     /// Side-step roll away from an obstacle close ahead and near the flight line (0 if none).
@@ -586,7 +626,11 @@ impl Brain {
                 // Straight at the truck while that way is open; otherwise along the gaps.
                 let need = self.cfg.lookahead_m.min((p.truck_dist_m - 3.0).max(3.0));
                 let open = clearance_at(&p.fan, truck_goal).is_some_and(|c| c >= need);
+                let in_view = remembered.is_some() && self.phase != Phase::Explore;
                 let goal = if open {
+                    truck_goal
+                } else if in_view && !self.cfg.route_when_visible && self.free_near(p, truck_goal)
+                {
                     truck_goal
                 } else {
                     p.route_bearing_rel_rad.unwrap_or(truck_goal)
@@ -837,15 +881,36 @@ mod tests {
     }
 
     #[test]
-    fn heading_hysteresis_gives_exact_zero_yaw_for_small_errors() {
+    fn heading_yaw_is_a_function_of_the_error_with_a_small_dead_band() {
         let mut b = Brain::new(ExpertConfig::default());
+        assert_eq!(b.heading_yaw(1.5f64.to_radians()), 0.0, "inside the dead band");
+        let y20 = b.heading_yaw(20f64.to_radians());
+        assert!(y20 > 0.4 && y20 < 0.55, "{y20}");
+        // No hidden state: the same error gives the same stick, whatever came before.
+        let y5 = b.heading_yaw(5f64.to_radians());
+        let mut fresh = Brain::new(ExpertConfig::default());
+        assert_eq!(fresh.heading_yaw(5f64.to_radians()), y5);
+        assert!(y5 > 0.11 && y5 < y20);
+        // Just past the band the stick sits just past the joystick dead-zone (0.10), so the
+        // reading after the dead-zone is continuous in the error.
+        let edge = b.heading_yaw(2.01f64.to_radians());
+        assert!(edge > 0.10 && edge < 0.115, "{edge}");
+        assert!(b.heading_yaw(-30f64.to_radians()) < -0.6);
+        assert_eq!(b.heading_yaw(-90f64.to_radians()), -0.7, "capped at yaw_max");
+    }
+
+    #[test]
+    fn heading_hysteresis_when_configured() {
+        let mut b = Brain::new(ExpertConfig {
+            yaw_start_deg: 7.0,
+            yaw_stop_deg: 3.0,
+            ..Default::default()
+        });
         assert_eq!(b.heading_yaw(5f64.to_radians()), 0.0);
-        let y = b.heading_yaw(20f64.to_radians());
-        assert!(y > 0.3, "{y}");
+        assert!(b.heading_yaw(20f64.to_radians()) > 0.3);
         // Once correcting, keep going until nearly aligned.
         assert!(b.heading_yaw(5f64.to_radians()) > 0.0);
         assert_eq!(b.heading_yaw(2f64.to_radians()), 0.0);
-        assert!(b.heading_yaw(-30f64.to_radians()) < -0.4);
     }
 
     #[test]

@@ -20,6 +20,8 @@ pub mod sticks;
 
 pub use brain::{Brain, Decision, ExpertConfig, Perception, Phase};
 pub use gaze::{GazeConfig, GazeModel, GazePattern, GazeSample, GazeScene};
-pub use pilot::{ExpertPilot, ExpertSettings, ExpertTick, VehicleView, CAMERA_HZ};
+pub use pilot::{
+    Disturbance, DisturbanceConfig, ExpertPilot, ExpertSettings, ExpertTick, VehicleView, CAMERA_HZ,
+};
 pub use run::{fly_expert, ExpertRun, FrameRecord};
 pub use sticks::{Hand, HandConfig, MappingConfig, SetpointMapper, Sticks};

@@ -3,7 +3,7 @@
 
 use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage, COMMAND_LONG_DATA};
 use nalgebra::{UnitQuaternion, Vector3};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -42,6 +42,109 @@ pub struct ExpertSettings {
     pub perception: PerceptionConfig,
     /// Route through the forest.
     pub route: RouteConfig,
+    /// Disturbances of the executed command (recovery data); the logged sticks stay the expert's.
+    #[serde(default)]
+    pub disturbance: DisturbanceConfig,
+}
+
+/// Disturbances injected into the *executed* command of a demonstration, never into its label.
+///
+/// A demonstrator that never errs shows a learner only the states on its own path, and a learned
+/// policy that drifts off that path has seen nothing that brings it back (the compounding-error
+/// problem of behaviour cloning; DART, Laskey et al. 2017). So, now and then, a burst of yaw (and a
+/// little roll) stick is added to what the flight stack receives, as a gust or a slip of the thumb
+/// would: the vehicle swings off its heading, and the frames that follow record how the expert
+/// brings it back. The logged sticks are the expert's own (what it meant to do), not the sum.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DisturbanceConfig {
+    /// Mean rate of bursts, per second of flight after `start_after_s` (default 0.12; 0 = none).
+    pub rate_hz: f64,
+    /// Burst duration range, s (default 0.5 to 1.2).
+    pub duration_s: [f64; 2],
+    /// Yaw stick added during a burst, magnitude range, random sign (default 0.25 to 0.55).
+    pub yaw: [f64; 2],
+    /// Roll stick added during a burst, magnitude range, random sign (default 0 to 0.2).
+    pub roll: [f64; 2],
+    /// No bursts before this time of the episode, s (take-off; default 4).
+    pub start_after_s: f64,
+}
+
+impl Default for DisturbanceConfig {
+    fn default() -> Self {
+        DisturbanceConfig {
+            rate_hz: 0.12,
+            duration_s: [0.5, 1.2],
+            yaw: [0.25, 0.55],
+            roll: [0.0, 0.2],
+            start_after_s: 4.0,
+        }
+    }
+}
+
+impl DisturbanceConfig {
+    /// No disturbances (the clean expert, e.g. the evaluation's ceiling row).
+    pub fn none() -> Self {
+        DisturbanceConfig {
+            rate_hz: 0.0,
+            ..Default::default()
+        }
+    }
+}
+
+/// The burst generator: a Poisson process of bursts, each a constant stick offset.
+#[derive(Clone, Debug)]
+pub struct Disturbance {
+    cfg: DisturbanceConfig,
+    rng: ChaCha8Rng,
+    /// (end time, offset) of the burst in progress.
+    active: Option<(f64, Sticks)>,
+}
+
+impl Disturbance {
+    /// A generator with its own random stream (so the expert's other choices do not depend on it).
+    pub fn new(cfg: DisturbanceConfig, seed: u64) -> Self {
+        Disturbance {
+            cfg,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            active: None,
+        }
+    }
+
+    /// The offset to add to the executed sticks at `t_s`, given `dt_s` since the last tick.
+    pub fn offset(&mut self, t_s: f64, dt_s: f64) -> Sticks {
+        if let Some((until, off)) = self.active {
+            if t_s < until {
+                return off;
+            }
+            self.active = None;
+        }
+        let rate = self.cfg.rate_hz.max(0.0);
+        if rate == 0.0 || t_s < self.cfg.start_after_s || !(dt_s > 0.0) {
+            return Sticks::default();
+        }
+        if self.rng.random::<f64>() >= 1.0 - (-rate * dt_s).exp() {
+            return Sticks::default();
+        }
+        let draw = |rng: &mut ChaCha8Rng, r: [f64; 2]| {
+            let (lo, hi) = (r[0].min(r[1]), r[0].max(r[1]));
+            let m = lo + (hi - lo) * rng.random::<f64>();
+            if rng.random::<bool>() {
+                m
+            } else {
+                -m
+            }
+        };
+        let d = self.cfg.duration_s;
+        let dur = d[0].min(d[1]) + (d[0] - d[1]).abs() * self.rng.random::<f64>();
+        let off = Sticks {
+            yaw_rate: draw(&mut self.rng, self.cfg.yaw),
+            roll: draw(&mut self.rng, self.cfg.roll),
+            ..Default::default()
+        };
+        self.active = Some((t_s + dur, off));
+        off
+    }
 }
 
 impl ExpertSettings {
@@ -78,8 +181,10 @@ pub struct VehicleView {
 pub struct ExpertTick {
     /// The stick command applied at this frame (after the hand).
     pub sticks: Sticks,
-    /// The setpoint those sticks map to.
+    /// The setpoint sent to the flight stack: what the sticks plus any disturbance map to.
     pub setpoint: AttitudeSetpoint,
+    /// The disturbance added to the sticks for this tick's setpoint (zero when none).
+    pub disturbance: Sticks,
     /// The decision (intent, phase).
     pub decision: Decision,
     /// The gaze sample for this frame.
@@ -101,6 +206,7 @@ pub struct ExpertPilot {
     route_map: Option<Arc<RouteMap>>,
     route: Option<Vec<(f64, f64)>>,
     next_plan_s: f64,
+    disturbance: Disturbance,
 }
 
 impl ExpertPilot {
@@ -116,6 +222,7 @@ impl ExpertPilot {
                 seed.wrapping_add(0x9e37_79b9_7f4a_7c15),
             ),
             rng: ChaCha8Rng::seed_from_u64(seed),
+            disturbance: Disturbance::new(settings.disturbance, seed ^ 0xd157_0b0a_5eed_0001),
             settings,
             last_t_s: None,
             route_map: None,
@@ -202,7 +309,18 @@ impl ExpertPilot {
         let sticks = self.hand.step(decision.intent, &mut self.rng);
         let dt = self.last_t_s.map(|t0| t_s - t0).unwrap_or(0.0);
         self.last_t_s = Some(t_s);
-        let setpoint = self.mapper.map(sticks, percept.perception.yaw_rad, dt);
+        let disturbance = if decision.phase == super::brain::Phase::Takeoff {
+            Sticks::default()
+        } else {
+            self.disturbance.offset(t_s, dt)
+        };
+        let executed = Sticks {
+            roll: sticks.roll + disturbance.roll,
+            pitch: sticks.pitch + disturbance.pitch,
+            yaw_rate: sticks.yaw_rate + disturbance.yaw_rate,
+            throttle: sticks.throttle + disturbance.throttle,
+        };
+        let setpoint = self.mapper.map(executed, percept.perception.yaw_rad, dt);
         let gaze = self.gaze.sample(&gaze_scene(
             &percept,
             decision.upcoming_yaw,
@@ -211,9 +329,60 @@ impl ExpertPilot {
         ExpertTick {
             sticks,
             setpoint,
+            disturbance,
             decision,
             gaze,
             percept,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn disturbance_bursts_are_bounded_and_at_about_the_configured_rate() {
+        let cfg = DisturbanceConfig::default();
+        let mut d = Disturbance::new(cfg, 3);
+        let dt = 1.0 / CAMERA_HZ;
+        let (mut bursts, mut on, mut prev) = (0usize, 0usize, Sticks::default());
+        let n = (2000.0 * CAMERA_HZ) as usize;
+        for k in 0..n {
+            let t = k as f64 * dt;
+            let o = d.offset(t, dt);
+            if t < cfg.start_after_s {
+                assert_eq!(o, Sticks::default(), "none during take-off");
+            }
+            if o != Sticks::default() {
+                on += 1;
+                assert!(o.yaw_rate.abs() >= cfg.yaw[0] && o.yaw_rate.abs() <= cfg.yaw[1]);
+                assert!(o.roll.abs() <= cfg.roll[1]);
+                assert_eq!((o.pitch, o.throttle), (0.0, 0.0));
+                if o != prev {
+                    bursts += 1;
+                }
+            }
+            prev = o;
+        }
+        // 0.12 bursts/s over ~2000 s, each burst 0.85 s on average (and no new burst while one
+        // runs): about 240 bursts, about 10 % of the time.
+        assert!((170..=310).contains(&bursts), "{bursts}");
+        let frac = on as f64 / n as f64;
+        assert!(frac > 0.06 && frac < 0.14, "{frac}");
+    }
+
+    #[test]
+    fn no_disturbance_when_off_and_same_stream_for_same_seed() {
+        let mut d = Disturbance::new(DisturbanceConfig::none(), 1);
+        for k in 0..5000 {
+            assert_eq!(d.offset(k as f64 / 15.0, 1.0 / 15.0), Sticks::default());
+        }
+        let mut a = Disturbance::new(DisturbanceConfig::default(), 9);
+        let mut b = Disturbance::new(DisturbanceConfig::default(), 9);
+        for k in 0..3000 {
+            let t = k as f64 / 15.0;
+            assert_eq!(a.offset(t, 1.0 / 15.0), b.offset(t, 1.0 / 15.0));
         }
     }
 }

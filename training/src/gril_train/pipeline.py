@@ -157,9 +157,35 @@ def regenerate(data_dir: str | Path, cfg: Config, models_dir: str | Path, runs_d
     models_dir.mkdir(parents=True, exist_ok=True)
     p = prepare_data(data_dir, cfg)
     stamp = time.strftime("%Y%m%d_%H%M%S")
+    kept = _kept_records(models_dir / "models.json", methods)
     records = []
     for m in methods:
         records.append(build_method(m, p, cfg, runs_dir, models_dir, run_name=f"{m}_{stamp}"))
-        (models_dir / "models.json").write_text(json.dumps(records, indent=2))
-    write_models_md(records, models_dir / "MODELS.md", cfg)
+        merged = _merge_records(kept, records)
+        (models_dir / "models.json").write_text(json.dumps(merged, indent=2))
+    merged = _merge_records(kept, records)
+    ids = {r["dataset"].get("id") for r in merged}
+    if len(ids) > 1:
+        log.warning("models/ now holds models trained on different datasets (%s): regenerate every "
+                    "method from one dataset before shipping", ", ".join(sorted(str(i) for i in ids)))
+    write_models_md(merged, models_dir / "MODELS.md", cfg)
     return records
+
+
+def _kept_records(path: Path, retrained: tuple[str, ...]) -> list[dict]:
+    """The records in an existing models.json of methods not being retrained (so regenerating one
+    method keeps the others' entries in models.json and MODELS.md)."""
+    if not path.exists():
+        return []
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        log.warning("ignoring unreadable %s: %s", path, e)
+        return []
+    return [r for r in old if isinstance(r, dict) and r.get("method") not in retrained]
+
+
+def _merge_records(kept: list[dict], new: list[dict]) -> list[dict]:
+    """kept + new, in the canonical method order."""
+    order = {m: i for i, m in enumerate(METHODS)}
+    return sorted(kept + new, key=lambda r: order.get(r.get("method"), len(order)))
