@@ -419,7 +419,7 @@ impl Brain {
         if p.fan.is_empty() {
             return goal_rel_rad;
         }
-        let need = self.cfg.lookahead_m.min((p.truck_dist_m - 3.0).max(3.0));
+        let need = self.need_clear_m(p);
         let mut best = (f64::INFINITY, goal_rel_rad);
         for r in &p.fan {
             let block = ((need - r.clear_m) / need).max(0.0);
@@ -439,10 +439,15 @@ impl Brain {
         }
     }
 
+    /// Clearance a direction needs to count as free: the look-ahead distance, shorter near the truck.
+    fn need_clear_m(&self, p: &Perception) -> f64 {
+        self.cfg.lookahead_m.min((p.truck_dist_m - 3.0).max(3.0))
+    }
+
     /// Whether some fan direction within 60 degrees of `goal_rel_rad` is clear for the look-ahead
     /// distance (so steering around what blocks the goal needs no map).
     fn free_near(&self, p: &Perception, goal_rel_rad: f64) -> bool {
-        let need = self.cfg.lookahead_m.min((p.truck_dist_m - 3.0).max(3.0));
+        let need = self.need_clear_m(p);
         p.fan
             .iter()
             .any(|r| (r.rel_rad - goal_rel_rad).abs() <= 60f64.to_radians() && r.clear_m >= need)
@@ -624,7 +629,7 @@ impl Brain {
                     (_, None) => p.truck_bearing_rel_rad,
                 };
                 // Straight at the truck while that way is open; otherwise along the gaps.
-                let need = self.cfg.lookahead_m.min((p.truck_dist_m - 3.0).max(3.0));
+                let need = self.need_clear_m(p);
                 let open = clearance_at(&p.fan, truck_goal).is_some_and(|c| c >= need);
                 let in_view = remembered.is_some() && self.phase != Phase::Explore;
                 let goal = if open {

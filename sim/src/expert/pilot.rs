@@ -314,13 +314,7 @@ impl ExpertPilot {
         } else {
             self.disturbance.offset(t_s, dt)
         };
-        let executed = Sticks {
-            roll: sticks.roll + disturbance.roll,
-            pitch: sticks.pitch + disturbance.pitch,
-            yaw_rate: sticks.yaw_rate + disturbance.yaw_rate,
-            throttle: sticks.throttle + disturbance.throttle,
-        };
-        let setpoint = self.mapper.map(executed, percept.perception.yaw_rad, dt);
+        let setpoint = self.mapper.map(sticks + disturbance, percept.perception.yaw_rad, dt);
         let gaze = self.gaze.sample(&gaze_scene(
             &percept,
             decision.upcoming_yaw,

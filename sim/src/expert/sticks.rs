@@ -24,6 +24,20 @@ pub struct Sticks {
     pub throttle: f64,
 }
 
+impl std::ops::Add for Sticks {
+    type Output = Sticks;
+
+    /// Axis by axis (no clamping; [`SetpointMapper::map`] clamps).
+    fn add(self, o: Sticks) -> Sticks {
+        Sticks {
+            roll: self.roll + o.roll,
+            pitch: self.pitch + o.pitch,
+            yaw_rate: self.yaw_rate + o.yaw_rate,
+            throttle: self.throttle + o.throttle,
+        }
+    }
+}
+
 impl Sticks {
     /// The axes as an array in contract order (roll, pitch, yaw_rate, throttle).
     pub fn to_array(self) -> [f64; 4] {
