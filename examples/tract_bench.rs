@@ -13,7 +13,8 @@
 //! `--reference FLOAT.onnx` compares every mode's outputs with that (float) model's on the
 //! same frames (`max_abs_diff_vs_ref`, and `ref_std`, the spread of the reference outputs);
 //! without it the first mode is the reference.
-//! `--profile` prints the time per op kind (and the 12 slowest nodes) over the timed runs.
+//! `--profile` prints the time per op kind (and the 12 slowest nodes, `TRACT_BENCH_TOP=N` for N)
+//! over the timed runs.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -259,15 +260,17 @@ fn main() -> Result<()> {
             }
             let mut nodes: Vec<_> = prof.iter().collect();
             nodes.sort_by(|a, b| b.1.partial_cmp(a.1).unwrap_or(std::cmp::Ordering::Equal));
-            for (id, t) in nodes.iter().take(12) {
+            let top = std::env::var("TRACT_BENCH_TOP").ok().and_then(|v| v.parse().ok()).unwrap_or(12);
+            for (id, t) in nodes.iter().take(top) {
                 let n = model.node(**id);
                 let f = model.outlet_fact(OutletId::new(n.id, 0))?;
                 eprintln!(
-                    "  {:>7.3} ms  {} {} -> {:?}",
+                    "  {:>7.3} ms  {} {} -> {:?} {}",
                     **t * 1e3 / a.runs as f64,
                     n.op.name(),
                     n.name,
-                    f.shape
+                    f.shape,
+                    n.op.info().map(|i| i.join(" ")).unwrap_or_default()
                 );
             }
         }

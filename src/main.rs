@@ -491,6 +491,10 @@ mod sitl {
         /// Pilot configuration file.
         #[arg(long, default_value = "config/sitl.toml")]
         pub config: PathBuf,
+        /// Diagnostic: start each rollout facing the truck instead of at the start's seeded
+        /// heading (measures the approach without the search; not Table 1).
+        #[arg(long)]
+        pub face_truck: bool,
     }
 
     pub fn cmd_eval(a: EvalArgs) -> Result<()> {
@@ -548,6 +552,7 @@ mod sitl {
             } else {
                 a.rollout_gaze_s.clone()
             },
+            face_truck: a.face_truck,
         };
         let n = eval::rollout_plan(&opts).len();
         eprintln!("evaluating {n} rollouts over {jobs} jobs -> {}", out_dir.display());

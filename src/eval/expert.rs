@@ -25,12 +25,14 @@ pub fn expert_seed(world_seed: u64, task: Task, start: usize, rollout: usize) ->
     super::mix(&[world_seed, task as u64, start as u64, rollout as u64, 0xE1])
 }
 
-/// Flies the expert from eval start `start` at its fixed heading, in `wind`; returns the same
+/// Flies the expert from eval start `start` at `heading_rad`, in `wind`; returns the same
 /// episode report a served rollout gets (flight time counted from the first command).
+#[allow(clippy::too_many_arguments)]
 pub fn fly_expert_episode(
     world: &Arc<World>,
     task: Task,
     start: usize,
+    heading_rad: f64,
     seed: u64,
     wind: Option<Wind>,
     max_time_s: f64,
@@ -49,7 +51,7 @@ pub fn fly_expert_episode(
         Arc::clone(world),
         task,
         &sp,
-        sp.heading_rad,
+        heading_rad,
         EpisodeConfig {
             max_time_s,
             ..EpisodeConfig::default()
@@ -82,14 +84,15 @@ pub struct StripFrame {
 pub fn strip_frames(world: &Arc<World>, start: usize, world_seed: u64, n: usize) -> Result<Vec<StripFrame>, EvalError> {
     // First flight: how long it lasts (the expert is deterministic for a seed).
     let seed = expert_seed(world_seed, Task::Stationary, start, 0);
+    let heading_rad = StartRef::Eval(start).resolve(world)?.heading_rad;
     let mut frames = 0usize;
-    fly_expert_episode(world, Task::Stationary, start, seed, None, 60.0, |_, _| frames += 1)?;
+    fly_expert_episode(world, Task::Stationary, start, heading_rad, seed, None, 60.0, |_, _| frames += 1)?;
     let first = frames / 8; // skip most of the take-off
     let pick: Vec<usize> = (0..n)
         .map(|i| first + (frames.saturating_sub(1 + first)) * i / n.saturating_sub(1).max(1))
         .collect();
     let mut out = Vec::new();
-    fly_expert_episode(world, Task::Stationary, start, seed, None, 60.0, |rec, renderer| {
+    fly_expert_episode(world, Task::Stationary, start, heading_rad, seed, None, 60.0, |rec, renderer| {
         if pick.contains(&rec.index) && out.len() < n {
             let s = rec.state;
             let img = renderer.render_image(&s.pos_ned, &s.att, Task::Stationary, rec.t_s);

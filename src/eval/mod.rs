@@ -253,6 +253,26 @@ pub struct EvalOptions {
     /// at these times after take-off command, s, and draw the predicted gaze on them
     /// (`gaze_rollouts/`). Empty: none.
     pub rollout_gaze_times_s: Vec<f64>,
+    /// Diagnostic: start every rollout facing the truck (its position at t = 0) instead of at
+    /// the start's seeded heading, so the search phase is skipped and only the approach is
+    /// measured. Off for Table 1.
+    pub face_truck: bool,
+}
+
+/// Initial heading of the rollouts of `start` (rad, 0 = north, clockwise): the start's seeded
+/// heading, or with `face_truck` the bearing from the start to the truck at t = 0.
+pub fn start_heading_rad(world: &World, task: Task, start: usize, face_truck: bool) -> Result<f64, EvalError> {
+    let sp = StartRef::Eval(start).resolve(world)?;
+    if !face_truck {
+        return Ok(sp.heading_rad);
+    }
+    let c = world.truck_pose(task, 0.0).center_ned;
+    Ok(bearing_rad(sp.north_m, sp.east_m, c.x, c.y))
+}
+
+/// Bearing from (north, east) `a` to `b`, rad in [0, 2 pi), 0 = north, clockwise from above.
+pub fn bearing_rad(a_north_m: f64, a_east_m: f64, b_north_m: f64, b_east_m: f64) -> f64 {
+    (b_east_m - a_east_m).atan2(b_north_m - a_north_m).rem_euclid(std::f64::consts::TAU)
 }
 
 /// A 64-bit mix of `parts` (splitmix64 over the sequence): seeds derived from rollout ids.
@@ -366,7 +386,7 @@ pub fn fly_rollout(
         return fly_expert_rollout(world, o, spec, wind);
     }
     let start = StartRef::Eval(spec.start);
-    let heading = start.resolve(world)?.heading_rad;
+    let heading = start_heading_rad(world, spec.task, spec.start, o.face_truck)?;
     let mut serve = ServeOptions {
         task: spec.task,
         start,
@@ -476,6 +496,7 @@ fn fly_expert_rollout(
         world,
         spec.task,
         spec.start,
+        start_heading_rad(world, spec.task, spec.start, o.face_truck)?,
         seed,
         wind,
         o.max_time_s,
@@ -587,4 +608,19 @@ pub fn run_eval(
     }
     report::write_report(&world, o, &out, &strips)?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::bearing_rad;
+    use std::f64::consts::{FRAC_PI_2, PI};
+
+    #[test]
+    fn bearing_is_clockwise_from_north() {
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(bearing_rad(0.0, 0.0, 10.0, 0.0), 0.0));
+        assert!(close(bearing_rad(0.0, 0.0, 0.0, 10.0), FRAC_PI_2));
+        assert!(close(bearing_rad(5.0, 5.0, -5.0, 5.0), PI));
+        assert!(close(bearing_rad(0.0, 0.0, 0.0, -3.0), 3.0 * FRAC_PI_2));
+    }
 }

@@ -318,6 +318,7 @@ pub fn config_json(o: &EvalOptions, world: &World) -> serde_json::Value {
         "max_time_s": o.max_time_s,
         "plot_start": o.plot_start,
         "wind_max_mps": o.wind_max_mps,
+        "face_truck": o.face_truck,
         "wind": "per rollout: steady wind, speed uniform in [0, wind_max_mps], direction uniform; seeded by (world seed, task, start, rollout), the same for every model",
         "lockstep": true,
         "determinism": "lockstep SITL: fixed world seed, start and heading; rollouts of a start differ by their seeded wind, and by wall-clock leaks (pre-arm real-time steps, lockstep guard trips, counted in results.csv)",

@@ -1,4 +1,5 @@
-//! int8 depthwise convolution for channel-first (CHW / NCHW with N = 1) tensors.
+//! int8 depthwise convolution, channel-first (CHW / NCHW with N = 1) or channel-last (HWC /
+//! NHWC with N = 1) tensors.
 //!
 //! tract 0.23 runs a quantized depthwise conv as im2col plus one tiny matmul per channel (~70x
 //! slower than its f32 depthwise kernel at 224x224), and leaving it in f32 costs a dequantize of
@@ -6,16 +7,29 @@
 //! This op takes the u8/i8 input as is and writes the requantized u8/i8 output in one pass:
 //! `y = sat(round_half_even(acc * sx * sk[c] / sy) + zy)`, `acc = bias[c] + sum k * (x - zx)`,
 //! the arithmetic of ONNX QLinearConv (and onnxruntime's QDQ kernels).
+//!
+//! The arithmetic runs channel-last whatever the tensor layout: the input is copied once into a
+//! zero-padded `[H + pad, W + pad, C]` plane of `x - zx` (i16), and each output pixel is
+//! `bias + sum over taps of w[tap][..] * plane[pixel + tap][..]`, a multiply-add over the C
+//! contiguous channels that the compiler vectorizes (AVX-512 or AVX2 builds of the same loop,
+//! picked at run time). A per-channel loop over the plane (the earlier design) spends most of
+//! its time on loop overhead in MobileNet's late layers, whose planes are 3x3 to 12x12 but
+//! have hundreds of channels. Scratch buffers are per thread and reused, so the op allocates
+//! nothing per frame but its output tensor (as every tract op does).
+
+use std::cell::RefCell;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
-/// Quantized depthwise conv (group = channels, channel multiplier 1), CHW layout.
+/// Quantized depthwise conv (group = channels, channel multiplier 1), batch of one.
 #[derive(Debug, Clone, PartialEq)]
-pub struct QDepthWiseChw {
-    /// Input shape: [C, H, W] or [1, C, H, W].
+pub struct QDepthWise {
+    /// Channel-last tensors ([H, W, C] / [1, H, W, C]) instead of channel-first.
+    pub channels_last: bool,
+    /// Input shape: [C, H, W] or [1, C, H, W] (channel-first), [H, W, C] or [1, H, W, C].
     pub input_shape: TVec<usize>,
-    /// Output shape (same rank as the input).
+    /// Output shape (same rank and layout as the input).
     pub output_shape: TVec<usize>,
     /// Kernel height and width.
     pub kernel_hw: (usize, usize),
@@ -37,137 +51,288 @@ pub struct QDepthWiseChw {
     pub y_dt: DatumType,
 }
 
-impl Eq for QDepthWiseChw {}
+impl Eq for QDepthWise {}
 
-impl QDepthWiseChw {
-    fn channels(&self) -> usize {
-        self.input_shape[self.input_shape.len() - 3]
+/// Per-thread scratch: the padded plane, the weights by tap, one pixel's accumulators.
+#[derive(Default)]
+struct Scratch {
+    plane: Vec<i16>,
+    taps: Vec<i16>,
+    acc: Vec<i32>,
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+    /// Tests: run the portable arithmetic on this thread even where AVX-512 is available.
+    static FORCE_PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with the portable (non-SIMD) depthwise arithmetic on this thread (tests compare
+/// both paths).
+#[cfg(test)]
+pub(crate) fn with_portable<R>(f: impl FnOnce() -> R) -> R {
+    FORCE_PORTABLE.with(|p| p.set(true));
+    let r = f();
+    FORCE_PORTABLE.with(|p| p.set(false));
+    r
+}
+
+/// Round half to even with the 1.5 * 2^23 trick (exact for |v| < 2^22; the saturated range is
+/// far inside it): vectorizes, unlike `f32::round_ties_even`.
+#[inline(always)]
+fn round_even(v: f32) -> i32 {
+    const MAGIC: f32 = 12_582_912.0;
+    let v = v.clamp(-4_000_000.0, 4_000_000.0);
+    ((v + MAGIC) - MAGIC) as i32
+}
+
+impl QDepthWise {
+    /// Channels.
+    pub fn channels(&self) -> usize {
+        if self.channels_last {
+            self.input_shape[self.input_shape.len() - 1]
+        } else {
+            self.input_shape[self.input_shape.len() - 3]
+        }
     }
 
-    fn hw(shape: &[usize]) -> (usize, usize) {
-        (shape[shape.len() - 2], shape[shape.len() - 1])
+    fn hw(&self, shape: &[usize]) -> (usize, usize) {
+        let r = shape.len();
+        if self.channels_last {
+            (shape[r - 3], shape[r - 2])
+        } else {
+            (shape[r - 2], shape[r - 1])
+        }
     }
 
-    /// The whole op for one input/output type pair; `sat` saturates and casts an i32.
+    /// Fills `s.plane` (padded, channel-last `x - zx`) and `s.taps` (weights by tap).
     #[inline(always)]
-    fn run<X: Copy + Into<i32>, Y: Copy>(&self, x: &[X], out: &mut [Y], sat: impl Fn(i32) -> Y) {
+    fn fill<X: Copy + Into<i32>>(&self, x: &[X], s: &mut Scratch) -> Geometry {
+        let g = self.geometry();
+        let Geometry { c_n, h, w, pt, pl, pw, rows, .. } = g;
+        let zx = self.x_zero_point;
+        s.plane.clear();
+        s.plane.resize(rows * pw * c_n, 0);
+        if self.channels_last {
+            for y in 0..h {
+                let src = &x[y * w * c_n..(y + 1) * w * c_n];
+                let base = ((y + pt) * pw + pl) * c_n;
+                for (d, v) in s.plane[base..base + w * c_n].iter_mut().zip(src) {
+                    *d = ((*v).into() - zx) as i16;
+                }
+            }
+        } else {
+            for c in 0..c_n {
+                let src = &x[c * h * w..(c + 1) * h * w];
+                for y in 0..h {
+                    let base = ((y + pt) * pw + pl) * c_n + c;
+                    for (xi, v) in src[y * w..(y + 1) * w].iter().enumerate() {
+                        s.plane[base + xi * c_n] = ((*v).into() - zx) as i16;
+                    }
+                }
+            }
+        }
+        let taps = g.kh * g.kw;
+        s.taps.clear();
+        s.taps.resize(taps * c_n, 0);
+        for c in 0..c_n {
+            for t in 0..taps {
+                s.taps[t * c_n + c] = self.weights[c * taps + t] as i16;
+            }
+        }
+        g
+    }
+
+    fn geometry(&self) -> Geometry {
         let c_n = self.channels();
-        let (h, w) = Self::hw(&self.input_shape);
-        let (oh, ow) = Self::hw(&self.output_shape);
+        let (h, w) = self.hw(&self.input_shape);
+        let (oh, ow) = self.hw(&self.output_shape);
         let (kh, kw) = self.kernel_hw;
         let (sy, sx) = self.strides;
         let (pt, pl) = self.pad_before;
-        // Padded plane of (x - zx), split in `sx` column phases so every tap reads a contiguous
-        // run: padded column ox * sx + kx lives in phase kx % sx at ox + kx / sx.
-        let rows = ((oh - 1) * sy + kh).max(h + pt);
-        let pw = ((ow - 1) * sx + kw).max(w + pl);
-        let phase_w = pw.div_ceil(sx);
-        let mut plane = vec![0i32; sx * rows * phase_w];
-        let mut acc = vec![0i32; ow];
-        let mut flat = vec![0i32; if sx == 1 && sy == 1 { rows * pw } else { 0 }];
-        for c in 0..c_n {
-            let src = &x[c * h * w..(c + 1) * h * w];
-            plane.iter_mut().for_each(|v| *v = 0);
-            let zx = self.x_zero_point;
-            for y in 0..h {
-                let srow = &src[y * w..(y + 1) * w];
-                if sx == 1 {
-                    let base = (y + pt) * phase_w + pl;
-                    for (d, s) in plane[base..base + w].iter_mut().zip(srow) {
-                        *d = (*s).into() - zx;
+        Geometry {
+            c_n,
+            h,
+            w,
+            oh,
+            ow,
+            kh,
+            kw,
+            sy,
+            sx,
+            pt,
+            pl,
+            rows: ((oh - 1) * sy + kh).max(h + pt),
+            pw: ((ow - 1) * sx + kw).max(w + pl),
+        }
+    }
+
+    /// Portable arithmetic over the filled scratch; `sat` saturates and casts an i32.
+    fn compute<Y: Copy>(&self, g: &Geometry, out: &mut [Y], sat: impl Fn(i32) -> Y, s: &mut Scratch) {
+        let Geometry { c_n, oh, ow, kh, kw, sy, sx, pw, .. } = *g;
+        s.acc.clear();
+        s.acc.resize(c_n, 0);
+        let zy = self.y_zero_point;
+        let ohw = oh * ow;
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let acc = &mut s.acc[..c_n];
+                acc.copy_from_slice(&self.bias[..c_n]);
+                for ky in 0..kh {
+                    let row = ((oy * sy + ky) * pw + ox * sx) * c_n;
+                    for kx in 0..kw {
+                        let p = &s.plane[row + kx * c_n..row + (kx + 1) * c_n];
+                        let k = &s.taps[(ky * kw + kx) * c_n..(ky * kw + kx + 1) * c_n];
+                        for ((a, &pv), &kv) in acc.iter_mut().zip(p).zip(k) {
+                            *a += pv as i32 * kv as i32;
+                        }
+                    }
+                }
+                for (a, &m) in acc.iter_mut().zip(&self.multiplier[..c_n]) {
+                    *a = round_even(*a as f32 * m) + zy;
+                }
+                let pix = oy * ow + ox;
+                if self.channels_last {
+                    for (o, &a) in out[pix * c_n..(pix + 1) * c_n].iter_mut().zip(acc.iter()) {
+                        *o = sat(a);
                     }
                 } else {
-                    // Padded column col = xi + pl goes to phase col % sx, index col / sx.
-                    for p in 0..sx {
-                        let first = (p + sx - pl % sx) % sx; // first xi with (xi + pl) % sx == p
-                        let base = (p * rows + y + pt) * phase_w + (first + pl) / sx;
-                        let n = if first < w { (w - first).div_ceil(sx) } else { 0 };
-                        for (j, d) in plane[base..base + n].iter_mut().enumerate() {
-                            *d = srow[first + j * sx].into() - zx;
-                        }
+                    for (c, &a) in acc.iter().enumerate() {
+                        out[c * ohw + pix] = sat(a);
                     }
                 }
             }
-            let k = &self.weights[c * kh * kw..(c + 1) * kh * kw];
-            let m = self.multiplier[c];
-            let dst = &mut out[c * oh * ow..(c + 1) * oh * ow];
-            const MAGIC: f32 = 12_582_912.0;
-            let zy = self.y_zero_point;
-            if sx == 1 && sy == 1 {
-                // Stride 1: each tap is one long contiguous multiply-add over the padded plane
-                // (row pitch pw; the pw - ow columns past each row's end are discarded).
-                let len = (oh - 1) * pw + ow;
-                flat.iter_mut().take(len).for_each(|a| *a = self.bias[c]);
-                for ky in 0..kh {
-                    for kx in 0..kw {
-                        let wv = k[ky * kw + kx] as i32;
-                        let off = ky * pw + kx;
-                        for (a, p) in flat[..len].iter_mut().zip(&plane[off..off + len]) {
-                            *a += wv * *p;
-                        }
-                    }
-                }
-                for oy in 0..oh {
-                    for (o, a) in dst[oy * ow..(oy + 1) * ow].iter_mut().zip(&flat[oy * pw..oy * pw + ow]) {
-                        let v = (*a as f32 * m).clamp(-4_000_000.0, 4_000_000.0);
-                        *o = sat(((v + MAGIC) - MAGIC) as i32 + zy);
-                    }
-                }
-                continue;
+        }
+    }
+
+    /// AVX-512 arithmetic over the filled scratch: 16 channels per vector, the accumulators
+    /// stay in registers over the taps of a pixel; rounding by `vcvtps2dq` (round to nearest
+    /// even, the default MXCSR mode), saturation by `vpmovusdb` / `vpmovsdb`. `out` is the
+    /// output's bytes (u8, or i8 when `signed`).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    unsafe fn compute_avx512(&self, g: &Geometry, out: &mut [u8], signed: bool, s: &Scratch) {
+        use std::arch::x86_64::*;
+        let Geometry { c_n, oh, ow, kh, kw, sy, sx, pw, .. } = *g;
+        let ohw = oh * ow;
+        let zy = _mm512_set1_epi32(self.y_zero_point);
+        let lo = _mm512_set1_ps(-4_000_000.0);
+        let hi = _mm512_set1_ps(4_000_000.0);
+        let zero = _mm512_setzero_si512();
+        let plane = s.plane.as_ptr();
+        let taps = s.taps.as_ptr();
+        let mut c0 = 0;
+        while c0 < c_n {
+            let n = (c_n - c0).min(16);
+            let mask: __mmask16 = if n == 16 { 0xFFFF } else { (1u16 << n) - 1 };
+            let bias = _mm512_maskz_loadu_epi32(mask, self.bias.as_ptr().add(c0));
+            let mult = _mm512_maskz_loadu_ps(mask, self.multiplier.as_ptr().add(c0));
+            // The taps' weights for this channel block, widened once.
+            let mut wv = [zero; 49];
+            let nt = (kh * kw).min(49);
+            for (t, v) in wv.iter_mut().enumerate().take(nt) {
+                *v = _mm512_cvtepi16_epi32(_mm256_maskz_loadu_epi16(mask, taps.add(t * c_n + c0)));
             }
             for oy in 0..oh {
-                acc.iter_mut().for_each(|a| *a = self.bias[c]);
-                for ky in 0..kh {
-                    for kx in 0..kw {
-                        let wv = k[ky * kw + kx] as i32;
-                        let start = ((kx % sx) * rows + oy * sy + ky) * phase_w + kx / sx;
-                        for (a, p) in acc.iter_mut().zip(&plane[start..start + ow]) {
-                            *a += wv * *p;
+                for ox in 0..ow {
+                    let mut acc = bias;
+                    for ky in 0..kh {
+                        let row = ((oy * sy + ky) * pw + ox * sx) * c_n + c0;
+                        for kx in 0..kw {
+                            let p = _mm512_cvtepi16_epi32(_mm256_maskz_loadu_epi16(mask, plane.add(row + kx * c_n)));
+                            acc = _mm512_add_epi32(acc, _mm512_mullo_epi32(p, wv[ky * kw + kx]));
+                        }
+                    }
+                    let v = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), mult);
+                    let v = _mm512_min_ps(_mm512_max_ps(v, lo), hi);
+                    let q = _mm512_add_epi32(_mm512_cvtps_epi32(v), zy);
+                    let b = if signed {
+                        _mm512_cvtsepi32_epi8(q)
+                    } else {
+                        _mm512_cvtusepi32_epi8(_mm512_max_epi32(q, zero))
+                    };
+                    let pix = oy * ow + ox;
+                    if self.channels_last {
+                        _mm_mask_storeu_epi8(out.as_mut_ptr().add(pix * c_n + c0) as *mut i8, mask, b);
+                    } else {
+                        let mut lane = [0u8; 16];
+                        _mm_storeu_si128(lane.as_mut_ptr() as *mut __m128i, b);
+                        for (j, &v) in lane.iter().enumerate().take(n) {
+                            *out.get_unchecked_mut((c0 + j) * ohw + pix) = v;
                         }
                     }
                 }
-                // Round half to even with the 1.5 * 2^23 trick (exact for |v| < 2^22, the
-                // saturated range is far inside it): vectorizes, unlike f32::round_ties_even.
-                for (o, a) in dst[oy * ow..(oy + 1) * ow].iter_mut().zip(&acc) {
-                    let v = (*a as f32 * m).clamp(-4_000_000.0, 4_000_000.0);
-                    *o = sat(((v + MAGIC) - MAGIC) as i32 + zy);
-                }
             }
+            c0 += 16;
         }
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn run_avx2<X: Copy + Into<i32>, Y: Copy>(&self, x: &[X], out: &mut [Y], sat: impl Fn(i32) -> Y) {
-        self.run(x, out, sat)
-    }
-
-    fn dispatch<X: Copy + Into<i32>, Y: Copy>(&self, x: &[X], out: &mut [Y], sat: impl Fn(i32) -> Y) {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports the features the function is compiled for.
-            return unsafe { self.run_avx2(x, out, sat) };
-        }
-        self.run(x, out, sat)
+    fn dispatch<X: Copy + Into<i32>, Y: Copy>(&self, x: &[X], out: &mut [Y], sat: impl Fn(i32) -> Y, signed: bool) {
+        SCRATCH.with(|cell| {
+            let mut s = cell.borrow_mut();
+            let s = &mut *s;
+            let g = self.fill(x, s);
+            #[cfg(target_arch = "x86_64")]
+            if g.kh * g.kw <= 49
+                && !FORCE_PORTABLE.with(|p| p.get())
+                && std::is_x86_feature_detected!("avx512f")
+                && std::is_x86_feature_detected!("avx512bw")
+                && std::is_x86_feature_detected!("avx512vl")
+            {
+                debug_assert_eq!(std::mem::size_of::<Y>(), 1);
+                // SAFETY: the CPU has the features; Y is u8 or i8 (one byte, any bit pattern
+                // valid), so its buffer may be written as bytes; every index written is inside
+                // the output (pixel < oh * ow, channel < c_n).
+                let bytes = unsafe { std::slice::from_raw_parts_mut(out.as_mut_ptr() as *mut u8, out.len()) };
+                return unsafe { self.compute_avx512(&g, bytes, signed, s) };
+            }
+            self.compute(&g, out, sat, s)
+        })
     }
 }
 
-impl Op for QDepthWiseChw {
+/// Sizes of one op's arithmetic (input, output, kernel, padded plane).
+#[derive(Debug, Clone, Copy)]
+struct Geometry {
+    c_n: usize,
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+    kh: usize,
+    kw: usize,
+    sy: usize,
+    sx: usize,
+    pt: usize,
+    pl: usize,
+    /// Rows of the padded plane.
+    rows: usize,
+    /// Columns of the padded plane.
+    pw: usize,
+}
+
+impl Op for QDepthWise {
     fn name(&self) -> StaticName {
         "GrilQDepthWise".into()
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "kernel {:?} strides {:?} pad {:?} x0 {} y0 {} -> {:?}",
-            self.kernel_hw, self.strides, self.pad_before, self.x_zero_point, self.y_zero_point, self.y_dt
+            "{} kernel {:?} strides {:?} pad {:?} x0 {} y0 {} -> {:?}",
+            if self.channels_last { "HWC" } else { "CHW" },
+            self.kernel_hw,
+            self.strides,
+            self.pad_before,
+            self.x_zero_point,
+            self.y_zero_point,
+            self.y_dt
         )])
     }
 
     op_as_typed_op!();
 }
 
-impl EvalOp for QDepthWiseChw {
+impl EvalOp for QDepthWise {
     op_out_of_plan!();
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
@@ -178,6 +343,13 @@ impl EvalOp for QDepthWiseChw {
             x.shape(),
             self.input_shape
         );
+        let c = self.channels();
+        ensure!(
+            self.weights.len() == c * self.kernel_hw.0 * self.kernel_hw.1
+                && self.bias.len() == c
+                && self.multiplier.len() == c,
+            "GrilQDepthWise: parameters do not match {c} channels"
+        );
         let mut out = unsafe { Tensor::uninitialized_dt(self.y_dt, &self.output_shape)? };
         let (xdt, ydt) = (x.datum_type().unquantized(), self.y_dt.unquantized());
         let xr = x.try_as_plain_ram()?;
@@ -185,10 +357,10 @@ impl EvalOp for QDepthWiseChw {
         let sat_u8 = |v: i32| v.clamp(0, 255) as u8;
         let sat_i8 = |v: i32| v.clamp(-128, 127) as i8;
         match (xdt, ydt) {
-            (DatumType::U8, DatumType::U8) => self.dispatch(xr.as_slice::<u8>()?, or.as_slice_mut::<u8>()?, sat_u8),
-            (DatumType::U8, DatumType::I8) => self.dispatch(xr.as_slice::<u8>()?, or.as_slice_mut::<i8>()?, sat_i8),
-            (DatumType::I8, DatumType::U8) => self.dispatch(xr.as_slice::<i8>()?, or.as_slice_mut::<u8>()?, sat_u8),
-            (DatumType::I8, DatumType::I8) => self.dispatch(xr.as_slice::<i8>()?, or.as_slice_mut::<i8>()?, sat_i8),
+            (DatumType::U8, DatumType::U8) => self.dispatch(xr.as_slice::<u8>()?, or.as_slice_mut::<u8>()?, sat_u8, false),
+            (DatumType::U8, DatumType::I8) => self.dispatch(xr.as_slice::<u8>()?, or.as_slice_mut::<i8>()?, sat_i8, true),
+            (DatumType::I8, DatumType::U8) => self.dispatch(xr.as_slice::<i8>()?, or.as_slice_mut::<u8>()?, sat_u8, false),
+            (DatumType::I8, DatumType::I8) => self.dispatch(xr.as_slice::<i8>()?, or.as_slice_mut::<i8>()?, sat_i8, true),
             _ => bail!("GrilQDepthWise: unsupported types {xdt:?} -> {ydt:?}"),
         }
         drop(or);
@@ -196,7 +368,7 @@ impl EvalOp for QDepthWiseChw {
     }
 }
 
-impl TypedOp for QDepthWiseChw {
+impl TypedOp for QDepthWise {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
         ensure!(inputs.len() == 1);
         Ok(tvec!(self.y_dt.fact(&*self.output_shape)))

@@ -13,7 +13,7 @@
 //!   the zero-point compensation and requantization fused by tract's codegen when the weight
 //!   scale is per-tensor),
 //! - full convs (the 3x3 stem, the extra 3x3 conv) by tract-core's quantized `Conv`,
-//! - depthwise convs by this crate's int8 kernel [`QDepthWiseChw`] (tract runs a quantized
+//! - depthwise convs by this crate's int8 kernel [`QDepthWise`] (tract runs a quantized
 //!   depthwise conv as im2col + one matmul per channel: 440 ms at 224x224).
 //!
 //! The int8 weights and i32 bias are recovered exactly from the folded float weights (per
@@ -40,8 +40,10 @@
 //! (default off) until it is; see the module's report in issue 7.
 
 mod depthwise;
+mod input_lut;
 
-pub use depthwise::QDepthWiseChw;
+pub use depthwise::QDepthWise;
+pub use input_lut::{fold_input_lut, ChannelLut};
 
 use std::fmt;
 use std::path::Path;
@@ -57,12 +59,12 @@ use tract_onnx::tract_core::optim::Optimizer;
 /// Choices of the QDQ rewrite.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RewriteOptions {
-    /// Rewrite grouped convolutions that [`QDepthWiseChw`] does not cover to tract's quantized
+    /// Rewrite grouped convolutions that [`QDepthWise`] does not cover to tract's quantized
     /// `Conv`. Off by default: tract runs those as im2col plus one matmul per group, far slower
     /// than its f32 depthwise kernel.
     pub quantize_grouped: bool,
-    /// Run depthwise convolutions (group = channels, channel-first layout) with this crate's
-    /// int8 kernel ([`QDepthWiseChw`]) instead of f32. On by default.
+    /// Run depthwise convolutions (group = channels, channel-first or channel-last) with this crate's
+    /// int8 kernel ([`QDepthWise`]) instead of f32. On by default.
     pub int8_depthwise: bool,
     /// Largest allowed distance, in units of the per-channel weight step, between a folded float
     /// weight and the int8 grid. Weights further off mean the conv was not int8-quantized.
@@ -84,7 +86,7 @@ impl Default for RewriteOptions {
 pub struct RewriteReport {
     /// DQ -> Conv/matmul -> Q sandwiches now running as tract's quantized `Conv` / `EinSum`.
     pub convs_rewritten: usize,
-    /// Depthwise sandwiches now running as [`QDepthWiseChw`].
+    /// Depthwise sandwiches now running as [`QDepthWise`].
     pub depthwise_rewritten: usize,
     /// Grouped (depthwise) convolutions left in f32 because of [`RewriteOptions::quantize_grouped`].
     pub grouped_left_float: usize,
@@ -92,14 +94,21 @@ pub struct RewriteReport {
     pub weights_not_int8: usize,
     /// Convolutions without a DQ input or a single Q successor (left in f32).
     pub not_sandwiched: usize,
+    /// Ops of the input normalization chain folded into one [`ChannelLut`] (by [`optimize`]).
+    pub input_ops_folded: usize,
 }
 
 impl fmt::Display for RewriteReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "{} conv/matmul(s) and {} depthwise rewritten to int8, {} grouped left in f32, {} with non-int8 weights, {} not in a QDQ sandwich",
-            self.convs_rewritten, self.depthwise_rewritten, self.grouped_left_float, self.weights_not_int8, self.not_sandwiched
+            "{} conv/matmul(s) and {} depthwise rewritten to int8, {} grouped left in f32, {} with non-int8 weights, {} not in a QDQ sandwich, {} input ops folded into a table",
+            self.convs_rewritten,
+            self.depthwise_rewritten,
+            self.grouped_left_float,
+            self.weights_not_int8,
+            self.not_sandwiched,
+            self.input_ops_folded
         )
     }
 }
@@ -203,22 +212,6 @@ fn weights_to_i8_grid(w: &Tensor, tol: f32, per_tensor: bool) -> TractResult<Opt
 pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult<RewriteReport> {
     Optimizer::prop_consts().optimize(model)?;
     let mut report = RewriteReport::default();
-    let einsums: Vec<usize> = model
-        .nodes()
-        .iter()
-        .filter(|n| {
-            n.op_as::<EinSum>()
-                .is_some_and(|e| e.q_params.is_none() && n.inputs.len() == 2)
-        })
-        .map(|n| n.id)
-        .collect();
-    for id in einsums {
-        match rewrite_einsum(model, id)? {
-            Some(true) => report.convs_rewritten += 1,
-            Some(false) => report.weights_not_int8 += 1,
-            None => report.not_sandwiched += 1,
-        }
-    }
     let candidates: Vec<usize> = model
         .nodes()
         .iter()
@@ -362,14 +355,34 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
         patch.apply(model)?;
         report.convs_rewritten += 1;
     }
-    // Drop the now dead float convs and quantize/dequantize nodes.
+    // Drop the dead float convs (and their DQ nodes), so that the matmul pass below sees the
+    // depthwise ops' axis moves as the only consumers of the tensors they read.
+    let cleaned = model.clone().into_compact()?;
+    *model = cleaned;
+    let einsums: Vec<usize> = model
+        .nodes()
+        .iter()
+        .filter(|n| {
+            n.op_as::<EinSum>()
+                .is_some_and(|e| e.q_params.is_none() && n.inputs.len() == 2)
+        })
+        .map(|n| n.id)
+        .collect();
+    for id in einsums {
+        match rewrite_einsum(model, id)? {
+            Some(true) => report.convs_rewritten += 1,
+            Some(false) => report.weights_not_int8 += 1,
+            None => report.not_sandwiched += 1,
+        }
+    }
+    // Drop the now dead float matmuls and quantize/dequantize nodes.
     let cleaned = model.clone().into_compact()?;
     *model = cleaned;
     Ok(report)
 }
 
-/// A DQ -> depthwise Conv -> Q sandwich (channel-first, channel multiplier 1, no dilation)
-/// rewritten as [`QDepthWiseChw`]. `None`: not that shape of conv.
+/// A DQ -> depthwise Conv -> Q sandwich (batch of one, channel multiplier 1, no dilation)
+/// rewritten as [`QDepthWise`]. `None`: not that shape of conv.
 fn rewrite_depthwise(
     model: &mut TypedModel,
     id: usize,
@@ -396,8 +409,9 @@ fn rewrite_depthwise(
         return Ok(None);
     };
     let ps = &conv.pool_spec;
-    let chw = !ps.data_format.c_is_last() && (x_shape.len() == 3 || (x_shape.len() == 4 && x_shape[0] == 1));
-    if !chw
+    let channels_last = ps.data_format.c_is_last();
+    let batch_of_one = x_shape.len() == 3 || (x_shape.len() == 4 && x_shape[0] == 1);
+    if !batch_of_one
         || ps.kernel_shape.len() != 2
         || conv.group != ps.input_channels
         || ps.input_channels != ps.output_channels
@@ -426,12 +440,25 @@ fn rewrite_depthwise(
     let bias_i32 = (0..c)
         .map(|i| ((if b.len() == 1 { b[0] } else { b[i] }) / (x_scale * ks[i])).round() as i32)
         .collect();
-    let hw = &x_shape[x_shape.len() - 2..];
+    let r = x_shape.len();
+    let hw = if channels_last { &x_shape[r - 3..r - 1] } else { &x_shape[r - 2..] };
     let pad = ps.computed_padding(hw);
     let strides = ps.strides();
-    let op = QDepthWiseChw {
-        input_shape: x_shape.iter().copied().collect(),
-        output_shape: y_shape.iter().copied().collect(),
+    // Channel-first tensors: run channel-last between two axis moves; the matmul pass folds
+    // them into the pointwise convs on either side (a matmul's operand axis order is free).
+    let (c_axis, last) = (r - 3, r - 1);
+    let to_last = |shape: &[usize]| -> TVec<usize> {
+        let mut v: TVec<usize> = shape.iter().copied().collect();
+        if !channels_last {
+            let c = v.remove(c_axis);
+            v.push(c);
+        }
+        v
+    };
+    let op = QDepthWise {
+        channels_last: true,
+        input_shape: to_last(&x_shape),
+        output_shape: to_last(&y_shape),
         kernel_hw: (ps.kernel_shape[0], ps.kernel_shape[1]),
         strides: (strides[0], strides[1]),
         pad_before: (pad[0].pad_before, pad[1].pad_before),
@@ -443,8 +470,14 @@ fn rewrite_depthwise(
         y_dt: outq.dt,
     };
     let mut patch = TypedModelPatch::new(format!("int8 depthwise {}", node.name));
-    let x = patch.tap_model(model, x_outlet)?;
-    let y = patch.wire_node(format!("{}.int8dw", node.name), op, &[x])?[0];
+    let mut x = patch.tap_model(model, x_outlet)?;
+    if !channels_last {
+        x = patch.wire_node(format!("{}.int8dw.to_hwc", node.name), AxisOp::Move(c_axis, last), &[x])?[0];
+    }
+    let mut y = patch.wire_node(format!("{}.int8dw", node.name), op, &[x])?[0];
+    if !channels_last {
+        y = patch.wire_node(format!("{}.int8dw.to_chw", node.name), AxisOp::Move(last, c_axis), &[y])?[0];
+    }
     patch.shunt_outside(model, OutletId::new(q_id, 0), y)?;
     patch.apply(model)?;
     Ok(Some(true))
@@ -477,12 +510,19 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
         return Ok(None);
     }
     // Axis roles: O (weights and output), I (data and weights, contracted), spatial (data, output).
+    // Unit axes of the data only or of the output only (a batch of one that tract's declutter
+    // dropped or added) do not matter: the matmul runs on flattened operands.
+    let Some(y_dims) = node.outputs[0].fact.shape.as_concrete().map(|s| s.to_vec()) else {
+        return Ok(None);
+    };
     let (mut o_ax, mut i_ax, mut spatial) = (None, None, vec![]);
     for ax in op.axes.iter_all_axes() {
         match (ax.inputs[0].len(), ax.inputs[1].len(), ax.outputs[0].len()) {
             (0, 1, 1) if o_ax.is_none() => o_ax = Some(ax.clone()),
             (1, 1, 0) if i_ax.is_none() => i_ax = Some(ax.clone()),
             (1, 0, 1) => spatial.push(ax.clone()),
+            (1, 0, 0) if x_shape[ax.inputs[0][0]] == 1 => (),
+            (0, 0, 1) if y_dims[ax.outputs[0][0]] == 1 => (),
             _ => return Ok(None),
         }
     }
@@ -490,20 +530,20 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
         return Ok(None);
     };
     let x_rank = x_shape.len();
-    let out_rank = spatial.len() + 1;
+    let out_rank = y_dims.len();
     let i_pos = i_ax.inputs[0][0];
     let o_pos = o_ax.outputs[0][0];
-    // Spatial axes keep their order; I and O both first or both last (CHW/HWC/Gemm layouts).
+    // Spatial axes keep their order; I first or last in the data, O first or last in the
+    // output (CHW/HWC/Gemm layouts, and HWC in -> CHW out).
     let mut sp_in: Vec<_> = spatial.iter().map(|a| (a.inputs[0][0], a.outputs[0][0])).collect();
     sp_in.sort();
     let in_order_ok = sp_in.windows(2).all(|w| w[0].1 < w[1].1);
     // Unit axes (a batch of one) before the channel axis do not change the memory order.
-    let Some(y_dims) = node.outputs[0].fact.shape.as_concrete().map(|s| s.to_vec()) else {
-        return Ok(None);
-    };
-    let c_first = x_shape[..i_pos].iter().all(|&d| d == 1) && y_dims[..o_pos].iter().all(|&d| d == 1);
-    let c_last = i_pos == x_rank - 1 && o_pos == out_rank - 1;
-    if !in_order_ok || !(c_first || c_last) {
+    let in_first = x_shape[..i_pos].iter().all(|&d| d == 1);
+    let out_first = y_dims[..o_pos].iter().all(|&d| d == 1);
+    let in_last = i_pos == x_rank - 1;
+    let out_last = o_pos == out_rank - 1;
+    if !in_order_ok || !(in_first || in_last) || !(out_first || out_last) {
         return Ok(None);
     }
     // Bias: an Add of a const varying along O only.
@@ -571,24 +611,50 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
         })
         .collect();
     let hw: usize = x_shape.iter().product::<usize>() / ci;
+    // Channel-first matmuls next to a channel-last depthwise op (which `rewrite_depthwise`
+    // wraps in axis moves): read its channel-last output, or write channel-last for it,
+    // instead of paying for the transposes.
+    let (mut x_outlet, mut x_shape, mut in_last, mut out_last) = (x_outlet, x_shape, !in_first, !out_first);
+    let mut q_out = OutletId::new(q_id, 0);
+    if !in_last {
+        let c_pos = i_pos;
+        let src = model.node(x_outlet.node);
+        if let Some(AxisOp::Move(from, to)) = src.op_as::<AxisOp>() {
+            let inner = src.inputs[0];
+            if *to == c_pos && *from == x_rank - 1 {
+                if let Some(shape) = model.outlet_fact(inner)?.shape.as_concrete() {
+                    x_shape = shape.to_vec();
+                    x_outlet = inner;
+                    in_last = true;
+                }
+            }
+        }
+    }
+    if !out_last {
+        let succ = &model.node(q_id).outputs[0].successors;
+        if succ.len() == 1 && !model.output_outlets()?.contains(&q_out) {
+            let next = model.node(succ[0].node);
+            if let Some(AxisOp::Move(from, to)) = next.op_as::<AxisOp>() {
+                if *from == o_pos && *to == out_rank - 1 {
+                    q_out = OutletId::new(next.id, 0);
+                    out_last = true;
+                }
+            }
+        }
+    }
     let name = node.name.trim_end_matches(".einsum").to_string();
     let mut patch = TypedModelPatch::new(format!("int8 rewrite of {name}"));
     let x = patch.tap_model(model, x_outlet)?;
     let from: TVec<TDim> = x_shape.iter().map(|d| d.to_dim()).collect();
-    let (flat, x_axes, y_axes, y_flat) = if c_first {
-        (
-            tvec![ci.to_dim(), hw.to_dim()],
-            "kn",
-            "mn",
-            tvec![co.to_dim(), hw.to_dim()],
-        )
+    let (flat, x_axes) = if in_last {
+        (tvec![hw.to_dim(), ci.to_dim()], "nk")
     } else {
-        (
-            tvec![hw.to_dim(), ci.to_dim()],
-            "nk",
-            "nm",
-            tvec![hw.to_dim(), co.to_dim()],
-        )
+        (tvec![ci.to_dim(), hw.to_dim()], "kn")
+    };
+    let (y_axes, y_flat) = if out_last {
+        ("nm", tvec![hw.to_dim(), co.to_dim()])
+    } else {
+        ("mn", tvec![co.to_dim(), hw.to_dim()])
     };
     let x2 = patch.wire_node(format!("{name}.int8.flatten"), AxisOp::Reshape(0, from, flat), &[x])?[0];
     let k = patch.add_const(format!("{name}.int8.kernel"), k_i8)?;
@@ -606,14 +672,9 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
         EinSum::newq(axes, i32::datum_type(), outq.dt),
         &[x2, k, bias, x0, xs, k0, ks, y0, ys],
     )?[0];
-    let to: TVec<TDim> = model
-        .outlet_fact(OutletId::new(q_id, 0))?
-        .shape
-        .iter()
-        .cloned()
-        .collect();
+    let to: TVec<TDim> = model.outlet_fact(q_out)?.shape.iter().cloned().collect();
     let y = patch.wire_node(format!("{name}.int8.unflatten"), AxisOp::Reshape(0, y_flat, to), &[y2])?[0];
-    patch.shunt_outside(model, OutletId::new(q_id, 0), y)?;
+    patch.shunt_outside(model, q_out, y)?;
     patch.apply(model)?;
     Ok(Some(true))
 }
@@ -635,9 +696,26 @@ pub fn prefer_vnni_over_amx() -> TractResult<()> {
 /// the contract's NHWC input), so the pointwise matmuls it writes are not split again.
 pub fn optimize(mut model: TypedModel, opts: &RewriteOptions) -> TractResult<(TypedModel, RewriteReport)> {
     model.declutter()?;
-    let report = rewrite_qdq(&mut model, opts)?;
+    let mut report = RewriteReport {
+        input_ops_folded: fold_input_lut(&mut model)?,
+        ..RewriteReport::default()
+    };
+    let q = rewrite_qdq(&mut model, opts)?;
+    report = RewriteReport {
+        input_ops_folded: report.input_ops_folded,
+        ..q
+    };
     model.optimize()?;
     Ok((model, report))
+}
+
+/// `into_optimized()` for a float model, with the contract's input normalization folded into
+/// one table lookup ([`fold_input_lut`]); returns the model and the number of ops folded.
+pub fn optimize_float(mut model: TypedModel) -> TractResult<(TypedModel, usize)> {
+    model.declutter()?;
+    let folded = fold_input_lut(&mut model)?;
+    model.optimize()?;
+    Ok((model, folded))
 }
 
 /// Loads an ONNX file, applies [`rewrite_qdq`] and optimizes it into a runnable plan.

@@ -201,50 +201,225 @@ fn float_weights_are_left_alone() {
 
 #[test]
 fn depthwise_op_matches_reference_arithmetic() {
-    for stride in [1usize, 2] {
-        depthwise_case(stride);
+    // Channel counts below, at and past a vector width; both layouts; strides 1 and 2; odd
+    // sizes so that stride 2 leaves a column of padding unused.
+    for portable in [false, true] {
+        for signed_out in [false, true] {
+            for channels_last in [false, true] {
+                for c in [2usize, 16, 19, 40] {
+                    for stride in [1usize, 2] {
+                        for hw in [5usize, 6] {
+                            let case = || depthwise_case(channels_last, c, hw, stride, signed_out);
+                            if portable {
+                                super::depthwise::with_portable(case);
+                            } else {
+                                case();
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 }
 
-fn depthwise_case(stride: usize) {
-    // 2 channels, 5x5, 3x3 pad 1, against a direct loop.
-    let o = (5 + 2 - 3) / stride + 1;
-    let x: Vec<u8> = (0..50).map(|i| (i * 37 % 256) as u8).collect();
-    let weights: Vec<i8> = (0..18).map(|i| (i * 29 % 255) as i8).collect();
-    let op = QDepthWiseChw {
-        input_shape: tvec![2, 5, 5],
-        output_shape: tvec![2, o, o],
+fn depthwise_case(channels_last: bool, c_n: usize, hw: usize, stride: usize, signed_out: bool) {
+    // c_n channels, hw x hw, 3x3 pad 1, against a direct loop over CHW indices.
+    let o = (hw + 2 - 3) / stride + 1;
+    let x_chw: Vec<u8> = (0..c_n * hw * hw).map(|i| (i * 37 % 256) as u8).collect();
+    let weights: Vec<i8> = (0..c_n * 9).map(|i| (i * 29 % 255) as i8).collect();
+    let bias: Vec<i32> = (0..c_n).map(|i| 100 - 37 * i as i32).collect();
+    let multiplier: Vec<f32> = (0..c_n).map(|i| 0.005 + 0.001 * (i % 7) as f32).collect();
+    let (input_shape, output_shape) = if channels_last {
+        (tvec![1, hw, hw, c_n], tvec![1, o, o, c_n])
+    } else {
+        (tvec![c_n, hw, hw], tvec![c_n, o, o])
+    };
+    let op = QDepthWise {
+        channels_last,
+        input_shape: input_shape.clone(),
+        output_shape,
         kernel_hw: (3, 3),
         strides: (stride, stride),
         pad_before: (1, 1),
         weights: weights.clone(),
-        bias: vec![100, -50],
+        bias: bias.clone(),
         x_zero_point: 120,
-        multiplier: vec![0.01, 0.02],
-        y_zero_point: 128,
-        y_dt: u8::datum_type(),
+        multiplier: multiplier.clone(),
+        y_zero_point: if signed_out { 0 } else { 128 },
+        y_dt: if signed_out { i8::datum_type() } else { u8::datum_type() },
     };
-    let input = Tensor::from_shape(&[2, 5, 5], &x).unwrap();
+    let x_in: Vec<u8> = if channels_last {
+        (0..c_n * hw * hw)
+            .map(|i| {
+                let (p, c) = (i / c_n, i % c_n);
+                x_chw[c * hw * hw + p]
+            })
+            .collect()
+    } else {
+        x_chw.clone()
+    };
+    let input = Tensor::from_shape(&input_shape, &x_in).unwrap();
     let out = op.eval(&EvalContext::out_of_plan(), tvec!(input.into())).unwrap();
-    let got = out[0].try_as_plain_ram().unwrap().as_slice::<u8>().unwrap().to_vec();
-    let mut want = vec![];
-    for c in 0..2 {
+    let got: Vec<i32> = if signed_out {
+        out[0].try_as_plain_ram().unwrap().as_slice::<i8>().unwrap().iter().map(|&v| v as i32).collect()
+    } else {
+        out[0].try_as_plain_ram().unwrap().as_slice::<u8>().unwrap().iter().map(|&v| v as i32).collect()
+    };
+    let mut want = vec![0i32; c_n * o * o];
+    for c in 0..c_n {
         for oy in 0..o as i32 {
             for ox in 0..o as i32 {
-                let mut acc = op.bias[c];
+                let mut acc = bias[c];
                 for ky in 0..3i32 {
                     for kx in 0..3i32 {
                         let (iy, ix) = (oy * stride as i32 + ky - 1, ox * stride as i32 + kx - 1);
-                        if (0..5).contains(&iy) && (0..5).contains(&ix) {
-                            let xv = x[c * 25 + (iy * 5 + ix) as usize] as i32 - 120;
+                        let n = hw as i32;
+                        if (0..n).contains(&iy) && (0..n).contains(&ix) {
+                            let xv = x_chw[c * hw * hw + (iy * n + ix) as usize] as i32 - 120;
                             acc += weights[c * 9 + (ky * 3 + kx) as usize] as i32 * xv;
                         }
                     }
                 }
-                let v = (acc as f32 * op.multiplier[c]).round_ties_even() as i32 + 128;
-                want.push(v.clamp(0, 255) as u8);
+                let r = (acc as f32 * multiplier[c]).round_ties_even() as i32;
+                let v = if signed_out { r.clamp(-128, 127) } else { (r + 128).clamp(0, 255) };
+                let pix = oy as usize * o + ox as usize;
+                let at = if channels_last { pix * c_n + c } else { c * o * o + pix };
+                want[at] = v;
             }
         }
     }
-    assert_eq!(got, want, "stride {stride}");
+    assert_eq!(got, want, "channels_last {channels_last}, {c_n} channels, {hw}x{hw}, stride {stride}, signed {signed_out}");
+}
+
+/// u8 NHWC [1, 16, 16, 3] input holding every byte in every channel, then the contract's
+/// normalization chain, then (with `quantize`) a QuantizeLinear, as tract-onnx declutters it.
+fn normalization_model(quantize: bool) -> TypedModel {
+    use tract_onnx::tract_core::ops::{cast::cast, math};
+    let mut m = TypedModel::default();
+    let x = m.add_source("image", u8::fact([1, 16, 16, 3])).unwrap();
+    let a = m.wire_node("cast", cast(f32::datum_type()), &[x]).unwrap()[0];
+    let k = m.add_const("k255", tensor4(&[[[[1.0f32 / 255.0]]]])).unwrap();
+    let a = m.wire_node("scale", math::mul(), &[a, k]).unwrap()[0];
+    let mean = m.add_const("mean", tensor4(&[[[[0.485f32, 0.456, 0.406]]]])).unwrap();
+    let a = m.wire_node("sub", math::sub(), &[a, mean]).unwrap()[0];
+    let rstd = m.add_const("rstd", tensor4(&[[[[1.0f32 / 0.229, 1.0 / 0.224, 1.0 / 0.225]]]])).unwrap();
+    let mut a = m.wire_node("div", math::mul(), &[a, rstd]).unwrap()[0];
+    if quantize {
+        a = q(&mut m, "q", a, 0.0186, 113);
+        a = dq(&mut m, "out", a, 0.0186, 113);
+    }
+    m.select_output_outlets(&[a]).unwrap();
+    m
+}
+
+#[test]
+fn input_normalization_folds_into_an_exact_table() {
+    let bytes: Vec<u8> = (0..16 * 16 * 3).map(|i| ((i / 3) % 256) as u8).collect();
+    let input = Tensor::from_shape(&[1, 16, 16, 3], &bytes).unwrap();
+    for quantize in [false, true] {
+        let model = normalization_model(quantize);
+        let plain = run(model.clone().into_optimized().unwrap(), &input);
+        let (folded, n) = optimize_float(model.clone()).unwrap();
+        assert_eq!(n, if quantize { 5 } else { 4 }, "ops folded");
+        let census = op_census(&folded);
+        assert_eq!(census.get("GrilChannelLut"), Some(&1), "{census:?}");
+        assert!(!census.contains_key("Sub"), "{census:?}");
+        let got = run(folded, &input);
+        assert_eq!(plain, got, "quantize {quantize}");
+        let (rewritten, report) = optimize(model, &RewriteOptions::default()).unwrap();
+        assert_eq!(report.input_ops_folded, n);
+        assert_eq!(run(rewritten, &input), plain);
+    }
+}
+
+/// A MobileNetV2 inverted-residual block, QDQ: u8 [1, 3, 8, 8] -> [DQ -> 1x1 expand 3->16 ->
+/// Q] -> [DQ -> depthwise 3x3 -> Q] -> [DQ -> 1x1 project 16->8 -> Q] -> DQ.
+fn block_model() -> (TypedModel, f32) {
+    let mut rng = Lcg(5);
+    let mut m = TypedModel::default();
+    let x = m.add_source("image", u8::fact([1, 3, 8, 8])).unwrap();
+    let a = dq(&mut m, "dq0", x, 0.02, 128);
+    let w0 = grid_weights(&mut rng, &[16, 3, 1, 1], 0.01);
+    let b0 = tensor1(&(0..16).map(|i| (i as f32 - 8.0) * 0.01).collect::<Vec<_>>());
+    let a = conv(&mut m, "expand", a, w0, b0, 1, 1, 0);
+    let a = q(&mut m, "q0", a, 0.03, 100);
+    let a = dq(&mut m, "dq1", a, 0.03, 100);
+    let w1 = grid_weights(&mut rng, &[16, 1, 3, 3], 0.006);
+    let b1 = tensor1(&(0..16).map(|i| i as f32 * 0.003).collect::<Vec<_>>());
+    let a = conv(&mut m, "dw", a, w1, b1, 16, 1, 1);
+    let a = q(&mut m, "q1", a, 0.025, 120);
+    let a = dq(&mut m, "dq2", a, 0.025, 120);
+    let w2 = grid_weights(&mut rng, &[8, 16, 1, 1], 0.005);
+    let b2 = tensor1(&(0..8).map(|i| (4.0 - i as f32) * 0.002).collect::<Vec<_>>());
+    let a = conv(&mut m, "project", a, w2, b2, 1, 1, 0);
+    let a = q(&mut m, "q2", a, 0.02, 110);
+    let y = dq(&mut m, "out", a, 0.02, 110);
+    m.select_output_outlets(&[y]).unwrap();
+    (m, 0.02)
+}
+
+#[test]
+fn depthwise_runs_channel_last_between_matmuls_without_transposes() {
+    let (model, out_scale) = block_model();
+    let (rewritten, report) = optimize(model.clone(), &RewriteOptions::default()).unwrap();
+    assert_eq!((report.convs_rewritten, report.depthwise_rewritten), (2, 1), "{report}");
+    // The depthwise op's axis moves are folded into the matmuls on either side.
+    for n in rewritten.nodes() {
+        if let Some(op) = n.op_as::<AxisOp>() {
+            assert!(!matches!(op, AxisOp::Move(..)), "transpose left: {} {op:?}", n.name);
+        }
+    }
+    let census = op_census(&rewritten);
+    assert!(census.contains_key("GrilQDepthWise"), "{census:?}");
+    let plain = model.into_optimized().unwrap();
+    let mut rng = Lcg(17);
+    let mut worst = 0f32;
+    for _ in 0..4 {
+        let x: Vec<u8> = (0..3 * 64).map(|_| (rng.next() * 256.0) as u8).collect();
+        let x = Tensor::from_shape(&[1, 3, 8, 8], &x).unwrap();
+        for (u, v) in run(plain.clone(), &x).iter().zip(&run(rewritten.clone(), &x)) {
+            worst = worst.max((u - v).abs());
+        }
+    }
+    assert!(worst <= 3.0 * out_scale + 1e-6, "max diff {worst} > 3 steps of {out_scale}");
+}
+
+/// Time per eval of the depthwise op on MobileNetV2-0.5@96 shapes (not a timed assertion; run
+/// with `cargo test --release --lib depthwise_speed -- --ignored --nocapture`).
+#[test]
+#[ignore]
+fn depthwise_speed() {
+    for (channels_last, c, hw, stride) in [(false, 96usize, 24usize, 1usize), (false, 48, 48, 2), (true, 16, 48, 1), (false, 288, 6, 1), (false, 960, 3, 1)] {
+        let o = (hw + 2 - 3) / stride + 1;
+        let (input_shape, output_shape) = if channels_last {
+            (tvec![1, hw, hw, c], tvec![1, o, o, c])
+        } else {
+            (tvec![c, hw, hw], tvec![c, o, o])
+        };
+        let op = QDepthWise {
+            channels_last,
+            input_shape: input_shape.clone(),
+            output_shape,
+            kernel_hw: (3, 3),
+            strides: (stride, stride),
+            pad_before: (1, 1),
+            weights: (0..c * 9).map(|i| (i * 29 % 255) as i8).collect(),
+            bias: vec![3; c],
+            x_zero_point: 120,
+            multiplier: vec![0.01; c],
+            y_zero_point: 128,
+            y_dt: u8::datum_type(),
+        };
+        let x: Vec<u8> = (0..c * hw * hw).map(|i| (i * 37 % 256) as u8).collect();
+        let input: TValue = Tensor::from_shape(&input_shape, &x).unwrap().into();
+        let n = 300;
+        let t0 = std::time::Instant::now();
+        for _ in 0..n {
+            std::hint::black_box(op.eval(&EvalContext::out_of_plan(), tvec!(input.clone())).unwrap());
+        }
+        let us = t0.elapsed().as_secs_f64() * 1e6 / n as f64;
+        let macs = (c * o * o * 9) as f64;
+        println!("dw {} c {c} {hw}x{hw} s{stride}: {us:.1} us, {:.2} GMAC/s", if channels_last { "HWC" } else { "CHW" }, macs / us / 1e3);
+    }
 }

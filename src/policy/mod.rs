@@ -403,7 +403,11 @@ impl Policy {
             log::info!("int8 rewrite of {}: {report}", path.display());
             typed
         } else {
-            typed.into_optimized().map_err(tract_err("optimize"))?
+            // The input normalization as one table lookup (outputs unchanged, see
+            // crate::int8::fold_input_lut), then tract's own optimization.
+            let (typed, folded) = crate::int8::optimize_float(typed).map_err(tract_err("optimize"))?;
+            log::debug!("{}: {folded} input ops folded into a table", path.display());
+            typed
         };
         // Check what tract inferred, not only what the file declares.
         for (ix, (name, len)) in [(ACTION_OUTPUT, 4usize), (GAZE_OUTPUT, 2usize)]
