@@ -8,8 +8,8 @@
 # pipeline's recipe (training/src/gril_train/quantize.py, [quant] of configs/default.toml, plus
 # $QUANT_SET overrides), then times, on the same files and the same synthetic frames, one thread:
 #   onnxruntime f32, onnxruntime int8 (tools/ort_bench.py),
-#   tract f32, tract int8 QDQ as tract-onnx imports it, tract int8 with gril_pilot::int8's rewrite
-#   (examples/tract_bench.rs).
+#   tract f32 (as tract-onnx imports it, and with gril_pilot::int8's input table), tract int8 QDQ
+#   as tract-onnx imports it, tract int8 with gril_pilot::int8's rewrite (examples/tract_bench.rs).
 # Each measurement is repeated $REPEAT times ($RUNS runs after warm-up each); the table gives the
 # median p50 (and p90) in ms. Env: RUNS=200 REPEAT=3 SIZES="0.5:96 1.0:224"
 # QUANT_SET="quant.per_channel=false".
@@ -50,7 +50,7 @@ for spec in $SIZES; do
       "$PY" "$ROOT/tools/ort_bench.py" "$m" --runs "$RUNS" --frames "$frames" \
         | sed "s/^{/{\"tag\":\"$tag\",\"repeat\":$r,/" >> "$RES"
     done
-    "$TB" "$fp" --mode plain --runs "$RUNS" --frames "$frames" \
+    "$TB" "$fp" --mode both --runs "$RUNS" --frames "$frames" \
       | sed "s/^{/{\"tag\":\"$tag\",\"repeat\":$r,\"kind\":\"fp32\",/" >> "$RES"
     "$TB" "$q8" --mode both --runs "$RUNS" --frames "$frames" --reference "$fp" \
       | sed "s/^{/{\"tag\":\"$tag\",\"repeat\":$r,\"kind\":\"int8\",/" >> "$RES"
@@ -77,15 +77,16 @@ def pick(tag, engine, model_kind, mode=None):
         rows.append(r)
     return rows
 print()
-print("| model | tract f32 | tract int8 (QDQ as imported) | tract int8 (gril_pilot::int8) | onnxruntime f32 | onnxruntime int8 | tract f32 / int8 | tract int8 / ort int8 |")
-print("|---|---|---|---|---|---|---|---|")
+print("| model | tract f32 | tract f32 (input table) | tract int8 (QDQ as imported) | tract int8 (gril_pilot::int8) | onnxruntime f32 | onnxruntime int8 | tract f32 / int8 | tract f32 (table) / int8 | tract int8 / ort int8 |")
+print("|---|---|---|---|---|---|---|---|---|---|")
 acc_lines, mem_lines = [], []
 for tag in dict.fromkeys(r["tag"] for r in res):
-    tf = pick(tag, "tract", "fp32", "plain"); tq = pick(tag, "tract", "int8", "plain")
+    tf = pick(tag, "tract", "fp32", "plain"); tt = pick(tag, "tract", "fp32", "int8"); tq = pick(tag, "tract", "int8", "plain")
     tr = pick(tag, "tract", "int8", "int8"); of = pick(tag, "onnxruntime", "fp32"); oq = pick(tag, "onnxruntime", "int8")
     cell = lambda rows: f"{med(rows, 'p50_ms'):.2f} ({med(rows, 'p90_ms'):.2f})"
-    print(f"| {tag} | {cell(tf)} | {cell(tq)} | {cell(tr)} | {cell(of)} | {cell(oq)} | "
-          f"{med(tf, 'p50_ms') / med(tr, 'p50_ms'):.2f}x | {med(tr, 'p50_ms') / med(oq, 'p50_ms'):.2f}x |")
+    print(f"| {tag} | {cell(tf)} | {cell(tt)} | {cell(tq)} | {cell(tr)} | {cell(of)} | {cell(oq)} | "
+          f"{med(tf, 'p50_ms') / med(tr, 'p50_ms'):.2f}x | {med(tt, 'p50_ms') / med(tr, 'p50_ms'):.2f}x | "
+          f"{med(tr, 'p50_ms') / med(oq, 'p50_ms'):.2f}x |")
     mem_lines.append(f"{tag}: load ms tract f32 {med(tf, 'load_ms'):.0f}, tract int8 rewrite {med(tr, 'load_ms'):.0f}, "
                      f"ort int8 {med(oq, 'load_ms'):.0f}; peak RSS MiB tract f32 {med(tf, 'peak_rss_mib'):.0f}, "
                      f"tract int8 (process loaded QDQ + rewritten + float reference) {med(tr, 'peak_rss_mib'):.0f}, "

@@ -8,14 +8,16 @@
 //! `y = sat(round_half_even(acc * sx * sk[c] / sy) + zy)`, `acc = bias[c] + sum k * (x - zx)`,
 //! the arithmetic of ONNX QLinearConv (and onnxruntime's QDQ kernels).
 //!
-//! The arithmetic runs channel-last whatever the tensor layout: the input is copied once into a
-//! zero-padded `[H + pad, W + pad, C]` plane of `x - zx` (i16), and each output pixel is
-//! `bias + sum over taps of w[tap][..] * plane[pixel + tap][..]`, a multiply-add over the C
-//! contiguous channels that the compiler vectorizes (AVX-512 or AVX2 builds of the same loop,
-//! picked at run time). A per-channel loop over the plane (the earlier design) spends most of
-//! its time on loop overhead in MobileNet's late layers, whose planes are 3x3 to 12x12 but
-//! have hundreds of channels. Scratch buffers are per thread and reused, so the op allocates
-//! nothing per frame but its output tensor (as every tract op does).
+//! The arithmetic runs channel-last, 16 channels per AVX-512 vector: each output pixel is
+//! `bias + sum over in-bounds taps of w[tap][..] * (x[pixel + tap][..] - zx)`, read straight
+//! from the input with the accumulators in registers (taps over the padding add nothing and
+//! are skipped). The rewrite feeds it channel-last tensors only: a channel-first conv is
+//! wrapped in two axis moves that the neighbouring matmuls absorb. A per-channel loop over a
+//! channel-first plane (the earlier design) spends most of its time on loop overhead in
+//! MobileNet's late layers, whose planes are 3x3 to 12x12 but have hundreds of channels.
+//! Without AVX-512, or for channel-first tensors, a portable loop computes the same over a
+//! zero-padded i16 copy of `x - zx`. Scratch buffers are per thread and reused, so the op
+//! allocates nothing per frame but its output tensor (as every tract op does).
 
 use std::cell::RefCell;
 
@@ -205,87 +207,103 @@ impl QDepthWise {
         }
     }
 
-    /// AVX-512 arithmetic over the filled scratch: 16 channels per vector, the accumulators
-    /// stay in registers over the taps of a pixel; rounding by `vcvtps2dq` (round to nearest
-    /// even, the default MXCSR mode), saturation by `vpmovusdb` / `vpmovsdb`. `out` is the
-    /// output's bytes (u8, or i8 when `signed`).
+    /// AVX-512 arithmetic straight from a channel-last input (no padded copy): 16 channels
+    /// per vector, the accumulators stay in registers over the in-bounds taps of a pixel (taps
+    /// over the padding are skipped: they add `w * (zx - zx) = 0`); rounding by `vcvtps2dq`
+    /// (round to nearest even, the default MXCSR mode), saturation by `vpmovusdb` /
+    /// `vpmovsdb`. `x` and `out` are the tensors' bytes (i8 where `signed_in` / `signed_out`).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    unsafe fn compute_avx512(&self, g: &Geometry, out: &mut [u8], signed: bool, s: &Scratch) {
+    unsafe fn compute_avx512_hwc(&self, g: &Geometry, x: &[u8], signed_in: bool, out: &mut [u8], signed_out: bool, s: &mut Scratch) {
         use std::arch::x86_64::*;
-        let Geometry { c_n, oh, ow, kh, kw, sy, sx, pw, .. } = *g;
-        let ohw = oh * ow;
+        let Geometry { c_n, h, w, oh, ow, kh, kw, sy, sx, pt, pl, .. } = *g;
+        let blocks = c_n.div_ceil(16);
+        let c_pad = blocks * 16;
+        // Weights by tap, widened to i32 and padded to whole vectors: [kh * kw][c_pad].
+        let taps = kh * kw;
+        s.acc.clear();
+        s.acc.resize(taps * c_pad, 0);
+        for c in 0..c_n {
+            for t in 0..taps {
+                s.acc[t * c_pad + c] = self.weights[c * taps + t] as i32;
+            }
+        }
+        let wts = s.acc.as_ptr();
+        let zx = _mm512_set1_epi32(self.x_zero_point);
         let zy = _mm512_set1_epi32(self.y_zero_point);
         let lo = _mm512_set1_ps(-4_000_000.0);
         let hi = _mm512_set1_ps(4_000_000.0);
         let zero = _mm512_setzero_si512();
-        let plane = s.plane.as_ptr();
-        let taps = s.taps.as_ptr();
-        let mut c0 = 0;
-        while c0 < c_n {
-            let n = (c_n - c0).min(16);
-            let mask: __mmask16 = if n == 16 { 0xFFFF } else { (1u16 << n) - 1 };
-            let bias = _mm512_maskz_loadu_epi32(mask, self.bias.as_ptr().add(c0));
-            let mult = _mm512_maskz_loadu_ps(mask, self.multiplier.as_ptr().add(c0));
-            // The taps' weights for this channel block, widened once.
-            let mut wv = [zero; 49];
-            let nt = (kh * kw).min(49);
-            for (t, v) in wv.iter_mut().enumerate().take(nt) {
-                *v = _mm512_cvtepi16_epi32(_mm256_maskz_loadu_epi16(mask, taps.add(t * c_n + c0)));
-            }
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    let mut acc = bias;
-                    for ky in 0..kh {
-                        let row = ((oy * sy + ky) * pw + ox * sx) * c_n + c0;
-                        for kx in 0..kw {
-                            let p = _mm512_cvtepi16_epi32(_mm256_maskz_loadu_epi16(mask, plane.add(row + kx * c_n)));
-                            acc = _mm512_add_epi32(acc, _mm512_mullo_epi32(p, wv[ky * kw + kx]));
+        let xp = x.as_ptr();
+        let op = out.as_mut_ptr();
+        for oy in 0..oh {
+            let iy0 = (oy * sy) as isize - pt as isize;
+            let ky0 = (-iy0).max(0) as usize;
+            let ky1 = ((h as isize - iy0).min(kh as isize)).max(0) as usize;
+            for ox in 0..ow {
+                let ix0 = (ox * sx) as isize - pl as isize;
+                let kx0 = (-ix0).max(0) as usize;
+                let kx1 = ((w as isize - ix0).min(kw as isize)).max(0) as usize;
+                let pix = oy * ow + ox;
+                for b in 0..blocks {
+                    let c0 = b * 16;
+                    let n = (c_n - c0).min(16);
+                    let mask: __mmask16 = if n == 16 { 0xFFFF } else { (1u16 << n) - 1 };
+                    let mut acc = _mm512_maskz_loadu_epi32(mask, self.bias.as_ptr().add(c0));
+                    for ky in ky0..ky1 {
+                        let iy = (iy0 + ky as isize) as usize;
+                        for kx in kx0..kx1 {
+                            let ix = (ix0 + kx as isize) as usize;
+                            let bytes = _mm_maskz_loadu_epi8(mask, xp.add((iy * w + ix) * c_n + c0) as *const i8);
+                            let v = if signed_in {
+                                _mm512_cvtepi8_epi32(bytes)
+                            } else {
+                                _mm512_cvtepu8_epi32(bytes)
+                            };
+                            let k = _mm512_loadu_si512(wts.add((ky * kw + kx) * c_pad + c0) as *const _);
+                            acc = _mm512_add_epi32(acc, _mm512_mullo_epi32(_mm512_sub_epi32(v, zx), k));
                         }
                     }
+                    let mult = _mm512_maskz_loadu_ps(mask, self.multiplier.as_ptr().add(c0));
                     let v = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), mult);
                     let v = _mm512_min_ps(_mm512_max_ps(v, lo), hi);
                     let q = _mm512_add_epi32(_mm512_cvtps_epi32(v), zy);
-                    let b = if signed {
+                    let y = if signed_out {
                         _mm512_cvtsepi32_epi8(q)
                     } else {
                         _mm512_cvtusepi32_epi8(_mm512_max_epi32(q, zero))
                     };
-                    let pix = oy * ow + ox;
-                    if self.channels_last {
-                        _mm_mask_storeu_epi8(out.as_mut_ptr().add(pix * c_n + c0) as *mut i8, mask, b);
-                    } else {
-                        let mut lane = [0u8; 16];
-                        _mm_storeu_si128(lane.as_mut_ptr() as *mut __m128i, b);
-                        for (j, &v) in lane.iter().enumerate().take(n) {
-                            *out.get_unchecked_mut((c0 + j) * ohw + pix) = v;
-                        }
-                    }
+                    _mm_mask_storeu_epi8(op.add(pix * c_n + c0) as *mut i8, mask, y);
                 }
             }
-            c0 += 16;
         }
     }
 
-    fn dispatch<X: Copy + Into<i32>, Y: Copy>(&self, x: &[X], out: &mut [Y], sat: impl Fn(i32) -> Y, signed: bool) {
+    fn dispatch<X: Copy + Into<i32>, Y: Copy>(&self, x: &[X], out: &mut [Y], sat: impl Fn(i32) -> Y, signed: (bool, bool)) {
         SCRATCH.with(|cell| {
             let mut s = cell.borrow_mut();
             let s = &mut *s;
-            let g = self.fill(x, s);
             #[cfg(target_arch = "x86_64")]
-            if g.kh * g.kw <= 49
+            if self.channels_last
                 && !FORCE_PORTABLE.with(|p| p.get())
                 && std::is_x86_feature_detected!("avx512f")
                 && std::is_x86_feature_detected!("avx512bw")
                 && std::is_x86_feature_detected!("avx512vl")
             {
-                debug_assert_eq!(std::mem::size_of::<Y>(), 1);
-                // SAFETY: the CPU has the features; Y is u8 or i8 (one byte, any bit pattern
-                // valid), so its buffer may be written as bytes; every index written is inside
-                // the output (pixel < oh * ow, channel < c_n).
-                let bytes = unsafe { std::slice::from_raw_parts_mut(out.as_mut_ptr() as *mut u8, out.len()) };
-                return unsafe { self.compute_avx512(&g, bytes, signed, s) };
+                debug_assert!(std::mem::size_of::<X>() == 1 && std::mem::size_of::<Y>() == 1);
+                let g = self.geometry();
+                // SAFETY: the CPU has the features; X and Y are u8 or i8 (one byte, any bit
+                // pattern valid), so their buffers may be read and written as bytes; every
+                // index read or written is inside them (pixels and channels in range, loads
+                // and stores masked to the channels left).
+                unsafe {
+                    let xb = std::slice::from_raw_parts(x.as_ptr() as *const u8, x.len());
+                    let ob = std::slice::from_raw_parts_mut(out.as_mut_ptr() as *mut u8, out.len());
+                    self.compute_avx512_hwc(&g, xb, signed.0, ob, signed.1, s);
+                }
+                return;
             }
+            let g = self.fill(x, s);
             self.compute(&g, out, sat, s)
         })
     }
@@ -357,10 +375,10 @@ impl EvalOp for QDepthWise {
         let sat_u8 = |v: i32| v.clamp(0, 255) as u8;
         let sat_i8 = |v: i32| v.clamp(-128, 127) as i8;
         match (xdt, ydt) {
-            (DatumType::U8, DatumType::U8) => self.dispatch(xr.as_slice::<u8>()?, or.as_slice_mut::<u8>()?, sat_u8, false),
-            (DatumType::U8, DatumType::I8) => self.dispatch(xr.as_slice::<u8>()?, or.as_slice_mut::<i8>()?, sat_i8, true),
-            (DatumType::I8, DatumType::U8) => self.dispatch(xr.as_slice::<i8>()?, or.as_slice_mut::<u8>()?, sat_u8, false),
-            (DatumType::I8, DatumType::I8) => self.dispatch(xr.as_slice::<i8>()?, or.as_slice_mut::<i8>()?, sat_i8, true),
+            (DatumType::U8, DatumType::U8) => self.dispatch(xr.as_slice::<u8>()?, or.as_slice_mut::<u8>()?, sat_u8, (false, false)),
+            (DatumType::U8, DatumType::I8) => self.dispatch(xr.as_slice::<u8>()?, or.as_slice_mut::<i8>()?, sat_i8, (false, true)),
+            (DatumType::I8, DatumType::U8) => self.dispatch(xr.as_slice::<i8>()?, or.as_slice_mut::<u8>()?, sat_u8, (true, false)),
+            (DatumType::I8, DatumType::I8) => self.dispatch(xr.as_slice::<i8>()?, or.as_slice_mut::<i8>()?, sat_i8, (true, true)),
             _ => bail!("GrilQDepthWise: unsupported types {xdt:?} -> {ydt:?}"),
         }
         drop(or);

@@ -41,9 +41,11 @@
 
 mod depthwise;
 mod input_lut;
+mod pointwise;
 
 pub use depthwise::QDepthWise;
 pub use input_lut::{fold_input_lut, ChannelLut};
+pub use pointwise::{vnni_available, QPointwise};
 
 use std::fmt;
 use std::path::Path;
@@ -69,6 +71,10 @@ pub struct RewriteOptions {
     /// Largest allowed distance, in units of the per-channel weight step, between a folded float
     /// weight and the int8 grid. Weights further off mean the conv was not int8-quantized.
     pub weight_grid_tolerance: f32,
+    /// Run pointwise convs and Gemms on u8 activations with this crate's VNNI kernel
+    /// ([`QPointwise`]) where the CPU has AVX-512 VNNI and k is a multiple of 4, instead of
+    /// tract's quantized matmul. On by default.
+    pub vnni_pointwise: bool,
 }
 
 impl Default for RewriteOptions {
@@ -77,6 +83,7 @@ impl Default for RewriteOptions {
             quantize_grouped: false,
             int8_depthwise: true,
             weight_grid_tolerance: 1e-3,
+            vnni_pointwise: true,
         }
     }
 }
@@ -369,7 +376,7 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
         .map(|n| n.id)
         .collect();
     for id in einsums {
-        match rewrite_einsum(model, id)? {
+        match rewrite_einsum(model, id, opts)? {
             Some(true) => report.convs_rewritten += 1,
             Some(false) => report.weights_not_int8 += 1,
             None => report.not_sandwiched += 1,
@@ -487,7 +494,7 @@ fn rewrite_depthwise(
 /// const weights, optional per-output-channel bias `Add`) between a DequantizeLinear and a
 /// QuantizeLinear, rewritten as one 2-D quantized `EinSum`. `None`: not that pattern;
 /// `Some(false)`: the pattern, but weights off the int8 grid; `Some(true)`: rewritten.
-fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>> {
+fn rewrite_einsum(model: &mut TypedModel, id: usize, opts: &RewriteOptions) -> TractResult<Option<bool>> {
     let node = model.node(id).clone();
     let Some(op) = node.op_as::<EinSum>() else {
         return Ok(None);
@@ -657,6 +664,30 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize) -> TractResult<Option<bool>
         ("mn", tvec![co.to_dim(), hw.to_dim()])
     };
     let x2 = patch.wire_node(format!("{name}.int8.flatten"), AxisOp::Reshape(0, from, flat), &[x])?[0];
+    let x_dt = model.outlet_fact(x_outlet)?.datum_type.unquantized();
+    if opts.vnni_pointwise && x_dt == u8::datum_type() && ci % 4 == 0 && vnni_available() {
+        let mult: Vec<f32> = k_scales.iter().map(|k| x_scale * k / outq.scale).collect();
+        let w = k_i8.try_as_plain_ram()?.as_slice::<i8>()?.to_vec();
+        let op = QPointwise::new(
+            hw,
+            ci,
+            co,
+            in_last,
+            out_last,
+            w,
+            bias_i32,
+            x_zp,
+            &mult,
+            outq.zero_point,
+            outq.dt,
+        )?;
+        let y2 = patch.wire_node(format!("{name}.int8pw"), op, &[x2])?[0];
+        let to: TVec<TDim> = model.outlet_fact(q_out)?.shape.iter().cloned().collect();
+        let y = patch.wire_node(format!("{name}.int8.unflatten"), AxisOp::Reshape(0, y_flat, to), &[y2])?[0];
+        patch.shunt_outside(model, q_out, y)?;
+        patch.apply(model)?;
+        return Ok(Some(true));
+    }
     let k = patch.add_const(format!("{name}.int8.kernel"), k_i8)?;
     let ks_axes = if k_scale.rank() == 1 { "m" } else { "" };
     let ks = patch.add_const(format!("{name}.int8.k_scale"), k_scale)?;

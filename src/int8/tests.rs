@@ -230,6 +230,10 @@ fn depthwise_case(channels_last: bool, c_n: usize, hw: usize, stride: usize, sig
     let weights: Vec<i8> = (0..c_n * 9).map(|i| (i * 29 % 255) as i8).collect();
     let bias: Vec<i32> = (0..c_n).map(|i| 100 - 37 * i as i32).collect();
     let multiplier: Vec<f32> = (0..c_n).map(|i| 0.005 + 0.001 * (i % 7) as f32).collect();
+    // Signed cases: i8 input (the same bytes read as i8) and i8 output. Stride 2 on an even
+    // size leaves the last padded column unused; 19 and 40 channels end in a partial vector.
+    let x_val = |b: u8| if signed_out { b as i8 as i32 } else { b as i32 };
+    let zx = if signed_out { -8 } else { 120 };
     let (input_shape, output_shape) = if channels_last {
         (tvec![1, hw, hw, c_n], tvec![1, o, o, c_n])
     } else {
@@ -244,7 +248,7 @@ fn depthwise_case(channels_last: bool, c_n: usize, hw: usize, stride: usize, sig
         pad_before: (1, 1),
         weights: weights.clone(),
         bias: bias.clone(),
-        x_zero_point: 120,
+        x_zero_point: zx,
         multiplier: multiplier.clone(),
         y_zero_point: if signed_out { 0 } else { 128 },
         y_dt: if signed_out { i8::datum_type() } else { u8::datum_type() },
@@ -259,7 +263,12 @@ fn depthwise_case(channels_last: bool, c_n: usize, hw: usize, stride: usize, sig
     } else {
         x_chw.clone()
     };
-    let input = Tensor::from_shape(&input_shape, &x_in).unwrap();
+    let input = if signed_out {
+        let xi: Vec<i8> = x_in.iter().map(|&b| b as i8).collect();
+        Tensor::from_shape(&input_shape, &xi).unwrap()
+    } else {
+        Tensor::from_shape(&input_shape, &x_in).unwrap()
+    };
     let out = op.eval(&EvalContext::out_of_plan(), tvec!(input.into())).unwrap();
     let got: Vec<i32> = if signed_out {
         out[0].try_as_plain_ram().unwrap().as_slice::<i8>().unwrap().iter().map(|&v| v as i32).collect()
@@ -276,7 +285,7 @@ fn depthwise_case(channels_last: bool, c_n: usize, hw: usize, stride: usize, sig
                         let (iy, ix) = (oy * stride as i32 + ky - 1, ox * stride as i32 + kx - 1);
                         let n = hw as i32;
                         if (0..n).contains(&iy) && (0..n).contains(&ix) {
-                            let xv = x_chw[c * hw * hw + (iy * n + ix) as usize] as i32 - 120;
+                            let xv = x_val(x_chw[c * hw * hw + (iy * n + ix) as usize]) - zx;
                             acc += weights[c * 9 + (ky * 3 + kx) as usize] as i32 * xv;
                         }
                     }
@@ -385,12 +394,68 @@ fn depthwise_runs_channel_last_between_matmuls_without_transposes() {
     assert!(worst <= 3.0 * out_scale + 1e-6, "max diff {worst} > 3 steps of {out_scale}");
 }
 
+#[test]
+fn pointwise_op_matches_reference_arithmetic() {
+    // Pixel counts off the 6-pixel tile, channel counts off the 16-lane blocks (one, two and
+    // three blocks), both layouts each side, u8 and i8 output, VNNI and portable paths.
+    for portable in [false, true] {
+        for (hw, ci, co) in [(13usize, 12usize, 40usize), (6, 4, 16), (1, 8, 3), (50, 32, 20)] {
+            for in_last in [false, true] {
+                for out_last in [false, true] {
+                    for signed in [false, true] {
+                        let case = || pointwise_case(hw, ci, co, in_last, out_last, signed);
+                        if portable {
+                            super::pointwise::with_portable(case);
+                        } else {
+                            case();
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn pointwise_case(hw: usize, ci: usize, co: usize, in_last: bool, out_last: bool, signed: bool) {
+    let x_pk: Vec<u8> = (0..hw * ci).map(|i| (i * 53 % 256) as u8).collect(); // [hw][ci]
+    let w: Vec<i8> = (0..co * ci).map(|i| ((i * 71 % 255) as i32 - 127) as i8).collect();
+    let bias: Vec<i32> = (0..co).map(|o| 500 - 97 * o as i32).collect();
+    let mult: Vec<f32> = (0..co).map(|o| 0.0004 + 0.00007 * (o % 5) as f32).collect();
+    let (zx, zy) = (117, if signed { -3 } else { 121 });
+    let dt = if signed { i8::datum_type() } else { u8::datum_type() };
+    let op = QPointwise::new(hw, ci, co, in_last, out_last, w.clone(), bias.clone(), zx, &mult, zy, dt).unwrap();
+    let x_in: Vec<u8> = if in_last {
+        x_pk.clone()
+    } else {
+        (0..ci * hw).map(|i| x_pk[(i % hw) * ci + i / hw]).collect()
+    };
+    let shape = if in_last { [hw, ci] } else { [ci, hw] };
+    let out = op
+        .eval(&EvalContext::out_of_plan(), tvec!(Tensor::from_shape(&shape, &x_in).unwrap().into()))
+        .unwrap();
+    let got: Vec<i32> = if signed {
+        out[0].try_as_plain_ram().unwrap().as_slice::<i8>().unwrap().iter().map(|&v| v as i32).collect()
+    } else {
+        out[0].try_as_plain_ram().unwrap().as_slice::<u8>().unwrap().iter().map(|&v| v as i32).collect()
+    };
+    let mut want = vec![0i32; hw * co];
+    for p in 0..hw {
+        for o in 0..co {
+            let acc: i32 = bias[o] + (0..ci).map(|k| (x_pk[p * ci + k] as i32 - zx) * w[o * ci + k] as i32).sum::<i32>();
+            let r = (acc as f32 * mult[o]).round_ties_even() as i32 + zy;
+            let v = if signed { r.clamp(-128, 127) } else { r.clamp(0, 255) };
+            want[if out_last { p * co + o } else { o * hw + p }] = v;
+        }
+    }
+    assert_eq!(got, want, "hw {hw} ci {ci} co {co} in_last {in_last} out_last {out_last} signed {signed}");
+}
+
 /// Time per eval of the depthwise op on MobileNetV2-0.5@96 shapes (not a timed assertion; run
 /// with `cargo test --release --lib depthwise_speed -- --ignored --nocapture`).
 #[test]
 #[ignore]
 fn depthwise_speed() {
-    for (channels_last, c, hw, stride) in [(false, 96usize, 24usize, 1usize), (false, 48, 48, 2), (true, 16, 48, 1), (false, 288, 6, 1), (false, 960, 3, 1)] {
+    for (channels_last, c, hw, stride) in [(true, 96usize, 24usize, 1usize), (true, 48, 48, 2), (true, 16, 48, 1), (true, 288, 6, 1), (true, 960, 3, 1), (true, 96, 112, 2), (true, 144, 56, 1), (false, 96, 24, 1)] {
         let o = (hw + 2 - 3) / stride + 1;
         let (input_shape, output_shape) = if channels_last {
             (tvec![1, hw, hw, c], tvec![1, o, o, c])

@@ -1,0 +1,363 @@
+//! int8 pointwise convolution (a quantized matmul `y[p][o] = sum_k x[p][k] * w[o][k]`) with
+//! AVX-512 VNNI.
+//!
+//! tract 0.23's int8 matmul kernel on this CPU is an 8x8 i32 tile (4 accumulator registers),
+//! and every matmul packs its activations first: MobileNetV2's pointwise convs, whose inner
+//! size is small (k = 8..320) and whose pixel count is large, run at 7-15 GMAC/s there. This op
+//! keeps a tile of 6 pixels x 32 output channels in 12 registers and feeds `vpdpbusd`
+//! (u8 x i8, four products per lane) straight from the channel-last activation rows, with the
+//! weights packed once at load: `[k / 4][O rounded up to 16][4]` bytes.
+//!
+//! Arithmetic (ONNX QLinearConv / onnxruntime QDQ): `acc = sum_k x * w + bias - zx * sum_k w`,
+//! `y = sat(round_half_even(acc * multiplier[o]) + zy)` with `multiplier = sx * sw[o] / sy`.
+//! u8 activations only (what the training pipeline's quantization writes); k a multiple of 4.
+//! Channel-first operands are transposed through a per-thread scratch buffer.
+
+use std::cell::RefCell;
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+
+/// Quantized 2-D matmul of u8 activations by i8 weights, requantized to u8 or i8.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QPointwise {
+    /// Pixels (the matmul's free data axis).
+    pub hw: usize,
+    /// Input channels (k).
+    pub ci: usize,
+    /// Output channels.
+    pub co: usize,
+    /// Input layout: [hw, ci] (true) or [ci, hw].
+    pub in_last: bool,
+    /// Output layout: [hw, co] (true) or [co, hw].
+    pub out_last: bool,
+    /// i8 weights, [co, ci].
+    pub weights: Vec<i8>,
+    /// i32 bias per output channel, in units of `x_scale * w_scale[o]`.
+    pub bias: Vec<i32>,
+    /// Input zero point (u8).
+    pub x_zero_point: i32,
+    /// Per-output-channel requantization multiplier `x_scale * w_scale[o] / y_scale`.
+    pub multiplier: Vec<f32>,
+    /// Output zero point.
+    pub y_zero_point: i32,
+    /// Output type: u8 or i8.
+    pub y_dt: DatumType,
+    /// Weights packed for `vpdpbusd`: [ci / 4][co_pad][4].
+    packed: Vec<i8>,
+    /// `bias - zx * sum_k w`, padded to `co_pad`.
+    bias_adj: Vec<i32>,
+    /// Multipliers padded to `co_pad`.
+    mult_pad: Vec<f32>,
+}
+
+impl Eq for QPointwise {}
+
+thread_local! {
+    static SCRATCH: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
+    static FORCE_PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with the portable (non-VNNI) arithmetic on this thread (tests compare both).
+#[cfg(test)]
+pub(crate) fn with_portable<R>(f: impl FnOnce() -> R) -> R {
+    FORCE_PORTABLE.with(|p| p.set(true));
+    let r = f();
+    FORCE_PORTABLE.with(|p| p.set(false));
+    r
+}
+
+/// Whether this CPU runs [`QPointwise`]'s VNNI kernel (the rewrite uses the op only then).
+pub fn vnni_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512vl")
+            && std::is_x86_feature_detected!("avx512vnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Pixels per register tile.
+const P: usize = 6;
+
+#[inline(always)]
+fn round_even(v: f32) -> i32 {
+    const MAGIC: f32 = 12_582_912.0;
+    let v = v.clamp(-4_000_000.0, 4_000_000.0);
+    ((v + MAGIC) - MAGIC) as i32
+}
+
+impl QPointwise {
+    /// Builds the op and its packed weights. `weights` is [co, ci] row-major; `ci` must be a
+    /// multiple of 4.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        hw: usize,
+        ci: usize,
+        co: usize,
+        in_last: bool,
+        out_last: bool,
+        weights: Vec<i8>,
+        bias: Vec<i32>,
+        x_zero_point: i32,
+        multiplier: &[f32],
+        y_zero_point: i32,
+        y_dt: DatumType,
+    ) -> TractResult<Self> {
+        ensure!(ci % 4 == 0 && ci > 0, "QPointwise: k = {ci} is not a positive multiple of 4");
+        ensure!(weights.len() == co * ci && bias.len() == co && multiplier.len() == co);
+        ensure!((0..=255).contains(&x_zero_point), "QPointwise: u8 zero point {x_zero_point}");
+        let co_pad = co.div_ceil(16) * 16;
+        let mut packed = vec![0i8; ci * co_pad];
+        for o in 0..co {
+            for k in 0..ci {
+                packed[((k / 4) * co_pad + o) * 4 + k % 4] = weights[o * ci + k];
+            }
+        }
+        let mut bias_adj = vec![0i32; co_pad];
+        let mut mult_pad = vec![0f32; co_pad];
+        for o in 0..co {
+            let wsum: i32 = weights[o * ci..(o + 1) * ci].iter().map(|&w| w as i32).sum();
+            bias_adj[o] = bias[o] - x_zero_point * wsum;
+            mult_pad[o] = multiplier[o];
+        }
+        Ok(QPointwise {
+            hw,
+            ci,
+            co,
+            in_last,
+            out_last,
+            weights,
+            bias,
+            x_zero_point,
+            multiplier: multiplier.to_vec(),
+            y_zero_point,
+            y_dt,
+            packed,
+            bias_adj,
+            mult_pad,
+        })
+    }
+
+    fn shape_in(&self) -> [usize; 2] {
+        if self.in_last {
+            [self.hw, self.ci]
+        } else {
+            [self.ci, self.hw]
+        }
+    }
+
+    fn shape_out(&self) -> [usize; 2] {
+        if self.out_last {
+            [self.hw, self.co]
+        } else {
+            [self.co, self.hw]
+        }
+    }
+
+    /// Portable reference: the same integer arithmetic, one output at a time. `x` is [hw, ci].
+    fn run_portable(&self, x: &[u8], out: &mut [u8], signed: bool) {
+        for p in 0..self.hw {
+            let row = &x[p * self.ci..(p + 1) * self.ci];
+            for o in 0..self.co {
+                let w = &self.weights[o * self.ci..(o + 1) * self.ci];
+                let dot: i32 = row.iter().zip(w).map(|(&a, &b)| a as i32 * b as i32).sum();
+                let q = round_even((dot + self.bias_adj[o]) as f32 * self.mult_pad[o]) + self.y_zero_point;
+                let y = if signed { q.clamp(-128, 127) as i8 as u8 } else { q.clamp(0, 255) as u8 };
+                let at = if self.out_last { p * self.co + o } else { o * self.hw + p };
+                out[at] = y;
+            }
+        }
+    }
+
+    /// One register tile: pixels `p0..p0 + NP`, output blocks `jb..jb + NJ` of 16 channels.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    #[inline]
+    unsafe fn tile<const NP: usize, const NJ: usize>(&self, x: *const u8, p0: usize, jb: usize, out: *mut u8, signed: bool) {
+        use std::arch::x86_64::*;
+        let co_pad = self.bias_adj.len();
+        let k4 = self.ci / 4;
+        let mut acc = [[_mm512_setzero_si512(); NJ]; NP];
+        let wp = self.packed.as_ptr();
+        for k in 0..k4 {
+            let mut b = [_mm512_setzero_si512(); NJ];
+            for (j, bj) in b.iter_mut().enumerate() {
+                *bj = _mm512_loadu_si512(wp.add((k * co_pad + (jb + j) * 16) * 4) as *const _);
+            }
+            for (p, accp) in acc.iter_mut().enumerate() {
+                let a = _mm512_set1_epi32(std::ptr::read_unaligned(x.add((p0 + p) * self.ci + 4 * k) as *const i32));
+                for j in 0..NJ {
+                    accp[j] = _mm512_dpbusd_epi32(accp[j], a, b[j]);
+                }
+            }
+        }
+        let zy = _mm512_set1_epi32(self.y_zero_point);
+        let lo = _mm512_set1_ps(-4_000_000.0);
+        let hi = _mm512_set1_ps(4_000_000.0);
+        let zero = _mm512_setzero_si512();
+        for j in 0..NJ {
+            let o0 = (jb + j) * 16;
+            let n = (self.co - o0).min(16);
+            let mask: __mmask16 = if n == 16 { 0xFFFF } else { (1u16 << n) - 1 };
+            let bias = _mm512_loadu_si512(self.bias_adj.as_ptr().add(o0) as *const _);
+            let mult = _mm512_loadu_ps(self.mult_pad.as_ptr().add(o0));
+            for (p, accp) in acc.iter().enumerate() {
+                let v = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_add_epi32(accp[j], bias)), mult);
+                let v = _mm512_min_ps(_mm512_max_ps(v, lo), hi);
+                let q = _mm512_add_epi32(_mm512_cvtps_epi32(v), zy);
+                let y = if signed {
+                    _mm512_cvtsepi32_epi8(q)
+                } else {
+                    _mm512_cvtusepi32_epi8(_mm512_max_epi32(q, zero))
+                };
+                let pix = p0 + p;
+                if self.out_last {
+                    _mm_mask_storeu_epi8(out.add(pix * self.co + o0) as *mut i8, mask, y);
+                } else {
+                    let mut lane = [0u8; 16];
+                    _mm_storeu_si128(lane.as_mut_ptr() as *mut __m128i, y);
+                    for (l, &v) in lane.iter().enumerate().take(n) {
+                        *out.add((o0 + l) * self.hw + pix) = v;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The VNNI kernel over `x` ([hw, ci] u8).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    unsafe fn run_vnni(&self, x: &[u8], out: &mut [u8], signed: bool) {
+        let blocks = self.co.div_ceil(16);
+        let xp = x.as_ptr();
+        let op = out.as_mut_ptr();
+        let mut p0 = 0;
+        while p0 < self.hw {
+            let full = self.hw - p0 >= P;
+            let mut jb = 0;
+            while jb < blocks {
+                let two = blocks - jb >= 2;
+                match (full, two) {
+                    (true, true) => self.tile::<P, 2>(xp, p0, jb, op, signed),
+                    (true, false) => self.tile::<P, 1>(xp, p0, jb, op, signed),
+                    (false, true) => {
+                        for p in p0..self.hw {
+                            self.tile::<1, 2>(xp, p, jb, op, signed);
+                        }
+                    }
+                    (false, false) => {
+                        for p in p0..self.hw {
+                            self.tile::<1, 1>(xp, p, jb, op, signed);
+                        }
+                    }
+                }
+                jb += if two { 2 } else { 1 };
+            }
+            p0 += P;
+        }
+    }
+
+    fn run(&self, x: &[u8], out: &mut [u8], signed: bool) {
+        let go = |rows: &[u8], out: &mut [u8]| {
+            #[cfg(target_arch = "x86_64")]
+            if !FORCE_PORTABLE.with(|p| p.get()) && vnni_available() {
+                // SAFETY: the CPU has the features; `rows` is [hw, ci] and `out` holds hw * co
+                // bytes, and the kernel reads and writes inside them only (weights padded).
+                return unsafe { self.run_vnni(rows, out, signed) };
+            }
+            self.run_portable(rows, out, signed)
+        };
+        if self.in_last {
+            return go(x, out);
+        }
+        SCRATCH.with(|cell| {
+            let mut t = cell.borrow_mut();
+            t.clear();
+            t.resize(self.hw * self.ci, 0);
+            // [ci, hw] -> [hw, ci], in blocks of pixels so that both sides stay in cache.
+            const B: usize = 64;
+            for p0 in (0..self.hw).step_by(B) {
+                let p1 = (p0 + B).min(self.hw);
+                for k in 0..self.ci {
+                    let src = &x[k * self.hw + p0..k * self.hw + p1];
+                    for (i, &v) in src.iter().enumerate() {
+                        t[(p0 + i) * self.ci + k] = v;
+                    }
+                }
+            }
+            go(&t, out)
+        })
+    }
+}
+
+impl Op for QPointwise {
+    fn name(&self) -> StaticName {
+        "GrilQPointwise".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "{}x{} -> {} ({} in, {} out) x0 {} y0 {} -> {:?}",
+            self.hw,
+            self.ci,
+            self.co,
+            if self.in_last { "HWC" } else { "CHW" },
+            if self.out_last { "HWC" } else { "CHW" },
+            self.x_zero_point,
+            self.y_zero_point,
+            self.y_dt
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for QPointwise {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let x = &inputs[0];
+        ensure!(
+            x.datum_type().unquantized() == DatumType::U8 && x.shape() == self.shape_in(),
+            "GrilQPointwise: input {:?} {:?}, expected u8 {:?}",
+            x.datum_type(),
+            x.shape(),
+            self.shape_in()
+        );
+        let signed = match self.y_dt.unquantized() {
+            DatumType::U8 => false,
+            DatumType::I8 => true,
+            other => bail!("GrilQPointwise: output type {other:?}"),
+        };
+        let mut out = unsafe { Tensor::uninitialized_dt(self.y_dt, &self.shape_out())? };
+        let xr = x.try_as_plain_ram()?;
+        let xs = xr.as_slice::<u8>()?;
+        {
+            let mut or = out.try_as_plain_ram_mut()?;
+            let bytes: &mut [u8] = if signed {
+                let s = or.as_slice_mut::<i8>()?;
+                // SAFETY: i8 and u8 have the same size and every bit pattern is valid.
+                unsafe { std::slice::from_raw_parts_mut(s.as_mut_ptr() as *mut u8, s.len()) }
+            } else {
+                or.as_slice_mut::<u8>()?
+            };
+            self.run(xs, bytes, signed);
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for QPointwise {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 1);
+        Ok(tvec!(self.y_dt.fact(self.shape_out())))
+    }
+
+    as_op!();
+}
