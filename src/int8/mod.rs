@@ -45,7 +45,7 @@ mod pointwise;
 
 pub use depthwise::QDepthWise;
 pub use input_lut::{fold_input_lut, ChannelLut};
-pub use pointwise::{vnni_available, QPointwise};
+pub use pointwise::{vnni_available, QIm2col, QPointwise};
 
 use std::fmt;
 use std::path::Path;
@@ -299,6 +299,13 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
             })
             .collect();
 
+        if opts.vnni_pointwise && x_dt == u8::datum_type() && vnni_available() {
+            if let Some(patch) = full_conv_as_matmul(model, &node, &conv, x_outlet, (x_scale, x_zp), outq, &k_i8, &k_scales, &bias_i32)? {
+                patch.apply(model)?;
+                report.convs_rewritten += 1;
+                continue;
+            }
+        }
         let mut patch = TypedModelPatch::new(format!("int8 rewrite of {}", node.name));
         let x = patch.tap_model(model, x_outlet)?;
         let name = &node.name;
@@ -386,6 +393,107 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
     let cleaned = model.clone().into_compact()?;
     *model = cleaned;
     Ok(report)
+}
+
+/// A full (ungrouped) conv on u8 activations as [`QIm2col`] + [`QPointwise`] (the VNNI
+/// matmul), replacing the conv's Q output. `None`: a shape this path does not cover (grouped,
+/// dilated, batch > 1, non-concrete shapes).
+#[allow(clippy::too_many_arguments)]
+fn full_conv_as_matmul(
+    model: &TypedModel,
+    node: &TypedNode,
+    conv: &Conv,
+    x_outlet: OutletId,
+    (x_scale, x_zp): (f32, i32),
+    outq: OutQ,
+    k_i8: &Tensor,
+    k_scales: &[f32],
+    bias_i32: &[i32],
+) -> TractResult<Option<TypedModelPatch>> {
+    use tract_onnx::tract_core::ops::cnn::KernelFormat;
+    let ps = &conv.pool_spec;
+    let Some(x_shape) = model.outlet_fact(x_outlet)?.shape.as_concrete().map(|s| s.to_vec()) else {
+        return Ok(None);
+    };
+    let q_out = OutletId::new(node.outputs[0].successors[0].node, 0);
+    let Some(y_shape) = model.outlet_fact(q_out)?.shape.as_concrete().map(|s| s.to_vec()) else {
+        return Ok(None);
+    };
+    let r = x_shape.len();
+    let channels_last = ps.data_format.c_is_last();
+    if conv.group != 1
+        || ps.kernel_shape.len() != 2
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || ps.dilations().iter().any(|&d| d != 1)
+        || !(r == 3 || (r == 4 && x_shape[0] == 1))
+        || y_shape.len() != r
+        || !(0..=255).contains(&x_zp)
+    {
+        return Ok(None);
+    }
+    let (ci, (oh, ow)) = if channels_last {
+        (x_shape[r - 1], (y_shape[r - 3], y_shape[r - 2]))
+    } else {
+        (x_shape[r - 3], (y_shape[r - 2], y_shape[r - 1]))
+    };
+    let (kh, kw) = (ps.kernel_shape[0], ps.kernel_shape[1]);
+    let hw_in = if channels_last { &x_shape[r - 3..r - 1] } else { &x_shape[r - 2..] };
+    let pad = ps.computed_padding(hw_in);
+    let strides = ps.strides();
+    let im2col = QIm2col {
+        channels_last,
+        input_shape: x_shape.iter().copied().collect(),
+        out_hw: (oh, ow),
+        kernel_hw: (kh, kw),
+        strides: (strides[0], strides[1]),
+        pad_before: (pad[0].pad_before, pad[1].pad_before),
+        x_zero_point: x_zp as u8,
+    };
+    let k = im2col.k();
+    // OIHW weights -> [O][ky][kx][c], zero-padded to k.
+    let co = conv.output_channels();
+    let src = k_i8.try_as_plain_ram()?.as_slice::<i8>()?.to_vec();
+    if src.len() != co * ci * kh * kw {
+        return Ok(None);
+    }
+    let mut w = vec![0i8; co * k];
+    for o in 0..co {
+        for c in 0..ci {
+            for ky in 0..kh {
+                for kx in 0..kw {
+                    w[o * k + (ky * kw + kx) * ci + c] = src[((o * ci + c) * kh + ky) * kw + kx];
+                }
+            }
+        }
+    }
+    let mult: Vec<f32> = k_scales.iter().map(|s| x_scale * s / outq.scale).collect();
+    let mm = QPointwise::new(
+        oh * ow,
+        k,
+        co,
+        true,
+        channels_last,
+        w,
+        bias_i32.to_vec(),
+        x_zp,
+        &mult,
+        outq.zero_point,
+        outq.dt,
+    )?;
+    let name = &node.name;
+    let mut patch = TypedModelPatch::new(format!("int8 rewrite of {name}"));
+    let x = patch.tap_model(model, x_outlet)?;
+    let cols = patch.wire_node(format!("{name}.int8.im2col"), im2col, &[x])?[0];
+    let y2 = patch.wire_node(format!("{name}.int8pw"), mm, &[cols])?[0];
+    let y_flat: TVec<TDim> = if channels_last {
+        tvec![(oh * ow).to_dim(), co.to_dim()]
+    } else {
+        tvec![co.to_dim(), (oh * ow).to_dim()]
+    };
+    let to: TVec<TDim> = y_shape.iter().map(|d| d.to_dim()).collect();
+    let y = patch.wire_node(format!("{name}.int8.unflatten"), AxisOp::Reshape(0, y_flat, to), &[y2])?[0];
+    patch.shunt_outside(model, q_out, y)?;
+    Ok(Some(patch))
 }
 
 /// A DQ -> depthwise Conv -> Q sandwich (batch of one, channel multiplier 1, no dilation)

@@ -361,3 +361,145 @@ impl TypedOp for QPointwise {
 
     as_op!();
 }
+
+/// Patches of a u8 image for a full convolution run as a [`QPointwise`] matmul: output
+/// `[OH * OW, K]` with `K = kh * kw * C` rounded up to 4, patch order (ky, kx, c); padded
+/// positions and the K padding hold the input zero point (so they add nothing).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct QIm2col {
+    /// Input layout: [.., H, W, C] (true) or [.., C, H, W] with unit leading axes.
+    pub channels_last: bool,
+    /// Input shape.
+    pub input_shape: TVec<usize>,
+    /// Output height and width.
+    pub out_hw: (usize, usize),
+    /// Kernel height and width.
+    pub kernel_hw: (usize, usize),
+    /// Strides (y, x).
+    pub strides: (usize, usize),
+    /// Padding before (top, left).
+    pub pad_before: (usize, usize),
+    /// Input zero point (the padding value).
+    pub x_zero_point: u8,
+}
+
+impl QIm2col {
+    /// Patch length: kh * kw * C rounded up to a multiple of 4.
+    pub fn k(&self) -> usize {
+        (self.kernel_hw.0 * self.kernel_hw.1 * self.chw().0).div_ceil(4) * 4
+    }
+
+    /// (C, H, W) of the input.
+    fn chw(&self) -> (usize, usize, usize) {
+        let s = &self.input_shape;
+        let r = s.len();
+        if self.channels_last {
+            (s[r - 1], s[r - 3], s[r - 2])
+        } else {
+            (s[r - 3], s[r - 2], s[r - 1])
+        }
+    }
+
+    fn fill(&self, x: &[u8], out: &mut [u8]) {
+        let (c_n, h, w) = self.chw();
+        let (oh, ow) = self.out_hw;
+        let (kh, kw) = self.kernel_hw;
+        let (sy, sx) = self.strides;
+        let (pt, pl) = self.pad_before;
+        let k = self.k();
+        out.fill(self.x_zero_point);
+        let run = kw * c_n;
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let row = &mut out[(oy * ow + ox) * k..(oy * ow + ox + 1) * k];
+                let ix0 = (ox * sx) as isize - pl as isize;
+                if self.channels_last && ix0 >= 0 && ix0 as usize + kw <= w {
+                    // Every kx in bounds: each kernel row is one contiguous run of kw * C bytes.
+                    for ky in 0..kh {
+                        let iy = (oy * sy + ky) as isize - pt as isize;
+                        if iy < 0 || iy >= h as isize {
+                            continue;
+                        }
+                        let at = (iy as usize * w + ix0 as usize) * c_n;
+                        for (d, &v) in row[ky * run..(ky + 1) * run].iter_mut().zip(&x[at..at + run]) {
+                            *d = v;
+                        }
+                    }
+                    continue;
+                }
+                for ky in 0..kh {
+                    let iy = (oy * sy + ky) as isize - pt as isize;
+                    if iy < 0 || iy >= h as isize {
+                        continue;
+                    }
+                    for kx in 0..kw {
+                        let ix = (ox * sx + kx) as isize - pl as isize;
+                        if ix < 0 || ix >= w as isize {
+                            continue;
+                        }
+                        let (iy, ix) = (iy as usize, ix as usize);
+                        let dst = &mut row[(ky * kw + kx) * c_n..(ky * kw + kx + 1) * c_n];
+                        if self.channels_last {
+                            dst.copy_from_slice(&x[(iy * w + ix) * c_n..(iy * w + ix + 1) * c_n]);
+                        } else {
+                            for (c, d) in dst.iter_mut().enumerate() {
+                                *d = x[(c * h + iy) * w + ix];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Op for QIm2col {
+    fn name(&self) -> StaticName {
+        "GrilQIm2col".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "{} kernel {:?} strides {:?} pad {:?} -> [{}, {}]",
+            if self.channels_last { "HWC" } else { "CHW" },
+            self.kernel_hw,
+            self.strides,
+            self.pad_before,
+            self.out_hw.0 * self.out_hw.1,
+            self.k()
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for QIm2col {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let x = &inputs[0];
+        ensure!(
+            x.datum_type().unquantized() == DatumType::U8 && x.shape() == &*self.input_shape,
+            "GrilQIm2col: input {:?} {:?}, expected u8 {:?}",
+            x.datum_type(),
+            x.shape(),
+            self.input_shape
+        );
+        let mut out = unsafe { Tensor::uninitialized_dt(u8::datum_type(), &[self.out_hw.0 * self.out_hw.1, self.k()])? };
+        let xr = x.try_as_plain_ram()?;
+        {
+            let mut or = out.try_as_plain_ram_mut()?;
+            self.fill(xr.as_slice::<u8>()?, or.as_slice_mut::<u8>()?);
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for QIm2col {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 1);
+        Ok(tvec!(u8::fact([self.out_hw.0 * self.out_hw.1, self.k()])))
+    }
+
+    as_op!();
+}

@@ -488,3 +488,67 @@ fn depthwise_speed() {
         println!("dw {} c {c} {hw}x{hw} s{stride}: {us:.1} us, {:.2} GMAC/s", if channels_last { "HWC" } else { "CHW" }, macs / us / 1e3);
     }
 }
+
+#[test]
+fn full_conv_as_im2col_matmul_matches_reference() {
+    // 3x3 stride 2 pad 1 conv, 3 -> 8 channels, u8 NHWC and NCHW, against a direct loop in i32
+    // (the QIm2col + QPointwise pair the rewrite builds for the stem conv).
+    for channels_last in [true, false] {
+        let (h, w, ci, co) = (7usize, 6usize, 3usize, 8usize);
+        let (oh, ow) = ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1);
+        let x_hwc: Vec<u8> = (0..h * w * ci).map(|i| (i * 41 % 256) as u8).collect();
+        let x_in: Vec<u8> = if channels_last {
+            x_hwc.clone()
+        } else {
+            (0..ci * h * w).map(|i| x_hwc[(i % (h * w)) * ci + i / (h * w)]).collect()
+        };
+        let shape: TVec<usize> = if channels_last { tvec![1, h, w, ci] } else { tvec![1, ci, h, w] };
+        let im = QIm2col {
+            channels_last,
+            input_shape: shape.clone(),
+            out_hw: (oh, ow),
+            kernel_hw: (3, 3),
+            strides: (2, 2),
+            pad_before: (1, 1),
+            x_zero_point: 113,
+        };
+        let k = im.k();
+        assert_eq!(k, 28);
+        let w_oihw: Vec<i8> = (0..co * ci * 9).map(|i| ((i * 37 % 251) as i32 - 125) as i8).collect();
+        let mut w_k = vec![0i8; co * k];
+        for o in 0..co {
+            for c in 0..ci {
+                for t in 0..9 {
+                    w_k[o * k + t * ci + c] = w_oihw[(o * ci + c) * 9 + t];
+                }
+            }
+        }
+        let mult = vec![0.0009f32; co];
+        let mm = QPointwise::new(oh * ow, k, co, true, true, w_k, vec![7; co], 113, &mult, 128, u8::datum_type()).unwrap();
+        let cols = im
+            .eval(&EvalContext::out_of_plan(), tvec!(Tensor::from_shape(&shape, &x_in).unwrap().into()))
+            .unwrap();
+        let y = mm.eval(&EvalContext::out_of_plan(), cols).unwrap();
+        let got = y[0].try_as_plain_ram().unwrap().as_slice::<u8>().unwrap().to_vec();
+        for oy in 0..oh {
+            for ox in 0..ow {
+                for o in 0..co {
+                    let mut acc = 7i32;
+                    for c in 0..ci {
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (iy, ix) = ((oy * 2 + ky) as isize - 1, (ox * 2 + kx) as isize - 1);
+                                if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                                    let xv = x_hwc[(iy as usize * w + ix as usize) * ci + c] as i32 - 113;
+                                    acc += xv * w_oihw[(o * ci + c) * 9 + ky * 3 + kx] as i32;
+                                }
+                            }
+                        }
+                    }
+                    let v = ((acc as f32 * 0.0009).round_ties_even() as i32 + 128).clamp(0, 255) as u8;
+                    assert_eq!(got[(oy * ow + ox) * co + o], v, "channels_last {channels_last} at {oy},{ox},{o}");
+                }
+            }
+        }
+    }
+}
