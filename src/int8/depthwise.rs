@@ -61,6 +61,7 @@ struct Scratch {
     plane: Vec<i16>,
     taps: Vec<i16>,
     acc: Vec<i32>,
+    zrow: Vec<u8>,
 }
 
 thread_local! {
@@ -208,9 +209,10 @@ impl QDepthWise {
     }
 
     /// AVX-512 arithmetic straight from a channel-last input (no padded copy): 16 channels
-    /// per vector, the accumulators stay in registers over the in-bounds taps of a pixel (taps
-    /// over the padding are skipped: they add `w * (zx - zx) = 0`); rounding by `vcvtps2dq`
-    /// (round to nearest even, the default MXCSR mode), saturation by `vpmovusdb` /
+    /// per vector, two taps per `vpmaddwd` (the two taps' bytes interleaved and widened to i16,
+    /// minus the zero point, times the interleaved weights), the accumulators in registers.
+    /// Taps over the padding read a row of zero points (they add `w * 0`). Rounding by
+    /// `vcvtps2dq` (round to nearest even, the default MXCSR mode), saturation by `vpmovusdb` /
     /// `vpmovsdb`. `x` and `out` are the tensors' bytes (i8 where `signed_in` / `signed_out`).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
@@ -219,50 +221,78 @@ impl QDepthWise {
         let Geometry { c_n, h, w, oh, ow, kh, kw, sy, sx, pt, pl, .. } = *g;
         let blocks = c_n.div_ceil(16);
         let c_pad = blocks * 16;
-        // Weights by tap, widened to i32 and padded to whole vectors: [kh * kw][c_pad].
         let taps = kh * kw;
-        s.acc.clear();
-        s.acc.resize(taps * c_pad, 0);
+        let pairs = taps.div_ceil(2);
+        // Weights of tap pairs, interleaved per channel: [pair][c_pad][2] i16 (0 past the end).
+        s.taps.clear();
+        s.taps.resize(pairs * c_pad * 2, 0);
         for c in 0..c_n {
             for t in 0..taps {
-                s.acc[t * c_pad + c] = self.weights[c * taps + t] as i32;
+                s.taps[((t / 2) * c_pad + c) * 2 + t % 2] = self.weights[c * taps + t] as i16;
             }
         }
-        let wts = s.acc.as_ptr();
-        let zx = _mm512_set1_epi32(self.x_zero_point);
+        // A row of zero points, read by the taps over the padding.
+        s.zrow.clear();
+        s.zrow.resize(c_pad, self.x_zero_point as u8);
+        let wts = s.taps.as_ptr();
+        let zrow = s.zrow.as_ptr();
+        let zx = _mm512_set1_epi16(self.x_zero_point as i16);
         let zy = _mm512_set1_epi32(self.y_zero_point);
         let lo = _mm512_set1_ps(-4_000_000.0);
         let hi = _mm512_set1_ps(4_000_000.0);
         let zero = _mm512_setzero_si512();
         let xp = x.as_ptr();
         let op = out.as_mut_ptr();
+        let mut src = [zrow; 50];
+        let mut toff = [0usize; 49];
+        for ky in 0..kh {
+            for kx in 0..kw {
+                toff[ky * kw + kx] = (ky * w + kx) * c_n;
+            }
+        }
         for oy in 0..oh {
             let iy0 = (oy * sy) as isize - pt as isize;
-            let ky0 = (-iy0).max(0) as usize;
-            let ky1 = ((h as isize - iy0).min(kh as isize)).max(0) as usize;
+            let rows_in = iy0 >= 0 && iy0 as usize + kh <= h;
             for ox in 0..ow {
+                // The input pixel of each tap, or the zero-point row; an odd tap count pairs
+                // the last tap with the zero-point row (its weight is 0).
                 let ix0 = (ox * sx) as isize - pl as isize;
-                let kx0 = (-ix0).max(0) as usize;
-                let kx1 = ((w as isize - ix0).min(kw as isize)).max(0) as usize;
+                if rows_in && ix0 >= 0 && ix0 as usize + kw <= w {
+                    let base = xp.add((iy0 as usize * w + ix0 as usize) * c_n);
+                    for (s, &o) in src.iter_mut().zip(&toff[..taps]) {
+                        *s = base.add(o);
+                    }
+                } else {
+                    for ky in 0..kh {
+                        let iy = iy0 + ky as isize;
+                        for kx in 0..kw {
+                            let ix = ix0 + kx as isize;
+                            src[ky * kw + kx] = if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                                xp.add((iy as usize * w + ix as usize) * c_n)
+                            } else {
+                                zrow
+                            };
+                        }
+                    }
+                }
+                src[taps] = zrow;
                 let pix = oy * ow + ox;
                 for b in 0..blocks {
                     let c0 = b * 16;
                     let n = (c_n - c0).min(16);
                     let mask: __mmask16 = if n == 16 { 0xFFFF } else { (1u16 << n) - 1 };
                     let mut acc = _mm512_maskz_loadu_epi32(mask, self.bias.as_ptr().add(c0));
-                    for ky in ky0..ky1 {
-                        let iy = (iy0 + ky as isize) as usize;
-                        for kx in kx0..kx1 {
-                            let ix = (ix0 + kx as isize) as usize;
-                            let bytes = _mm_maskz_loadu_epi8(mask, xp.add((iy * w + ix) * c_n + c0) as *const i8);
-                            let v = if signed_in {
-                                _mm512_cvtepi8_epi32(bytes)
-                            } else {
-                                _mm512_cvtepu8_epi32(bytes)
-                            };
-                            let k = _mm512_loadu_si512(wts.add((ky * kw + kx) * c_pad + c0) as *const _);
-                            acc = _mm512_add_epi32(acc, _mm512_mullo_epi32(_mm512_sub_epi32(v, zx), k));
-                        }
+                    for pr in 0..pairs {
+                        let a = _mm_maskz_loadu_epi8(mask, src[2 * pr].add(c0) as *const i8);
+                        let bb = _mm_maskz_loadu_epi8(mask, src[2 * pr + 1].add(c0) as *const i8);
+                        let ab = _mm256_set_m128i(_mm_unpackhi_epi8(a, bb), _mm_unpacklo_epi8(a, bb));
+                        let v = if signed_in {
+                            _mm512_cvtepi8_epi16(ab)
+                        } else {
+                            _mm512_cvtepu8_epi16(ab)
+                        };
+                        let k = _mm512_loadu_si512(wts.add((pr * c_pad + c0) * 2) as *const _);
+                        acc = _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_sub_epi16(v, zx), k));
                     }
                     let mult = _mm512_maskz_loadu_ps(mask, self.multiplier.as_ptr().add(c0));
                     let v = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), mult);
@@ -285,6 +315,7 @@ impl QDepthWise {
             let s = &mut *s;
             #[cfg(target_arch = "x86_64")]
             if self.channels_last
+                && self.kernel_hw.0 * self.kernel_hw.1 < 50
                 && !FORCE_PORTABLE.with(|p| p.get())
                 && std::is_x86_feature_detected!("avx512f")
                 && std::is_x86_feature_detected!("avx512bw")
