@@ -6,7 +6,7 @@
 #    the pilot's own code path; trajectory figures and gaze strips;
 # 2. the float GRIL model on the stationary task (the cost of int8 in flight), in int8_vs_fp32/;
 # 3. the offline per-phase diagnosis on the validation episodes, when the dataset is present
-#    (DATA=dir, default data/demos; regenerate it with `gril-sim demos --episodes 90 --seed 1
+#    (DATA=dir, default data/demos; regenerate it with `gril-sim demos --episodes 270 --seed 2
 #    --out data/demos`).
 # Every rollout is seeded (world 7, start headings, per-rollout wind); config.json records it all.
 # Flight logs stay in the report's flightlogs/ (not committed).

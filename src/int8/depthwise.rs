@@ -24,6 +24,8 @@ use std::cell::RefCell;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
+use super::round_even;
+
 /// Quantized depthwise conv (group = channels, channel multiplier 1), batch of one.
 #[derive(Debug, Clone, PartialEq)]
 pub struct QDepthWise {
@@ -66,27 +68,6 @@ struct Scratch {
 
 thread_local! {
     static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
-    /// Tests: run the portable arithmetic on this thread even where AVX-512 is available.
-    static FORCE_PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// Runs `f` with the portable (non-SIMD) depthwise arithmetic on this thread (tests compare
-/// both paths).
-#[cfg(test)]
-pub(crate) fn with_portable<R>(f: impl FnOnce() -> R) -> R {
-    FORCE_PORTABLE.with(|p| p.set(true));
-    let r = f();
-    FORCE_PORTABLE.with(|p| p.set(false));
-    r
-}
-
-/// Round half to even with the 1.5 * 2^23 trick (exact for |v| < 2^22; the saturated range is
-/// far inside it): vectorizes, unlike `f32::round_ties_even`.
-#[inline(always)]
-fn round_even(v: f32) -> i32 {
-    const MAGIC: f32 = 12_582_912.0;
-    let v = v.clamp(-4_000_000.0, 4_000_000.0);
-    ((v + MAGIC) - MAGIC) as i32
 }
 
 impl QDepthWise {
@@ -238,9 +219,6 @@ impl QDepthWise {
         let zrow = s.zrow.as_ptr();
         let zx = _mm512_set1_epi16(self.x_zero_point as i16);
         let zy = _mm512_set1_epi32(self.y_zero_point);
-        let lo = _mm512_set1_ps(-4_000_000.0);
-        let hi = _mm512_set1_ps(4_000_000.0);
-        let zero = _mm512_setzero_si512();
         let xp = x.as_ptr();
         let op = out.as_mut_ptr();
         let mut src = [zrow; 50];
@@ -295,14 +273,7 @@ impl QDepthWise {
                         acc = _mm512_add_epi32(acc, _mm512_madd_epi16(_mm512_sub_epi16(v, zx), k));
                     }
                     let mult = _mm512_maskz_loadu_ps(mask, self.multiplier.as_ptr().add(c0));
-                    let v = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), mult);
-                    let v = _mm512_min_ps(_mm512_max_ps(v, lo), hi);
-                    let q = _mm512_add_epi32(_mm512_cvtps_epi32(v), zy);
-                    let y = if signed_out {
-                        _mm512_cvtsepi32_epi8(q)
-                    } else {
-                        _mm512_cvtusepi32_epi8(_mm512_max_epi32(q, zero))
-                    };
+                    let y = super::requant16(acc, mult, zy, signed_out);
                     _mm_mask_storeu_epi8(op.add(pix * c_n + c0) as *mut i8, mask, y);
                 }
             }
@@ -316,7 +287,7 @@ impl QDepthWise {
             #[cfg(target_arch = "x86_64")]
             if self.channels_last
                 && self.kernel_hw.0 * self.kernel_hw.1 < 50
-                && !FORCE_PORTABLE.with(|p| p.get())
+                && !super::portable_forced()
                 && std::is_x86_feature_detected!("avx512f")
                 && std::is_x86_feature_detected!("avx512bw")
                 && std::is_x86_feature_detected!("avx512vl")

@@ -5,22 +5,28 @@
 //! `QuantizeLinear` (output). tract-onnx 0.23 imports that literally: the convolution runs in f32
 //! and every tensor pays for a quantize and a dequantize pass, so int8 is *slower* than float.
 //!
-//! [`rewrite_qdq`] is a graph pass over the *decluttered* typed model (tract has then settled
-//! the layout and turned 1x1 convs and Gemms into `EinSum`) that replaces each
-//! `DequantizeLinear(u8/i8) -> Conv/EinSum(f32) [-> bias Add] -> QuantizeLinear(u8/i8)` sandwich:
+//! [`optimize`] runs tract's declutter, then this module's passes, then tract's codegen:
 //!
-//! - pointwise convs and Gemm heads by one 2-D quantized `EinSum` (i8 x i8 -> i32 matmul with
-//!   the zero-point compensation and requantization fused by tract's codegen when the weight
-//!   scale is per-tensor),
-//! - full convs (the 3x3 stem, the extra 3x3 conv) by tract-core's quantized `Conv`,
-//! - depthwise convs by this crate's int8 kernel [`QDepthWise`] (tract runs a quantized
-//!   depthwise conv as im2col + one matmul per channel: 440 ms at 224x224).
+//! 1. [`fold_input_lut`]: the contract's input normalization (`Cast -> Mul -> Sub -> Mul`, and
+//!    the int8 model's first `QuantizeLinear`) becomes one per-channel byte table
+//!    ([`ChannelLut`]), computed by running the chain itself on all 256 bytes (exact).
+//! 2. [`rewrite_qdq`] replaces each `DequantizeLinear(u8/i8) -> Conv/EinSum(f32) [-> bias Add]
+//!    -> QuantizeLinear(u8/i8)` sandwich of the decluttered graph:
+//!    - depthwise convs by [`QDepthWise`] (AVX-512, channel-last; tract runs a quantized
+//!      depthwise conv as im2col + one matmul per channel: 440 ms at 224x224). A channel-first
+//!      conv is wrapped in two axis moves, which the next step folds into its neighbours;
+//!    - pointwise convs and Gemm heads on u8 activations by [`QPointwise`], an AVX-512 VNNI
+//!      matmul (12 accumulator registers, weights packed at load), reading and writing
+//!      channel-last where the depthwise op next to it wants it; without VNNI, by one 2-D
+//!      quantized tract `EinSum`;
+//!    - full convs (the 3x3 stem, the extra 3x3 conv) by [`QIm2col`] + [`QPointwise`], or
+//!      tract-core's quantized `Conv` without VNNI.
 //!
 //! The int8 weights and i32 bias are recovered exactly from the folded float weights (per
 //! output channel or per tensor: `scale = max|w| / 127`, `q = round(w / scale)`), and the pass
 //! leaves in float any op whose weights are not int8 values on that grid, so it cannot silently
 //! quantize a float model. Outputs match the unrewritten QDQ model to about one quantization
-//! step per layer (tests in `tests.rs`).
+//! step per layer (tests in `tests.rs`; each kernel also against a direct integer loop).
 //!
 //! How the policy loader uses it: replace `typed.into_optimized()` with
 //!
@@ -34,10 +40,10 @@
 //! # Ok(()) }
 //! ```
 //!
-//! or call [`load_optimized`] for a file. On a float model both are no-ops (0 rewritten).
-//! Measured (tools/bench_compare.sh): on tract 0.23.10 the rewritten int8 model is still not
-//! faster than float on this CPU, so the policy should apply it behind a config switch
-//! (default off) until it is; see the module's report in issue 7.
+//! or call [`load_optimized`] for a file; a float model gets [`optimize_float`] (the input
+//! table only). Measured with `tools/bench_compare.sh` (one thread, GRIL-shaped models,
+//! reports/2026-12-13-int8-bench): MobileNetV2 0.5 @ 96 int8 0.56 ms against tract f32 3.87 ms
+//! and onnxruntime int8 0.66 ms; 1.0 @ 224 int8 5.09 ms against 22.64 and 5.14 ms.
 
 mod depthwise;
 mod input_lut;
@@ -57,6 +63,61 @@ use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::quant::{DequantizeLinearF32, QuantizeLinearI8, QuantizeLinearU8};
 use tract_onnx::tract_core::optim::Optimizer;
+
+/// Round half to even with the 1.5 * 2^23 trick (exact for |v| < 2^22; the saturated range is
+/// far inside it): vectorizes, unlike `f32::round_ties_even`. The kernels' portable paths use
+/// it; their SIMD paths round with `vcvtps2dq` (the same rounding).
+#[inline(always)]
+pub(crate) fn round_even(v: f32) -> i32 {
+    const MAGIC: f32 = 12_582_912.0;
+    let v = v.clamp(-4_000_000.0, 4_000_000.0);
+    ((v + MAGIC) - MAGIC) as i32
+}
+
+/// Requantizes 16 i32 accumulators: `sat(round_half_even(acc * mult) + zy)` as 16 bytes (i8
+/// when `signed`, else u8). `vcvtps2dq` rounds to nearest even (the default MXCSR mode); the
+/// clamp keeps the conversion in range.
+///
+/// # Safety
+/// The CPU must have AVX-512 F/BW/VL.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+#[inline]
+pub(crate) unsafe fn requant16(
+    acc: std::arch::x86_64::__m512i,
+    mult: std::arch::x86_64::__m512,
+    zy: std::arch::x86_64::__m512i,
+    signed: bool,
+) -> std::arch::x86_64::__m128i {
+    use std::arch::x86_64::*;
+    let v = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), mult);
+    let v = _mm512_min_ps(_mm512_max_ps(v, _mm512_set1_ps(-4_000_000.0)), _mm512_set1_ps(4_000_000.0));
+    let q = _mm512_add_epi32(_mm512_cvtps_epi32(v), zy);
+    if signed {
+        _mm512_cvtsepi32_epi8(q)
+    } else {
+        _mm512_cvtusepi32_epi8(_mm512_max_epi32(q, _mm512_setzero_si512()))
+    }
+}
+
+thread_local! {
+    /// Tests: run the kernels' portable arithmetic on this thread even where AVX-512 is there.
+    static FORCE_PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn portable_forced() -> bool {
+    FORCE_PORTABLE.with(|p| p.get())
+}
+
+/// Runs `f` with the kernels' portable (non-SIMD) arithmetic on this thread (tests compare
+/// both paths).
+#[cfg(test)]
+pub(crate) fn with_portable<R>(f: impl FnOnce() -> R) -> R {
+    FORCE_PORTABLE.with(|p| p.set(true));
+    let r = f();
+    FORCE_PORTABLE.with(|p| p.set(false));
+    r
+}
 
 /// Choices of the QDQ rewrite.
 #[derive(Debug, Clone, PartialEq)]

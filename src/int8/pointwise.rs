@@ -18,6 +18,8 @@ use std::cell::RefCell;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
+use super::round_even;
+
 /// Quantized 2-D matmul of u8 activations by i8 weights, requantized to u8 or i8.
 #[derive(Debug, Clone, PartialEq)]
 pub struct QPointwise {
@@ -55,16 +57,6 @@ impl Eq for QPointwise {}
 
 thread_local! {
     static SCRATCH: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
-    static FORCE_PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// Runs `f` with the portable (non-VNNI) arithmetic on this thread (tests compare both).
-#[cfg(test)]
-pub(crate) fn with_portable<R>(f: impl FnOnce() -> R) -> R {
-    FORCE_PORTABLE.with(|p| p.set(true));
-    let r = f();
-    FORCE_PORTABLE.with(|p| p.set(false));
-    r
 }
 
 /// Whether this CPU runs [`QPointwise`]'s VNNI kernel (the rewrite uses the op only then).
@@ -84,13 +76,6 @@ pub fn vnni_available() -> bool {
 
 /// Pixels per register tile.
 const P: usize = 6;
-
-#[inline(always)]
-fn round_even(v: f32) -> i32 {
-    const MAGIC: f32 = 12_582_912.0;
-    let v = v.clamp(-4_000_000.0, 4_000_000.0);
-    ((v + MAGIC) - MAGIC) as i32
-}
 
 impl QPointwise {
     /// Builds the op and its packed weights. `weights` is [co, ci] row-major; `ci` must be a
@@ -198,9 +183,6 @@ impl QPointwise {
             }
         }
         let zy = _mm512_set1_epi32(self.y_zero_point);
-        let lo = _mm512_set1_ps(-4_000_000.0);
-        let hi = _mm512_set1_ps(4_000_000.0);
-        let zero = _mm512_setzero_si512();
         for j in 0..NJ {
             let o0 = (jb + j) * 16;
             let n = (self.co - o0).min(16);
@@ -208,14 +190,7 @@ impl QPointwise {
             let bias = _mm512_loadu_si512(self.bias_adj.as_ptr().add(o0) as *const _);
             let mult = _mm512_loadu_ps(self.mult_pad.as_ptr().add(o0));
             for (p, accp) in acc.iter().enumerate() {
-                let v = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_add_epi32(accp[j], bias)), mult);
-                let v = _mm512_min_ps(_mm512_max_ps(v, lo), hi);
-                let q = _mm512_add_epi32(_mm512_cvtps_epi32(v), zy);
-                let y = if signed {
-                    _mm512_cvtsepi32_epi8(q)
-                } else {
-                    _mm512_cvtusepi32_epi8(_mm512_max_epi32(q, zero))
-                };
+                let y = super::requant16(_mm512_add_epi32(accp[j], bias), mult, zy, signed);
                 let pix = p0 + p;
                 if self.out_last {
                     _mm_mask_storeu_epi8(out.add(pix * self.co + o0) as *mut i8, mask, y);
@@ -266,7 +241,7 @@ impl QPointwise {
     fn run(&self, x: &[u8], out: &mut [u8], signed: bool) {
         let go = |rows: &[u8], out: &mut [u8]| {
             #[cfg(target_arch = "x86_64")]
-            if !FORCE_PORTABLE.with(|p| p.get()) && vnni_available() {
+            if !super::portable_forced() && vnni_available() {
                 // SAFETY: the CPU has the features; `rows` is [hw, ci] and `out` holds hw * co
                 // bytes, and the kernel reads and writes inside them only (weights padded).
                 return unsafe { self.run_vnni(rows, out, signed) };

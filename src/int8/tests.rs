@@ -211,7 +211,7 @@ fn depthwise_op_matches_reference_arithmetic() {
                         for hw in [5usize, 6] {
                             let case = || depthwise_case(channels_last, c, hw, stride, signed_out);
                             if portable {
-                                super::depthwise::with_portable(case);
+                                super::with_portable(case);
                             } else {
                                 case();
                             }
@@ -405,7 +405,7 @@ fn pointwise_op_matches_reference_arithmetic() {
                     for signed in [false, true] {
                         let case = || pointwise_case(hw, ci, co, in_last, out_last, signed);
                         if portable {
-                            super::pointwise::with_portable(case);
+                            super::with_portable(case);
                         } else {
                             case();
                         }
