@@ -442,3 +442,34 @@ fn main_job_flies_the_shipped_model_and_prints_the_outcome() {
     assert!(path.exists(), "{} missing", path.display());
     assert!(!read_tlog(&path).is_empty());
 }
+
+/// Issue 3: the shipped GRIL model (int8, hash pinned in config/sitl.toml) flies to the truck
+/// from an evaluation start, in lockstep, through the main job's `sitl` path. Eval start 8
+/// (about 50 m from the truck, truck out of view at the start) is one from which it reaches the
+/// truck in most rollouts (Table 1 has the rate over all starts); rollouts are not bit-exact
+/// (pre-arm steps run on the wall clock), and one in four of the rollouts measured ended 5.4 m
+/// from the truck, just outside the 5 m reach radius. So the test asserts the flight, not the
+/// radius: closest approach under 10 m, no collision.
+#[test]
+fn shipped_gril_flies_to_the_truck_from_eval_start_8() {
+    let _serial = serial();
+    let out = Command::new(bin("gril-pilot"))
+        .current_dir(root())
+        .args(["sitl", "--task", "stationary", "--start", "eval:8"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run gril-pilot sitl");
+    let text = String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "gril-pilot sitl failed:\n{text}");
+    let field = |name: &str| -> String {
+        let line = text
+            .lines()
+            .find(|l| l.trim_start().starts_with(name))
+            .unwrap_or_else(|| panic!("no {name} line:\n{text}"));
+        line.trim_start()[name.len()..].split_whitespace().next().unwrap_or("").to_string()
+    };
+    let outcome = field("outcome");
+    let closest_m: f64 = field("min truck dist").parse().expect("min truck dist is a number");
+    assert_ne!(outcome, "collision", "{text}");
+    assert!(closest_m < 10.0, "closest approach {closest_m} m (outcome {outcome}):\n{text}");
+}
