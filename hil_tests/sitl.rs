@@ -419,26 +419,41 @@ fn mode_change_by_someone_else_stops_commanding_for_good() {
     assert!(!o.pilot_out.contains("panicked"));
 }
 
-/// The README's main job: `gril-pilot sitl` flies the shipped GRIL model (config/sitl.toml, hash
-/// pinned) in the built-in world and prints the outcome and the flight log.
-#[test]
-fn main_job_flies_the_shipped_model_and_prints_the_outcome() {
-    let _serial = serial();
+/// Runs `gril-pilot sitl --task stationary --start START` (the README's main job) from the repo
+/// root, asserts it exited 0, and returns its stdout and stderr.
+fn run_sitl(start: &str) -> String {
     let out = Command::new(bin("gril-pilot"))
         .current_dir(root())
-        .args(["sitl", "--task", "stationary", "--start", "eval:0"])
+        .args(["sitl", "--task", "stationary", "--start", start])
         .env("RUST_LOG", "warn")
         .output()
         .expect("run gril-pilot sitl");
     let text = String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "gril-pilot sitl failed:\n{text}");
-    let outcome = text.lines().find(|l| l.trim_start().starts_with("outcome")).unwrap_or_else(|| panic!("no outcome line:\n{text}"));
+    text
+}
+
+/// The first word after `name` on the line of `text` that starts with it (the sitl summary).
+fn summary_field(text: &str, name: &str) -> String {
+    let line = text
+        .lines()
+        .find(|l| l.trim_start().starts_with(name))
+        .unwrap_or_else(|| panic!("no {name} line:\n{text}"));
+    line.trim_start()[name.len()..].split_whitespace().next().unwrap_or("").to_string()
+}
+
+/// The README's main job: `gril-pilot sitl` flies the shipped GRIL model (config/sitl.toml, hash
+/// pinned) in the built-in world and prints the outcome and the flight log.
+#[test]
+fn main_job_flies_the_shipped_model_and_prints_the_outcome() {
+    let _serial = serial();
+    let text = run_sitl("eval:0");
+    let outcome = summary_field(&text, "outcome");
     assert!(
-        ["reached", "collision", "timeout"].iter().any(|o| outcome.contains(o)),
+        ["reached", "collision", "timeout"].contains(&outcome.as_str()),
         "outcome must be one of the episode outcomes: {outcome}"
     );
-    let log = text.lines().find(|l| l.trim_start().starts_with("flight log")).expect("flight log line");
-    let path = root().join(log.split_whitespace().last().unwrap());
+    let path = root().join(summary_field(&text, "flight log"));
     assert!(path.exists(), "{} missing", path.display());
     assert!(!read_tlog(&path).is_empty());
 }
@@ -453,23 +468,9 @@ fn main_job_flies_the_shipped_model_and_prints_the_outcome() {
 #[test]
 fn shipped_gril_flies_to_the_truck_from_eval_start_8() {
     let _serial = serial();
-    let out = Command::new(bin("gril-pilot"))
-        .current_dir(root())
-        .args(["sitl", "--task", "stationary", "--start", "eval:8"])
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run gril-pilot sitl");
-    let text = String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "gril-pilot sitl failed:\n{text}");
-    let field = |name: &str| -> String {
-        let line = text
-            .lines()
-            .find(|l| l.trim_start().starts_with(name))
-            .unwrap_or_else(|| panic!("no {name} line:\n{text}"));
-        line.trim_start()[name.len()..].split_whitespace().next().unwrap_or("").to_string()
-    };
-    let outcome = field("outcome");
-    let closest_m: f64 = field("min truck dist").parse().expect("min truck dist is a number");
+    let text = run_sitl("eval:8");
+    let outcome = summary_field(&text, "outcome");
+    let closest_m: f64 = summary_field(&text, "min truck dist").parse().expect("min truck dist is a number");
     assert_ne!(outcome, "collision", "{text}");
     assert!(closest_m < 10.0, "closest approach {closest_m} m (outcome {outcome}):\n{text}");
 }

@@ -79,29 +79,59 @@ fn q(m: &mut TypedModel, name: &str, x: OutletId, scale: f32, zp: u8) -> OutletI
     m.wire_node(name, quantize_linear_u8(scale.recip(), zp), &[x]).unwrap()[0]
 }
 
-/// The QDQ test model, and the scale of its last quantized tensor.
-fn qdq_model() -> (TypedModel, f32) {
-    let mut rng = Lcg(7);
+/// One layer of a QDQ test chain: `DQ -> conv -> Q`.
+struct Layer {
+    name: &'static str,
+    /// OIHW weight shape.
+    w: [usize; 4],
+    /// Weight step (int8 grid) of the first output channel.
+    step: f32,
+    group: usize,
+    stride: usize,
+    pad: usize,
+    /// Bias of output channel i: `bias.0 + bias.1 * i`.
+    bias: (f32, f32),
+    /// Scale and zero point of the layer's output quantization.
+    out_q: (f32, u8),
+}
+
+/// A u8 [1, C, H, W] input, dequantized with `in_q`, then `layers` as QDQ sandwiches, then a
+/// final DequantizeLinear to f32. Returns the model and the scale of its last quantized tensor.
+fn qdq_chain(seed: u64, input: [usize; 4], in_q: (f32, i32), layers: &[Layer]) -> (TypedModel, f32) {
+    let mut rng = Lcg(seed);
     let mut m = TypedModel::default();
-    let x = m.add_source("image", u8::fact([1, 3, 12, 12])).unwrap();
-    let a = dq(&mut m, "dq0", x, 0.02, 128);
-    let w0 = grid_weights(&mut rng, &[8, 3, 3, 3], 0.004);
-    let b0 = tensor1(&(0..8).map(|i| (i as f32 - 4.0) * 0.01).collect::<Vec<_>>());
-    let a = conv(&mut m, "conv0", a, w0, b0, 1, 1, 1);
-    let a = q(&mut m, "q0", a, 0.03, 100);
-    let a = dq(&mut m, "dq1", a, 0.03, 100);
-    let w1 = grid_weights(&mut rng, &[8, 1, 3, 3], 0.006);
-    let b1 = tensor1(&(0..8).map(|i| i as f32 * 0.003).collect::<Vec<_>>());
-    let a = conv(&mut m, "dw1", a, w1, b1, 8, 2, 1);
-    let a = q(&mut m, "q1", a, 0.025, 120);
-    let a = dq(&mut m, "dq2", a, 0.025, 120);
-    let w2 = grid_weights(&mut rng, &[16, 8, 1, 1], 0.005);
-    let b2 = tensor1(&(0..16).map(|i| (8.0 - i as f32) * 0.002).collect::<Vec<_>>());
-    let a = conv(&mut m, "pw2", a, w2, b2, 1, 1, 0);
-    let a = q(&mut m, "q2", a, 0.02, 110);
-    let y = dq(&mut m, "out", a, 0.02, 110);
+    let x = m.add_source("image", u8::fact(input)).unwrap();
+    let mut a = dq(&mut m, "dq_in", x, in_q.0, in_q.1);
+    let mut last = in_q.0;
+    for (i, l) in layers.iter().enumerate() {
+        if i > 0 {
+            let (s, z) = layers[i - 1].out_q;
+            a = dq(&mut m, &format!("dq_{}", l.name), a, s, z as i32);
+        }
+        let w = grid_weights(&mut rng, &l.w, l.step);
+        let b = tensor1(&(0..l.w[0]).map(|c| l.bias.0 + l.bias.1 * c as f32).collect::<Vec<_>>());
+        a = conv(&mut m, l.name, a, w, b, l.group, l.stride, l.pad);
+        a = q(&mut m, &format!("q_{}", l.name), a, l.out_q.0, l.out_q.1);
+        last = l.out_q.0;
+    }
+    let (s, z) = layers.last().map_or((in_q.0, in_q.1 as u8), |l| l.out_q);
+    let y = dq(&mut m, "out", a, s, z as i32);
     m.select_output_outlets(&[y]).unwrap();
-    (m, 0.02)
+    (m, last)
+}
+
+/// The QDQ test model: 3x3 conv 3 -> 8, depthwise 3x3 stride 2, 1x1 conv 8 -> 16.
+fn qdq_model() -> (TypedModel, f32) {
+    qdq_chain(
+        7,
+        [1, 3, 12, 12],
+        (0.02, 128),
+        &[
+            Layer { name: "conv0", w: [8, 3, 3, 3], step: 0.004, group: 1, stride: 1, pad: 1, bias: (-0.04, 0.01), out_q: (0.03, 100) },
+            Layer { name: "dw1", w: [8, 1, 3, 3], step: 0.006, group: 8, stride: 2, pad: 1, bias: (0.0, 0.003), out_q: (0.025, 120) },
+            Layer { name: "pw2", w: [16, 8, 1, 1], step: 0.005, group: 1, stride: 1, pad: 0, bias: (0.016, -0.002), out_q: (0.02, 110) },
+        ],
+    )
 }
 
 fn run(model: TypedModel, input: &Tensor) -> Vec<f32> {
@@ -345,27 +375,16 @@ fn input_normalization_folds_into_an_exact_table() {
 /// A MobileNetV2 inverted-residual block, QDQ: u8 [1, 3, 8, 8] -> [DQ -> 1x1 expand 3->16 ->
 /// Q] -> [DQ -> depthwise 3x3 -> Q] -> [DQ -> 1x1 project 16->8 -> Q] -> DQ.
 fn block_model() -> (TypedModel, f32) {
-    let mut rng = Lcg(5);
-    let mut m = TypedModel::default();
-    let x = m.add_source("image", u8::fact([1, 3, 8, 8])).unwrap();
-    let a = dq(&mut m, "dq0", x, 0.02, 128);
-    let w0 = grid_weights(&mut rng, &[16, 3, 1, 1], 0.01);
-    let b0 = tensor1(&(0..16).map(|i| (i as f32 - 8.0) * 0.01).collect::<Vec<_>>());
-    let a = conv(&mut m, "expand", a, w0, b0, 1, 1, 0);
-    let a = q(&mut m, "q0", a, 0.03, 100);
-    let a = dq(&mut m, "dq1", a, 0.03, 100);
-    let w1 = grid_weights(&mut rng, &[16, 1, 3, 3], 0.006);
-    let b1 = tensor1(&(0..16).map(|i| i as f32 * 0.003).collect::<Vec<_>>());
-    let a = conv(&mut m, "dw", a, w1, b1, 16, 1, 1);
-    let a = q(&mut m, "q1", a, 0.025, 120);
-    let a = dq(&mut m, "dq2", a, 0.025, 120);
-    let w2 = grid_weights(&mut rng, &[8, 16, 1, 1], 0.005);
-    let b2 = tensor1(&(0..8).map(|i| (4.0 - i as f32) * 0.002).collect::<Vec<_>>());
-    let a = conv(&mut m, "project", a, w2, b2, 1, 1, 0);
-    let a = q(&mut m, "q2", a, 0.02, 110);
-    let y = dq(&mut m, "out", a, 0.02, 110);
-    m.select_output_outlets(&[y]).unwrap();
-    (m, 0.02)
+    qdq_chain(
+        5,
+        [1, 3, 8, 8],
+        (0.02, 128),
+        &[
+            Layer { name: "expand", w: [16, 3, 1, 1], step: 0.01, group: 1, stride: 1, pad: 0, bias: (-0.08, 0.01), out_q: (0.03, 100) },
+            Layer { name: "dw", w: [16, 1, 3, 3], step: 0.006, group: 16, stride: 1, pad: 1, bias: (0.0, 0.003), out_q: (0.025, 120) },
+            Layer { name: "project", w: [8, 16, 1, 1], step: 0.005, group: 1, stride: 1, pad: 0, bias: (0.008, -0.002), out_q: (0.02, 110) },
+        ],
+    )
 }
 
 #[test]
