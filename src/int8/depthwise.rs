@@ -53,17 +53,30 @@ pub struct QDepthWise {
     pub y_zero_point: i32,
     /// Output type: u8 or i8 (the input type is read at run time: u8 or i8).
     pub y_dt: DatumType,
+    /// The weights rearranged for the kernels, derived from the fields above on the first
+    /// eval (construct with `Default::default()`).
+    pub(crate) packed: std::sync::OnceLock<Packed>,
 }
 
 impl Eq for QDepthWise {}
 
-/// Per-thread scratch: the padded plane, the weights by tap, one pixel's accumulators.
+/// Weights rearranged once per op, so that no eval re-derives them.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Packed {
+    /// By tap: [kh * kw][C] (portable path).
+    by_tap: Vec<i16>,
+    /// Tap pairs interleaved per channel: [pair][C rounded up to 16][2], 0 past the last tap
+    /// (AVX-512 path).
+    pairs: Vec<i16>,
+    /// A row of zero points, C rounded up to 16: what taps over the padding read.
+    zrow: Vec<u8>,
+}
+
+/// Per-thread scratch of the portable path: the padded plane, one pixel's accumulators.
 #[derive(Default)]
 struct Scratch {
     plane: Vec<i16>,
-    taps: Vec<i16>,
     acc: Vec<i32>,
-    zrow: Vec<u8>,
 }
 
 thread_local! {
@@ -71,6 +84,28 @@ thread_local! {
 }
 
 impl QDepthWise {
+    fn packed(&self) -> &Packed {
+        self.packed.get_or_init(|| {
+            let c_n = self.channels();
+            let taps = self.kernel_hw.0 * self.kernel_hw.1;
+            let c_pad = c_n.div_ceil(16) * 16;
+            let mut by_tap = vec![0i16; taps * c_n];
+            let mut pairs = vec![0i16; taps.div_ceil(2) * c_pad * 2];
+            for c in 0..c_n {
+                for t in 0..taps {
+                    let w = self.weights[c * taps + t] as i16;
+                    by_tap[t * c_n + c] = w;
+                    pairs[((t / 2) * c_pad + c) * 2 + t % 2] = w;
+                }
+            }
+            Packed {
+                by_tap,
+                pairs,
+                zrow: vec![self.x_zero_point as u8; c_pad],
+            }
+        })
+    }
+
     /// Channels.
     pub fn channels(&self) -> usize {
         if self.channels_last {
@@ -89,7 +124,7 @@ impl QDepthWise {
         }
     }
 
-    /// Fills `s.plane` (padded, channel-last `x - zx`) and `s.taps` (weights by tap).
+    /// Fills `s.plane` (padded, channel-last `x - zx`).
     #[inline(always)]
     fn fill<X: Copy + Into<i32>>(&self, x: &[X], s: &mut Scratch) -> Geometry {
         let g = self.geometry();
@@ -114,14 +149,6 @@ impl QDepthWise {
                         s.plane[base + xi * c_n] = ((*v).into() - zx) as i16;
                     }
                 }
-            }
-        }
-        let taps = g.kh * g.kw;
-        s.taps.clear();
-        s.taps.resize(taps * c_n, 0);
-        for c in 0..c_n {
-            for t in 0..taps {
-                s.taps[t * c_n + c] = self.weights[c * taps + t] as i16;
             }
         }
         g
@@ -154,6 +181,7 @@ impl QDepthWise {
     /// Portable arithmetic over the filled scratch; `sat` saturates and casts an i32.
     fn compute<Y: Copy>(&self, g: &Geometry, out: &mut [Y], sat: impl Fn(i32) -> Y, s: &mut Scratch) {
         let Geometry { c_n, oh, ow, kh, kw, sy, sx, pw, .. } = *g;
+        let by_tap = &self.packed().by_tap;
         s.acc.clear();
         s.acc.resize(c_n, 0);
         let zy = self.y_zero_point;
@@ -166,7 +194,7 @@ impl QDepthWise {
                     let row = ((oy * sy + ky) * pw + ox * sx) * c_n;
                     for kx in 0..kw {
                         let p = &s.plane[row + kx * c_n..row + (kx + 1) * c_n];
-                        let k = &s.taps[(ky * kw + kx) * c_n..(ky * kw + kx + 1) * c_n];
+                        let k = &by_tap[(ky * kw + kx) * c_n..(ky * kw + kx + 1) * c_n];
                         for ((a, &pv), &kv) in acc.iter_mut().zip(p).zip(k) {
                             *a += pv as i32 * kv as i32;
                         }
@@ -197,26 +225,16 @@ impl QDepthWise {
     /// `vpmovsdb`. `x` and `out` are the tensors' bytes (i8 where `signed_in` / `signed_out`).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    unsafe fn compute_avx512_hwc(&self, g: &Geometry, x: &[u8], signed_in: bool, out: &mut [u8], signed_out: bool, s: &mut Scratch) {
+    unsafe fn compute_avx512_hwc(&self, g: &Geometry, x: &[u8], signed_in: bool, out: &mut [u8], signed_out: bool) {
         use std::arch::x86_64::*;
         let Geometry { c_n, h, w, oh, ow, kh, kw, sy, sx, pt, pl, .. } = *g;
         let blocks = c_n.div_ceil(16);
         let c_pad = blocks * 16;
         let taps = kh * kw;
         let pairs = taps.div_ceil(2);
-        // Weights of tap pairs, interleaved per channel: [pair][c_pad][2] i16 (0 past the end).
-        s.taps.clear();
-        s.taps.resize(pairs * c_pad * 2, 0);
-        for c in 0..c_n {
-            for t in 0..taps {
-                s.taps[((t / 2) * c_pad + c) * 2 + t % 2] = self.weights[c * taps + t] as i16;
-            }
-        }
-        // A row of zero points, read by the taps over the padding.
-        s.zrow.clear();
-        s.zrow.resize(c_pad, self.x_zero_point as u8);
-        let wts = s.taps.as_ptr();
-        let zrow = s.zrow.as_ptr();
+        let packed = self.packed();
+        let wts = packed.pairs.as_ptr();
+        let zrow = packed.zrow.as_ptr();
         let zx = _mm512_set1_epi16(self.x_zero_point as i16);
         let zy = _mm512_set1_epi32(self.y_zero_point);
         let xp = x.as_ptr();
@@ -281,32 +299,31 @@ impl QDepthWise {
     }
 
     fn dispatch<X: Copy + Into<i32>, Y: Copy>(&self, x: &[X], out: &mut [Y], sat: impl Fn(i32) -> Y, signed: (bool, bool)) {
+        #[cfg(target_arch = "x86_64")]
+        if self.channels_last
+            && self.kernel_hw.0 * self.kernel_hw.1 < 50
+            && !super::portable_forced()
+            && std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512vl")
+        {
+            debug_assert!(std::mem::size_of::<X>() == 1 && std::mem::size_of::<Y>() == 1);
+            let g = self.geometry();
+            // SAFETY: the CPU has the features; X and Y are u8 or i8 (one byte, any bit pattern
+            // valid), so their buffers may be read and written as bytes; every index read or
+            // written is inside them (pixels and channels in range, loads and stores masked to
+            // the channels left).
+            unsafe {
+                let xb = std::slice::from_raw_parts(x.as_ptr() as *const u8, x.len());
+                let ob = std::slice::from_raw_parts_mut(out.as_mut_ptr() as *mut u8, out.len());
+                self.compute_avx512_hwc(&g, xb, signed.0, ob, signed.1);
+            }
+            return;
+        }
         SCRATCH.with(|cell| {
             let mut s = cell.borrow_mut();
-            let s = &mut *s;
-            #[cfg(target_arch = "x86_64")]
-            if self.channels_last
-                && self.kernel_hw.0 * self.kernel_hw.1 < 50
-                && !super::portable_forced()
-                && std::is_x86_feature_detected!("avx512f")
-                && std::is_x86_feature_detected!("avx512bw")
-                && std::is_x86_feature_detected!("avx512vl")
-            {
-                debug_assert!(std::mem::size_of::<X>() == 1 && std::mem::size_of::<Y>() == 1);
-                let g = self.geometry();
-                // SAFETY: the CPU has the features; X and Y are u8 or i8 (one byte, any bit
-                // pattern valid), so their buffers may be read and written as bytes; every
-                // index read or written is inside them (pixels and channels in range, loads
-                // and stores masked to the channels left).
-                unsafe {
-                    let xb = std::slice::from_raw_parts(x.as_ptr() as *const u8, x.len());
-                    let ob = std::slice::from_raw_parts_mut(out.as_mut_ptr() as *mut u8, out.len());
-                    self.compute_avx512_hwc(&g, xb, signed.0, ob, signed.1, s);
-                }
-                return;
-            }
-            let g = self.fill(x, s);
-            self.compute(&g, out, sat, s)
+            let g = self.fill(x, &mut s);
+            self.compute(&g, out, sat, &mut s)
         })
     }
 }

@@ -644,6 +644,7 @@ fn rewrite_depthwise(
         multiplier: ks.iter().map(|k| x_scale * k / outq.scale).collect(),
         y_zero_point: outq.zero_point,
         y_dt: outq.dt,
+        packed: Default::default(),
     };
     let mut patch = TypedModelPatch::new(format!("int8 depthwise {}", node.name));
     let mut x = patch.tap_model(model, x_outlet)?;

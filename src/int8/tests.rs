@@ -102,7 +102,6 @@ fn qdq_chain(seed: u64, input: [usize; 4], in_q: (f32, i32), layers: &[Layer]) -
     let mut m = TypedModel::default();
     let x = m.add_source("image", u8::fact(input)).unwrap();
     let mut a = dq(&mut m, "dq_in", x, in_q.0, in_q.1);
-    let mut last = in_q.0;
     for (i, l) in layers.iter().enumerate() {
         if i > 0 {
             let (s, z) = layers[i - 1].out_q;
@@ -112,12 +111,11 @@ fn qdq_chain(seed: u64, input: [usize; 4], in_q: (f32, i32), layers: &[Layer]) -
         let b = tensor1(&(0..l.w[0]).map(|c| l.bias.0 + l.bias.1 * c as f32).collect::<Vec<_>>());
         a = conv(&mut m, l.name, a, w, b, l.group, l.stride, l.pad);
         a = q(&mut m, &format!("q_{}", l.name), a, l.out_q.0, l.out_q.1);
-        last = l.out_q.0;
     }
     let (s, z) = layers.last().map_or((in_q.0, in_q.1 as u8), |l| l.out_q);
     let y = dq(&mut m, "out", a, s, z as i32);
     m.select_output_outlets(&[y]).unwrap();
-    (m, last)
+    (m, s)
 }
 
 /// The QDQ test model: 3x3 conv 3 -> 8, depthwise 3x3 stride 2, 1x1 conv 8 -> 16.
@@ -282,6 +280,7 @@ fn depthwise_case(channels_last: bool, c_n: usize, hw: usize, stride: usize, sig
         multiplier: multiplier.clone(),
         y_zero_point: if signed_out { 0 } else { 128 },
         y_dt: if signed_out { i8::datum_type() } else { u8::datum_type() },
+        packed: Default::default(),
     };
     let x_in: Vec<u8> = if channels_last {
         (0..c_n * hw * hw)
@@ -494,6 +493,7 @@ fn depthwise_speed() {
             multiplier: vec![0.01; c],
             y_zero_point: 128,
             y_dt: u8::datum_type(),
+            packed: Default::default(),
         };
         let x: Vec<u8> = (0..c * hw * hw).map(|i| (i * 37 % 256) as u8).collect();
         let input: TValue = Tensor::from_shape(&input_shape, &x).unwrap().into();
