@@ -433,13 +433,15 @@ fn run_sitl(start: &str) -> String {
     text
 }
 
-/// The first word after `name` on the line of `text` that starts with it (the sitl summary).
+/// The first word after `name` on the line of `text` that starts with it (the sitl summary),
+/// without a trailing ':' (the outcome line reads e.g. `collision: tree`).
 fn summary_field(text: &str, name: &str) -> String {
     let line = text
         .lines()
         .find(|l| l.trim_start().starts_with(name))
         .unwrap_or_else(|| panic!("no {name} line:\n{text}"));
-    line.trim_start()[name.len()..].split_whitespace().next().unwrap_or("").to_string()
+    let word = line.trim_start()[name.len()..].split_whitespace().next().unwrap_or("");
+    word.trim_end_matches(':').to_string()
 }
 
 /// The README's main job: `gril-pilot sitl` flies the shipped GRIL model (config/sitl.toml, hash
