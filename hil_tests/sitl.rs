@@ -460,19 +460,44 @@ fn main_job_flies_the_shipped_model_and_prints_the_outcome() {
     assert!(!read_tlog(&path).is_empty());
 }
 
+/// The tick-log rows of the flight itself (STARTUP and NOMINAL), without the latency columns
+/// (the host's, not the flight's).
+fn flight_ticks(text: &str) -> Vec<String> {
+    let path = root().join(summary_field(text, "tick log"));
+    let csv = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().expect("tick log header").split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no {name} column"));
+    let (state, first_latency) = (col("failsafe_state"), col("decode_ms"));
+    lines
+        .filter(|l| matches!(l.split(',').nth(state), Some("STARTUP" | "NOMINAL")))
+        .map(|l| l.split(',').take(first_latency).collect::<Vec<_>>().join(","))
+        .collect()
+}
+
 /// Issue 3: the shipped GRIL model (int8, hash pinned in config/sitl.toml) flies to the truck
 /// from an evaluation start, in lockstep, through the main job's `sitl` path. Eval start 8
-/// (about 50 m from the truck, truck out of view at the start) is one from which it reaches the
-/// truck in most rollouts (Table 1 has the rate over all starts); rollouts are not bit-exact
-/// (pre-arm steps run on the wall clock), and one in four of the rollouts measured ended 5.4 m
-/// from the truck, just outside the 5 m reach radius. So the test asserts the flight, not the
-/// radius: closest approach under 10 m, no collision.
+/// (about 50 m from the truck, truck out of view at the start) is one from which it reaches it.
+/// Lockstep is deterministic (ARCHITECTURE.md "Time and lockstep": start hold, frames answered
+/// at their capture time, link repeats filtered), so the flight is flown twice and must be the
+/// same flight, tick for tick: same images, same model outputs, same setpoints, same outcome.
 #[test]
-fn shipped_gril_flies_to_the_truck_from_eval_start_8() {
+fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exactly() {
     let _serial = serial();
-    let text = run_sitl("eval:8");
-    let outcome = summary_field(&text, "outcome");
-    let closest_m: f64 = summary_field(&text, "min truck dist").parse().expect("min truck dist is a number");
-    assert_ne!(outcome, "collision", "{text}");
-    assert!(closest_m < 10.0, "closest approach {closest_m} m (outcome {outcome}):\n{text}");
+    let first = run_sitl("eval:8");
+    let second = run_sitl("eval:8");
+    for text in [&first, &second] {
+        let outcome = summary_field(text, "outcome");
+        let closest_m: f64 = summary_field(text, "min truck dist").parse().expect("min truck dist is a number");
+        assert_eq!(outcome, "reached", "closest approach {closest_m} m:\n{text}");
+    }
+    for field in ["time", "path length", "min truck dist"] {
+        assert_eq!(summary_field(&first, field), summary_field(&second, field), "{field} differs");
+    }
+    let (a, b) = (flight_ticks(&first), flight_ticks(&second));
+    assert!(a.len() > 500, "a whole flight: {} ticks", a.len());
+    assert_eq!(a.len(), b.len(), "tick count differs");
+    if let Some((i, (x, y))) = a.iter().zip(&b).enumerate().find(|(_, (x, y))| x != y) {
+        panic!("tick {i} differs:\n{x}\n{y}");
+    }
 }

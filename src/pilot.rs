@@ -22,6 +22,11 @@
 //!   ([`LOCKSTEP_WALL_SLACK_S`]) for a simulator that stopped altogether; the inference-overrun
 //!   check is off in lockstep (the world waits for the pilot and models its compute latency; wall
 //!   time would make runs depend on the host), while the latency is still measured and logged.
+//!   In lockstep the loop ticks on frames only: a tick without a new frame runs only once the
+//!   clock is [`LOCKSTEP_IDLE_TICK_S`] past the newest frame (frames are missing) or none has
+//!   come for [`LOCKSTEP_IDLE_WALL_S`] of wall time. With the simulator's start hold and its
+//!   filter of the link's repeats, a lockstep flight is then the same flight on every run, tick
+//!   for tick (`hil_tests/sitl.rs` flies the shipped model twice and compares).
 //! - **Setpoint stamps.** `time_boot_ms` of every setpoint is the capture time of the newest frame
 //!   the pilot has seen (lockstep answers frame k with frame k's stamp; a stamp from the
 //!   telemetry clock could "answer" frames the pilot never saw).
@@ -83,6 +88,14 @@ pub const LAND_RETRY_S: f64 = 1.0;
 /// Lockstep: the wall-clock heartbeat age minus this counts too, so a simulator that stopped
 /// sending anything (its clock frozen) still reads as a lost link, s.
 pub const LOCKSTEP_WALL_SLACK_S: f64 = 8.0;
+/// Lockstep: a tick without a new frame runs only once the clock is this far past the newest
+/// frame's capture time (frames are missing: a stopped camera, a stalled server), s (sim).
+/// Otherwise ticks come from frames only, so what the pilot sends, and at which simulated time,
+/// does not depend on the host's speed. Above the 15 Hz SITL camera's 66.7 ms frame period, below
+/// the default stale-frame limit (0.3 s).
+pub const LOCKSTEP_IDLE_TICK_S: f64 = 0.2;
+/// Lockstep: ... or once no frame has arrived for this long, s (wall; a simulator that stopped).
+pub const LOCKSTEP_IDLE_WALL_S: f64 = 1.0;
 /// How long the start-up waits for the first ATTITUDE after requesting telemetry, s (wall).
 pub const TELEMETRY_WAIT_S: f64 = 5.0;
 /// Transitions kept in the [`FlightSummary`] (more are counted, not kept).
@@ -1153,6 +1166,13 @@ impl Timebase {
     }
 }
 
+/// Lockstep: whether a tick without a new frame is skipped, given the clock's distance past the
+/// newest frame's capture (s, sim) and the wall time since that frame arrived (s).
+pub fn lockstep_idle_tick_skipped(since_capture_s: f64, since_rx_wall_s: f64) -> bool {
+    // NaN (no frame time yet) runs the tick.
+    since_capture_s < LOCKSTEP_IDLE_TICK_S && since_rx_wall_s < LOCKSTEP_IDLE_WALL_S
+}
+
 fn stamp_ms(t_s: f64) -> u32 {
     if t_s.is_finite() && t_s >= 0.0 {
         (t_s * 1000.0).round().min(f64::from(u32::MAX)) as u32
@@ -1380,13 +1400,27 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
             }
             let work0 = Instant::now();
             deadline = work0 + tick_period;
-            n_ticks += 1;
             if got && have_frame && frame.seq == cur_seq && frame.capture_time_s == cur_capture_s {
                 // The same image again (e.g. a camera server resending its last frame to a
                 // reconnecting client): not new, and it must not make a frozen camera look fresh.
                 got = false;
                 n_dup += 1;
             }
+            if !got
+                && timebase.lockstep
+                && have_frame
+                && lockstep_idle_tick_skipped(
+                    timebase.now_s() - cur_capture_s,
+                    mono_now_s() - cur_rx_mono_s,
+                )
+                && !stopped(&opts)
+                && !opts.mission_done.load(Ordering::Relaxed)
+            {
+                // Lockstep: the next frame is on its way (module docs, "Time"); a tick now would
+                // send a setpoint whose sim time depends on the host's speed.
+                continue;
+            }
+            n_ticks += 1;
             if got {
                 n_frames += 1;
                 have_frame = true;
@@ -1715,6 +1749,23 @@ mod tests {
     use crate::failsafe::Reason;
 
     const GUIDED_NOGPS: u32 = 20;
+
+    #[test]
+    fn lockstep_ticks_without_a_frame_only_when_frames_are_missing() {
+        // Between two frames of the 15 Hz SITL camera: skipped.
+        assert!(lockstep_idle_tick_skipped(0.0, 0.0));
+        assert!(lockstep_idle_tick_skipped(0.0667, 0.01));
+        // The clock has run on without frames (a stopped camera): tick, so staleness is seen.
+        assert!(!lockstep_idle_tick_skipped(LOCKSTEP_IDLE_TICK_S, 0.01));
+        assert!(!lockstep_idle_tick_skipped(0.31, 0.01));
+        // The simulator stopped altogether (clock frozen): the wall clock lets the loop tick.
+        assert!(!lockstep_idle_tick_skipped(0.0, LOCKSTEP_IDLE_WALL_S));
+        // No frame time yet: tick.
+        assert!(!lockstep_idle_tick_skipped(f64::NAN, 0.0));
+        assert!(!lockstep_idle_tick_skipped(0.0, f64::NAN));
+        // Below the default stale-frame limit, so a stopped camera is still caught in time.
+        assert!(LOCKSTEP_IDLE_TICK_S < crate::config::FailsafeConfig::default().stale_frame_s);
+    }
 
     fn cfg() -> PilotConfig {
         let mut c = PilotConfig::default();

@@ -9,7 +9,15 @@
 //!   `time_boot_ms` is frame k's capture time) has arrived; that setpoint takes effect at
 //!   `t_k + compute_latency_s`, modelling the onboard computer's latency. A wall-clock guard
 //!   lets time go on if no answer comes (a pilot in failsafe, a stopped camera client), so the
-//!   simulation never deadlocks.
+//!   simulation never deadlocks. Before that, the **start hold**: the world's clock stays at 0
+//!   (no physics step) while the client connects, sets the mode and arms. The flight stack still
+//!   answers every message at t = 0, sends heartbeats on the wall clock, and the camera serves
+//!   the frame at t = 0. The hold ends once the vehicle is commanded, a camera client is
+//!   connected and a SET_ATTITUDE_TARGET has come while commanded; so however long the client
+//!   took, the flight starts from the same state at t = 0, and a lockstep episode is a function
+//!   of the seeds and of what the client answers, not of the host's speed. Frame k is published
+//!   only after the telemetry up to its capture time has been sent, and the world waits at the
+//!   frame's capture time, so the client answers it knowing exactly the telemetry up to then.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -23,7 +31,7 @@ use crate::camera_server::{CameraServer, EncodedFrame, JpegEncoder};
 use crate::episode::{Episode, EpisodeConfig, TrajectorySample};
 use crate::fc::mode;
 use crate::world::Outcome;
-use crate::fc::FcServer;
+use crate::fc::{FcServer, FlightStack};
 use crate::render::{CameraConfig, Renderer};
 use crate::vehicle::PHYSICS_HZ;
 use crate::world::{StartPoint, Task, World};
@@ -110,6 +118,10 @@ pub struct ServeOptions {
     pub speedup: f64,
     /// Lockstep wall-clock guard: time goes on after this long without an answer, seconds.
     pub lockstep_guard_s: f64,
+    /// Lockstep start hold: the clock is released after this many wall seconds even if the
+    /// vehicle has not been commanded (an operator who never arms, a client that only
+    /// watches), and the world runs on in real time until it is.
+    pub lockstep_hold_s: f64,
     /// Episode rules.
     pub episode: EpisodeConfig,
     /// Keep the sockets open this long (wall seconds) after the outcome, so the client sees it.
@@ -186,6 +198,7 @@ impl Default for ServeOptions {
             compute_latency_s: 0.05,
             speedup: 1.0,
             lockstep_guard_s: 2.0,
+            lockstep_hold_s: 30.0,
             episode: EpisodeConfig::default(),
             linger_s: 0.5,
             client_wait_s: 120.0,
@@ -215,6 +228,8 @@ pub struct ServeStats {
     pub guard_trips: u64,
     /// Setpoints held back to model compute latency.
     pub held_setpoints: u64,
+    /// Lockstep: repeated setpoints (the stamp of the previous one) dropped while gated.
+    pub repeats_dropped: u64,
     /// Wall seconds the episode took.
     pub wall_s: f64,
     /// Simulated seconds.
@@ -366,6 +381,16 @@ impl EpisodeServer {
         let mut commanded_at_s: Option<f64> = None;
         let mut snapshots: Vec<Snapshot> = Vec::new();
         let mut answering = false;
+        // Stamp of the last setpoint handed on (lockstep repeat filter).
+        let mut last_sp_ms: Option<u32> = None;
+        // Lockstep start hold (module doc): the clock stays at 0 until the flight starts.
+        let mut hold = o.lockstep;
+        let hold_wall0 = Instant::now();
+        let mut hold_heartbeat: Option<Instant> = None;
+        if hold {
+            self.serve_frame(&ep, 0.0, &mut rgb, &encoder, &mut seq, &mut stats, &mut pending, false);
+            next_frame_s = frame_period_s;
+        }
 
         loop {
             if stop.load(Ordering::Relaxed) {
@@ -374,9 +399,49 @@ impl EpisodeServer {
             let now_s = ep.t_s();
             let since_cmd = commanded_at_s.map(|t0| now_s - t0);
             let link_cut = matches!((o.faults.link_cut_s, since_cmd), (Some(c), Some(s)) if s >= c);
+            let camera_stopped = matches!((o.faults.camera_stop_s, since_cmd), (Some(c), Some(s)) if s >= c);
+            // While the world waits for answers, a setpoint with the stamp of the last one is
+            // the client link's repeat (it streams the latest at a wall-clock rate): dropped, so
+            // that where repeats land in simulated time (each one resets the flight stack's
+            // attitude target, which the body rates advance between messages) does not depend
+            // on the host's speed. One setpoint per frame then reaches the flight stack, as the
+            // expert's do in the demonstrations.
+            let dedupe = o.lockstep && !hold && answering && !link_cut && !camera_stopped && self.camera.stream_clients() > 0;
             // 1. Incoming MAVLink (a cut link loses everything).
             while let Some((hdr, msg)) = self.fc.try_recv() {
-                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, hdr, msg, now_s);
+                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, hdr, msg, now_s);
+            }
+            if hold {
+                if !commanded(&ep) {
+                    answering = false;
+                }
+                if answering && self.camera.stream_clients() > 0 {
+                    hold = false;
+                    log::debug!("lockstep: start hold released after {:.2} wall s", hold_wall0.elapsed().as_secs_f64());
+                } else if hold_wall0.elapsed().as_secs_f64() > o.lockstep_hold_s {
+                    hold = false;
+                    log::warn!(
+                        "lockstep: vehicle not commanded within {} wall s; the clock runs on in real time until it is",
+                        o.lockstep_hold_s
+                    );
+                } else {
+                    // Heartbeats on the wall clock (the FC's own are due on its frozen clock),
+                    // anything the messages asked for, then wait for the next message.
+                    if hold_heartbeat.is_none_or(|t| t.elapsed() >= Duration::from_millis(500)) {
+                        hold_heartbeat = Some(Instant::now());
+                        let hb = ep.flight_stack().heartbeat();
+                        self.fc.send(&hb);
+                    }
+                    ep.flight_stack_mut().emit_due_telemetry();
+                    for msg in ep.drain_outgoing() {
+                        self.fc.send(&msg);
+                    }
+                    if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(5)) {
+                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, false, false, &mut last_sp_ms, hdr, msg, now_s);
+                    }
+                    pace_wall0 = Instant::now();
+                    continue;
+                }
             }
             // 2. Release held setpoints whose time has come.
             while held.front().is_some_and(|(at, _, _)| *at <= now_s + 1e-9) {
@@ -389,17 +454,18 @@ impl EpisodeServer {
             if !commanded(&ep) {
                 answering = false;
             }
-            let camera_stopped = matches!((o.faults.camera_stop_s, since_cmd), (Some(c), Some(s)) if s >= c);
             let gated = o.lockstep && answering && !link_cut && !camera_stopped && self.camera.stream_clients() > 0;
             if gated {
                 if let Some(&frame_ms) = pending.front() {
-                    let gate_s = frame_ms as f64 / 1000.0 + o.compute_latency_s;
+                    // Wait at the frame's capture time: the answer is held until the compute
+                    // latency has passed, and the client has seen no telemetry after the frame.
+                    let gate_s = frame_ms as f64 / 1000.0;
                     if now_s + dt_s > gate_s + 1e-9 {
                         let wait0 = Instant::now();
                         let mut answered = false;
                         while wait0.elapsed().as_secs_f64() < o.lockstep_guard_s && !stop.load(Ordering::Relaxed) {
                             if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(20)) {
-                                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, hdr, msg, now_s);
+                                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, hdr, msg, now_s);
                                 if pending.front() != Some(&frame_ms) {
                                     answered = true;
                                     break;
@@ -425,7 +491,7 @@ impl EpisodeServer {
                 if now_s > target_sim {
                     let ahead_s = (now_s - target_sim) / o.speedup.max(1e-3);
                     if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_secs_f64(ahead_s.min(0.01))) {
-                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, hdr, msg, now_s);
+                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, hdr, msg, now_s);
                     }
                     was_gated = false;
                     continue;
@@ -440,7 +506,15 @@ impl EpisodeServer {
             ep.step_physics();
             let t_s = ep.t_s();
 
-            // 6. Camera.
+            // 6. Outgoing, before the frame: the client knows the telemetry up to a frame's
+            // capture time when it gets the frame.
+            for msg in ep.drain_outgoing() {
+                if !link_cut {
+                    self.fc.send(&msg);
+                }
+            }
+
+            // 7. Camera.
             if t_s + 1e-9 >= next_frame_s && camera_stopped {
                 next_frame_s += frame_period_s;
             } else if t_s + 1e-9 >= next_frame_s {
@@ -450,33 +524,17 @@ impl EpisodeServer {
                         .collect();
                     self.fc.send_raw(&g);
                 }
-                let st = ep.state();
-                self.renderer.render(&st.pos_ned, &st.att, o.task, t_s, &mut rgb);
-                if let (Some(c), Some(&due)) = (commanded_at_s, o.snapshot_times_s.get(snapshots.len())) {
-                    if t_s - c + 1e-9 >= due {
-                        snapshots.push(Snapshot { t_s, since_command_s: t_s - c, width: w, height: h, rgb: rgb.clone() });
-                    }
-                }
-                let mut jpeg = Vec::with_capacity(24 * 1024);
-                if let Err(e) = encoder.encode(&rgb, w, h, &mut jpeg) {
-                    log::error!("JPEG encode failed: {e}");
-                } else {
-                    let t_ms = (t_s * 1000.0).round() as u32;
-                    self.camera.publish(EncodedFrame { seq, t_s: t_ms as f64 / 1000.0, jpeg });
-                    seq += 1;
-                    stats.frames += 1;
-                    if o.lockstep && answering && self.camera.stream_clients() > 0 {
-                        pending.push_back(t_ms);
-                    }
+                let lockstep_pending = o.lockstep && answering;
+                let snapshot = match (commanded_at_s, o.snapshot_times_s.get(snapshots.len())) {
+                    (Some(c), Some(&due)) => t_s - c + 1e-9 >= due,
+                    _ => false,
+                };
+                self.serve_frame(&ep, t_s, &mut rgb, &encoder, &mut seq, &mut stats, &mut pending, lockstep_pending);
+                if snapshot {
+                    let c = commanded_at_s.unwrap_or(0.0);
+                    snapshots.push(Snapshot { t_s, since_command_s: t_s - c, width: w, height: h, rgb: rgb.clone() });
                 }
                 next_frame_s += frame_period_s;
-            }
-
-            // 7. Outgoing.
-            for msg in ep.drain_outgoing() {
-                if !link_cut {
-                    self.fc.send(&msg);
-                }
             }
 
             // 8. Outcome: the episode's time stops there.
@@ -503,6 +561,37 @@ impl EpisodeServer {
         ServedEpisode { report: EpisodeReport::from_episode(&ep, o.start, commanded_at_s), stats, snapshots }
     }
 
+    /// Renders the camera at `t_s` into `rgb`, JPEG-encodes and publishes it (stamped with its
+    /// capture time in whole ms); `lockstep_pending`: the world waits for its answer.
+    #[allow(clippy::too_many_arguments)]
+    fn serve_frame(
+        &self,
+        ep: &Episode,
+        t_s: f64,
+        rgb: &mut [u8],
+        encoder: &JpegEncoder,
+        seq: &mut u64,
+        stats: &mut ServeStats,
+        pending: &mut VecDeque<u32>,
+        lockstep_pending: bool,
+    ) {
+        let (w, h) = (self.opts.camera.width_px, self.opts.camera.height_px);
+        let st = ep.state();
+        self.renderer.render(&st.pos_ned, &st.att, self.opts.task, t_s, rgb);
+        let mut jpeg = Vec::with_capacity(24 * 1024);
+        if let Err(e) = encoder.encode(rgb, w, h, &mut jpeg) {
+            log::error!("JPEG encode failed: {e}");
+            return;
+        }
+        let t_ms = FlightStack::time_boot_ms(t_s);
+        self.camera.publish(EncodedFrame { seq: *seq, t_s: t_ms as f64 / 1000.0, jpeg });
+        *seq += 1;
+        stats.frames += 1;
+        if lockstep_pending && self.camera.stream_clients() > 0 {
+            pending.push_back(t_ms);
+        }
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn route(
         &self,
@@ -512,6 +601,8 @@ impl EpisodeServer {
         stats: &mut ServeStats,
         answering: &mut bool,
         link_cut: bool,
+        dedupe: bool,
+        last_sp_ms: &mut Option<u32>,
         hdr: MavHeader,
         msg: MavMessage,
         now_s: f64,
@@ -521,6 +612,11 @@ impl EpisodeServer {
         }
         if let MavMessage::SET_ATTITUDE_TARGET(sp) = &msg {
             let answered_ms = sp.time_boot_ms;
+            if dedupe && *last_sp_ms == Some(answered_ms) {
+                stats.repeats_dropped += 1;
+                return;
+            }
+            *last_sp_ms = Some(answered_ms);
             if commanded(ep) {
                 *answering = true;
             }

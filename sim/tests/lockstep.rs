@@ -88,7 +88,8 @@ fn fly(world: Arc<World>, frames: usize) -> (ServedEpisode, Vec<(u64, f64)>) {
     let mut conn = mavlink::connect::<MavMessage>(&format!("tcpout:{mav}")).expect("connect");
     conn.set_protocol_version(mavlink::MavlinkVersion::V2);
     let hdr = MavHeader { system_id: 1, component_id: 191, sequence: 0 };
-    // Heartbeat from the FC (time runs in real time until commanding starts).
+    // Heartbeat from the FC (the start hold keeps the clock at 0 until commanding starts; its
+    // heartbeats come on the wall clock).
     loop {
         if let Ok((_, MavMessage::HEARTBEAT(_))) = conn.recv() {
             break;
@@ -142,10 +143,10 @@ fn lockstep_waits_for_every_answer() {
     let world = Arc::new(World::generate(7));
     let (a, stamps) = fly(world, 90);
     assert_eq!(stamps.len(), 90);
-    // Before the client's first answer time runs in real time and a frame may be superseded;
-    // once it answers, every frame is delivered, one per 1/15 s of simulated time.
-    let tail = &stamps[stamps.len() - 30..];
-    for w in tail.windows(2) {
+    // The start hold serves the frame at t = 0 and releases the clock on the client's first
+    // answer while armed; from there every frame is delivered, one per 1/15 s of simulated time.
+    assert_eq!(stamps[0], (0, 0.0), "the first frame is the start hold's, at t = 0");
+    for w in stamps.windows(2) {
         assert_eq!(w[1].0, w[0].0 + 1, "lockstep must deliver every frame: {w:?}");
         let gap = w[1].1 - w[0].1;
         assert!((gap - 1.0 / 15.0).abs() < 0.0026, "frame gap {gap}");
@@ -158,4 +159,19 @@ fn lockstep_waits_for_every_answer() {
     assert!(z_start - z_end > 2.0, "vehicle climbed: {z_start} -> {z_end}");
     // Lockstep runs faster than real time here: 60 frames = 4 s of sim time.
     println!("lockstep: {} frames, {:.2} s sim in {:.2} s wall", a.stats.frames, a.stats.sim_s, a.stats.wall_s);
+}
+
+/// Lockstep is a function of the seeds and of what the client answers: two clients that answer
+/// alike fly the same trajectory, however the host schedules them.
+#[test]
+fn lockstep_episode_is_reproducible() {
+    let world = Arc::new(World::generate(7));
+    let (a, sa) = fly(world.clone(), 60);
+    let (b, sb) = fly(world, 60);
+    assert_eq!(sa, sb, "frame stamps");
+    assert_eq!(a.stats.sim_s, b.stats.sim_s, "both wait at the same frame");
+    assert_eq!(a.report.trajectory.len(), b.report.trajectory.len());
+    for (x, y) in a.report.trajectory.iter().zip(&b.report.trajectory) {
+        assert_eq!(x, y, "trajectory sample");
+    }
 }

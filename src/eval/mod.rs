@@ -6,12 +6,13 @@
 //! it and flies it; `gril-pilot sitl` and [`run_eval`] both use it.
 //!
 //! Determinism: the world (seed), starts and headings are fixed and physics, rendering and the
-//! policy are deterministic; in lockstep the world waits for each frame's answer, so a rollout
-//! is reproducible except where wall-clock time leaks in: the few pre-arm steps before the
-//! gate opens (paced in real time) and lockstep guard trips (a setpoint that took longer than
-//! the guard, counted per rollout in `results.csv`). Repeated rollouts of one start therefore
-//! differ only by that timing noise.
-
+//! policy are deterministic, and lockstep is too: the world's clock stays at 0 until the pilot
+//! has armed and answered (the server's start hold), the world then waits at each frame's
+//! capture time for its answer, the link's wall-clock repeats are filtered, and the pilot ticks
+//! on frames only. A rollout is therefore reproducible bit for bit unless a lockstep guard trips
+//! (an answer that took longer than the guard, counted per rollout in `results.csv`). The
+//! rollouts of one start differ by their seeded wind.
+//!
 pub mod expert;
 pub mod report;
 pub mod stats;

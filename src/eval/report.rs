@@ -321,7 +321,7 @@ pub fn config_json(o: &EvalOptions, world: &World) -> serde_json::Value {
         "face_truck": o.face_truck,
         "wind": "per rollout: steady wind, speed uniform in [0, wind_max_mps], direction uniform; seeded by (world seed, task, start, rollout), the same for every model",
         "lockstep": true,
-        "determinism": "lockstep SITL: fixed world seed, start and heading; rollouts of a start differ by their seeded wind, and by wall-clock leaks (pre-arm real-time steps, lockstep guard trips, counted in results.csv)",
+        "determinism": "lockstep SITL (start hold, frames answered at their capture time, link repeats filtered): fixed world seed, start and heading; a rollout is reproducible bit for bit unless a lockstep guard trips (counted in results.csv); rollouts of a start differ by their seeded wind",
         "models": o.models.iter().map(|m| serde_json::json!({
             "label": m.label,
             "path": m.path.display().to_string(),

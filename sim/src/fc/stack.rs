@@ -926,7 +926,10 @@ impl FlightStack {
 
     // ----------------------------------------------------------------------------- output
 
-    fn emit_due_telemetry(&mut self) {
+    /// Queues the heartbeat and the requested telemetry streams that are due at the stack's
+    /// current time (called by [`Self::step`]; the SITL server calls it while the lockstep
+    /// start hold keeps the clock at 0).
+    pub fn emit_due_telemetry(&mut self) {
         let now = self.now_s;
         if !self.streams.contains_key(&0) && now >= self.next_heartbeat_s {
             let m = self.heartbeat();
