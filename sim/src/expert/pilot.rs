@@ -359,11 +359,16 @@ mod tests {
             }
             prev = o;
         }
-        // 0.12 bursts/s over ~2000 s, each burst 0.85 s on average (and no new burst while one
-        // runs): about 240 bursts, about 10 % of the time.
-        assert!((170..=310).contains(&bursts), "{bursts}");
+        // A Poisson process of rate r (0.12/s) whose bursts last D = 0.85 s on average, no new
+        // burst while one runs: r / (1 + r D) bursts per second (about 220 in ~2000 s), on for
+        // r D / (1 + r D) of the time (about 9 %).
+        let (r, dur) = (cfg.rate_hz, 0.5 * (cfg.duration_s[0] + cfg.duration_s[1]));
+        let t_total = n as f64 * dt - cfg.start_after_s;
+        let expect = t_total * r / (1.0 + r * dur);
+        assert!((bursts as f64 - expect).abs() < 0.2 * expect, "{bursts} bursts, expected about {expect:.0}");
         let frac = on as f64 / n as f64;
-        assert!(frac > 0.06 && frac < 0.14, "{frac}");
+        let expect_frac = r * dur / (1.0 + r * dur);
+        assert!((frac - expect_frac).abs() < 0.25 * expect_frac, "{frac}, expected about {expect_frac:.3}");
     }
 
     #[test]
