@@ -270,3 +270,51 @@ fn pilot_tick_pipeline_steady_state_allocations() {
         "tract's allocations vary between frames: {infer_allocs} over {TICKS}"
     );
 }
+
+/// The shipped models as the pilot runs them (int8 rewritten by `src/int8`, and the float GRIL):
+/// tract's allocations per inference, printed, and required to be the same on every frame (its
+/// intermediate tensors, freed again within the call: the count and the bytes do not grow).
+#[test]
+fn shipped_models_allocate_the_same_every_inference() {
+    let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models");
+    let files = [
+        "gril_int8.onnx",
+        "gril_fp32.onnx",
+        "bc_int8.onnx",
+        "agil_int8.onnx",
+        "cgl_int8.onnx",
+    ];
+    const RUNS: u64 = 100;
+    for name in files {
+        let path = models.join(name);
+        assert!(path.exists(), "shipped model {} is missing", path.display());
+        let mut policy = Policy::load(&path, PolicyOptions::default()).unwrap();
+        let (h, w) = policy.input_hw();
+        let scenes: Vec<Vec<u8>> = (0..4).map(|v| synthetic_scene(w, h, v)).collect();
+        for s in scenes.iter().cycle().take(20) {
+            policy.infer(s).unwrap();
+        }
+        let mut per_run = Vec::with_capacity(RUNS as usize);
+        for k in 0..RUNS {
+            let a0 = counts();
+            let inf = policy.infer(&scenes[(k % 4) as usize]).unwrap();
+            let a1 = counts();
+            assert!(inf.is_finite(), "{name}: non-finite output");
+            per_run.push((a1.0 - a0.0, a1.1 - a0.1));
+        }
+        let first = per_run[0];
+        println!(
+            "  {name} ({:?}, {}x{}, {} plan nodes): {} allocations, {} bytes per inference",
+            policy.quantization(),
+            w,
+            h,
+            policy.node_count(),
+            first.0,
+            first.1
+        );
+        assert!(
+            per_run.iter().all(|r| *r == first),
+            "{name}: tract's allocations vary between frames: {per_run:?}"
+        );
+    }
+}
