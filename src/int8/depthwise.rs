@@ -178,7 +178,19 @@ impl QDepthWise {
         }
     }
 
+    /// The portable arithmetic compiled for AVX2 (the compiler vectorizes the channel loops;
+    /// integer sums and IEEE f32 multiplies, so the results are the portable path's).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn compute_avx2<Y: Copy>(&self, g: &Geometry, out: &mut [Y], sat: impl Fn(i32) -> Y, s: &mut Scratch) {
+        self.compute(g, out, sat, s)
+    }
+
     /// Portable arithmetic over the filled scratch; `sat` saturates and casts an i32.
+    #[inline(always)]
     fn compute<Y: Copy>(&self, g: &Geometry, out: &mut [Y], sat: impl Fn(i32) -> Y, s: &mut Scratch) {
         let Geometry { c_n, oh, ow, kh, kw, sy, sx, pw, .. } = *g;
         let by_tap = &self.packed().by_tap;
@@ -302,7 +314,7 @@ impl QDepthWise {
         #[cfg(target_arch = "x86_64")]
         if self.channels_last
             && self.kernel_hw.0 * self.kernel_hw.1 < 50
-            && !super::portable_forced()
+            && super::level_allowed(super::LEVEL_AVX512)
             && std::is_x86_feature_detected!("avx512f")
             && std::is_x86_feature_detected!("avx512bw")
             && std::is_x86_feature_detected!("avx512vl")
@@ -323,6 +335,11 @@ impl QDepthWise {
         SCRATCH.with(|cell| {
             let mut s = cell.borrow_mut();
             let g = self.fill(x, &mut s);
+            #[cfg(target_arch = "x86_64")]
+            if super::level_allowed(super::LEVEL_AVX2) && std::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2.
+                return unsafe { self.compute_avx2(&g, out, sat, &mut s) };
+            }
             self.compute(&g, out, sat, &mut s)
         })
     }

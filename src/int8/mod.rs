@@ -12,15 +12,24 @@
 //!    ([`ChannelLut`]), computed by running the chain itself on all 256 bytes (exact).
 //! 2. [`rewrite_qdq`] replaces each `DequantizeLinear(u8/i8) -> Conv/EinSum(f32) [-> bias Add]
 //!    -> QuantizeLinear(u8/i8)` sandwich of the decluttered graph:
-//!    - depthwise convs by [`QDepthWise`] (AVX-512, channel-last; tract runs a quantized
-//!      depthwise conv as im2col + one matmul per channel: 440 ms at 224x224). A channel-first
-//!      conv is wrapped in two axis moves, which the next step folds into its neighbours;
+//!    - depthwise convs by [`QDepthWise`] (AVX-512 channel-last, else portable; tract runs a
+//!      quantized depthwise conv as im2col + one matmul per channel: 440 ms at 224x224). A
+//!      channel-first conv is wrapped in two axis moves, which the next step folds into its
+//!      neighbours;
 //!    - pointwise convs and Gemm heads on u8 activations by [`QPointwise`], an AVX-512 VNNI
-//!      matmul (12 accumulator registers, weights packed at load), reading and writing
-//!      channel-last where the depthwise op next to it wants it; without VNNI, by one 2-D
-//!      quantized tract `EinSum`;
-//!    - full convs (the 3x3 stem, the extra 3x3 conv) by [`QIm2col`] + [`QPointwise`], or
-//!      tract-core's quantized `Conv` without VNNI.
+//!      matmul (12 accumulator registers, weights packed at load), else AVX2 (`vpmaddwd` on
+//!      widened pairs), else portable, reading and writing channel-last where the depthwise op
+//!      next to it wants it;
+//!    - full convs (the 3x3 stem, the extra 3x3 conv) by [`QIm2col`] + [`QPointwise`].
+//!
+//!    Every kernel path computes the same integer arithmetic and rounds the same way (tested
+//!    bit for bit against a direct loop), so a model's outputs are identical on every CPU. That
+//!    is what makes a lockstep SITL flight the same flight on an AVX-512 and an AVX2 machine;
+//!    tract's own quantized matmul (which the rewrite used without VNNI before) requantizes with
+//!    a fixed-point multiplier and differs from these kernels by one step here and there.
+//! 3. [`exact_activations`]: the heads' f32 `Tanh` / `Sigmoid`, which tract runs with a
+//!    per-CPU approximation (AVX-512, FMA or generic), become [`ExactActivation`] (f64, rounded
+//!    once), the last machine-dependent ops of a rewritten int8 model.
 //!
 //! The int8 weights and i32 bias are recovered exactly from the folded float weights (per
 //! output channel or per tensor: `scale = max|w| / 127`, `q = round(w / scale)`), and the pass
@@ -45,10 +54,12 @@
 //! reports/2026-12-13-int8-bench): MobileNetV2 0.5 @ 96 int8 0.56 ms against tract f32 3.87 ms
 //! and onnxruntime int8 0.66 ms; 1.0 @ 224 int8 5.09 ms against 22.64 and 5.14 ms.
 
+mod activation;
 mod depthwise;
 mod input_lut;
 mod pointwise;
 
+pub use activation::{exact_activations, Activation, ExactActivation};
 pub use depthwise::QDepthWise;
 pub use input_lut::{fold_input_lut, ChannelLut};
 pub use pointwise::{vnni_available, QIm2col, QPointwise};
@@ -100,22 +111,32 @@ pub(crate) unsafe fn requant16(
     }
 }
 
+/// Kernel levels: every kernel has a portable path and SIMD paths that compute the same
+/// integer arithmetic and the same rounding, so a model gives bit-identical outputs on every
+/// CPU (and a lockstep flight is the same flight on every machine).
+#[cfg_attr(not(test), allow(dead_code))]
+pub(crate) const LEVEL_PORTABLE: u8 = 0;
+/// AVX2 (x86_64).
+pub(crate) const LEVEL_AVX2: u8 = 1;
+/// AVX-512 F/BW/VL (and VNNI for the pointwise kernel).
+pub(crate) const LEVEL_AVX512: u8 = 2;
+
 thread_local! {
-    /// Tests: run the kernels' portable arithmetic on this thread even where AVX-512 is there.
-    static FORCE_PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    /// Tests: the highest kernel level this thread may use (to compare every path on one CPU).
+    static MAX_LEVEL: std::cell::Cell<u8> = const { std::cell::Cell::new(u8::MAX) };
 }
 
-fn portable_forced() -> bool {
-    FORCE_PORTABLE.with(|p| p.get())
+/// Whether kernels on this thread may use level `level` (the CPU check is the caller's).
+pub(crate) fn level_allowed(level: u8) -> bool {
+    MAX_LEVEL.with(|m| m.get()) >= level
 }
 
-/// Runs `f` with the kernels' portable (non-SIMD) arithmetic on this thread (tests compare
-/// both paths).
+/// Runs `f` with the kernels limited to `level` on this thread (tests compare every path).
 #[cfg(test)]
-pub(crate) fn with_portable<R>(f: impl FnOnce() -> R) -> R {
-    FORCE_PORTABLE.with(|p| p.set(true));
+pub(crate) fn with_max_level<R>(level: u8, f: impl FnOnce() -> R) -> R {
+    let before = MAX_LEVEL.with(|m| m.replace(level));
     let r = f();
-    FORCE_PORTABLE.with(|p| p.set(false));
+    MAX_LEVEL.with(|m| m.set(before));
     r
 }
 
@@ -132,10 +153,11 @@ pub struct RewriteOptions {
     /// Largest allowed distance, in units of the per-channel weight step, between a folded float
     /// weight and the int8 grid. Weights further off mean the conv was not int8-quantized.
     pub weight_grid_tolerance: f32,
-    /// Run pointwise convs and Gemms on u8 activations with this crate's VNNI kernel
-    /// ([`QPointwise`]) where the CPU has AVX-512 VNNI and k is a multiple of 4, instead of
-    /// tract's quantized matmul. On by default.
-    pub vnni_pointwise: bool,
+    /// Run pointwise convs, full convs (through [`QIm2col`]) and Gemms on u8 activations with
+    /// this crate's kernel ([`QPointwise`]: AVX-512 VNNI, AVX2 or portable, one arithmetic with
+    /// the same results on every CPU) where k is a multiple of 4, instead of tract's quantized
+    /// matmul (whose requantization rounds differently). On by default.
+    pub int8_pointwise: bool,
 }
 
 impl Default for RewriteOptions {
@@ -144,7 +166,7 @@ impl Default for RewriteOptions {
             quantize_grouped: false,
             int8_depthwise: true,
             weight_grid_tolerance: 1e-3,
-            vnni_pointwise: true,
+            int8_pointwise: true,
         }
     }
 }
@@ -164,19 +186,22 @@ pub struct RewriteReport {
     pub not_sandwiched: usize,
     /// Ops of the input normalization chain folded into one [`ChannelLut`] (by [`optimize`]).
     pub input_ops_folded: usize,
+    /// f32 `Tanh` / `Sigmoid` ops replaced by [`ExactActivation`] (by [`optimize`]).
+    pub activations_exact: usize,
 }
 
 impl fmt::Display for RewriteReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "{} conv/matmul(s) and {} depthwise rewritten to int8, {} grouped left in f32, {} with non-int8 weights, {} not in a QDQ sandwich, {} input ops folded into a table",
+            "{} conv/matmul(s) and {} depthwise rewritten to int8, {} grouped left in f32, {} with non-int8 weights, {} not in a QDQ sandwich, {} input ops folded into a table, {} activation(s) made machine-independent",
             self.convs_rewritten,
             self.depthwise_rewritten,
             self.grouped_left_float,
             self.weights_not_int8,
             self.not_sandwiched,
-            self.input_ops_folded
+            self.input_ops_folded,
+            self.activations_exact
         )
     }
 }
@@ -360,7 +385,7 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
             })
             .collect();
 
-        if opts.vnni_pointwise && x_dt == u8::datum_type() && vnni_available() {
+        if opts.int8_pointwise && x_dt == u8::datum_type() {
             if let Some(patch) = full_conv_as_matmul(model, &node, &conv, x_outlet, (x_scale, x_zp), outq, &k_i8, &k_scales, &bias_i32)? {
                 patch.apply(model)?;
                 report.convs_rewritten += 1;
@@ -835,7 +860,7 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize, opts: &RewriteOptions) -> T
     };
     let x2 = patch.wire_node(format!("{name}.int8.flatten"), AxisOp::Reshape(0, from, flat), &[x])?[0];
     let x_dt = model.outlet_fact(x_outlet)?.datum_type.unquantized();
-    if opts.vnni_pointwise && x_dt == u8::datum_type() && ci % 4 == 0 && vnni_available() {
+    if opts.int8_pointwise && x_dt == u8::datum_type() && ci % 4 == 0 {
         let mult: Vec<f32> = k_scales.iter().map(|k| x_scale * k / outq.scale).collect();
         let w = k_i8.try_as_plain_ram()?.as_slice::<i8>()?.to_vec();
         let op = QPointwise::new(
@@ -904,6 +929,7 @@ pub fn optimize(mut model: TypedModel, opts: &RewriteOptions) -> TractResult<(Ty
     let q = rewrite_qdq(&mut model, opts)?;
     report = RewriteReport {
         input_ops_folded: report.input_ops_folded,
+        activations_exact: exact_activations(&mut model)?,
         ..q
     };
     model.optimize()?;

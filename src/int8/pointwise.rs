@@ -1,5 +1,5 @@
 //! int8 pointwise convolution (a quantized matmul `y[p][o] = sum_k x[p][k] * w[o][k]`) with
-//! AVX-512 VNNI.
+//! AVX-512 VNNI, AVX2 or portable code, all three with the same arithmetic and results.
 //!
 //! tract 0.23's int8 matmul kernel on this CPU is an 8x8 i32 tile (4 accumulator registers),
 //! and every matmul packs its activations first: MobileNetV2's pointwise convs, whose inner
@@ -47,6 +47,8 @@ pub struct QPointwise {
     pub y_dt: DatumType,
     /// Weights packed for `vpdpbusd`: [ci / 4][co_pad][4].
     packed: Vec<i8>,
+    /// Weights packed for the AVX2 kernel's `vpmaddwd`: [ci / 2][co_pad][2], widened to i16.
+    packed16: Vec<i16>,
     /// `bias - zx * sum_k w`, padded to `co_pad`.
     bias_adj: Vec<i32>,
     /// Multipliers padded to `co_pad`.
@@ -57,6 +59,9 @@ impl Eq for QPointwise {}
 
 thread_local! {
     static SCRATCH: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
+    /// The AVX2 kernel's activations as i16 pairs, one u32 per pair of k (grows to the largest
+    /// layer once, then reused).
+    static PAIRS: RefCell<Vec<u32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Whether this CPU runs [`QPointwise`]'s VNNI kernel (the rewrite uses the op only then).
@@ -104,6 +109,12 @@ impl QPointwise {
                 packed[((k / 4) * co_pad + o) * 4 + k % 4] = weights[o * ci + k];
             }
         }
+        let mut packed16 = vec![0i16; ci * co_pad];
+        for o in 0..co {
+            for k in 0..ci {
+                packed16[((k / 2) * co_pad + o) * 2 + k % 2] = i16::from(weights[o * ci + k]);
+            }
+        }
         let mut bias_adj = vec![0i32; co_pad];
         let mut mult_pad = vec![0f32; co_pad];
         for o in 0..co {
@@ -124,6 +135,7 @@ impl QPointwise {
             y_zero_point,
             y_dt,
             packed,
+            packed16,
             bias_adj,
             mult_pad,
         })
@@ -238,13 +250,95 @@ impl QPointwise {
         }
     }
 
+    /// One AVX2 register tile: pixels `p0..p0 + NP`, the 16 output channels of block `jb`
+    /// (two vectors of 8 i32). Per pair of k: the two activations widened to i16 and broadcast,
+    /// times the pair's i16 weights, summed by `vpmaddwd` (exact: |u8 x i8| pairs fit i32).
+    /// Requantized like the portable path: f32 multiply, clamp, `vcvtps2dq` (round to nearest
+    /// even), zero point, saturation.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn tile_avx2<const NP: usize>(&self, pairs: *const u32, p0: usize, jb: usize, out: *mut u8, signed: bool) {
+        use std::arch::x86_64::*;
+        let co_pad = self.bias_adj.len();
+        let k2 = self.ci / 2;
+        let mut acc = [[_mm256_setzero_si256(); 2]; NP];
+        let wp = self.packed16.as_ptr();
+        for k in 0..k2 {
+            let b0 = _mm256_loadu_si256(wp.add((k * co_pad + jb * 16) * 2) as *const __m256i);
+            let b1 = _mm256_loadu_si256(wp.add((k * co_pad + jb * 16 + 8) * 2) as *const __m256i);
+            for (p, accp) in acc.iter_mut().enumerate() {
+                let a = _mm256_set1_epi32(*pairs.add((p0 + p) * k2 + k) as i32);
+                accp[0] = _mm256_add_epi32(accp[0], _mm256_madd_epi16(a, b0));
+                accp[1] = _mm256_add_epi32(accp[1], _mm256_madd_epi16(a, b1));
+            }
+        }
+        let o0 = jb * 16;
+        let n = (self.co - o0).min(16);
+        let lo = _mm256_set1_ps(-4_000_000.0);
+        let hi = _mm256_set1_ps(4_000_000.0);
+        let zy = _mm256_set1_epi32(self.y_zero_point);
+        let mut lane = [0i32; 16];
+        for (p, accp) in acc.iter().enumerate() {
+            for (h, &a) in accp.iter().enumerate() {
+                let bias = _mm256_loadu_si256(self.bias_adj.as_ptr().add(o0 + 8 * h) as *const __m256i);
+                let mult = _mm256_loadu_ps(self.mult_pad.as_ptr().add(o0 + 8 * h));
+                let v = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_add_epi32(a, bias)), mult);
+                let q = _mm256_add_epi32(_mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(v, lo), hi)), zy);
+                _mm256_storeu_si256(lane.as_mut_ptr().add(8 * h) as *mut __m256i, q);
+            }
+            let pix = p0 + p;
+            for (l, &q) in lane.iter().enumerate().take(n) {
+                let y = if signed { q.clamp(-128, 127) as i8 as u8 } else { q.clamp(0, 255) as u8 };
+                let at = if self.out_last { pix * self.co + o0 + l } else { (o0 + l) * self.hw + pix };
+                *out.add(at) = y;
+            }
+        }
+    }
+
+    /// The AVX2 kernel over `x` ([hw, ci] u8).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(&self, x: &[u8], out: &mut [u8], signed: bool) {
+        let blocks = self.co.div_ceil(16);
+        let k2 = self.ci / 2;
+        let mut pairs = PAIRS.with(|c| std::mem::take(&mut *c.borrow_mut()));
+        pairs.clear();
+        pairs.extend(x[..self.hw * self.ci].chunks_exact(2).map(|b| u32::from(b[0]) | (u32::from(b[1]) << 16)));
+        debug_assert_eq!(pairs.len(), self.hw * k2);
+        let xp = pairs.as_ptr();
+        let op = out.as_mut_ptr();
+        let mut p0 = 0;
+        while p0 < self.hw {
+            let full = self.hw - p0 >= P;
+            for jb in 0..blocks {
+                if full {
+                    self.tile_avx2::<P>(xp, p0, jb, op, signed);
+                } else {
+                    for p in p0..self.hw {
+                        self.tile_avx2::<1>(xp, p, jb, op, signed);
+                    }
+                }
+            }
+            p0 += P;
+        }
+        PAIRS.with(|c| *c.borrow_mut() = pairs);
+    }
+
     fn run(&self, x: &[u8], out: &mut [u8], signed: bool) {
         let go = |rows: &[u8], out: &mut [u8]| {
             #[cfg(target_arch = "x86_64")]
-            if !super::portable_forced() && vnni_available() {
-                // SAFETY: the CPU has the features; `rows` is [hw, ci] and `out` holds hw * co
-                // bytes, and the kernel reads and writes inside them only (weights padded).
-                return unsafe { self.run_vnni(rows, out, signed) };
+            {
+                if super::level_allowed(super::LEVEL_AVX512) && vnni_available() {
+                    // SAFETY: the CPU has the features; `rows` is [hw, ci] and `out` holds
+                    // hw * co bytes, and the kernel reads and writes inside them only (weights
+                    // padded).
+                    return unsafe { self.run_vnni(rows, out, signed) };
+                }
+                if super::level_allowed(super::LEVEL_AVX2) && std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: as above, for AVX2.
+                    return unsafe { self.run_avx2(rows, out, signed) };
+                }
             }
             self.run_portable(rows, out, signed)
         };

@@ -231,18 +231,13 @@ fn float_weights_are_left_alone() {
 fn depthwise_op_matches_reference_arithmetic() {
     // Channel counts below, at and past a vector width; both layouts; strides 1 and 2; odd
     // sizes so that stride 2 leaves a column of padding unused.
-    for portable in [false, true] {
+    for level in [super::LEVEL_AVX512, super::LEVEL_AVX2, super::LEVEL_PORTABLE] {
         for signed_out in [false, true] {
             for channels_last in [false, true] {
                 for c in [2usize, 16, 19, 40] {
                     for stride in [1usize, 2] {
                         for hw in [5usize, 6] {
-                            let case = || depthwise_case(channels_last, c, hw, stride, signed_out);
-                            if portable {
-                                super::with_portable(case);
-                            } else {
-                                case();
-                            }
+                            super::with_max_level(level, || depthwise_case(channels_last, c, hw, stride, signed_out));
                         }
                     }
                 }
@@ -415,18 +410,14 @@ fn depthwise_runs_channel_last_between_matmuls_without_transposes() {
 #[test]
 fn pointwise_op_matches_reference_arithmetic() {
     // Pixel counts off the 6-pixel tile, channel counts off the 16-lane blocks (one, two and
-    // three blocks), both layouts each side, u8 and i8 output, VNNI and portable paths.
-    for portable in [false, true] {
+    // three blocks), both layouts each side, u8 and i8 output, VNNI, AVX2 and portable paths
+    // (each where this CPU has it; a level the CPU lacks runs the next one down).
+    for level in [super::LEVEL_AVX512, super::LEVEL_AVX2, super::LEVEL_PORTABLE] {
         for (hw, ci, co) in [(13usize, 12usize, 40usize), (6, 4, 16), (1, 8, 3), (50, 32, 20)] {
             for in_last in [false, true] {
                 for out_last in [false, true] {
                     for signed in [false, true] {
-                        let case = || pointwise_case(hw, ci, co, in_last, out_last, signed);
-                        if portable {
-                            super::with_portable(case);
-                        } else {
-                            case();
-                        }
+                        super::with_max_level(level, || pointwise_case(hw, ci, co, in_last, out_last, signed));
                     }
                 }
             }
@@ -569,5 +560,46 @@ fn full_conv_as_im2col_matmul_matches_reference() {
                 }
             }
         }
+    }
+}
+
+/// The shipped GRIL int8 model, rewritten, gives bit-identical outputs with every kernel path
+/// (AVX-512, AVX2, portable; each where this CPU has it), and no quantized matmul or conv is
+/// left to tract (whose requantization rounds differently). This is what makes a lockstep SITL
+/// flight the same on every machine.
+#[test]
+fn shipped_gril_int8_is_bit_identical_on_every_kernel_path() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/gril_int8.onnx");
+    let (plan, report) = load_optimized(&path, &RewriteOptions::default()).unwrap();
+    let census = op_census(plan.model());
+    assert!(census.contains_key("GrilQPointwise") && census.contains_key("GrilQDepthWise"), "{census:?}");
+    for (op, n) in &census {
+        assert!(
+            !op.contains("EinSum") && !op.contains("Conv") && !op.contains("Mmm") && !op.contains("Matmul"),
+            "{op} x {n} left to tract: {census:?} ({report})"
+        );
+    }
+    let fact = plan.model().input_fact(0).unwrap().clone();
+    let shape = fact.shape.as_concrete().unwrap().to_vec();
+    let n: usize = shape.iter().product();
+    let mut rng = Lcg(5);
+    for frame in 0..3 {
+        let x: Vec<u8> = (0..n)
+            .map(|i| if frame == 0 { (rng.next() * 256.0) as u8 } else { ((i * (7 + frame)) % 251) as u8 })
+            .collect();
+        let x = Tensor::from_shape(&shape, &x).unwrap();
+        let outs: Vec<Vec<Vec<u32>>> = [super::LEVEL_AVX512, super::LEVEL_AVX2, super::LEVEL_PORTABLE]
+            .iter()
+            .map(|&level| {
+                super::with_max_level(level, || {
+                    let out = plan.run(tvec!(x.clone().into())).unwrap();
+                    out.iter()
+                        .map(|t| t.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().map(|v| v.to_bits()).collect())
+                        .collect()
+                })
+            })
+            .collect();
+        assert_eq!(outs[0], outs[1], "AVX-512 vs AVX2, frame {frame}");
+        assert_eq!(outs[1], outs[2], "AVX2 vs portable, frame {frame}");
     }
 }
