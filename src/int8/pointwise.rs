@@ -280,14 +280,25 @@ impl QPointwise {
         let zy = _mm256_set1_epi32(self.y_zero_point);
         let mut lane = [0i32; 16];
         for (p, accp) in acc.iter().enumerate() {
+            let mut q = [_mm256_setzero_si256(); 2];
             for (h, &a) in accp.iter().enumerate() {
                 let bias = _mm256_loadu_si256(self.bias_adj.as_ptr().add(o0 + 8 * h) as *const __m256i);
                 let mult = _mm256_loadu_ps(self.mult_pad.as_ptr().add(o0 + 8 * h));
                 let v = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_add_epi32(a, bias)), mult);
-                let q = _mm256_add_epi32(_mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(v, lo), hi)), zy);
-                _mm256_storeu_si256(lane.as_mut_ptr().add(8 * h) as *mut __m256i, q);
+                q[h] = _mm256_add_epi32(_mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(v, lo), hi)), zy);
             }
             let pix = p0 + p;
+            if self.out_last && n == 16 {
+                // Saturating packs (i32 -> i16 -> u8 / i8) are the clamp; the permute undoes
+                // the per-lane interleave of `vpackssdw`.
+                let w = _mm256_permute4x64_epi64::<0xD8>(_mm256_packs_epi32(q[0], q[1]));
+                let (wl, wh) = (_mm256_castsi256_si128(w), _mm256_extracti128_si256::<1>(w));
+                let b = if signed { _mm_packs_epi16(wl, wh) } else { _mm_packus_epi16(wl, wh) };
+                _mm_storeu_si128(out.add(pix * self.co + o0) as *mut __m128i, b);
+                continue;
+            }
+            _mm256_storeu_si256(lane.as_mut_ptr() as *mut __m256i, q[0]);
+            _mm256_storeu_si256(lane.as_mut_ptr().add(8) as *mut __m256i, q[1]);
             for (l, &q) in lane.iter().enumerate().take(n) {
                 let y = if signed { q.clamp(-128, 127) as i8 as u8 } else { q.clamp(0, 255) as u8 };
                 let at = if self.out_last { pix * self.co + o0 + l } else { (o0 + l) * self.hw + pix };
