@@ -169,9 +169,19 @@ fn lockstep_episode_is_reproducible() {
     let (a, sa) = fly(world.clone(), 60);
     let (b, sb) = fly(world, 60);
     assert_eq!(sa, sb, "frame stamps");
-    assert_eq!(a.stats.sim_s, b.stats.sim_s, "both wait at the same frame");
-    assert_eq!(a.report.trajectory.len(), b.report.trajectory.len());
-    for (x, y) in a.report.trajectory.iter().zip(&b.report.trajectory) {
+    // The client stops on the wall clock after its last answer, so whether the world had
+    // already stepped on to the next frame when it saw the stop is a race: the episodes may end
+    // one frame apart. Up to the last answered frame they must be the same, sample for sample.
+    let last_answered_s = sa.last().unwrap().1;
+    for (e, name) in [(&a, "first"), (&b, "second")] {
+        assert!(e.stats.sim_s + 1e-9 >= last_answered_s, "{name} episode ended at {} s, before the last answered frame at {last_answered_s} s", e.stats.sim_s);
+    }
+    let common = a.report.trajectory.len().min(b.report.trajectory.len());
+    assert!(
+        a.report.trajectory[common - 1].t_s + 1e-9 >= last_answered_s - 0.1,
+        "the common part covers the answered frames"
+    );
+    for (x, y) in a.report.trajectory[..common].iter().zip(&b.report.trajectory[..common]) {
         assert_eq!(x, y, "trajectory sample");
     }
 }
