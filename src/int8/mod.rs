@@ -174,7 +174,9 @@ impl Default for RewriteOptions {
 /// What [`rewrite_qdq`] did.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RewriteReport {
-    /// DQ -> Conv/matmul -> Q sandwiches now running as tract's quantized `Conv` / `EinSum`.
+    /// DQ -> Conv/matmul -> Q sandwiches now running in int8: [`QPointwise`] (with [`QIm2col`]
+    /// for full convs), or tract's quantized `Conv` / `EinSum` where that does not apply (i8
+    /// activations, k not a multiple of 4, or [`RewriteOptions::int8_pointwise`] off).
     pub convs_rewritten: usize,
     /// Depthwise sandwiches now running as [`QDepthWise`].
     pub depthwise_rewritten: usize,
