@@ -406,7 +406,9 @@ impl EpisodeServer {
             // attitude target, which the body rates advance between messages) does not depend
             // on the host's speed. One setpoint per frame then reaches the flight stack, as the
             // expert's do in the demonstrations.
-            let dedupe = o.lockstep && !hold && answering && !link_cut && !camera_stopped && self.camera.stream_clients() > 0;
+            // Lockstep waits for answers while the client answers, sees frames and has a link.
+            let waits = |answering: bool| o.lockstep && answering && !link_cut && !camera_stopped && self.camera.stream_clients() > 0;
+            let dedupe = !hold && waits(answering);
             // 1. Incoming MAVLink (a cut link loses everything).
             while let Some((hdr, msg)) = self.fc.try_recv() {
                 self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, hdr, msg, now_s);
@@ -454,7 +456,7 @@ impl EpisodeServer {
             if !commanded(&ep) {
                 answering = false;
             }
-            let gated = o.lockstep && answering && !link_cut && !camera_stopped && self.camera.stream_clients() > 0;
+            let gated = waits(answering);
             if gated {
                 if let Some(&frame_ms) = pending.front() {
                     // Wait at the frame's capture time: the answer is held until the compute
@@ -525,14 +527,14 @@ impl EpisodeServer {
                     self.fc.send_raw(&g);
                 }
                 let lockstep_pending = o.lockstep && answering;
-                let snapshot = match (commanded_at_s, o.snapshot_times_s.get(snapshots.len())) {
-                    (Some(c), Some(&due)) => t_s - c + 1e-9 >= due,
-                    _ => false,
+                // Time since the first command, when a snapshot is due at this frame.
+                let snapshot_since_s = match (commanded_at_s, o.snapshot_times_s.get(snapshots.len())) {
+                    (Some(c), Some(&due)) if t_s - c + 1e-9 >= due => Some(t_s - c),
+                    _ => None,
                 };
                 self.serve_frame(&ep, t_s, &mut rgb, &encoder, &mut seq, &mut stats, &mut pending, lockstep_pending);
-                if snapshot {
-                    let c = commanded_at_s.unwrap_or(0.0);
-                    snapshots.push(Snapshot { t_s, since_command_s: t_s - c, width: w, height: h, rgb: rgb.clone() });
+                if let Some(since_command_s) = snapshot_since_s {
+                    snapshots.push(Snapshot { t_s, since_command_s, width: w, height: h, rgb: rgb.clone() });
                 }
                 next_frame_s += frame_period_s;
             }

@@ -313,27 +313,28 @@ impl QPointwise {
     unsafe fn run_avx2(&self, x: &[u8], out: &mut [u8], signed: bool) {
         let blocks = self.co.div_ceil(16);
         let k2 = self.ci / 2;
-        let mut pairs = PAIRS.with(|c| std::mem::take(&mut *c.borrow_mut()));
-        pairs.clear();
-        pairs.extend(x[..self.hw * self.ci].chunks_exact(2).map(|b| u32::from(b[0]) | (u32::from(b[1]) << 16)));
-        debug_assert_eq!(pairs.len(), self.hw * k2);
-        let xp = pairs.as_ptr();
-        let op = out.as_mut_ptr();
-        let mut p0 = 0;
-        while p0 < self.hw {
-            let full = self.hw - p0 >= P;
-            for jb in 0..blocks {
-                if full {
-                    self.tile_avx2::<P>(xp, p0, jb, op, signed);
-                } else {
-                    for p in p0..self.hw {
-                        self.tile_avx2::<1>(xp, p, jb, op, signed);
+        PAIRS.with(|cell| {
+            let mut pairs = cell.borrow_mut();
+            pairs.clear();
+            pairs.extend(x[..self.hw * self.ci].chunks_exact(2).map(|b| u32::from(b[0]) | (u32::from(b[1]) << 16)));
+            debug_assert_eq!(pairs.len(), self.hw * k2);
+            let xp = pairs.as_ptr();
+            let op = out.as_mut_ptr();
+            let mut p0 = 0;
+            while p0 < self.hw {
+                let full = self.hw - p0 >= P;
+                for jb in 0..blocks {
+                    if full {
+                        self.tile_avx2::<P>(xp, p0, jb, op, signed);
+                    } else {
+                        for p in p0..self.hw {
+                            self.tile_avx2::<1>(xp, p, jb, op, signed);
+                        }
                     }
                 }
+                p0 += P;
             }
-            p0 += P;
-        }
-        PAIRS.with(|c| *c.borrow_mut() = pairs);
+        })
     }
 
     fn run(&self, x: &[u8], out: &mut [u8], signed: bool) {
