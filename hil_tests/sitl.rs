@@ -354,6 +354,73 @@ fn garbage_bytes_on_the_link_do_not_disturb_the_flight() {
     no_panic(&during);
 }
 
+/// Flies a model asking for a steady climb under an 8 m ceiling with GUID_OPTIONS bit 3 (raw
+/// thrust) and `params` on the flight stack; returns the pilot's output, the heights from
+/// LOCAL_POSITION_NED and the thrust of every setpoint sent.
+fn fly_raw_thrust(name: &str, params: &[&str]) -> (Outputs, Vec<f64>, Vec<f64>) {
+    let _serial = serial();
+    let dir = tmpdir(name);
+    let mut args = vec!["--lockstep", "--start", "eval:2", "--max-time-s", "35", "--param", "GUID_OPTIONS=8"];
+    for p in params {
+        args.extend_from_slice(&["--param", p]);
+    }
+    let sim = start_sim(&dir, &args);
+    let climb = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.0, 0.0, 0.6]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &climb, true);
+    let text = std::fs::read_to_string(&cfg).unwrap().replace("alt_ceiling_m = 30.0", "alt_ceiling_m = 8.0");
+    assert!(text.contains("alt_ceiling_m = 8.0"), "config/sitl.toml no longer has alt_ceiling_m = 30.0");
+    std::fs::write(&cfg, text).unwrap();
+    let pilot = start_pilot(&cfg);
+    let o = collect(&dir, sim, pilot, Duration::from_secs(120));
+    no_panic(&o);
+    let heights: Vec<f64> = o
+        .tlog
+        .iter()
+        .filter_map(|(fc, m)| match (fc, m) {
+            (true, MavMessage::LOCAL_POSITION_NED(p)) => Some(-f64::from(p.z)),
+            _ => None,
+        })
+        .collect();
+    let thrust: Vec<f64> = o
+        .tlog
+        .iter()
+        .filter_map(|(fc, m)| match (fc, m) {
+            (false, MavMessage::SET_ATTITUDE_TARGET(s)) => Some(f64::from(s.thrust)),
+            _ => None,
+        })
+        .collect();
+    assert!(heights.len() > 200 && thrust.len() > 100, "{} heights, {} setpoints", heights.len(), thrust.len());
+    (o, heights, thrust)
+}
+
+/// Issue 16's high-severity defect: with GUID_OPTIONS bit 3 (raw thrust) the pilot took its
+/// configured hover_thrust 0.5 as "hold" while the vehicle hovers at 0.40 (MOT_THST_HOVER), and
+/// climbed through the ceiling. A model asking for a steady climb, an 8 m ceiling: the pilot
+/// reads the vehicle's hover thrust and the height stays at the ceiling; and when the vehicle's
+/// MOT_THST_HOVER is wrong (0.5, as the config was), the gate's fence still holds it within its
+/// documented overshoot (hover error / safety.ceiling_thrust_per_m = 2 m).
+#[test]
+fn raw_thrust_mode_reads_the_vehicles_hover_thrust_and_the_ceiling_holds() {
+    let (o, heights, thrust) = fly_raw_thrust("raw_thrust_ceiling", &[]);
+    assert!(o.pilot_out.contains("hover thrust 0.400"), "the pilot did not fly on MOT_THST_HOVER:\n{}", o.pilot_out);
+    let max_h = heights.iter().cloned().fold(f64::MIN, f64::max);
+    assert!(max_h > 7.5, "the model's climb reached the ceiling ({max_h:.1} m), so the check means something");
+    assert!(max_h < 9.0, "climbed to {max_h:.1} m through the 8 m ceiling in raw-thrust mode");
+    // It stays there instead of climbing on.
+    let tail = &heights[heights.len() * 2 / 3..];
+    assert!(tail.iter().all(|h| (6.5..9.0).contains(h)), "heights at the end {:?}", &tail[..tail.len().min(20)]);
+    // At the ceiling the setpoints hover at the vehicle's 0.40, not at the config's 0.5.
+    let last = &thrust[thrust.len() * 2 / 3..];
+    let mean = last.iter().sum::<f64>() / last.len() as f64;
+    assert!((mean - 0.40).abs() < 0.05, "mean thrust {mean:.3} over the last third ({} setpoints)", last.len());
+
+    // The flight controller's hover estimate is off by +0.1: the fence holds.
+    let (o, heights, _) = fly_raw_thrust("raw_thrust_ceiling_wrong_hover", &["MOT_THST_HOVER=0.5"]);
+    assert!(o.pilot_out.contains("hover thrust 0.500"), "{}", o.pilot_out);
+    let max_h = heights.iter().cloned().fold(f64::MIN, f64::max);
+    assert!(max_h > 7.5 && max_h < 8.0 + 2.0 + 1.0, "max height {max_h:.1} m with a hover estimate 0.1 too high");
+}
+
 #[test]
 fn mode_change_by_someone_else_stops_commanding_for_good() {
     let _serial = serial();

@@ -679,7 +679,10 @@ pub struct MappingConfig {
     pub max_yaw_rate_dps: f64,
     /// `auto` (default), `climb_rate` or `thrust`.
     pub vertical: VerticalSetting,
-    /// Raw thrust that hovers (raw-thrust mode and PX4). 0..1, default 0.5, range [0.1, 0.9].
+    /// Raw thrust that hovers, for PX4 (and ArduPilot with `vertical = "climb_rate"`, where it
+    /// is unused). 0..1, default 0.5, range [0.1, 0.9]. ArduPilot in raw-thrust mode
+    /// (GUID_OPTIONS bit 3) does not use it: the pilot reads the vehicle's own MOT_THST_HOVER and
+    /// refuses to fly when it cannot.
     pub hover_thrust: f64,
 }
 
@@ -738,6 +741,13 @@ pub struct SafetyConfig {
     pub floor_climb_throttle: f64,
     /// Height older than this is stale: no climb beyond hold. s, default 0.5, range [0.05, 5].
     pub alt_stale_s: f64,
+    /// Raw-thrust mode, above the ceiling: the thrust cap falls below hover by this much per
+    /// metre over the ceiling, so a wrong hover estimate cannot carry the vehicle on up (the
+    /// overshoot is at most the hover error over this gain). 1/m, default 0.05, range [0, 1].
+    pub ceiling_thrust_per_m: f64,
+    /// Raw-thrust mode, above the ceiling: and by this much per m/s of climb (damping).
+    /// s/m, default 0.1, range [0, 1].
+    pub ceiling_thrust_per_mps: f64,
 }
 
 impl Default for SafetyConfig {
@@ -754,6 +764,8 @@ impl Default for SafetyConfig {
             alt_ceiling_m: 30.0,
             floor_climb_throttle: 0.3,
             alt_stale_s: 0.5,
+            ceiling_thrust_per_m: 0.05,
+            ceiling_thrust_per_mps: 0.1,
         }
     }
 }
@@ -799,7 +811,9 @@ impl SafetyConfig {
             0.05,
             1.0,
         )?;
-        check_f64("safety.alt_stale_s", self.alt_stale_s, 0.05, 5.0)
+        check_f64("safety.alt_stale_s", self.alt_stale_s, 0.05, 5.0)?;
+        check_f64("safety.ceiling_thrust_per_m", self.ceiling_thrust_per_m, 0.0, 1.0)?;
+        check_f64("safety.ceiling_thrust_per_mps", self.ceiling_thrust_per_mps, 0.0, 1.0)
     }
 }
 

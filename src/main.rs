@@ -467,9 +467,32 @@ mod sitl {
         /// stationary, moving or both.
         #[arg(long, default_value = "both")]
         pub task: String,
-        /// Evaluation starts 0..N (at most 10).
+        /// Starts 0..N of --start-set (at most 10 eval or 24 train).
         #[arg(long, default_value_t = 10)]
         pub starts: usize,
+        /// eval (the 10 held-out starts, Table 1) or train (the 24 training starts: every
+        /// learning choice is judged on these).
+        #[arg(long, default_value = "eval")]
+        pub start_set: String,
+        /// Seeded random heading per (start, rollout) instead of each start's own heading.
+        #[arg(long)]
+        pub heading_seed: Option<u64>,
+        /// On-policy collection (DAgger): write every rollout's frames with the shadow expert's
+        /// labels into this dataset folder (reference layout + manifest.json).
+        #[arg(long)]
+        pub collect: Option<PathBuf>,
+        /// Collection: probability that a frame's executed command is the expert's.
+        #[arg(long, default_value_t = 0.0)]
+        pub beta: f64,
+        /// Collection: the expert flies whenever an obstacle is closer than this, m (0: never).
+        #[arg(long, default_value_t = 0.0)]
+        pub takeover_clearance_m: f64,
+        /// Collection: frames of this many seconds before a collision are dropped.
+        #[arg(long, default_value_t = 1.0)]
+        pub drop_before_collision_s: f64,
+        /// Collection: a note recorded in meta.json and the manifest (e.g. the DAgger round).
+        #[arg(long, default_value = "")]
+        pub collect_note: String,
         /// Rollouts per start.
         #[arg(long, default_value_t = 5)]
         pub rollouts: usize,
@@ -553,6 +576,29 @@ mod sitl {
                 a.rollout_gaze_s.clone()
             },
             face_truck: a.face_truck,
+            start_set: a.start_set.parse().map_err(|e| anyhow::anyhow!("--start-set: {e}"))?,
+            heading_seed: a.heading_seed,
+            collect: match &a.collect {
+                Some(dir) => {
+                    if !(0.0..=1.0).contains(&a.beta) {
+                        bail!("--beta {}: must be in [0, 1]", a.beta);
+                    }
+                    if !(a.takeover_clearance_m.is_finite() && (0.0..=20.0).contains(&a.takeover_clearance_m)) {
+                        bail!("--takeover-clearance-m {}: must be in [0, 20]", a.takeover_clearance_m);
+                    }
+                    if !(a.drop_before_collision_s.is_finite() && (0.0..=10.0).contains(&a.drop_before_collision_s)) {
+                        bail!("--drop-before-collision-s {}: must be in [0, 10]", a.drop_before_collision_s);
+                    }
+                    Some(eval::CollectOptions {
+                        out_dir: dir.clone(),
+                        beta: a.beta,
+                        takeover_clearance_m: a.takeover_clearance_m,
+                        drop_before_collision_s: a.drop_before_collision_s,
+                        meta: serde_json::json!({ "note": a.collect_note }),
+                    })
+                }
+                None => None,
+            },
         };
         let n = eval::rollout_plan(&opts).len();
         eprintln!("evaluating {n} rollouts over {jobs} jobs -> {}", out_dir.display());

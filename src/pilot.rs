@@ -64,7 +64,7 @@ use crate::camera::{mono_now_s, spawn_capture, CameraError, CameraStats, Frame, 
 use crate::clock::{Clock, MonotonicClock, SimClock};
 use crate::config::{CameraConfig, CameraSource, ConfigError, ModelConfig, PilotConfig, Profile};
 use crate::control::{
-    resolve_vertical, throttle_to_thrust, to_setpoint, Action, AltitudeInfo, AttitudeCommand,
+    resolve_hover_thrust, resolve_vertical, throttle_to_thrust, to_setpoint, Action, AltitudeInfo, AttitudeCommand,
     GateReport, Mapper, MappingError, SafetyGate, SafetyLimits, Setpoint, VerticalMode,
     YawIntegrator,
 };
@@ -916,6 +916,8 @@ pub struct FlightSummary {
     pub vertical: VerticalMode,
     /// GUID_OPTIONS read from the FC.
     pub guid_options: Option<u32>,
+    /// Hover thrust the mapping and the gate used (raw-thrust mode: the FC's MOT_THST_HOVER).
+    pub hover_thrust: f64,
     /// Model file flown and its sha256.
     pub model: PathBuf,
     /// sha256 of the model.
@@ -953,10 +955,14 @@ impl fmt::Display for FlightSummary {
         )?;
         writeln!(
             f,
-            "  thrust     {} (GUID_OPTIONS {})",
+            "  thrust     {} (GUID_OPTIONS {}{})",
             self.vertical.as_str(),
             self.guid_options
-                .map_or("not read".to_string(), |v| v.to_string())
+                .map_or("not read".to_string(), |v| v.to_string()),
+            match self.vertical {
+                VerticalMode::Thrust => format!(", hover thrust {:.3}", self.hover_thrust),
+                VerticalMode::ClimbRate => String::new(),
+            }
         )?;
         match self.engaged_at_s {
             Some(t) => writeln!(
@@ -1149,7 +1155,7 @@ impl Timebase {
                 } else {
                     (link_mono_s - lp.rx_mono_s).max(0.0)
                 };
-                AltitudeInfo::new(-f64::from(lp.z_m), age)
+                AltitudeInfo::new(-f64::from(lp.z_m), age).with_climb(-f64::from(lp.vz_mps))
             }
             None => AltitudeInfo::unknown(),
         }
@@ -1289,12 +1295,35 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
         Profile::Px4 => None,
     };
     let vertical = resolve_vertical(&cfg.mapping, guid_options)?;
+    // Raw thrust on ArduPilot: "hold" is the vehicle's own hover thrust, never the config's.
+    let fc_hover = match (cfg.mapping.profile, vertical) {
+        (Profile::Ardupilot, VerticalMode::Thrust) => link
+            .read_param("MOT_THST_HOVER")
+            .map_err(|e| e.to_string())
+            .map(|p| f64::from(p.value)),
+        _ => Err("not read".to_string()),
+    };
+    let hover_thrust = resolve_hover_thrust(
+        &cfg.mapping,
+        vertical,
+        fc_hover,
+        (cfg.safety.thrust_min, cfg.safety.thrust_max),
+    )?;
     log::info!(
-        "thrust field = {} (GUID_OPTIONS {:?}, mapping.vertical {:?})",
+        "thrust field = {} (GUID_OPTIONS {:?}, mapping.vertical {:?}, hover thrust {hover_thrust:.3})",
         vertical.as_str(),
         guid_options,
         cfg.mapping.vertical
     );
+    let flown_cfg;
+    let cfg = if hover_thrust == cfg.mapping.hover_thrust {
+        cfg
+    } else {
+        let mut c = cfg.clone();
+        c.mapping.hover_thrust = hover_thrust;
+        flown_cfg = c;
+        &flown_cfg
+    };
     let t0 = Instant::now();
     while link.telemetry().attitude.is_none() {
         if t0.elapsed().as_secs_f64() > TELEMETRY_WAIT_S {
@@ -1728,6 +1757,7 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
         end_s,
         vertical,
         guid_options,
+        hover_thrust: cfg.mapping.hover_thrust,
         model: policy.path().to_path_buf(),
         model_sha256: policy.sha256().to_string(),
         tlog_path,

@@ -311,3 +311,93 @@ fn reduced_evaluation_writes_consistent_report() {
         .as_array()
         .is_some_and(|c| c.iter().any(|a| a == "eval")));
 }
+
+/// On-policy collection (DAgger) through the pilot's real code path: the constant test model
+/// flies 2 training starts in lockstep, the shadow expert labels every frame. The dataset is in
+/// the reference layout, its labels are the expert's (they vary; the model's sticks are
+/// constant), with `beta = 1` every executed command is the expert's, and a second collection
+/// of the same flights gives the same dataset id (deterministic).
+#[test]
+fn on_policy_collection_writes_the_shadow_experts_labels() {
+    let base = root().join("target/collect_test");
+    let _ = std::fs::remove_dir_all(&base);
+    let (model, _) = write_model(&base.join("models"));
+    let collect = |name: &str, beta: &str| -> (PathBuf, String) {
+        let data = base.join(name);
+        let o = Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
+            .current_dir(root())
+            .env("RUST_LOG", "warn")
+            .args(["eval", "--models"])
+            .arg(&model)
+            .args(["--task", "stationary", "--start-set", "train", "--starts", "2", "--rollouts", "1"])
+            .args(["--heading-seed", "3", "--jobs", "2", "--max-time-s", "8", "--no-gaze-strips"])
+            .args(["--beta", beta, "--collect-note", "test round 0", "--out"])
+            .arg(base.join(format!("{name}_report")))
+            .arg("--collect")
+            .arg(&data)
+            .output()
+            .expect("run gril-pilot eval --collect");
+        let text = format!("{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(o.status.success() && !text.contains("panicked"), "collect failed:\n{text}");
+        (data, text)
+    };
+    let (data, text) = collect("policy", "0");
+    let man: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(data.join("manifest.json")).unwrap()).unwrap();
+    let eps = man["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), 2, "{man}");
+    let mut labels = Vec::new();
+    for e in eps {
+        let dir = data.join(e["dir"].as_str().unwrap());
+        assert!(dir.starts_with(data.join("stationary_l0")) || dir.starts_with(data.join("stationary_l1")), "{dir:?}");
+        let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).unwrap()).unwrap();
+        assert_eq!(meta["on_policy"], true);
+        assert_eq!(meta["collection"]["extra"]["info"]["note"], "test round 0");
+        let log = std::fs::read_to_string(dir.join("log.csv")).unwrap();
+        let mut lines = log.lines();
+        let header = split_csv(lines.next().unwrap());
+        assert_eq!(&header[..7], ["rgb_addr", "gaze_x", "gaze_y", "act_roll", "act_pitch", "act_yaw", "act_throttle"]);
+        assert_eq!(header.last().map(String::as_str), Some("executed"));
+        let rows: Vec<Vec<String>> = lines.map(split_csv).collect();
+        assert!(rows.len() > 30, "{} frames\n{text}", rows.len());
+        assert_eq!(rows.len() as u64, e["frames"].as_u64().unwrap());
+        for r in &rows {
+            assert!(dir.join(&r[0]).is_file(), "{}", r[0]);
+            assert_eq!(r.last().map(String::as_str), Some("policy"), "beta 0: the model flies");
+            labels.push([r[3].parse::<f64>().unwrap(), r[4].parse().unwrap(), r[5].parse().unwrap(), r[6].parse().unwrap()]);
+        }
+    }
+    // The model always says (0, 0.2027, 0, 0); the labels are the expert's: they take off,
+    // turn, and differ from the model's sticks.
+    let distinct = labels.iter().filter(|a| (a[1] - 0.2027).abs() > 0.02 || a[2].abs() > 0.02 || a[3].abs() > 0.02).count();
+    assert!(distinct * 2 > labels.len(), "{distinct} of {} labels differ from the model's constant sticks", labels.len());
+    assert!(labels.iter().any(|a| a[3] > 0.2), "take-off climb labelled");
+
+    // beta = 1: the expert flies every frame; the same flights again give the same data.
+    let (d1, _) = collect("expert_a", "1");
+    let (d2, _) = collect("expert_b", "1");
+    let m1: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d1.join("manifest.json")).unwrap()).unwrap();
+    let m2: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d2.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m1["dataset_id"], m2["dataset_id"], "lockstep collection is deterministic");
+    // The pilot's own take-off is never taken over; from there on the expert flies every frame.
+    for e in m1["episodes"].as_array().unwrap() {
+        let log = std::fs::read_to_string(d1.join(e["dir"].as_str().unwrap()).join("log.csv")).unwrap();
+        let exec: Vec<String> = log.lines().skip(1).map(|l| split_csv(l).pop().unwrap()).collect();
+        let first = exec.iter().position(|x| x == "expert").unwrap_or_else(|| panic!("no expert frame: {e}"));
+        assert!(exec[first..].iter().all(|x| x == "expert"), "{exec:?}");
+        assert!(first > 0 && exec[..first].iter().all(|x| x == "policy"), "the take-off is the pilot's: {exec:?}");
+        assert_eq!(e["expert_frames"].as_u64().unwrap() as usize, exec.len() - first);
+        assert!(exec.len() - first > exec.len() / 3, "{e}");
+    }
+    // A folder that holds a dataset is refused (nothing is overwritten).
+    let o = Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
+        .current_dir(root())
+        .args(["eval", "--models"])
+        .arg(&model)
+        .args(["--task", "stationary", "--start-set", "train", "--starts", "1", "--rollouts", "1", "--out"])
+        .arg(base.join("again_report"))
+        .arg("--collect")
+        .arg(&d1)
+        .output()
+        .unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("holds a dataset already"));
+}

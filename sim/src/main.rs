@@ -73,6 +73,10 @@ enum Cmd {
         /// Fault: inject this many garbage bytes into the MAVLink stream with every frame.
         #[arg(long, default_value_t = 0)]
         fault_garbage_bytes: usize,
+        /// Flight-stack parameter NAME=VALUE set before the episode (repeatable), e.g.
+        /// `--param GUID_OPTIONS=8` for raw-thrust SET_ATTITUDE_TARGET.
+        #[arg(long = "param", value_parser = parse_param)]
+        params: Vec<(String, f32)>,
     },
     /// Bird's-eye map of the world with the truck and the start points.
     Map {
@@ -162,6 +166,13 @@ fn parse_start_arg(s: &str) -> Result<StartRef> {
     s.parse::<StartRef>().map_err(anyhow::Error::msg)
 }
 
+/// `NAME=VALUE` of `--param`.
+fn parse_param(s: &str) -> std::result::Result<(String, f32), String> {
+    let (name, value) = s.split_once('=').ok_or_else(|| format!("{s:?}: expected NAME=VALUE"))?;
+    let v: f32 = value.trim().parse().map_err(|e| format!("{s:?}: value: {e}"))?;
+    Ok((name.trim().to_string(), v))
+}
+
 fn main() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
     let cli = Cli::parse();
@@ -182,6 +193,7 @@ fn main() -> Result<()> {
             fault_camera_stop_s,
             fault_link_cut_s,
             fault_garbage_bytes,
+            params,
         } => {
             if !(max_time_s > 0.0 && max_time_s <= 3600.0) {
                 bail!("--max-time-s {max_time_s}: must be in (0, 3600]");
@@ -210,6 +222,7 @@ fn main() -> Result<()> {
                         link_cut_s: fault_link_cut_s,
                         garbage_bytes_per_frame: fault_garbage_bytes,
                     },
+                    params: params.clone(),
                     ..ServeOptions::default()
                 };
                 let server = EpisodeServer::bind(world.clone(), opts)?;

@@ -33,6 +33,8 @@ use crate::fc::mode;
 use crate::world::Outcome;
 use crate::fc::{FcServer, FlightStack};
 use crate::render::{CameraConfig, Renderer};
+use crate::dataset::shadow::{ShadowEpisode, ShadowOptions, ShadowRecorder};
+use crate::expert::route::RouteMap;
 use crate::vehicle::PHYSICS_HZ;
 use crate::world::{StartPoint, Task, World};
 
@@ -89,6 +91,8 @@ pub enum ServeError {
     Bind { what: &'static str, addr: String, source: std::io::Error },
     #[error("compute_latency_s = {0}: must be in [0, 1)")]
     BadLatency(f64),
+    #[error("flight-stack parameter {name} = {value}: {source}")]
+    BadParam { name: String, value: f32, source: crate::fc::ParamError },
 }
 
 /// Options of one served episode.
@@ -132,9 +136,32 @@ pub struct ServeOptions {
     pub faults: Faults,
     /// Steady wind for the episode (the flight stack's SIM_WIND_SPD / SIM_WIND_DIR), if any.
     pub wind: Option<Wind>,
+    /// On-policy labels: the expert flies in shadow, labels every frame served after the
+    /// vehicle is first commanded and, per its mixing, flies some of them itself
+    /// ([`crate::dataset::shadow`]). `None` (default): nothing is recorded.
+    pub shadow: Option<ShadowServe>,
+    /// Flight-stack parameters set before the episode starts (like ArduPilot SITL's
+    /// `--defaults` file), in order; an unknown name is refused at bind.
+    pub params: Vec<(String, f32)>,
     /// Keep the served frame (before JPEG) at these times after the vehicle is first commanded,
     /// s, ascending (for reports; default none).
     pub snapshot_times_s: Vec<f64>,
+}
+
+/// The shadow expert of a served episode: its options and the world's route map (shared
+/// between episodes; build it once with [`crate::expert::ExpertPilot::route_map`]).
+#[derive(Clone)]
+pub struct ShadowServe {
+    /// Mixing and output.
+    pub opts: ShadowOptions,
+    /// Route map for the expert.
+    pub route: Arc<RouteMap>,
+}
+
+impl std::fmt::Debug for ShadowServe {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ShadowServe").field("opts", &self.opts).finish_non_exhaustive()
+    }
 }
 
 /// A served camera frame kept for a report (see [`ServeOptions::snapshot_times_s`]).
@@ -204,6 +231,8 @@ impl Default for ServeOptions {
             client_wait_s: 120.0,
             faults: Faults::default(),
             wind: None,
+            params: Vec::new(),
+            shadow: None,
             snapshot_times_s: Vec::new(),
         }
     }
@@ -230,6 +259,8 @@ pub struct ServeStats {
     pub held_setpoints: u64,
     /// Lockstep: repeated setpoints (the stamp of the previous one) dropped while gated.
     pub repeats_dropped: u64,
+    /// Pilot setpoints not applied because the shadow expert flew that frame.
+    pub expert_setpoints: u64,
     /// Wall seconds the episode took.
     pub wall_s: f64,
     /// Simulated seconds.
@@ -309,6 +340,8 @@ pub struct ServedEpisode {
     pub stats: ServeStats,
     /// Frames kept at [`ServeOptions::snapshot_times_s`] (those the episode lived to).
     pub snapshots: Vec<Snapshot>,
+    /// The shadow-labelled episode written (with [`ServeOptions::shadow`]), or why not.
+    pub shadow: Option<Result<ShadowEpisode, String>>,
 }
 
 impl EpisodeServer {
@@ -318,6 +351,14 @@ impl EpisodeServer {
             return Err(ServeError::BadLatency(opts.compute_latency_s));
         }
         let start = opts.start.resolve(&world)?;
+        let mut table = crate::fc::ParamTable::default();
+        for (name, value) in &opts.params {
+            table.set(name, *value).map_err(|source| ServeError::BadParam {
+                name: name.clone(),
+                value: *value,
+                source,
+            })?;
+        }
         let fc = FcServer::bind(&opts.mavlink_addr).map_err(|e| ServeError::Bind {
             what: "MAVLink",
             addr: opts.mavlink_addr.clone(),
@@ -350,6 +391,10 @@ impl EpisodeServer {
         if let Some(w) = &o.wind {
             w.apply(&mut ep);
         }
+        for (name, value) in &o.params {
+            // Names were checked at bind.
+            let _ = ep.flight_stack_mut().set_param(name, *value);
+        }
         let dt_s = 1.0 / PHYSICS_HZ as f64;
         let frame_period_s = 1.0 / o.camera_hz.max(0.1);
         let (w, h) = (o.camera.width_px, o.camera.height_px);
@@ -357,6 +402,7 @@ impl EpisodeServer {
         let encoder = JpegEncoder::new(o.jpeg_quality);
         let mut stats = ServeStats::default();
         let wall0 = Instant::now();
+        let mut shadow_error: Option<String> = None;
 
         // In lockstep, time starts with the first MAVLink client, so that an episode does not
         // depend on how long the client took to start. In real time the clock runs from boot,
@@ -369,6 +415,20 @@ impl EpisodeServer {
             std::thread::sleep(Duration::from_millis(5));
         }
 
+        let mut shadow = match &o.shadow {
+            Some(sh) => match ShadowRecorder::new(sh.opts.clone(), Arc::clone(&sh.route)) {
+                Ok(r) => Some(r),
+                Err(e) => {
+                    log::error!("shadow expert: {e}");
+                    shadow_error = Some(e.to_string());
+                    None
+                }
+            },
+            None => None,
+        };
+        // Capture times (ms) of the frames whose executed command is the shadow expert's: the
+        // pilot's answers to them are dropped (after the lockstep bookkeeping).
+        let mut expert_frames: VecDeque<u32> = VecDeque::new();
         let mut next_frame_s = 0.0;
         let mut seq: u64 = 0;
         // Capture times (ms) of published frames still waiting for their answer (lockstep).
@@ -411,7 +471,7 @@ impl EpisodeServer {
             let dedupe = !hold && waits(answering);
             // 1. Incoming MAVLink (a cut link loses everything).
             while let Some((hdr, msg)) = self.fc.try_recv() {
-                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, hdr, msg, now_s);
+                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, &mut expert_frames, hdr, msg, now_s);
             }
             if hold {
                 if !commanded(&ep) {
@@ -439,7 +499,7 @@ impl EpisodeServer {
                         self.fc.send(&msg);
                     }
                     if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(5)) {
-                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, false, false, &mut last_sp_ms, hdr, msg, now_s);
+                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, false, false, &mut last_sp_ms, &mut expert_frames, hdr, msg, now_s);
                     }
                     pace_wall0 = Instant::now();
                     continue;
@@ -467,7 +527,7 @@ impl EpisodeServer {
                         let mut answered = false;
                         while wait0.elapsed().as_secs_f64() < o.lockstep_guard_s && !stop.load(Ordering::Relaxed) {
                             if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(20)) {
-                                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, hdr, msg, now_s);
+                                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, &mut expert_frames, hdr, msg, now_s);
                                 if pending.front() != Some(&frame_ms) {
                                     answered = true;
                                     break;
@@ -493,7 +553,7 @@ impl EpisodeServer {
                 if now_s > target_sim {
                     let ahead_s = (now_s - target_sim) / o.speedup.max(1e-3);
                     if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_secs_f64(ahead_s.min(0.01))) {
-                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, hdr, msg, now_s);
+                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, &mut expert_frames, hdr, msg, now_s);
                     }
                     was_gated = false;
                     continue;
@@ -533,6 +593,25 @@ impl EpisodeServer {
                     _ => None,
                 };
                 self.serve_frame(&ep, t_s, &mut rgb, &encoder, &mut seq, &mut stats, &mut pending, lockstep_pending);
+                if let (Some(rec), Some(_)) = (shadow.as_mut(), commanded_at_s) {
+                    let sysid = ep.flight_stack().sysid();
+                    match rec.on_frame(&self.world, &self.renderer, o.task, t_s, ep.state(), &rgb, w, h, sysid) {
+                        Ok(Some(msg)) => {
+                            // Applied when the pilot's answer would have been.
+                            let t_ms = FlightStack::time_boot_ms(t_s);
+                            let at_s = if o.lockstep { t_ms as f64 / 1000.0 + o.compute_latency_s } else { t_s };
+                            let hdr = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
+                            held.push_back((at_s, hdr, msg));
+                            expert_frames.push_back(t_ms);
+                        }
+                        Ok(None) => {}
+                        Err(e) => {
+                            log::error!("shadow expert: {e}; recording stopped");
+                            shadow_error = Some(e.to_string());
+                            shadow = None;
+                        }
+                    }
+                }
                 if let Some(since_command_s) = snapshot_since_s {
                     snapshots.push(Snapshot { t_s, since_command_s, width: w, height: h, rgb: rgb.clone() });
                 }
@@ -560,7 +639,20 @@ impl EpisodeServer {
         }
         stats.wall_s = wall0.elapsed().as_secs_f64();
         stats.sim_s = ep.t_s();
-        ServedEpisode { report: EpisodeReport::from_episode(&ep, o.start, commanded_at_s), stats, snapshots }
+        let report = EpisodeReport::from_episode(&ep, o.start, commanded_at_s);
+        let shadow = match (shadow, shadow_error) {
+            (_, Some(e)) => Some(Err(e)),
+            (Some(rec), None) => {
+                let meta = serde_json::json!({
+                    "task": o.task, "start_ref": o.start.to_string(), "heading_rad": report.heading_rad,
+                    "wind": o.wind.map(|w| serde_json::json!({"speed_mps": w.speed_mps, "from_deg": w.from_deg})),
+                    "path_length_m": report.path_length_m, "min_truck_dist_m": report.min_truck_distance_m,
+                });
+                Some(rec.finish(ep.outcome(), ep.t_s(), meta).map_err(|e| e.to_string()))
+            }
+            (None, None) => None,
+        };
+        ServedEpisode { report, stats, snapshots, shadow }
     }
 
     /// Renders the camera at `t_s` into `rgb`, JPEG-encodes and publishes it (stamped with its
@@ -605,6 +697,7 @@ impl EpisodeServer {
         link_cut: bool,
         dedupe: bool,
         last_sp_ms: &mut Option<u32>,
+        expert_frames: &mut VecDeque<u32>,
         hdr: MavHeader,
         msg: MavMessage,
         now_s: f64,
@@ -625,6 +718,14 @@ impl EpisodeServer {
             // Everything captured at or before this time is answered.
             while pending.front().is_some_and(|&f| f <= answered_ms) {
                 pending.pop_front();
+            }
+            // The shadow expert flies this frame: the pilot's answer is not applied.
+            while expert_frames.front().is_some_and(|&f| f < answered_ms) {
+                expert_frames.pop_front();
+            }
+            if expert_frames.front() == Some(&answered_ms) {
+                stats.expert_setpoints += 1;
+                return;
             }
             if self.opts.lockstep {
                 let apply_at_s = answered_ms as f64 / 1000.0 + self.opts.compute_latency_s;

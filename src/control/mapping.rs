@@ -94,6 +94,34 @@ pub enum MappingError {
     /// `mapping.vertical = "auto"` with ArduPilot needs the GUID_OPTIONS parameter.
     #[error("mapping.vertical = \"auto\" needs GUID_OPTIONS from the flight controller, which could not be read; set mapping.vertical explicitly")]
     GuidOptionsUnknown,
+    /// ArduPilot raw-thrust mode needs the vehicle's own hover thrust.
+    #[error("raw-thrust mode (GUID_OPTIONS bit 3) needs the vehicle's hover thrust, and MOT_THST_HOVER {0}: refusing to fly (the configured mapping.hover_thrust is not the vehicle's, and a wrong one climbs or sinks at every \"hold\")")]
+    HoverThrustUnknown(String),
+}
+
+/// The hover thrust the mapping and the safety gate use: ArduPilot in raw-thrust mode takes
+/// the flight controller's MOT_THST_HOVER (`fc_hover`, read at start), which must be a finite
+/// value in [0.1, 0.9] strictly inside the thrust limits; PX4 and climb-rate mode take
+/// `mapping.hover_thrust`. `fc_hover` is `Err(reason)` when it could not be read.
+pub fn resolve_hover_thrust(
+    cfg: &MappingConfig,
+    vertical: VerticalMode,
+    fc_hover: Result<f64, String>,
+    thrust_limits: (f64, f64),
+) -> Result<f64, MappingError> {
+    match (cfg.profile, vertical) {
+        (Profile::Ardupilot, VerticalMode::Thrust) => {
+            let v = fc_hover.map_err(|e| MappingError::HoverThrustUnknown(format!("could not be read ({e})")))?;
+            let (lo, hi) = thrust_limits;
+            if !(v.is_finite() && (0.1..=0.9).contains(&v) && lo < v && v < hi) {
+                return Err(MappingError::HoverThrustUnknown(format!(
+                    "= {v} is not a usable hover thrust (needs [0.1, 0.9], strictly inside [safety.thrust_min, safety.thrust_max] = [{lo}, {hi}])"
+                )));
+            }
+            Ok(v)
+        }
+        _ => Ok(cfg.hover_thrust),
+    }
 }
 
 /// Decides the thrust-field semantics: PX4 always raw thrust; ArduPilot per `mapping.vertical`,
@@ -515,6 +543,26 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(resolve_vertical(&forced, None), Ok(VerticalMode::Thrust));
+    }
+
+    #[test]
+    fn ardupilot_raw_thrust_takes_the_vehicles_hover_thrust_or_refuses() {
+        let cfg = MappingConfig::default(); // hover_thrust 0.5
+        let lim = (0.1, 0.9);
+        let t = VerticalMode::Thrust;
+        assert_eq!(resolve_hover_thrust(&cfg, t, Ok(0.39), lim), Ok(0.39));
+        for bad in [Err("timeout".to_string()), Ok(f64::NAN), Ok(0.05), Ok(0.95)] {
+            assert!(
+                matches!(resolve_hover_thrust(&cfg, t, bad.clone(), lim), Err(MappingError::HoverThrustUnknown(_))),
+                "{bad:?}"
+            );
+        }
+        // Outside the gate's thrust range: refused too (hold would be clamped).
+        assert!(resolve_hover_thrust(&cfg, t, Ok(0.3), (0.3, 0.9)).is_err());
+        // Climb-rate mode and PX4 use the config (nothing to read).
+        assert_eq!(resolve_hover_thrust(&cfg, VerticalMode::ClimbRate, Err("n/a".into()), lim), Ok(0.5));
+        let px4 = MappingConfig { profile: Profile::Px4, hover_thrust: 0.45, ..Default::default() };
+        assert_eq!(resolve_hover_thrust(&px4, t, Ok(0.39), lim), Ok(0.45));
     }
 
     #[test]

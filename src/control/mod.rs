@@ -14,7 +14,7 @@ pub mod mapping;
 pub mod safety;
 
 pub use mapping::{
-    hold_thrust, resolve_vertical, throttle_to_thrust, to_setpoint, Action, AttitudeCommand,
+    hold_thrust, resolve_hover_thrust, resolve_vertical, throttle_to_thrust, to_setpoint, Action, AttitudeCommand,
     Mapper, MappingError, Setpoint, VerticalMode, YawIntegrator,
 };
 pub use safety::{AltitudeInfo, GateReport, SafetyGate, SafetyLimits};

@@ -6,7 +6,10 @@
 //! from vertical, `acos(cos roll * cos pitch)`, scaled down along the same direction); (3) yaw
 //! rate clamp; (4) thrust clamp to [thrust_min, thrust_max]; (5) altitude rules: below the floor
 //! the thrust is raised to at least the climb value (no descent, climb), above the ceiling it is
-//! capped at hold (no climb), and with a stale or missing height it is capped at hold;
+//! capped at hold (no climb; in raw-thrust mode a virtual fence instead: the cap is a PD law on
+//! the height over the ceiling and the climb rate, which brakes a fast climb before the ceiling
+//! and settles within `hover error / ceiling_thrust_per_m` above it, so a wrong hover estimate
+//! cannot carry the vehicle on up), and with a stale or missing height it is capped at hold;
 //! (6) slew limits against the previous output. Slew limits always hold, so a floor climb is
 //! reached at `thrust_slew_per_s` (0.4 s from 0.1 to 0.5 at the defaults). Roll/pitch slew is
 //! applied to the (roll, pitch) vector as one step along the line to the target, which keeps the
@@ -45,10 +48,15 @@ pub struct SafetyLimits {
     pub alt_stale_s: f64,
     /// Raw-thrust hover value (hold in raw-thrust mode).
     pub hover_thrust: f64,
+    /// Raw thrust, above the ceiling: cap reduction per metre over it, 1/m.
+    pub ceiling_thrust_per_m: f64,
+    /// Raw thrust, above the ceiling: cap reduction per m/s of climb, s/m.
+    pub ceiling_thrust_per_mps: f64,
 }
 
 impl SafetyLimits {
-    /// From a validated config (`[safety]` plus `mapping.hover_thrust`).
+    /// From a validated config (`[safety]` plus `mapping.hover_thrust`, which the pilot
+    /// replaces by the flight controller's MOT_THST_HOVER in ArduPilot raw-thrust mode).
     pub fn from_config(cfg: &PilotConfig) -> SafetyLimits {
         let s = &cfg.safety;
         SafetyLimits {
@@ -64,6 +72,28 @@ impl SafetyLimits {
             floor_climb_throttle: s.floor_climb_throttle,
             alt_stale_s: s.alt_stale_s,
             hover_thrust: cfg.mapping.hover_thrust,
+            ceiling_thrust_per_m: s.ceiling_thrust_per_m,
+            ceiling_thrust_per_mps: s.ceiling_thrust_per_mps,
+        }
+    }
+
+    /// Largest thrust `over_m` above the ceiling (negative: below it) while climbing at
+    /// `climb_mps` (up positive; NaN when unknown, then only the height term acts).
+    /// Climb-rate mode: hold above the ceiling (the flight controller holds the height), no
+    /// limit below it. Raw-thrust mode: a virtual fence, hold minus the height and climb terms
+    /// (a PD law on the height over the ceiling), never below `thrust_min`: far below the
+    /// ceiling it is above any command, approaching it fast it brakes, and a hover estimate off
+    /// by `e` settles at most `e / ceiling_thrust_per_m` above it instead of climbing on.
+    pub fn ceiling_thrust(&self, vertical: VerticalMode, over_m: f64, climb_mps: f64) -> f64 {
+        let hold = self.hold_thrust(vertical);
+        match vertical {
+            VerticalMode::ClimbRate if over_m > 0.0 => hold,
+            VerticalMode::ClimbRate => f64::INFINITY,
+            VerticalMode::Thrust => {
+                let climb = if climb_mps.is_finite() { climb_mps.max(0.0) } else { 0.0 };
+                (hold - self.ceiling_thrust_per_m * over_m - self.ceiling_thrust_per_mps * climb)
+                    .max(self.thrust_min)
+            }
         }
     }
 
@@ -79,13 +109,15 @@ impl SafetyLimits {
     }
 }
 
-/// Height above the take-off point from telemetry (LOCAL_POSITION_NED: -z).
+/// Height above the take-off point from telemetry (LOCAL_POSITION_NED: -z, -vz).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AltitudeInfo {
     /// Height above take-off, m, up positive; NaN when unknown.
     pub height_m: f64,
     /// Age of that measurement, s; +inf when never received.
     pub age_s: f64,
+    /// Climb rate, m/s, up positive; NaN when unknown.
+    pub climb_mps: f64,
 }
 
 impl AltitudeInfo {
@@ -94,12 +126,22 @@ impl AltitudeInfo {
         AltitudeInfo {
             height_m: f64::NAN,
             age_s: f64::INFINITY,
+            climb_mps: f64::NAN,
         }
     }
 
-    /// A height measured `age_s` ago.
+    /// A height measured `age_s` ago (climb rate unknown).
     pub fn new(height_m: f64, age_s: f64) -> AltitudeInfo {
-        AltitudeInfo { height_m, age_s }
+        AltitudeInfo {
+            height_m,
+            age_s,
+            climb_mps: f64::NAN,
+        }
+    }
+
+    /// The same measurement with its climb rate, m/s up.
+    pub fn with_climb(self, climb_mps: f64) -> AltitudeInfo {
+        AltitudeInfo { climb_mps, ..self }
     }
 
     /// Finite height no older than `stale_s` (a slightly negative age from clock skew counts
@@ -331,11 +373,15 @@ impl SafetyGate {
                     thrust = climb;
                 }
                 r.alt_floor = true;
-            } else if alt.height_m > l.alt_ceiling_m {
-                if thrust > hold {
-                    thrust = hold;
+            } else {
+                let over_m = alt.height_m - l.alt_ceiling_m;
+                let cap = l.ceiling_thrust(vertical, over_m, alt.climb_mps);
+                if over_m > 0.0 || thrust > cap {
+                    r.alt_ceiling = true;
                 }
-                r.alt_ceiling = true;
+                if thrust > cap {
+                    thrust = cap;
+                }
             }
         } else {
             if thrust > hold {
@@ -426,6 +472,7 @@ mod tests {
     const FRESH_MID: AltitudeInfo = AltitudeInfo {
         height_m: 5.0,
         age_s: 0.01,
+        climb_mps: 0.0,
     };
     /// A dt long enough that no slew limit bites on one step.
     const BIG_DT: f64 = MAX_DT_S;
@@ -589,6 +636,64 @@ mod tests {
         );
     }
 
+    /// Raw-thrust mode with a hover estimate that is too high (the issue-16 defect: the pilot
+    /// assumed 0.5, the vehicle hovers at 0.39): a point mass whose acceleration is
+    /// g (thrust / true hover - 1), fed by the gate at 15 Hz with the policy asking for "hold".
+    /// The ceiling must hold within the documented overshoot (hover error / gain), not be
+    /// climbed through.
+    fn fly_vertical_with_wrong_hover(gate_hover: f64, true_hover: f64, throttle_thrust: f64) -> f64 {
+        let mut c = cfg();
+        c.mapping.hover_thrust = gate_hover;
+        c.safety.alt_ceiling_m = 10.0;
+        let mut g = SafetyGate::new(SafetyLimits::from_config(&c));
+        let (dt, mut h, mut v, mut max_h) = (1.0 / 15.0, 9.0, 0.0f64, 0.0f64);
+        for _ in 0..(120.0 / dt) as usize {
+            let alt = AltitudeInfo::new(h, 0.0).with_climb(v);
+            let mut c = cmd(0.0, 0.0, 0.0, throttle_thrust);
+            c.vertical = VerticalMode::Thrust;
+            let (o, _) = g.apply(&c, &alt, dt);
+            let a = 9.81 * (o.thrust / true_hover - 1.0);
+            for _ in 0..10 {
+                v += a * dt / 10.0;
+                h += v * dt / 10.0;
+            }
+            max_h = max_h.max(h);
+        }
+        max_h
+    }
+
+    #[test]
+    fn raw_thrust_ceiling_holds_with_a_wrong_hover_estimate() {
+        // Hold (throttle 0) at the assumed hover 0.5; the vehicle hovers at 0.39.
+        let max_h = fly_vertical_with_wrong_hover(0.5, 0.39, 0.5);
+        let bound = 10.0 + (0.5 - 0.39) / SafetyConfig::default().ceiling_thrust_per_m;
+        assert!(max_h < bound + 0.5, "climbed to {max_h:.1} m over a 10 m ceiling (bound {bound:.1})");
+        // Full throttle asked for: the same bound (the cap does not depend on the command).
+        let max_h = fly_vertical_with_wrong_hover(0.5, 0.39, 0.9);
+        assert!(max_h < bound + 0.5, "climbed to {max_h:.1} m at full throttle (bound {bound:.1})");
+        // With the right hover value it stays within a metre of the ceiling.
+        let max_h = fly_vertical_with_wrong_hover(0.39, 0.39, 0.9);
+        assert!(max_h < 11.0, "climbed to {max_h:.1} m with the right hover");
+    }
+
+    #[test]
+    fn ceiling_cap_in_climb_rate_mode_is_hold_and_falls_in_raw_thrust_mode() {
+        let l = SafetyLimits::from_config(&cfg());
+        assert_eq!(l.ceiling_thrust(VerticalMode::ClimbRate, 5.0, 3.0), 0.5);
+        assert_eq!(l.ceiling_thrust(VerticalMode::ClimbRate, -5.0, 3.0), f64::INFINITY);
+        // Raw thrust below the ceiling: no limit at rest far below, braking when climbing fast
+        // close below it.
+        assert!(l.ceiling_thrust(VerticalMode::Thrust, -20.0, 0.0) >= l.thrust_max);
+        assert!(l.ceiling_thrust(VerticalMode::Thrust, -1.0, 5.0) < l.hold_thrust(VerticalMode::Thrust));
+        let t0 = l.ceiling_thrust(VerticalMode::Thrust, 0.0, f64::NAN);
+        assert_eq!(t0, l.hold_thrust(VerticalMode::Thrust));
+        let t1 = l.ceiling_thrust(VerticalMode::Thrust, 2.0, 1.0);
+        assert!((t1 - (0.5 - 0.1 - 0.1)).abs() < 1e-12, "{t1}");
+        // Never below thrust_min, and a descent does not raise the cap above hold.
+        assert_eq!(l.ceiling_thrust(VerticalMode::Thrust, 100.0, 50.0), l.thrust_min);
+        assert_eq!(l.ceiling_thrust(VerticalMode::Thrust, 0.0, -3.0), t0);
+    }
+
     #[test]
     fn stale_or_missing_altitude_no_climb() {
         for alt in [
@@ -681,6 +786,7 @@ mod tests {
                         alt_ceiling_m: floor + span,
                         floor_climb_throttle: climb,
                         alt_stale_s: 0.5,
+                        ..SafetyConfig::default()
                     };
                     let hover = (tmin + 0.01 + hov * (tmax - tmin - 0.02)).clamp(0.1, 0.9);
                     c.mapping = MappingConfig {

@@ -31,14 +31,13 @@ pub fn expert_seed(world_seed: u64, task: Task, start: usize, rollout: usize) ->
 pub fn fly_expert_episode(
     world: &Arc<World>,
     task: Task,
-    start: usize,
+    start_ref: StartRef,
     heading_rad: f64,
     seed: u64,
     wind: Option<Wind>,
     max_time_s: f64,
     mut on_frame: impl FnMut(&FrameRecord, &Renderer),
 ) -> Result<EpisodeReport, EvalError> {
-    let start_ref = StartRef::Eval(start);
     let sp = start_ref.resolve(world)?;
     let camera = CameraConfig::default();
     // The clean expert: the demonstrations' disturbances (recovery data) would only lower the
@@ -86,13 +85,13 @@ pub fn strip_frames(world: &Arc<World>, start: usize, world_seed: u64, n: usize)
     let seed = expert_seed(world_seed, Task::Stationary, start, 0);
     let heading_rad = StartRef::Eval(start).resolve(world)?.heading_rad;
     let mut frames = 0usize;
-    fly_expert_episode(world, Task::Stationary, start, heading_rad, seed, None, 60.0, |_, _| frames += 1)?;
+    fly_expert_episode(world, Task::Stationary, StartRef::Eval(start), heading_rad, seed, None, 60.0, |_, _| frames += 1)?;
     let first = frames / 8; // skip most of the take-off
     let pick: Vec<usize> = (0..n)
         .map(|i| first + (frames.saturating_sub(1 + first)) * i / n.saturating_sub(1).max(1))
         .collect();
     let mut out = Vec::new();
-    fly_expert_episode(world, Task::Stationary, start, heading_rad, seed, None, 60.0, |rec, renderer| {
+    fly_expert_episode(world, Task::Stationary, StartRef::Eval(start), heading_rad, seed, None, 60.0, |rec, renderer| {
         if pick.contains(&rec.index) && out.len() < n {
             let s = rec.state;
             let img = renderer.render_image(&s.pos_ned, &s.att, Task::Stationary, rec.t_s);

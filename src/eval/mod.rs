@@ -25,6 +25,12 @@ use gril_sim::episode::TrajectorySample;
 use gril_sim::server::{
     EpisodeReport, EpisodeServer, ServeError, ServeOptions, ServedEpisode, Snapshot, StartRef, Wind,
 };
+use gril_sim::dataset::shadow::{write_collection_manifest, ShadowEpisode, ShadowOptions};
+pub use gril_sim::dataset::StartSet;
+use gril_sim::expert::route::RouteMap;
+use gril_sim::expert::{DisturbanceConfig, ExpertSettings};
+use gril_sim::render::CameraConfig;
+use gril_sim::server::ShadowServe;
 use gril_sim::world::{Task, World};
 
 use crate::clock::SimClock;
@@ -225,8 +231,17 @@ pub struct EvalOptions {
     pub models: Vec<ModelEntry>,
     /// Tasks.
     pub tasks: Vec<Task>,
-    /// Evaluation starts `0..starts` (at most 10).
+    /// Starts `0..starts` of `start_set` (at most 10 evaluation or 24 training starts).
     pub starts: usize,
+    /// Which start points: the evaluation starts (Table 1) or the training starts (every
+    /// learning choice is judged on these; the evaluation starts are for the final table only).
+    pub start_set: StartSet,
+    /// Headings: `None`, each start's own seeded heading (Table 1); `Some(seed)`, a heading
+    /// uniform in [0, 2 pi) drawn per (seed, world seed, task, start, rollout).
+    pub heading_seed: Option<u64>,
+    /// On-policy collection (DAgger): every rollout's frames are written with the shadow
+    /// expert's labels (see [`CollectOptions`]).
+    pub collect: Option<CollectOptions>,
     /// Rollouts per start.
     pub rollouts: usize,
     /// World seed (7 is canonical).
@@ -260,15 +275,56 @@ pub struct EvalOptions {
     pub face_truck: bool,
 }
 
-/// Initial heading of the rollouts of `start` (rad, 0 = north, clockwise): the start's seeded
-/// heading, or with `face_truck` the bearing from the start to the truck at t = 0.
-pub fn start_heading_rad(world: &World, task: Task, start: usize, face_truck: bool) -> Result<f64, EvalError> {
-    let sp = StartRef::Eval(start).resolve(world)?;
-    if !face_truck {
-        return Ok(sp.heading_rad);
+/// On-policy collection with the shadow expert ([`gril_sim::dataset::shadow`]).
+#[derive(Debug, Clone)]
+pub struct CollectOptions {
+    /// Dataset root: `<task>_l<start>/fly<n>/` per rollout, and `manifest.json`. Must not hold
+    /// a dataset already.
+    pub out_dir: PathBuf,
+    /// Probability that a frame's executed command is the expert's, [0, 1].
+    pub beta: f64,
+    /// The expert flies whenever an obstacle surface is closer than this, m (0: never).
+    pub takeover_clearance_m: f64,
+    /// Frames of this many seconds before a collision are dropped, s.
+    pub drop_before_collision_s: f64,
+    /// Recorded in every `meta.json` and the manifest (round, what produced the data).
+    pub meta: serde_json::Value,
+}
+
+impl EvalOptions {
+    /// The start reference of start index `i` in the chosen set.
+    pub fn start_ref(&self, i: usize) -> StartRef {
+        match self.start_set {
+            StartSet::Eval => StartRef::Eval(i),
+            StartSet::Train => StartRef::Train(i),
+        }
     }
-    let c = world.truck_pose(task, 0.0).center_ned;
-    Ok(bearing_rad(sp.north_m, sp.east_m, c.x, c.y))
+
+    /// How many starts the chosen set has.
+    pub fn set_size(&self, world: &World) -> usize {
+        match self.start_set {
+            StartSet::Eval => world.eval_starts().len(),
+            StartSet::Train => world.train_starts().len(),
+        }
+    }
+}
+
+/// Initial heading of a rollout (rad, 0 = north, clockwise): the start's seeded heading, a
+/// seeded uniform one with `o.heading_seed`, or with `o.face_truck` the bearing from the start
+/// to the truck at t = 0.
+pub fn start_heading_rad(world: &World, o: &EvalOptions, spec: &RolloutSpec) -> Result<f64, EvalError> {
+    let sp = o.start_ref(spec.start).resolve(world)?;
+    if o.face_truck {
+        let c = world.truck_pose(spec.task, 0.0).center_ned;
+        return Ok(bearing_rad(sp.north_m, sp.east_m, c.x, c.y));
+    }
+    Ok(match o.heading_seed {
+        None => sp.heading_rad,
+        Some(seed) => {
+            let h = mix(&[seed, o.world_seed, spec.task as u64, spec.start as u64, spec.rollout as u64, 0x4EAD]);
+            std::f64::consts::TAU * ((h >> 11) as f64 / (1u64 << 53) as f64)
+        }
+    })
 }
 
 /// Bearing from (north, east) `a` to `b`, rad in [0, 2 pi), 0 = north, clockwise from above.
@@ -351,6 +407,8 @@ pub struct RolloutResult {
     pub wind: Option<Wind>,
     /// Frames kept for the report (see [`EvalOptions::rollout_gaze_times_s`]).
     pub snapshots: Vec<Snapshot>,
+    /// The shadow-labelled episode written (with [`EvalOptions::collect`]).
+    pub shadow: Option<ShadowEpisode>,
 }
 
 /// All rollouts, in a fixed order: model, task, start, rollout.
@@ -373,6 +431,14 @@ pub fn rollout_plan(o: &EvalOptions) -> Vec<RolloutSpec> {
     v
 }
 
+/// The shadow expert's settings: the demonstrations' expert at the served camera, without the
+/// demonstrations' disturbances.
+pub fn shadow_settings() -> ExpertSettings {
+    let mut s = ExpertSettings::default().for_camera(&CameraConfig::default());
+    s.disturbance = DisturbanceConfig::none();
+    s
+}
+
 /// Flies one rollout.
 pub fn fly_rollout(
     cfg: &PilotConfig,
@@ -380,20 +446,47 @@ pub fn fly_rollout(
     o: &EvalOptions,
     spec: &RolloutSpec,
     stop: &Arc<AtomicBool>,
+    route: Option<&Arc<RouteMap>>,
 ) -> Result<RolloutResult, EvalError> {
     let m = &o.models[spec.model];
     let wind = rollout_wind(o, spec);
     if m.expert {
         return fly_expert_rollout(world, o, spec, wind);
     }
-    let start = StartRef::Eval(spec.start);
-    let heading = start_heading_rad(world, spec.task, spec.start, o.face_truck)?;
+    let start = o.start_ref(spec.start);
+    let heading = start_heading_rad(world, o, spec)?;
+    let shadow = match (&o.collect, route) {
+        (Some(c), Some(route)) => {
+            let n = spec.model * o.rollouts + spec.rollout;
+            Some(ShadowServe {
+                opts: ShadowOptions {
+                    dir: c.out_dir.join(format!("{}_l{}/fly{n}", spec.task, spec.start)),
+                    settings: shadow_settings(),
+                    seed: expert::expert_seed(o.world_seed, spec.task, spec.start, spec.rollout)
+                        ^ o.heading_seed.unwrap_or(0),
+                    beta: c.beta,
+                    takeover_clearance_m: c.takeover_clearance_m,
+                    drop_before_collision_s: c.drop_before_collision_s,
+                    // The pilot's own take-off is never taken over.
+                    mix_after_agl_m: (cfg.link.takeoff_alt_m - 0.3).max(0.0),
+                    meta: serde_json::json!({
+                        "model": m.path.display().to_string(), "model_sha256": m.sha256,
+                        "start_set": o.start_set, "rollout": spec.rollout, "heading_seed": o.heading_seed,
+                        "world_seed": o.world_seed, "info": c.meta,
+                    }),
+                },
+                route: Arc::clone(route),
+            })
+        }
+        _ => None,
+    };
     let mut serve = ServeOptions {
         task: spec.task,
         start,
         heading_rad: Some(heading),
         lockstep: true,
         wind,
+        shadow,
         snapshot_times_s: if spec.start == o.plot_start && m.has_gaze {
             o.rollout_gaze_times_s.clone()
         } else {
@@ -415,6 +508,11 @@ pub fn fly_rollout(
     };
     let (flown, served) = fly_episode(cfg, Arc::clone(world), serve, fly)?;
     let r = &served.report;
+    let shadow = match &served.shadow {
+        Some(Ok(e)) => Some(e.clone()),
+        Some(Err(e)) => return Err(EvalError::BadOptions(format!("on-policy collection: {e}"))),
+        None => None,
+    };
     let (outcome, transitions, exit) = match &flown {
         Ok(s) => (
             classify(r),
@@ -433,6 +531,7 @@ pub fn fly_rollout(
         frames: served.stats.frames,
         wall_s: served.stats.wall_s,
         snapshots: served.snapshots.clone(),
+        shadow,
         ..RolloutResult::from_report(spec, outcome, r, wind)
     })
 }
@@ -467,6 +566,7 @@ impl RolloutResult {
             trajectory: r.trajectory.clone(),
             wind,
             snapshots: Vec::new(),
+            shadow: None,
         }
     }
 }
@@ -496,8 +596,8 @@ fn fly_expert_rollout(
     let r = expert::fly_expert_episode(
         world,
         spec.task,
-        spec.start,
-        start_heading_rad(world, spec.task, spec.start, o.face_truck)?,
+        o.start_ref(spec.start),
+        start_heading_rad(world, o, spec)?,
         seed,
         wind,
         o.max_time_s,
@@ -524,12 +624,27 @@ pub fn run_eval(
             "nothing to evaluate: no models or no tasks".into(),
         ));
     }
-    if !(1..=10).contains(&o.starts) || o.rollouts == 0 || o.jobs == 0 {
+    let world = Arc::new(World::generate(o.world_seed));
+    let n_set = o.set_size(&world);
+    if !(1..=n_set).contains(&o.starts) || o.rollouts == 0 || o.jobs == 0 {
         return Err(EvalError::BadOptions(format!(
-            "starts {} (1..=10), rollouts {} and jobs {} (>= 1)",
-            o.starts, o.rollouts, o.jobs
+            "starts {} (1..={n_set} {} starts), rollouts {} and jobs {} (>= 1)",
+            o.starts, o.start_set, o.rollouts, o.jobs
         )));
     }
+    let route = match &o.collect {
+        Some(c) => {
+            if o.models.iter().any(|m| m.expert) {
+                return Err(EvalError::BadOptions("on-policy collection flies learned models only (not --expert)".into()));
+            }
+            if c.out_dir.join("manifest.json").exists() {
+                return Err(EvalError::BadOptions(format!("{} holds a dataset already", c.out_dir.display())));
+            }
+            std::fs::create_dir_all(&c.out_dir).map_err(io_err(&c.out_dir))?;
+            Some(Arc::new(gril_sim::expert::ExpertPilot::route_map(&world, &shadow_settings())))
+        }
+        None => None,
+    };
     if !(o.max_time_s.is_finite() && o.max_time_s > 0.0 && o.max_time_s <= 600.0) {
         return Err(EvalError::BadOptions(format!(
             "max time {} s: must be in (0, 600]",
@@ -545,7 +660,6 @@ pub fn run_eval(
     std::fs::create_dir_all(&o.out_dir).map_err(io_err(&o.out_dir))?;
     let mut cfg = cfg.clone();
     cfg.log.dir = o.out_dir.join("flightlogs").to_string_lossy().into_owned();
-    let world = Arc::new(World::generate(o.world_seed));
     let plan = rollout_plan(o);
     let total = plan.len();
     let next = AtomicUsize::new(0);
@@ -561,7 +675,7 @@ pub fn run_eval(
                 }
                 let i = next.fetch_add(1, Ordering::SeqCst);
                 let Some(spec) = plan.get(i) else { return };
-                let r = fly_rollout(&cfg, &world, o, spec, &stop);
+                let r = fly_rollout(&cfg, &world, o, spec, &stop, route.as_ref());
                 let k = done.fetch_add(1, Ordering::SeqCst) + 1;
                 if o.progress {
                     let what = match &r {
@@ -569,11 +683,11 @@ pub fn run_eval(
                         Err(e) => format!("failed: {e}"),
                     };
                     eprintln!(
-                        "[{k:>4}/{total}] {:>5.0} s  {} {} eval:{} #{}: {}",
+                        "[{k:>4}/{total}] {:>5.0} s  {} {} {} #{}: {}",
                         t0.elapsed().as_secs_f64(),
                         o.models[spec.model].label,
                         spec.task,
-                        spec.start,
+                        o.start_ref(spec.start),
                         spec.rollout,
                         what
                     );
@@ -595,6 +709,28 @@ pub fn run_eval(
                     total,
                 })
             }
+        }
+    }
+    if let Some(c) = &o.collect {
+        let eps: Vec<ShadowEpisode> = out.iter().filter_map(|r| r.shadow.clone()).collect();
+        let collection = serde_json::json!({
+            "command": o.command, "beta": c.beta, "takeover_clearance_m": c.takeover_clearance_m,
+            "drop_before_collision_s": c.drop_before_collision_s, "start_set": o.start_set,
+            "starts": o.starts, "rollouts": o.rollouts, "heading_seed": o.heading_seed,
+            "world_seed": o.world_seed, "wind_max_mps": o.wind_max_mps,
+            "models": o.models.iter().map(|m| serde_json::json!({"path": m.path.display().to_string(), "sha256": m.sha256})).collect::<Vec<_>>(),
+            "info": c.meta,
+        });
+        let id = write_collection_manifest(&c.out_dir, &eps, collection)
+            .map_err(|e| EvalError::BadOptions(format!("on-policy collection: {e}")))?;
+        let frames: usize = eps.iter().map(|e| e.frames).sum();
+        let expert_frames: usize = eps.iter().map(|e| e.expert_frames).sum();
+        if o.progress {
+            eprintln!(
+                "collected {} episodes, {frames} frames ({expert_frames} flown by the expert) -> {} (dataset id {id})",
+                eps.len(),
+                c.out_dir.display()
+            );
         }
     }
     let mut strips = Vec::new();

@@ -284,7 +284,7 @@ pub fn trajectory_figure(
             cv.disc(x, y, 4.0, c, None);
         }
     }
-    if let Some(s) = world.eval_starts().get(o.plot_start) {
+    if let Ok(s) = o.start_ref(o.plot_start).resolve(world).as_ref() {
         let (x, y) = cv.to_px(s.north_m, s.east_m);
         // The start: a white ring.
         for k in 0..64 {
@@ -304,10 +304,13 @@ pub fn config_json(o: &EvalOptions, world: &World) -> serde_json::Value {
         "world_seed": o.world_seed,
         "world_generated_seed": world.seed,
         "tasks": o.tasks.iter().map(|t| t.to_string()).collect::<Vec<_>>(),
+        "start_set": o.start_set,
+        "heading_seed": o.heading_seed,
         "starts": (0..o.starts).map(|i| {
-            let s = world.eval_starts().get(i);
+            let s = o.start_ref(i).resolve(world).ok();
+            let s = s.as_ref();
             serde_json::json!({
-                "start": format!("eval:{i}"),
+                "start": o.start_ref(i).to_string(),
                 "north_m": s.map(|s| s.north_m),
                 "east_m": s.map(|s| s.east_m),
                 "heading_rad": s.map(|s| s.heading_rad),

@@ -195,6 +195,7 @@ impl FlightStack {
             "ANGLE_MAX",
             (params.control.angle_max_rad.to_degrees() * 100.0) as f32,
         );
+        let _ = table.set("MOT_THST_HOVER", quad.hover_thrust() as f32);
         Ok(Self {
             sysid,
             quad,

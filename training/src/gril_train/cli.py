@@ -1,11 +1,21 @@
 """Command line: ``python -m gril_train <command>`` (also installed as ``gril-train``).
 
-    train      --method gril|bc|agil|cgl --data DIR [--config FILE] [--set section.key=value ...]
+    train      --method gril|bc|agil|cgl --data DIR[@K] [--data DIR2[@K] ...] [--init RUN/best.pt]
+               [--run-name NAME] [--runs DIR] [--config FILE] [--set section.key=value ...]
+    build      --method M --data DIR[@K] [--data ...] [--init RUN/best.pt] --out DIR [--run-name NAME]
+               [--runs DIR]   (train or fine-tune, export, quantize: DIR/M_fp32.onnx, M_int8.onnx, M.json)
     export     --run RUN_DIR --out FILE.onnx
-    quantize   --run RUN_DIR --data DIR --float FILE.onnx --out FILE_int8.onnx
-    regenerate --data DIR [--models DIR] [--methods gril,bc,agil,cgl]
+    quantize   --run RUN_DIR --data DIR[@K] [--data ...] --float FILE.onnx --out FILE_int8.onnx
+    regenerate --data DIR[@K] [--data ...] [--models DIR] [--methods gril,bc,agil,cgl]
     check      FILE.onnx --method M
     diagnose   --data DIR --models A.onnx,B.onnx --out FILE.md   (offline per-phase diagnosis)
+    dagger     --demos DIR --out LOOP_DIR [--rounds N] ...   (on-policy loop, see gril_train.dagger)
+
+``--data`` may be repeated and/or comma-separated: several dataset roots (the demonstrations and
+DAgger rounds), each split and augmented on its own, then aggregated. ``PATH@K`` (K >= 1 integer)
+repeats that root's training samples K times. ``--init`` fine-tunes from an earlier run's
+``best.pt`` (same method, model config and input size); the run's size can be set with
+``--set train.max_train_samples=N`` (samples per stage, may stop part way through an epoch).
 """
 
 from __future__ import annotations
@@ -26,6 +36,12 @@ def _cfg(args):
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv[:1] == ["dagger"]:
+        # The on-policy loop has its own options (gril_train.dagger).
+        from .dagger import main as dagger_main
+        return dagger_main(argv[1:])
     ap = argparse.ArgumentParser(prog="gril_train", description="GRIL training pipeline")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
@@ -34,10 +50,27 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
         p.add_argument("-v", "--verbose", action="store_true")
 
+    data_help = "dataset root, PATH or PATH@K (K: repetition weight); repeatable and/or comma-separated"
+
+    def data_arg(p):
+        p.add_argument("--data", required=True, action="append", metavar="DIR[@K]", help=data_help)
+
     p = sub.add_parser("train")
     common(p)
     p.add_argument("--method", required=True, choices=METHODS)
-    p.add_argument("--data", required=True)
+    data_arg(p)
+    p.add_argument("--runs", default=str(TRAINING_DIR / "runs"))
+    p.add_argument("--run-name", default=None, help="run directory name (default METHOD_<timestamp>)")
+    p.add_argument("--init", default=None, metavar="BEST_PT",
+                   help="fine-tune from this best.pt (or run directory) of the same method and model config")
+    p = sub.add_parser("build", help="train or fine-tune one method, export and quantize it into --out")
+    common(p)
+    p.add_argument("--method", required=True, choices=METHODS)
+    data_arg(p)
+    p.add_argument("--init", default=None, metavar="BEST_PT",
+                   help="fine-tune from this best.pt (or run directory) of the same method and model config")
+    p.add_argument("--out", required=True, help="folder for METHOD_fp32.onnx, METHOD_int8.onnx, METHOD.json")
+    p.add_argument("--run-name", default=None, help="run directory name (default METHOD_<timestamp>)")
     p.add_argument("--runs", default=str(TRAINING_DIR / "runs"))
     p = sub.add_parser("export")
     common(p)
@@ -46,12 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("quantize")
     common(p)
     p.add_argument("--run", required=True)
-    p.add_argument("--data", required=True)
+    data_arg(p)
     p.add_argument("--float", dest="float_path", required=True)
     p.add_argument("--out", required=True)
     p = sub.add_parser("regenerate")
     common(p)
-    p.add_argument("--data", required=True)
+    data_arg(p)
     p.add_argument("--models", default=str(TRAINING_DIR.parent / "models"))
     p.add_argument("--runs", default=str(TRAINING_DIR / "runs"))
     p.add_argument("--methods", default=",".join(METHODS))
@@ -70,8 +103,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.cmd == "train":
             from .train import train
-            run = train(args.method, args.data, _cfg(args), args.runs)
+            run = train(args.method, args.data, _cfg(args), args.runs, run_name=args.run_name, init=args.init)
             print(run)
+        elif args.cmd == "build":
+            from .pipeline import build
+            rec = build(args.method, args.data, _cfg(args), args.out, args.runs, run_name=args.run_name,
+                        init=args.init)
+            out = Path(args.out)
+            for name in rec["files"]:
+                print(out / name)
+            print(out / f"{args.method}.json")
+            print(f"run {rec['run_dir']} (next round: --init {rec['checkpoint']})")
         elif args.cmd == "export":
             from .export import export_onnx
             from .train import load_run_model

@@ -82,6 +82,11 @@ class TrainConfig:
     channels_last: bool = True
     # Cap on training steps per epoch (0 = full epoch); used by smoke tests.
     max_steps_per_epoch: int = 0
+    # Hard cap on training samples seen per stage (0 = off): training stops after
+    # ceil(max_train_samples / batch_size) steps, part way through an epoch if need be. Unlike
+    # sample_budget (which never goes below one full epoch), this sets a fine-tuning run's size
+    # whatever the size of the aggregated data (DAgger: --set train.max_train_samples=20000).
+    max_train_samples: int = 0
     # Cap on validation samples evaluated per epoch (0 = all).
     max_val_samples: int = 0
     # AGIL: epochs for the gaze-heatmap network trained before the policy (0 = same as epochs).
@@ -154,8 +159,8 @@ class Config:
         _check(0 < t.lr_decay_rate <= 1, "train.lr_decay_rate in (0, 1]")
         _check(t.lr_decay_steps >= 1, "train.lr_decay_steps >= 1")
         _check(t.threads >= 1, "train.threads >= 1")
-        _check(t.max_steps_per_epoch >= 0 and t.max_val_samples >= 0 and t.agil_gaze_epochs >= 0,
-               "train caps >= 0")
+        _check(t.max_steps_per_epoch >= 0 and t.max_val_samples >= 0 and t.agil_gaze_epochs >= 0
+               and t.max_train_samples >= 0, "train caps >= 0")
         _check(self.export.opset >= 13, "export.opset >= 13")
         _check(q.calibration_frames >= 1, "quant.calibration_frames >= 1")
         _check(q.calibrate_method in ("minmax", "entropy", "percentile"),

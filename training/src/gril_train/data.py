@@ -88,6 +88,10 @@ def _is_failed(root: Path, ep_dir: Path, meta: dict) -> bool:
     rel_parts = ep_dir.relative_to(root).parts
     if "failed" in rel_parts:
         return True
+    if meta.get("on_policy") is True:
+        # On-policy (DAgger) episodes: the labels are the shadow expert's whatever the learned
+        # pilot's flight ended in, so a crashed rollout is usable data, not a failed demonstration.
+        return False
     success = meta.get("success")
     return success is False
 
@@ -310,3 +314,126 @@ def frame_cache(ds: Dataset, height_px: int, width_px: int, cache_dir: str | Pat
     os.replace(tmp, path)
     done.write_text(json.dumps({"dataset": ds.dataset_id, "sha256": ds.sha256, "frames": n}))
     return np.load(path, mmap_mode="r")
+
+
+# --- Several dataset roots (DAgger aggregation) -------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DataRoot:
+    """One dataset root and its repetition weight (its training samples are repeated ``weight`` times)."""
+
+    path: Path
+    weight: int = 1
+
+
+def _parse_one(text: str) -> DataRoot:
+    text = text.strip()
+    if "@" in text and not Path(text).exists():
+        path, _, w = text.rpartition("@")
+        try:
+            weight = int(w)
+        except ValueError:
+            raise DatasetError(f"dataset spec {text!r}: weight after '@' must be an integer >= 1") from None
+        if weight < 1:
+            raise DatasetError(f"dataset spec {text!r}: weight must be >= 1, got {weight}")
+        if not path:
+            raise DatasetError(f"dataset spec {text!r}: no path before '@'")
+        return DataRoot(Path(path), weight)
+    return DataRoot(Path(text), 1)
+
+
+def parse_data_specs(data) -> list[DataRoot]:
+    """Dataset roots from ``PATH``, ``PATH@K``, comma-separated lists of them, or a list of any of
+    these (strings, ``Path`` objects, ``DataRoot``). A ``Path`` object is taken literally (weight 1);
+    a string that names an existing folder is taken literally too, even with ``@`` or ``,`` in it.
+    The same folder twice is refused (give it a weight instead)."""
+    items = data if isinstance(data, (list, tuple)) else [data]
+    roots: list[DataRoot] = []
+    for it in items:
+        if isinstance(it, DataRoot):
+            roots.append(it)
+        elif isinstance(it, Path):
+            roots.append(DataRoot(it, 1))
+        elif isinstance(it, str):
+            parts = [it] if Path(it).exists() else [s for s in it.split(",") if s.strip()]
+            roots.extend(_parse_one(s) for s in parts)
+        else:
+            raise DatasetError(f"dataset spec {it!r}: expected a path string")
+    if not roots:
+        raise DatasetError("no dataset root given")
+    seen: dict[Path, Path] = {}
+    for r in roots:
+        key = r.path.resolve()
+        if key in seen:
+            raise DatasetError(f"dataset root {r.path} given twice (use {r.path}@K to weight it)")
+        seen[key] = r.path
+    return roots
+
+
+def combined_identity(parts: list[tuple[str, str, int]]) -> tuple[str, str]:
+    """(dataset id, sha256) of an aggregate of (id, sha256, weight) roots, independent of their order.
+
+    One root of weight 1 keeps its own identity. Otherwise the sha256 is that of the sorted
+    ``id:sha256:weight`` lines joined by newlines, and the id joins the sorted ids with ``+``
+    (``@K`` appended where the weight is not 1)."""
+    if len(parts) == 1 and parts[0][2] == 1:
+        return parts[0][0], parts[0][1]
+    lines = sorted(f"{i}:{s}:{w}" for i, s, w in parts)
+    sha = hashlib.sha256("\n".join(lines).encode()).hexdigest()
+    ids = "+".join(i if w == 1 else f"{i}@{w}" for i, _, w in sorted(parts))
+    return ids, sha
+
+
+class ConcatFrames:
+    """Read-only concatenation of several frame caches (memmaps) along the frame axis.
+
+    Supports what the training code does with a frame array: ``shape``, ``dtype``, ``len`` and
+    indexing by an int, a slice, an integer array or a boolean mask."""
+
+    def __init__(self, parts: list[np.ndarray]) -> None:
+        if not parts:
+            raise ValueError("ConcatFrames needs at least one part")
+        tail = parts[0].shape[1:]
+        if any(p.shape[1:] != tail or p.dtype != parts[0].dtype for p in parts):
+            raise ValueError("frame caches differ in frame shape or dtype")
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+        self.shape = (int(self.offsets[-1]),) + tuple(tail)
+        self.dtype = parts[0].dtype
+        self.ndim = len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, idx):
+        n = self.shape[0]
+        if isinstance(idx, (int, np.integer)):
+            i = int(idx) + (n if int(idx) < 0 else 0)
+            if not 0 <= i < n:
+                raise IndexError(f"frame index {idx} out of range for {n} frames")
+            k = int(np.searchsorted(self.offsets, i, side="right")) - 1
+            return self.parts[k][i - self.offsets[k]]
+        if isinstance(idx, slice):
+            idx = np.arange(n)[idx]
+        idx = np.asarray(idx)
+        if idx.dtype == bool:
+            if idx.shape != (n,):
+                raise IndexError(f"boolean mask of shape {idx.shape} for {n} frames")
+            idx = np.flatnonzero(idx)
+        if idx.dtype.kind not in "iu":
+            raise IndexError(f"unsupported frame index of dtype {idx.dtype}")
+        flat = idx.reshape(-1).astype(np.int64)
+        flat = np.where(flat < 0, flat + n, flat)
+        if flat.size and (flat.min() < 0 or flat.max() >= n):
+            raise IndexError(f"frame index out of range for {n} frames")
+        out = np.empty((flat.size,) + self.shape[1:], dtype=self.dtype)
+        which = np.searchsorted(self.offsets, flat, side="right") - 1
+        for k in np.unique(which):
+            m = which == k
+            out[m] = self.parts[k][flat[m] - self.offsets[k]]
+        return out.reshape(idx.shape + self.shape[1:])
+
+    def __array__(self, dtype=None, copy=None):
+        arr = np.concatenate([np.asarray(p) for p in self.parts])
+        return arr if dtype is None else arr.astype(dtype)

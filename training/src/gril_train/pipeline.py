@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 
 from .augment import gather_images
-from .config import METHODS, Config
+from .config import METHODS, TRAINING_DIR, Config
 from .export import check_contract, compare_torch_onnx, export_onnx
 from .losses import REFERENCE_WIDTH_PX
 from .models import has_gaze_output
 from .quantize import compare_int8_float, count_quantized, quantize_model
-from .train import Prepared, load_run_model, prepare_data, train
+from .train import Prepared, load_init_checkpoint, load_run_model, prepare_data, train
 
 log = logging.getLogger(__name__)
 
@@ -54,10 +54,19 @@ def _gaze_err_px(pred: np.ndarray, gaze: np.ndarray, valid: np.ndarray) -> float
 
 
 def build_method(method: str, p: Prepared, cfg: Config, runs_dir: Path, models_dir: Path,
-                 run_name: str | None = None) -> dict:
-    """Train one method, export float ONNX, quantize to int8 into ``models_dir``; returns its record."""
+                 run_name: str | None = None, init: str | Path | None = None,
+                 ship_fp32: bool | None = None) -> dict:
+    """Train (or, with ``init``, fine-tune) one method, export float ONNX, quantize to int8 into
+    ``models_dir``; returns its record.
+
+    ``ship_fp32``: also copy the float file to ``models_dir/<method>_fp32.onnx`` (default: GRIL
+    only, as shipped in models/)."""
     t0 = time.perf_counter()
-    run_dir = train(method, p, cfg, runs_dir, run_name=run_name)
+    models_dir = Path(models_dir)
+    models_dir.mkdir(parents=True, exist_ok=True)
+    if ship_fp32 is None:
+        ship_fp32 = method == "gril"
+    run_dir = train(method, p, cfg, runs_dir, run_name=run_name, init=init)
     _, model, mcfg, record = load_run_model(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     fp32 = run_dir / f"{method}_fp32.onnx"
@@ -76,14 +85,15 @@ def build_method(method: str, p: Prepared, cfg: Config, runs_dir: Path, models_d
         qcmp["float_gaze_err_px224"] = _gaze_err_px(fo["gaze"], gaze, gvalid)
         qcmp["int8_gaze_err_px224"] = _gaze_err_px(qo["gaze"], gaze, gvalid)
     files = {int8.name: sha256_file(int8)}
-    if method == "gril":
-        shipped_fp32 = models_dir / "gril_fp32.onnx"
+    if ship_fp32:
+        shipped_fp32 = models_dir / f"{method}_fp32.onnx"
         shutil.copyfile(fp32, shipped_fp32)
         files[shipped_fp32.name] = sha256_file(shipped_fp32)
     ops = count_quantized(int8)
     rec = {
-        "method": method, "run_dir": str(run_dir), "files": files,
-        "dataset": {"id": p.ds.dataset_id, "sha256": p.ds.sha256},
+        "method": method, "run_dir": str(run_dir), "checkpoint": str(run_dir / "best.pt"), "files": files,
+        "dataset": {"id": p.ds.dataset_id, "sha256": p.ds.sha256, "roots": p.roots},
+        "init": record.get("init"),
         "input": f"rgb8_nhwc_{mcfg.data.height_px}x{mcfg.data.width_px}",
         "epochs": summary["epochs"], "best_epoch": summary["best"].get("epoch"),
         "train_samples": summary["train_samples"], "val_samples": len(p.val),
@@ -145,10 +155,47 @@ def write_models_md(records: list[dict], path: Path, cfg: Config) -> None:
     lines += ["", "## Data and training", "",
               f"Dataset `{ds.get('id')}`, sha256 `{ds.get('sha256')}`. Split by episode "
               f"(val fraction {cfg.data.val_fraction}, seed {cfg.data.split_seed}); appendix B on the training "
-              "split: a horizontally flipped copy of each trajectory, then 90% of zero-yaw samples rejected.", "",
+              "split: a horizontally flipped copy of each trajectory, then 90% of zero-yaw samples rejected.", ""]
+    roots = ds.get("roots") or []
+    if len(roots) > 1 or any(r.get("weight", 1) != 1 for r in roots):
+        lines += ["Aggregated from these roots (each split and augmented on its own; training samples "
+                  "repeated `weight` times); the sha256 above is that of their sorted `id:sha256:weight` lines:", "",
+                  "| root id | sha256 | weight | train / val episodes | train / val samples |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| `{r['id']}` | `{r['sha256']}` | {r['weight']} | {r['train_episodes']} / {r['val_episodes']} | "
+                  f"{r['train_samples']} / {r['val_samples']} |" for r in roots]
+        lines.append("")
+    lines += [
               "Training config (identical for all methods; also in each file's `gril.train_config`):", "",
               "```json", json.dumps(cfg.to_dict(), indent=2), "```", ""]
     path.write_text("\n".join(lines))
+
+
+SHIPPED_MODELS_DIR = TRAINING_DIR.parent / "models"
+
+
+def build(method: str, data, cfg: Config, out_dir: str | Path, runs_dir: str | Path,
+          run_name: str | None = None, init: str | Path | None = None) -> dict:
+    """One method, outside models/ (DAgger rounds): train or fine-tune (``init``), export and
+    quantize into ``out_dir``: ``<method>_fp32.onnx``, ``<method>_int8.onnx`` and ``<method>.json``
+    (the record; its ``checkpoint`` is the ``best.pt`` to pass as the next round's ``init``)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    out_dir = Path(out_dir)
+    shipped = SHIPPED_MODELS_DIR.resolve()
+    target = out_dir.resolve()
+    if target == shipped or shipped in target.parents:
+        raise ValueError(f"build writes outside the shipped models folder ({shipped}); use `regenerate` to "
+                         "replace shipped models, or give another --out")
+    cfg.validate()
+    if init is not None:
+        load_init_checkpoint(init, method, cfg)  # refuse a mismatched checkpoint before any work
+    out_dir.mkdir(parents=True, exist_ok=True)
+    p = prepare_data(data, cfg)
+    rec = build_method(method, p, cfg, Path(runs_dir), out_dir,
+                       run_name=run_name or f"{method}_{time.strftime('%Y%m%d_%H%M%S')}", init=init, ship_fp32=True)
+    (out_dir / f"{method}.json").write_text(json.dumps(rec, indent=2))
+    return rec
 
 
 def regenerate(data_dir: str | Path, cfg: Config, models_dir: str | Path, runs_dir: str | Path,

@@ -1,19 +1,24 @@
 """Training loop shared by the four methods (appendix C hyperparameters).
 
-``train(method, data_dir, cfg, runs_dir)`` reads and validates the demonstrations, builds the
+``train(method, data, cfg, runs_dir)`` reads and validates the demonstrations, builds the
 frame cache, splits by episode, applies appendix B to the training split, trains with Adam and a
 staircase exponential learning-rate decay, keeps the best-validation checkpoint, and writes a run
 directory: ``config.json``, ``metrics.csv``, ``loss_curves.png``, ``best.pt``, ``summary.json``.
+
+``data`` may name several dataset roots, each with a repetition weight (``PATH@K``): DAgger rounds
+aggregated with the demonstrations. ``init`` fine-tunes from an earlier run's ``best.pt``.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
+import hashlib
 import json
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +26,8 @@ import torch
 
 from .augment import Samples, augment_train, episode_samples, gather_images, split_episodes
 from .config import METHODS, TRAINING_DIR, Config
-from .data import Dataset, frame_cache, load_dataset
+from .data import (ConcatFrames, DataRoot, Dataset, Episode, ValidationReport, combined_identity, frame_cache,
+                   load_dataset, parse_data_specs)
 from .losses import (REFERENCE_WIDTH_PX, coverage_gaze_loss, gaze_heatmap, kl_heatmap, masked_gaze_mse,
                      weighted_action_mse)
 from .models import AgilNet, build_model, has_gaze_output
@@ -35,7 +41,11 @@ class TrainError(RuntimeError):
 
 @dataclass
 class Prepared:
-    """Everything a run needs from the data: frames, splits, identity."""
+    """Everything a run needs from the data: frames, splits, identity.
+
+    With several dataset roots, ``ds`` is their concatenation (episodes in root order, named
+    ``<label>/<episode>``, identity from :func:`combined_identity`), ``frames`` a
+    :class:`ConcatFrames` over the per-root caches, and ``roots`` describes each root."""
 
     ds: Dataset
     frames: np.ndarray
@@ -43,11 +53,24 @@ class Prepared:
     val: Samples
     train_episodes: list[str]
     val_episodes: list[str]
+    roots: list[dict] = field(default_factory=list)
 
 
-def prepare_data(data_dir: str | Path, cfg: Config) -> Prepared:
+@dataclass
+class _RootPart:
+    ds: Dataset
+    frames: np.ndarray
+    train: Samples
+    val: Samples
+    tr_ids: list[int]
+    va_ids: list[int]
+    n_raw_train: int
+
+
+def _prepare_root(root: DataRoot, cfg: Config) -> _RootPart:
+    """Load, cache, split and augment one root (exactly the single-dataset recipe)."""
     d = cfg.data
-    ds = load_dataset(data_dir, include_failed=d.include_failed, max_bad_row_fraction=d.max_bad_row_fraction)
+    ds = load_dataset(root.path, include_failed=d.include_failed, max_bad_row_fraction=d.max_bad_row_fraction)
     cache_dir = Path(d.cache_dir)
     if not cache_dir.is_absolute():
         cache_dir = TRAINING_DIR / cache_dir
@@ -60,12 +83,85 @@ def prepare_data(data_dir: str | Path, cfg: Config) -> Prepared:
         val = _stride(val, d.frame_stride)
     train = augment_train(raw_train, d.flip_augment, d.zero_yaw_reject_fraction, d.zero_yaw_eps, d.undersample_seed)
     if len(train) == 0:
-        raise TrainError("no training samples after augmentation/undersampling")
-    log.info("train: %d episodes, %d raw -> %d samples after appendix B; val: %d episodes, %d samples",
-             len(tr_ids), len(raw_train), len(train), len(va_ids), len(val))
-    return Prepared(ds=ds, frames=frames, train=train, val=val,
-                    train_episodes=[ds.episodes[i].name for i in tr_ids],
-                    val_episodes=[ds.episodes[i].name for i in va_ids])
+        raise TrainError(f"{ds.root}: no training samples after augmentation/undersampling")
+    if root.weight > 1:
+        train = Samples.concat([train] * root.weight)
+    log.info("%s: train %d episodes, %d raw -> %d samples after appendix B%s; val: %d episodes, %d samples",
+             ds.dataset_id, len(tr_ids), len(raw_train), len(train),
+             f" (x{root.weight})" if root.weight > 1 else "", len(va_ids), len(val))
+    return _RootPart(ds, frames, train, val, tr_ids, va_ids, len(raw_train))
+
+
+def _shift(s: Samples, frame_off: int, episode_off: int) -> Samples:
+    return Samples(s.frame + frame_off, s.flip, s.action, s.gaze, s.gaze_valid, s.episode + episode_off)
+
+
+def _merged_report(reports: list[ValidationReport]) -> ValidationReport:
+    out = ValidationReport()
+    for r in reports:
+        for f in dataclasses.fields(ValidationReport):
+            if f.name == "problems":
+                out.problems.extend(r.problems)
+            else:
+                setattr(out, f.name, getattr(out, f.name) + getattr(r, f.name))
+    return out
+
+
+def prepare_data(data, cfg: Config) -> Prepared:
+    """Frames, splits and identity of one dataset root or several.
+
+    ``data``: a path, a ``PATH@K`` / comma-separated spec string, or a list of them (see
+    :func:`gril_train.data.parse_data_specs`). Each root is loaded, cached, split by episode and
+    augmented on its own (the single-root recipe, same seeds); its training samples are repeated
+    ``K`` times; the roots' samples are concatenated with unique frame and episode indices.
+    """
+    roots = parse_data_specs(data)
+    parts = [_prepare_root(r, cfg) for r in roots]
+    if len(parts) == 1:
+        pt = parts[0]
+        ds = pt.ds
+        if roots[0].weight != 1:
+            ds_id, sha = combined_identity([(ds.dataset_id, ds.sha256, roots[0].weight)])
+            ds = dataclasses.replace(ds, dataset_id=ds_id, sha256=sha)
+        frames, train, val = pt.frames, pt.train, pt.val
+        train_eps = [pt.ds.episodes[i].name for i in pt.tr_ids]
+        val_eps = [pt.ds.episodes[i].name for i in pt.va_ids]
+        labels = [pt.ds.dataset_id]
+    else:
+        labels = _root_labels([pt.ds.dataset_id for pt in parts])
+        episodes: list[Episode] = []
+        trains, vals, train_eps, val_eps = [], [], [], []
+        frame_off = 0
+        for label, pt in zip(labels, parts):
+            ep_off = len(episodes)
+            episodes.extend(dataclasses.replace(e, name=f"{label}/{e.name}") for e in pt.ds.episodes)
+            trains.append(_shift(pt.train, frame_off, ep_off))
+            vals.append(_shift(pt.val, frame_off, ep_off))
+            train_eps += [f"{label}/{pt.ds.episodes[i].name}" for i in pt.tr_ids]
+            val_eps += [f"{label}/{pt.ds.episodes[i].name}" for i in pt.va_ids]
+            frame_off += pt.ds.n_frames
+        ds_id, sha = combined_identity([(pt.ds.dataset_id, pt.ds.sha256, r.weight) for r, pt in zip(roots, parts)])
+        ds = Dataset(root=parts[0].ds.root, dataset_id=ds_id, sha256=sha, episodes=episodes,
+                     report=_merged_report([pt.ds.report for pt in parts]))
+        frames = ConcatFrames([pt.frames for pt in parts])
+        train, val = Samples.concat(trains), Samples.concat(vals)
+        log.info("aggregate %s: %d roots, train %d samples, val %d samples", ds_id, len(parts), len(train), len(val))
+    info = [{"path": str(pt.ds.root), "label": label, "id": pt.ds.dataset_id, "sha256": pt.ds.sha256,
+             "weight": r.weight, "episodes": len(pt.ds.episodes), "train_episodes": len(pt.tr_ids),
+             "val_episodes": len(pt.va_ids), "train_samples": len(pt.train), "val_samples": len(pt.val)}
+            for r, pt, label in zip(roots, parts, labels)]
+    return Prepared(ds=ds, frames=frames, train=train, val=val, train_episodes=train_eps, val_episodes=val_eps,
+                    roots=info)
+
+
+def _root_labels(ids: list[str]) -> list[str]:
+    """Per-root episode-name prefixes: the dataset id, with ``~2``, ``~3``... on repeats."""
+    seen: dict[str, int] = {}
+    out = []
+    for i in ids:
+        seen[i] = seen.get(i, 0) + 1
+        out.append(i if seen[i] == 1 else f"{i}~{seen[i]}")
+    return out
 
 
 def _stride(s: Samples, k: int) -> Samples:
@@ -206,11 +302,30 @@ def _plot(metrics_rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def effective_epochs(cfg: Config, n_train: int) -> int:
+def steps_per_epoch(cfg: Config, n_train: int) -> int:
     t = cfg.train
+    n = math.ceil(n_train / t.batch_size)
+    return min(n, t.max_steps_per_epoch) if t.max_steps_per_epoch else n
+
+
+def max_steps(cfg: Config) -> int:
+    """Cap on optimizer steps per stage from ``train.max_train_samples`` (0 = none)."""
+    t = cfg.train
+    return math.ceil(t.max_train_samples / t.batch_size) if t.max_train_samples > 0 else 0
+
+
+def effective_epochs(cfg: Config, n_train: int) -> int:
+    """min(epochs, max(1, round(sample_budget / n_train))) with a sample budget; then, with
+    ``train.max_train_samples``, no more epochs than that many samples need (the last one may stop
+    part way)."""
+    t = cfg.train
+    epochs = t.epochs
     if t.sample_budget > 0:
-        return min(t.epochs, max(1, round(t.sample_budget / max(n_train, 1))))
-    return t.epochs
+        epochs = min(epochs, max(1, round(t.sample_budget / max(n_train, 1))))
+    if t.max_train_samples > 0:
+        per_epoch = max(1, min(n_train, steps_per_epoch(cfg, n_train) * t.batch_size))
+        epochs = min(epochs, max(1, math.ceil(t.max_train_samples / per_epoch)))
+    return epochs
 
 
 def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: str, method: str, p: Prepared,
@@ -220,9 +335,8 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
     opt = torch.optim.Adam(params, lr=t.lr)
     crit = MethodLoss(stage, cfg)
     n = len(p.train)
-    steps_per_epoch = math.ceil(n / t.batch_size)
-    if t.max_steps_per_epoch:
-        steps_per_epoch = min(steps_per_epoch, t.max_steps_per_epoch)
+    n_steps = steps_per_epoch(cfg, n)
+    cap = max_steps(cfg)
     best = {"val_loss": math.inf}
     best_state = None
     step = 0
@@ -235,11 +349,13 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
         perm = rng.permutation(n)
         t0 = time.perf_counter()
         loss_sum, comp_sum, seen = 0.0, {}, 0
-        bar = tqdm(range(steps_per_epoch), desc=f"{method}:{stage} epoch {epoch}/{epochs}", unit="step",
+        if cap and step >= cap:
+            break
+        bar = tqdm(range(n_steps), desc=f"{method}:{stage} epoch {epoch}/{epochs}", unit="step",
                    disable=not t.progress, leave=False)
         for si in bar:
             idx = perm[si * t.batch_size:(si + 1) * t.batch_size]
-            if len(idx) == 0:
+            if len(idx) == 0 or (cap and step >= cap):
                 break
             b = batch_tensors(p, p.train, idx, t.channels_last)
             if stage == "agil_gaze" and not bool(b["valid"].any()):
@@ -293,12 +409,72 @@ def _write_metrics(rows: list[dict], path: Path) -> None:
             w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in keys})
 
 
-def train(method: str, data: str | Path | Prepared, cfg: Config, runs_dir: str | Path,
-          run_name: str | None = None) -> Path:
-    """Train ``method`` on the demonstrations; returns the run directory (with ``best.pt``)."""
+# Settings that change the shape of the weights or what they were trained to see: a checkpoint
+# given to ``--init`` must agree on all of them.
+_INIT_MUST_MATCH = (("model", "width_mult"), ("model", "extra_conv_channels"), ("model", "head_hidden"),
+                    ("data", "height_px"), ("data", "width_px"))
+
+
+def load_init_checkpoint(path: str | Path, method: str, cfg: Config) -> tuple[dict, Path]:
+    """The checkpoint to fine-tune from (a run's ``best.pt``, or its run directory), refused with a
+    clear error unless it is of ``method`` and has the same model config and input size."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "best.pt"
+    if not p.is_file():
+        raise TrainError(f"init checkpoint not found: {p}")
+    try:
+        ck = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many types for a bad file
+        raise TrainError(f"init checkpoint {p} cannot be read: {e}") from e
+    if not isinstance(ck, dict) or not {"method", "state_dict", "config"} <= set(ck):
+        raise TrainError(f"init checkpoint {p} is not a gril_train best.pt (method, state_dict, config)")
+    if ck["method"] != method:
+        raise TrainError(f"init checkpoint {p} is a {ck['method']!r} model; this run trains {method!r}")
+    old = ck["config"] if isinstance(ck["config"], dict) else {}
+    diffs = []
+    for section, key in _INIT_MUST_MATCH:
+        was = old.get(section, {}).get(key)
+        now = getattr(getattr(cfg, section), key)
+        if was != now:
+            diffs.append(f"{section}.{key} {was!r} in the checkpoint, {now!r} in this run")
+    if diffs:
+        raise TrainError(f"init checkpoint {p} does not match this run's model config: " + "; ".join(diffs))
+    return ck, p
+
+
+def build_run_model(method: str, cfg: Config, init_ck: dict | None = None) -> torch.nn.Module:
+    """The model a run starts from: fresh (seeded by the caller), or the ``init_ck`` weights."""
+    if init_ck is None:
+        return build_model(method, cfg)
+    # The weights come from the checkpoint: no ImageNet backbone file is needed or read.
+    model = build_model(method, dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, pretrained_path="")))
+    try:
+        model.load_state_dict(init_ck["state_dict"])
+    except RuntimeError as e:
+        raise TrainError(f"init checkpoint does not fit the {method} model: {e}") from e
+    return model
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def train(method: str, data, cfg: Config, runs_dir: str | Path, run_name: str | None = None,
+          init: str | Path | None = None) -> Path:
+    """Train ``method`` on the demonstrations; returns the run directory (with ``best.pt``).
+
+    ``data``: a :class:`Prepared`, or what :func:`prepare_data` takes (one root or several, with
+    ``@K`` weights). ``init``: a ``best.pt`` (or run directory) of an earlier run of the same
+    method and model config to fine-tune from."""
     if method not in METHODS:
         raise TrainError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     cfg.validate()
+    init_ck, init_path = load_init_checkpoint(init, method, cfg) if init is not None else (None, None)
     torch.set_num_threads(cfg.train.threads)
     torch.manual_seed(cfg.train.seed)
     np.random.seed(cfg.train.seed)
@@ -310,19 +486,21 @@ def train(method: str, data: str | Path | Prepared, cfg: Config, runs_dir: str |
     record = {"method": method, "config": cfg.to_dict(), "effective_epochs": epochs,
               "agil_gaze_epochs": gaze_epochs,
               "dataset": {"id": p.ds.dataset_id, "sha256": p.ds.sha256, "root": str(p.ds.root),
-                          "validation": p.ds.report.summary()},
+                          "roots": p.roots, "validation": p.ds.report.summary()},
+              "init": ({"path": str(init_path.resolve()), "sha256": _sha256_file(init_path)}
+                       if init_path is not None else None),
               "split": {"train_episodes": p.train_episodes, "val_episodes": p.val_episodes,
                         "train_samples": len(p.train), "val_samples": len(p.val)},
               "torch": torch.__version__}
     (run_dir / "config.json").write_text(json.dumps(record, indent=2))
 
     torch.manual_seed(cfg.train.seed)
-    model = build_model(method, cfg)
+    model = build_run_model(method, cfg, init_ck)
     if cfg.train.channels_last:
         model = model.to(memory_format=torch.channels_last)
     rows: list[dict] = []
     t0 = time.perf_counter()
-    summary: dict = {"method": method}
+    summary: dict = {"method": method, "init": record["init"]}
     if method == "agil":
         assert isinstance(model, AgilNet)
         summary["gaze_stage"] = _fit_stage(model, list(model.gaze_net.parameters()), "agil_gaze", method, p, cfg,
@@ -361,5 +539,6 @@ def load_run_model(run_dir: str | Path) -> tuple[str, torch.nn.Module, Config, d
     return ck["method"], model, cfg, record
 
 
-__all__ = ["train", "prepare_data", "evaluate", "load_run_model", "lr_at", "effective_epochs", "Prepared",
-           "MethodLoss", "TrainError", "has_gaze_output"]
+__all__ = ["train", "prepare_data", "evaluate", "load_run_model", "load_init_checkpoint", "build_run_model",
+           "lr_at", "effective_epochs", "steps_per_epoch", "max_steps", "Prepared", "MethodLoss", "TrainError",
+           "has_gaze_output"]

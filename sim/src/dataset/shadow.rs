@@ -1,0 +1,274 @@
+//! On-policy labels (DAgger, Ross et al. 2011): while a learned pilot flies an episode, the
+//! expert flies in shadow on the true vehicle state and labels every frame the pilot was served
+//! with the sticks and gaze it would have given there. The episode is written in the reference
+//! dataset layout (`rgb/rgb_<i>.png`, `log.csv` with [`LOG_COLUMNS`] plus `executed`,
+//! `meta.json`), so the training pipeline reads it like a demonstration.
+//!
+//! Mixing: at each frame the expert's own command is executed instead of the pilot's with
+//! probability `beta`, and always while an obstacle is closer than `takeover_clearance_m` (an
+//! expert takeover near trees, as in Loquercio et al. 2021): the episode then goes on into
+//! states a crash would have cut off. The labels are the expert's in every case; the `executed`
+//! column says whose command flew. The frames of the last `drop_before_collision_s` before a
+//! collision are dropped (from there a crash could no longer be avoided: no label is right).
+//!
+//! The expert in shadow has no disturbances (its executed command, when it flies, is its own)
+//! and reads the same privileged state it reads in the demonstrations; it starts from whatever
+//! state the pilot put the vehicle in, which its rules handle (tests: `shadow_labels_*`).
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use mavlink::dialects::ardupilotmega::MavMessage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::{encode_png, io_err, log_row, put, DatasetError, LOG_COLUMNS};
+use crate::expert::route::RouteMap;
+use crate::expert::run::FrameRecord;
+use crate::expert::{DisturbanceConfig, ExpertPilot, ExpertSettings, VehicleView, CAMERA_HZ};
+use crate::fc::{FlightStack, COMPONENT_ID};
+use crate::render::Renderer;
+use crate::vehicle::VehicleState;
+use crate::world::{Outcome, Task, World};
+
+/// Mixing and output of one shadow-labelled episode.
+#[derive(Clone, Debug)]
+pub struct ShadowOptions {
+    /// Episode directory to create (its parent is created; the directory must not exist).
+    pub dir: PathBuf,
+    /// Expert settings (disturbances are switched off here).
+    pub settings: ExpertSettings,
+    /// Expert seed (hand tremor, search, gaze) and mixing draws.
+    pub seed: u64,
+    /// Probability that a frame's executed command is the expert's, [0, 1].
+    pub beta: f64,
+    /// The expert flies whenever an obstacle surface is closer than this, m (0: never).
+    pub takeover_clearance_m: f64,
+    /// On a collision, drop the frames of this many seconds before it, s.
+    pub drop_before_collision_s: f64,
+    /// Mixing starts once the vehicle has first been this high above the ground, m: the pilot's
+    /// own take-off (to its `takeoff_alt_m`, before the policy engages) is never taken over.
+    pub mix_after_agl_m: f64,
+    /// Extra metadata written under `meta.json`'s `"collection"` (model, round, mixing).
+    pub meta: serde_json::Value,
+}
+
+/// What a shadow-labelled episode wrote.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShadowEpisode {
+    /// The episode directory.
+    pub dir: PathBuf,
+    /// Frames written (rows of log.csv).
+    pub frames: usize,
+    /// Of those, frames whose executed command was the expert's.
+    pub expert_frames: usize,
+    /// Frames dropped before a collision.
+    pub dropped_frames: usize,
+    /// Outcome of the episode (`reached`, `collision:tree`, `timeout`).
+    pub outcome: String,
+    /// `(path relative to dir, sha256 hex, bytes)` of every file written.
+    pub files: Vec<(String, String, u64)>,
+}
+
+/// Labels the frames of one episode (see the module docs).
+pub struct ShadowRecorder {
+    opts: ShadowOptions,
+    pilot: ExpertPilot,
+    rng: ChaCha8Rng,
+    /// (capture time, log row, png relative path, executed by the expert)
+    rows: Vec<(f64, String, String, bool)>,
+    files: Vec<(String, String, u64)>,
+    rgb_dir: PathBuf,
+    mixing: bool,
+}
+
+/// Minimum distance to an obstacle's surface in `p`, m (infinite when none is near).
+fn nearest_obstacle_m(p: &crate::expert::Perception) -> f64 {
+    p.obstacles.iter().map(|o| o.dist_m).fold(f64::INFINITY, f64::min)
+}
+
+impl ShadowRecorder {
+    /// A recorder writing into `opts.dir`; `route` is the world's route map at the settings'
+    /// cruise height (build it once per world with [`ExpertPilot::route_map`]).
+    pub fn new(opts: ShadowOptions, route: Arc<RouteMap>) -> Result<ShadowRecorder, DatasetError> {
+        if !(0.0..=1.0).contains(&opts.beta) {
+            return Err(DatasetError::Options(format!("beta {} not in [0, 1]", opts.beta)));
+        }
+        if !(opts.takeover_clearance_m.is_finite() && opts.takeover_clearance_m >= 0.0) {
+            return Err(DatasetError::Options(format!(
+                "takeover_clearance_m {} must be finite and >= 0",
+                opts.takeover_clearance_m
+            )));
+        }
+        if opts.dir.exists() {
+            return Err(DatasetError::Options(format!("{} exists already", opts.dir.display())));
+        }
+        let rgb_dir = opts.dir.join("rgb");
+        fs::create_dir_all(&rgb_dir).map_err(io_err(&rgb_dir))?;
+        let mut settings = opts.settings.clone();
+        settings.disturbance = DisturbanceConfig::none();
+        let pilot = ExpertPilot::new(settings, opts.seed).with_route_map(route);
+        let rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5ad0_3e11_0000_0001);
+        Ok(ShadowRecorder { opts, pilot, rng, rows: Vec::new(), files: Vec::new(), rgb_dir, mixing: false })
+    }
+
+    /// The recorder's options.
+    pub fn options(&self) -> &ShadowOptions {
+        &self.opts
+    }
+
+    /// One served frame at capture time `t_s` (rendered into `rgb`, `w` x `h`) in `state`:
+    /// labels and writes it, and returns the expert's SET_ATTITUDE_TARGET when the expert's
+    /// command is to fly this frame instead of the pilot's (stamped with the frame's
+    /// capture time, addressed to `sysid`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn on_frame(
+        &mut self,
+        world: &World,
+        renderer: &Renderer,
+        task: Task,
+        t_s: f64,
+        state: &VehicleState,
+        rgb: &[u8],
+        w: u32,
+        h: u32,
+        sysid: u8,
+    ) -> Result<Option<MavMessage>, DatasetError> {
+        let view = VehicleView { pos_ned: state.pos_ned, vel_ned: state.vel_ned, att: state.att, landed: state.landed };
+        let tick = self.pilot.tick(world, renderer, task, t_s, &view);
+        let near = nearest_obstacle_m(&tick.percept.perception);
+        let agl_m = -state.pos_ned.z - world.ground_height_m(state.pos_ned.x, state.pos_ned.y);
+        self.mixing |= agl_m >= self.opts.mix_after_agl_m;
+        let draw: f64 = self.rng.random();
+        let expert = self.mixing && (draw < self.opts.beta || near < self.opts.takeover_clearance_m);
+        let index = self.rows.len();
+        let rel = format!("rgb/rgb_{index}.png");
+        let png = encode_png(rgb, w, h).map_err(|source| DatasetError::Image { path: self.opts.dir.join(&rel), source })?;
+        put(&self.opts.dir, &rel, &png, &mut self.files)?;
+        let truck = world.truck_pose(task, t_s).center_ned;
+        let rec = FrameRecord { index, t_s, tick: &tick, state };
+        let mut row = log_row(&rec, &rel, &truck);
+        row.pop(); // '\n'
+        row.push_str(if expert { ",expert\n" } else { ",policy\n" });
+        self.rows.push((t_s, row, rel, expert));
+        Ok(expert.then(|| tick.setpoint.to_mavlink(FlightStack::time_boot_ms(t_s), sysid, COMPONENT_ID)))
+    }
+
+    /// Ends the episode with `outcome` at `end_s`: drops the frames just before a collision,
+    /// writes `log.csv` and `meta.json` (with `episode_meta` merged in), returns the summary.
+    pub fn finish(
+        mut self,
+        outcome: Option<Outcome>,
+        end_s: f64,
+        episode_meta: serde_json::Value,
+    ) -> Result<ShadowEpisode, DatasetError> {
+        let collision = matches!(outcome, Some(Outcome::Collision(_)));
+        let keep_until = if collision { end_s - self.opts.drop_before_collision_s } else { f64::INFINITY };
+        let mut dropped = 0usize;
+        let mut kept: Vec<(f64, String, String, bool)> = Vec::with_capacity(self.rows.len());
+        for r in self.rows.drain(..) {
+            if r.0 < keep_until {
+                kept.push(r);
+            } else {
+                dropped += 1;
+                let p = self.opts.dir.join(&r.2);
+                fs::remove_file(&p).map_err(io_err(&p))?;
+                self.files.retain(|f| f.0 != r.2);
+            }
+        }
+        let mut log = String::with_capacity(256 * (kept.len() + 1));
+        log.push_str(&LOG_COLUMNS.join(","));
+        log.push_str(",executed\n");
+        for r in &kept {
+            log.push_str(&r.1);
+        }
+        let dir = self.opts.dir.clone();
+        put(&dir, "log.csv", log.as_bytes(), &mut self.files)?;
+        let expert_frames = kept.iter().filter(|r| r.3).count();
+        let outcome_s = outcome.map_or("stopped".to_string(), |o| o.to_string());
+        let mut meta = serde_json::json!({
+            "on_policy": true,
+            "labels": "shadow expert",
+            "outcome": outcome_s,
+            // The labels are the expert's whatever the flight's outcome: the episode is usable.
+            "success": outcome == Some(Outcome::Reached),
+            "frames": kept.len(),
+            "expert_frames": expert_frames,
+            "dropped_before_collision": dropped,
+            "duration_s": end_s,
+            "camera_hz": CAMERA_HZ,
+            "expert_seed": self.opts.seed,
+            "collection": {
+                "beta": self.opts.beta,
+                "takeover_clearance_m": self.opts.takeover_clearance_m,
+                "drop_before_collision_s": self.opts.drop_before_collision_s,
+                "mix_after_agl_m": self.opts.mix_after_agl_m,
+                "extra": self.opts.meta,
+            },
+            "expert": self.opts.settings,
+        });
+        if let (Some(m), serde_json::Value::Object(extra)) = (meta.as_object_mut(), episode_meta) {
+            for (k, v) in extra {
+                m.insert(k, v);
+            }
+        }
+        let meta_path = dir.join("meta.json");
+        let mut bytes = serde_json::to_vec_pretty(&meta).map_err(|source| DatasetError::Json { path: meta_path, source })?;
+        bytes.push(b'\n');
+        put(&dir, "meta.json", &bytes, &mut self.files)?;
+        let _ = &self.rgb_dir;
+        Ok(ShadowEpisode {
+            dir,
+            frames: kept.len(),
+            expert_frames,
+            dropped_frames: dropped,
+            outcome: outcome_s,
+            files: self.files,
+        })
+    }
+}
+
+/// Writes `manifest.json` for the episodes under `root` (each `dir` inside `root`): the dataset
+/// id over every file (as [`super::dataset_id`]), the episodes with their outcomes, and
+/// `collection` (what flew, how it was mixed). Returns the dataset id.
+pub fn write_collection_manifest(
+    root: &Path,
+    episodes: &[ShadowEpisode],
+    collection: serde_json::Value,
+) -> Result<String, DatasetError> {
+    let mut all = Vec::new();
+    let mut list = Vec::new();
+    for e in episodes {
+        let rel_dir = e.dir.strip_prefix(root).map_err(|_| {
+            DatasetError::Options(format!("{} is not inside {}", e.dir.display(), root.display()))
+        })?;
+        let rel_dir = rel_dir.to_string_lossy().replace('\\', "/");
+        for (rel, hash, n) in &e.files {
+            all.push((format!("{rel_dir}/{rel}"), hash.clone(), *n));
+        }
+        list.push(serde_json::json!({
+            "dir": rel_dir, "frames": e.frames, "expert_frames": e.expert_frames,
+            "dropped_frames": e.dropped_frames, "outcome": e.outcome,
+        }));
+    }
+    let id = super::dataset_id(&all);
+    let frames: usize = episodes.iter().map(|e| e.frames).sum();
+    let manifest = serde_json::json!({
+        "format": "gril-onpolicy/1",
+        "dataset_id": id,
+        "sha256": id,
+        "columns": LOG_COLUMNS.iter().map(|s| s.to_string()).chain(["executed".to_string()]).collect::<Vec<_>>(),
+        "episodes": list,
+        "frames": frames,
+        "files": all.len(),
+        "bytes": all.iter().map(|f| f.2).sum::<u64>(),
+        "collection": collection,
+    });
+    let p = root.join("manifest.json");
+    let mut bytes = serde_json::to_vec_pretty(&manifest).map_err(|source| DatasetError::Json { path: p.clone(), source })?;
+    bytes.push(b'\n');
+    fs::write(&p, bytes).map_err(io_err(&p))?;
+    Ok(id)
+}

@@ -1,0 +1,151 @@
+//! The shadow expert (on-policy labels, `gril_sim::dataset::shadow`) gives sensible labels from
+//! states its own flight never visits: facing away from the truck, 1 m from a tree, off its
+//! course with the truck at the side of the image; and what it writes is a readable dataset
+//! in the reference layout whose rows are its labels.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use gril_sim::dataset::read_log;
+use gril_sim::dataset::shadow::{write_collection_manifest, ShadowOptions, ShadowRecorder};
+use gril_sim::episode::{Episode, EpisodeConfig};
+use gril_sim::expert::{fly_expert, DisturbanceConfig, ExpertPilot, ExpertSettings, Phase};
+use gril_sim::render::{CameraConfig, Renderer};
+use gril_sim::vehicle::VehicleState;
+use gril_sim::world::{wrap_pi, Task, World};
+use nalgebra::{UnitQuaternion, Vector3};
+
+fn settings() -> ExpertSettings {
+    let mut s = ExpertSettings::default().for_camera(&CameraConfig::default());
+    s.disturbance = DisturbanceConfig::none();
+    s
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("shadow").join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// A state of the expert's own flight from training start 3: in its approach, the truck in view.
+fn approach_state(world: &Arc<World>, renderer: &Renderer) -> VehicleState {
+    let start = world.train_starts()[3];
+    let s = settings();
+    let map = Arc::new(ExpertPilot::route_map(world, &s));
+    let mut ep = Episode::new(world.clone(), Task::Stationary, &start, start.heading_rad, EpisodeConfig::default());
+    let mut pilot = ExpertPilot::new(s, 5).with_route_map(map);
+    let mut found = None;
+    let _ = fly_expert(&mut ep, &mut pilot, renderer, |r| -> Result<(), ()> {
+        let p = &r.tick.percept.perception;
+        if found.is_none() && r.tick.decision.phase == Phase::Approach && p.truck_visible && p.truck_dist_m < 30.0 {
+            found = Some(*r.state);
+            return Err(());
+        }
+        Ok(())
+    });
+    found.expect("the expert's approach from train:3 had the truck in view within 30 m")
+}
+
+fn with_yaw(s: &VehicleState, yaw_rad: f64) -> VehicleState {
+    VehicleState { att: UnitQuaternion::from_euler_angles(0.0, 0.0, yaw_rad), vel_ned: Vector3::zeros(), ..*s }
+}
+
+/// Labels `frames` frames of a fixed state at 15 Hz; returns the rows (roll, pitch, yaw, throttle).
+fn label(world: &Arc<World>, renderer: &Renderer, state: &VehicleState, frames: usize, name: &str) -> Vec<[f64; 4]> {
+    let s = settings();
+    let map = Arc::new(ExpertPilot::route_map(world, &s));
+    let dir = tmp(name);
+    let opts = ShadowOptions {
+        dir: dir.join("stationary_l0/fly0"),
+        settings: s,
+        seed: 11,
+        beta: 0.0,
+        takeover_clearance_m: 0.0,
+        drop_before_collision_s: 1.0,
+        mix_after_agl_m: 0.0,
+        meta: serde_json::json!({"test": name}),
+    };
+    let mut rec = ShadowRecorder::new(opts, map).unwrap();
+    let cam = CameraConfig::default();
+    let mut rgb = vec![0u8; cam.frame_len()];
+    for k in 0..frames {
+        let t = 10.0 + k as f64 / 15.0;
+        renderer.render(&state.pos_ned, &state.att, Task::Stationary, t, &mut rgb);
+        let exec = rec.on_frame(world, renderer, Task::Stationary, t, state, &rgb, cam.width_px, cam.height_px, 1).unwrap();
+        assert!(exec.is_none(), "beta 0 and no takeover: the pilot flies every frame");
+    }
+    let ep = rec.finish(None, 10.0 + frames as f64 / 15.0, serde_json::json!({})).unwrap();
+    assert_eq!(ep.frames, frames);
+    let id = write_collection_manifest(&dir, &[ep], serde_json::json!({"test": name})).unwrap();
+    assert_eq!(id.len(), 64);
+    let rows = read_log(&dir.join("stationary_l0/fly0/log.csv")).unwrap();
+    assert_eq!(rows.len(), frames);
+    for (k, r) in rows.iter().enumerate() {
+        assert!(dir.join("stationary_l0/fly0").join(&r.rgb_addr).is_file(), "frame {k} written");
+    }
+    rows.iter().map(|r| [r.act[0], r.act[1], r.act[2], r.act[3]]).collect()
+}
+
+fn truck_bearing_rel(world: &World, s: &VehicleState) -> f64 {
+    let c = world.truck_pose(Task::Stationary, 10.0).center_ned;
+    let b = (c.y - s.pos_ned.y).atan2(c.x - s.pos_ned.x);
+    wrap_pi(b - s.euler_rad().2)
+}
+
+#[test]
+fn shadow_labels_turn_toward_the_truck_when_facing_away_and_steer_at_it_off_course() {
+    let world = Arc::new(World::generate(7));
+    let renderer = Renderer::new(world.clone(), CameraConfig::default());
+    let s0 = approach_state(&world, &renderer);
+    let yaw0 = s0.euler_rad().2 + truck_bearing_rel(&world, &s0); // facing the truck
+    // Facing away, the truck 150 degrees to the left: after the search's first hesitation the
+    // labels turn left, never right.
+    let away = with_yaw(&s0, yaw0 + 150f64.to_radians());
+    assert!(truck_bearing_rel(&world, &away) < -2.0);
+    let rows = label(&world, &renderer, &away, 30, "away_left");
+    assert!(rows.iter().all(|a| a[2] <= 0.05), "yaw labels {:?}", rows.iter().map(|a| a[2]).collect::<Vec<_>>());
+    assert!(rows.iter().any(|a| a[2] < -0.3), "the labels turn left: {:?}", rows.iter().map(|a| a[2]).collect::<Vec<_>>());
+    // Mirrored: the truck 150 degrees to the right.
+    let away = with_yaw(&s0, yaw0 - 150f64.to_radians());
+    let rows = label(&world, &renderer, &away, 30, "away_right");
+    assert!(rows.iter().all(|a| a[2] >= -0.05) && rows.iter().any(|a| a[2] > 0.3), "{rows:?}");
+    // Off course, the truck 20 degrees right of the nose and in view: steer right at it.
+    let off = with_yaw(&s0, yaw0 - 20f64.to_radians());
+    let rows = label(&world, &renderer, &off, 10, "off_course");
+    assert!(rows[3..].iter().all(|a| a[2] > 0.05), "yaw labels {:?}", rows.iter().map(|a| a[2]).collect::<Vec<_>>());
+}
+
+#[test]
+fn shadow_labels_do_not_fly_on_into_a_tree_one_metre_ahead() {
+    let world = Arc::new(World::generate(7));
+    let renderer = Renderer::new(world.clone(), CameraConfig::default());
+    let s0 = approach_state(&world, &renderer);
+    // The tree nearest the approach state; the vehicle 1 m from its trunk at 2 m above the
+    // ground, flying at it at 1.5 m/s.
+    let p = s0.pos_ned;
+    let tree = world
+        .trees
+        .iter()
+        .min_by(|a, b| {
+            let da = (a.north_m - p.x).hypot(a.east_m - p.y);
+            let db = (b.north_m - p.x).hypot(b.east_m - p.y);
+            da.total_cmp(&db)
+        })
+        .unwrap();
+    let away = (p.x - tree.north_m).atan2(p.y - tree.east_m); // angle in the (east, north) plane
+    let r = tree.trunk_radius_m + 1.0;
+    let (n, e) = (tree.north_m + r * away.sin(), tree.east_m + r * away.cos());
+    let z = -(world.ground_height_m(n, e) + 2.0);
+    let yaw_at_tree = (tree.east_m - e).atan2(tree.north_m - n);
+    let state = VehicleState {
+        pos_ned: Vector3::new(n, e, z),
+        vel_ned: Vector3::new(1.5 * yaw_at_tree.cos(), 1.5 * yaw_at_tree.sin(), 0.0),
+        ..VehicleState::at_rest(Vector3::new(n, e, z), yaw_at_tree)
+    };
+    let rows = label(&world, &renderer, &state, 12, "tree");
+    assert!(rows.iter().all(|a| a[1] <= 0.05), "pitch labels must not fly on at the tree: {rows:?}");
+    assert!(
+        rows.iter().any(|a| a[1] < -0.05 || a[0].abs() > 0.1 || a[2].abs() > 0.1),
+        "the labels brake or steer away: {rows:?}"
+    );
+}

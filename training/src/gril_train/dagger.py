@@ -1,0 +1,237 @@
+"""On-policy training (DAgger, Ross et al. 2011) of one method, as one resumable command.
+
+Round 0 is the offline model (trained on the demonstrations only; by default the shipped one).
+Round r >= 1:
+
+1. **measure**: the round r-1 model flies the 24 *training* starts (pure policy, seeded headings
+   fixed over the rounds, seeded winds) in lockstep SITL through the pilot's real code path
+   (``gril-pilot eval --start-set train``); the shadow expert labels every frame it saw
+   (``--collect``): these flights give both the closed-loop figure of the round r-1 model and
+   on-policy data;
+2. **collect** (when ``--mixed-rollouts`` > 0): more flights of the same model from the training
+   starts at other headings, the expert flying a frame with probability ``beta0 ** r`` and
+   whenever a tree is closer than ``--takeover-clearance-m``;
+3. **train**: the demonstrations plus every on-policy set so far (each repeated ``--weight``
+   times), fine-tuned from the round r-1 weights (round 1: from scratch, or from ``--init``),
+   exported and quantized (``gril_train build``).
+
+Every round's model, data size, stage wall times and training-start success go to
+``<out>/dagger.csv`` (plotted to ``dagger.png``). The evaluation starts are never flown here.
+A finished stage (its output folder holds its manifest / model) is not run again, so the command
+resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[3]
+CSV_COLUMNS = ["round", "model", "model_sha256", "train_rollouts", "train_reached_pct", "train_collision_pct",
+               "train_timeout_pct", "onpolicy_frames", "onpolicy_frames_total", "expert_frames", "measure_s",
+               "collect_s", "train_s", "beta", "takeover_clearance_m", "weight", "sample_budget"]
+
+
+def sha256_file(path: Path) -> str:
+    import hashlib
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def outcome_rates(results_csv: Path) -> dict:
+    """Reached / collision / timeout rates (%) over all rollouts of an eval's results.csv."""
+    with open(results_csv, newline="") as f:
+        rows = list(csv.DictReader(f))
+    n = len(rows)
+    if n == 0:
+        raise RuntimeError(f"{results_csv}: no rollouts")
+    count = lambda w: sum(1 for r in rows if r["outcome"] == w)  # noqa: E731
+    return {"rollouts": n, "reached": 100.0 * count("reached") / n, "collision": 100.0 * count("collision") / n,
+            "timeout": 100.0 * count("timeout") / n}
+
+
+def manifest_frames(root: Path) -> tuple[int, int]:
+    m = json.loads((root / "manifest.json").read_text())
+    return int(m["frames"]), sum(int(e.get("expert_frames", 0)) for e in m["episodes"])
+
+
+def run(cmd: list[str], log_path: Path) -> float:
+    """Runs ``cmd`` with its output appended to ``log_path``; returns its wall time; raises on failure."""
+    t0 = time.perf_counter()
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(log_path, "a") as log:
+        log.write("$ " + " ".join(cmd) + "\n")
+        log.flush()
+        p = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[:3])} ... failed ({p.returncode}); see {log_path}")
+    return time.perf_counter() - t0
+
+
+def fly(args, model: Path, sha: str, out: Path, data: Path, rollouts: int, heading_seed: int, beta: float,
+        takeover_m: float, note: str, log: Path) -> float:
+    """Flies ``model`` from the training starts with the shadow expert collecting into ``data``."""
+    cmd = [str(args.pilot), "eval", "--models", str(model), "--sha256", sha, "--task", args.task,
+           "--start-set", "train", "--starts", str(args.starts), "--rollouts", str(rollouts),
+           "--heading-seed", str(heading_seed), "--seed", str(args.world_seed), "--jobs", str(args.jobs),
+           "--no-gaze-strips", "--out", str(out), "--collect", str(data), "--beta", str(beta),
+           "--takeover-clearance-m", str(takeover_m), "--collect-note", note]
+    return run(cmd, log)
+
+
+def plot(csv_path: Path, png_path: Path, method: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    with open(csv_path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["train_reached_pct"]]
+    if not rows:
+        return
+    r = [int(x["round"]) for x in rows]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(r, [float(x["train_reached_pct"]) for x in rows], "o-", label="reached")
+    ax.plot(r, [float(x["train_collision_pct"]) for x in rows], "s--", label="collision")
+    ax.set_xlabel("DAgger round (model)")
+    ax.set_ylabel("% of rollouts, training starts")
+    ax.set_ylim(-2, 102)
+    ax.set_title(f"{method}: closed loop on the training starts")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+
+
+def write_row(csv_path: Path, row: dict) -> None:
+    rows = []
+    if csv_path.is_file():
+        with open(csv_path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if r["round"] != str(row["round"])]
+    rows.append({k: row.get(k, "") for k in CSV_COLUMNS})
+    rows.sort(key=lambda r: int(r["round"]))
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="gril_train dagger", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--method", default="gril", choices=["gril", "bc", "agil", "cgl"])
+    ap.add_argument("--demos", required=True, help="offline demonstrations (gril-sim demos)")
+    ap.add_argument("--out", required=True, help="loop folder (resumable)")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--round0-model", default=None,
+                    help="int8 ONNX of round 0 (default models/<method>_int8.onnx, the offline model)")
+    ap.add_argument("--round0-init", default=None,
+                    help="best.pt to fine-tune round 1 from (default: train round 1 from scratch)")
+    ap.add_argument("--task", default="stationary")
+    ap.add_argument("--starts", type=int, default=24)
+    ap.add_argument("--measure-rollouts", type=int, default=1)
+    ap.add_argument("--measure-heading-seed", type=int, default=9000)
+    ap.add_argument("--mixed-rollouts", type=int, default=1)
+    ap.add_argument("--beta0", type=float, default=0.5, help="round r mixes with beta = beta0 ** r")
+    ap.add_argument("--takeover-clearance-m", type=float, default=1.0)
+    ap.add_argument("--weight", type=int, default=3, help="repetition of each on-policy set in training")
+    ap.add_argument("--first-budget", type=int, default=116000, help="round 1 sample budget (from scratch)")
+    ap.add_argument("--budget", type=int, default=40000, help="fine-tuning sample budget, rounds >= 2")
+    ap.add_argument("--finetune-lr", type=float, default=1.5e-4, help="learning rate when fine-tuning")
+    ap.add_argument("--world-seed", type=int, default=7)
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 2)
+    ap.add_argument("--pilot", default=str(ROOT / "target/release/gril-pilot"))
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="extra training config overrides (every round)")
+    args = ap.parse_args(argv)
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path = out / "dagger.csv"
+    (out / "loop.json").write_text(json.dumps(vars(args), indent=2) + "\n")
+    py = sys.executable
+    m = args.method
+    prev_model = Path(args.round0_model or ROOT / "models" / f"{m}_int8.onnx").resolve()
+    prev_init = args.round0_init
+    onpolicy: list[Path] = []
+    from tqdm import tqdm
+    bar = tqdm(total=args.rounds, desc=f"dagger {m}", unit="round")
+    for r in range(1, args.rounds + 2):
+        rd = out / f"round{r}"
+        log = rd / "log.txt"
+        sha = sha256_file(prev_model)
+        row = {"round": r - 1, "model": str(prev_model.relative_to(ROOT) if prev_model.is_relative_to(ROOT)
+                                             else prev_model), "model_sha256": sha}
+        # 1. Measure (and collect, pure policy) the round r-1 model on the training starts.
+        measure_data = rd / "onpolicy"
+        t_measure = 0.0
+        if not (measure_data / "manifest.json").is_file():
+            t_measure = fly(args, prev_model, sha, rd / "measure", measure_data, args.measure_rollouts,
+                            args.measure_heading_seed, 0.0, 0.0, f"round {r}: measure round {r - 1}", log)
+        rates = outcome_rates(rd / "measure" / "results.csv")
+        frames, _ = manifest_frames(measure_data)
+        row.update(train_rollouts=rates["rollouts"], train_reached_pct=f"{rates['reached']:.1f}",
+                   train_collision_pct=f"{rates['collision']:.1f}", train_timeout_pct=f"{rates['timeout']:.1f}",
+                   measure_s=f"{t_measure:.0f}")
+        tqdm.write(f"round {r - 1} model: {rates['reached']:.1f} % reached, {rates['collision']:.1f} % collisions "
+                   f"on {rates['rollouts']} training-start rollouts")
+        if r > args.rounds:
+            row.update(onpolicy_frames=0, onpolicy_frames_total=sum(manifest_frames(p)[0] for p in onpolicy))
+            write_row(csv_path, row)
+            break
+        onpolicy.append(measure_data)
+        # 2. Mixed collection.
+        beta = args.beta0 ** r
+        t_collect = 0.0
+        expert_frames = 0
+        if args.mixed_rollouts > 0:
+            mixed = rd / "mixed"
+            if not (mixed / "manifest.json").is_file():
+                t_collect = fly(args, prev_model, sha, rd / "mixed_report", mixed, args.mixed_rollouts, 100 + r,
+                                beta, args.takeover_clearance_m, f"round {r}: mixed, beta {beta}", log)
+            f2, expert_frames = manifest_frames(mixed)
+            frames += f2
+            onpolicy.append(mixed)
+        # 3. Train.
+        model_json = rd / f"{m}.json"
+        t_train = 0.0
+        budget = args.first_budget if (r == 1 and prev_init is None) else args.budget
+        if not model_json.is_file():
+            cmd = [py, "-m", "gril_train", "build", "--method", m, "--out", str(rd), "--runs", str(rd / "runs"),
+                   "--run-name", f"{m}_round{r}", "--data", str(Path(args.demos).resolve())]
+            for p in onpolicy:
+                cmd += ["--data", f"{p}@{args.weight}"]
+            if prev_init:
+                cmd += ["--init", str(prev_init)]
+            # One epoch, capped at `budget` samples (a random subset of the aggregate).
+            cmd += ["--set", "train.epochs=1", "--set", "train.sample_budget=0",
+                    "--set", f"train.max_train_samples={budget}"]
+            if prev_init:
+                cmd += ["--set", f"train.lr={args.finetune_lr}"]
+            for s in args.set:
+                cmd += ["--set", s]
+            t_train = run(cmd, log)
+        rec = json.loads(model_json.read_text())
+        prev_model = rd / f"{m}_int8.onnx"
+        prev_init = str(rec["checkpoint"])
+        row.update(onpolicy_frames=frames, onpolicy_frames_total=sum(manifest_frames(p)[0] for p in onpolicy),
+                   expert_frames=expert_frames, collect_s=f"{t_collect:.0f}", train_s=f"{t_train:.0f}",
+                   beta=beta, takeover_clearance_m=args.takeover_clearance_m, weight=args.weight,
+                   sample_budget=budget)
+        write_row(csv_path, row)
+        plot(csv_path, out / "dagger.png", m)
+        bar.update(1)
+    bar.close()
+    plot(csv_path, out / "dagger.png", m)
+    print(f"dagger: {csv_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
