@@ -421,6 +421,60 @@ fn raw_thrust_mode_reads_the_vehicles_hover_thrust_and_the_ceiling_holds() {
     assert!(max_h > 7.5 && max_h < 8.0 + 2.0 + 1.0, "max height {max_h:.1} m with a hover estimate 0.1 too high");
 }
 
+/// Issue 16 (medium): `auto_arm` gave up at the first refused arm. A flight stack that refuses
+/// arming (BATT_ARM_VOLT above the battery) until a ground station clears the check: the pilot
+/// logs the FC's PreArm reason, retries, arms once it is cleared and flies; and when it never
+/// clears, it gives up after `link.ready_timeout_s` with the reason, without a panic and without
+/// ever having flown.
+#[test]
+fn refused_arming_is_retried_with_the_reason_logged_until_ready_timeout() {
+    let _serial = serial();
+    let dir = tmpdir("arm_retry");
+    let sim = start_sim(&dir, &["--lockstep", "--start", "eval:2", "--max-time-s", "10", "--param", "BATT_ARM_VOLT=13"]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), true);
+    let pilot = start_pilot(&cfg);
+    let gcs = mavlink::connect::<MavMessage>(&format!("tcpout:{}", sim.mav)).expect("gcs connect");
+    std::thread::sleep(Duration::from_secs(5));
+    let mut id = [0u8; 16];
+    id[..13].copy_from_slice(b"BATT_ARM_VOLT");
+    let set = MavMessage::PARAM_SET(apm::PARAM_SET_DATA {
+        param_value: 0.0,
+        target_system: 1,
+        target_component: 1,
+        param_id: mavlink::types::CharArray::new(id),
+        param_type: apm::MavParamType::MAV_PARAM_TYPE_REAL32,
+    });
+    gcs.send(&MavHeader { system_id: 255, component_id: 190, sequence: 0 }, &set).unwrap();
+    std::thread::spawn(move || while gcs.recv().is_ok() {});
+    let o = collect(&dir, sim, pilot, Duration::from_secs(120));
+    no_panic(&o);
+    assert!(o.pilot_out.contains("PreArm: Battery 1 below minimum arming voltage"), "{}", o.pilot_out);
+    assert!(o.pilot_out.contains("attempt 2 refused"), "retried: {}", o.pilot_out);
+    assert!(states(&o).iter().any(|s| s.starts_with("NOMINAL")), "flew once cleared: {:?}", states(&o));
+
+    // Never cleared: gives up after ready_timeout_s (4 s here) with the reason.
+    let dir = tmpdir("arm_refused");
+    let mut sim = start_sim(&dir, &["--lockstep", "--start", "eval:2", "--max-time-s", "10", "--param", "BATT_ARM_VOLT=13"]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), true);
+    let text = std::fs::read_to_string(&cfg).unwrap().replace("[link]\n", "[link]\nready_timeout_s = 4.0\n");
+    std::fs::write(&cfg, text).unwrap();
+    let mut pilot = start_pilot(&cfg);
+    let status = wait(&mut pilot, Duration::from_secs(60));
+    let _ = sim.child.kill();
+    let _ = sim.child.wait();
+    let mut out = String::new();
+    if let Some(mut e) = pilot.stderr.take() {
+        let _ = e.read_to_string(&mut out);
+    }
+    if let Some(mut e) = pilot.stdout.take() {
+        let _ = e.read_to_string(&mut out);
+    }
+    assert!(status.is_some_and(|s| !s.success()), "must fail: {status:?}\n{out}");
+    assert!(!out.contains("panicked"), "{out}");
+    assert!(out.contains("PreArm: Battery 1 below minimum arming voltage"), "{out}");
+    assert!(!out.contains("NOMINAL (engaged)"), "{out}");
+}
+
 #[test]
 fn mode_change_by_someone_else_stops_commanding_for_good() {
     let _serial = serial();
@@ -464,9 +518,8 @@ fn mode_change_by_someone_else_stops_commanding_for_good() {
     let st = states(&o);
     assert!(st.iter().any(|s| s.starts_with("PILOT_OVERRIDE")), "states {st:?}");
     // In the pilot's own log order, after it received the first heartbeat showing ALT_HOLD: no
-    // mode command ever, and at most the one setpoint that the link's sender thread may have had
-    // in flight while the loop was reading that heartbeat (the loop latches the stream within a
-    // tick), then none.
+    // mode command ever and no setpoint at all (issue 16: the link's reader latches the stream
+    // on that heartbeat itself, before logging it; it used to wait for the loop's next tick).
     let first_alt_hold = o
         .tlog
         .iter()
@@ -479,7 +532,7 @@ fn mode_change_by_someone_else_stops_commanding_for_good() {
         .filter(|(fc, m)| !fc && matches!(m, MavMessage::COMMAND_LONG(c) if c.command == apm::MavCmd::MAV_CMD_DO_SET_MODE))
         .count();
     assert_eq!(mode_cmds, 0, "the pilot must never switch the mode back");
-    assert!(setpoints <= 1, "{setpoints} setpoints after the takeover");
+    assert_eq!(setpoints, 0, "setpoints after the takeover heartbeat");
     let received_after = after.iter().filter(|(fc, _)| *fc).count();
     assert!(received_after > 20, "the log goes on after the takeover ({received_after} messages), so the check means something");
     assert_eq!(*fc_modes(&o).last().unwrap(), 2, "the mode stays the pilot's: {:?}", fc_modes(&o));

@@ -384,6 +384,13 @@ pub struct LinkConfig {
     pub command_retries: u32,
     /// Arm and take off automatically. Default false (a person arms); true only in SITL.
     pub auto_arm: bool,
+    /// With `auto_arm`: how long to wait for the flight controller to be ready (its height,
+    /// LOCAL_POSITION_NED, flowing; arming accepted). ArduCopter SITL needs about 42 s after
+    /// boot. s, default 90, range [1, 600].
+    pub ready_timeout_s: f64,
+    /// With `auto_arm`: pause between arming attempts the flight controller refused (its
+    /// PreArm reason is logged each time), until `ready_timeout_s`. s, default 2, range [0.2, 60].
+    pub arm_retry_s: f64,
     /// Take-off height above the take-off point (when `auto_arm`). m, default 3.0,
     /// range [0.5, 100] and within [safety.alt_floor_m, safety.alt_ceiling_m].
     pub takeoff_alt_m: f64,
@@ -405,6 +412,8 @@ impl Default for LinkConfig {
             command_ack_timeout_s: 1.0,
             command_retries: 3,
             auto_arm: false,
+            ready_timeout_s: 90.0,
+            arm_retry_s: 2.0,
             takeoff_alt_m: 3.0,
             mode: "GUIDED_NOGPS".into(),
         }
@@ -434,6 +443,8 @@ impl LinkConfig {
         )?;
         check_u32("link.command_retries", self.command_retries, 0, 10)?;
         check_f64("link.takeoff_alt_m", self.takeoff_alt_m, 0.5, 100.0)?;
+        check_f64("link.ready_timeout_s", self.ready_timeout_s, 1.0, 600.0)?;
+        check_f64("link.arm_retry_s", self.arm_retry_s, 0.2, 60.0)?;
         Ok(())
     }
 

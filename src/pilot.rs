@@ -81,6 +81,26 @@ pub const TICK_PERIOD_S: f64 = 0.02;
 /// Normalized throttle of the take-off climb in climb-rate mode (0.6: 0.8 on the thrust field,
 /// 60 % of WPNAV_SPEED_UP).
 pub const TAKEOFF_CLIMB_THROTTLE: f64 = 0.6;
+/// Arms, retrying a refusal (the FC's reason logged each time) every `retry_s` until `ready_s`
+/// have passed or `stop` is set; a link failure (no ACK, lost link) is not retried.
+fn arm_with_retries(link: &Link, ready_s: f64, retry_s: f64, stop: &AtomicBool) -> Result<(), LinkError> {
+    let t0 = Instant::now();
+    let mut attempt = 1u32;
+    loop {
+        match link.arm() {
+            Ok(()) => return Ok(()),
+            Err(e @ (LinkError::CommandRejected { .. } | LinkError::ArmNotConfirmed { .. }))
+                if t0.elapsed().as_secs_f64() + retry_s < ready_s && !stop.load(Ordering::SeqCst) =>
+            {
+                log::warn!("auto_arm: attempt {attempt} refused: {e}; retrying in {retry_s} s");
+                attempt += 1;
+                std::thread::sleep(Duration::from_secs_f64(retry_s));
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
+
 /// Normalized throttle of the take-off climb in raw-thrust mode (a little above hover).
 pub const TAKEOFF_THRUST_THROTTLE: f64 = 0.15;
 /// Retry period of an unconfirmed LAND command, s (clock time).
@@ -641,6 +661,14 @@ impl TickCore {
         self.phase = Phase::Takeoff { started_s: now_s };
     }
 
+    /// The flight controller has confirmed arming (perhaps after refusals and retries): the
+    /// take-off's time limit counts from now.
+    pub fn armed_at(&mut self, now_s: f64) {
+        if let Phase::Takeoff { .. } = self.phase {
+            self.phase = Phase::Takeoff { started_s: now_s };
+        }
+    }
+
     /// Current phase.
     pub fn phase(&self) -> Phase {
         self.phase
@@ -729,8 +757,11 @@ impl TickCore {
                 let h = i.altitude.height_m;
                 let reached =
                     i.altitude.age_s.is_finite() && h.is_finite() && h >= self.takeoff_alt_m;
+                // The climb's time limit runs once the FC has armed (arming may be refused and
+                // retried first; see `armed_at`).
                 if !reached
                     && !self.abort_land
+                    && i.armed
                     && self.failsafe.state() == State::Startup
                     && !(i.now_s - started_s < self.takeoff_timeout_s)
                 {
@@ -1340,11 +1371,24 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
     let commanded_mode = core.commanded_mode();
 
     if cfg.link.auto_arm {
+        // Readiness: a flight controller just booted (ArduCopter: EKF, GPS) sends no height for
+        // tens of seconds; wait for it up to ready_timeout_s, saying so every 5 s.
+        let ready0 = Instant::now();
+        let mut said = 0u64;
         while link.telemetry().local_position.is_none() {
-            if t0.elapsed().as_secs_f64() > TELEMETRY_WAIT_S {
+            let waited = ready0.elapsed().as_secs_f64();
+            if waited > cfg.link.ready_timeout_s {
                 return Err(PilotError::Startup(format!(
-                    "auto_arm take-off needs LOCAL_POSITION_NED (height above take-off), none within {TELEMETRY_WAIT_S} s"
+                    "auto_arm take-off needs LOCAL_POSITION_NED (height above take-off), none within link.ready_timeout_s = {} s",
+                    cfg.link.ready_timeout_s
                 )));
+            }
+            if waited as u64 / 5 > said {
+                said = waited as u64 / 5;
+                log::info!("auto_arm: waiting for the FC's LOCAL_POSITION_NED ({waited:.0} s of {} s)", cfg.link.ready_timeout_s);
+            }
+            if stopped(&opts) {
+                return Err(PilotError::Interrupted("waiting for the FC to be ready"));
             }
             std::thread::sleep(Duration::from_millis(10));
         }
@@ -1411,7 +1455,9 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
     // Blocking link commands (arm, LAND) run on scoped helper threads so the loop keeps ticking.
     let exit = std::thread::scope(|scope| -> Result<ExitReason, PilotError> {
         let mut arm_job = if cfg.link.auto_arm {
-            Some(scope.spawn(move || link_ref.arm()))
+            let (ready_s, retry_s) = (cfg.link.ready_timeout_s, cfg.link.arm_retry_s);
+            let stop_flag = Arc::clone(&opts.stop);
+            Some(scope.spawn(move || arm_with_retries(link_ref, ready_s, retry_s, &stop_flag)))
         } else {
             None
         };
@@ -1583,6 +1629,7 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
                         "GRIL: take-off timeout, LAND"
                     }
                     CoreEvent::OperatorEngaged => {
+                        link.arm_takeover_latch(commanded_mode);
                         log::info!(
                             "operator selected {} and armed: policy engaged",
                             cfg.link.mode
@@ -1614,6 +1661,8 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
                 log::warn!("commanding LAND (attempt {land_attempts})");
                 // Marks the attempt; the result comes from the helper thread.
                 core.land_result(now_s, false);
+                // The pilot's own mode change is no takeover.
+                link.disarm_takeover_latch();
                 land_job = Some(scope.spawn(move || link_ref.set_mode(land_mode)));
             }
             if land_job.as_ref().is_some_and(|j| j.is_finished()) {
@@ -1639,6 +1688,8 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
             if arm_job.as_ref().is_some_and(|j| j.is_finished()) {
                 match arm_job.take().map(|j| j.join()) {
                     Some(Ok(Ok(()))) => {
+                        core.armed_at(timebase.now_s());
+                        link.arm_takeover_latch(commanded_mode);
                         log::info!("auto_arm: armed; climbing");
                         if link
                             .send_statustext(Severity::Info, "GRIL: armed, taking off")
@@ -1714,6 +1765,7 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
                     let _ = link.send_statustext(Severity::Warning, "GRIL: stop requested, LAND");
                     if land_job.is_none() {
                         land_attempts += 1;
+                        link.disarm_takeover_latch();
                         match link.set_mode(land_mode) {
                             Ok(()) => land_confirmed = true,
                             Err(e) => log::error!("LAND on stop not confirmed: {e}"),

@@ -15,6 +15,6 @@ demos="$1"
 out="$2"
 shift 2
 "$here/setup_venv.sh"
-(cd "$here/.." && cargo build --release -p gril-pilot)
+(cd "$here/.." && cargo build --release --workspace --bins)
 export RUST_LOG="${RUST_LOG:-warn}"
 exec "$here/.venv/bin/python" -m gril_train dagger --demos "$demos" --out "$out" "$@"

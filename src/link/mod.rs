@@ -548,6 +548,10 @@ struct Inner {
     /// Held while a setpoint is written; `stop_setpoints` takes it to make the latch exact.
     setpoint_gate: Mutex<()>,
     stopped: AtomicBool,
+    /// Takeover latch in the reader: the mode the pilot commands in, plus one (0 = off). An FC
+    /// heartbeat in another mode, or disarmed, stops the setpoint stream right there, before
+    /// the pilot loop's next tick.
+    takeover_mode: AtomicU64,
     shutdown: AtomicBool,
     tx: Mutex<TxState>,
     sink: Mutex<Option<Box<dyn PacketSink>>>,
@@ -673,6 +677,7 @@ impl Link {
             slot_cv: Condvar::new(),
             setpoint_gate: Mutex::new(()),
             stopped: AtomicBool::new(false),
+            takeover_mode: AtomicU64::new(0),
             shutdown: AtomicBool::new(false),
             tx: Mutex::new(TxState {
                 seq: 0,
@@ -784,12 +789,20 @@ impl Link {
     /// One-way latch (pilot takeover): once this returns, no SET_ATTITUDE_TARGET leaves this link
     /// again, ever. Heartbeats and commands (e.g. LAND, STATUSTEXT) still go out.
     pub fn stop_setpoints(&self) {
-        // Taking the gate waits for a setpoint write in progress; afterwards the sender sees the
-        // latch before any further write.
-        let _gate = lock(&self.inner.setpoint_gate);
-        self.inner.stopped.store(true, Ordering::SeqCst);
-        lock(&self.inner.slot).latest = None;
-        log::warn!("link: setpoint stream stopped (latched)");
+        self.inner.stop_setpoints("by the pilot");
+    }
+
+    /// Arms the reader's takeover latch for `commanded_mode` (call once the pilot is engaged,
+    /// the FC armed in that mode): from then on the first FC heartbeat in any other mode, or
+    /// disarmed, stops the setpoint stream in the reader thread itself ([`Link::stop_setpoints`]
+    /// semantics), so not even the setpoint the loop is about to post goes out.
+    pub fn arm_takeover_latch(&self, commanded_mode: u32) {
+        self.inner.takeover_mode.store(u64::from(commanded_mode) + 1, Ordering::SeqCst);
+    }
+
+    /// Disarms the takeover latch: before the pilot itself changes the mode (LAND).
+    pub fn disarm_takeover_latch(&self) {
+        self.inner.takeover_mode.store(0, Ordering::SeqCst);
     }
 
     /// Whether [`Link::stop_setpoints`] has been called.
@@ -1046,6 +1059,18 @@ impl Drop for Link {
 }
 
 impl Inner {
+    /// The one-way latch ([`Link::stop_setpoints`]); `why` goes to the log.
+    fn stop_setpoints(&self, why: &str) {
+        // Taking the gate waits for a setpoint write in progress; afterwards the sender sees the
+        // latch before any further write.
+        let _gate = lock(&self.setpoint_gate);
+        let was = self.stopped.swap(true, Ordering::SeqCst);
+        lock(&self.slot).latest = None;
+        if !was {
+            log::warn!("link: setpoint stream stopped (latched {why})");
+        }
+    }
+
     fn mono_s(&self) -> f64 {
         self.start.elapsed().as_secs_f64()
     }
@@ -1165,6 +1190,22 @@ impl Inner {
     /// Handles one CRC-valid frame.
     fn on_frame(&self, raw: &MAVLinkMessageRaw, time_cb: &mut Option<TimeCallback>) {
         let now_s = self.mono_s();
+        // The takeover latch acts on the FC's heartbeat before anything else, the flight log
+        // included: a setpoint being written holds the gate, so in the log every setpoint sent
+        // comes before the heartbeat that latched, and none after it.
+        let latch = self.takeover_mode.load(Ordering::SeqCst);
+        if latch != 0
+            && raw.message_id() == 0
+            && raw.system_id() == u32::from(self.fc_sysid)
+            && raw.component_id() == self.fc_compid
+        {
+            if let Ok(MavMessage::HEARTBEAT(h)) = MavMessage::parse(raw.version(), 0, raw.payload()) {
+                let armed = h.base_mode.contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                if u64::from(h.custom_mode) + 1 != latch || !armed {
+                    self.stop_setpoints("in the reader: the FC left the commanded mode or disarmed");
+                }
+            }
+        }
         if let Some(sink) = lock(&self.sink).as_mut() {
             let bytes = match raw {
                 MAVLinkMessageRaw::V1(r) => r.raw_bytes(),

@@ -510,6 +510,74 @@ fn setpoint_stream_rate_and_takeover_latch() {
     assert!(g.setpoints.iter().all(|x| x.1 == 1));
 }
 
+/// Issue 16 (low): the takeover latch is set by the link's reader on the FC's heartbeat itself
+/// (not at the pilot loop's next tick): no setpoint leaves after it, and heartbeats of other
+/// systems or components in other modes do not latch.
+#[test]
+fn reader_latches_the_stream_on_the_takeover_heartbeat() {
+    let peer = Peer::start();
+    {
+        let mut g = peer.st();
+        g.mode = 20;
+        g.armed = true;
+    }
+    let link = Link::start(&peer.url(), opts(), None).unwrap();
+    link.wait_heartbeat(Duration::from_secs(3)).unwrap();
+    assert!(wait_until(Duration::from_secs(2), || link.telemetry().custom_mode == 20));
+    link.arm_takeover_latch(20);
+    let hb = |mode| {
+        MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+            custom_mode: mode,
+            base_mode: apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+            ..apm::HEARTBEAT_DATA::DEFAULT
+        })
+    };
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(600) {
+        link.post_setpoint(sp(1)).unwrap();
+        // A GCS and another vehicle in other modes: not the FC, no takeover.
+        peer.cmds.send(PeerCmd::Foreign(1, 190, hb(2))).unwrap();
+        peer.cmds.send(PeerCmd::Foreign(7, 1, hb(5))).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(!link.setpoints_stopped(), "foreign heartbeats must not latch");
+    assert!(peer.st().setpoints.len() > 10);
+    // Someone switches the FC to ALT_HOLD; the pilot keeps posting as a loop would.
+    peer.st().mode = 2;
+    assert!(
+        wait_until(Duration::from_secs(2), || {
+            let _ = link.post_setpoint(sp(1));
+            link.setpoints_stopped()
+        }),
+        "the reader latched the stream on the ALT_HOLD heartbeat"
+    );
+    let sent = link.stats().setpoints_sent;
+    std::thread::sleep(Duration::from_millis(400));
+    assert!(matches!(link.post_setpoint(sp(3)), Err(LinkError::SetpointsStopped)));
+    assert_eq!(link.stats().setpoints_sent, sent);
+    assert_eq!(peer.st().setpoints.len() as u64, sent);
+
+    // Disarmed (the same mode) latches too; a disarmed latch (the pilot's own LAND) does not.
+    let peer = Peer::start();
+    {
+        let mut g = peer.st();
+        g.mode = 20;
+        g.armed = true;
+    }
+    let link = Link::start(&peer.url(), opts(), None).unwrap();
+    assert!(wait_until(Duration::from_secs(3), || link.telemetry().armed));
+    link.arm_takeover_latch(20);
+    link.disarm_takeover_latch();
+    peer.st().mode = 9;
+    assert!(wait_until(Duration::from_secs(2), || link.telemetry().custom_mode == 9));
+    assert!(!link.setpoints_stopped(), "the pilot's own mode change");
+    peer.st().mode = 20;
+    assert!(wait_until(Duration::from_secs(2), || link.telemetry().custom_mode == 20));
+    link.arm_takeover_latch(20);
+    peer.st().armed = false;
+    assert!(wait_until(Duration::from_secs(2), || link.setpoints_stopped()), "disarmed by someone else");
+}
+
 #[test]
 fn every_posted_setpoint_is_sent_immediately() {
     // With a 1 Hz repeat rate, only the immediate-on-post path can deliver 20 distinct

@@ -52,6 +52,7 @@ impl Default for ParamTable {
         Self {
             params: vec![
                 def("ANGLE_MAX", 3000.0, 1000.0, 8000.0, MAV_PARAM_TYPE_INT16, "max lean angle, centidegrees"),
+                def("BATT_ARM_VOLT", 0.0, 0.0, 100.0, MAV_PARAM_TYPE_REAL32, "battery voltage below which arming is refused, V (0 = no check)"),
                 def("DISARM_DELAY", 10.0, 0.0, 127.0, MAV_PARAM_TYPE_INT8, "auto-disarm delay after landing, s (0 = never)"),
                 def("GUID_OPTIONS", 0.0, 0.0, 16383.0, MAV_PARAM_TYPE_INT32, "guided options bitmask; bit 3 (8): SET_ATTITUDE_TARGET thrust is thrust, not climb rate"),
                 def("GUID_TIMEOUT", 3.0, 0.1, 5.0, MAV_PARAM_TYPE_REAL32, "guided attitude target timeout, s"),

@@ -50,6 +50,9 @@ pub mod mode {
     }
 }
 
+/// Battery voltage at rest (SYS_STATUS; the arming check's reference), V.
+pub const RESTING_BATTERY_V: f64 = 12.6;
+
 /// COMPONENT_ARM_DISARM param2 that skips arming checks (ArduPilot).
 pub const MAGIC_FORCE_ARM: f32 = 2989.0;
 /// COMPONENT_ARM_DISARM param2 that disarms even in flight (ArduPilot).
@@ -642,6 +645,13 @@ impl FlightStack {
                 self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, "Arm: Leaning");
                 return false;
             }
+            // ArduCopter's battery arming check (BATT_ARM_VOLT, 0 = off) against the resting
+            // voltage SYS_STATUS reports.
+            let arm_volt = self.params.get("BATT_ARM_VOLT").unwrap_or(0.0);
+            if arm_volt > 0.0 && f64::from(arm_volt) > RESTING_BATTERY_V {
+                self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, "PreArm: Battery 1 below minimum arming voltage");
+                return false;
+            }
         }
         self.armed = true;
         self.auto_disarm_begin_s = self.now_s;
@@ -1037,7 +1047,7 @@ impl FlightStack {
                     onboard_control_sensors_enabled: enabled,
                     onboard_control_sensors_health: sensors,
                     load: 150,
-                    voltage_battery: (12600.0 - 600.0 * throttle) as u16,
+                    voltage_battery: (RESTING_BATTERY_V * 1000.0 - 600.0 * throttle) as u16,
                     current_battery: (throttle * 2500.0) as i16,
                     drop_rate_comm: (drop * 10000.0) as u16,
                     errors_comm: 0,
