@@ -475,6 +475,50 @@ fn refused_arming_is_retried_with_the_reason_logged_until_ready_timeout() {
     assert!(!out.contains("NOMINAL (engaged)"), "{out}");
 }
 
+/// Issue 16 (design gap): without GPS ArduCopter sends no LOCAL_POSITION_NED, and the pilot
+/// could neither take off (auto_arm waited for it) nor climb (every setpoint `alt_unknown`).
+/// With `safety.height_source = "auto"` it falls back to GLOBAL_POSITION_INT.relative_alt
+/// (barometric): a flight stack without GPS, a model asking for a climb, an 8 m ceiling: it
+/// takes off, engages, and the ceiling holds on the barometric height.
+#[test]
+fn without_gps_the_height_comes_from_relative_alt_and_the_ceiling_holds() {
+    let _serial = serial();
+    let dir = tmpdir("no_gps_height");
+    let sim = start_sim(&dir, &["--lockstep", "--start", "eval:2", "--max-time-s", "30", "--param", "SIM_GPS_DISABLE=1"]);
+    let climb = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.0, 0.0, 0.6]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &climb, true);
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("alt_ceiling_m = 30.0", "alt_ceiling_m = 8.0")
+        .replace("[safety]\n", "[safety]\nheight_source = \"auto\"\n");
+    assert!(text.contains("height_source = \"auto\"") && text.contains("alt_ceiling_m = 8.0"));
+    std::fs::write(&cfg, text).unwrap();
+    let pilot = start_pilot(&cfg);
+    let o = collect(&dir, sim, pilot, Duration::from_secs(120));
+    no_panic(&o);
+    assert!(o.pilot_out.contains("height     auto"), "{}", o.pilot_out);
+    assert!(
+        !o.tlog.iter().any(|(fc, m)| *fc && matches!(m, MavMessage::LOCAL_POSITION_NED(_))),
+        "the flight stack had no GPS"
+    );
+    let heights: Vec<f64> = o
+        .tlog
+        .iter()
+        .filter_map(|(fc, m)| match (fc, m) {
+            (true, MavMessage::GLOBAL_POSITION_INT(g)) => Some(f64::from(g.relative_alt) * 1e-3),
+            _ => None,
+        })
+        .collect();
+    assert!(heights.len() > 100, "{} GLOBAL_POSITION_INT", heights.len());
+    assert!(states(&o).iter().any(|s| s.starts_with("NOMINAL")), "engaged: {:?}", states(&o));
+    let max_h = heights.iter().cloned().fold(f64::MIN, f64::max);
+    assert!(max_h > 7.5 && max_h < 9.0, "max barometric height {max_h:.1} m under an 8 m ceiling");
+    // The gate saw a fresh height on every engaged tick (no alt_unknown).
+    let engaged: Vec<_> = o.ticks.iter().filter(|t| t["failsafe_state"] == "NOMINAL").collect();
+    assert!(!engaged.is_empty());
+    assert!(engaged.iter().all(|t| !t["gate_flags"].contains("alt_unknown")), "alt_unknown while engaged");
+}
+
 #[test]
 fn mode_change_by_someone_else_stops_commanding_for_good() {
     let _serial = serial();

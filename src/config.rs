@@ -725,6 +725,29 @@ impl MappingConfig {
 // ---------------------------------------------------------------------------------------------
 // [safety]
 
+/// Source of the height above the take-off point (see [`SafetyConfig::height_source`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeightSource {
+    /// LOCAL_POSITION_NED `-z` (and `-vz`).
+    LocalPosition,
+    /// GLOBAL_POSITION_INT `relative_alt` (and `-vz`).
+    RelativeAlt,
+    /// LOCAL_POSITION_NED while fresh, else GLOBAL_POSITION_INT `relative_alt`.
+    Auto,
+}
+
+impl HeightSource {
+    /// Config spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            HeightSource::LocalPosition => "local_position",
+            HeightSource::RelativeAlt => "relative_alt",
+            HeightSource::Auto => "auto",
+        }
+    }
+}
+
 /// `[safety]`: hard limits the safety gate enforces on every setpoint, whatever the model says.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -752,6 +775,12 @@ pub struct SafetyConfig {
     pub floor_climb_throttle: f64,
     /// Height older than this is stale: no climb beyond hold. s, default 0.5, range [0.05, 5].
     pub alt_stale_s: f64,
+    /// Where the height above the take-off point comes from: `local_position` (default,
+    /// LOCAL_POSITION_NED: needs the FC's position estimate, i.e. GPS or another position
+    /// source), `relative_alt` (GLOBAL_POSITION_INT.relative_alt: ArduPilot's barometer-led EKF
+    /// height, also without GPS, e.g. in GUIDED_NOGPS indoors), or `auto` (LOCAL_POSITION_NED
+    /// while it is fresh, else relative_alt).
+    pub height_source: HeightSource,
     /// Raw-thrust mode, above the ceiling: the thrust cap falls below hover by this much per
     /// metre over the ceiling, so a wrong hover estimate cannot carry the vehicle on up (the
     /// overshoot is at most the hover error over this gain). 1/m, default 0.05, range [0, 1].
@@ -775,6 +804,7 @@ impl Default for SafetyConfig {
             alt_ceiling_m: 30.0,
             floor_climb_throttle: 0.3,
             alt_stale_s: 0.5,
+            height_source: HeightSource::LocalPosition,
             ceiling_thrust_per_m: 0.05,
             ceiling_thrust_per_mps: 0.1,
         }

@@ -62,7 +62,9 @@ use crate::camera::mjpeg::{MjpegSource, MjpegTiming};
 use crate::camera::replay::ReplaySource;
 use crate::camera::{mono_now_s, spawn_capture, CameraError, CameraStats, Frame, FrameSource};
 use crate::clock::{Clock, MonotonicClock, SimClock};
-use crate::config::{CameraConfig, CameraSource, ConfigError, ModelConfig, PilotConfig, Profile};
+use crate::config::{
+    CameraConfig, CameraSource, ConfigError, HeightSource, ModelConfig, PilotConfig, Profile,
+};
 use crate::control::{
     resolve_hover_thrust, resolve_vertical, throttle_to_thrust, to_setpoint, Action, AltitudeInfo, AttitudeCommand,
     GateReport, Mapper, MappingError, SafetyGate, SafetyLimits, Setpoint, VerticalMode,
@@ -949,6 +951,8 @@ pub struct FlightSummary {
     pub guid_options: Option<u32>,
     /// Hover thrust the mapping and the gate used (raw-thrust mode: the FC's MOT_THST_HOVER).
     pub hover_thrust: f64,
+    /// Where the height above take-off came from (`safety.height_source`).
+    pub height_source: HeightSource,
     /// Model file flown and its sha256.
     pub model: PathBuf,
     /// sha256 of the model.
@@ -995,6 +999,7 @@ impl fmt::Display for FlightSummary {
                 VerticalMode::ClimbRate => String::new(),
             }
         )?;
+        writeln!(f, "  height     {}", self.height_source.as_str())?;
         match self.engaged_at_s {
             Some(t) => writeln!(
                 f,
@@ -1178,18 +1183,35 @@ impl Timebase {
         sim.max(wall - LOCKSTEP_WALL_SLACK_S)
     }
 
-    fn altitude(&self, tel: &Telemetry, link_mono_s: f64) -> AltitudeInfo {
-        match tel.local_position {
-            Some(lp) => {
-                let age = if self.lockstep {
-                    (self.now_s() - f64::from(lp.time_boot_ms) * 1e-3).max(0.0)
-                } else {
-                    (link_mono_s - lp.rx_mono_s).max(0.0)
-                };
-                AltitudeInfo::new(-f64::from(lp.z_m), age).with_climb(-f64::from(lp.vz_mps))
-            }
-            None => AltitudeInfo::unknown(),
+    /// Age of a sample stamped `time_boot_ms` that arrived at `rx_mono_s`.
+    fn sample_age_s(&self, time_boot_ms: u32, rx_mono_s: f64, link_mono_s: f64) -> f64 {
+        if self.lockstep {
+            (self.now_s() - f64::from(time_boot_ms) * 1e-3).max(0.0)
+        } else {
+            (link_mono_s - rx_mono_s).max(0.0)
         }
+    }
+
+    /// The height above take-off from `source` (see [`HeightSource`]); `stale_s` decides when
+    /// `auto` falls back from LOCAL_POSITION_NED to GLOBAL_POSITION_INT.relative_alt.
+    fn altitude(&self, tel: &Telemetry, link_mono_s: f64, source: HeightSource, stale_s: f64) -> AltitudeInfo {
+        let local = tel.local_position.map(|lp| {
+            AltitudeInfo::new(-f64::from(lp.z_m), self.sample_age_s(lp.time_boot_ms, lp.rx_mono_s, link_mono_s))
+                .with_climb(-f64::from(lp.vz_mps))
+        });
+        let global = tel.global_position.map(|g| {
+            AltitudeInfo::new(f64::from(g.relative_alt_m), self.sample_age_s(g.time_boot_ms, g.rx_mono_s, link_mono_s))
+                .with_climb(-f64::from(g.vz_mps))
+        });
+        let pick = match source {
+            HeightSource::LocalPosition => local,
+            HeightSource::RelativeAlt => global,
+            HeightSource::Auto => match local {
+                Some(l) if l.is_fresh(stale_s) => Some(l),
+                _ => global.or(local),
+            },
+        };
+        pick.unwrap_or_else(AltitudeInfo::unknown)
     }
 
     /// Age of the newest image: from its capture stamp in lockstep, from its first arrival here
@@ -1290,6 +1312,7 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
         connect_timeout_s: cfg.link.connect_timeout_s,
         command_timeout_s: cfg.link.command_ack_timeout_s,
         command_retries: cfg.link.command_retries,
+        global_position: cfg.safety.height_source != HeightSource::LocalPosition,
         on_time_boot_ms: time_cb,
         ..LinkOptions::default()
     };
@@ -1341,10 +1364,11 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
         (cfg.safety.thrust_min, cfg.safety.thrust_max),
     )?;
     log::info!(
-        "thrust field = {} (GUID_OPTIONS {:?}, mapping.vertical {:?}, hover thrust {hover_thrust:.3})",
+        "thrust field = {} (GUID_OPTIONS {:?}, mapping.vertical {:?}, hover thrust {hover_thrust:.3}); height from {}",
         vertical.as_str(),
         guid_options,
-        cfg.mapping.vertical
+        cfg.mapping.vertical,
+        cfg.safety.height_source.as_str(),
     );
     let flown_cfg;
     let cfg = if hover_thrust == cfg.mapping.hover_thrust {
@@ -1375,17 +1399,29 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
         // tens of seconds; wait for it up to ready_timeout_s, saying so every 5 s.
         let ready0 = Instant::now();
         let mut said = 0u64;
-        while link.telemetry().local_position.is_none() {
+        let source = cfg.safety.height_source;
+        let wanted = match source {
+            HeightSource::LocalPosition => "LOCAL_POSITION_NED",
+            HeightSource::RelativeAlt => "GLOBAL_POSITION_INT",
+            HeightSource::Auto => "LOCAL_POSITION_NED or GLOBAL_POSITION_INT",
+        };
+        let has_height = |t: &Telemetry| match source {
+            HeightSource::LocalPosition => t.local_position.is_some(),
+            HeightSource::RelativeAlt => t.global_position.is_some(),
+            HeightSource::Auto => t.local_position.is_some() || t.global_position.is_some(),
+        };
+        while !has_height(&link.telemetry()) {
             let waited = ready0.elapsed().as_secs_f64();
             if waited > cfg.link.ready_timeout_s {
                 return Err(PilotError::Startup(format!(
-                    "auto_arm take-off needs LOCAL_POSITION_NED (height above take-off), none within link.ready_timeout_s = {} s",
+                    "auto_arm take-off needs the height above take-off (safety.height_source = {}: {wanted}), none within link.ready_timeout_s = {} s",
+                    source.as_str(),
                     cfg.link.ready_timeout_s
                 )));
             }
             if waited as u64 / 5 > said {
                 said = waited as u64 / 5;
-                log::info!("auto_arm: waiting for the FC's LOCAL_POSITION_NED ({waited:.0} s of {} s)", cfg.link.ready_timeout_s);
+                log::info!("auto_arm: waiting for the FC's {wanted} ({waited:.0} s of {} s)", cfg.link.ready_timeout_s);
             }
             if stopped(&opts) {
                 return Err(PilotError::Interrupted("waiting for the FC to be ready"));
@@ -1557,7 +1593,7 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
                 fc_mode: tel.fc_heartbeat_mono_s.map(|_| tel.custom_mode),
                 armed: tel.armed,
                 yaw_rad: tel.attitude.map(|a| f64::from(a.yaw_rad)),
-                altitude: timebase.altitude(&tel, link_mono),
+                altitude: timebase.altitude(&tel, link_mono, cfg.safety.height_source, cfg.safety.alt_stale_s),
                 mission_done: opts.mission_done.load(Ordering::Relaxed),
                 stamp_ms: last_stamp_ms,
             };
@@ -1810,6 +1846,7 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
         vertical,
         guid_options,
         hover_thrust: cfg.mapping.hover_thrust,
+        height_source: cfg.safety.height_source,
         model: policy.path().to_path_buf(),
         model_sha256: policy.sha256().to_string(),
         tlog_path,

@@ -55,6 +55,8 @@ pub mod msg_id {
     pub const ATTITUDE: u32 = 30;
     /// LOCAL_POSITION_NED.
     pub const LOCAL_POSITION_NED: u32 = 32;
+    /// GLOBAL_POSITION_INT.
+    pub const GLOBAL_POSITION_INT: u32 = 33;
     /// SET_ATTITUDE_TARGET.
     pub const SET_ATTITUDE_TARGET: u32 = 82;
 }
@@ -187,6 +189,9 @@ pub struct LinkOptions {
     /// How long a mode or arm change may take to show in the FC heartbeat after its ACK,
     /// (0, 60] s (default 3).
     pub confirm_timeout_s: f64,
+    /// Also request GLOBAL_POSITION_INT at `telemetry_rate_hz` (a height source without GPS:
+    /// its `relative_alt`). Default false.
+    pub global_position: bool,
     /// Optional lockstep clock feed (see [`TimeCallback`]).
     pub on_time_boot_ms: Option<TimeCallback>,
 }
@@ -208,6 +213,7 @@ impl Default for LinkOptions {
             command_timeout_s: 1.0,
             command_retries: 3,
             confirm_timeout_s: 3.0,
+            global_position: false,
             on_time_boot_ms: None,
         }
     }
@@ -539,6 +545,7 @@ struct Inner {
     command_timeout: Duration,
     command_retries: u32,
     confirm_timeout: Duration,
+    global_position: bool,
     start: Instant,
     conn: Mutex<Option<Arc<Conn>>>,
     rx: Mutex<RxState>,
@@ -657,6 +664,7 @@ impl Link {
             command_timeout: Duration::from_secs_f64(opts.command_timeout_s),
             command_retries: opts.command_retries,
             confirm_timeout: Duration::from_secs_f64(opts.confirm_timeout_s),
+            global_position: opts.global_position,
             start: Instant::now(),
             conn: Mutex::new(Some(Arc::new(conn))),
             rx: Mutex::new(RxState {
@@ -847,6 +855,9 @@ impl Link {
     /// `sys_status_rate_hz`.
     pub fn request_telemetry(&self) -> Result<(), LinkError> {
         self.request_message_interval(msg_id::ATTITUDE, self.inner.telemetry_rate_hz)?;
+        if self.inner.global_position {
+            self.request_message_interval(msg_id::GLOBAL_POSITION_INT, self.inner.telemetry_rate_hz)?;
+        }
         self.request_message_interval(msg_id::LOCAL_POSITION_NED, self.inner.telemetry_rate_hz)?;
         self.request_message_interval(msg_id::SYS_STATUS, self.inner.sys_status_rate_hz)
     }
@@ -1263,6 +1274,15 @@ impl Inner {
                         rollspeed_rads: a.rollspeed,
                         pitchspeed_rads: a.pitchspeed,
                         yawspeed_rads: a.yawspeed,
+                        rx_mono_s: now_s,
+                    });
+                }
+                MavMessage::GLOBAL_POSITION_INT(g) => {
+                    boot_ms = Some(g.time_boot_ms);
+                    tel.global_position = Some(GlobalPositionSample {
+                        time_boot_ms: g.time_boot_ms,
+                        relative_alt_m: g.relative_alt as f32 * 1e-3,
+                        vz_mps: f32::from(g.vz) * 1e-2,
                         rx_mono_s: now_s,
                     });
                 }

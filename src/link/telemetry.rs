@@ -63,6 +63,20 @@ pub struct LocalPositionSample {
     pub rx_mono_s: f64,
 }
 
+/// Latest GLOBAL_POSITION_INT's height fields: ArduPilot fills `relative_alt` from its EKF's
+/// height (barometer-led) also without GPS, when it sends no LOCAL_POSITION_NED.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct GlobalPositionSample {
+    /// Flight-controller time of the sample.
+    pub time_boot_ms: u32,
+    /// Height above home (the take-off point), m, up positive.
+    pub relative_alt_m: f32,
+    /// Down velocity, m/s.
+    pub vz_mps: f32,
+    /// Link-monotonic time of arrival.
+    pub rx_mono_s: f64,
+}
+
 /// Battery fields of the latest SYS_STATUS.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct BatterySample {
@@ -192,6 +206,9 @@ pub struct Telemetry {
     pub attitude: Option<AttitudeSample>,
     /// Latest LOCAL_POSITION_NED.
     pub local_position: Option<LocalPositionSample>,
+    /// Latest GLOBAL_POSITION_INT height (requested with a height source other than
+    /// LOCAL_POSITION_NED).
+    pub global_position: Option<GlobalPositionSample>,
     /// Latest SYS_STATUS battery fields.
     pub battery: Option<BatterySample>,
     /// Latest STATUSTEXT from the FC.

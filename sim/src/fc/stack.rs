@@ -1021,6 +1021,11 @@ impl FlightStack {
     /// Build a telemetry message by id (HEARTBEAT, SYS_STATUS, SYSTEM_TIME, ATTITUDE,
     /// LOCAL_POSITION_NED, GLOBAL_POSITION_INT, VFR_HUD) from the current state.
     pub fn telemetry_message(&mut self, id: u32) -> Option<MavMessage> {
+        // SIM_GPS_DISABLE: no position estimate, so no LOCAL_POSITION_NED (as ArduCopter without
+        // GPS); GLOBAL_POSITION_INT still carries the barometric relative_alt.
+        if id == 32 && self.params.get("SIM_GPS_DISABLE").unwrap_or(0.0) >= 1.0 {
+            return None;
+        }
         let s = self.quad.state;
         let t_ms = Self::time_boot_ms(self.now_s);
         Some(match id {

@@ -31,7 +31,14 @@ COMPONENTS = ("roll", "pitch", "yaw_rate", "throttle")
 
 def _phases(p: Prepared, data_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per validation sample: phase, truck visible, truck image x (NaN if not visible)."""
-    phase, vis, tx = [], [], []
+    phase, vis, tx, _ = _columns(p, data_dir)
+    return phase, vis, tx
+
+
+def _columns(p: Prepared, data_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per validation sample: phase, truck visible, truck image x (NaN if not visible), gaze
+    pattern (``target``, ``motion_leading``, ``obstacle``, ``blink``, ...)."""
+    phase, vis, tx, pat = [], [], [], []
     for name in p.val_episodes:
         ep = next(e for e in p.ds.episodes if e.name == name)
         keep = {f.name for f in ep.frames}
@@ -43,7 +50,44 @@ def _phases(p: Prepared, data_dir: Path) -> tuple[np.ndarray, np.ndarray, np.nda
                 v = r.get("target_visible", "0") == "1"
                 vis.append(v)
                 tx.append(float(r.get("truck_img_x", "nan")) if v else np.nan)
-    return np.array(phase), np.array(vis), np.array(tx, dtype=np.float64)
+                pat.append(r.get("gaze_pattern", ""))
+    return np.array(phase), np.array(vis), np.array(tx, dtype=np.float64), np.array(pat)
+
+
+def predict_gaze(model_path: str, frames: np.ndarray) -> np.ndarray | None:
+    """The model's ``gaze`` output per frame ([n, 2], x and y in [0, 1]), None without one."""
+    import onnxruntime as ort
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    sess = ort.InferenceSession(model_path, so, providers=["CPUExecutionProvider"])
+    if "gaze" not in [o.name for o in sess.get_outputs()]:
+        return None
+    out = np.zeros((len(frames), 2), dtype=np.float32)
+    for i in range(len(frames)):
+        out[i] = sess.run(["gaze"], {"image": frames[i:i + 1]})[0][0]
+    return out
+
+
+def gaze_table(models: list[str], frames: np.ndarray, gaze: np.ndarray, valid: np.ndarray, pattern: np.ndarray,
+               mean_fixation: np.ndarray, width_px: int = 224) -> list[str]:
+    """Markdown rows: mean gaze error (pixels at ``width_px``) of each gaze model, of the image
+    centre and of the mean training fixation, per gaze pattern. A head that beats neither
+    baseline predicts nothing about where the pilot looks."""
+    rows = ["| model | gaze pattern | frames | model error (px @224) | centre (0.5, 0.5) | mean fixation | "
+            "model better than both |", "|---|---|---|---|---|---|---|"]
+    for path in models:
+        pred = predict_gaze(path, frames)
+        if pred is None:
+            continue
+        for pt in ["all"] + sorted(set(pattern[valid]) - {""}):
+            k = valid & ((pattern == pt) if pt != "all" else True)
+            if k.sum() < 2:
+                continue
+            err = lambda g: float(np.linalg.norm((g - gaze[k]) * width_px, axis=1).mean())  # noqa: E731
+            em, ec, ef = err(pred[k]), err(np.array([0.5, 0.5])), err(mean_fixation)
+            rows.append(f"| `{Path(path).name}` | {pt} | {k.sum()} | {em:.1f} | {ec:.1f} | {ef:.1f} | "
+                        f"{'yes' if em < min(ec, ef) else 'no'} |")
+    return rows
 
 
 def _r2(x: np.ndarray, y: np.ndarray) -> float:
@@ -82,7 +126,7 @@ def diagnose(data_dir: str | Path, models: list[str], cfg: Config, out_md: str |
     s = p.val
     frames = p.frames[s.frame]
     act = s.action
-    phase, vis, tx = _phases(p, data_dir)
+    phase, vis, tx, pattern = _columns(p, data_dir)
     if len(phase) != len(s):
         raise RuntimeError(f"phase column has {len(phase)} rows for {len(s)} validation samples")
     lines = ["# Offline diagnosis on the validation episodes", "",
@@ -127,6 +171,15 @@ def diagnose(data_dir: str | Path, models: list[str], cfg: Config, out_md: str |
             lines.append(f"| `{Path(path).name}` | {ph} | {k.sum()} | "
                          f"{' / '.join(f'{v:.4f}' for v in mse)} | {' / '.join(f'{v:.4f}' for v in var)} | "
                          f"{c:.2f} | {act[k, 1].mean():.3f} / {pred[k, 1].mean():.3f} |")
+    tr_valid = p.train.gaze_valid
+    mean_fix = (np.nanmean(p.train.gaze[tr_valid], axis=0) if tr_valid.any() else np.array([0.5, 0.5]))
+    g_rows = gaze_table(models, frames, s.gaze, s.gaze_valid, pattern, mean_fix)
+    if len(g_rows) > 2:
+        lines += ["", "## Gaze head against constant baselines", "",
+                  f"Mean distance (pixels in the 224 px frame) between predicted and recorded gaze on the "
+                  f"validation frames with a valid gaze sample, per gaze pattern of the demonstrator, next to "
+                  f"the image centre and the mean fixation of the training split "
+                  f"({mean_fix[0]:.3f}, {mean_fix[1]:.3f}).", ""] + g_rows
     text = "\n".join(lines) + "\n"
     out_md = Path(out_md)
     out_md.parent.mkdir(parents=True, exist_ok=True)
