@@ -320,7 +320,7 @@ pub fn prepare_frames(frames: &FrameSet) -> Result<Vec<Vec<u8>>, BenchError> {
     }
 }
 
-/// Fixed reference mapping used by [`run_bench`]: the ARCHITECTURE.md defaults (roll, pitch ×
+/// Fixed reference mapping used by [`run_bench`]: the docs/architecture.md defaults (roll, pitch ×
 /// 20°, yaw rate × 90°/s integrated into the yaw target over `dt_s`, ArduPilot climb-rate thrust
 /// 0.5 + 0.5·throttle), non-finite values replaced by neutral ones and everything clamped.
 pub fn reference_mapping(

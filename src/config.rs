@@ -678,7 +678,7 @@ pub enum VerticalSetting {
     Thrust,
 }
 
-/// `[mapping]`: normalized action -> physical command (ARCHITECTURE.md "Actions to setpoints").
+/// `[mapping]`: normalized action -> physical command (docs/architecture.md "Actions to setpoints").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MappingConfig {

@@ -211,7 +211,7 @@ fn main() -> ExitCode {
 
 fn cmd_fly(config: &Path, model: Option<PathBuf>, sha256: Option<String>) -> Result<()> {
     let cfg = PilotConfig::load(config)?;
-    // Against a lockstep simulator the flight stack's time is the pilot's clock (ARCHITECTURE.md
+    // Against a lockstep simulator the flight stack's time is the pilot's clock (docs/architecture.md
     // "Time and lockstep"); a deployment config has no [sitl] section and flies on the
     // monotonic clock.
     let clock = match &cfg.sitl {

@@ -3,7 +3,7 @@
 //!
 //! Time runs in one of two modes:
 //! - **real time** (optionally sped up): physics steps are paced against the wall clock;
-//! - **lockstep** (ARCHITECTURE.md "Time and lockstep"): once the vehicle is armed in a guided
+//! - **lockstep** (docs/architecture.md "Time and lockstep"): once the vehicle is armed in a guided
 //!   mode and a camera client is connected, the world does not advance past
 //!   `t_k + compute_latency_s` until the SET_ATTITUDE_TARGET answering frame `k` (its
 //!   `time_boot_ms` is frame k's capture time) has arrived; that setpoint takes effect at

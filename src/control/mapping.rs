@@ -1,6 +1,6 @@
 //! Normalized action -> physical attitude command -> SET_ATTITUDE_TARGET fields.
 //!
-//! ARCHITECTURE.md "Actions to setpoints": roll, pitch x `max_tilt_deg`; yaw rate x
+//! docs/architecture.md "Actions to setpoints": roll, pitch x `max_tilt_deg`; yaw rate x
 //! `max_yaw_rate_dps`; throttle -> thrust field. ArduPilot GUIDED_NOGPS reads the thrust field as
 //! a climb-rate command by default (0.5 holds altitude, 1 climbs at WPNAV_SPEED_UP, 0 descends at
 //! WPNAV_SPEED_DN), so thrust = 0.5 + 0.5 * throttle; with GUID_OPTIONS bit 3 it is raw thrust.

@@ -5,7 +5,7 @@
 //! replacement), [`mapping::YawIntegrator::step`] (yaw target from the yaw rate), then
 //! [`mapping::to_setpoint`] (quaternion + type mask for the flight stack). No IO, no allocation.
 //!
-//! Sign conventions (ARCHITECTURE.md): action +roll = right, +pitch = forward (nose down),
+//! Sign conventions (docs/architecture.md): action +roll = right, +pitch = forward (nose down),
 //! +yaw_rate = clockwise seen from above, +throttle = up. Physical commands use MAVLink's
 //! FRD/NED conventions: +roll_rad = right wing down, **nose down = negative pitch_rad**,
 //! +yaw_rate_rads = clockwise seen from above.

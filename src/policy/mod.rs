@@ -1,5 +1,5 @@
 //! The GRIL policy: loads an ONNX model with tract-onnx, checks it against the model contract
-//! (ARCHITECTURE.md, "Model (ONNX)"), optimizes it once and runs it per frame.
+//! (docs/architecture.md, "Model (ONNX)"), optimizes it once and runs it per frame.
 //!
 //! Contract, checked at load and refused with a [`PolicyError`] that says why:
 //! - input `image`: uint8, NHWC `[1, H, W, 3]`, H and W fixed in the file;

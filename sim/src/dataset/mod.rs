@@ -1,4 +1,4 @@
-//! The demonstration dataset writer, in the GRIL reference layout (ARCHITECTURE.md,
+//! The demonstration dataset writer, in the GRIL reference layout (docs/architecture.md,
 //! "Demonstrations"):
 //!
 //! ```text

@@ -2,7 +2,7 @@
 //! same stick interface as the learned policy, and a model of where that pilot looks.
 //!
 //! - [`sticks`]: normalized stick commands, the human hand (delay, tremor, smoothing, dead-zone)
-//!   and the stick -> `SET_ATTITUDE_TARGET` mapping of ARCHITECTURE.md.
+//!   and the stick -> `SET_ATTITUDE_TARGET` mapping of docs/architecture.md.
 //! - [`brain`]: the pilot's decisions from a [`brain::Perception`].
 //! - [`gaze`]: the gaze model with the paper's four patterns.
 //! - [`pilot`]: one camera tick of the whole expert (perceive, decide, hand, mapping, gaze).

@@ -1,6 +1,6 @@
 //! Stick commands: the normalized action the expert (and the learned policy) outputs, the human
 //! hand that shapes it (reaction delay, tremor, smoothing, joystick dead-zone), and the mapping to a
-//! MAVLink `SET_ATTITUDE_TARGET` exactly as ARCHITECTURE.md "Actions to setpoints" specifies.
+//! MAVLink `SET_ATTITUDE_TARGET` exactly as docs/architecture.md "Actions to setpoints" specifies.
 
 use mavlink::dialects::ardupilotmega::{
     AttitudeTargetTypemask, MavMessage, SET_ATTITUDE_TARGET_DATA,

@@ -1,6 +1,6 @@
 """Demonstration reader, validation and decoded-frame cache.
 
-Layout (the GRIL reference layout, ARCHITECTURE.md "Demonstrations"):
+Layout (the GRIL reference layout, docs/architecture.md "Demonstrations"):
 ``<root>/<task>_l<start>/fly<n>/rgb/rgb_<i>.png`` + ``log.csv`` + ``meta.json``, and a dataset
 ``manifest.json`` at the root. ``log.csv`` starts with the columns
 ``rgb_addr,gaze_x,gaze_y,act_roll,act_pitch,act_yaw,act_throttle``; extra columns are ignored.

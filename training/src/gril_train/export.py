@@ -1,4 +1,4 @@
-"""ONNX export with the pilot's model contract (ARCHITECTURE.md "Model (ONNX)").
+"""ONNX export with the pilot's model contract (docs/architecture.md "Model (ONNX)").
 
 Input ``image``: uint8 NHWC [1, H, W, 3] RGB; the graph casts, scales to [0, 1], transposes to
 NCHW and normalizes. Outputs ``action`` float32 [1, 4] (roll, pitch, yaw_rate, throttle) and, for
