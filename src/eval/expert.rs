@@ -78,20 +78,23 @@ pub struct StripFrame {
     pub expert_gaze: Option<[f64; 2]>,
 }
 
-/// Frames of the expert's stationary-task flight from `start`: `n` frames evenly spaced over
+/// Frames of the expert's stationary-task flight from `start_ref`: `n` frames evenly spaced over
 /// the flight after take-off.
-pub fn strip_frames(world: &Arc<World>, start: usize, world_seed: u64, n: usize) -> Result<Vec<StripFrame>, EvalError> {
+pub fn strip_frames(world: &Arc<World>, start_ref: StartRef, world_seed: u64, n: usize) -> Result<Vec<StripFrame>, EvalError> {
+    let start = match start_ref {
+        StartRef::Eval(i) | StartRef::Train(i) => i,
+    };
     // First flight: how long it lasts (the expert is deterministic for a seed).
     let seed = expert_seed(world_seed, Task::Stationary, start, 0);
-    let heading_rad = StartRef::Eval(start).resolve(world)?.heading_rad;
+    let heading_rad = start_ref.resolve(world)?.heading_rad;
     let mut frames = 0usize;
-    fly_expert_episode(world, Task::Stationary, StartRef::Eval(start), heading_rad, seed, None, 60.0, |_, _| frames += 1)?;
+    fly_expert_episode(world, Task::Stationary, start_ref, heading_rad, seed, None, 60.0, |_, _| frames += 1)?;
     let first = frames / 8; // skip most of the take-off
     let pick: Vec<usize> = (0..n)
         .map(|i| first + (frames.saturating_sub(1 + first)) * i / n.saturating_sub(1).max(1))
         .collect();
     let mut out = Vec::new();
-    fly_expert_episode(world, Task::Stationary, StartRef::Eval(start), heading_rad, seed, None, 60.0, |rec, renderer| {
+    fly_expert_episode(world, Task::Stationary, start_ref, heading_rad, seed, None, 60.0, |rec, renderer| {
         if pick.contains(&rec.index) && out.len() < n {
             let s = rec.state;
             let img = renderer.render_image(&s.pos_ned, &s.att, Task::Stationary, rec.t_s);

@@ -735,7 +735,7 @@ pub fn run_eval(
     }
     let mut strips = Vec::new();
     if o.gaze_strips && o.models.iter().any(|m| m.has_gaze) {
-        let frames = expert::strip_frames(&world, o.plot_start, o.world_seed, 6)?;
+        let frames = expert::strip_frames(&world, o.start_ref(o.plot_start), o.world_seed, 6)?;
         for p in expert::write_gaze_strips(&o.out_dir, &o.models, &frames)? {
             strips.push(p.strip_prefix(&o.out_dir).unwrap_or(&p).to_string_lossy().into_owned());
         }

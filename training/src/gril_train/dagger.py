@@ -190,11 +190,11 @@ def main(argv: list[str] | None = None) -> int:
         beta = args.beta0 ** r
         t_collect = 0.0
         expert_frames = 0
-        if args.mixed_rollouts > 0:
-            mixed = rd / "mixed"
-            if not (mixed / "manifest.json").is_file():
-                t_collect = fly(args, prev_model, sha, rd / "mixed_report", mixed, args.mixed_rollouts, 100 + r,
-                                beta, args.takeover_clearance_m, f"round {r}: mixed, beta {beta}", log)
+        mixed = rd / "mixed"
+        if args.mixed_rollouts > 0 and not (mixed / "manifest.json").is_file():
+            t_collect = fly(args, prev_model, sha, rd / "mixed_report", mixed, args.mixed_rollouts, 100 + r,
+                            beta, args.takeover_clearance_m, f"round {r}: mixed, beta {beta}", log)
+        if (mixed / "manifest.json").is_file():  # also one collected before a resume without mixing
             f2, expert_frames = manifest_frames(mixed)
             frames += f2
             onpolicy.append(mixed)
