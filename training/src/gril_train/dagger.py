@@ -112,11 +112,17 @@ def plot(csv_path: Path, png_path: Path, method: str) -> None:
 
 
 def write_row(csv_path: Path, row: dict) -> None:
-    rows = []
+    """Writes (or updates) the row of ``row["round"]``; keys ``row`` lacks keep their earlier value
+    (a resumed loop does not re-run finished stages, so it has no new time for them)."""
+    rows, old = [], {}
     if csv_path.is_file():
         with open(csv_path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if r["round"] != str(row["round"])]
-    rows.append({k: row.get(k, "") for k in CSV_COLUMNS})
+            for r in csv.DictReader(f):
+                if r["round"] == str(row["round"]):
+                    old = r
+                else:
+                    rows.append(r)
+    rows.append({k: row[k] if k in row else old.get(k, "") for k in CSV_COLUMNS})
     rows.sort(key=lambda r: int(r["round"]))
     with open(csv_path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
@@ -177,8 +183,9 @@ def main(argv: list[str] | None = None) -> int:
         rates = outcome_rates(rd / "measure" / "results.csv")
         frames, _ = manifest_frames(measure_data)
         row.update(train_rollouts=rates["rollouts"], train_reached_pct=f"{rates['reached']:.1f}",
-                   train_collision_pct=f"{rates['collision']:.1f}", train_timeout_pct=f"{rates['timeout']:.1f}",
-                   measure_s=f"{t_measure:.0f}")
+                   train_collision_pct=f"{rates['collision']:.1f}", train_timeout_pct=f"{rates['timeout']:.1f}")
+        if t_measure:
+            row["measure_s"] = f"{t_measure:.0f}"
         tqdm.write(f"round {r - 1} model: {rates['reached']:.1f} % reached, {rates['collision']:.1f} % collisions "
                    f"on {rates['rollouts']} training-start rollouts")
         if r > args.rounds:
@@ -220,10 +227,14 @@ def main(argv: list[str] | None = None) -> int:
         rec = json.loads(model_json.read_text())
         prev_model = rd / f"{m}_int8.onnx"
         prev_init = str(rec["checkpoint"])
+        mixed_done = (mixed / "manifest.json").is_file()
         row.update(onpolicy_frames=frames, onpolicy_frames_total=sum(manifest_frames(p)[0] for p in onpolicy),
-                   expert_frames=expert_frames, collect_s=f"{t_collect:.0f}", train_s=f"{t_train:.0f}",
-                   beta=beta, takeover_clearance_m=args.takeover_clearance_m, weight=args.weight,
-                   sample_budget=budget)
+                   expert_frames=expert_frames, weight=args.weight, sample_budget=budget,
+                   beta=beta if mixed_done else "", takeover_clearance_m=args.takeover_clearance_m if mixed_done else "")
+        if t_collect:
+            row["collect_s"] = f"{t_collect:.0f}"
+        if t_train:
+            row["train_s"] = f"{t_train:.0f}"
         write_row(csv_path, row)
         plot(csv_path, out / "dagger.png", m)
         bar.update(1)
