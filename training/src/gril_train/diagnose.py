@@ -85,7 +85,7 @@ def gaze_table(models: list[str], frames: np.ndarray, gaze: np.ndarray, valid: n
                 continue
             err = lambda g: float(np.linalg.norm((g - gaze[k]) * width_px, axis=1).mean())  # noqa: E731
             em, ec, ef = err(pred[k]), err(np.array([0.5, 0.5])), err(mean_fixation)
-            rows.append(f"| `{Path(path).name}` | {pt} | {k.sum()} | {em:.1f} | {ec:.1f} | {ef:.1f} | "
+            rows.append(f"| `{path}` | {pt} | {k.sum()} | {em:.1f} | {ec:.1f} | {ef:.1f} | "
                         f"{'yes' if em < min(ec, ef) else 'no'} |")
     return rows
 
@@ -168,7 +168,7 @@ def diagnose(data_dir: str | Path, models: list[str], cfg: Config, out_md: str |
             var = act[k].var(0)
             c = (np.corrcoef(pred[k, 2], act[k, 2])[0, 1]
                  if act[k, 2].std() > 0 and pred[k, 2].std() > 0 else float("nan"))
-            lines.append(f"| `{Path(path).name}` | {ph} | {k.sum()} | "
+            lines.append(f"| `{path}` | {ph} | {k.sum()} | "
                          f"{' / '.join(f'{v:.4f}' for v in mse)} | {' / '.join(f'{v:.4f}' for v in var)} | "
                          f"{c:.2f} | {act[k, 1].mean():.3f} / {pred[k, 1].mean():.3f} |")
     tr_valid = p.train.gaze_valid
