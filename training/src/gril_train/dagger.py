@@ -32,19 +32,12 @@ import sys
 import time
 from pathlib import Path
 
+from .pipeline import sha256_file
+
 ROOT = Path(__file__).resolve().parents[3]
 CSV_COLUMNS = ["round", "model", "model_sha256", "train_rollouts", "train_reached_pct", "train_collision_pct",
                "train_timeout_pct", "onpolicy_frames", "onpolicy_frames_total", "expert_frames", "measure_s",
                "collect_s", "train_s", "beta", "takeover_clearance_m", "weight", "sample_budget"]
-
-
-def sha256_file(path: Path) -> str:
-    import hashlib
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def outcome_rates(results_csv: Path) -> dict:
