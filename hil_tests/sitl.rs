@@ -298,6 +298,35 @@ fn no_panic(o: &Outputs) {
 }
 
 #[test]
+fn context_model_is_fed_its_own_last_yaw_from_engage_on() {
+    // A turn-memory model whose yaw depends on its memory: pre-tanh yaw 0.8 + context * -1.6.
+    // Memory 0 -> +0.664 (sets +1) -> tanh(-0.8) = -0.664 (sets -1) -> tanh(2.4) = +0.984 (+1)
+    // -> -0.664 ... The pilot loop must feed it back every frame, and the first flown action
+    // must come from a cleared memory (nothing output during the take-off is flown).
+    let mut spec = forward_model();
+    spec.action_bias[2] = 0.8;
+    spec.context_weights = Some([0.0, 0.0, -1.6, 0.0]);
+    let o = lockstep("context", &spec, &["--max-time-s", "14"]);
+    no_panic(&o);
+    assert!(o.pilot_out.contains("context turn_memory"), "{}", o.pilot_out);
+    let flown: Vec<f64> = o
+        .ticks
+        .iter()
+        .filter(|t| t["failsafe_state"] == "NOMINAL" && !t["act_yaw_rate"].is_empty())
+        .map(|t| t["act_yaw_rate"].parse().unwrap())
+        .collect();
+    assert!(flown.len() > 20, "{} flown inferences", flown.len());
+    let mut memory = 0.0f64;
+    for (i, yaw) in flown.iter().enumerate() {
+        let want = (0.8 - 1.6 * memory).tanh();
+        assert!((yaw - want).abs() < 1e-4, "inference {i}: yaw {yaw}, want {want} (memory {memory}); {flown:?}");
+        if yaw.abs() > 0.25 {
+            memory = yaw.signum();
+        }
+    }
+}
+
+#[test]
 fn camera_stopped_holds_level_then_lands() {
     let o = lockstep("camera_stop", &forward_model(), &["--max-time-s", "25", "--fault-camera-stop-s", "3"]);
     let st = states(&o);

@@ -307,6 +307,10 @@ fn cmd_check(config: &Path, model: Option<&Path>, sha256: Option<&str>) -> Resul
         policy.has_gaze()
     );
     println!("  dataset  {}", md.dataset);
+    match md.context {
+        Some(c) => println!("  context  {c}: fed from the pilot's own last yaw output, cleared on engage"),
+        None => println!("  context  none (image only)"),
+    }
     println!(
         "  plan     {} nodes, loaded in {:.0} ms",
         policy.node_count(),

@@ -1255,12 +1255,15 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
     )?;
     let (in_h, in_w) = policy.input_hw();
     log::info!(
-        "model {} ({} {}, input {}x{}, sha256 {}) loaded in {:.0} ms",
+        "model {} ({} {}, input {}x{}, context {}, sha256 {}) loaded in {:.0} ms",
         policy.path().display(),
         policy.method().as_str(),
         policy.quantization().as_str(),
         in_w,
         in_h,
+        policy
+            .context_spec()
+            .map_or_else(|| "none".to_string(), |c| c.to_string()),
         policy.sha256(),
         policy.load_time_s() * 1e3
     );
@@ -1563,6 +1566,12 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
             let mut infer_ms = None;
             let state_now = core.state();
             if got && !state_now.is_terminal() && !matches!(state_now, State::Land { .. }) {
+                if core.engaged_at_s().is_none() {
+                    // Until the policy engages nothing it outputs is flown: its context memory
+                    // stays cleared, so the first flown action starts from memory 0, as the
+                    // training episodes do at take-off.
+                    policy.reset_context();
+                }
                 let t = Instant::now();
                 let r = policy.infer(&frame.rgb);
                 let dur_s = t.elapsed().as_secs_f64();

@@ -3,6 +3,9 @@
 //!
 //! Contract, checked at load and refused with a [`PolicyError`] that says why:
 //! - input `image`: uint8, NHWC `[1, H, W, 3]`, H and W fixed in the file;
+//! - optional input `context`: float32 `[1, 1]`, present exactly when the metadata declare
+//!   `gril.context` (with `gril.context_threshold`); the policy feeds it itself from its own
+//!   last outputs ([`context::TurnMemory`]); [`Policy::reset_context`] clears it on engage;
 //! - output `action`: float32 `[1, 4]` (roll, pitch, yaw_rate, throttle, each in [-1, 1]);
 //! - output `gaze`: float32 `[1, 2]`, present for `gril`/`agil`, absent for `bc`/`cgl`;
 //! - `metadata_props`: `gril.method`, `gril.action_order`, `gril.input`, `gril.quantization`,
@@ -12,7 +15,10 @@
 //! Per frame, [`Policy::infer`] copies the model-sized RGB bytes into a tensor it owns and runs
 //! the one spawned tract state: no plan is rebuilt and the input buffer is reused.
 
+pub mod context;
 pub mod testmodel;
+
+pub use context::{ContextKind, ContextSpec, TurnMemory};
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -82,6 +88,9 @@ pub enum PolicyError {
         /// Method from the model's metadata.
         found: String,
     },
+    /// The context input and the `gril.context` metadata do not agree, or either is malformed.
+    #[error("model context does not match the contract: {0}")]
+    Context(String),
     /// The input does not match `image`: uint8 `[1, H, W, 3]`.
     #[error("model input does not match the contract (`image`: uint8 [1, H, W, 3]): {0}")]
     Input(String),
@@ -222,6 +231,8 @@ pub struct ModelMetadata {
     pub dataset: String,
     /// `gril.train_config`, a JSON object.
     pub train_config: String,
+    /// `gril.context` and `gril.context_threshold`, when the model has a context input.
+    pub context: Option<ContextSpec>,
     /// Every `metadata_props` entry of the file, `gril.*` and others.
     pub all: BTreeMap<String, String>,
 }
@@ -272,10 +283,19 @@ impl Inference {
     }
 }
 
+/// The context input's state: where it goes, its reused tensor, the memory that fills it.
+struct ContextState {
+    ix: usize,
+    tensor: Arc<Tensor>,
+    memory: TurnMemory,
+}
+
 /// A loaded, checked and optimized policy with one spawned tract state.
 pub struct Policy {
     state: TypedSimpleState,
     input: Arc<Tensor>,
+    image_ix: usize,
+    context: Option<ContextState>,
     input_hw: (u32, u32),
     action_ix: usize,
     gaze_ix: Option<usize>,
@@ -359,9 +379,12 @@ impl Policy {
             .graph
             .as_ref()
             .ok_or_else(|| PolicyError::Protobuf("the model has no graph".into()))?;
-        let (h, w) = check_input(graph)?;
+        let context = parse_context(&proto)?;
+        let inputs = check_inputs(graph, context.is_some())?;
+        let (h, w) = (inputs.h, inputs.w);
         let outputs = check_outputs(graph)?;
-        let metadata = check_metadata(&proto, (h, w))?;
+        let mut metadata = check_metadata(&proto, (h, w))?;
+        metadata.context = context;
         if let Some(expect) = &options.expect_method {
             let expect = expect.trim();
             if Method::parse(expect).is_none() {
@@ -389,23 +412,33 @@ impl Policy {
         let model = tract_onnx::onnx()
             .model_for_proto_model(&proto)
             .map_err(tract_err("parse"))?;
-        let model = model
-            .with_input_fact(0, u8::fact([1usize, h as usize, w as usize, 3]).into())
+        let mut model = model
+            .with_input_fact(
+                inputs.image,
+                u8::fact([1usize, h as usize, w as usize, 3]).into(),
+            )
             .map_err(tract_err("fix the input shape of"))?;
+        if let (Some(ix), Some(spec)) = (inputs.context, context) {
+            model = model
+                .with_input_fact(ix, f32::fact([1usize, spec.kind.width()]).into())
+                .map_err(tract_err("fix the context shape of"))?;
+        }
         let typed = model.into_typed().map_err(tract_err("type"))?;
         let typed = if options.int8_rewrite && metadata.quantization == Quantization::Int8 {
             // tract's AMX int8 kernels are slower than its VNNI ones on these shapes.
             if let Err(e) = crate::int8::prefer_vnni_over_amx() {
                 log::debug!("could not prefer VNNI over AMX: {e}");
             }
-            let (typed, report) = crate::int8::optimize(typed, &crate::int8::RewriteOptions::default())
-                .map_err(tract_err("rewrite to int8"))?;
+            let (typed, report) =
+                crate::int8::optimize(typed, &crate::int8::RewriteOptions::default())
+                    .map_err(tract_err("rewrite to int8"))?;
             log::info!("int8 rewrite of {}: {report}", path.display());
             typed
         } else {
             // The input normalization as one table lookup (outputs unchanged, see
             // crate::int8::fold_input_lut), then tract's own optimization.
-            let (typed, folded) = crate::int8::optimize_float(typed).map_err(tract_err("optimize"))?;
+            let (typed, folded) =
+                crate::int8::optimize_float(typed).map_err(tract_err("optimize"))?;
             log::debug!("{}: {folded} input ops folded into a table", path.display());
             typed
         };
@@ -446,9 +479,22 @@ impl Policy {
         let state = plan.spawn().map_err(tract_err("spawn a state for"))?;
         let input = Tensor::zero::<u8>(&[1, h as usize, w as usize, 3])
             .map_err(tract_err("allocate the input of"))?;
+        let context = match (inputs.context, context) {
+            (Some(ix), Some(spec)) => Some(ContextState {
+                ix,
+                tensor: Arc::new(
+                    Tensor::zero::<f32>(&[1, spec.kind.width()])
+                        .map_err(tract_err("allocate the context of"))?,
+                ),
+                memory: TurnMemory::new(spec.threshold),
+            }),
+            _ => None,
+        };
         let mut policy = Policy {
             state,
             input: Arc::new(input),
+            image_ix: inputs.image,
+            context,
             input_hw: (h, w),
             action_ix: outputs.action,
             gaze_ix: outputs.gaze,
@@ -461,7 +507,58 @@ impl Policy {
         // tract's scratch buffers.
         let zeros = vec![0u8; h as usize * w as usize * 3];
         policy.infer(&zeros)?;
+        policy.reset_context();
         Ok(policy)
+    }
+
+    /// Writes the memory's value into the reused context tensor (no allocation, as for the image).
+    fn load_context(&mut self) -> Result<(), PolicyError> {
+        let Some(c) = self.context.as_mut() else {
+            return Ok(());
+        };
+        let v = c.memory.value();
+        let t = Arc::make_mut(&mut c.tensor);
+        let mut view = t
+            .try_as_plain_ram_mut()
+            .map_err(tract_err("write the context of"))?;
+        view.as_slice_mut::<f32>()
+            .map_err(tract_err("write the context of"))?
+            .fill(v);
+        Ok(())
+    }
+
+    /// The graph's inputs in order: the image and, for a context model, the context.
+    fn run_inputs(&self) -> TVec<TValue> {
+        let image = TValue::from_const(Arc::clone(&self.input));
+        match &self.context {
+            None => tvec![image],
+            Some(c) => {
+                let ctx = TValue::from_const(Arc::clone(&c.tensor));
+                if c.ix < self.image_ix {
+                    tvec![ctx, image]
+                } else {
+                    tvec![image, ctx]
+                }
+            }
+        }
+    }
+
+    /// The context the model declares (`None` for an image-only model).
+    pub fn context_spec(&self) -> Option<ContextSpec> {
+        self.metadata.context
+    }
+
+    /// The value the next inference feeds the context input (`None`: no context input).
+    pub fn context_value(&self) -> Option<f32> {
+        self.context.as_ref().map(|c| c.memory.value())
+    }
+
+    /// Clears the context memory: the pilot calls it when the policy engages, so a flight starts
+    /// from the state the training episodes start from. No-op for image-only models.
+    pub fn reset_context(&mut self) {
+        if let Some(c) = self.context.as_mut() {
+            c.memory.reset();
+        }
     }
 
     /// Copies one model-sized RGB frame into the reused input tensor (no allocation: the state
@@ -485,12 +582,14 @@ impl Policy {
     }
 
     /// Runs the model on one model-sized RGB frame (`H * W * 3` bytes, row-major, top row first).
+    ///
+    /// A context model gets its memory as the context input, and the memory then takes this
+    /// run's yaw output.
     pub fn infer(&mut self, rgb_hwc: &[u8]) -> Result<Inference, PolicyError> {
         self.load_input(rgb_hwc)?;
-        let outputs = self
-            .state
-            .run(tvec![TValue::from_const(Arc::clone(&self.input))])
-            .map_err(tract_err("run"))?;
+        self.load_context()?;
+        let inputs = self.run_inputs();
+        let outputs = self.state.run(inputs).map_err(tract_err("run"))?;
         let mut action = [0f32; 4];
         read_output(&outputs, self.action_ix, ACTION_OUTPUT, &mut action)?;
         let gaze = match self.gaze_ix {
@@ -501,6 +600,9 @@ impl Policy {
             }
             None => None,
         };
+        if let Some(c) = self.context.as_mut() {
+            c.memory.update(action[2]);
+        }
         Ok(Inference { action, gaze })
     }
 
@@ -549,11 +651,12 @@ impl Policy {
     /// where inference time goes; adds timing overhead, not for flight). Slowest first.
     pub fn profile(&mut self, rgb_hwc: &[u8], runs: usize) -> Result<Vec<NodeTime>, PolicyError> {
         self.load_input(rgb_hwc)?;
+        self.load_context()?;
         let n = self.state.model().nodes().len();
         let mut total_s = vec![0f64; n];
         let runs = runs.max(1);
         for _ in 0..runs {
-            let inputs = tvec![TValue::from_const(Arc::clone(&self.input))];
+            let inputs = self.run_inputs();
             self.state
                 .run_plan_with_eval(inputs, |ctx, op_state, node, inputs| {
                     let t0 = Instant::now();
@@ -650,7 +753,46 @@ fn fmt_dims(dims: &[Option<i64>]) -> String {
     format!("[{}]", parts.join(", "))
 }
 
-fn check_input(graph: &pb::GraphProto) -> Result<(u32, u32), PolicyError> {
+/// Where the inputs are and the image size.
+struct InputSlots {
+    image: usize,
+    context: Option<usize>,
+    h: u32,
+    w: u32,
+}
+
+/// The `gril.context` / `gril.context_threshold` metadata, validated (`None`: image-only model).
+fn parse_context(proto: &pb::ModelProto) -> Result<Option<ContextSpec>, PolicyError> {
+    let get = |k: &str| {
+        proto
+            .metadata_props
+            .iter()
+            .find(|e| e.key == k)
+            .map(|e| e.value.trim().to_string())
+    };
+    let Some(kind_s) = get(context::CONTEXT_KEY) else {
+        return Ok(None);
+    };
+    let kind = ContextKind::parse(&kind_s).ok_or_else(|| PolicyError::BadMetadata {
+        key: context::CONTEXT_KEY,
+        value: kind_s.clone(),
+        expected: "turn_memory".into(),
+    })?;
+    let thr_s =
+        get(context::THRESHOLD_KEY).ok_or(PolicyError::MissingMetadata(context::THRESHOLD_KEY))?;
+    let threshold = thr_s
+        .parse::<f32>()
+        .ok()
+        .filter(|t| t.is_finite() && *t > 0.0 && *t < 1.0)
+        .ok_or_else(|| PolicyError::BadMetadata {
+            key: context::THRESHOLD_KEY,
+            value: thr_s.clone(),
+            expected: "a number in (0, 1)".into(),
+        })?;
+    Ok(Some(ContextSpec { kind, threshold }))
+}
+
+fn check_inputs(graph: &pb::GraphProto, with_context: bool) -> Result<InputSlots, PolicyError> {
     // Old exporters list initializers among the inputs; those are not inputs to feed.
     let inits: std::collections::HashSet<&str> =
         graph.initializer.iter().map(|t| t.name.as_str()).collect();
@@ -660,12 +802,60 @@ fn check_input(graph: &pb::GraphProto) -> Result<(u32, u32), PolicyError> {
         .filter(|i| !inits.contains(i.name.as_str()))
         .collect();
     let names: Vec<&str> = inputs.iter().map(|i| i.name.as_str()).collect();
-    if inputs.len() != 1 || inputs[0].name != INPUT_NAME {
+    let image_ix = names.iter().position(|n| *n == INPUT_NAME);
+    let ctx_ix = names.iter().position(|n| *n == context::CONTEXT_INPUT);
+    let context = match (with_context, ctx_ix) {
+        (false, None) => None,
+        (false, Some(_)) => {
+            return Err(PolicyError::Context(format!(
+                "the model has a `context` input but its metadata lack `{}` (inputs {names:?})",
+                context::CONTEXT_KEY
+            )))
+        }
+        (true, None) => {
+            return Err(PolicyError::Context(format!(
+                "`{}` is declared but the model has no `context` input (inputs {names:?})",
+                context::CONTEXT_KEY
+            )))
+        }
+        (true, Some(ix)) => {
+            let (elem, dims) = tensor_type(inputs[ix])
+                .ok_or_else(|| PolicyError::Context("`context` is not a tensor".into()))?;
+            if elem != pb::tensor_proto::DataType::Float as i32 {
+                return Err(PolicyError::Context(format!(
+                    "`context` is {}, not float32",
+                    elem_type_name(elem)
+                )));
+            }
+            match dims.as_deref() {
+                Some([Some(1), Some(1)]) => {}
+                other => {
+                    return Err(PolicyError::Context(format!(
+                        "`context` has shape {}, not [1, 1]",
+                        other.map_or("(none)".to_string(), fmt_dims)
+                    )))
+                }
+            }
+            Some(ix)
+        }
+    };
+    let expected = if with_context { 2 } else { 1 };
+    let Some(image_ix) = image_ix.filter(|_| inputs.len() == expected) else {
         return Err(PolicyError::Input(format!(
-            "expected exactly one input named `image`, found {names:?}"
+            "expected exactly {} named {}, found {names:?}",
+            if with_context {
+                "two inputs"
+            } else {
+                "one input"
+            },
+            if with_context {
+                "`image` and `context`"
+            } else {
+                "`image`"
+            }
         )));
-    }
-    let (elem, dims) = tensor_type(inputs[0])
+    };
+    let (elem, dims) = tensor_type(inputs[image_ix])
         .ok_or_else(|| PolicyError::Input("`image` is not a tensor".into()))?;
     if elem != pb::tensor_proto::DataType::Uint8 as i32 {
         return Err(PolicyError::Input(format!(
@@ -676,7 +866,12 @@ fn check_input(graph: &pb::GraphProto) -> Result<(u32, u32), PolicyError> {
     let dims = dims.ok_or_else(|| PolicyError::Input("`image` has no shape in the file".into()))?;
     match dims.as_slice() {
         [Some(1), Some(h), Some(w), Some(3)] if *h > 0 && *w > 0 && *h <= 8192 && *w <= 8192 => {
-            Ok((*h as u32, *w as u32))
+            Ok(InputSlots {
+                image: image_ix,
+                context,
+                h: *h as u32,
+                w: *w as u32,
+            })
         }
         _ => Err(PolicyError::Input(format!(
             "`image` has shape {}, not [1, H, W, 3] with fixed H, W",
@@ -805,6 +1000,7 @@ fn check_metadata(
         quantization,
         dataset,
         train_config,
+        context: None,
         all,
     })
 }

@@ -40,6 +40,11 @@ pub struct TestModelSpec {
     pub nan_before_activation: bool,
     /// `gril.quantization` value written to the metadata.
     pub quantization: String,
+    /// With `Some(w)`: a `context` input (float32 `[1, 1]`, declared as `gril.context =
+    /// turn_memory` with `context_threshold`) that adds `context * w` to the pre-tanh actions.
+    pub context_weights: Option<[f32; 4]>,
+    /// `gril.context_threshold` written with a context input.
+    pub context_threshold: f32,
 }
 
 impl TestModelSpec {
@@ -58,6 +63,8 @@ impl TestModelSpec {
             nan_output: false,
             nan_before_activation: false,
             quantization: "none".into(),
+            context_weights: None,
+            context_threshold: 0.25,
         }
     }
 
@@ -76,6 +83,12 @@ impl TestModelSpec {
 
     /// The outputs this model computes for `rgb` (`H * W * 3` bytes), in f64, by hand.
     pub fn expected(&self, rgb: &[u8]) -> ([f64; 4], Option<[f64; 2]>) {
+        self.expected_with_context(rgb, 0.0)
+    }
+
+    /// The outputs for `rgb` with `context` fed to the context input (ignored without one).
+    pub fn expected_with_context(&self, rgb: &[u8], context: f32) -> ([f64; 4], Option<[f64; 2]>) {
+        let ctx_w = self.context_weights.unwrap_or([0.0; 4]);
         let mut mean = [0f64; 3];
         for px in rgb.chunks_exact(3) {
             for c in 0..3 {
@@ -106,7 +119,8 @@ impl TestModelSpec {
             let z: f64 = (0..3)
                 .map(|c| mean[c] * self.action_weights[c][j] as f64)
                 .sum::<f64>()
-                + self.action_bias[j] as f64;
+                + self.action_bias[j] as f64
+                + context as f64 * ctx_w[j] as f64;
             *a = tanh(z * nan) * nan_out;
         }
         let gaze = self.with_gaze.then(|| {
@@ -259,6 +273,27 @@ pub fn build_test_model_proto(spec: &TestModelSpec) -> pb::ModelProto {
         ),
         float_tensor("action_b", &[4], spec.action_bias.to_vec()),
     ];
+    let mut inputs = vec![value_info("image", DataType::Uint8, &[1, h, w, 3])];
+    if let Some(cw) = spec.context_weights {
+        // action_z = (mean . W_a + b_a) + context . W_c
+        nodes.last_mut().expect("bias node").output = vec!["action_z0".into()];
+        nodes.push(node(
+            "MatMul",
+            "context_mm",
+            &["context", "context_w"],
+            &["context_mm"],
+            vec![],
+        ));
+        nodes.push(node(
+            "Add",
+            "context_add",
+            &["action_z0", "context_mm"],
+            &["action_z"],
+            vec![],
+        ));
+        initializer.push(float_tensor("context_w", &[1, 4], cw.to_vec()));
+        inputs.push(value_info("context", DataType::Float, &[1, 1]));
+    }
     let mut outputs = vec![value_info("action", DataType::Float, &[1, 4])];
     if spec.nan_output || spec.nan_before_activation {
         initializer.push(float_tensor("nan", &[], vec![f32::NAN]));
@@ -339,7 +374,7 @@ pub fn build_test_model_proto(spec: &TestModelSpec) -> pb::ModelProto {
         node: nodes,
         name: "gril_test_model".into(),
         initializer,
-        input: vec![value_info("image", DataType::Uint8, &[1, h, w, 3])],
+        input: inputs,
         output: outputs,
         ..Default::default()
     };
@@ -363,6 +398,14 @@ pub fn build_test_model_proto(spec: &TestModelSpec) -> pb::ModelProto {
     set_metadata(&mut proto, "gril.quantization", &spec.quantization);
     set_metadata(&mut proto, "gril.dataset", "testmodel (no data)");
     set_metadata(&mut proto, "gril.train_config", "{\"test_model\": true}");
+    if spec.context_weights.is_some() {
+        set_metadata(&mut proto, super::context::CONTEXT_KEY, "turn_memory");
+        set_metadata(
+            &mut proto,
+            super::context::THRESHOLD_KEY,
+            &spec.context_threshold.to_string(),
+        );
+    }
     proto
 }
 

@@ -424,3 +424,112 @@ fn two_threads_give_the_same_outputs() {
     let f = frame(48, 64);
     assert_eq!(a.infer(&f).unwrap(), b.infer(&f).unwrap());
 }
+
+/// A context model whose yaw follows its memory: constant pre-tanh yaw 0.8 (yaw 0.66, which sets
+/// the memory) and a context weight of -1.6 on yaw (memory +1 turns the output to tanh(-0.8)).
+fn context_spec() -> TestModelSpec {
+    let mut s = mixed_spec(Method::Gril);
+    s.action_weights = [[0.0; 4]; 3];
+    s.action_bias = [0.1, 0.2, 0.8, 0.0];
+    s.context_weights = Some([0.0, 0.5, -1.6, 0.0]);
+    s
+}
+
+#[test]
+fn context_model_feeds_back_its_own_yaw_and_resets() {
+    let spec = context_spec();
+    let mut p = load(&build_test_model(&spec)).unwrap();
+    assert_eq!(
+        p.context_spec(),
+        Some(ContextSpec {
+            kind: ContextKind::TurnMemory,
+            threshold: 0.25
+        })
+    );
+    // Cleared after the load-time warm-up run.
+    assert_eq!(p.context_value(), Some(0.0));
+    let f = frame(48, 64);
+    let mut ctx = 0.0f32;
+    let mut seen = vec![];
+    for _ in 0..4 {
+        assert_eq!(p.context_value(), Some(ctx));
+        let out = p.infer(&f).unwrap();
+        let (a, _) = spec.expected_with_context(&f, ctx);
+        for j in 0..4 {
+            assert!(
+                (out.action[j] as f64 - a[j]).abs() < 1e-5,
+                "action[{j}] with context {ctx}"
+            );
+        }
+        seen.push(out.action[2]);
+        if out.action[2].abs() > 0.25 {
+            ctx = out.action[2].signum();
+        }
+    }
+    // 0 -> +0.66 (memory +1) -> tanh(-0.8) = -0.66 (memory -1) -> tanh(2.4) -> ...
+    assert!(seen[0] > 0.6 && seen[1] < -0.6 && seen[2] > 0.9, "{seen:?}");
+    p.reset_context();
+    assert_eq!(p.context_value(), Some(0.0));
+    let out = p.infer(&f).unwrap();
+    assert!((out.action[2] as f64 - spec.expected_with_context(&f, 0.0).0[2]).abs() < 1e-5);
+}
+
+#[test]
+fn image_only_models_have_no_context() {
+    let mut p = load(&build_test_model(&mixed_spec(Method::Bc))).unwrap();
+    assert_eq!(p.context_spec(), None);
+    assert_eq!(p.context_value(), None);
+    p.reset_context(); // no-op
+    p.infer(&frame(48, 64)).unwrap();
+    assert_eq!(p.context_value(), None);
+}
+
+#[test]
+fn context_contract_is_checked() {
+    use tract_onnx::pb::tensor_proto::DataType;
+    let spec = context_spec();
+    // Declared in the metadata but no such input.
+    let mut proto = build_test_model_proto(&mixed_spec(Method::Gril));
+    set_metadata(&mut proto, "gril.context", "turn_memory");
+    set_metadata(&mut proto, "gril.context_threshold", "0.25");
+    let e = load(&encode(&proto)).unwrap_err();
+    assert!(matches!(e, PolicyError::Context(_)), "{e}");
+    assert!(e.to_string().contains("no `context` input"), "{e}");
+    // An input without the metadata.
+    let mut proto = build_test_model_proto(&spec);
+    proto.metadata_props.retain(|m| m.key != "gril.context");
+    let e = load(&encode(&proto)).unwrap_err();
+    assert!(e.to_string().contains("lack `gril.context`"), "{e}");
+    // Unknown kind, missing or bad threshold.
+    for (k, v, want) in [
+        ("gril.context", "prev_action", "gril.context"),
+        ("gril.context_threshold", "1.5", "(0, 1)"),
+        ("gril.context_threshold", "NaN", "(0, 1)"),
+    ] {
+        let mut proto = build_test_model_proto(&spec);
+        set_metadata(&mut proto, k, v);
+        let e = load(&encode(&proto)).unwrap_err();
+        assert!(e.to_string().contains(want), "{k}={v}: {e}");
+    }
+    let mut proto = build_test_model_proto(&spec);
+    proto
+        .metadata_props
+        .retain(|m| m.key != "gril.context_threshold");
+    let e = load(&encode(&proto)).unwrap_err();
+    assert!(
+        matches!(e, PolicyError::MissingMetadata("gril.context_threshold")),
+        "{e}"
+    );
+    // Wrong type or shape of the context input.
+    for (dt, dims, want) in [
+        (DataType::Uint8, vec![1i64, 1], "not float32"),
+        (DataType::Float, vec![1i64, 4], "not [1, 1]"),
+    ] {
+        let mut proto = build_test_model_proto(&spec);
+        let g = proto.graph.as_mut().unwrap();
+        let ix = g.input.iter().position(|i| i.name == "context").unwrap();
+        g.input[ix] = value_info("context", dt, &dims);
+        let e = load(&encode(&proto)).unwrap_err();
+        assert!(e.to_string().contains(want), "{e}");
+    }
+}

@@ -26,22 +26,44 @@ class Samples:
     gaze: np.ndarray  # [n, 2] float32 (NaN where invalid)
     gaze_valid: np.ndarray  # [n] bool
     episode: np.ndarray  # [n] int64 episode index in the dataset
+    context: np.ndarray | None = None  # [n] float32 turn memory (-1, 0, +1); zeros when absent
+
+    def __post_init__(self) -> None:
+        if self.context is None:
+            self.context = np.zeros(len(self.frame), dtype=np.float32)
 
     def __len__(self) -> int:
         return int(self.frame.shape[0])
 
     def subset(self, idx: np.ndarray) -> "Samples":
         return Samples(self.frame[idx], self.flip[idx], self.action[idx], self.gaze[idx],
-                       self.gaze_valid[idx], self.episode[idx])
+                       self.gaze_valid[idx], self.episode[idx], self.context[idx])
 
     @staticmethod
     def concat(parts: list["Samples"]) -> "Samples":
         return Samples(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                         ("frame", "flip", "action", "gaze", "gaze_valid", "episode")))
+                         ("frame", "flip", "action", "gaze", "gaze_valid", "episode", "context")))
 
 
-def episode_samples(ds: Dataset, episode_ids: list[int]) -> Samples:
-    """Unaugmented samples of the given episodes (frame indices follow the cache order)."""
+def turn_memory(yaw: np.ndarray, threshold: float) -> np.ndarray:
+    """The `turn_memory` context of every frame of one episode: at frame i, the sign of the last
+    yaw command before i (frames 0..i-1) whose magnitude exceeded ``threshold``; 0 before any.
+
+    This is what the pilot feeds the model (src/policy/context.rs computes the same from its own
+    outputs), so the training frames carry the memory the flight will give them."""
+    yaw = np.asarray(yaw, dtype=np.float32)
+    out = np.zeros(len(yaw), dtype=np.float32)
+    mem = 0.0
+    for i in range(len(yaw)):
+        out[i] = mem
+        if abs(yaw[i]) > threshold:
+            mem = 1.0 if yaw[i] > 0 else -1.0
+    return out
+
+
+def episode_samples(ds: Dataset, episode_ids: list[int], context_threshold: float = 0.25) -> Samples:
+    """Unaugmented samples of the given episodes (frame indices follow the cache order), with the
+    turn-memory context of each frame (from the episode's executed yaw, :attr:`Episode.ctx_yaw`)."""
     offsets = np.cumsum([0] + [len(e.frames) for e in ds.episodes])
     parts = []
     for i in episode_ids:
@@ -49,7 +71,8 @@ def episode_samples(ds: Dataset, episode_ids: list[int]) -> Samples:
         n = len(ep.frames)
         parts.append(Samples(frame=np.arange(offsets[i], offsets[i] + n, dtype=np.int64),
                              flip=np.zeros(n, dtype=bool), action=ep.actions.copy(), gaze=ep.gaze.copy(),
-                             gaze_valid=ep.gaze_valid.copy(), episode=np.full(n, i, dtype=np.int64)))
+                             gaze_valid=ep.gaze_valid.copy(), episode=np.full(n, i, dtype=np.int64),
+                             context=turn_memory(ep.ctx_yaw, context_threshold)))
     if not parts:
         return Samples(np.zeros(0, np.int64), np.zeros(0, bool), np.zeros((0, 4), np.float32),
                        np.zeros((0, 2), np.float32), np.zeros(0, bool), np.zeros(0, np.int64))
@@ -73,11 +96,12 @@ def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[lis
 
 
 def flipped(s: Samples) -> Samples:
-    """Horizontally mirrored copy: gaze_x -> 1 - gaze_x, roll and yaw negated, pitch/throttle kept."""
+    """Horizontally mirrored copy: gaze_x -> 1 - gaze_x, roll and yaw negated, pitch/throttle kept,
+    the turn memory negated (a mirrored left turn is a right turn)."""
     gaze = s.gaze.copy()
     gaze[:, 0] = np.where(s.gaze_valid, 1.0 - gaze[:, 0], np.nan)
     return Samples(frame=s.frame.copy(), flip=~s.flip, action=s.action * FLIP_ACTION_SIGN, gaze=gaze,
-                   gaze_valid=s.gaze_valid.copy(), episode=s.episode.copy())
+                   gaze_valid=s.gaze_valid.copy(), episode=s.episode.copy(), context=-s.context)
 
 
 def undersample_zero_yaw(s: Samples, reject_fraction: float, eps: float, seed: int) -> Samples:

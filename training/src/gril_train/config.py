@@ -45,6 +45,10 @@ class DataConfig:
     frame_stride: int = 1
 
 
+#: Context inputs a model may declare (`model.context`; "" = none).
+CONTEXT_KINDS = ("", "turn_memory")
+
+
 @dataclass
 class ModelConfig:
     width_mult: float = 0.5
@@ -53,6 +57,19 @@ class ModelConfig:
     extra_conv_channels: list[int] = field(default_factory=lambda: [128, 64])
     head_hidden: int = 256
     dropout: float = 0.2
+    # Context input (model contract `gril.context`, docs/architecture.md): "" = image only;
+    # "turn_memory" = one extra float input, the sign (-1, 0, +1) of the last yaw-rate output whose
+    # magnitude exceeded `context_threshold` since the policy engaged (0 before any). It carries
+    # the one bit of memory a search needs ("keep turning the way you last turned"), which a
+    # single frame without the truck in it cannot give. It feeds the action head only.
+    context: str = ""
+    context_threshold: float = 0.25
+    # The context is multiplied by this inside the network before it joins the features. With
+    # Adam every weight moves by about the learning rate per step, so a gain makes the one
+    # context column learn as fast as the hundreds of image features together: fine-tuned from
+    # an image-only model at gain 1 (40k samples), the memory moved the yaw output by only
+    # about +-0.1 where the expert's search turns at 0.45-0.7.
+    context_gain: float = 8.0
 
 
 @dataclass
@@ -91,6 +108,9 @@ class TrainConfig:
     max_val_samples: int = 0
     # AGIL: epochs for the gaze-heatmap network trained before the policy (0 = same as epochs).
     agil_gaze_epochs: int = 0
+    # With a context input: probability that a training sample's context is replaced by 0 (the
+    # value right after engage), so the policy cannot lean on its memory alone (copycat problem).
+    context_dropout: float = 0.2
     progress: bool = True
 
 
@@ -149,6 +169,10 @@ class Config:
                "model.extra_conv_channels: at least one positive channel count")
         _check(m.head_hidden >= 1, "model.head_hidden >= 1")
         _check(0.0 <= m.dropout < 1.0, "model.dropout in [0, 1)")
+        _check(m.context in CONTEXT_KINDS, f"model.context: one of {CONTEXT_KINDS}")
+        _check(0.0 < m.context_threshold < 1.0, "model.context_threshold in (0, 1)")
+        _check(0.0 < m.context_gain <= 100.0, "model.context_gain in (0, 100]")
+        _check(0.0 <= t.context_dropout <= 1.0, "train.context_dropout in [0, 1]")
         _check(len(lo.action_weights) == 4 and all(w >= 0 for w in lo.action_weights),
                "loss.action_weights: 4 non-negative numbers")
         _check(lo.action_lambda >= 0 and lo.gaze_lambda >= 0, "loss lambdas >= 0")

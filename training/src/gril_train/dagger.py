@@ -149,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pilot", default=str(ROOT / "target/release/gril-pilot"))
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="extra training config overrides (every round)")
+    ap.add_argument("--extra-data", action="append", default=[], metavar="DIR[@K]",
+                    help="on-policy data from an earlier loop, added to every round's training set "
+                         "(default weight: --weight)")
     args = ap.parse_args(argv)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -207,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
                    "--run-name", f"{m}_round{r}", "--data", str(Path(args.demos).resolve())]
             for p in onpolicy:
                 cmd += ["--data", f"{p}@{args.weight}"]
+            for x in args.extra_data:
+                cmd += ["--data", x if "@" in Path(x).name else f"{Path(x).resolve()}@{args.weight}"]
             if prev_init:
                 cmd += ["--init", str(prev_init)]
             # One epoch, capped at `budget` samples (a random subset of the aggregate).

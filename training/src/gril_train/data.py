@@ -46,6 +46,14 @@ class Episode:
     gaze: np.ndarray  # [n, 2] float32 x (col), y (row) in [0, 1]; NaN where invalid
     gaze_valid: np.ndarray  # [n] bool
     meta: dict
+    # [n] float32: the yaw command that was executed at each frame, the source of the turn-memory
+    # context. Demonstrations: the expert's act_yaw. On-policy episodes: the `policy_yaw` column
+    # where the collection logged it (frames the pilot flew), else act_yaw.
+    ctx_yaw: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.ctx_yaw is None:
+            self.ctx_yaw = self.actions[:, 2].copy()
 
 
 @dataclass
@@ -132,6 +140,9 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
             if missing:
                 raise DatasetError(f"{log_path}: missing columns {missing}; header is {header}")
             idx = {c: header.index(c) for c in REQUIRED_COLUMNS}
+            for c in ("policy_yaw", "executed", "yaw", "t_s"):
+                if c in header:
+                    idx[c] = header.index(c)
             rows = list(reader)
     except UnicodeDecodeError as e:
         raise DatasetError(f"{log_path}: not UTF-8 text: {e}") from e
@@ -140,6 +151,10 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
     actions: list[list[float]] = []
     gaze: list[list[float]] = []
     valid: list[bool] = []
+    ctx_yaw: list[float] = []
+    by_policy: list[bool] = []  # executed by the learned pilot, with no policy_yaw logged
+    heading: list[float] = []
+    times: list[float] = []
     for line_no, row in enumerate(rows, start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -167,10 +182,35 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
         g_ok = math.isfinite(gx) and math.isfinite(gy) and 0.0 <= gx <= 1.0 and 0.0 <= gy <= 1.0
         if not g_ok:
             report.gaze_invalid += 1
+        executed = act[2]
+        policy_flew = meta.get("on_policy") is True and ("executed" not in idx or row[idx["executed"]].strip() != "expert")
+        derive = False
+        if policy_flew:
+            py = math.nan
+            if "policy_yaw" in idx:
+                try:
+                    py = _parse_float(row[idx["policy_yaw"]])
+                except ValueError:
+                    pass
+            if math.isfinite(py):
+                executed = py
+            else:
+                derive = "yaw" in idx and "t_s" in idx
+        hd, ts = math.nan, math.nan
+        if "yaw" in idx and "t_s" in idx:
+            try:
+                hd, ts = _parse_float(row[idx["yaw"]]), _parse_float(row[idx["t_s"]])
+            except ValueError:
+                derive = False
         frames.append(frame)
+        ctx_yaw.append(executed)
+        by_policy.append(derive)
+        heading.append(hd)
+        times.append(ts)
         actions.append([max(-1.0, min(1.0, a)) for a in act])
         gaze.append([gx, gy] if g_ok else [math.nan, math.nan])
         valid.append(g_ok)
+    _yaw_from_heading(ctx_yaw, by_policy, heading, times)
     report.rows_used += len(frames)
     if not frames:
         report.problems.append(f"{ep_dir}: no usable rows")
@@ -178,7 +218,32 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
     return Episode(path=ep_dir, name=name, frames=frames,
                    actions=np.asarray(actions, dtype=np.float32),
                    gaze=np.asarray(gaze, dtype=np.float32),
-                   gaze_valid=np.asarray(valid, dtype=bool), meta=meta)
+                   gaze_valid=np.asarray(valid, dtype=bool), meta=meta,
+                   ctx_yaw=np.asarray(ctx_yaw, dtype=np.float32))
+
+
+#: The pilot's yaw rate at a yaw action of 1 (config `mapping.max_yaw_rate_dps`, default 90): how
+#: an on-policy episode without a logged `policy_yaw` turns its measured heading rate into the
+#: yaw command the learned pilot executed.
+DEFAULT_MAX_YAW_RATE_DPS = 90.0
+
+
+def _yaw_from_heading(ctx_yaw: list[float], by_policy: list[bool], heading: list[float], times: list[float],
+                      max_yaw_rate_dps: float = DEFAULT_MAX_YAW_RATE_DPS) -> None:
+    """For frames the learned pilot flew in an episode that did not log its yaw command, estimate
+    that command from the heading's rate to the next frame (in place)."""
+    n = len(ctx_yaw)
+    for i in range(n):
+        if not by_policy[i]:
+            continue
+        j = i + 1 if i + 1 < n else i - 1
+        if j < 0 or not (math.isfinite(heading[i]) and math.isfinite(heading[j])):
+            continue
+        dt = times[j] - times[i]
+        if dt == 0 or not math.isfinite(dt):
+            continue
+        dyaw = (heading[j] - heading[i] + math.pi) % (2 * math.pi) - math.pi
+        ctx_yaw[i] = max(-1.0, min(1.0, math.degrees(dyaw / dt) / max_yaw_rate_dps))
 
 
 def _manifest_identity(root: Path, episodes: list[Episode]) -> tuple[str, str]:

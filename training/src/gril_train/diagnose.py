@@ -54,18 +54,13 @@ def _columns(p: Prepared, data_dir: Path) -> tuple[np.ndarray, np.ndarray, np.nd
     return np.array(phase), np.array(vis), np.array(tx, dtype=np.float64), np.array(pat)
 
 
-def predict_gaze(model_path: str, frames: np.ndarray) -> np.ndarray | None:
+def predict_gaze(model_path: str, frames: np.ndarray, contexts: np.ndarray | None = None) -> np.ndarray | None:
     """The model's ``gaze`` output per frame ([n, 2], x and y in [0, 1]), None without one."""
-    import onnxruntime as ort
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 2
-    sess = ort.InferenceSession(model_path, so, providers=["CPUExecutionProvider"])
+    from .export import ort_outputs, ort_session
+    sess = ort_session(model_path)
     if "gaze" not in [o.name for o in sess.get_outputs()]:
         return None
-    out = np.zeros((len(frames), 2), dtype=np.float32)
-    for i in range(len(frames)):
-        out[i] = sess.run(["gaze"], {"image": frames[i:i + 1]})[0][0]
-    return out
+    return ort_outputs(sess, frames, contexts)["gaze"].astype(np.float32)
 
 
 def gaze_table(models: list[str], frames: np.ndarray, gaze: np.ndarray, valid: np.ndarray, pattern: np.ndarray,
@@ -109,15 +104,10 @@ def yellow_centroid_x(frames: np.ndarray, min_px: int = 3) -> np.ndarray:
     return np.where(cnt >= min_px, cx, np.nan)
 
 
-def predict(model_path: str, frames: np.ndarray) -> np.ndarray:
-    import onnxruntime as ort
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 2
-    sess = ort.InferenceSession(model_path, so, providers=["CPUExecutionProvider"])
-    out = np.zeros((len(frames), 4), dtype=np.float32)
-    for i in range(len(frames)):
-        out[i] = sess.run(["action"], {"image": frames[i:i + 1]})[0][0]
-    return out
+def predict(model_path: str, frames: np.ndarray, contexts: np.ndarray | None = None) -> np.ndarray:
+    """The model's ``action`` per frame; a context model gets ``contexts`` (the frames' turn memory)."""
+    from .export import ort_outputs
+    return ort_outputs(model_path, frames, contexts)["action"].astype(np.float32)
 
 
 def diagnose(data_dir: str | Path, models: list[str], cfg: Config, out_md: str | Path) -> str:
@@ -159,7 +149,7 @@ def diagnose(data_dir: str | Path, models: list[str], cfg: Config, out_md: str |
               "| model | phase | frames | MSE roll / pitch / yaw / thr | variance roll / pitch / yaw / thr "
               "| yaw corr | pitch expert / pred |", "|---|---|---|---|---|---|---|"]
     for path in models:
-        pred = predict(path, frames)
+        pred = predict(path, frames, s.context[:, None])
         for ph in ["all"] + sorted(set(phase)):
             k = np.ones(len(s), bool) if ph == "all" else phase == ph
             if k.sum() < 2:

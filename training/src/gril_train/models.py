@@ -92,6 +92,19 @@ class Trunk(nn.Module):
         return self.extra(self.backbone(x))
 
 
+def context_dim(cfg: Config) -> int:
+    """Width of the context input (``model.context``): 1 for turn_memory, 0 for none."""
+    return 1 if cfg.model.context else 0
+
+
+def _with_context(flat: torch.Tensor, ctx: torch.Tensor | None, dim: int, gain: float) -> torch.Tensor:
+    if dim == 0:
+        return flat
+    if ctx is None:
+        ctx = flat.new_zeros(flat.shape[0], dim)
+    return torch.cat([flat, gain * ctx.to(flat.dtype).reshape(flat.shape[0], dim)], dim=1)
+
+
 def _head(fin: int, hidden: int, out: int, dropout: float, squash: nn.Module) -> nn.Sequential:
     return nn.Sequential(nn.Linear(fin, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
                          nn.Linear(hidden, out), squash)
@@ -107,13 +120,17 @@ class GrilNet(nn.Module):
         h, w = self.trunk.out_hw
         fin = self.trunk.out_channels * h * w
         m = cfg.model
-        self.action_head = _head(fin, m.head_hidden, 4, m.dropout, nn.Tanh())
+        self.ctx_dim = context_dim(cfg)
+        self.ctx_gain = float(cfg.model.context_gain)
+        self.action_head = _head(fin + self.ctx_dim, m.head_hidden, 4, m.dropout, nn.Tanh())
         self.gaze_head = _head(fin, m.head_hidden, 2, m.dropout, nn.Sigmoid()) if with_gaze else None
 
-    def forward(self, x01: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, x01: torch.Tensor, ctx: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """``ctx``: [b, context_dim] (None = zeros); it feeds the action head only, the gaze head
+        sees the image alone."""
         f = self.trunk(self.norm(x01))
         flat = torch.flatten(f, 1)
-        out = {"action": self.action_head(flat), "features": f}
+        out = {"action": self.action_head(_with_context(flat, ctx, self.ctx_dim, self.ctx_gain)), "features": f}
         if self.gaze_head is not None:
             out["gaze"] = self.gaze_head(flat)
         return out
@@ -154,14 +171,16 @@ class AgilPolicy(nn.Module):
         h, w = self.raw.out_hw
         fin = self.raw.out_channels * h * w
         m = cfg.model
-        self.action_head = _head(fin, m.head_hidden, 4, m.dropout, nn.Tanh())
+        self.ctx_dim = context_dim(cfg)
+        self.ctx_gain = float(cfg.model.context_gain)
+        self.action_head = _head(fin + self.ctx_dim, m.head_hidden, 4, m.dropout, nn.Tanh())
 
-    def forward(self, x01: torch.Tensor, log_map: torch.Tensor) -> torch.Tensor:
+    def forward(self, x01: torch.Tensor, log_map: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
         heat = log_map.exp()
         heat = heat / heat.flatten(1).amax(dim=1).clamp(min=1e-12).view(-1, 1, 1)
         mask = F.interpolate(heat.unsqueeze(1), size=x01.shape[2:], mode="bilinear", align_corners=False)
         f = 0.5 * (self.raw(self.norm(x01)) + self.masked(self.norm(x01 * mask)))
-        return self.action_head(torch.flatten(f, 1))
+        return self.action_head(_with_context(torch.flatten(f, 1), ctx, self.ctx_dim, self.ctx_gain))
 
 
 class AgilNet(nn.Module):
@@ -172,9 +191,9 @@ class AgilNet(nn.Module):
         self.gaze_net = AgilGazeNet(cfg)
         self.policy = AgilPolicy(cfg)
 
-    def forward(self, x01: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, x01: torch.Tensor, ctx: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         log_map = self.gaze_net(x01)
-        return {"action": self.policy(x01, log_map), "gaze": expected_coordinate(log_map), "log_map": log_map}
+        return {"action": self.policy(x01, log_map, ctx), "gaze": expected_coordinate(log_map), "log_map": log_map}
 
 
 def build_model(method: str, cfg: Config) -> nn.Module:

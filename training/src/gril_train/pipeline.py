@@ -37,14 +37,14 @@ def calibration_frames(p: Prepared, n: int, seed: int) -> np.ndarray:
     return gather_images(p.frames, p.train, idx)
 
 
-def validation_frames(p: Prepared, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Images, actions, gaze, gaze mask of (up to ``n``, 0 = all) validation samples; falls back to
-    training samples when there is no validation split."""
+def validation_frames(p: Prepared, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Images, actions, gaze, gaze mask and turn-memory context ([k, 1]) of (up to ``n``, 0 = all)
+    validation samples; falls back to training samples when there is no validation split."""
     s = p.val if len(p.val) else p.train
     idx = np.arange(len(s))
     if n and len(s) > n:
         idx = np.sort(np.random.default_rng(0).choice(len(s), n, replace=False))
-    return gather_images(p.frames, s, idx), s.action[idx], s.gaze[idx], s.gaze_valid[idx]
+    return gather_images(p.frames, s, idx), s.action[idx], s.gaze[idx], s.gaze_valid[idx], s.context[idx][:, None]
 
 
 def _gaze_err_px(pred: np.ndarray, gaze: np.ndarray, valid: np.ndarray) -> float | None:
@@ -71,14 +71,14 @@ def build_method(method: str, p: Prepared, cfg: Config, runs_dir: Path, models_d
     summary = json.loads((run_dir / "summary.json").read_text())
     fp32 = run_dir / f"{method}_fp32.onnx"
     export_onnx(model, method, mcfg, p.ds.dataset_id, p.ds.sha256, fp32)
-    images, actions, gaze, gvalid = validation_frames(p, cfg.quant.compare_frames)
+    images, actions, gaze, gvalid, contexts = validation_frames(p, cfg.quant.compare_frames)
     export_diff = compare_torch_onnx(model, method, fp32, images[: min(64, len(images))])
     int8 = models_dir / f"{method}_int8.onnx"
     calib = calibration_frames(p, cfg.quant.calibration_frames, cfg.quant.calibration_seed)
     quantize_model(fp32, int8, calib, cfg.quant)
     check_contract(fp32, method, "none")
     check_contract(int8, method, "int8")
-    qcmp = compare_int8_float(fp32, int8, images, actions)
+    qcmp = compare_int8_float(fp32, int8, images, actions, contexts)
     if has_gaze_output(method):
         from .export import ort_outputs
         fo, qo = ort_outputs(fp32, images), ort_outputs(int8, images)

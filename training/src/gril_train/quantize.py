@@ -37,7 +37,7 @@ import onnx
 from onnxruntime.quantization import CalibrationDataReader
 
 from .config import QuantConfig
-from .export import get_metadata, ort_outputs, set_metadata
+from .export import CONTEXT_INPUT, get_metadata, ort_outputs, probe_contexts, set_metadata
 
 #: Activations that onnxruntime's QDQ quantizer removes (folds into the producer's output
 #: range) when they are in the quantized op types.
@@ -51,16 +51,20 @@ class QuantError(RuntimeError):
 class _FrameReader(CalibrationDataReader):
     """CalibrationDataReader over uint8 [n, H, W, 3] frames, one at a time (batch 1 like the contract)."""
 
-    def __init__(self, frames: np.ndarray) -> None:
+    def __init__(self, frames: np.ndarray, context_dim: int = 0) -> None:
         self.frames = frames
+        self.contexts = probe_contexts(len(frames), context_dim)
         self.i = 0
 
     def get_next(self):
         if self.i >= len(self.frames):
             return None
         x = np.ascontiguousarray(self.frames[self.i:self.i + 1])
+        feed = {"image": x}
+        if self.contexts is not None:
+            feed[CONTEXT_INPUT] = np.ascontiguousarray(self.contexts[self.i:self.i + 1])
         self.i += 1
-        return {"image": x}
+        return feed
 
     def rewind(self) -> None:
         self.i = 0
@@ -127,6 +131,10 @@ def quantize_model(float_path: str | Path, out_path: str | Path, calib_frames: n
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fm = onnx.load(str(float_path))
     meta = get_metadata(fm)
+    ctx_dim = 0
+    for inp in fm.graph.input:
+        if inp.name == CONTEXT_INPUT:
+            ctx_dim = int(inp.type.tensor_type.shape.dim[-1].dim_value)
     qtype = {"uint8": QuantType.QUInt8, "int8": QuantType.QInt8}
     method = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
               "percentile": CalibrationMethod.Percentile}[qc.calibrate_method]
@@ -137,7 +145,7 @@ def quantize_model(float_path: str | Path, out_path: str | Path, calib_frames: n
         except Exception:  # pre-processing is an optimization; quantize the original if it fails
             pre = float_path
         exclude = depthwise_conv_nodes(onnx.load(str(pre))) if qc.exclude_depthwise else []
-        quantize_static(str(pre), str(out_path), _FrameReader(calib_frames), quant_format=QuantFormat.QDQ,
+        quantize_static(str(pre), str(out_path), _FrameReader(calib_frames, ctx_dim), quant_format=QuantFormat.QDQ,
                         op_types_to_quantize=op_types_for(qc), per_channel=qc.per_channel,
                         activation_type=qtype[qc.activation_type], weight_type=qtype[qc.weight_type],
                         nodes_to_exclude=exclude, calibrate_method=method)
@@ -159,10 +167,11 @@ def count_quantized(model_path: str | Path) -> dict[str, int]:
 
 
 def compare_int8_float(float_path: str | Path, int8_path: str | Path, images: np.ndarray,
-                       actions: np.ndarray | None = None) -> dict[str, float]:
-    """int8-vs-float output error on ``images`` (and action MSE of each against ``actions``)."""
-    f = ort_outputs(float_path, images)
-    q = ort_outputs(int8_path, images)
+                       actions: np.ndarray | None = None, contexts: np.ndarray | None = None) -> dict[str, float]:
+    """int8-vs-float output error on ``images`` (and action MSE of each against ``actions``);
+    ``contexts``: the frames' context values for a context model (ignored by image-only ones)."""
+    f = ort_outputs(float_path, images, contexts)
+    q = ort_outputs(int8_path, images, contexts)
     res: dict[str, float] = {"frames": float(len(images))}
     for k in f:
         d = np.abs(f[k] - q[k])

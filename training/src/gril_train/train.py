@@ -76,8 +76,8 @@ def _prepare_root(root: DataRoot, cfg: Config) -> _RootPart:
         cache_dir = TRAINING_DIR / cache_dir
     frames = frame_cache(ds, d.height_px, d.width_px, cache_dir, progress=cfg.train.progress)
     tr_ids, va_ids = split_episodes(len(ds.episodes), d.val_fraction, d.split_seed)
-    raw_train = episode_samples(ds, tr_ids)
-    val = episode_samples(ds, va_ids)
+    raw_train = episode_samples(ds, tr_ids, cfg.model.context_threshold)
+    val = episode_samples(ds, va_ids, cfg.model.context_threshold)
     if d.frame_stride > 1:
         raw_train = _stride(raw_train, d.frame_stride)
         val = _stride(val, d.frame_stride)
@@ -93,7 +93,7 @@ def _prepare_root(root: DataRoot, cfg: Config) -> _RootPart:
 
 
 def _shift(s: Samples, frame_off: int, episode_off: int) -> Samples:
-    return Samples(s.frame + frame_off, s.flip, s.action, s.gaze, s.gaze_valid, s.episode + episode_off)
+    return Samples(s.frame + frame_off, s.flip, s.action, s.gaze, s.gaze_valid, s.episode + episode_off, s.context)
 
 
 def _merged_report(reports: list[ValidationReport]) -> ValidationReport:
@@ -185,7 +185,17 @@ def batch_tensors(p: Prepared, s: Samples, idx: np.ndarray, channels_last: bool)
         "gaze": torch.from_numpy(np.nan_to_num(s.gaze[idx], nan=0.0)),
         "gaze_raw": torch.from_numpy(s.gaze[idx]),
         "valid": torch.from_numpy(s.gaze_valid[idx]),
+        "ctx": torch.from_numpy(np.ascontiguousarray(s.context[idx], dtype=np.float32)).unsqueeze(1),
     }
+
+
+def drop_context(b: dict[str, torch.Tensor], p_drop: float, rng: np.random.Generator) -> None:
+    """Context dropout (``train.context_dropout``): zero each sample's context with probability
+    ``p_drop``, in place."""
+    if p_drop <= 0:
+        return
+    keep = torch.from_numpy((rng.random(len(b["ctx"])) >= p_drop).astype(np.float32)).unsqueeze(1)
+    b["ctx"] = b["ctx"] * keep
 
 
 def lr_at(step: int, cfg: Config) -> float:
@@ -214,10 +224,10 @@ class MethodLoss:
             assert isinstance(model, AgilNet)
             with torch.no_grad():
                 lm = model.gaze_net(b["x"])
-            act = model.policy(b["x"], lm)
+            act = model.policy(b["x"], lm, b.get("ctx"))
             bc = weighted_action_mse(act, b["action"], self.w)
             return bc, {"bc": float(bc.detach())}
-        out = model(b["x"])
+        out = model(b["x"], b.get("ctx"))
         bc = weighted_action_mse(out["action"], b["action"], self.w)
         if self.method == "bc":
             return bc, {"bc": float(bc.detach())}
@@ -254,7 +264,7 @@ def evaluate(model: torch.nn.Module, method: str, p: Prepared, s: Samples, cfg: 
         for k, v in comps.items():
             comp_sum[k] = comp_sum.get(k, 0.0) + v * len(idx)
         if stage != "agil_gaze":
-            out = model(b["x"])
+            out = model(b["x"], b.get("ctx"))
             se += ((out["action"] - b["action"]) ** 2).sum(dim=0).numpy()
             if "gaze" in out and b["valid"].any():
                 v = b["valid"]
@@ -341,6 +351,8 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
     best_state = None
     step = 0
     rng = np.random.default_rng(seed)
+    ctx_rng = np.random.default_rng(seed + 7919)
+    p_ctx_drop = t.context_dropout if cfg.model.context else 0.0
     from tqdm import tqdm
     for epoch in range(1, epochs + 1):
         model.train()
@@ -358,6 +370,7 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
             if len(idx) == 0 or (cap and step >= cap):
                 break
             b = batch_tensors(p, p.train, idx, t.channels_last)
+            drop_context(b, p_ctx_drop, ctx_rng)
             if stage == "agil_gaze" and not bool(b["valid"].any()):
                 continue  # no gaze in this batch: nothing to learn for the gaze network
             for g in opt.param_groups:
@@ -390,6 +403,8 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
         if score < best["val_loss"]:
             best = {"val_loss": score, "epoch": epoch, **{f"val_{k}": v for k, v in vm.items() if k != "loss"}}
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            if t.max_val_samples == 0 and vm:
+                best["_full_val"] = vm  # the whole split: train() need not evaluate it again
     if best_state is not None:
         model.load_state_dict(best_state)
     best["steps"] = step
@@ -450,10 +465,25 @@ def build_run_model(method: str, cfg: Config, init_ck: dict | None = None) -> to
     # The weights come from the checkpoint: no ImageNet backbone file is needed or read.
     model = build_model(method, dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, pretrained_path="")))
     try:
-        model.load_state_dict(init_ck["state_dict"])
+        model.load_state_dict(_widen_for_context(init_ck["state_dict"], model.state_dict()))
     except RuntimeError as e:
         raise TrainError(f"init checkpoint does not fit the {method} model: {e}") from e
     return model
+
+
+def _widen_for_context(old: dict, new: dict) -> dict:
+    """A checkpoint of an image-only model made to fit a model with a context input: the action
+    head's first layer gets zero weights for the extra inputs, so the fine-tuning starts from the
+    old model's outputs exactly. Any other shape difference is left for load_state_dict to refuse."""
+    out = dict(old)
+    for k, v in new.items():
+        w = old.get(k)
+        if (w is not None and k.endswith("action_head.0.weight") and w.ndim == 2 and v.ndim == 2
+                and w.shape[0] == v.shape[0] and w.shape[1] < v.shape[1]):
+            pad = torch.zeros(w.shape[0], v.shape[1] - w.shape[1], dtype=w.dtype)
+            out[k] = torch.cat([w, pad], dim=1)
+            log.info("init: %s widened from %d to %d inputs (context, zero weights)", k, w.shape[1], v.shape[1])
+    return out
 
 
 def _sha256_file(path: Path) -> str:
@@ -515,7 +545,13 @@ def train(method: str, data, cfg: Config, runs_dir: str | Path, run_name: str | 
     summary["train_time_s"] = round(time.perf_counter() - t0, 1)
     summary["train_samples"] = len(p.train)
     summary["epochs"] = epochs
-    final_val = evaluate(model, method, p, p.val, cfg, method, 0) if len(p.val) else {}
+    if "gaze_stage" in summary:
+        summary["gaze_stage"].pop("_full_val", None)
+    full = summary["best"].pop("_full_val", None)
+    if full is not None:
+        final_val = full  # the best epoch's weights, already evaluated on the whole split
+    else:
+        final_val = evaluate(model, method, p, p.val, cfg, method, 0) if len(p.val) else {}
     summary["val"] = final_val
     model = model.to(memory_format=torch.contiguous_format)
     torch.save({"method": method, "state_dict": model.state_dict(), "config": cfg.to_dict()}, run_dir / "best.pt")
