@@ -305,7 +305,7 @@ fn context_model_is_fed_its_own_last_yaw_from_engage_on() {
     // must come from a cleared memory (nothing output during the take-off is flown).
     let mut spec = forward_model();
     spec.action_bias[2] = 0.8;
-    spec.context_weights = Some([0.0, 0.0, -1.6, 0.0]);
+    spec.context_weights = Some(vec![[0.0, 0.0, -1.6, 0.0]]);
     let o = lockstep("context", &spec, &["--max-time-s", "14"]);
     no_panic(&o);
     assert!(o.pilot_out.contains("context turn_memory"), "{}", o.pilot_out);
@@ -324,6 +324,30 @@ fn context_model_is_fed_its_own_last_yaw_from_engage_on() {
             memory = yaw.signum();
         }
     }
+}
+
+#[test]
+fn velocity_context_is_fed_from_the_flight_controllers_estimate() {
+    // Context [memory, forward / 4, right / 4]; pitch = tanh(0.4 - 2 * forward / 4): a speed
+    // regulator. Fed the FC's velocity, the pitch falls from tanh(0.4) as the vehicle speeds up
+    // and settles; fed zeros it would stay at tanh(0.4).
+    let mut spec = forward_model();
+    spec.action_bias[1] = 0.4;
+    spec.context_weights = Some(vec![[0.0; 4], [0.0, -2.0, 0.0, 0.0], [0.0; 4]]);
+    let o = lockstep("velocity_context", &spec, &["--max-time-s", "14"]);
+    no_panic(&o);
+    assert!(o.pilot_out.contains("context turn_memory+body_velocity"), "{}", o.pilot_out);
+    let pitch: Vec<f64> = o
+        .ticks
+        .iter()
+        .filter(|t| t["failsafe_state"] == "NOMINAL" && !t["act_pitch"].is_empty())
+        .map(|t| t["act_pitch"].parse().unwrap())
+        .collect();
+    assert!(pitch.len() > 40, "{} flown inferences", pitch.len());
+    let first = pitch[0];
+    let last = pitch[pitch.len() - 1];
+    assert!((first - 0.4f64.tanh()).abs() < 0.05, "at engage the vehicle is slow: {first}");
+    assert!(last < first - 0.1, "pitch must fall as the speed builds: {first} -> {last}; {pitch:?}");
 }
 
 #[test]

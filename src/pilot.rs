@@ -1192,6 +1192,17 @@ impl Timebase {
         }
     }
 
+    /// The FC's horizontal velocity estimate (LOCAL_POSITION_NED vx, vy, m/s) and the heading
+    /// (ATTITUDE yaw) for a `body_velocity` context; `None` when either is missing or older than
+    /// `stale_s`.
+    fn velocity(&self, tel: &Telemetry, link_mono_s: f64, stale_s: f64) -> Option<(f32, f32, f32)> {
+        let lp = tel.local_position?;
+        let att = tel.attitude?;
+        let fresh = |boot_ms, rx| self.sample_age_s(boot_ms, rx, link_mono_s) <= stale_s;
+        (fresh(lp.time_boot_ms, lp.rx_mono_s) && fresh(att.time_boot_ms, att.rx_mono_s))
+            .then_some((lp.vx_mps, lp.vy_mps, att.yaw_rad))
+    }
+
     /// The height above take-off from `source` (see [`HeightSource`]); `stale_s` decides when
     /// `auto` falls back from LOCAL_POSITION_NED to GLOBAL_POSITION_INT.relative_alt.
     fn altitude(&self, tel: &Telemetry, link_mono_s: f64, source: HeightSource, stale_s: f64) -> AltitudeInfo {
@@ -1572,6 +1583,7 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
                     // training episodes do at take-off.
                     policy.reset_context();
                 }
+                policy.set_velocity(timebase.velocity(&tel, link_mono, cfg.safety.alt_stale_s));
                 let t = Instant::now();
                 let r = policy.infer(&frame.rgb);
                 let dur_s = t.elapsed().as_secs_f64();

@@ -288,6 +288,9 @@ struct ContextState {
     ix: usize,
     tensor: Arc<Tensor>,
     memory: TurnMemory,
+    kind: ContextKind,
+    /// Scaled body velocity for the next inference (`body_velocity` kinds).
+    velocity: [f32; 2],
 }
 
 /// A loaded, checked and optimized policy with one spawned tract state.
@@ -380,7 +383,7 @@ impl Policy {
             .as_ref()
             .ok_or_else(|| PolicyError::Protobuf("the model has no graph".into()))?;
         let context = parse_context(&proto)?;
-        let inputs = check_inputs(graph, context.is_some())?;
+        let inputs = check_inputs(graph, context)?;
         let (h, w) = (inputs.h, inputs.w);
         let outputs = check_outputs(graph)?;
         let mut metadata = check_metadata(&proto, (h, w))?;
@@ -487,6 +490,8 @@ impl Policy {
                         .map_err(tract_err("allocate the context of"))?,
                 ),
                 memory: TurnMemory::new(spec.threshold),
+                kind: spec.kind,
+                velocity: [0.0; 2],
             }),
             _ => None,
         };
@@ -517,13 +522,24 @@ impl Policy {
             return Ok(());
         };
         let v = c.memory.value();
+        let vel = c.velocity;
+        let kind = c.kind;
         let t = Arc::make_mut(&mut c.tensor);
         let mut view = t
             .try_as_plain_ram_mut()
             .map_err(tract_err("write the context of"))?;
-        view.as_slice_mut::<f32>()
-            .map_err(tract_err("write the context of"))?
-            .fill(v);
+        let slice = view
+            .as_slice_mut::<f32>()
+            .map_err(tract_err("write the context of"))?;
+        match (kind, slice) {
+            (ContextKind::TurnMemory, [m]) => *m = v,
+            (ContextKind::TurnMemoryVelocity, [m, f, r]) => {
+                *m = v;
+                *f = vel[0];
+                *r = vel[1];
+            }
+            (_, s) => s.fill(0.0),
+        }
         Ok(())
     }
 
@@ -551,6 +567,18 @@ impl Policy {
     /// The value the next inference feeds the context input (`None`: no context input).
     pub fn context_value(&self) -> Option<f32> {
         self.context.as_ref().map(|c| c.memory.value())
+    }
+
+    /// Sets the vehicle's horizontal velocity for the next inference of a `body_velocity` model:
+    /// NED `(vn, ve)` in m/s and the heading, or `None` when the flight controller's estimate is
+    /// missing or stale (the model then gets zeros, as at rest). No-op for other models.
+    pub fn set_velocity(&mut self, ned_and_yaw: Option<(f32, f32, f32)>) {
+        if let Some(c) = self.context.as_mut() {
+            c.velocity = match ned_and_yaw {
+                Some((vn, ve, yaw)) => context::body_velocity(vn, ve, yaw),
+                None => [0.0; 2],
+            };
+        }
     }
 
     /// Clears the context memory: the pilot calls it when the policy engages, so a flight starts
@@ -776,7 +804,7 @@ fn parse_context(proto: &pb::ModelProto) -> Result<Option<ContextSpec>, PolicyEr
     let kind = ContextKind::parse(&kind_s).ok_or_else(|| PolicyError::BadMetadata {
         key: context::CONTEXT_KEY,
         value: kind_s.clone(),
-        expected: "turn_memory".into(),
+        expected: "turn_memory or turn_memory+body_velocity".into(),
     })?;
     let thr_s =
         get(context::THRESHOLD_KEY).ok_or(PolicyError::MissingMetadata(context::THRESHOLD_KEY))?;
@@ -792,7 +820,12 @@ fn parse_context(proto: &pb::ModelProto) -> Result<Option<ContextSpec>, PolicyEr
     Ok(Some(ContextSpec { kind, threshold }))
 }
 
-fn check_inputs(graph: &pb::GraphProto, with_context: bool) -> Result<InputSlots, PolicyError> {
+fn check_inputs(
+    graph: &pb::GraphProto,
+    spec: Option<ContextSpec>,
+) -> Result<InputSlots, PolicyError> {
+    let with_context = spec.is_some();
+    let width = spec.map_or(1, |s| s.kind.width()) as i64;
     // Old exporters list initializers among the inputs; those are not inputs to feed.
     let inits: std::collections::HashSet<&str> =
         graph.initializer.iter().map(|t| t.name.as_str()).collect();
@@ -828,11 +861,12 @@ fn check_inputs(graph: &pb::GraphProto, with_context: bool) -> Result<InputSlots
                 )));
             }
             match dims.as_deref() {
-                Some([Some(1), Some(1)]) => {}
+                Some([Some(1), Some(w)]) if *w == width => {}
                 other => {
                     return Err(PolicyError::Context(format!(
-                        "`context` has shape {}, not [1, 1]",
-                        other.map_or("(none)".to_string(), fmt_dims)
+                        "`context` has shape {}, not [1, {width}] (`{}`)",
+                        other.map_or("(none)".to_string(), fmt_dims),
+                        spec.map_or("", |s| s.kind.as_str())
                     )))
                 }
             }

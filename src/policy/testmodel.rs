@@ -40,9 +40,10 @@ pub struct TestModelSpec {
     pub nan_before_activation: bool,
     /// `gril.quantization` value written to the metadata.
     pub quantization: String,
-    /// With `Some(w)`: a `context` input (float32 `[1, 1]`, declared as `gril.context =
-    /// turn_memory` with `context_threshold`) that adds `context * w` to the pre-tanh actions.
-    pub context_weights: Option<[f32; 4]>,
+    /// With `Some(w)`: a `context` input (float32 `[1, w.len()]`, declared as `gril.context =
+    /// turn_memory` for one row, `turn_memory+body_velocity` for three, with `context_threshold`)
+    /// that adds `context · w` to the pre-tanh actions.
+    pub context_weights: Option<Vec<[f32; 4]>>,
     /// `gril.context_threshold` written with a context input.
     pub context_threshold: f32,
 }
@@ -88,7 +89,23 @@ impl TestModelSpec {
 
     /// The outputs for `rgb` with `context` fed to the context input (ignored without one).
     pub fn expected_with_context(&self, rgb: &[u8], context: f32) -> ([f64; 4], Option<[f64; 2]>) {
-        let ctx_w = self.context_weights.unwrap_or([0.0; 4]);
+        self.expected_with_contexts(rgb, &[context])
+    }
+
+    /// The outputs for `rgb` with the context vector `context` (missing values count as 0).
+    pub fn expected_with_contexts(
+        &self,
+        rgb: &[u8],
+        context: &[f32],
+    ) -> ([f64; 4], Option<[f64; 2]>) {
+        let rows = self.context_weights.clone().unwrap_or_default();
+        let mut ctx_add = [0f64; 4];
+        for (k, row) in rows.iter().enumerate() {
+            let c = f64::from(context.get(k).copied().unwrap_or(0.0));
+            for j in 0..4 {
+                ctx_add[j] += c * f64::from(row[j]);
+            }
+        }
         let mut mean = [0f64; 3];
         for px in rgb.chunks_exact(3) {
             for c in 0..3 {
@@ -120,7 +137,7 @@ impl TestModelSpec {
                 .map(|c| mean[c] * self.action_weights[c][j] as f64)
                 .sum::<f64>()
                 + self.action_bias[j] as f64
-                + context as f64 * ctx_w[j] as f64;
+                + ctx_add[j];
             *a = tanh(z * nan) * nan_out;
         }
         let gaze = self.with_gaze.then(|| {
@@ -274,7 +291,7 @@ pub fn build_test_model_proto(spec: &TestModelSpec) -> pb::ModelProto {
         float_tensor("action_b", &[4], spec.action_bias.to_vec()),
     ];
     let mut inputs = vec![value_info("image", DataType::Uint8, &[1, h, w, 3])];
-    if let Some(cw) = spec.context_weights {
+    if let Some(cw) = &spec.context_weights {
         // action_z = (mean . W_a + b_a) + context . W_c
         nodes.last_mut().expect("bias node").output = vec!["action_z0".into()];
         nodes.push(node(
@@ -291,8 +308,13 @@ pub fn build_test_model_proto(spec: &TestModelSpec) -> pb::ModelProto {
             &["action_z"],
             vec![],
         ));
-        initializer.push(float_tensor("context_w", &[1, 4], cw.to_vec()));
-        inputs.push(value_info("context", DataType::Float, &[1, 1]));
+        let n = cw.len() as i64;
+        initializer.push(float_tensor(
+            "context_w",
+            &[n, 4],
+            cw.iter().flatten().copied().collect(),
+        ));
+        inputs.push(value_info("context", DataType::Float, &[1, n]));
     }
     let mut outputs = vec![value_info("action", DataType::Float, &[1, 4])];
     if spec.nan_output || spec.nan_before_activation {
@@ -398,8 +420,13 @@ pub fn build_test_model_proto(spec: &TestModelSpec) -> pb::ModelProto {
     set_metadata(&mut proto, "gril.quantization", &spec.quantization);
     set_metadata(&mut proto, "gril.dataset", "testmodel (no data)");
     set_metadata(&mut proto, "gril.train_config", "{\"test_model\": true}");
-    if spec.context_weights.is_some() {
-        set_metadata(&mut proto, super::context::CONTEXT_KEY, "turn_memory");
+    if let Some(cw) = &spec.context_weights {
+        let kind = if cw.len() == 3 {
+            "turn_memory+body_velocity"
+        } else {
+            "turn_memory"
+        };
+        set_metadata(&mut proto, super::context::CONTEXT_KEY, kind);
         set_metadata(
             &mut proto,
             super::context::THRESHOLD_KEY,

@@ -431,7 +431,7 @@ fn context_spec() -> TestModelSpec {
     let mut s = mixed_spec(Method::Gril);
     s.action_weights = [[0.0; 4]; 3];
     s.action_bias = [0.1, 0.2, 0.8, 0.0];
-    s.context_weights = Some([0.0, 0.5, -1.6, 0.0]);
+    s.context_weights = Some(vec![[0.0, 0.5, -1.6, 0.0]]);
     s
 }
 
@@ -532,4 +532,35 @@ fn context_contract_is_checked() {
         let e = load(&encode(&proto)).unwrap_err();
         assert!(e.to_string().contains(want), "{e}");
     }
+}
+
+#[test]
+fn velocity_context_model_gets_the_body_velocity() {
+    // Context [memory, forward / 4, right / 4]: pitch follows forward speed, roll the sideslip.
+    let mut spec = mixed_spec(Method::Gril);
+    spec.action_weights = [[0.0; 4]; 3];
+    spec.action_bias = [0.0; 4];
+    spec.context_weights = Some(vec![[0.0; 4], [0.0, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]]);
+    let mut p = load(&build_test_model(&spec)).unwrap();
+    assert_eq!(
+        p.context_spec().unwrap().kind,
+        ContextKind::TurnMemoryVelocity
+    );
+    let f = frame(48, 64);
+    // Heading east, moving east at 2 m/s and south at 1 m/s: forward 0.5, right 0.25 (scaled).
+    p.set_velocity(Some((-1.0, 2.0, std::f32::consts::FRAC_PI_2)));
+    let out = p.infer(&f).unwrap();
+    let (a, _) = spec.expected_with_contexts(&f, &[0.0, 0.5, 0.25]);
+    assert!(
+        (out.action[1] as f64 - a[1]).abs() < 1e-5 && (out.action[0] as f64 - a[0]).abs() < 1e-5,
+        "{out:?}"
+    );
+    assert!((out.action[1] - 0.5f32.tanh()).abs() < 1e-5);
+    // Unknown velocity: zeros.
+    p.set_velocity(None);
+    let out = p.infer(&f).unwrap();
+    assert!(
+        out.action[0].abs() < 1e-6 && out.action[1].abs() < 1e-6,
+        "{out:?}"
+    );
 }

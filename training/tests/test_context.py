@@ -32,27 +32,29 @@ def test_turn_memory_is_the_sign_of_the_last_strong_yaw_before_the_frame():
 def test_flip_negates_the_context():
     s = Samples(frame=np.arange(3), flip=np.zeros(3, bool), action=np.zeros((3, 4), np.float32),
                 gaze=np.zeros((3, 2), np.float32), gaze_valid=np.ones(3, bool), episode=np.zeros(3, np.int64),
-                context=np.array([-1, 0, 1], np.float32))
-    np.testing.assert_array_equal(flipped(s).context, [1, 0, -1])
-    np.testing.assert_array_equal(Samples.concat([s, s.subset(np.array([2]))]).context, [-1, 0, 1, 1])
+                context=np.array([[-1, 0.5, 0.25], [0, 0, 0], [1, 1.0, -0.5]], np.float32))
+    np.testing.assert_array_equal(flipped(s).context, [[1, 0.5, -0.25], [0, 0, 0], [-1, 1.0, 0.5]])
+    np.testing.assert_array_equal(Samples.concat([s, s.subset(np.array([2]))]).context[:, 0], [-1, 0, 1, 1])
 
 
 def test_on_policy_frames_take_the_pilots_yaw_not_the_label(tmp_path):
     ep = tmp_path / "stationary_l0" / "fly0"
     (ep / "rgb").mkdir(parents=True)
     from PIL import Image
-    rows = ["rgb_addr,gaze_x,gaze_y,act_roll,act_pitch,act_yaw,act_throttle,t_s,yaw,executed,policy_yaw"]
+    rows = ["rgb_addr,gaze_x,gaze_y,act_roll,act_pitch,act_yaw,act_throttle,t_s,yaw,vx,vy,executed,policy_yaw"]
     # frame 0: the pilot's logged yaw; 1: none logged, from the heading (45 deg/s over 1/15 s = 0.5);
     # 2: the expert flew it, so the expert's label was executed.
     heading = [0.0, 0.0, np.radians(3.0)]
     for i, (ex, py) in enumerate([("policy", "-0.7"), ("policy", "nan"), ("expert", "nan")]):
         Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(ep / "rgb" / f"rgb_{i}.png")
-        rows.append(f"rgb/rgb_{i}.png,0.5,0.5,0,0.1,0.9,0,{i / 15:.6f},{heading[i]:.6f},{ex},{py}")
+        rows.append(f"rgb/rgb_{i}.png,0.5,0.5,0,0.1,0.9,0,{i / 15:.6f},{heading[i]:.6f},4.0,-2.0,{ex},{py}")
     (ep / "log.csv").write_text("\n".join(rows) + "\n")
     (ep / "meta.json").write_text(json.dumps({"on_policy": True, "success": False}))
     e = read_episode(tmp_path, ep, ValidationReport())
     np.testing.assert_allclose(e.ctx_yaw, [-0.7, 0.5, 0.9], atol=1e-4)
     np.testing.assert_allclose(e.actions[:, 2], [0.9, 0.9, 0.9])  # labels stay the expert's
+    # Body velocity: heading north, moving north 4 m/s and west 2 m/s: forward 1.0, right -0.5.
+    np.testing.assert_allclose(e.body_vel[0], [1.0, -0.5], atol=1e-6)
     # A demonstration (not on-policy) uses its own action.
     (ep / "meta.json").write_text(json.dumps({"success": True}))
     np.testing.assert_allclose(read_episode(tmp_path, ep, ValidationReport()).ctx_yaw, [0.9, 0.9, 0.9])
@@ -115,3 +117,19 @@ def test_context_round_trips_through_export_quantization_and_the_contract(tmp_pa
     onnx.save(m, str(tmp_path / "undeclared.onnx"))
     with pytest.raises(ValueError, match="needs gril.context"):
         check_contract(tmp_path / "undeclared.onnx", "gril")
+
+
+def test_velocity_context_round_trips(tmp_path, monkeypatch):
+    import gril_train.pipeline as pl
+    monkeypatch.setattr(pl, "SHIPPED_MODELS_DIR", tmp_path / "shipped_models")
+    data = make_dataset(tmp_path / "demos", n_episodes=4, n_frames=6, size=32, seed=0, with_failed=False)
+    out = tmp_path / "m"
+    sets = [x for kv in TINY + [f"data.cache_dir={tmp_path / 'cache'}", "model.context=turn_memory+body_velocity"]
+            for x in ("--set", kv)]
+    assert main(["build", "--method", "bc", "--data", str(data), "--out", str(out), "--runs",
+                 str(tmp_path / "runs"), "--run-name", "ctxv", *sets]) == 0
+    meta = check_contract(out / "bc_int8.onnx", "bc", "int8")
+    assert meta["gril.context"] == "turn_memory+body_velocity"
+    m = onnx.load(str(out / "bc_int8.onnx"))
+    ins = {i.name: [d.dim_value for d in i.type.tensor_type.shape.dim] for i in m.graph.input}
+    assert ins["context"] == [1, 3]

@@ -14,6 +14,9 @@ from .data import Dataset
 
 # Action components: 0 roll, 1 pitch, 2 yaw_rate, 3 throttle.
 FLIP_ACTION_SIGN = np.array([-1.0, 1.0, -1.0, 1.0], dtype=np.float32)
+# Context columns: turn memory, forward velocity, right velocity (a mirror turns left into right).
+CONTEXT_COLUMNS = 3
+FLIP_CONTEXT_SIGN = np.array([-1.0, 1.0, -1.0], dtype=np.float32)
 
 
 @dataclass
@@ -26,11 +29,13 @@ class Samples:
     gaze: np.ndarray  # [n, 2] float32 (NaN where invalid)
     gaze_valid: np.ndarray  # [n] bool
     episode: np.ndarray  # [n] int64 episode index in the dataset
-    context: np.ndarray | None = None  # [n] float32 turn memory (-1, 0, +1); zeros when absent
+    # [n, CONTEXT_COLUMNS] float32: turn memory (-1, 0, +1), forward and right body velocity
+    # (scaled); zeros when absent. A model uses the first `context_dim` columns.
+    context: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.context is None:
-            self.context = np.zeros(len(self.frame), dtype=np.float32)
+            self.context = np.zeros((len(self.frame), CONTEXT_COLUMNS), dtype=np.float32)
 
     def __len__(self) -> int:
         return int(self.frame.shape[0])
@@ -72,10 +77,12 @@ def episode_samples(ds: Dataset, episode_ids: list[int], context_threshold: floa
         parts.append(Samples(frame=np.arange(offsets[i], offsets[i] + n, dtype=np.int64),
                              flip=np.zeros(n, dtype=bool), action=ep.actions.copy(), gaze=ep.gaze.copy(),
                              gaze_valid=ep.gaze_valid.copy(), episode=np.full(n, i, dtype=np.int64),
-                             context=turn_memory(ep.ctx_yaw, context_threshold)))
+                             context=np.column_stack([turn_memory(ep.ctx_yaw, context_threshold),
+                                                      ep.body_vel]).astype(np.float32)))
     if not parts:
         return Samples(np.zeros(0, np.int64), np.zeros(0, bool), np.zeros((0, 4), np.float32),
-                       np.zeros((0, 2), np.float32), np.zeros(0, bool), np.zeros(0, np.int64))
+                       np.zeros((0, 2), np.float32), np.zeros(0, bool), np.zeros(0, np.int64),
+                       np.zeros((0, CONTEXT_COLUMNS), np.float32))
     return Samples.concat(parts)
 
 
@@ -97,11 +104,12 @@ def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[lis
 
 def flipped(s: Samples) -> Samples:
     """Horizontally mirrored copy: gaze_x -> 1 - gaze_x, roll and yaw negated, pitch/throttle kept,
-    the turn memory negated (a mirrored left turn is a right turn)."""
+    the turn memory and the rightward velocity negated (a mirrored left turn is a right turn)."""
     gaze = s.gaze.copy()
     gaze[:, 0] = np.where(s.gaze_valid, 1.0 - gaze[:, 0], np.nan)
     return Samples(frame=s.frame.copy(), flip=~s.flip, action=s.action * FLIP_ACTION_SIGN, gaze=gaze,
-                   gaze_valid=s.gaze_valid.copy(), episode=s.episode.copy(), context=-s.context)
+                   gaze_valid=s.gaze_valid.copy(), episode=s.episode.copy(),
+                   context=s.context * FLIP_CONTEXT_SIGN)
 
 
 def undersample_zero_yaw(s: Samples, reject_fraction: float, eps: float, seed: int) -> Samples:

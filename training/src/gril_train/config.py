@@ -46,7 +46,7 @@ class DataConfig:
 
 
 #: Context inputs a model may declare (`model.context`; "" = none).
-CONTEXT_KINDS = ("", "turn_memory")
+CONTEXT_KINDS = ("", "turn_memory", "turn_memory+body_velocity")
 
 
 @dataclass
@@ -61,7 +61,10 @@ class ModelConfig:
     # "turn_memory" = one extra float input, the sign (-1, 0, +1) of the last yaw-rate output whose
     # magnitude exceeded `context_threshold` since the policy engaged (0 before any). It carries
     # the one bit of memory a search needs ("keep turning the way you last turned"), which a
-    # single frame without the truck in it cannot give. It feeds the action head only.
+    # single frame without the truck in it cannot give. "turn_memory+body_velocity" adds the
+    # vehicle's horizontal velocity in its heading frame (forward, right; / 4 m/s, clamped to
+    # +-2) from the flight controller's estimate: the expert's pitch and roll are feedback laws on
+    # it (speed hold, sideslip damping), which one frame cannot show. It feeds the action head only.
     context: str = ""
     context_threshold: float = 0.25
     # The context is multiplied by this inside the network before it joins the features. With

@@ -50,10 +50,15 @@ class Episode:
     # context. Demonstrations: the expert's act_yaw. On-policy episodes: the `policy_yaw` column
     # where the collection logged it (frames the pilot flew), else act_yaw.
     ctx_yaw: np.ndarray | None = None
+    # [n, 2] float32: horizontal velocity in the heading frame (forward, right) / VELOCITY_SCALE_MPS,
+    # clamped to +-VELOCITY_CLAMP, from the log's vx, vy, yaw (zeros where the log has none).
+    body_vel: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.ctx_yaw is None:
             self.ctx_yaw = self.actions[:, 2].copy()
+        if self.body_vel is None:
+            self.body_vel = np.zeros((len(self.frames), 2), dtype=np.float32)
 
 
 @dataclass
@@ -140,7 +145,7 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
             if missing:
                 raise DatasetError(f"{log_path}: missing columns {missing}; header is {header}")
             idx = {c: header.index(c) for c in REQUIRED_COLUMNS}
-            for c in ("policy_yaw", "executed", "yaw", "t_s"):
+            for c in ("policy_yaw", "executed", "yaw", "t_s", "vx", "vy"):
                 if c in header:
                     idx[c] = header.index(c)
             rows = list(reader)
@@ -155,6 +160,7 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
     by_policy: list[bool] = []  # executed by the learned pilot, with no policy_yaw logged
     heading: list[float] = []
     times: list[float] = []
+    body_vel: list[list[float]] = []
     for line_no, row in enumerate(rows, start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -202,6 +208,13 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
                 hd, ts = _parse_float(row[idx["yaw"]]), _parse_float(row[idx["t_s"]])
             except ValueError:
                 derive = False
+        bv = [0.0, 0.0]
+        if "vx" in idx and "vy" in idx and math.isfinite(hd):
+            try:
+                bv = body_velocity(_parse_float(row[idx["vx"]]), _parse_float(row[idx["vy"]]), hd)
+            except ValueError:
+                pass
+        body_vel.append(bv)
         frames.append(frame)
         ctx_yaw.append(executed)
         by_policy.append(derive)
@@ -219,13 +232,30 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
                    actions=np.asarray(actions, dtype=np.float32),
                    gaze=np.asarray(gaze, dtype=np.float32),
                    gaze_valid=np.asarray(valid, dtype=bool), meta=meta,
-                   ctx_yaw=np.asarray(ctx_yaw, dtype=np.float32))
+                   ctx_yaw=np.asarray(ctx_yaw, dtype=np.float32),
+                   body_vel=np.asarray(body_vel, dtype=np.float32).reshape(-1, 2))
 
 
 #: The pilot's yaw rate at a yaw action of 1 (config `mapping.max_yaw_rate_dps`, default 90): how
 #: an on-policy episode without a logged `policy_yaw` turns its measured heading rate into the
 #: yaw command the learned pilot executed.
 DEFAULT_MAX_YAW_RATE_DPS = 90.0
+
+
+#: Velocity that maps to 1.0 in the body-velocity context (src/policy/context.rs), m/s.
+VELOCITY_SCALE_MPS = 4.0
+#: Largest magnitude of a scaled velocity context value.
+VELOCITY_CLAMP = 2.0
+
+
+def body_velocity(vn_mps: float, ve_mps: float, yaw_rad: float) -> list[float]:
+    """NED horizontal velocity in the heading frame (forward, right), scaled and clamped: the
+    pilot's ``context::body_velocity``. Non-finite input gives zeros."""
+    if not (math.isfinite(vn_mps) and math.isfinite(ve_mps) and math.isfinite(yaw_rad)):
+        return [0.0, 0.0]
+    s, c = math.sin(yaw_rad), math.cos(yaw_rad)
+    k = lambda v: max(-VELOCITY_CLAMP, min(VELOCITY_CLAMP, v / VELOCITY_SCALE_MPS))  # noqa: E731
+    return [k(vn_mps * c + ve_mps * s), k(-vn_mps * s + ve_mps * c)]
 
 
 def _yaw_from_heading(ctx_yaw: list[float], by_policy: list[bool], heading: list[float], times: list[float],

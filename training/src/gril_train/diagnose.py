@@ -149,7 +149,7 @@ def diagnose(data_dir: str | Path, models: list[str], cfg: Config, out_md: str |
               "| model | phase | frames | MSE roll / pitch / yaw / thr | variance roll / pitch / yaw / thr "
               "| yaw corr | pitch expert / pred |", "|---|---|---|---|---|---|---|"]
     for path in models:
-        pred = predict(path, frames, s.context[:, None])
+        pred = predict(path, frames, s.context)
         for ph in ["all"] + sorted(set(phase)):
             k = np.ones(len(s), bool) if ph == "all" else phase == ph
             if k.sum() < 2:

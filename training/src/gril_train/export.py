@@ -39,8 +39,11 @@ def probe_contexts(n: int, dim: int) -> np.ndarray | None:
     (-1, 0, +1, ...), so every path is checked with the memory set both ways and clear."""
     if dim == 0:
         return None
-    vals = np.array([-1.0, 0.0, 1.0], dtype=np.float32)
-    return np.repeat(vals[np.arange(n) % 3][:, None], dim, axis=1)
+    k = np.arange(n)
+    cols = [np.array([-1.0, 0.0, 1.0], np.float32)[k % 3],       # turn memory
+            np.array([0.0, 0.5, 1.0, 0.25], np.float32)[k % 4],   # forward speed / 4 m/s
+            np.array([-0.25, 0.0, 0.25], np.float32)[(k // 3) % 3]]  # rightward / 4 m/s
+    return np.stack(cols[:dim], axis=1).astype(np.float32)
 
 
 class ContractWrapper(torch.nn.Module):
@@ -128,7 +131,7 @@ def torch_outputs(model: torch.nn.Module, method: str, images: np.ndarray,
     acts, gazes = [], []
     with torch.no_grad():
         for i in range(len(images)):
-            ctx = None if cdim == 0 else torch.from_numpy(np.ascontiguousarray(contexts[i:i + 1]))
+            ctx = None if cdim == 0 else torch.from_numpy(np.ascontiguousarray(contexts[i:i + 1, :cdim]))
             out = wrapper(torch.from_numpy(np.ascontiguousarray(images[i:i + 1])), ctx)
             if isinstance(out, tuple):
                 acts.append(out[0].numpy())
@@ -168,7 +171,7 @@ def ort_outputs(path_or_sess, images: np.ndarray, contexts: np.ndarray | None = 
     for i in range(len(images)):
         feed = {"image": np.ascontiguousarray(images[i:i + 1])}
         if cdim:
-            feed[CONTEXT_INPUT] = np.ascontiguousarray(contexts[i:i + 1], dtype=np.float32)
+            feed[CONTEXT_INPUT] = np.ascontiguousarray(contexts[i:i + 1, :cdim], dtype=np.float32)
         outs = sess.run(names, feed)
         for n, o in zip(names, outs):
             res[n].append(o)
@@ -214,9 +217,10 @@ def check_contract(path: str | Path, method: str, quantization: str | None = Non
                 errs.append(f"gril.context_threshold {thr} not in (0, 1)")
         except ValueError:
             errs.append("gril.context_threshold missing or not a number")
+        width = {"turn_memory": 1, "turn_memory+body_velocity": 3}.get(ctx_kind, 1)
         ctx_in = [i for i in ins if i.name == CONTEXT_INPUT]
-        if len(ctx_in) != 1 or ctx_in[0].type != "tensor(float)" or list(ctx_in[0].shape) != [1, 1]:
-            errs.append(f"gril.context is set but the model has no `context` float32 [1, 1] input: "
+        if len(ctx_in) != 1 or ctx_in[0].type != "tensor(float)" or list(ctx_in[0].shape) != [1, width]:
+            errs.append(f"gril.context is set but the model has no `context` float32 [1, {width}] input: "
                         f"{[(i.name, i.type, i.shape) for i in ins]}")
         ins = [i for i in ins if i.name != CONTEXT_INPUT]
     if len(ins) != 1 or ins[0].name != "image" or ins[0].type != "tensor(uint8)":

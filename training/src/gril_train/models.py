@@ -93,8 +93,9 @@ class Trunk(nn.Module):
 
 
 def context_dim(cfg: Config) -> int:
-    """Width of the context input (``model.context``): 1 for turn_memory, 0 for none."""
-    return 1 if cfg.model.context else 0
+    """Width of the context input (``model.context``): 0 for none, 1 for turn_memory, 3 for
+    turn_memory+body_velocity."""
+    return {"": 0, "turn_memory": 1, "turn_memory+body_velocity": 3}[cfg.model.context]
 
 
 def _with_context(flat: torch.Tensor, ctx: torch.Tensor | None, dim: int, gain: float) -> torch.Tensor:
@@ -102,7 +103,8 @@ def _with_context(flat: torch.Tensor, ctx: torch.Tensor | None, dim: int, gain: 
         return flat
     if ctx is None:
         ctx = flat.new_zeros(flat.shape[0], dim)
-    return torch.cat([flat, gain * ctx.to(flat.dtype).reshape(flat.shape[0], dim)], dim=1)
+    ctx = ctx.to(flat.dtype).reshape(flat.shape[0], -1)[:, :dim]
+    return torch.cat([flat, gain * ctx], dim=1)
 
 
 def _head(fin: int, hidden: int, out: int, dropout: float, squash: nn.Module) -> nn.Sequential:

@@ -44,7 +44,7 @@ def validation_frames(p: Prepared, n: int) -> tuple[np.ndarray, np.ndarray, np.n
     idx = np.arange(len(s))
     if n and len(s) > n:
         idx = np.sort(np.random.default_rng(0).choice(len(s), n, replace=False))
-    return gather_images(p.frames, s, idx), s.action[idx], s.gaze[idx], s.gaze_valid[idx], s.context[idx][:, None]
+    return gather_images(p.frames, s, idx), s.action[idx], s.gaze[idx], s.gaze_valid[idx], s.context[idx]
 
 
 def _gaze_err_px(pred: np.ndarray, gaze: np.ndarray, valid: np.ndarray) -> float | None:

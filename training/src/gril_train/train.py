@@ -185,7 +185,7 @@ def batch_tensors(p: Prepared, s: Samples, idx: np.ndarray, channels_last: bool)
         "gaze": torch.from_numpy(np.nan_to_num(s.gaze[idx], nan=0.0)),
         "gaze_raw": torch.from_numpy(s.gaze[idx]),
         "valid": torch.from_numpy(s.gaze_valid[idx]),
-        "ctx": torch.from_numpy(np.ascontiguousarray(s.context[idx], dtype=np.float32)).unsqueeze(1),
+        "ctx": torch.from_numpy(np.ascontiguousarray(s.context[idx], dtype=np.float32)),
     }
 
 
@@ -195,7 +195,7 @@ def drop_context(b: dict[str, torch.Tensor], p_drop: float, rng: np.random.Gener
     if p_drop <= 0:
         return
     keep = torch.from_numpy((rng.random(len(b["ctx"])) >= p_drop).astype(np.float32)).unsqueeze(1)
-    b["ctx"] = b["ctx"] * keep
+    b["ctx"] = b["ctx"] * keep  # the whole context of a dropped sample: memory and velocity
 
 
 def lr_at(step: int, cfg: Config) -> float:
