@@ -297,6 +297,15 @@ fn no_panic(o: &Outputs) {
     assert!(o.pilot_status.is_some_and(|s| s.success()), "pilot exit {:?}\n{}", o.pilot_status, o.pilot_out);
 }
 
+/// One tick-log column over the ticks the policy flew (failsafe NOMINAL, an inference logged).
+fn flown_column(o: &Outputs, column: &str) -> Vec<f64> {
+    o.ticks
+        .iter()
+        .filter(|t| t["failsafe_state"] == "NOMINAL" && !t[column].is_empty())
+        .map(|t| t[column].parse().unwrap())
+        .collect()
+}
+
 #[test]
 fn context_model_is_fed_its_own_last_yaw_from_engage_on() {
     // A turn-memory model whose yaw depends on its memory: pre-tanh yaw 0.8 + context * -1.6.
@@ -309,12 +318,7 @@ fn context_model_is_fed_its_own_last_yaw_from_engage_on() {
     let o = lockstep("context", &spec, &["--max-time-s", "14"]);
     no_panic(&o);
     assert!(o.pilot_out.contains("context turn_memory"), "{}", o.pilot_out);
-    let flown: Vec<f64> = o
-        .ticks
-        .iter()
-        .filter(|t| t["failsafe_state"] == "NOMINAL" && !t["act_yaw_rate"].is_empty())
-        .map(|t| t["act_yaw_rate"].parse().unwrap())
-        .collect();
+    let flown = flown_column(&o, "act_yaw_rate");
     assert!(flown.len() > 20, "{} flown inferences", flown.len());
     let mut memory = 0.0f64;
     for (i, yaw) in flown.iter().enumerate() {
@@ -337,12 +341,7 @@ fn velocity_context_is_fed_from_the_flight_controllers_estimate() {
     let o = lockstep("velocity_context", &spec, &["--max-time-s", "14"]);
     no_panic(&o);
     assert!(o.pilot_out.contains("context turn_memory+body_velocity"), "{}", o.pilot_out);
-    let pitch: Vec<f64> = o
-        .ticks
-        .iter()
-        .filter(|t| t["failsafe_state"] == "NOMINAL" && !t["act_pitch"].is_empty())
-        .map(|t| t["act_pitch"].parse().unwrap())
-        .collect();
+    let pitch = flown_column(&o, "act_pitch");
     assert!(pitch.len() > 40, "{} flown inferences", pitch.len());
     let first = pitch[0];
     let last = pitch[pitch.len() - 1];

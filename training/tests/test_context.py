@@ -89,15 +89,21 @@ def test_context_feeds_the_action_head_only_and_a_plain_checkpoint_widens():
     assert _widen_for_context(old.state_dict(), old.state_dict()).keys() == old.state_dict().keys()
 
 
-def test_context_round_trips_through_export_quantization_and_the_contract(tmp_path, monkeypatch):
+def _build_tiny(tmp_path, monkeypatch, method: str, context: str):
+    """`gril_train build` of a tiny model with ``model.context = context``; returns its folder."""
     import gril_train.pipeline as pl
     monkeypatch.setattr(pl, "SHIPPED_MODELS_DIR", tmp_path / "shipped_models")
     data = make_dataset(tmp_path / "demos", n_episodes=4, n_frames=6, size=32, seed=0, with_failed=False)
     out = tmp_path / "m"
-    sets = [x for kv in TINY + [f"data.cache_dir={tmp_path / 'cache'}", "model.context=turn_memory"]
+    sets = [x for kv in TINY + [f"data.cache_dir={tmp_path / 'cache'}", f"model.context={context}"]
             for x in ("--set", kv)]
-    assert main(["build", "--method", "gril", "--data", str(data), "--out", str(out), "--runs",
+    assert main(["build", "--method", method, "--data", str(data), "--out", str(out), "--runs",
                  str(tmp_path / "runs"), "--run-name", "ctx", *sets]) == 0
+    return out
+
+
+def test_context_round_trips_through_export_quantization_and_the_contract(tmp_path, monkeypatch):
+    out = _build_tiny(tmp_path, monkeypatch, "gril", "turn_memory")
     for name, q in (("gril_fp32.onnx", "none"), ("gril_int8.onnx", "int8")):
         meta = check_contract(out / name, "gril", q)
         assert meta["gril.context"] == "turn_memory" and float(meta["gril.context_threshold"]) == 0.25
@@ -120,14 +126,7 @@ def test_context_round_trips_through_export_quantization_and_the_contract(tmp_pa
 
 
 def test_velocity_context_round_trips(tmp_path, monkeypatch):
-    import gril_train.pipeline as pl
-    monkeypatch.setattr(pl, "SHIPPED_MODELS_DIR", tmp_path / "shipped_models")
-    data = make_dataset(tmp_path / "demos", n_episodes=4, n_frames=6, size=32, seed=0, with_failed=False)
-    out = tmp_path / "m"
-    sets = [x for kv in TINY + [f"data.cache_dir={tmp_path / 'cache'}", "model.context=turn_memory+body_velocity"]
-            for x in ("--set", kv)]
-    assert main(["build", "--method", "bc", "--data", str(data), "--out", str(out), "--runs",
-                 str(tmp_path / "runs"), "--run-name", "ctxv", *sets]) == 0
+    out = _build_tiny(tmp_path, monkeypatch, "bc", "turn_memory+body_velocity")
     meta = check_contract(out / "bc_int8.onnx", "bc", "int8")
     assert meta["gril.context"] == "turn_memory+body_velocity"
     m = onnx.load(str(out / "bc_int8.onnx"))
