@@ -132,3 +132,31 @@ def test_velocity_context_round_trips(tmp_path, monkeypatch):
     m = onnx.load(str(out / "bc_int8.onnx"))
     ins = {i.name: [d.dim_value for d in i.type.tensor_type.shape.dim] for i in m.graph.input}
     assert ins["context"] == [1, 3]
+
+
+def test_ship_copies_a_build_into_models_with_its_provenance(tmp_path, monkeypatch):
+    from gril_train.pipeline import sha256_file, ship
+    out = _build_tiny(tmp_path, monkeypatch, "gril", "turn_memory")
+    models = tmp_path / "models"
+    models.mkdir()
+    other = {"method": "bc", "files": {"bc_int8.onnx": "0" * 64}, "dataset": {"id": "demo", "sha256": "1" * 64},
+             "input": "rgb8_nhwc_32x32", "epochs": 1, "best_epoch": 1, "train_samples": 1, "val_samples": 1,
+             "train_time_s": 1.0, "val": {}, "export_max_abs_diff": {}, "int8_vs_float": {},
+             "int8_ops": {"QuantizeLinear": 1, "DequantizeLinear": 1}, "config": {}}
+    (models / "models.json").write_text(json.dumps([other]))
+    cfg = load_config(None, TINY)
+    rec = ship(out / "gril.json", "bash make_it.sh --round 1", cfg, models)
+    for name, sha in rec["files"].items():
+        assert sha256_file(models / name) == sha
+    recs = json.loads((models / "models.json").read_text())
+    assert [r["method"] for r in recs] == ["gril", "bc"] and recs[0]["made_by"] == "bash make_it.sh --round 1"
+    card = (models / "MODELS.md").read_text()
+    assert "`bash make_it.sh --round 1`" in card and "`model.context=turn_memory`" in card
+    assert "training/regenerate_models.sh DATASET --methods bc" in card
+    # A file that does not match its record is refused, and nothing is copied.
+    (out / "gril_int8.onnx").write_bytes(b"tampered")
+    with pytest.raises(ValueError, match="sha256 differs"):
+        ship(out / "gril.json", "x", cfg, tmp_path / "models2")
+    assert not (tmp_path / "models2").exists()
+    with pytest.raises(ValueError, match="made-by"):
+        ship(out / "gril.json", " ", cfg, models)

@@ -88,6 +88,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", default=str(TRAINING_DIR.parent / "models"))
     p.add_argument("--runs", default=str(TRAINING_DIR / "runs"))
     p.add_argument("--methods", default=",".join(METHODS))
+    p = sub.add_parser("ship", help="make a `build` output (e.g. a DAgger round) the shipped model of its method")
+    common(p)
+    p.add_argument("--record", required=True, help="the METHOD.json that `build` wrote")
+    p.add_argument("--made-by", required=True, help="the command that regenerates the model (for MODELS.md)")
+    p.add_argument("--models", default=str(TRAINING_DIR.parent / "models"))
     p = sub.add_parser("check")
     p.add_argument("model")
     p.add_argument("--method", required=True, choices=METHODS)
@@ -142,6 +147,10 @@ def main(argv: list[str] | None = None) -> int:
             recs = regenerate(args.data, _cfg(args), args.models, args.runs, methods)
             for r in recs:
                 print(f"{r['method']}: {', '.join(r['files'])} ({r['total_time_s']:.0f} s)")
+        elif args.cmd == "ship":
+            from .pipeline import ship
+            rec = ship(args.record, args.made_by, _cfg(args), args.models)
+            print(f"{rec['method']}: shipped {', '.join(rec['files'])} into {args.models}")
         elif args.cmd == "diagnose":
             from .diagnose import diagnose
             models = [m.strip() for m in args.models.split(",") if m.strip()]

@@ -151,6 +151,17 @@ def write_models_md(records: list[dict], path: Path, cfg: Config) -> None:
             f"{_f(q.get('int8_action_mse'))} | {_f(q.get('float_gaze_err_px224'), '{:.1f}')} / "
             f"{_f(q.get('int8_gaze_err_px224'), '{:.1f}')} | {r['int8_ops']['QuantizeLinear']} / "
             f"{r['int8_ops']['DequantizeLinear']} |")
+    lines += ["", "## How each model was made", "",
+              "| method | command that regenerates it | fine-tuned from | dataset | config beyond the one below |",
+              "|---|---|---|---|---|"]
+    base = cfg.to_dict()
+    for r in records:
+        init = r.get("init") or {}
+        diff = _config_diff(base, r.get("config") or {})
+        lines.append(f"| {r['method']} | `{r.get('made_by') or 'training/regenerate_models.sh DATASET --methods ' + r['method']}` "
+                     f"| {('`' + Path(init['path']).name + '` sha256 `' + init['sha256'][:12] + '...`') if init else 'scratch'} "
+                     f"| `{str(r['dataset'].get('id'))[:40]}{'...' if len(str(r['dataset'].get('id'))) > 40 else ''}` "
+                     f"| {', '.join(f'`{k}={v}`' for k, v in diff) or '-'} |")
     ds = records[0]["dataset"] if records else {}
     lines += ["", "## Data and training", "",
               f"Dataset `{ds.get('id')}`, sha256 `{ds.get('sha256')}`. Split by episode "
@@ -166,12 +177,62 @@ def write_models_md(records: list[dict], path: Path, cfg: Config) -> None:
                   f"{r['train_samples']} / {r['val_samples']} |" for r in roots]
         lines.append("")
     lines += [
-              "Training config (identical for all methods; also in each file's `gril.train_config`):", "",
+              "Training config (each file's own is in its `gril.train_config`; the differences are in the table "
+              "above):", "",
               "```json", json.dumps(cfg.to_dict(), indent=2), "```", ""]
     path.write_text("\n".join(lines))
 
 
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _config_diff(base: dict, other: dict) -> list[tuple[str, object]]:
+    """(key, value) of ``other``'s settings that differ from ``base`` (progress/threads ignored)."""
+    fb, fo = _flat(base), _flat(other)
+    skip = {"train.progress", "train.threads"}
+    return [(k, fo[k]) for k in sorted(fo) if k not in skip and fb.get(k) != fo[k]]
+
+
 SHIPPED_MODELS_DIR = TRAINING_DIR.parent / "models"
+
+
+def ship(record_path: str | Path, made_by: str, cfg: Config, models_dir: str | Path | None = None) -> dict:
+    """Makes a `build` output (an on-policy round) the shipped model of its method: copies its
+    ``<method>_int8.onnx`` (and ``_fp32``) into models/, checking each file's sha256 against the
+    record, replaces the method's entry in models.json with the record plus ``made_by`` (the
+    command that regenerates it), and rewrites MODELS.md. The other methods' entries stay."""
+    record_path = Path(record_path)
+    rec = json.loads(record_path.read_text())
+    method = rec.get("method")
+    if method not in METHODS:
+        raise ValueError(f"{record_path}: not a gril_train build record (method {method!r})")
+    if not made_by.strip():
+        raise ValueError("ship needs --made-by: the command that regenerates the model")
+    models_dir = Path(models_dir) if models_dir is not None else SHIPPED_MODELS_DIR
+    src_dir = record_path.parent
+    for name, sha in rec["files"].items():
+        src = src_dir / name
+        if not src.is_file():
+            raise ValueError(f"{src}: listed in {record_path} but missing")
+        if sha256_file(src) != sha:
+            raise ValueError(f"{src}: sha256 differs from {record_path}; refusing to ship it")
+    models_dir.mkdir(parents=True, exist_ok=True)
+    for name, sha in rec["files"].items():
+        shutil.copyfile(src_dir / name, models_dir / name)
+        if sha256_file(models_dir / name) != sha:
+            raise RuntimeError(f"copy of {name} into {models_dir} does not match its sha256")
+    rec = {**rec, "made_by": made_by.strip(), "shipped_from": str(record_path)}
+    merged = _merge_records(_kept_records(models_dir / "models.json", (method,)), [rec])
+    (models_dir / "models.json").write_text(json.dumps(merged, indent=2))
+    write_models_md(merged, models_dir / "MODELS.md", cfg)
+    return rec
 
 
 def build(method: str, data, cfg: Config, out_dir: str | Path, runs_dir: str | Path,
