@@ -4,8 +4,9 @@
 #   training/regenerate_onpolicy_gril.sh [RUNS_DIR]        (default training/runs)
 #
 #  0. demonstrations data/demos (gril-sim demos, 270 episodes, seed 2; dataset 7f39bb84...)
-#  1. the offline GRIL (models/gril_int8.onnx as shipped) is round 0; DAgger rounds 1-3 without a
-#     context: RUNS/dagger_gril (reports/2026-12-16-dagger)
+#  1. the offline GRIL (trained on the demonstrations only: the gril_int8.onnx shipped before this
+#     one, sha256 e0ae5df3...) is round 0; DAgger rounds 1-3 without a context: RUNS/dagger_gril
+#     (reports/2026-12-16-dagger)
 #  2. r4ctx:  round 3 fine-tuned with the turn-memory context (gain 1), 40k samples
 #  3. its 24 training-start flights, labelled (RUNS/dagger_ctx/round1)
 #  4. r4ctx8: round 3 fine-tuned with the turn memory at gain 8, plus step 3's flights
@@ -31,10 +32,15 @@ export RUST_LOG="${RUST_LOG:-warn}"
 [[ -f data/demos/manifest.json ]] || target/release/gril-sim demos --task stationary --starts train \
     --episodes 270 --seed 2 --out data/demos
 
-# 1. DAgger without context (round 1 with mixed flights, rounds 2-3 without, as it was run).
+# 1. The offline GRIL (the recipe of training/regenerate_models.sh, written outside models/), then
+#    DAgger without context (round 1 with mixed flights, rounds 2-3 without, as it was run).
+O="$runs/offline_gril"
+[[ -f "$O/gril.json" ]] || "$py" -m gril_train build --method gril --data data/demos --out "$O" --runs "$O/runs" \
+    --run-name gril_offline
 D="$runs/dagger_gril"
-"$py" -m gril_train dagger --demos data/demos --out "$D" --rounds 1 --jobs 2
-"$py" -m gril_train dagger --demos data/demos --out "$D" --rounds 3 --mixed-rollouts 0 --jobs 2
+r0=(--round0-model "$O/gril_int8.onnx")
+"$py" -m gril_train dagger --demos data/demos --out "$D" --rounds 1 --jobs 2 "${r0[@]}"
+"$py" -m gril_train dagger --demos data/demos --out "$D" --rounds 3 --mixed-rollouts 0 --jobs 2 "${r0[@]}"
 
 ft=(--set train.epochs=1 --set train.sample_budget=0 --set train.max_train_samples=40000 --set train.lr=0.00015)
 base=(--data data/demos --data "$D/round1/onpolicy@3" --data "$D/round1/mixed@3" --data "$D/round2/onpolicy@3"
@@ -82,3 +88,4 @@ build r5vel "$runs/ctx/r4ctx8/runs/gril_r4ctx8/best.pt" "${base[@]}" --data "$C/
     --extra-data "$D/round3/onpolicy" --extra-data "$C/onpolicy" --extra-data "$C8/onpolicy" \
     --extra-data "$C8/mixed" --jobs 2
 echo "models: $runs/ctx/{r4ctx,r4ctx8,r5vel}/gril_int8.onnx, $runs/dagger_vel/round{1,2}/gril_int8.onnx"
+echo "ship one: $py -m gril_train ship --record $runs/dagger_vel/round1/gril.json --made-by '...'"

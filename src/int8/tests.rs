@@ -582,17 +582,32 @@ fn shipped_gril_int8_is_bit_identical_on_every_kernel_path() {
     let fact = plan.model().input_fact(0).unwrap().clone();
     let shape = fact.shape.as_concrete().unwrap().to_vec();
     let n: usize = shape.iter().product();
+    // A context model's second input (the shipped GRIL has one: turn memory + body velocity).
+    let context = (plan.model().inputs.len() > 1).then(|| {
+        let f = plan.model().input_fact(1).unwrap().clone();
+        let cshape = f.shape.as_concrete().unwrap().to_vec();
+        let width: usize = cshape.iter().product();
+        (cshape, width)
+    });
     let mut rng = Lcg(5);
     for frame in 0..3 {
         let x: Vec<u8> = (0..n)
             .map(|i| if frame == 0 { (rng.next() * 256.0) as u8 } else { ((i * (7 + frame)) % 251) as u8 })
             .collect();
         let x = Tensor::from_shape(&shape, &x).unwrap();
+        let c = context.as_ref().map(|(cshape, width)| {
+            let vals: Vec<f32> = [[1.0f32, 0.5, -0.25], [0.0, 0.0, 0.0], [-1.0, 1.2, 0.3]][frame][..*width].to_vec();
+            Tensor::from_shape(cshape, &vals).unwrap()
+        });
         let outs: Vec<Vec<Vec<u32>>> = [super::LEVEL_AVX512, super::LEVEL_AVX2, super::LEVEL_PORTABLE]
             .iter()
             .map(|&level| {
                 super::with_max_level(level, || {
-                    let out = plan.run(tvec!(x.clone().into())).unwrap();
+                    let inputs = match &c {
+                        Some(c) => tvec!(x.clone().into(), c.clone().into()),
+                        None => tvec!(x.clone().into()),
+                    };
+                    let out = plan.run(inputs).unwrap();
                     out.iter()
                         .map(|t| t.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().map(|v| v.to_bits()).collect())
                         .collect()
