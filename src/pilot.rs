@@ -1265,6 +1265,10 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
         opts.model_sha256.as_deref(),
     )?;
     let (in_h, in_w) = policy.input_hw();
+    // A body-velocity context model gets the FC's velocity before each inference.
+    let feeds_velocity = policy
+        .context_spec()
+        .is_some_and(|c| c.kind.needs_velocity());
     log::info!(
         "model {} ({} {}, input {}x{}, context {}, sha256 {}) loaded in {:.0} ms",
         policy.path().display(),
@@ -1583,7 +1587,9 @@ pub fn fly(cfg: &PilotConfig, opts: FlyOptions) -> Result<FlightSummary, PilotEr
                     // training episodes do at take-off.
                     policy.reset_context();
                 }
-                policy.set_velocity(timebase.velocity(&tel, link_mono, cfg.safety.alt_stale_s));
+                if feeds_velocity {
+                    policy.set_velocity(timebase.velocity(&tel, link_mono, cfg.safety.alt_stale_s));
+                }
                 let t = Instant::now();
                 let r = policy.infer(&frame.rgb);
                 let dur_s = t.elapsed().as_secs_f64();

@@ -3,7 +3,7 @@
 //!
 //! Contract, checked at load and refused with a [`PolicyError`] that says why:
 //! - input `image`: uint8, NHWC `[1, H, W, 3]`, H and W fixed in the file;
-//! - optional input `context`: float32 `[1, 1]`, present exactly when the metadata declare
+//! - optional input `context`: float32 `[1, C]`, present exactly when the metadata declare
 //!   `gril.context` (with `gril.context_threshold`); the policy feeds it itself from its own
 //!   last outputs ([`context::TurnMemory`]); [`Policy::reset_context`] clears it on engage;
 //! - output `action`: float32 `[1, 4]` (roll, pitch, yaw_rate, throttle, each in [-1, 1]);
@@ -288,7 +288,6 @@ struct ContextState {
     ix: usize,
     tensor: Arc<Tensor>,
     memory: TurnMemory,
-    kind: ContextKind,
     /// Scaled body velocity for the next inference (`body_velocity` kinds).
     velocity: [f32; 2],
 }
@@ -490,7 +489,6 @@ impl Policy {
                         .map_err(tract_err("allocate the context of"))?,
                 ),
                 memory: TurnMemory::new(spec.threshold),
-                kind: spec.kind,
                 velocity: [0.0; 2],
             }),
             _ => None,
@@ -521,9 +519,7 @@ impl Policy {
         let Some(c) = self.context.as_mut() else {
             return Ok(());
         };
-        let v = c.memory.value();
-        let vel = c.velocity;
-        let kind = c.kind;
+        let (memory, velocity) = (c.memory.value(), c.velocity);
         let t = Arc::make_mut(&mut c.tensor);
         let mut view = t
             .try_as_plain_ram_mut()
@@ -531,14 +527,12 @@ impl Policy {
         let slice = view
             .as_slice_mut::<f32>()
             .map_err(tract_err("write the context of"))?;
-        match (kind, slice) {
-            (ContextKind::TurnMemory, [m]) => *m = v,
-            (ContextKind::TurnMemoryVelocity, [m, f, r]) => {
-                *m = v;
-                *f = vel[0];
-                *r = vel[1];
+        // [memory] or [memory, forward, right] (the width was checked at load).
+        if let Some((m, rest)) = slice.split_first_mut() {
+            *m = memory;
+            for (dst, v) in rest.iter_mut().zip(velocity) {
+                *dst = v;
             }
-            (_, s) => s.fill(0.0),
         }
         Ok(())
     }

@@ -45,8 +45,9 @@ class DataConfig:
     frame_stride: int = 1
 
 
-#: Context inputs a model may declare (`model.context`; "" = none).
-CONTEXT_KINDS = ("", "turn_memory", "turn_memory+body_velocity")
+#: Context inputs a model may declare (`model.context`; "" = none) and their input widths.
+CONTEXT_WIDTHS = {"": 0, "turn_memory": 1, "turn_memory+body_velocity": 3}
+CONTEXT_KINDS = tuple(CONTEXT_WIDTHS)
 
 
 @dataclass

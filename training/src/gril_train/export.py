@@ -208,7 +208,7 @@ def check_contract(path: str | Path, method: str, quantization: str | None = Non
     ins = sess.get_inputs()
     ctx_kind = meta.get("gril.context", "")
     if ctx_kind:
-        from .config import CONTEXT_KINDS
+        from .config import CONTEXT_KINDS, CONTEXT_WIDTHS
         if ctx_kind not in CONTEXT_KINDS:
             errs.append(f"gril.context {ctx_kind!r} is not one of {CONTEXT_KINDS[1:]}")
         try:
@@ -217,7 +217,7 @@ def check_contract(path: str | Path, method: str, quantization: str | None = Non
                 errs.append(f"gril.context_threshold {thr} not in (0, 1)")
         except ValueError:
             errs.append("gril.context_threshold missing or not a number")
-        width = {"turn_memory": 1, "turn_memory+body_velocity": 3}.get(ctx_kind, 1)
+        width = CONTEXT_WIDTHS.get(ctx_kind, 1)
         ctx_in = [i for i in ins if i.name == CONTEXT_INPUT]
         if len(ctx_in) != 1 or ctx_in[0].type != "tensor(float)" or list(ctx_in[0].shape) != [1, width]:
             errs.append(f"gril.context is set but the model has no `context` float32 [1, {width}] input: "

@@ -15,7 +15,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torchvision
 
-from .config import Config
+from .config import CONTEXT_WIDTHS, Config
 from .losses import expected_coordinate
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -95,7 +95,7 @@ class Trunk(nn.Module):
 def context_dim(cfg: Config) -> int:
     """Width of the context input (``model.context``): 0 for none, 1 for turn_memory, 3 for
     turn_memory+body_velocity."""
-    return {"": 0, "turn_memory": 1, "turn_memory+body_velocity": 3}[cfg.model.context]
+    return CONTEXT_WIDTHS[cfg.model.context]
 
 
 def _with_context(flat: torch.Tensor, ctx: torch.Tensor | None, dim: int, gain: float) -> torch.Tensor:
