@@ -494,6 +494,12 @@ mod sitl {
         /// Collection: frames of this many seconds before a collision are dropped.
         #[arg(long, default_value_t = 1.0)]
         pub drop_before_collision_s: f64,
+        /// Collection: the shadow expert's search rule while the truck is out of view: `human`
+        /// (the demonstrations' sweeps and pauses, the short way round) or `turn-memory` (a steady
+        /// turn the way the pilot last turned, as its turn-memory context carries it: its last
+        /// yaw action beyond 0.25, the default `gril.context_threshold`).
+        #[arg(long, default_value = "human", value_parser = ["human", "turn-memory"])]
+        pub search_rule: String,
         /// Collection: a note recorded in meta.json and the manifest (e.g. the DAgger round).
         #[arg(long, default_value = "")]
         pub collect_note: String,
@@ -598,6 +604,13 @@ mod sitl {
                         beta: a.beta,
                         takeover_clearance_m: a.takeover_clearance_m,
                         drop_before_collision_s: a.drop_before_collision_s,
+                        search_rule: match a.search_rule.as_str() {
+                            "turn-memory" => gril_sim::dataset::shadow::SearchRule::TurnMemory {
+                                threshold: f64::from(gril_pilot::policy::context::DEFAULT_THRESHOLD),
+                                full_scale_dps: cfg.mapping.max_yaw_rate_dps,
+                            },
+                            _ => gril_sim::dataset::shadow::SearchRule::Human,
+                        },
                         meta: serde_json::json!({ "note": a.collect_note }),
                     })
                 }

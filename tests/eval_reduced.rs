@@ -401,3 +401,67 @@ fn on_policy_collection_writes_the_shadow_experts_labels() {
         .unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("holds a dataset already"));
 }
+
+/// The turn-memory search rule through the real pilot and server: a model that always yaws one
+/// way (action +-0.5, beyond the 0.25 memory threshold) gets search labels that turn the same
+/// way, at the steady rate, wherever the truck is; the manifest records the rule.
+#[test]
+fn turn_memory_search_labels_follow_the_pilots_own_turn() {
+    let base = root().join("target/collect_memory_test");
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    for (name, yaw) in [("right", 0.5f32), ("left", -0.5)] {
+        let spec = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.0, yaw, 0.0]);
+        let bytes = build_test_model(&spec);
+        let model = base.join(format!("yaw_{name}.onnx"));
+        std::fs::write(&model, &bytes).unwrap();
+        let data = base.join(name);
+        let o = Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
+            .current_dir(root())
+            .env("RUST_LOG", "warn")
+            .args(["eval", "--models"])
+            .arg(&model)
+            .args(["--sha256", &sha256_hex(&bytes)])
+            .args(["--task", "stationary", "--start-set", "train", "--starts", "2", "--rollouts", "1"])
+            .args(["--heading-seed", "5", "--jobs", "2", "--max-time-s", "14", "--no-gaze-strips"])
+            .args(["--search-rule", "turn-memory", "--out"])
+            .arg(base.join(format!("{name}_report")))
+            .arg("--collect")
+            .arg(&data)
+            .output()
+            .expect("run gril-pilot eval --collect --search-rule turn-memory");
+        let text = format!("{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(o.status.success() && !text.contains("panicked"), "collect failed:\n{text}");
+        let man: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(data.join("manifest.json")).unwrap()).unwrap();
+        assert_eq!(man["collection"]["search_rule"]["rule"], "turn_memory", "{man}");
+        let mut search = Vec::new();
+        for e in man["episodes"].as_array().unwrap() {
+            let log = std::fs::read_to_string(data.join(e["dir"].as_str().unwrap()).join("log.csv")).unwrap();
+            let mut lines = log.lines();
+            let header = split_csv(lines.next().unwrap());
+            let col = |n: &str| header.iter().position(|h| h == n).unwrap();
+            let (phase, act_yaw) = (col("phase"), col("act_yaw"));
+            let rows: Vec<Vec<String>> = lines.map(split_csv).collect();
+            // Before the policy engages (the pilot's own take-off, yaw 0) the memory is clear and
+            // the search goes the short way; from the first turn the model's way on, it must
+            // never turn the other way. Past the hand's delay into each search stretch.
+            let sign = f64::from(yaw.signum());
+            let Some(first) = rows.iter().position(|r| r[act_yaw].parse::<f64>().unwrap() * sign > 0.4) else {
+                continue;
+            };
+            for k in (first + 4)..rows.len() {
+                if (k - 4..=k).all(|j| rows[j][phase] == "search") {
+                    search.push(rows[k][act_yaw].parse::<f64>().unwrap());
+                }
+            }
+        }
+        assert!(search.len() > 20, "{name}: {} settled search frames\n{text}", search.len());
+        let sign = f64::from(yaw.signum());
+        // Never the other way; at the steady rate except while the hand eases into a new
+        // search stretch (a glimpse of the truck, an exploration leg in between).
+        assert!(search.iter().all(|y| y * sign > 0.0), "{name}: search labels {search:?}");
+        let steady = search.iter().filter(|y| *y * sign > 0.45).count();
+        assert!(steady * 10 >= search.len() * 8, "{name}: {steady} of {} at the steady rate: {search:?}", search.len());
+    }
+}

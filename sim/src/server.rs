@@ -148,6 +148,14 @@ pub struct ServeOptions {
     pub snapshot_times_s: Vec<f64>,
 }
 
+/// The pilot's last setpoint as the server saw it: its stamp (lockstep repeat filter) and a yaw
+/// rate the shadow expert has not been told of yet.
+#[derive(Clone, Copy, Debug, Default)]
+struct LastSetpoint {
+    ms: Option<u32>,
+    unseen_yaw_rate_rads: Option<f64>,
+}
+
 /// The shadow expert of a served episode: its options and the world's route map (shared
 /// between episodes; build it once with [`crate::expert::ExpertPilot::route_map`]).
 #[derive(Clone)]
@@ -442,7 +450,7 @@ impl EpisodeServer {
         let mut snapshots: Vec<Snapshot> = Vec::new();
         let mut answering = false;
         // Stamp of the last setpoint handed on (lockstep repeat filter).
-        let mut last_sp_ms: Option<u32> = None;
+        let mut last_sp = LastSetpoint::default();
         // Lockstep start hold (module doc): the clock stays at 0 until the flight starts.
         let mut hold = o.lockstep;
         let hold_wall0 = Instant::now();
@@ -471,7 +479,7 @@ impl EpisodeServer {
             let dedupe = !hold && waits(answering);
             // 1. Incoming MAVLink (a cut link loses everything).
             while let Some((hdr, msg)) = self.fc.try_recv() {
-                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, &mut expert_frames, hdr, msg, now_s);
+                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp, &mut expert_frames, hdr, msg, now_s);
             }
             if hold {
                 if !commanded(&ep) {
@@ -499,7 +507,7 @@ impl EpisodeServer {
                         self.fc.send(&msg);
                     }
                     if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(5)) {
-                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, false, false, &mut last_sp_ms, &mut expert_frames, hdr, msg, now_s);
+                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, false, false, &mut last_sp, &mut expert_frames, hdr, msg, now_s);
                     }
                     pace_wall0 = Instant::now();
                     continue;
@@ -527,7 +535,7 @@ impl EpisodeServer {
                         let mut answered = false;
                         while wait0.elapsed().as_secs_f64() < o.lockstep_guard_s && !stop.load(Ordering::Relaxed) {
                             if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(20)) {
-                                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, &mut expert_frames, hdr, msg, now_s);
+                                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp, &mut expert_frames, hdr, msg, now_s);
                                 if pending.front() != Some(&frame_ms) {
                                     answered = true;
                                     break;
@@ -553,7 +561,7 @@ impl EpisodeServer {
                 if now_s > target_sim {
                     let ahead_s = (now_s - target_sim) / o.speedup.max(1e-3);
                     if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_secs_f64(ahead_s.min(0.01))) {
-                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp_ms, &mut expert_frames, hdr, msg, now_s);
+                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp, &mut expert_frames, hdr, msg, now_s);
                     }
                     was_gated = false;
                     continue;
@@ -594,6 +602,10 @@ impl EpisodeServer {
                 };
                 self.serve_frame(&ep, t_s, &mut rgb, &encoder, &mut seq, &mut stats, &mut pending, lockstep_pending);
                 if let (Some(rec), Some(_)) = (shadow.as_mut(), commanded_at_s) {
+                    // The pilot's answer to the last frame (its turn memory, for the search rule).
+                    if let Some(y) = last_sp.unseen_yaw_rate_rads.take() {
+                        rec.on_pilot_yaw_rate(y);
+                    }
                     let sysid = ep.flight_stack().sysid();
                     match rec.on_frame(&self.world, &self.renderer, o.task, t_s, ep.state(), &rgb, w, h, sysid) {
                         Ok(Some(msg)) => {
@@ -696,7 +708,7 @@ impl EpisodeServer {
         answering: &mut bool,
         link_cut: bool,
         dedupe: bool,
-        last_sp_ms: &mut Option<u32>,
+        last_sp: &mut LastSetpoint,
         expert_frames: &mut VecDeque<u32>,
         hdr: MavHeader,
         msg: MavMessage,
@@ -707,11 +719,12 @@ impl EpisodeServer {
         }
         if let MavMessage::SET_ATTITUDE_TARGET(sp) = &msg {
             let answered_ms = sp.time_boot_ms;
-            if dedupe && *last_sp_ms == Some(answered_ms) {
+            if dedupe && last_sp.ms == Some(answered_ms) {
                 stats.repeats_dropped += 1;
                 return;
             }
-            *last_sp_ms = Some(answered_ms);
+            last_sp.ms = Some(answered_ms);
+            last_sp.unseen_yaw_rate_rads = Some(f64::from(sp.body_yaw_rate));
             if commanded(ep) {
                 *answering = true;
             }

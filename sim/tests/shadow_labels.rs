@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use gril_sim::dataset::read_log;
-use gril_sim::dataset::shadow::{write_collection_manifest, ShadowOptions, ShadowRecorder};
+use gril_sim::dataset::shadow::{update_turn_memory, write_collection_manifest, SearchRule, ShadowOptions, ShadowRecorder};
 use gril_sim::episode::{Episode, EpisodeConfig};
 use gril_sim::expert::{fly_expert, DisturbanceConfig, ExpertPilot, ExpertSettings, Phase};
 use gril_sim::render::{CameraConfig, Renderer};
@@ -52,6 +52,19 @@ fn with_yaw(s: &VehicleState, yaw_rad: f64) -> VehicleState {
 
 /// Labels `frames` frames of a fixed state at 15 Hz; returns the rows (roll, pitch, yaw, throttle).
 fn label(world: &Arc<World>, renderer: &Renderer, state: &VehicleState, frames: usize, name: &str) -> Vec<[f64; 4]> {
+    label_with(world, renderer, state, frames, name, SearchRule::Human, None)
+}
+
+/// As [`label`], with a search rule and the pilot's yaw rate answer to every frame.
+fn label_with(
+    world: &Arc<World>,
+    renderer: &Renderer,
+    state: &VehicleState,
+    frames: usize,
+    name: &str,
+    search_rule: SearchRule,
+    pilot_yaw_rate_rads: Option<f64>,
+) -> Vec<[f64; 4]> {
     let s = settings();
     let map = Arc::new(ExpertPilot::route_map(world, &s));
     let dir = tmp(name);
@@ -63,6 +76,7 @@ fn label(world: &Arc<World>, renderer: &Renderer, state: &VehicleState, frames: 
         takeover_clearance_m: 0.0,
         drop_before_collision_s: 1.0,
         mix_after_agl_m: 0.0,
+        search_rule,
         meta: serde_json::json!({"test": name}),
     };
     let mut rec = ShadowRecorder::new(opts, map).unwrap();
@@ -73,6 +87,9 @@ fn label(world: &Arc<World>, renderer: &Renderer, state: &VehicleState, frames: 
         renderer.render(&state.pos_ned, &state.att, Task::Stationary, t, &mut rgb);
         let exec = rec.on_frame(world, renderer, Task::Stationary, t, state, &rgb, cam.width_px, cam.height_px, 1).unwrap();
         assert!(exec.is_none(), "beta 0 and no takeover: the pilot flies every frame");
+        if let Some(y) = pilot_yaw_rate_rads {
+            rec.on_pilot_yaw_rate(y);
+        }
     }
     let ep = rec.finish(None, 10.0 + frames as f64 / 15.0, serde_json::json!({})).unwrap();
     assert_eq!(ep.frames, frames);
@@ -113,6 +130,46 @@ fn shadow_labels_turn_toward_the_truck_when_facing_away_and_steer_at_it_off_cour
     let off = with_yaw(&s0, yaw0 - 20f64.to_radians());
     let rows = label(&world, &renderer, &off, 10, "off_course");
     assert!(rows[3..].iter().all(|a| a[2] > 0.05), "yaw labels {:?}", rows.iter().map(|a| a[2]).collect::<Vec<_>>());
+}
+
+#[test]
+fn turn_memory_search_rule_keeps_turning_the_way_the_pilot_turns_at_a_steady_rate() {
+    let world = Arc::new(World::generate(7));
+    let renderer = Renderer::new(world.clone(), CameraConfig::default());
+    let s0 = approach_state(&world, &renderer);
+    let yaw0 = s0.euler_rad().2 + truck_bearing_rel(&world, &s0);
+    // Facing away, the truck 150 degrees to the left (the short way is left).
+    let away = with_yaw(&s0, yaw0 + 150f64.to_radians());
+    let rule = SearchRule::TurnMemory { threshold: 0.25, full_scale_dps: 90.0 };
+    let yaws = |rows: &[[f64; 4]]| rows.iter().map(|a| a[2]).collect::<Vec<_>>();
+    // The pilot turns right (45 deg/s = action 0.5 > 0.25; its memory is set from its answer to
+    // the first frame): after the hand's delay the labels turn right, at a steady rate (no
+    // pauses), although the short way is left.
+    let rows = label_with(&world, &renderer, &away, 40, "memory_right", rule, Some(45f64.to_radians()));
+    assert!(rows[6..].iter().all(|a| a[2] > 0.2), "{:?}", yaws(&rows));
+    let late = &rows[20..];
+    let (lo, hi) = late.iter().fold((f64::MAX, f64::MIN), |(lo, hi), a| (lo.min(a[2]), hi.max(a[2])));
+    assert!(lo > 0.45 && hi - lo < 0.1, "steady right turn: {:?}", yaws(&rows));
+    // Turning left: left, steadily.
+    let rows = label_with(&world, &renderer, &away, 40, "memory_left", rule, Some(-45f64.to_radians()));
+    assert!(rows[20..].iter().all(|a| a[2] < -0.45), "{:?}", yaws(&rows));
+    // No memory yet (the pilot's yaw below the threshold): the short way, left.
+    let rows = label_with(&world, &renderer, &away, 40, "memory_none", rule, Some(10f64.to_radians()));
+    assert!(rows[20..].iter().all(|a| a[2] < -0.45), "{:?}", yaws(&rows));
+    // In view, the rule changes nothing: off course with the truck 20 degrees right, steer right
+    // even while the pilot's memory says left.
+    let off = with_yaw(&s0, yaw0 - 20f64.to_radians());
+    let rows = label_with(&world, &renderer, &off, 10, "memory_in_view", rule, Some(-45f64.to_radians()));
+    assert!(rows[3..].iter().all(|a| a[2] > 0.05), "{:?}", yaws(&rows));
+}
+
+#[test]
+fn turn_memory_is_the_sign_of_the_last_yaw_beyond_the_threshold() {
+    let mut m = 0.0;
+    for (yaw, want) in [(0.1, 0.0), (0.3, 1.0), (0.0, 1.0), (-0.25, 1.0), (-0.26, -1.0), (f64::NAN, -1.0), (0.9, 1.0)] {
+        m = update_turn_memory(m, yaw, 0.25);
+        assert_eq!(m, want, "after yaw {yaw}");
+    }
 }
 
 #[test]

@@ -25,7 +25,7 @@ use gril_sim::episode::TrajectorySample;
 use gril_sim::server::{
     EpisodeReport, EpisodeServer, ServeError, ServeOptions, ServedEpisode, Snapshot, StartRef, Wind,
 };
-use gril_sim::dataset::shadow::{write_collection_manifest, ShadowEpisode, ShadowOptions};
+use gril_sim::dataset::shadow::{write_collection_manifest, SearchRule, ShadowEpisode, ShadowOptions};
 pub use gril_sim::dataset::StartSet;
 use gril_sim::expert::route::RouteMap;
 use gril_sim::expert::{DisturbanceConfig, ExpertSettings};
@@ -287,6 +287,9 @@ pub struct CollectOptions {
     pub takeover_clearance_m: f64,
     /// Frames of this many seconds before a collision are dropped, s.
     pub drop_before_collision_s: f64,
+    /// How the shadow expert labels the search (the demonstrations' human search, or a steady
+    /// turn that follows the pilot's own turn memory).
+    pub search_rule: SearchRule,
     /// Recorded in every `meta.json` and the manifest (round, what produced the data).
     pub meta: serde_json::Value,
 }
@@ -469,6 +472,7 @@ pub fn fly_rollout(
                     drop_before_collision_s: c.drop_before_collision_s,
                     // The pilot's own take-off is never taken over.
                     mix_after_agl_m: (cfg.link.takeoff_alt_m - 0.3).max(0.0),
+                    search_rule: c.search_rule,
                     meta: serde_json::json!({
                         "model": m.path.display().to_string(), "model_sha256": m.sha256,
                         "start_set": o.start_set, "rollout": spec.rollout, "heading_seed": o.heading_seed,
@@ -715,7 +719,7 @@ pub fn run_eval(
         let eps: Vec<ShadowEpisode> = out.iter().filter_map(|r| r.shadow.clone()).collect();
         let collection = serde_json::json!({
             "command": o.command, "beta": c.beta, "takeover_clearance_m": c.takeover_clearance_m,
-            "drop_before_collision_s": c.drop_before_collision_s, "start_set": o.start_set,
+            "drop_before_collision_s": c.drop_before_collision_s, "search_rule": c.search_rule, "start_set": o.start_set,
             "starts": o.starts, "rollouts": o.rollouts, "heading_seed": o.heading_seed,
             "world_seed": o.world_seed, "wind_max_mps": o.wind_max_mps,
             "models": o.models.iter().map(|m| serde_json::json!({"path": m.path.display().to_string(), "sha256": m.sha256})).collect::<Vec<_>>(),

@@ -26,6 +26,9 @@ pub const THRESHOLD_KEY: &str = "gril.context_threshold";
 pub const CONTEXT_INPUT: &str = "context";
 /// Velocity that maps to 1.0 in a `body_velocity` context (the expert's cruise speed), m/s.
 pub const VELOCITY_SCALE_MPS: f32 = 4.0;
+/// The turn-memory threshold that gril_train exports by default (`model.context_threshold`);
+/// the shadow expert's turn-memory search rule reads the pilot's memory with it.
+pub const DEFAULT_THRESHOLD: f32 = 0.25;
 /// Largest magnitude of a scaled velocity context value.
 pub const VELOCITY_CLAMP: f32 = 2.0;
 

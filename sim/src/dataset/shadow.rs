@@ -51,8 +51,36 @@ pub struct ShadowOptions {
     /// Mixing starts once the vehicle has first been this high above the ground, m: the pilot's
     /// own take-off (to its `takeoff_alt_m`, before the policy engages) is never taken over.
     pub mix_after_agl_m: f64,
+    /// How the shadow expert labels the search (truck out of view).
+    pub search_rule: SearchRule,
     /// Extra metadata written under `meta.json`'s `"collection"` (model, round, mixing).
     pub meta: serde_json::Value,
+}
+
+/// The shadow expert's search rule.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "rule")]
+pub enum SearchRule {
+    /// The demonstrations' search: sweeps and pauses of random length, the short way round to
+    /// the truck (a direction the image does not show).
+    #[default]
+    Human,
+    /// A search the student can reproduce: a steady turn (the middle of the expert's search
+    /// yaw range) in the direction of the pilot's own turn memory, the sign of its last yaw
+    /// command beyond `threshold` (as its `turn_memory` context input, src/policy/context.rs),
+    /// the short way while it has none. `full_scale_dps`: the yaw rate of a yaw action of 1
+    /// (the pilot's `mapping.max_yaw_rate_dps`), to read the action back from its setpoints.
+    TurnMemory { threshold: f64, full_scale_dps: f64 },
+}
+
+/// The turn memory after a yaw action `yaw` (normalized, +-1 full scale): its sign when beyond
+/// `threshold`, else unchanged; a non-finite action leaves it unchanged (as the pilot's does).
+pub fn update_turn_memory(memory: f64, yaw: f64, threshold: f64) -> f64 {
+    if yaw.is_finite() && yaw.abs() > threshold {
+        yaw.signum()
+    } else {
+        memory
+    }
 }
 
 /// What a shadow-labelled episode wrote.
@@ -82,6 +110,8 @@ pub struct ShadowRecorder {
     files: Vec<(String, String, u64)>,
     rgb_dir: PathBuf,
     mixing: bool,
+    /// The pilot's turn memory as the expert reconstructs it from the pilot's setpoints.
+    turn_memory: f64,
 }
 
 /// Minimum distance to an obstacle's surface in `p`, m (infinite when none is near).
@@ -102,6 +132,13 @@ impl ShadowRecorder {
                 opts.takeover_clearance_m
             )));
         }
+        if let SearchRule::TurnMemory { threshold, full_scale_dps } = opts.search_rule {
+            if !((0.0..1.0).contains(&threshold) && full_scale_dps.is_finite() && full_scale_dps > 0.0) {
+                return Err(DatasetError::Options(format!(
+                    "turn-memory search rule: threshold {threshold} must be in [0, 1), full scale {full_scale_dps} deg/s > 0"
+                )));
+            }
+        }
         if opts.dir.exists() {
             return Err(DatasetError::Options(format!("{} exists already", opts.dir.display())));
         }
@@ -111,12 +148,25 @@ impl ShadowRecorder {
         settings.disturbance = DisturbanceConfig::none();
         let pilot = ExpertPilot::new(settings, opts.seed).with_route_map(route);
         let rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5ad0_3e11_0000_0001);
-        Ok(ShadowRecorder { opts, pilot, rng, rows: Vec::new(), files: Vec::new(), rgb_dir, mixing: false })
+        Ok(ShadowRecorder { opts, pilot, rng, rows: Vec::new(), files: Vec::new(), rgb_dir, mixing: false, turn_memory: 0.0 })
     }
 
     /// The recorder's options.
     pub fn options(&self) -> &ShadowOptions {
         &self.opts
+    }
+
+    /// A setpoint the pilot sent (whether it flew or the expert's did): with the turn-memory
+    /// search rule its yaw rate updates the pilot's turn memory as the pilot's own does.
+    pub fn on_pilot_yaw_rate(&mut self, yaw_rate_rads: f64) {
+        if let SearchRule::TurnMemory { threshold, full_scale_dps } = self.opts.search_rule {
+            self.turn_memory = update_turn_memory(self.turn_memory, yaw_rate_rads.to_degrees() / full_scale_dps, threshold);
+        }
+    }
+
+    /// The pilot's turn memory as reconstructed (0 with the human search rule).
+    pub fn turn_memory(&self) -> f64 {
+        self.turn_memory
     }
 
     /// One served frame at capture time `t_s` (rendered into `rgb`, `w` x `h`) in `state`:
@@ -137,6 +187,9 @@ impl ShadowRecorder {
         sysid: u8,
     ) -> Result<Option<MavMessage>, DatasetError> {
         let view = VehicleView { pos_ned: state.pos_ned, vel_ned: state.vel_ned, att: state.att, landed: state.landed };
+        if matches!(self.opts.search_rule, SearchRule::TurnMemory { .. }) {
+            self.pilot.set_turn_memory(Some(self.turn_memory));
+        }
         let tick = self.pilot.tick(world, renderer, task, t_s, &view);
         let near = nearest_obstacle_m(&tick.percept.perception);
         let agl_m = -state.pos_ned.z - world.ground_height_m(state.pos_ned.x, state.pos_ned.y);

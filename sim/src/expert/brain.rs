@@ -323,6 +323,12 @@ pub struct Brain {
     correction: Option<(f64, f64)>,
     dir_chosen: bool,
     last_dir_world: Option<f64>,
+    /// Search rule of a shadow expert labelling a learned pilot's flight: `Some(m)` makes the
+    /// search a steady turn at the middle of `search_yaw`, in the direction of the pilot's own turn
+    /// memory `m` (-1, 0, +1: the sign of its last strong yaw, what the pilot's `turn_memory`
+    /// context input carries), the expert's believed direction while `m` is 0. `None`: the
+    /// demonstrations' human search (sweeps and pauses, the short way round).
+    turn_memory: Option<f64>,
 }
 
 impl Brain {
@@ -341,7 +347,19 @@ impl Brain {
             correction: None,
             dir_chosen: false,
             last_dir_world: None,
+            turn_memory: None,
         }
+    }
+
+    /// Sets the search rule (see the `turn_memory` field): `Some(memory)` before each tick of a
+    /// shadow expert that follows the learned pilot's turn memory, `None` for the human search.
+    pub fn set_turn_memory(&mut self, memory: Option<f64>) {
+        self.turn_memory = memory.map(|m| if m > 0.0 { 1.0 } else if m < 0.0 { -1.0 } else { 0.0 });
+    }
+
+    /// The steady search yaw stick of the memory rule: the middle of `search_yaw`.
+    pub fn steady_search_yaw(&self) -> f64 {
+        0.5 * (self.cfg.search_yaw[0] + self.cfg.search_yaw[1])
     }
 
     /// The configuration.
@@ -728,6 +746,14 @@ impl Brain {
         self.phase = Phase::Search;
         self.search_dir = dir;
         self.search_turned_rad = 0.0;
+        if let Some(m) = self.turn_memory {
+            // The memory rule: no hesitation, the pilot's own turn direction when it has one.
+            if m != 0.0 {
+                self.search_dir = m;
+            }
+            self.search_step = None;
+            return;
+        }
         let pause = rng.random_range(self.cfg.search_pause_s[0]..=self.cfg.search_pause_s[1]);
         self.search_step = Some(SearchStep::Pause {
             until_s: t_s + pause,
@@ -736,6 +762,13 @@ impl Brain {
 
     /// Advances the sweep/pause pattern; returns (yaw intent now, upcoming yaw for gaze).
     fn search_tick(&mut self, t_s: f64, rng: &mut ChaCha8Rng) -> (f64, f64) {
+        if let Some(m) = self.turn_memory {
+            if m != 0.0 {
+                self.search_dir = m;
+            }
+            let yaw = self.search_dir * self.steady_search_yaw();
+            return (yaw, yaw);
+        }
         let step = match self.search_step {
             Some(SearchStep::Sweep { until_s, .. }) | Some(SearchStep::Pause { until_s })
                 if t_s >= until_s =>

@@ -93,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--record", required=True, help="the METHOD.json that `build` wrote")
     p.add_argument("--made-by", required=True, help="the command that regenerates the model (for MODELS.md)")
     p.add_argument("--models", default=str(TRAINING_DIR.parent / "models"))
+    p = sub.add_parser("import-onnx", help="a float ONNX model (e.g. a shipped *_fp32.onnx) back into a best.pt for --init")
+    p.add_argument("onnx")
+    data_arg(p)
+    p.add_argument("--out", required=True, help="folder for best.pt")
+    p.add_argument("--calib-frames", type=int, default=1024, help="frames for the BatchNorm recalibration")
+    p.add_argument("-v", "--verbose", action="store_true")
     p = sub.add_parser("check")
     p.add_argument("model")
     p.add_argument("--method", required=True, choices=METHODS)
@@ -155,6 +161,11 @@ def main(argv: list[str] | None = None) -> int:
             from .diagnose import diagnose
             models = [m.strip() for m in args.models.split(",") if m.strip()]
             print(diagnose(args.data, models, _cfg(args), args.out))
+        elif args.cmd == "import-onnx":
+            from .data import parse_data_specs
+            from .onnx_import import import_onnx
+            roots = [d.path for d in parse_data_specs(args.data)]
+            print(import_onnx(args.onnx, roots, args.out, calib_frames=args.calib_frames))
         elif args.cmd == "check":
             from .export import check_contract
             meta = check_contract(args.model, args.method)

@@ -77,7 +77,7 @@ def fly(args, model: Path, sha: str, out: Path, data: Path, rollouts: int, headi
            "--start-set", "train", "--starts", str(args.starts), "--rollouts", str(rollouts),
            "--heading-seed", str(heading_seed), "--seed", str(args.world_seed), "--jobs", str(args.jobs),
            "--no-gaze-strips", "--out", str(out), "--collect", str(data), "--beta", str(beta),
-           "--takeover-clearance-m", str(takeover_m), "--collect-note", note]
+           "--takeover-clearance-m", str(takeover_m), "--collect-note", note, "--search-rule", args.search_rule]
     return run(cmd, log)
 
 
@@ -140,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mixed-rollouts", type=int, default=1)
     ap.add_argument("--beta0", type=float, default=0.5, help="round r mixes with beta = beta0 ** r")
     ap.add_argument("--takeover-clearance-m", type=float, default=1.0)
+    ap.add_argument("--search-rule", default="human", choices=["human", "turn-memory"],
+                    help="the shadow expert's search labels: the demonstrations' human search, or a steady "
+                         "turn the way the pilot last turned (its turn-memory context)")
     ap.add_argument("--weight", type=int, default=3, help="repetition of each on-policy set in training")
     ap.add_argument("--first-budget", type=int, default=116000, help="round 1 sample budget (from scratch)")
     ap.add_argument("--budget", type=int, default=40000, help="fine-tuning sample budget, rounds >= 2")
