@@ -711,6 +711,11 @@ fn shipped_gril_flies_to_the_truck_from_training_start_1_and_lockstep_repeats_it
         let closest_m: f64 = summary_field(text, "min truck dist").parse().expect("min truck dist is a number");
         assert_eq!(outcome, "reached", "closest approach {closest_m} m:\n{text}");
     }
+    for text in [&first, &second] {
+        // Every frame found the telemetry up to its capture time (the simulator's frame marker).
+        let line = text.lines().find(|l| l.trim_start().starts_with("ticks")).expect("ticks line");
+        assert!(line.contains(" 0 telemetry sync timeouts"), "{line}");
+    }
     for field in ["time", "path length", "min truck dist"] {
         assert_eq!(summary_field(&first, field), summary_field(&second, field), "{field} differs");
     }

@@ -600,6 +600,14 @@ impl EpisodeServer {
                     (Some(c), Some(&due)) if t_s - c + 1e-9 >= due => Some(t_s - c),
                     _ => None,
                 };
+                if o.lockstep && !link_cut {
+                    // Frame marker: SYSTEM_TIME stamped with the frame's capture time, after the
+                    // telemetry up to it. A lockstep client that has read it has all of that
+                    // telemetry, whatever its two sockets' timing (the pilot waits for it).
+                    if let Some(m) = ep.flight_stack_mut().telemetry_message(2) {
+                        self.fc.send(&m);
+                    }
+                }
                 self.serve_frame(&ep, t_s, &mut rgb, &encoder, &mut seq, &mut stats, &mut pending, lockstep_pending);
                 if let (Some(rec), Some(_)) = (shadow.as_mut(), commanded_at_s) {
                     // The pilot's answer to the last frame (its turn memory, for the search rule).

@@ -834,6 +834,15 @@ impl Link {
         })
     }
 
+    /// Waits until a message stamped `time_boot_ms` or later has been read (every message
+    /// before it on the link is then in [`Link::telemetry`]); `false` on `timeout`.
+    pub fn wait_time_boot_ms(&self, time_boot_ms: u32, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
+        self.inner
+            .wait_for(deadline, |rx| rx.tel.last_time_boot_ms.is_some_and(|t| t >= time_boot_ms).then_some(()))
+            .is_some()
+    }
+
     /// MAV_CMD_SET_MESSAGE_INTERVAL for `msg_id` at `rate_hz` (0 disables the stream), checking
     /// the ACK, with retries.
     pub fn request_message_interval(&self, msg_id: u32, rate_hz: f64) -> Result<(), LinkError> {
