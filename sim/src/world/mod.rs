@@ -615,6 +615,360 @@ impl Lattice {
     }
 }
 
+/// The geometry every generation phase shares: the world's square and the truck's path.
+struct Layout {
+    /// South-west corner (north = east = x0), m.
+    x0: f64,
+    world_half: f64,
+    /// Terrain nodes per side minus one, and their spacing, m.
+    n: usize,
+    cell: f64,
+    /// The truck's start (north, east), m, and its circular path (centre, radius).
+    tn: f64,
+    te: f64,
+    path_center: (f64, f64),
+    radius: f64,
+}
+
+impl Layout {
+    fn new(cfg: &WorldConfig) -> Layout {
+        let world_half = cfg.half_extent_m + cfg.margin_m;
+        let n = ((2.0 * world_half) / cfg.terrain_cell_m).ceil() as usize;
+        let heading = cfg.truck_heading_deg.to_radians();
+        let (tn, te) = (cfg.truck_north_m, cfg.truck_east_m);
+        let radius = cfg.truck_path_radius_m;
+        Layout {
+            x0: -world_half,
+            world_half,
+            n,
+            cell: 2.0 * world_half / n as f64,
+            tn,
+            te,
+            // Path centre to the truck's right (it turns right).
+            path_center: (tn - radius * heading.sin(), te + radius * heading.cos()),
+            radius,
+        }
+    }
+
+    fn area_m2(&self) -> f64 {
+        (2.0 * self.world_half).powi(2)
+    }
+
+    /// Distance from (x, y) to the truck's path circle, m.
+    fn path_dist(&self, x: f64, y: f64) -> f64 {
+        ((x - self.path_center.0).hypot(y - self.path_center.1) - self.radius).abs()
+    }
+}
+
+/// Distance from (x, y) to the nearest start point, m.
+fn nearest_start_m(starts: &[(f64, f64)], x: f64, y: f64) -> f64 {
+    starts.iter().map(|&(ax, ay)| (ax - x).hypot(ay - y)).fold(f64::INFINITY, f64::min)
+}
+
+/// Terrain (random stream 1): four octaves of value noise scaled by `relief_m`, flattened
+/// around the truck's path.
+fn generate_terrain(seed: u64, cfg: &WorldConfig, lay: &Layout) -> Terrain {
+    let mut rng = stream_rng(seed, 1);
+    let octaves = [(45.0, 0.50), (18.0, 0.27), (7.0, 0.15), (3.0, 0.08)];
+    let lattices: Vec<(Lattice, f64)> = octaves
+        .iter()
+        .map(|&(sp, amp)| {
+            (
+                Lattice::new(&mut rng, lay.x0 - sp, 2.0 * lay.world_half + 2.0 * sp, sp),
+                amp,
+            )
+        })
+        .collect();
+    let natural = |x: f64, y: f64| -> f64 {
+        cfg.relief_m
+            * lattices
+                .iter()
+                .map(|(l, a)| a * l.sample(x, y))
+                .sum::<f64>()
+    };
+    let flat_h = natural(lay.path_center.0, lay.path_center.1);
+    let flat_r = lay.radius + TRUCK_WIDTH_M + cfg.path_clearance_m;
+    let mut h = Vec::with_capacity((lay.n + 1) * (lay.n + 1));
+    for i in 0..=lay.n {
+        for j in 0..=lay.n {
+            let x = lay.x0 + i as f64 * lay.cell;
+            let y = lay.x0 + j as f64 * lay.cell;
+            let r = ((x - lay.path_center.0).powi(2) + (y - lay.path_center.1).powi(2)).sqrt();
+            let w = ((r - flat_r) / 12.0).clamp(0.0, 1.0);
+            let w = w * w * (3.0 - 2.0 * w);
+            h.push(flat_h + (natural(x, y) - flat_h) * w);
+        }
+    }
+    Terrain::from_nodes(lay.x0, lay.x0, lay.cell, lay.n, h)
+}
+
+/// Start points (random stream 2): the training, then the evaluation set, each spread around
+/// the truck between `start_min_dist_m` and `start_max_dist_m`, away from the path and each
+/// other, on moderate slopes. Returns (train, eval, every start's position).
+fn place_starts(
+    seed: u64,
+    cfg: &WorldConfig,
+    lay: &Layout,
+    terrain: &Terrain,
+) -> (Vec<StartPoint>, Vec<StartPoint>, Vec<(f64, f64)>) {
+    let mut rng = stream_rng(seed, 2);
+    let lim = cfg.half_extent_m - cfg.start_clearance_m;
+    let path_excl = lay.radius + TRUCK_WIDTH_M + cfg.path_clearance_m + cfg.start_clearance_m;
+    let mut all: Vec<(f64, f64)> = Vec::new();
+    let make_set = |count: usize, rng: &mut ChaCha8Rng, all: &mut Vec<(f64, f64)>| {
+        let offset = rng.random::<f64>() * TAU;
+        let mut out = Vec::with_capacity(count);
+        for k in 0..count {
+            let mut chosen = None;
+            for attempt in 0..4000 {
+                let frac = if attempt < 2000 {
+                    0.1 + 0.8 * rng.random::<f64>()
+                } else {
+                    rng.random::<f64>() * count as f64
+                };
+                let ang = offset + TAU * (k as f64 + frac) / count as f64;
+                let (d2lo, d2hi) = (cfg.start_min_dist_m.powi(2), cfg.start_max_dist_m.powi(2));
+                let dist = (d2lo + (d2hi - d2lo) * rng.random::<f64>()).sqrt();
+                let (x, y) = (lay.tn + dist * ang.cos(), lay.te + dist * ang.sin());
+                if x.abs() > lim || y.abs() > lim {
+                    continue;
+                }
+                if ((x - lay.path_center.0).powi(2) + (y - lay.path_center.1).powi(2)).sqrt()
+                    < path_excl
+                {
+                    continue;
+                }
+                let spacing = if attempt < 3000 {
+                    8.0
+                } else {
+                    2.0 * cfg.start_clearance_m
+                };
+                if all.iter().any(|&(ax, ay)| (ax - x).hypot(ay - y) < spacing) {
+                    continue;
+                }
+                // Moderate slope for take-off.
+                let c = cfg.start_clearance_m;
+                let hs = [
+                    terrain.height(x + c, y),
+                    terrain.height(x - c, y),
+                    terrain.height(x, y + c),
+                    terrain.height(x, y - c),
+                ];
+                let (lo, hi) = hs
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
+                        (l.min(v), h.max(v))
+                    });
+                if hi - lo > 1.2 && attempt < 3500 {
+                    continue;
+                }
+                chosen = Some((x, y));
+                break;
+            }
+            let (x, y) = chosen.unwrap_or_else(|| {
+                // Unreachable in practice: fall back to a deterministic ring point.
+                let ang = offset + TAU * k as f64 / count as f64;
+                let dist = 0.5 * (cfg.start_min_dist_m + cfg.start_max_dist_m);
+                (lay.tn + dist * ang.cos(), lay.te + dist * ang.sin())
+            });
+            all.push((x, y));
+            out.push(StartPoint {
+                index: k,
+                north_m: x,
+                east_m: y,
+                heading_rad: rng.random::<f64>() * TAU,
+            });
+        }
+        out
+    };
+    let train = make_set(cfg.train_starts, &mut rng, &mut all);
+    let eval = make_set(cfg.eval_starts, &mut rng, &mut all);
+    (train, eval, all)
+}
+
+/// Trees (random stream 3): conifers and broadleaves at `tree_area_m2` per tree, off the truck's
+/// path and the start points, trunks apart.
+fn plant_trees(seed: u64, cfg: &WorldConfig, lay: &Layout, terrain: &Terrain, starts: &[(f64, f64)]) -> Vec<Tree> {
+    let mut rng = stream_rng(seed, 3);
+    let target = (lay.area_m2() / cfg.tree_area_m2).round() as usize;
+    let path_keep = 0.5 * TRUCK_WIDTH_M + cfg.path_clearance_m;
+    let mut trees: Vec<Tree> = Vec::with_capacity(target);
+    let mut tries = 0;
+    while trees.len() < target && tries < target * 30 {
+        tries += 1;
+        let x = lay.x0 + rng.random::<f64>() * 2.0 * lay.world_half;
+        let y = lay.x0 + rng.random::<f64>() * 2.0 * lay.world_half;
+        let u: f64 = rng.random();
+        let hgt = cfg.tree_height_min_m
+            + (cfg.tree_height_max_m - cfg.tree_height_min_m) * u.powf(0.8);
+        let conifer = rng.random::<f64>() < cfg.conifer_fraction;
+        let size = (hgt - cfg.tree_height_min_m)
+            / (cfg.tree_height_max_m - cfg.tree_height_min_m).max(1e-9);
+        let trunk_r = cfg.trunk_radius_min_m
+            + (cfg.trunk_radius_max_m - cfg.trunk_radius_min_m)
+                * (0.25 + 0.75 * size)
+                * rng.random_range(0.75..1.0);
+        let (canopy_r, bottom_frac) = if conifer {
+            (
+                hgt * rng.random_range(0.17..0.24),
+                rng.random_range(0.05..0.22),
+            )
+        } else {
+            (
+                hgt * rng.random_range(0.22..0.30),
+                rng.random_range(0.25..0.45),
+            )
+        };
+        let foot = canopy_r.max(trunk_r);
+        if lay.path_dist(x, y) < path_keep + foot
+            || nearest_start_m(starts, x, y) < cfg.start_clearance_m + foot + 0.5
+        {
+            continue;
+        }
+        if trees
+            .iter()
+            .any(|t| (t.north_m - x).hypot(t.east_m - y) < t.trunk_radius_m + trunk_r + 1.8)
+        {
+            continue;
+        }
+        let base = terrain.height(x, y);
+        let trunk_h = if conifer {
+            0.75 * hgt
+        } else {
+            hgt * (bottom_frac + 0.5 * (1.0 - bottom_frac))
+        };
+        trees.push(Tree {
+            north_m: x,
+            east_m: y,
+            base_height_m: base,
+            trunk_radius_m: trunk_r,
+            trunk_height_m: trunk_h,
+            canopy_radius_m: canopy_r,
+            canopy_bottom_m: base + hgt * bottom_frac,
+            canopy_top_m: base + hgt,
+            kind: if conifer {
+                TreeKind::Conifer
+            } else {
+                TreeKind::Broadleaf
+            },
+        });
+    }
+    trees
+}
+
+/// Rocks (random stream 4): partly buried spheres at `rock_area_m2` per rock, off the path, the
+/// starts, the trunks and each other.
+fn place_rocks(
+    seed: u64,
+    cfg: &WorldConfig,
+    lay: &Layout,
+    terrain: &Terrain,
+    starts: &[(f64, f64)],
+    trees: &[Tree],
+) -> Vec<Rock> {
+    let mut rng = stream_rng(seed, 4);
+    let target = (lay.area_m2() / cfg.rock_area_m2).round() as usize;
+    let path_keep = 0.5 * TRUCK_WIDTH_M + cfg.path_clearance_m;
+    let mut rocks: Vec<Rock> = Vec::with_capacity(target);
+    let mut tries = 0;
+    while rocks.len() < target && tries < target * 30 {
+        tries += 1;
+        let x = lay.x0 + rng.random::<f64>() * 2.0 * lay.world_half;
+        let y = lay.x0 + rng.random::<f64>() * 2.0 * lay.world_half;
+        let u: f64 = rng.random();
+        let r = 0.3 + 1.3 * u * u;
+        let bury = rng.random_range(-0.45..0.15);
+        if lay.path_dist(x, y) < path_keep + r || nearest_start_m(starts, x, y) < cfg.start_clearance_m + r + 0.5
+        {
+            continue;
+        }
+        if trees
+            .iter()
+            .any(|t| (t.north_m - x).hypot(t.east_m - y) < t.trunk_radius_m + r + 0.3)
+        {
+            continue;
+        }
+        if rocks
+            .iter()
+            .any(|k| (k.center_ned.x - x).hypot(k.center_ned.y - y) < k.radius_m + r)
+        {
+            continue;
+        }
+        let elev = terrain.height(x, y) + bury * r;
+        rocks.push(Rock {
+            center_ned: Vector3::new(x, y, -elev),
+            radius_m: r,
+        });
+    }
+    rocks
+}
+
+/// The obstacle grid: per cell, the trees and rocks whose footprint overlaps it (exact circle /
+/// cell test) and the highest obstacle top.
+fn build_obstacle_grid(cfg: &WorldConfig, lay: &Layout, trees: &[Tree], rocks: &[Rock]) -> ObstacleGrid {
+    let (x0, world_half) = (lay.x0, lay.world_half);
+    let gn = ((2.0 * world_half) / cfg.obstacle_cell_m).ceil() as usize;
+    let gcell = 2.0 * world_half / gn as f64;
+    let mut lists: Vec<Vec<u32>> = vec![Vec::new(); gn * gn];
+    let mut top = vec![f64::NEG_INFINITY; gn * gn];
+    let mut grid = ObstacleGrid {
+        x0,
+        y0: x0,
+        cell_m: gcell,
+        n: gn,
+        start: Vec::new(),
+        items: Vec::new(),
+        top: Vec::new(),
+    };
+    let mut insert = |id: u32, x: f64, y: f64, r: f64, top_h: f64, grid: &ObstacleGrid| {
+        if let Some((i0, i1, j0, j1)) = grid.range(x, y, r) {
+            for i in i0..=i1 {
+                for j in j0..=j1 {
+                    // Exact circle / cell overlap.
+                    let cx = (x).clamp(x0 + i as f64 * gcell, x0 + (i + 1) as f64 * gcell);
+                    let cy = (y).clamp(x0 + j as f64 * gcell, x0 + (j + 1) as f64 * gcell);
+                    if (cx - x).hypot(cy - y) <= r {
+                        lists[i * gn + j].push(id);
+                        top[i * gn + j] = top[i * gn + j].max(top_h);
+                    }
+                }
+            }
+        }
+    };
+    for (k, t) in trees.iter().enumerate() {
+        insert(
+            k as u32,
+            t.north_m,
+            t.east_m,
+            t.canopy_radius_m.max(t.trunk_radius_m),
+            t.canopy_top_m,
+            &grid,
+        );
+    }
+    let nt = trees.len() as u32;
+    for (k, r) in rocks.iter().enumerate() {
+        insert(
+            nt + k as u32,
+            r.center_ned.x,
+            r.center_ned.y,
+            r.radius_m,
+            -r.center_ned.z + r.radius_m,
+            &grid,
+        );
+    }
+    let mut start = Vec::with_capacity(gn * gn + 1);
+    let mut items = Vec::new();
+    for l in &lists {
+        start.push(items.len() as u32);
+        items.extend_from_slice(l);
+    }
+    start.push(items.len() as u32);
+    grid.start = start;
+    grid.items = items;
+    grid.top = top;
+    grid
+}
+
 fn stream_rng(seed: u64, stream: u64) -> ChaCha8Rng {
     let mut r = ChaCha8Rng::seed_from_u64(seed);
     r.set_stream(stream);
@@ -628,300 +982,20 @@ impl World {
     }
 
     /// Generates a world for `seed` with `cfg`. Out-of-range fields are clamped (see
-    /// [`WorldConfig::validate`] to reject them instead).
+    /// [`WorldConfig::validate`] to reject them instead). The phases run in order, each on its
+    /// own random stream of `seed` (so a phase's change leaves the others' draws alone): terrain,
+    /// start points, trees, rocks, then the obstacle grid over trees and rocks.
     pub fn with_config(seed: u64, cfg: WorldConfig) -> World {
         if let Err(e) = cfg.validate() {
             log::warn!("{e}; clamping");
         }
         let cfg = cfg.sanitized();
-        let world_half = cfg.half_extent_m + cfg.margin_m;
-        let x0 = -world_half;
-        let n = ((2.0 * world_half) / cfg.terrain_cell_m).ceil() as usize;
-        let cell = 2.0 * world_half / n as f64;
-
-        let heading = cfg.truck_heading_deg.to_radians();
-        let (tn, te) = (cfg.truck_north_m, cfg.truck_east_m);
-        let radius = cfg.truck_path_radius_m;
-        // Path centre to the truck's right (it turns right).
-        let path_center = (tn - radius * heading.sin(), te + radius * heading.cos());
-
-        // --- terrain ---
-        let mut rng = stream_rng(seed, 1);
-        let octaves = [(45.0, 0.50), (18.0, 0.27), (7.0, 0.15), (3.0, 0.08)];
-        let lattices: Vec<(Lattice, f64)> = octaves
-            .iter()
-            .map(|&(sp, amp)| {
-                (
-                    Lattice::new(&mut rng, x0 - sp, 2.0 * world_half + 2.0 * sp, sp),
-                    amp,
-                )
-            })
-            .collect();
-        let natural = |x: f64, y: f64| -> f64 {
-            cfg.relief_m
-                * lattices
-                    .iter()
-                    .map(|(l, a)| a * l.sample(x, y))
-                    .sum::<f64>()
-        };
-        let flat_h = natural(path_center.0, path_center.1);
-        let flat_r = radius + TRUCK_WIDTH_M + cfg.path_clearance_m;
-        let mut h = Vec::with_capacity((n + 1) * (n + 1));
-        for i in 0..=n {
-            for j in 0..=n {
-                let x = x0 + i as f64 * cell;
-                let y = x0 + j as f64 * cell;
-                let r = ((x - path_center.0).powi(2) + (y - path_center.1).powi(2)).sqrt();
-                let w = ((r - flat_r) / 12.0).clamp(0.0, 1.0);
-                let w = w * w * (3.0 - 2.0 * w);
-                h.push(flat_h + (natural(x, y) - flat_h) * w);
-            }
-        }
-        let terrain = Terrain::from_nodes(x0, x0, cell, n, h);
-
-        // --- start points ---
-        let mut rng = stream_rng(seed, 2);
-        let lim = cfg.half_extent_m - cfg.start_clearance_m;
-        let path_excl = radius + TRUCK_WIDTH_M + cfg.path_clearance_m + cfg.start_clearance_m;
-        let mut all: Vec<(f64, f64)> = Vec::new();
-        let make_set = |count: usize, rng: &mut ChaCha8Rng, all: &mut Vec<(f64, f64)>| {
-            let offset = rng.random::<f64>() * TAU;
-            let mut out = Vec::with_capacity(count);
-            for k in 0..count {
-                let mut chosen = None;
-                for attempt in 0..4000 {
-                    let frac = if attempt < 2000 {
-                        0.1 + 0.8 * rng.random::<f64>()
-                    } else {
-                        rng.random::<f64>() * count as f64
-                    };
-                    let ang = offset + TAU * (k as f64 + frac) / count as f64;
-                    let (d2lo, d2hi) = (cfg.start_min_dist_m.powi(2), cfg.start_max_dist_m.powi(2));
-                    let dist = (d2lo + (d2hi - d2lo) * rng.random::<f64>()).sqrt();
-                    let (x, y) = (tn + dist * ang.cos(), te + dist * ang.sin());
-                    if x.abs() > lim || y.abs() > lim {
-                        continue;
-                    }
-                    if ((x - path_center.0).powi(2) + (y - path_center.1).powi(2)).sqrt()
-                        < path_excl
-                    {
-                        continue;
-                    }
-                    let spacing = if attempt < 3000 {
-                        8.0
-                    } else {
-                        2.0 * cfg.start_clearance_m
-                    };
-                    if all.iter().any(|&(ax, ay)| (ax - x).hypot(ay - y) < spacing) {
-                        continue;
-                    }
-                    // Moderate slope for take-off.
-                    let c = cfg.start_clearance_m;
-                    let hs = [
-                        terrain.height(x + c, y),
-                        terrain.height(x - c, y),
-                        terrain.height(x, y + c),
-                        terrain.height(x, y - c),
-                    ];
-                    let (lo, hi) = hs
-                        .iter()
-                        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
-                            (l.min(v), h.max(v))
-                        });
-                    if hi - lo > 1.2 && attempt < 3500 {
-                        continue;
-                    }
-                    chosen = Some((x, y));
-                    break;
-                }
-                let (x, y) = chosen.unwrap_or_else(|| {
-                    // Unreachable in practice: fall back to a deterministic ring point.
-                    let ang = offset + TAU * k as f64 / count as f64;
-                    let dist = 0.5 * (cfg.start_min_dist_m + cfg.start_max_dist_m);
-                    (tn + dist * ang.cos(), te + dist * ang.sin())
-                });
-                all.push((x, y));
-                out.push(StartPoint {
-                    index: k,
-                    north_m: x,
-                    east_m: y,
-                    heading_rad: rng.random::<f64>() * TAU,
-                });
-            }
-            out
-        };
-        let train = make_set(cfg.train_starts, &mut rng, &mut all);
-        let eval = make_set(cfg.eval_starts, &mut rng, &mut all);
-
-        // --- trees ---
-        let mut rng = stream_rng(seed, 3);
-        let area = (2.0 * world_half).powi(2);
-        let target = (area / cfg.tree_area_m2).round() as usize;
-        let path_dist =
-            |x: f64, y: f64| ((x - path_center.0).hypot(y - path_center.1) - radius).abs();
-        let path_keep = 0.5 * TRUCK_WIDTH_M + cfg.path_clearance_m;
-        let start_dist = |x: f64, y: f64| {
-            all.iter()
-                .map(|&(ax, ay)| (ax - x).hypot(ay - y))
-                .fold(f64::INFINITY, f64::min)
-        };
-        let mut trees: Vec<Tree> = Vec::with_capacity(target);
-        let mut tries = 0;
-        while trees.len() < target && tries < target * 30 {
-            tries += 1;
-            let x = x0 + rng.random::<f64>() * 2.0 * world_half;
-            let y = x0 + rng.random::<f64>() * 2.0 * world_half;
-            let u: f64 = rng.random();
-            let hgt = cfg.tree_height_min_m
-                + (cfg.tree_height_max_m - cfg.tree_height_min_m) * u.powf(0.8);
-            let conifer = rng.random::<f64>() < cfg.conifer_fraction;
-            let size = (hgt - cfg.tree_height_min_m)
-                / (cfg.tree_height_max_m - cfg.tree_height_min_m).max(1e-9);
-            let trunk_r = cfg.trunk_radius_min_m
-                + (cfg.trunk_radius_max_m - cfg.trunk_radius_min_m)
-                    * (0.25 + 0.75 * size)
-                    * rng.random_range(0.75..1.0);
-            let (canopy_r, bottom_frac) = if conifer {
-                (
-                    hgt * rng.random_range(0.17..0.24),
-                    rng.random_range(0.05..0.22),
-                )
-            } else {
-                (
-                    hgt * rng.random_range(0.22..0.30),
-                    rng.random_range(0.25..0.45),
-                )
-            };
-            let foot = canopy_r.max(trunk_r);
-            if path_dist(x, y) < path_keep + foot
-                || start_dist(x, y) < cfg.start_clearance_m + foot + 0.5
-            {
-                continue;
-            }
-            if trees
-                .iter()
-                .any(|t| (t.north_m - x).hypot(t.east_m - y) < t.trunk_radius_m + trunk_r + 1.8)
-            {
-                continue;
-            }
-            let base = terrain.height(x, y);
-            let trunk_h = if conifer {
-                0.75 * hgt
-            } else {
-                hgt * (bottom_frac + 0.5 * (1.0 - bottom_frac))
-            };
-            trees.push(Tree {
-                north_m: x,
-                east_m: y,
-                base_height_m: base,
-                trunk_radius_m: trunk_r,
-                trunk_height_m: trunk_h,
-                canopy_radius_m: canopy_r,
-                canopy_bottom_m: base + hgt * bottom_frac,
-                canopy_top_m: base + hgt,
-                kind: if conifer {
-                    TreeKind::Conifer
-                } else {
-                    TreeKind::Broadleaf
-                },
-            });
-        }
-
-        // --- rocks ---
-        let mut rng = stream_rng(seed, 4);
-        let target = (area / cfg.rock_area_m2).round() as usize;
-        let mut rocks: Vec<Rock> = Vec::with_capacity(target);
-        let mut tries = 0;
-        while rocks.len() < target && tries < target * 30 {
-            tries += 1;
-            let x = x0 + rng.random::<f64>() * 2.0 * world_half;
-            let y = x0 + rng.random::<f64>() * 2.0 * world_half;
-            let u: f64 = rng.random();
-            let r = 0.3 + 1.3 * u * u;
-            let bury = rng.random_range(-0.45..0.15);
-            if path_dist(x, y) < path_keep + r || start_dist(x, y) < cfg.start_clearance_m + r + 0.5
-            {
-                continue;
-            }
-            if trees
-                .iter()
-                .any(|t| (t.north_m - x).hypot(t.east_m - y) < t.trunk_radius_m + r + 0.3)
-            {
-                continue;
-            }
-            if rocks
-                .iter()
-                .any(|k| (k.center_ned.x - x).hypot(k.center_ned.y - y) < k.radius_m + r)
-            {
-                continue;
-            }
-            let elev = terrain.height(x, y) + bury * r;
-            rocks.push(Rock {
-                center_ned: Vector3::new(x, y, -elev),
-                radius_m: r,
-            });
-        }
-
-        // --- obstacle grid ---
-        let gn = ((2.0 * world_half) / cfg.obstacle_cell_m).ceil() as usize;
-        let gcell = 2.0 * world_half / gn as f64;
-        let mut lists: Vec<Vec<u32>> = vec![Vec::new(); gn * gn];
-        let mut top = vec![f64::NEG_INFINITY; gn * gn];
-        let mut grid = ObstacleGrid {
-            x0,
-            y0: x0,
-            cell_m: gcell,
-            n: gn,
-            start: Vec::new(),
-            items: Vec::new(),
-            top: Vec::new(),
-        };
-        let mut insert = |id: u32, x: f64, y: f64, r: f64, top_h: f64, grid: &ObstacleGrid| {
-            if let Some((i0, i1, j0, j1)) = grid.range(x, y, r) {
-                for i in i0..=i1 {
-                    for j in j0..=j1 {
-                        // Exact circle / cell overlap.
-                        let cx = (x).clamp(x0 + i as f64 * gcell, x0 + (i + 1) as f64 * gcell);
-                        let cy = (y).clamp(x0 + j as f64 * gcell, x0 + (j + 1) as f64 * gcell);
-                        if (cx - x).hypot(cy - y) <= r {
-                            lists[i * gn + j].push(id);
-                            top[i * gn + j] = top[i * gn + j].max(top_h);
-                        }
-                    }
-                }
-            }
-        };
-        for (k, t) in trees.iter().enumerate() {
-            insert(
-                k as u32,
-                t.north_m,
-                t.east_m,
-                t.canopy_radius_m.max(t.trunk_radius_m),
-                t.canopy_top_m,
-                &grid,
-            );
-        }
-        let nt = trees.len() as u32;
-        for (k, r) in rocks.iter().enumerate() {
-            insert(
-                nt + k as u32,
-                r.center_ned.x,
-                r.center_ned.y,
-                r.radius_m,
-                -r.center_ned.z + r.radius_m,
-                &grid,
-            );
-        }
-        let mut start = Vec::with_capacity(gn * gn + 1);
-        let mut items = Vec::new();
-        for l in &lists {
-            start.push(items.len() as u32);
-            items.extend_from_slice(l);
-        }
-        start.push(items.len() as u32);
-        grid.start = start;
-        grid.items = items;
-        grid.top = top;
+        let lay = Layout::new(&cfg);
+        let terrain = generate_terrain(seed, &cfg, &lay);
+        let (train, eval, starts) = place_starts(seed, &cfg, &lay, &terrain);
+        let trees = plant_trees(seed, &cfg, &lay, &terrain, &starts);
+        let rocks = place_rocks(seed, &cfg, &lay, &terrain, &starts, &trees);
+        let grid = build_obstacle_grid(&cfg, &lay, &trees, &rocks);
         let max_top_h = grid.top.iter().cloned().fold(terrain.max_h, f64::max);
         let min_obstacle_h = trees
             .iter()
@@ -930,7 +1004,7 @@ impl World {
             .fold(terrain.min_h, f64::min)
             - 0.01;
 
-        let truck_base_h = terrain.height(tn, te);
+        let truck_base_h = terrain.height(lay.tn, lay.te);
         World {
             seed,
             config: cfg,
@@ -941,7 +1015,7 @@ impl World {
             terrain,
             grid,
             truck_base_h,
-            path_center,
+            path_center: lay.path_center,
             max_top_h,
             min_obstacle_h,
         }
