@@ -391,11 +391,84 @@ impl EpisodeServer {
         self.camera.local_addr()
     }
 
-    /// Runs the episode to its outcome (plus `linger_s`), or until `stop` is set.
+    /// Runs the episode to its outcome (plus `linger_s`), or until `stop` is set: set-up
+    /// ([`EpisodeRun::start`]: the episode, the wait for a client, the shadow expert, the lockstep
+    /// start hold), then one physics step per pass of [`EpisodeRun::step`], the linger, the report.
     pub fn run(self, stop: &AtomicBool) -> ServedEpisode {
-        let o = &self.opts;
-        let heading = o.heading_rad.unwrap_or(self.start.heading_rad);
-        let mut ep = Episode::new(self.world.clone(), o.task, &self.start, heading, o.episode.clone());
+        let mut run = EpisodeRun::start(self, stop);
+        while !stop.load(Ordering::Relaxed) {
+            if run.step(stop) == Step::Ended {
+                break;
+            }
+        }
+        run.linger(stop);
+        run.finish()
+    }
+}
+
+/// What one pass of [`EpisodeRun::step`] did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Step {
+    /// Time did not move (start hold, a lockstep wait, real-time pacing).
+    Waited,
+    /// One physics step (and a frame when one was due).
+    Stepped,
+    /// The episode has its outcome: its time stops there.
+    Ended,
+}
+
+/// The faults active at one moment (from [`FaultOptions`], timed from the first command).
+#[derive(Clone, Copy, Debug)]
+struct ActiveFaults {
+    link_cut: bool,
+    camera_stopped: bool,
+}
+
+/// One served episode in progress: the server, the episode, and the state of its lockstep
+/// exchange, pacing, camera and shadow expert.
+struct EpisodeRun {
+    srv: EpisodeServer,
+    ep: Episode,
+    dt_s: f64,
+    frame_period_s: f64,
+    rgb: Vec<u8>,
+    encoder: JpegEncoder,
+    stats: ServeStats,
+    wall0: Instant,
+    shadow: Option<ShadowRecorder>,
+    shadow_error: Option<String>,
+    /// Capture times (ms) of the frames whose executed command is the shadow expert's: the
+    /// pilot's answers to them are dropped (after the lockstep bookkeeping).
+    expert_frames: VecDeque<u32>,
+    next_frame_s: f64,
+    seq: u64,
+    /// Capture times (ms) of published frames still waiting for their answer (lockstep).
+    pending: VecDeque<u32>,
+    /// Setpoints held back until `apply_at_s` (compute latency).
+    held: VecDeque<(f64, MavHeader, MavMessage)>,
+    pace_wall0: Instant,
+    pace_sim0: f64,
+    was_gated: bool,
+    commanded_at_s: Option<f64>,
+    snapshots: Vec<Snapshot>,
+    answering: bool,
+    /// The last setpoint handed on (lockstep repeat filter, the pilot's yaw for the shadow).
+    last_sp: LastSetpoint,
+    /// Lockstep start hold (module doc): the clock stays at 0 until the flight starts.
+    hold: bool,
+    hold_wall0: Instant,
+    hold_heartbeat: Option<Instant>,
+}
+
+impl EpisodeRun {
+    /// The episode (wind, parameters), the wait for the first MAVLink client (lockstep: time
+    /// starts with it, so an episode does not depend on how long the client took to start; in
+    /// real time the clock runs from boot, as in ArduPilot SITL), the shadow expert, and the
+    /// first frame of the lockstep start hold.
+    fn start(srv: EpisodeServer, stop: &AtomicBool) -> EpisodeRun {
+        let o = &srv.opts;
+        let heading = o.heading_rad.unwrap_or(srv.start.heading_rad);
+        let mut ep = Episode::new(srv.world.clone(), o.task, &srv.start, heading, o.episode.clone());
         if let Some(w) = &o.wind {
             w.apply(&mut ep);
         }
@@ -403,27 +476,17 @@ impl EpisodeServer {
             // Names were checked at bind.
             let _ = ep.flight_stack_mut().set_param(name, *value);
         }
-        let dt_s = 1.0 / PHYSICS_HZ as f64;
-        let frame_period_s = 1.0 / o.camera_hz.max(0.1);
         let (w, h) = (o.camera.width_px, o.camera.height_px);
-        let mut rgb = vec![0u8; (w * h * 3) as usize];
-        let encoder = JpegEncoder::new(o.jpeg_quality);
-        let mut stats = ServeStats::default();
         let wall0 = Instant::now();
-        let mut shadow_error: Option<String> = None;
-
-        // In lockstep, time starts with the first MAVLink client, so that an episode does not
-        // depend on how long the client took to start. In real time the clock runs from boot,
-        // as in ArduPilot SITL.
-        while o.lockstep && self.fc.client_count() == 0 && !stop.load(Ordering::Relaxed) {
+        while o.lockstep && srv.fc.client_count() == 0 && !stop.load(Ordering::Relaxed) {
             if wall0.elapsed().as_secs_f64() > o.client_wait_s {
                 log::warn!("no MAVLink client within {} s", o.client_wait_s);
                 break;
             }
             std::thread::sleep(Duration::from_millis(5));
         }
-
-        let mut shadow = match &o.shadow {
+        let mut shadow_error = None;
+        let shadow = match &o.shadow {
             Some(sh) => match ShadowRecorder::new(sh.opts.clone(), Arc::clone(&sh.route)) {
                 Ok(r) => Some(r),
                 Err(e) => {
@@ -434,233 +497,314 @@ impl EpisodeServer {
             },
             None => None,
         };
-        // Capture times (ms) of the frames whose executed command is the shadow expert's: the
-        // pilot's answers to them are dropped (after the lockstep bookkeeping).
-        let mut expert_frames: VecDeque<u32> = VecDeque::new();
-        let mut next_frame_s = 0.0;
-        let mut seq: u64 = 0;
-        // Capture times (ms) of published frames still waiting for their answer (lockstep).
-        let mut pending: VecDeque<u32> = VecDeque::new();
-        // Setpoints held back until `apply_at_s` (compute latency).
-        let mut held: VecDeque<(f64, MavHeader, MavMessage)> = VecDeque::new();
-        let mut pace_wall0 = Instant::now();
-        let mut pace_sim0 = ep.t_s();
-        let mut was_gated = false;
-        let mut commanded_at_s: Option<f64> = None;
-        let mut snapshots: Vec<Snapshot> = Vec::new();
-        let mut answering = false;
-        // Stamp of the last setpoint handed on (lockstep repeat filter).
-        let mut last_sp = LastSetpoint::default();
-        // Lockstep start hold (module doc): the clock stays at 0 until the flight starts.
-        let mut hold = o.lockstep;
-        let hold_wall0 = Instant::now();
-        let mut hold_heartbeat: Option<Instant> = None;
-        if hold {
-            self.serve_frame(&ep, 0.0, &mut rgb, &encoder, &mut seq, &mut stats, &mut pending, false);
-            next_frame_s = frame_period_s;
+        let mut run = EpisodeRun {
+            dt_s: 1.0 / PHYSICS_HZ as f64,
+            frame_period_s: 1.0 / o.camera_hz.max(0.1),
+            rgb: vec![0u8; (w * h * 3) as usize],
+            encoder: JpegEncoder::new(o.jpeg_quality),
+            stats: ServeStats::default(),
+            wall0,
+            shadow,
+            shadow_error,
+            expert_frames: VecDeque::new(),
+            next_frame_s: 0.0,
+            seq: 0,
+            pending: VecDeque::new(),
+            held: VecDeque::new(),
+            pace_wall0: Instant::now(),
+            pace_sim0: ep.t_s(),
+            was_gated: false,
+            commanded_at_s: None,
+            snapshots: Vec::new(),
+            answering: false,
+            last_sp: LastSetpoint::default(),
+            hold: o.lockstep,
+            hold_wall0: Instant::now(),
+            hold_heartbeat: None,
+            ep,
+            srv,
+        };
+        if run.hold {
+            run.serve_frame(0.0, false);
+            run.next_frame_s = run.frame_period_s;
         }
+        run
+    }
 
-        loop {
-            if stop.load(Ordering::Relaxed) {
-                break;
+    /// The faults in force at `now_s`.
+    fn faults(&self, now_s: f64) -> ActiveFaults {
+        let f = &self.srv.opts.faults;
+        let since_cmd = self.commanded_at_s.map(|t0| now_s - t0);
+        ActiveFaults {
+            link_cut: matches!((f.link_cut_s, since_cmd), (Some(c), Some(s)) if s >= c),
+            camera_stopped: matches!((f.camera_stop_s, since_cmd), (Some(c), Some(s)) if s >= c),
+        }
+    }
+
+    /// Whether the world waits for the client's answers: lockstep, while the client answers,
+    /// sees frames and has a link.
+    fn waits(&self, faults: ActiveFaults) -> bool {
+        self.srv.opts.lockstep
+            && self.answering
+            && !faults.link_cut
+            && !faults.camera_stopped
+            && self.srv.camera.stream_clients() > 0
+    }
+
+    /// One pass: incoming MAVLink, the start hold, held setpoints, the lockstep gate or the
+    /// real-time pacing, then physics, outgoing telemetry, the camera and the outcome.
+    fn step(&mut self, stop: &AtomicBool) -> Step {
+        let now_s = self.ep.t_s();
+        let faults = self.faults(now_s);
+        // While the world waits for answers, a setpoint with the stamp of the last one is the
+        // client link's repeat (it streams the latest at a wall-clock rate): dropped, so that
+        // where repeats land in simulated time (each one resets the flight stack's attitude
+        // target, which the body rates advance between messages) does not depend on the host's
+        // speed. One setpoint per frame then reaches the flight stack, as the expert's do in
+        // the demonstrations.
+        let dedupe = !self.hold && self.waits(faults);
+        // 1. Incoming MAVLink (a cut link loses everything).
+        while let Some((hdr, msg)) = self.srv.fc.try_recv() {
+            self.route(faults.link_cut, dedupe, hdr, msg, now_s);
+        }
+        if self.hold && self.start_hold(now_s) {
+            return Step::Waited;
+        }
+        // 2. Release held setpoints whose time has come.
+        while self.held.front().is_some_and(|(at, _, _)| *at <= now_s + 1e-9) {
+            if let Some((_, hdr, msg)) = self.held.pop_front() {
+                self.ep.handle(&hdr, &msg);
             }
-            let now_s = ep.t_s();
-            let since_cmd = commanded_at_s.map(|t0| now_s - t0);
-            let link_cut = matches!((o.faults.link_cut_s, since_cmd), (Some(c), Some(s)) if s >= c);
-            let camera_stopped = matches!((o.faults.camera_stop_s, since_cmd), (Some(c), Some(s)) if s >= c);
-            // While the world waits for answers, a setpoint with the stamp of the last one is
-            // the client link's repeat (it streams the latest at a wall-clock rate): dropped, so
-            // that where repeats land in simulated time (each one resets the flight stack's
-            // attitude target, which the body rates advance between messages) does not depend
-            // on the host's speed. One setpoint per frame then reaches the flight stack, as the
-            // expert's do in the demonstrations.
-            // Lockstep waits for answers while the client answers, sees frames and has a link.
-            let waits = |answering: bool| o.lockstep && answering && !link_cut && !camera_stopped && self.camera.stream_clients() > 0;
-            let dedupe = !hold && waits(answering);
-            // 1. Incoming MAVLink (a cut link loses everything).
-            while let Some((hdr, msg)) = self.fc.try_recv() {
-                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp, &mut expert_frames, hdr, msg, now_s);
+        }
+        // 3. Lockstep gate: active while the vehicle is commanded, a camera client is
+        // connected and that client has started answering frames.
+        if !commanded(&self.ep) {
+            self.answering = false;
+        }
+        let gated = self.waits(faults);
+        if gated {
+            if self.lockstep_gate(now_s, faults, dedupe, stop) {
+                return Step::Waited;
             }
-            if hold {
-                if !commanded(&ep) {
-                    answering = false;
-                }
-                if answering && self.camera.stream_clients() > 0 {
-                    hold = false;
-                    log::debug!("lockstep: start hold released after {:.2} wall s", hold_wall0.elapsed().as_secs_f64());
-                } else if hold_wall0.elapsed().as_secs_f64() > o.lockstep_hold_s {
-                    hold = false;
-                    log::warn!(
-                        "lockstep: vehicle not commanded within {} wall s; the clock runs on in real time until it is",
-                        o.lockstep_hold_s
-                    );
-                } else {
-                    // Heartbeats on the wall clock (the FC's own are due on its frozen clock),
-                    // anything the messages asked for, then wait for the next message.
-                    if hold_heartbeat.is_none_or(|t| t.elapsed() >= Duration::from_millis(500)) {
-                        hold_heartbeat = Some(Instant::now());
-                        let hb = ep.flight_stack().heartbeat();
-                        self.fc.send(&hb);
-                    }
-                    ep.flight_stack_mut().emit_due_telemetry();
-                    for msg in ep.drain_outgoing() {
-                        self.fc.send(&msg);
-                    }
-                    if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(5)) {
-                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, false, false, &mut last_sp, &mut expert_frames, hdr, msg, now_s);
-                    }
-                    pace_wall0 = Instant::now();
-                    continue;
-                }
+        } else {
+            self.pending.clear();
+            // 4. Real-time pacing.
+            if self.pace(now_s, faults, dedupe) {
+                return Step::Waited;
             }
-            // 2. Release held setpoints whose time has come.
-            while held.front().is_some_and(|(at, _, _)| *at <= now_s + 1e-9) {
-                if let Some((_, hdr, msg)) = held.pop_front() {
-                    ep.handle(&hdr, &msg);
-                }
+        }
+        self.was_gated = gated;
+        // 5. Physics.
+        if self.commanded_at_s.is_none() && commanded(&self.ep) {
+            self.commanded_at_s = Some(now_s);
+        }
+        self.ep.step_physics();
+        let t_s = self.ep.t_s();
+        // 6. Outgoing, before the frame: the client knows the telemetry up to a frame's
+        // capture time when it gets the frame.
+        for msg in self.ep.drain_outgoing() {
+            if !faults.link_cut {
+                self.srv.fc.send(&msg);
             }
-            // 3. Lockstep gate: active while the vehicle is commanded, a camera client is
-            // connected and that client has started answering frames.
-            if !commanded(&ep) {
-                answering = false;
-            }
-            let gated = waits(answering);
-            if gated {
-                if let Some(&frame_ms) = pending.front() {
-                    // Wait at the frame's capture time: the answer is held until the compute
-                    // latency has passed, and the client has seen no telemetry after the frame.
-                    let gate_s = frame_ms as f64 / 1000.0;
-                    if now_s + dt_s > gate_s + 1e-9 {
-                        let wait0 = Instant::now();
-                        let mut answered = false;
-                        while wait0.elapsed().as_secs_f64() < o.lockstep_guard_s && !stop.load(Ordering::Relaxed) {
-                            if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(20)) {
-                                self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp, &mut expert_frames, hdr, msg, now_s);
-                                if pending.front() != Some(&frame_ms) {
-                                    answered = true;
-                                    break;
-                                }
-                            }
-                        }
-                        if !answered {
-                            stats.guard_trips += 1;
-                            log::debug!("lockstep guard: no answer to frame at {frame_ms} ms");
-                            pending.pop_front();
-                        }
-                        continue;
-                    }
-                }
+        }
+        // 7. Camera.
+        if t_s + 1e-9 >= self.next_frame_s {
+            if faults.camera_stopped {
+                self.next_frame_s += self.frame_period_s;
             } else {
-                pending.clear();
-                // 4. Real-time pacing (re-anchored whenever the gate opens or closes).
-                if was_gated {
-                    pace_wall0 = Instant::now();
-                    pace_sim0 = now_s;
-                }
-                let target_sim = pace_sim0 + pace_wall0.elapsed().as_secs_f64() * o.speedup.max(1e-3);
-                if now_s > target_sim {
-                    let ahead_s = (now_s - target_sim) / o.speedup.max(1e-3);
-                    if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_secs_f64(ahead_s.min(0.01))) {
-                        self.route(&mut ep, &mut held, &mut pending, &mut stats, &mut answering, link_cut, dedupe, &mut last_sp, &mut expert_frames, hdr, msg, now_s);
-                    }
-                    was_gated = false;
-                    continue;
-                }
-            }
-            was_gated = gated;
-
-            // 5. Physics.
-            if commanded_at_s.is_none() && commanded(&ep) {
-                commanded_at_s = Some(now_s);
-            }
-            ep.step_physics();
-            let t_s = ep.t_s();
-
-            // 6. Outgoing, before the frame: the client knows the telemetry up to a frame's
-            // capture time when it gets the frame.
-            for msg in ep.drain_outgoing() {
-                if !link_cut {
-                    self.fc.send(&msg);
-                }
-            }
-
-            // 7. Camera.
-            if t_s + 1e-9 >= next_frame_s && camera_stopped {
-                next_frame_s += frame_period_s;
-            } else if t_s + 1e-9 >= next_frame_s {
-                if o.faults.garbage_bytes_per_frame > 0 && !link_cut {
-                    let g: Vec<u8> = (0..o.faults.garbage_bytes_per_frame)
-                        .map(|i| (seq.wrapping_mul(2654435761).wrapping_add(i as u64 * 40503) >> 7) as u8)
-                        .collect();
-                    self.fc.send_raw(&g);
-                }
-                let lockstep_pending = o.lockstep && answering;
-                // Time since the first command, when a snapshot is due at this frame.
-                let snapshot_since_s = match (commanded_at_s, o.snapshot_times_s.get(snapshots.len())) {
-                    (Some(c), Some(&due)) if t_s - c + 1e-9 >= due => Some(t_s - c),
-                    _ => None,
-                };
-                if o.lockstep && !link_cut {
-                    // Frame marker: SYSTEM_TIME stamped with the frame's capture time, after the
-                    // telemetry up to it. A lockstep client that has read it has all of that
-                    // telemetry, whatever its two sockets' timing (the pilot waits for it).
-                    if let Some(m) = ep.flight_stack_mut().telemetry_message(2) {
-                        self.fc.send(&m);
-                    }
-                }
-                self.serve_frame(&ep, t_s, &mut rgb, &encoder, &mut seq, &mut stats, &mut pending, lockstep_pending);
-                if let (Some(rec), Some(_)) = (shadow.as_mut(), commanded_at_s) {
-                    // The pilot's answer to the last frame (its turn memory, for the search rule).
-                    if let Some(y) = last_sp.unseen_yaw_rate_rads.take() {
-                        rec.on_pilot_yaw_rate(y);
-                    }
-                    let sysid = ep.flight_stack().sysid();
-                    match rec.on_frame(&self.world, &self.renderer, o.task, t_s, ep.state(), &rgb, w, h, sysid) {
-                        Ok(Some(msg)) => {
-                            // Applied when the pilot's answer would have been.
-                            let t_ms = FlightStack::time_boot_ms(t_s);
-                            let at_s = if o.lockstep { t_ms as f64 / 1000.0 + o.compute_latency_s } else { t_s };
-                            let hdr = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
-                            held.push_back((at_s, hdr, msg));
-                            expert_frames.push_back(t_ms);
-                        }
-                        Ok(None) => {}
-                        Err(e) => {
-                            log::error!("shadow expert: {e}; recording stopped");
-                            shadow_error = Some(e.to_string());
-                            shadow = None;
-                        }
-                    }
-                }
-                if let Some(since_command_s) = snapshot_since_s {
-                    snapshots.push(Snapshot { t_s, since_command_s, width: w, height: h, rgb: rgb.clone() });
-                }
-                next_frame_s += frame_period_s;
-            }
-
-            // 8. Outcome: the episode's time stops there.
-            if ep.outcome().is_some() {
-                break;
+                self.camera_frame(t_s, faults);
             }
         }
-        // Keep the sockets open for `linger_s` of wall time so the client sees the final
-        // STATUSTEXT (and may still command, e.g. LAND, which the frozen world ignores).
+        // 8. Outcome: the episode's time stops there.
+        if self.ep.outcome().is_some() {
+            Step::Ended
+        } else {
+            Step::Stepped
+        }
+    }
+
+    /// The lockstep start hold: the clock stays at 0 until the client commands and answers
+    /// frames (or `lockstep_hold_s` of wall time have passed). Returns whether it still holds
+    /// (time does not move this pass).
+    fn start_hold(&mut self, now_s: f64) -> bool {
+        let o = &self.srv.opts;
+        if !commanded(&self.ep) {
+            self.answering = false;
+        }
+        if self.answering && self.srv.camera.stream_clients() > 0 {
+            self.hold = false;
+            log::debug!("lockstep: start hold released after {:.2} wall s", self.hold_wall0.elapsed().as_secs_f64());
+            return false;
+        }
+        if self.hold_wall0.elapsed().as_secs_f64() > o.lockstep_hold_s {
+            self.hold = false;
+            log::warn!(
+                "lockstep: vehicle not commanded within {} wall s; the clock runs on in real time until it is",
+                o.lockstep_hold_s
+            );
+            return false;
+        }
+        // Heartbeats on the wall clock (the FC's own are due on its frozen clock), anything
+        // the messages asked for, then wait for the next message.
+        if self.hold_heartbeat.is_none_or(|t| t.elapsed() >= Duration::from_millis(500)) {
+            self.hold_heartbeat = Some(Instant::now());
+            let hb = self.ep.flight_stack().heartbeat();
+            self.srv.fc.send(&hb);
+        }
+        self.ep.flight_stack_mut().emit_due_telemetry();
+        for msg in self.ep.drain_outgoing() {
+            self.srv.fc.send(&msg);
+        }
+        if let Some((hdr, msg)) = self.srv.fc.recv_timeout(Duration::from_millis(5)) {
+            self.route(false, false, hdr, msg, now_s);
+        }
+        self.pace_wall0 = Instant::now();
+        true
+    }
+
+    /// The lockstep gate at the oldest unanswered frame's capture time: waits (up to
+    /// `lockstep_guard_s` of wall time, then counts a guard trip) for its answer. Returns
+    /// whether it waited (time does not move this pass).
+    fn lockstep_gate(&mut self, now_s: f64, faults: ActiveFaults, dedupe: bool, stop: &AtomicBool) -> bool {
+        let Some(&frame_ms) = self.pending.front() else {
+            return false;
+        };
+        // Wait at the frame's capture time: the answer is held until the compute latency has
+        // passed, and the client has seen no telemetry after the frame.
+        let gate_s = frame_ms as f64 / 1000.0;
+        if now_s + self.dt_s <= gate_s + 1e-9 {
+            return false;
+        }
+        let wait0 = Instant::now();
+        let mut answered = false;
+        while wait0.elapsed().as_secs_f64() < self.srv.opts.lockstep_guard_s && !stop.load(Ordering::Relaxed) {
+            if let Some((hdr, msg)) = self.srv.fc.recv_timeout(Duration::from_millis(20)) {
+                self.route(faults.link_cut, dedupe, hdr, msg, now_s);
+                if self.pending.front() != Some(&frame_ms) {
+                    answered = true;
+                    break;
+                }
+            }
+        }
+        if !answered {
+            self.stats.guard_trips += 1;
+            log::debug!("lockstep guard: no answer to frame at {frame_ms} ms");
+            self.pending.pop_front();
+        }
+        true
+    }
+
+    /// Real-time pacing at `speedup` (re-anchored whenever the gate opens or closes): ahead of
+    /// the wall clock, it listens until time may move on. Returns whether it waited.
+    fn pace(&mut self, now_s: f64, faults: ActiveFaults, dedupe: bool) -> bool {
+        let speedup = self.srv.opts.speedup.max(1e-3);
+        if self.was_gated {
+            self.pace_wall0 = Instant::now();
+            self.pace_sim0 = now_s;
+        }
+        let target_sim = self.pace_sim0 + self.pace_wall0.elapsed().as_secs_f64() * speedup;
+        if now_s <= target_sim {
+            return false;
+        }
+        let ahead_s = (now_s - target_sim) / speedup;
+        if let Some((hdr, msg)) = self.srv.fc.recv_timeout(Duration::from_secs_f64(ahead_s.min(0.01))) {
+            self.route(faults.link_cut, dedupe, hdr, msg, now_s);
+        }
+        self.was_gated = false;
+        true
+    }
+
+    /// A frame is due at `t_s`: garbage bytes (fault), the lockstep frame marker, the frame
+    /// itself, the shadow expert's label (and its command when it flies this frame), a snapshot.
+    fn camera_frame(&mut self, t_s: f64, faults: ActiveFaults) {
+        let o = &self.srv.opts;
+        if o.faults.garbage_bytes_per_frame > 0 && !faults.link_cut {
+            let seq = self.seq;
+            let g: Vec<u8> = (0..o.faults.garbage_bytes_per_frame)
+                .map(|i| (seq.wrapping_mul(2654435761).wrapping_add(i as u64 * 40503) >> 7) as u8)
+                .collect();
+            self.srv.fc.send_raw(&g);
+        }
+        let lockstep_pending = o.lockstep && self.answering;
+        // Time since the first command, when a snapshot is due at this frame.
+        let snapshot_since_s = match (self.commanded_at_s, o.snapshot_times_s.get(self.snapshots.len())) {
+            (Some(c), Some(&due)) if t_s - c + 1e-9 >= due => Some(t_s - c),
+            _ => None,
+        };
+        if o.lockstep && !faults.link_cut {
+            // Frame marker: SYSTEM_TIME stamped with the frame's capture time, after the
+            // telemetry up to it. A lockstep client that has read it has all of that telemetry,
+            // whatever its two sockets' timing (the pilot waits for it).
+            if let Some(m) = self.ep.flight_stack_mut().telemetry_message(2) {
+                self.srv.fc.send(&m);
+            }
+        }
+        self.serve_frame(t_s, lockstep_pending);
+        self.shadow_label(t_s);
+        if let Some(since_command_s) = snapshot_since_s {
+            let (width, height) = (self.srv.opts.camera.width_px, self.srv.opts.camera.height_px);
+            self.snapshots.push(Snapshot { t_s, since_command_s, width, height, rgb: self.rgb.clone() });
+        }
+        self.next_frame_s += self.frame_period_s;
+    }
+
+    /// The shadow expert labels the frame just served (from the first command on); when its
+    /// command flies this frame, it is held to be applied when the pilot's answer would have been.
+    fn shadow_label(&mut self, t_s: f64) {
+        let (Some(rec), Some(_)) = (self.shadow.as_mut(), self.commanded_at_s) else {
+            return;
+        };
+        let o = &self.srv.opts;
+        // The pilot's answer to the last frame (its turn memory, for the search rule).
+        if let Some(y) = self.last_sp.unseen_yaw_rate_rads.take() {
+            rec.on_pilot_yaw_rate(y);
+        }
+        let sysid = self.ep.flight_stack().sysid();
+        let (w, h) = (o.camera.width_px, o.camera.height_px);
+        match rec.on_frame(&self.srv.world, &self.srv.renderer, o.task, t_s, self.ep.state(), &self.rgb, w, h, sysid) {
+            Ok(Some(msg)) => {
+                let t_ms = FlightStack::time_boot_ms(t_s);
+                let at_s = if o.lockstep { t_ms as f64 / 1000.0 + o.compute_latency_s } else { t_s };
+                let hdr = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
+                self.held.push_back((at_s, hdr, msg));
+                self.expert_frames.push_back(t_ms);
+            }
+            Ok(None) => {}
+            Err(e) => {
+                log::error!("shadow expert: {e}; recording stopped");
+                self.shadow_error = Some(e.to_string());
+                self.shadow = None;
+            }
+        }
+    }
+
+    /// Keeps the sockets open for `linger_s` of wall time so the client sees the final
+    /// STATUSTEXT (and may still command, e.g. LAND, which the frozen world ignores).
+    fn linger(&mut self, stop: &AtomicBool) {
         let linger0 = Instant::now();
-        while ep.outcome().is_some() && linger0.elapsed().as_secs_f64() < o.linger_s && !stop.load(Ordering::Relaxed) {
-            for msg in ep.drain_outgoing() {
-                self.fc.send(&msg);
+        while self.ep.outcome().is_some()
+            && linger0.elapsed().as_secs_f64() < self.srv.opts.linger_s
+            && !stop.load(Ordering::Relaxed)
+        {
+            for msg in self.ep.drain_outgoing() {
+                self.srv.fc.send(&msg);
             }
-            if let Some((hdr, msg)) = self.fc.recv_timeout(Duration::from_millis(10)) {
-                ep.handle(&hdr, &msg);
+            if let Some((hdr, msg)) = self.srv.fc.recv_timeout(Duration::from_millis(10)) {
+                self.ep.handle(&hdr, &msg);
             }
         }
-        for msg in ep.drain_outgoing() {
-            self.fc.send(&msg);
+        for msg in self.ep.drain_outgoing() {
+            self.srv.fc.send(&msg);
         }
-        stats.wall_s = wall0.elapsed().as_secs_f64();
-        stats.sim_s = ep.t_s();
-        let report = EpisodeReport::from_episode(&ep, o.start, commanded_at_s);
-        let shadow = match (shadow, shadow_error) {
+    }
+
+    /// The report, the counters, the snapshots and the shadow-labelled episode.
+    fn finish(mut self) -> ServedEpisode {
+        self.stats.wall_s = self.wall0.elapsed().as_secs_f64();
+        self.stats.sim_s = self.ep.t_s();
+        let o = &self.srv.opts;
+        let report = EpisodeReport::from_episode(&self.ep, o.start, self.commanded_at_s);
+        let shadow = match (self.shadow, self.shadow_error) {
             (_, Some(e)) => Some(Err(e)),
             (Some(rec), None) => {
                 let meta = serde_json::json!({
@@ -668,96 +812,76 @@ impl EpisodeServer {
                     "wind": o.wind.map(|w| serde_json::json!({"speed_mps": w.speed_mps, "from_deg": w.from_deg})),
                     "path_length_m": report.path_length_m, "min_truck_dist_m": report.min_truck_distance_m,
                 });
-                Some(rec.finish(ep.outcome(), ep.t_s(), meta).map_err(|e| e.to_string()))
+                Some(rec.finish(self.ep.outcome(), self.ep.t_s(), meta).map_err(|e| e.to_string()))
             }
             (None, None) => None,
         };
-        ServedEpisode { report, stats, snapshots, shadow }
+        ServedEpisode { report, stats: self.stats, snapshots: self.snapshots, shadow }
     }
 
-    /// Renders the camera at `t_s` into `rgb`, JPEG-encodes and publishes it (stamped with its
-    /// capture time in whole ms); `lockstep_pending`: the world waits for its answer.
-    #[allow(clippy::too_many_arguments)]
-    fn serve_frame(
-        &self,
-        ep: &Episode,
-        t_s: f64,
-        rgb: &mut [u8],
-        encoder: &JpegEncoder,
-        seq: &mut u64,
-        stats: &mut ServeStats,
-        pending: &mut VecDeque<u32>,
-        lockstep_pending: bool,
-    ) {
-        let (w, h) = (self.opts.camera.width_px, self.opts.camera.height_px);
-        let st = ep.state();
-        self.renderer.render(&st.pos_ned, &st.att, self.opts.task, t_s, rgb);
+    /// Renders the camera at `t_s` into the frame buffer, JPEG-encodes and publishes it
+    /// (stamped with its capture time in whole ms); `lockstep_pending`: the world waits for its
+    /// answer.
+    fn serve_frame(&mut self, t_s: f64, lockstep_pending: bool) {
+        let srv = &self.srv;
+        let (w, h) = (srv.opts.camera.width_px, srv.opts.camera.height_px);
+        let st = self.ep.state();
+        srv.renderer.render(&st.pos_ned, &st.att, srv.opts.task, t_s, &mut self.rgb);
         let mut jpeg = Vec::with_capacity(24 * 1024);
-        if let Err(e) = encoder.encode(rgb, w, h, &mut jpeg) {
+        if let Err(e) = self.encoder.encode(&self.rgb, w, h, &mut jpeg) {
             log::error!("JPEG encode failed: {e}");
             return;
         }
         let t_ms = FlightStack::time_boot_ms(t_s);
-        self.camera.publish(EncodedFrame { seq: *seq, t_s: t_ms as f64 / 1000.0, jpeg });
-        *seq += 1;
-        stats.frames += 1;
-        if lockstep_pending && self.camera.stream_clients() > 0 {
-            pending.push_back(t_ms);
+        srv.camera.publish(EncodedFrame { seq: self.seq, t_s: t_ms as f64 / 1000.0, jpeg });
+        self.seq += 1;
+        self.stats.frames += 1;
+        if lockstep_pending && srv.camera.stream_clients() > 0 {
+            self.pending.push_back(t_ms);
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn route(
-        &self,
-        ep: &mut Episode,
-        held: &mut VecDeque<(f64, MavHeader, MavMessage)>,
-        pending: &mut VecDeque<u32>,
-        stats: &mut ServeStats,
-        answering: &mut bool,
-        link_cut: bool,
-        dedupe: bool,
-        last_sp: &mut LastSetpoint,
-        expert_frames: &mut VecDeque<u32>,
-        hdr: MavHeader,
-        msg: MavMessage,
-        now_s: f64,
-    ) {
+    /// A message from the client: a pilot's setpoint answers the frames up to its stamp
+    /// (lockstep bookkeeping), is dropped as a repeat or where the shadow expert flies that
+    /// frame, or is held for the compute latency; everything else goes to the flight stack.
+    fn route(&mut self, link_cut: bool, dedupe: bool, hdr: MavHeader, msg: MavMessage, now_s: f64) {
         if link_cut {
             return;
         }
         if let MavMessage::SET_ATTITUDE_TARGET(sp) = &msg {
             let answered_ms = sp.time_boot_ms;
-            if dedupe && last_sp.ms == Some(answered_ms) {
-                stats.repeats_dropped += 1;
+            if dedupe && self.last_sp.ms == Some(answered_ms) {
+                self.stats.repeats_dropped += 1;
                 return;
             }
-            last_sp.ms = Some(answered_ms);
-            last_sp.unseen_yaw_rate_rads = Some(f64::from(sp.body_yaw_rate));
-            if commanded(ep) {
-                *answering = true;
+            self.last_sp.ms = Some(answered_ms);
+            self.last_sp.unseen_yaw_rate_rads = Some(f64::from(sp.body_yaw_rate));
+            if commanded(&self.ep) {
+                self.answering = true;
             }
             // Everything captured at or before this time is answered.
-            while pending.front().is_some_and(|&f| f <= answered_ms) {
-                pending.pop_front();
+            while self.pending.front().is_some_and(|&f| f <= answered_ms) {
+                self.pending.pop_front();
             }
             // The shadow expert flies this frame: the pilot's answer is not applied.
-            while expert_frames.front().is_some_and(|&f| f < answered_ms) {
-                expert_frames.pop_front();
+            while self.expert_frames.front().is_some_and(|&f| f < answered_ms) {
+                self.expert_frames.pop_front();
             }
-            if expert_frames.front() == Some(&answered_ms) {
-                stats.expert_setpoints += 1;
+            if self.expert_frames.front() == Some(&answered_ms) {
+                self.stats.expert_setpoints += 1;
                 return;
             }
-            if self.opts.lockstep {
-                let apply_at_s = answered_ms as f64 / 1000.0 + self.opts.compute_latency_s;
+            let o = &self.srv.opts;
+            if o.lockstep {
+                let apply_at_s = answered_ms as f64 / 1000.0 + o.compute_latency_s;
                 // A stamp from the future (a client on another clock) is applied at once.
                 if apply_at_s > now_s + 1e-9 && apply_at_s < now_s + 1.0 {
-                    stats.held_setpoints += 1;
-                    held.push_back((apply_at_s, hdr, msg));
+                    self.stats.held_setpoints += 1;
+                    self.held.push_back((apply_at_s, hdr, msg));
                     return;
                 }
             }
         }
-        ep.handle(&hdr, &msg);
+        self.ep.handle(&hdr, &msg);
     }
 }
