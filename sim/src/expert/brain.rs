@@ -531,6 +531,25 @@ impl Brain {
 
     /// One camera tick: the stick intent and its context.
     pub fn decide(&mut self, p: &Perception, rng: &mut ChaCha8Rng) -> Decision {
+        let remembered = self.observe(p);
+        self.transition(p, remembered, rng);
+        // Duck under low canopies nearby, never below the minimum height.
+        let target_agl = self
+            .cfg
+            .cruise_agl_m
+            .min(p.ceiling_agl_m - self.cfg.canopy_clearance_m)
+            .max(self.cfg.min_agl_m);
+        let hold = self.height_throttle(p, target_agl);
+        match self.phase {
+            Phase::Takeoff => self.takeoff(p, hold, rng),
+            Phase::Search => self.search(p, hold, rng),
+            Phase::Explore | Phase::Approach | Phase::Final => self.steer(p, remembered, hold, rng),
+        }
+    }
+
+    /// Bookkeeping of what the pilot sees: the search's turn so far, where the truck was last
+    /// seen; returns the remembered truck bearing (relative, rad) while it is remembered.
+    fn observe(&mut self, p: &Perception) -> Option<f64> {
         if let Some(prev) = self.last_yaw_rad {
             if self.phase == Phase::Search {
                 self.search_turned_rad += wrap_pi(p.yaw_rad - prev).abs();
@@ -544,12 +563,15 @@ impl Brain {
                 self.last_seen = Some((world_bearing, p.t_s));
             }
         }
-        let remembered = self
+        self
             .last_seen
             .filter(|&(_, t)| p.t_s - t <= self.cfg.memory_s)
-            .map(|(b, _)| wrap_pi(b - p.yaw_rad));
+            .map(|(b, _)| wrap_pi(b - p.yaw_rad))
+    }
 
-        // Phase transitions.
+    /// The phase transitions (take-off done, truck seen or lost, exploration over, a search
+    /// that found nothing or faces the hidden truck).
+    fn transition(&mut self, p: &Perception, remembered: Option<f64>, rng: &mut ChaCha8Rng) {
         let cruise = self.cfg.cruise_agl_m;
         if self.phase == Phase::Takeoff {
             if p.agl_m > cruise - 0.8 {
@@ -595,130 +617,130 @@ impl Brain {
             self.phase = Phase::Explore;
             self.explore_until_s = p.t_s + self.cfg.explore_s;
         }
+    }
 
-        // Duck under low canopies nearby, never below the minimum height.
-        let target_agl = cruise
-            .min(p.ceiling_agl_m - self.cfg.canopy_clearance_m)
-            .max(self.cfg.min_agl_m);
-        let hold = self.height_throttle(p, target_agl);
-        match self.phase {
-            Phase::Takeoff => {
-                // Straight up; a person eases the climb as the height comes up.
-                let throttle = if p.agl_m < cruise - 1.5 {
-                    0.75
-                } else {
-                    hold.max(0.3)
-                };
-                Decision {
-                    intent: Sticks {
-                        throttle,
-                        ..Default::default()
-                    },
-                    phase: Phase::Takeoff,
-                    searching: !p.truck_visible,
-                    upcoming_yaw: if p.truck_visible {
-                        0.0
-                    } else {
-                        self.believed_dir(p, rng) * self.cfg.search_yaw[0]
-                    },
-                }
+    /// Take-off: straight up; a person eases the climb as the height comes up.
+    fn takeoff(&mut self, p: &Perception, hold: f64, rng: &mut ChaCha8Rng) -> Decision {
+        let cruise = self.cfg.cruise_agl_m;
+        // Straight up; a person eases the climb as the height comes up.
+        let throttle = if p.agl_m < cruise - 1.5 {
+            0.75
+        } else {
+            hold.max(0.3)
+        };
+        Decision {
+            intent: Sticks {
+                throttle,
+                ..Default::default()
+            },
+            phase: Phase::Takeoff,
+            searching: !p.truck_visible,
+            upcoming_yaw: if p.truck_visible {
+                0.0
+            } else {
+                self.believed_dir(p, rng) * self.cfg.search_yaw[0]
+            },
+        }
+    }
+
+    /// Search: turn (the search rule) while hovering in place.
+    fn search(&mut self, p: &Perception, hold: f64, rng: &mut ChaCha8Rng) -> Decision {
+        let (yaw, upcoming) = self.search_tick(p.t_s, rng);
+        // Hover in place while looking around: damp drift.
+        let pitch = self.speed_pitch(p, 0.0).clamp(-0.4, 0.4);
+        let roll = (-self.cfg.lateral_gain * p.v_lateral_mps).clamp(-0.3, 0.3);
+        Decision {
+            intent: Sticks {
+                roll,
+                pitch,
+                yaw_rate: yaw,
+                throttle: hold,
+            },
+            phase: Phase::Search,
+            searching: true,
+            upcoming_yaw: upcoming,
+        }
+    }
+
+    /// Explore, approach, final: steer at the truck (or along the gaps, the route) at a speed
+    /// for what is ahead, side-step, reflex-brake.
+    fn steer(&mut self, p: &Perception, remembered: Option<f64>, hold: f64, rng: &mut ChaCha8Rng) -> Decision {
+        let truck_goal = match (self.phase, remembered) {
+            (Phase::Explore, _) => p.truck_bearing_rel_rad,
+            (_, Some(b)) => b,
+            (_, None) => p.truck_bearing_rel_rad,
+        };
+        // Straight at the truck while that way is open; otherwise along the gaps.
+        let need = self.need_clear_m(p);
+        let open = clearance_at(&p.fan, truck_goal).is_some_and(|c| c >= need);
+        let in_view = remembered.is_some() && self.phase != Phase::Explore;
+        let goal = if open {
+            truck_goal
+        } else if in_view && !self.cfg.route_when_visible && self.free_near(p, truck_goal)
+        {
+            truck_goal
+        } else {
+            p.route_bearing_rel_rad.unwrap_or(truck_goal)
+        };
+        let prev = self.last_dir_world.map(|d| wrap_pi(d - p.yaw_rad));
+        let dir = self.choose_direction_from(p, goal, prev);
+        self.last_dir_world = Some(wrap_pi(p.yaw_rad + dir));
+        let mut yaw = self.heading_yaw(dir);
+        // Occasional over-correction: a short extra nudge the pilot then takes back.
+        if self.correction.is_none()
+            && yaw != 0.0
+            && rng.random::<f64>() < self.cfg.correction_rate_hz / 15.0 * 4.0
+        {
+            self.correction =
+                Some((p.t_s + rng.random_range(0.2..0.45), yaw.signum() * 0.25));
+        }
+        if let Some((until, extra)) = self.correction {
+            if p.t_s < until {
+                yaw = (yaw + extra).clamp(-1.0, 1.0);
+            } else {
+                self.correction = None;
             }
-            Phase::Search => {
-                let (yaw, upcoming) = self.search_tick(p.t_s, rng);
-                // Hover in place while looking around: damp drift.
-                let pitch = self.speed_pitch(p, 0.0).clamp(-0.4, 0.4);
-                let roll = (-self.cfg.lateral_gain * p.v_lateral_mps).clamp(-0.3, 0.3);
-                Decision {
-                    intent: Sticks {
-                        roll,
-                        pitch,
-                        yaw_rate: yaw,
-                        throttle: hold,
-                    },
-                    phase: Phase::Search,
-                    searching: true,
-                    upcoming_yaw: upcoming,
-                }
-            }
-            Phase::Explore | Phase::Approach | Phase::Final => {
-                let truck_goal = match (self.phase, remembered) {
-                    (Phase::Explore, _) => p.truck_bearing_rel_rad,
-                    (_, Some(b)) => b,
-                    (_, None) => p.truck_bearing_rel_rad,
-                };
-                // Straight at the truck while that way is open; otherwise along the gaps.
-                let need = self.need_clear_m(p);
-                let open = clearance_at(&p.fan, truck_goal).is_some_and(|c| c >= need);
-                let in_view = remembered.is_some() && self.phase != Phase::Explore;
-                let goal = if open {
-                    truck_goal
-                } else if in_view && !self.cfg.route_when_visible && self.free_near(p, truck_goal)
-                {
-                    truck_goal
-                } else {
-                    p.route_bearing_rel_rad.unwrap_or(truck_goal)
-                };
-                let prev = self.last_dir_world.map(|d| wrap_pi(d - p.yaw_rad));
-                let dir = self.choose_direction_from(p, goal, prev);
-                self.last_dir_world = Some(wrap_pi(p.yaw_rad + dir));
-                let mut yaw = self.heading_yaw(dir);
-                // Occasional over-correction: a short extra nudge the pilot then takes back.
-                if self.correction.is_none()
-                    && yaw != 0.0
-                    && rng.random::<f64>() < self.cfg.correction_rate_hz / 15.0 * 4.0
-                {
-                    self.correction =
-                        Some((p.t_s + rng.random_range(0.2..0.45), yaw.signum() * 0.25));
-                }
-                if let Some((until, extra)) = self.correction {
-                    if p.t_s < until {
-                        yaw = (yaw + extra).clamp(-1.0, 1.0);
-                    } else {
-                        self.correction = None;
-                    }
-                }
-                let clear_ahead = p
-                    .fan
-                    .iter()
-                    .filter(|r| (r.rel_rad - dir).abs() <= 10f64.to_radians())
-                    .map(|r| r.clear_m)
-                    .fold(self.cfg.lookahead_m, f64::min);
-                let mut v = self.cfg.cruise_speed_mps;
-                if self.phase == Phase::Final {
-                    let span = (self.cfg.final_approach_m - 5.0).max(1.0);
-                    let f = ((p.truck_dist_m - 5.0) / span).clamp(0.0, 1.0);
-                    // Arrive slowly relative to the truck: a driving truck has to be caught up with.
-                    let arrive = self.cfg.arrive_speed_mps + p.truck_speed_mps;
-                    let cruise = self.cfg.cruise_speed_mps.max(arrive);
-                    v = arrive + f * (cruise - arrive);
-                } else if self.phase == Phase::Explore {
-                    v = 0.7 * self.cfg.cruise_speed_mps;
-                }
-                // Slow for obstacles ahead and for large turns (turn first, then go).
-                v = v.min((0.45 * (clear_ahead - 1.0)).max(0.0));
-                let turn = dir.abs().to_degrees();
-                if turn > 25.0 {
-                    v *= (1.0 - (turn - 25.0) / 40.0).clamp(0.0, 1.0);
-                }
-                let mut pitch = self.speed_pitch(p, v);
-                let mut roll = (self.sidestep_roll(p) - self.cfg.lateral_gain * p.v_lateral_mps)
-                    .clamp(-0.6, 0.6);
-                if let Some((r, q)) = self.reflex_brake(p) {
-                    roll = r;
-                    pitch = q;
-                }
-                Decision {
-                    intent: Sticks {
-                        roll,
-                        pitch,
-                        yaw_rate: yaw,
-                        throttle: hold,
-                    },
-                    phase: self.phase,
-                    searching: self.phase == Phase::Explore,
-                    upcoming_yaw: yaw,
-                }
-            }
+        }
+        let clear_ahead = p
+            .fan
+            .iter()
+            .filter(|r| (r.rel_rad - dir).abs() <= 10f64.to_radians())
+            .map(|r| r.clear_m)
+            .fold(self.cfg.lookahead_m, f64::min);
+        let mut v = self.cfg.cruise_speed_mps;
+        if self.phase == Phase::Final {
+            let span = (self.cfg.final_approach_m - 5.0).max(1.0);
+            let f = ((p.truck_dist_m - 5.0) / span).clamp(0.0, 1.0);
+            // Arrive slowly relative to the truck: a driving truck has to be caught up with.
+            let arrive = self.cfg.arrive_speed_mps + p.truck_speed_mps;
+            let cruise = self.cfg.cruise_speed_mps.max(arrive);
+            v = arrive + f * (cruise - arrive);
+        } else if self.phase == Phase::Explore {
+            v = 0.7 * self.cfg.cruise_speed_mps;
+        }
+        // Slow for obstacles ahead and for large turns (turn first, then go).
+        v = v.min((0.45 * (clear_ahead - 1.0)).max(0.0));
+        let turn = dir.abs().to_degrees();
+        if turn > 25.0 {
+            v *= (1.0 - (turn - 25.0) / 40.0).clamp(0.0, 1.0);
+        }
+        let mut pitch = self.speed_pitch(p, v);
+        let mut roll = (self.sidestep_roll(p) - self.cfg.lateral_gain * p.v_lateral_mps)
+            .clamp(-0.6, 0.6);
+        if let Some((r, q)) = self.reflex_brake(p) {
+            roll = r;
+            pitch = q;
+        }
+        Decision {
+            intent: Sticks {
+                roll,
+                pitch,
+                yaw_rate: yaw,
+                throttle: hold,
+            },
+            phase: self.phase,
+            searching: self.phase == Phase::Explore,
+            upcoming_yaw: yaw,
         }
     }
 
