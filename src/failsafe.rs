@@ -411,138 +411,13 @@ impl Failsafe {
         }
         let link_ok = self.link_ok(i);
         let from = self.state;
-        let next: Option<(State, Reason)> = match from {
-            State::Startup => {
-                if link_ok {
-                    if matches!((i.fc_mode, i.commanded_mode), (Some(f), Some(c)) if f == c) {
-                        self.seen_commanded_mode = true;
-                    }
-                    if i.armed {
-                        self.seen_armed = true;
-                    }
-                }
-                if link_ok && self.seen_commanded_mode && Self::mode_changed(i) {
-                    Some((
-                        State::PilotOverride {
-                            reason: Reason::ModeChangedByOther,
-                        },
-                        Reason::ModeChangedByOther,
-                    ))
-                } else if link_ok && self.seen_armed && !i.armed {
-                    Some((
-                        State::PilotOverride {
-                            reason: Reason::Disarmed,
-                        },
-                        Reason::Disarmed,
-                    ))
-                } else if i.mission_done {
-                    if i.armed {
-                        Some((
-                            State::Land {
-                                reason: Reason::MissionEnd,
-                            },
-                            Reason::MissionEnd,
-                        ))
-                    } else {
-                        Some((State::Done, Reason::MissionEnd))
-                    }
-                } else if i.engage
-                    && link_ok
-                    && i.armed
-                    && matches!((i.fc_mode, i.commanded_mode), (Some(f), Some(c)) if f == c)
-                {
-                    Some((State::Nominal, Reason::Engaged))
-                } else {
-                    None
-                }
-            }
-            State::Nominal | State::Hold { .. } => {
-                if !link_ok {
-                    Some((State::LinkLost { since_s: i.now_s }, Reason::LinkLost))
-                } else if Self::mode_changed(i) {
-                    Some((
-                        State::PilotOverride {
-                            reason: Reason::ModeChangedByOther,
-                        },
-                        Reason::ModeChangedByOther,
-                    ))
-                } else if !i.armed {
-                    Some((
-                        State::PilotOverride {
-                            reason: Reason::Disarmed,
-                        },
-                        Reason::Disarmed,
-                    ))
-                } else if self.mission_over(i) {
-                    Some((
-                        State::Land {
-                            reason: Reason::MissionEnd,
-                        },
-                        Reason::MissionEnd,
-                    ))
-                } else if let State::Hold { reason, since_s } = from {
-                    let fault = self.policy_fault(i);
-                    // `!(elapsed < hover)` also lands on a non-finite clock.
-                    if !(i.now_s - since_s < self.cfg.hover_s) {
-                        Some((State::Land { reason }, reason))
-                    } else if reason.is_recoverable()
-                        && fault.is_none()
-                        && self.recoveries < self.cfg.max_recoveries
-                    {
-                        self.recoveries += 1;
-                        Some((State::Nominal, Reason::Recovered))
-                    } else {
-                        None
-                    }
-                } else {
-                    self.policy_fault(i).map(|r| {
-                        (
-                            State::Hold {
-                                reason: r,
-                                since_s: i.now_s,
-                            },
-                            r,
-                        )
-                    })
-                }
-            }
-            State::LinkLost { .. } => {
-                if !link_ok {
-                    None
-                } else if Self::mode_changed(i) {
-                    Some((
-                        State::PilotOverride {
-                            reason: Reason::ModeChangedByOther,
-                        },
-                        Reason::ModeChangedByOther,
-                    ))
-                } else if !i.armed {
-                    Some((
-                        State::PilotOverride {
-                            reason: Reason::Disarmed,
-                        },
-                        Reason::Disarmed,
-                    ))
-                } else {
-                    Some((
-                        State::Hold {
-                            reason: Reason::LinkLost,
-                            since_s: i.now_s,
-                        },
-                        Reason::LinkRestored,
-                    ))
-                }
-            }
-            State::Land { .. } => {
-                if link_ok && !i.armed {
-                    Some((State::Done, Reason::Landed))
-                } else {
-                    None
-                }
-            }
+        let next = match from {
+            State::Startup => self.startup_rule(i, link_ok),
+            State::Nominal | State::Hold { .. } => self.flying_rule(from, i, link_ok),
+            State::LinkLost { .. } => Self::link_lost_rule(i, link_ok),
+            State::Land { .. } => (link_ok && !i.armed).then_some((State::Done, Reason::Landed)),
             State::PilotOverride { .. } | State::Done => None,
         };
-
         let transition = next.map(|(to, reason)| {
             let text = self.text(to, reason, i);
             self.state = to;
@@ -554,23 +429,96 @@ impl Failsafe {
                 text,
             }
         });
-        let command = match self.state {
+        FailsafeDecision {
+            state: self.state,
+            command: Self::command(self.state, transition.is_some()),
+            transition,
+        }
+    }
+
+    /// A takeover by someone else (mode change, disarm): the pilot never commands again.
+    fn takeover(reason: Reason) -> (State, Reason) {
+        (State::PilotOverride { reason }, reason)
+    }
+
+    /// STARTUP: remember the commanded mode and arming once seen (a later change is someone
+    /// else's), land or finish at mission end, engage once armed in the commanded mode.
+    fn startup_rule(&mut self, i: &FailsafeInputs, link_ok: bool) -> Option<(State, Reason)> {
+        let in_mode = matches!((i.fc_mode, i.commanded_mode), (Some(f), Some(c)) if f == c);
+        if link_ok {
+            self.seen_commanded_mode |= in_mode;
+            self.seen_armed |= i.armed;
+        }
+        if link_ok && self.seen_commanded_mode && Self::mode_changed(i) {
+            Some(Self::takeover(Reason::ModeChangedByOther))
+        } else if link_ok && self.seen_armed && !i.armed {
+            Some(Self::takeover(Reason::Disarmed))
+        } else if i.mission_done {
+            Some(if i.armed {
+                (State::Land { reason: Reason::MissionEnd }, Reason::MissionEnd)
+            } else {
+                (State::Done, Reason::MissionEnd)
+            })
+        } else if i.engage && link_ok && i.armed && in_mode {
+            Some((State::Nominal, Reason::Engaged))
+        } else {
+            None
+        }
+    }
+
+    /// NOMINAL and HOLD: link loss, takeover, mission end first; then HOLD lands after
+    /// `hover_s` or recovers (a recoverable fault that has cleared, at most `max_recoveries`
+    /// times), and NOMINAL holds on a policy fault.
+    fn flying_rule(&mut self, from: State, i: &FailsafeInputs, link_ok: bool) -> Option<(State, Reason)> {
+        if !link_ok {
+            return Some((State::LinkLost { since_s: i.now_s }, Reason::LinkLost));
+        }
+        if Self::mode_changed(i) {
+            return Some(Self::takeover(Reason::ModeChangedByOther));
+        }
+        if !i.armed {
+            return Some(Self::takeover(Reason::Disarmed));
+        }
+        if self.mission_over(i) {
+            return Some((State::Land { reason: Reason::MissionEnd }, Reason::MissionEnd));
+        }
+        let State::Hold { reason, since_s } = from else {
+            return self.policy_fault(i).map(|r| (State::Hold { reason: r, since_s: i.now_s }, r));
+        };
+        let fault = self.policy_fault(i);
+        // `!(elapsed < hover)` also lands on a non-finite clock.
+        if !(i.now_s - since_s < self.cfg.hover_s) {
+            Some((State::Land { reason }, reason))
+        } else if reason.is_recoverable() && fault.is_none() && self.recoveries < self.cfg.max_recoveries {
+            self.recoveries += 1;
+            Some((State::Nominal, Reason::Recovered))
+        } else {
+            None
+        }
+    }
+
+    /// LINK_LOST: stays until the link is back; then a takeover, or HOLD (level, the hover
+    /// timer from now).
+    fn link_lost_rule(i: &FailsafeInputs, link_ok: bool) -> Option<(State, Reason)> {
+        if !link_ok {
+            None
+        } else if Self::mode_changed(i) {
+            Some(Self::takeover(Reason::ModeChangedByOther))
+        } else if !i.armed {
+            Some(Self::takeover(Reason::Disarmed))
+        } else {
+            Some((State::Hold { reason: Reason::LinkLost, since_s: i.now_s }, Reason::LinkRestored))
+        }
+    }
+
+    /// What a state sends: LAND once, on the tick it is entered.
+    fn command(state: State, transitioned: bool) -> Command {
+        match state {
             State::Startup => Command::Stop,
             State::Nominal => Command::Policy,
             State::Hold { .. } | State::LinkLost { .. } => Command::Level,
-            State::Land { .. } => {
-                if transition.is_some() {
-                    Command::Land
-                } else {
-                    Command::Stop
-                }
-            }
-            State::PilotOverride { .. } | State::Done => Command::Stop,
-        };
-        FailsafeDecision {
-            state: self.state,
-            command,
-            transition,
+            State::Land { .. } if transitioned => Command::Land,
+            State::Land { .. } | State::PilotOverride { .. } | State::Done => Command::Stop,
         }
     }
 }
