@@ -151,6 +151,127 @@ pub(super) struct View<'a> {
     pub truck: TruckFrame,
 }
 
+/// The camera as the binning sees it: where an axis-aligned box lands on the screen.
+struct Projector {
+    mt: Matrix3<f64>,
+    pos: Vector3<f64>,
+    f: f64,
+    w: usize,
+    h: usize,
+    maxd: f64,
+    /// Cosine of the largest angle between the optical axis and a pixel ray (with slack).
+    cos_edge: f64,
+}
+
+impl Projector {
+    fn new(v: &View) -> Projector {
+        let (hw, hh) = (0.5 * v.width_px as f64 / v.focal_px, 0.5 * v.height_px as f64 / v.focal_px);
+        Projector {
+            mt: v.m.transpose(),
+            pos: v.pos,
+            f: v.focal_px,
+            w: v.width_px,
+            h: v.height_px,
+            maxd: v.max_dist_m,
+            cos_edge: 0.99 / (1.0 + hw * hw + hh * hh).sqrt(),
+        }
+    }
+
+    /// The box `lo`..`hi` (NED) as a primitive: its nearest distance and its screen rectangle
+    /// (with margin); `None` when it is out of range or out of view.
+    fn prim(&self, lo: [f64; 3], hi: [f64; 3], kind: u8, id: u32) -> Option<Prim> {
+        let Projector { mt, pos, f, w, h, maxd, cos_edge } = *self;
+        let (wf, hf) = (w as f32, h as f32);
+        // Nearest point of the box.
+        let q = Vector3::new(
+            pos.x.clamp(lo[0], hi[0]),
+            pos.y.clamp(lo[1], hi[1]),
+            pos.z.clamp(lo[2], hi[2]),
+        );
+        let t_near = (q - pos).norm();
+        if t_near > maxd {
+            return None;
+        }
+        let mut x0 = f32::INFINITY;
+        let mut x1 = f32::NEG_INFINITY;
+        let mut y0 = f32::INFINITY;
+        let mut y1 = f32::NEG_INFINITY;
+        // Camera-space corners. Any in-view ray point on the box has a forward coordinate of
+        // at least t_near * cos_edge, so the box is clipped at that plane (exact bound).
+        let eps = t_near * cos_edge;
+        let mut k = [Vector3::zeros(); 8];
+        let mut front = 0;
+        for (c, kc) in k.iter_mut().enumerate() {
+            let p = Vector3::new(
+                if c & 1 == 0 { lo[0] } else { hi[0] },
+                if c & 2 == 0 { lo[1] } else { hi[1] },
+                if c & 4 == 0 { lo[2] } else { hi[2] },
+            );
+            *kc = mt * (p - pos);
+            if kc.x >= eps {
+                front += 1;
+            }
+        }
+        if front == 0 {
+            return None;
+        }
+        if eps < 1e-3 {
+            x0 = f32::NEG_INFINITY;
+            y0 = f32::NEG_INFINITY;
+            x1 = f32::INFINITY;
+            y1 = f32::INFINITY;
+        } else {
+            let mut add = |q: &Vector3<f64>| {
+                let cx = (0.5 * w as f64 + f * q.y / q.x) as f32;
+                let cy = (0.5 * h as f64 + f * q.z / q.x) as f32;
+                x0 = x0.min(cx);
+                x1 = x1.max(cx);
+                y0 = y0.min(cy);
+                y1 = y1.max(cy);
+            };
+            for kc in &k {
+                if kc.x >= eps {
+                    add(kc);
+                }
+            }
+            if front < 8 {
+                // Edges crossing the clip plane.
+                for a in 0..8usize {
+                    for bit in [1usize, 2, 4] {
+                        let b = a | bit;
+                        if b == a {
+                            continue;
+                        }
+                        let (ka, kb) = (&k[a], &k[b]);
+                        if (ka.x >= eps) != (kb.x >= eps) {
+                            let s = (eps - ka.x) / (kb.x - ka.x);
+                            let mut q = ka + (kb - ka) * s;
+                            q.x = eps;
+                            add(&q);
+                        }
+                    }
+                }
+            }
+            x0 -= RECT_MARGIN_PX;
+            y0 -= RECT_MARGIN_PX;
+            x1 += RECT_MARGIN_PX;
+            y1 += RECT_MARGIN_PX;
+            if x1 < 0.0 || y1 < 0.0 || x0 > wf || y0 > hf {
+                return None;
+            }
+        }
+        Some(Prim {
+            t_near: t_near as f32,
+            x0,
+            x1,
+            y0,
+            y1,
+            kind,
+            id,
+        })
+    }
+}
+
 impl Accel {
     /// Rebuilds everything for one frame.
     pub(super) fn build(&mut self, v: &View) {
@@ -297,106 +418,24 @@ impl Accel {
     }
 
     fn build_bins(&mut self, v: &View) {
-        let world = v.world;
-        let (w, h) = (v.width_px, v.height_px);
-        let (wf, hf) = (w as f32, h as f32);
-        let mt = v.m.transpose();
-        let f = v.focal_px;
-        let pos = v.pos;
-        let maxd = v.max_dist_m;
-        // Cosine of the largest angle between the optical axis and a pixel ray (with slack).
-        let (hw, hh) = (0.5 * w as f64 / f, 0.5 * h as f64 / f);
-        let cos_edge = 0.99 / (1.0 + hw * hw + hh * hh).sqrt();
+        let proj = Projector::new(v);
         self.prims.clear();
-        let push = |lo: [f64; 3], hi: [f64; 3], kind: u8, id: u32, prims: &mut Vec<Prim>| {
-            // Nearest point of the box.
-            let q = Vector3::new(
-                pos.x.clamp(lo[0], hi[0]),
-                pos.y.clamp(lo[1], hi[1]),
-                pos.z.clamp(lo[2], hi[2]),
-            );
-            let t_near = (q - pos).norm();
-            if t_near > maxd {
-                return;
-            }
-            let mut x0 = f32::INFINITY;
-            let mut x1 = f32::NEG_INFINITY;
-            let mut y0 = f32::INFINITY;
-            let mut y1 = f32::NEG_INFINITY;
-            // Camera-space corners. Any in-view ray point on the box has a forward coordinate of
-            // at least t_near * cos_edge, so the box is clipped at that plane (exact bound).
-            let eps = t_near * cos_edge;
-            let mut k = [Vector3::zeros(); 8];
-            let mut front = 0;
-            for (c, kc) in k.iter_mut().enumerate() {
-                let p = Vector3::new(
-                    if c & 1 == 0 { lo[0] } else { hi[0] },
-                    if c & 2 == 0 { lo[1] } else { hi[1] },
-                    if c & 4 == 0 { lo[2] } else { hi[2] },
-                );
-                *kc = mt * (p - pos);
-                if kc.x >= eps {
-                    front += 1;
-                }
-            }
-            if front == 0 {
-                return;
-            }
-            if eps < 1e-3 {
-                x0 = f32::NEG_INFINITY;
-                y0 = f32::NEG_INFINITY;
-                x1 = f32::INFINITY;
-                y1 = f32::INFINITY;
-            } else {
-                let mut add = |q: &Vector3<f64>| {
-                    let cx = (0.5 * w as f64 + f * q.y / q.x) as f32;
-                    let cy = (0.5 * h as f64 + f * q.z / q.x) as f32;
-                    x0 = x0.min(cx);
-                    x1 = x1.max(cx);
-                    y0 = y0.min(cy);
-                    y1 = y1.max(cy);
-                };
-                for kc in &k {
-                    if kc.x >= eps {
-                        add(kc);
-                    }
-                }
-                if front < 8 {
-                    // Edges crossing the clip plane.
-                    for a in 0..8usize {
-                        for bit in [1usize, 2, 4] {
-                            let b = a | bit;
-                            if b == a {
-                                continue;
-                            }
-                            let (ka, kb) = (&k[a], &k[b]);
-                            if (ka.x >= eps) != (kb.x >= eps) {
-                                let s = (eps - ka.x) / (kb.x - ka.x);
-                                let mut q = ka + (kb - ka) * s;
-                                q.x = eps;
-                                add(&q);
-                            }
-                        }
-                    }
-                }
-                x0 -= RECT_MARGIN_PX;
-                y0 -= RECT_MARGIN_PX;
-                x1 += RECT_MARGIN_PX;
-                y1 += RECT_MARGIN_PX;
-                if x1 < 0.0 || y1 < 0.0 || x0 > wf || y0 > hf {
-                    return;
-                }
-            }
-            prims.push(Prim {
-                t_near: t_near as f32,
-                x0,
-                x1,
-                y0,
-                y1,
-                kind,
-                id,
-            });
-        };
+        self.collect_prims(v, &proj);
+        self.truck = Some(v.truck);
+        self.sort_prims();
+        self.bin_tiles(v.width_px, v.height_px);
+    }
+
+    fn push_prim(&mut self, proj: &Projector, lo: [f64; 3], hi: [f64; 3], kind: u8, id: u32) {
+        if let Some(p) = proj.prim(lo, hi, kind, id) {
+            self.prims.push(p);
+        }
+    }
+
+    /// The boxes in view: each tree's trunk and canopy, each rock, the truck (by its bounding
+    /// sphere, as the world's truck test).
+    fn collect_prims(&mut self, v: &View, proj: &Projector) {
+        let (world, pos, maxd) = (v.world, v.pos, v.max_dist_m);
         for (k, t) in world.trees.iter().enumerate() {
             let (x, y) = (t.north_m, t.east_m);
             // Quick range cull on the horizontal distance.
@@ -407,46 +446,49 @@ impl Accel {
                 continue;
             }
             let tr = t.trunk_radius_m;
-            push(
+            self.push_prim(
+                proj,
                 [x - tr, y - tr, -(t.base_height_m + t.trunk_height_m)],
                 [x + tr, y + tr, -(t.base_height_m - 0.5)],
                 0,
                 k as u32,
-                &mut self.prims,
             );
             let cr = t.canopy_radius_m;
-            push(
+            self.push_prim(
+                proj,
                 [x - cr, y - cr, -t.canopy_top_m],
                 [x + cr, y + cr, -t.canopy_bottom_m],
                 1,
                 k as u32,
-                &mut self.prims,
             );
         }
         for (k, r) in world.rocks.iter().enumerate() {
             let c = r.center_ned;
             let rr = r.radius_m;
-            push(
+            self.push_prim(
+                proj,
                 [c.x - rr, c.y - rr, c.z - rr],
                 [c.x + rr, c.y + rr, c.z + rr],
                 2,
                 k as u32,
-                &mut self.prims,
             );
         }
         // The truck, by its bounding sphere (as the world's truck test).
         {
             let c = v.truck.center;
             let rr = TRUCK_BOUND_M;
-            push(
+            self.push_prim(
+                proj,
                 [c.x - rr, c.y - rr, c.z - rr],
                 [c.x + rr, c.y + rr, c.z + rr],
                 3,
                 0,
-                &mut self.prims,
             );
         }
-        self.truck = Some(v.truck);
+    }
+
+    /// Primitive order near to far.
+    fn sort_prims(&mut self) {
         // Sort near to far (ties by index: deterministic).
         let prims = &self.prims;
         self.order.clear();
@@ -457,6 +499,11 @@ impl Accel {
                 .total_cmp(&prims[b as usize].t_near)
                 .then(a.cmp(&b))
         });
+    }
+
+    /// Per screen tile, the primitives whose rectangle touches it, near to far.
+    fn bin_tiles(&mut self, w: usize, h: usize) {
+        let (wf, hf) = (w as f32, h as f32);
         let tx = w.div_ceil(TILE);
         let ty = h.div_ceil(TILE);
         self.tiles_x = tx;
