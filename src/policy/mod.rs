@@ -361,114 +361,13 @@ impl Policy {
         path: &Path,
         options: &PolicyOptions,
     ) -> Result<Policy, PolicyError> {
-        let sha256 = sha256_hex(bytes);
-        if let Some(expected) = &options.expected_sha256 {
-            let expected = expected.trim().to_ascii_lowercase();
-            if expected.len() != 64 || !expected.bytes().all(|b| b.is_ascii_hexdigit()) {
-                return Err(PolicyError::BadExpectedHash(expected));
-            }
-            if expected != sha256 {
-                return Err(PolicyError::HashMismatch {
-                    path: path.to_path_buf(),
-                    expected,
-                    actual: sha256,
-                });
-            }
-        }
-        let proto =
-            pb::ModelProto::decode(bytes).map_err(|e| PolicyError::Protobuf(e.to_string()))?;
-        let graph = proto
-            .graph
-            .as_ref()
-            .ok_or_else(|| PolicyError::Protobuf("the model has no graph".into()))?;
-        let context = parse_context(&proto)?;
-        let inputs = check_inputs(graph, context)?;
+        let sha256 = verify_hash(bytes, path, options)?;
+        let proto = pb::ModelProto::decode(bytes).map_err(|e| PolicyError::Protobuf(e.to_string()))?;
+        let (inputs, outputs, metadata) = check_contract(&proto, options)?;
         let (h, w) = (inputs.h, inputs.w);
-        let outputs = check_outputs(graph)?;
-        let mut metadata = check_metadata(&proto, (h, w))?;
-        metadata.context = context;
-        if let Some(expect) = &options.expect_method {
-            let expect = expect.trim();
-            if Method::parse(expect).is_none() {
-                return Err(PolicyError::BadMetadata {
-                    key: "gril.method",
-                    value: expect.to_string(),
-                    expected: "the configured expect_method to be one of gril|bc|agil|cgl".into(),
-                });
-            }
-            if expect != metadata.method.as_str() {
-                return Err(PolicyError::MethodMismatch {
-                    expected: expect.to_string(),
-                    found: metadata.method.as_str().to_string(),
-                });
-            }
-        }
-        let has_gaze = outputs.gaze.is_some();
-        if has_gaze != metadata.method.has_gaze() {
-            return Err(PolicyError::GazeContract {
-                method: metadata.method,
-                has_gaze,
-            });
-        }
-
-        let model = tract_onnx::onnx()
-            .model_for_proto_model(&proto)
-            .map_err(tract_err("parse"))?;
-        let mut model = model
-            .with_input_fact(
-                inputs.image,
-                u8::fact([1usize, h as usize, w as usize, 3]).into(),
-            )
-            .map_err(tract_err("fix the input shape of"))?;
-        if let (Some(ix), Some(spec)) = (inputs.context, context) {
-            model = model
-                .with_input_fact(ix, f32::fact([1usize, spec.kind.width()]).into())
-                .map_err(tract_err("fix the context shape of"))?;
-        }
-        let typed = model.into_typed().map_err(tract_err("type"))?;
-        let typed = if options.int8_rewrite && metadata.quantization == Quantization::Int8 {
-            // tract's AMX int8 kernels are slower than its VNNI ones on these shapes.
-            if let Err(e) = crate::int8::prefer_vnni_over_amx() {
-                log::debug!("could not prefer VNNI over AMX: {e}");
-            }
-            let (typed, report) =
-                crate::int8::optimize(typed, &crate::int8::RewriteOptions::default())
-                    .map_err(tract_err("rewrite to int8"))?;
-            log::info!("int8 rewrite of {}: {report}", path.display());
-            typed
-        } else {
-            // The input normalization as one table lookup (outputs unchanged, see
-            // crate::int8::fold_input_lut), then tract's own optimization.
-            let (typed, folded) =
-                crate::int8::optimize_float(typed).map_err(tract_err("optimize"))?;
-            log::debug!("{}: {folded} input ops folded into a table", path.display());
-            typed
-        };
-        // Check what tract inferred, not only what the file declares.
-        for (ix, (name, len)) in [(ACTION_OUTPUT, 4usize), (GAZE_OUTPUT, 2usize)]
-            .into_iter()
-            .enumerate()
-        {
-            let slot = if ix == 0 {
-                Some(outputs.action)
-            } else {
-                outputs.gaze
-            };
-            let Some(slot) = slot else { continue };
-            let fact = typed.output_fact(slot).map_err(tract_err("inspect"))?;
-            if fact.datum_type != f32::datum_type() {
-                return Err(PolicyError::Output {
-                    name: name.into(),
-                    reason: format!("tract computes it as {:?}, not f32", fact.datum_type),
-                });
-            }
-            if fact.shape.as_concrete() != Some(&[1, len][..]) {
-                return Err(PolicyError::Output {
-                    name: name.into(),
-                    reason: format!("tract computes shape {:?}, not [1, {len}]", fact.shape),
-                });
-            }
-        }
+        let context = metadata.context;
+        let typed = optimized_model(&proto, &inputs, context, metadata.quantization, options, path)?;
+        check_inferred_outputs(&typed, &outputs)?;
         let mut run_options = RunOptions::default();
         if options.threads > 1 {
             run_options.executor = Some(tract_linalg::multithread::Executor::multithread(
@@ -773,6 +672,145 @@ fn fmt_dims(dims: &[Option<i64>]) -> String {
         .map(|d| d.map_or("?".to_string(), |v| v.to_string()))
         .collect();
     format!("[{}]", parts.join(", "))
+}
+
+/// The model's sha256, checked against the expected one when the config pins it.
+fn verify_hash(bytes: &[u8], path: &Path, options: &PolicyOptions) -> Result<String, PolicyError> {
+    let sha256 = sha256_hex(bytes);
+    if let Some(expected) = &options.expected_sha256 {
+        let expected = expected.trim().to_ascii_lowercase();
+        if expected.len() != 64 || !expected.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return Err(PolicyError::BadExpectedHash(expected));
+        }
+        if expected != sha256 {
+            return Err(PolicyError::HashMismatch {
+                path: path.to_path_buf(),
+                expected,
+                actual: sha256,
+            });
+        }
+    }
+    Ok(sha256)
+}
+
+/// What the file declares, checked against the model contract: its graph's inputs (image,
+/// optional context) and outputs (action, optional gaze), the `gril.*` metadata, the method
+/// the config expects, and the gaze output that the method implies.
+fn check_contract(
+    proto: &pb::ModelProto,
+    options: &PolicyOptions,
+) -> Result<(InputSlots, OutputSlots, ModelMetadata), PolicyError> {
+    let graph = proto
+        .graph
+        .as_ref()
+        .ok_or_else(|| PolicyError::Protobuf("the model has no graph".into()))?;
+    let context = parse_context(proto)?;
+    let inputs = check_inputs(graph, context)?;
+    let (h, w) = (inputs.h, inputs.w);
+    let outputs = check_outputs(graph)?;
+    let mut metadata = check_metadata(proto, (h, w))?;
+    metadata.context = context;
+    if let Some(expect) = &options.expect_method {
+        let expect = expect.trim();
+        if Method::parse(expect).is_none() {
+            return Err(PolicyError::BadMetadata {
+                key: "gril.method",
+                value: expect.to_string(),
+                expected: "the configured expect_method to be one of gril|bc|agil|cgl".into(),
+            });
+        }
+        if expect != metadata.method.as_str() {
+            return Err(PolicyError::MethodMismatch {
+                expected: expect.to_string(),
+                found: metadata.method.as_str().to_string(),
+            });
+        }
+    }
+    let has_gaze = outputs.gaze.is_some();
+    if has_gaze != metadata.method.has_gaze() {
+        return Err(PolicyError::GazeContract {
+            method: metadata.method,
+            has_gaze,
+        });
+    }
+    Ok((inputs, outputs, metadata))
+}
+
+/// The tract model with the input shapes fixed, typed and optimized: the int8 rewrite for an
+/// int8 model (unless switched off), tract's own optimization with the input table otherwise.
+fn optimized_model(
+    proto: &pb::ModelProto,
+    inputs: &InputSlots,
+    context: Option<ContextSpec>,
+    quantization: Quantization,
+    options: &PolicyOptions,
+    path: &Path,
+) -> Result<TypedModel, PolicyError> {
+    let (h, w) = (inputs.h, inputs.w);
+    let model = tract_onnx::onnx()
+        .model_for_proto_model(proto)
+        .map_err(tract_err("parse"))?;
+    let mut model = model
+        .with_input_fact(
+            inputs.image,
+            u8::fact([1usize, h as usize, w as usize, 3]).into(),
+        )
+        .map_err(tract_err("fix the input shape of"))?;
+    if let (Some(ix), Some(spec)) = (inputs.context, context) {
+        model = model
+            .with_input_fact(ix, f32::fact([1usize, spec.kind.width()]).into())
+            .map_err(tract_err("fix the context shape of"))?;
+    }
+    let typed = model.into_typed().map_err(tract_err("type"))?;
+    let typed = if options.int8_rewrite && quantization == Quantization::Int8 {
+        // tract's AMX int8 kernels are slower than its VNNI ones on these shapes.
+        if let Err(e) = crate::int8::prefer_vnni_over_amx() {
+            log::debug!("could not prefer VNNI over AMX: {e}");
+        }
+        let (typed, report) =
+            crate::int8::optimize(typed, &crate::int8::RewriteOptions::default())
+                .map_err(tract_err("rewrite to int8"))?;
+        log::info!("int8 rewrite of {}: {report}", path.display());
+        typed
+    } else {
+        // The input normalization as one table lookup (outputs unchanged, see
+        // crate::int8::fold_input_lut), then tract's own optimization.
+        let (typed, folded) =
+            crate::int8::optimize_float(typed).map_err(tract_err("optimize"))?;
+        log::debug!("{}: {folded} input ops folded into a table", path.display());
+        typed
+    };
+    Ok(typed)
+}
+
+/// Checks what tract inferred for the outputs, not only what the file declares: f32 [1, 4]
+/// action, f32 [1, 2] gaze.
+fn check_inferred_outputs(typed: &TypedModel, outputs: &OutputSlots) -> Result<(), PolicyError> {
+    for (ix, (name, len)) in [(ACTION_OUTPUT, 4usize), (GAZE_OUTPUT, 2usize)]
+        .into_iter()
+        .enumerate()
+    {
+        let slot = if ix == 0 {
+            Some(outputs.action)
+        } else {
+            outputs.gaze
+        };
+        let Some(slot) = slot else { continue };
+        let fact = typed.output_fact(slot).map_err(tract_err("inspect"))?;
+        if fact.datum_type != f32::datum_type() {
+            return Err(PolicyError::Output {
+                name: name.into(),
+                reason: format!("tract computes it as {:?}, not f32", fact.datum_type),
+            });
+        }
+        if fact.shape.as_concrete() != Some(&[1, len][..]) {
+            return Err(PolicyError::Output {
+                name: name.into(),
+                reason: format!("tract computes shape {:?}, not [1, {len}]", fact.shape),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Where the inputs are and the image size.
