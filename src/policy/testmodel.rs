@@ -249,191 +249,120 @@ pub fn set_metadata(proto: &mut pb::ModelProto, key: &str, value: &str) {
 /// The model as a protobuf message, for tests that tamper with it before encoding.
 pub fn build_test_model_proto(spec: &TestModelSpec) -> pb::ModelProto {
     use pb::tensor_proto::DataType;
-    let (h, w) = (spec.height as i64, spec.width as i64);
-    let mut nodes = vec![
-        node(
-            "Cast",
-            "cast",
-            &["image"],
-            &["image_f"],
-            vec![attr_int("to", DataType::Float as i64)],
-        ),
-        node("Mul", "scale", &["image_f", "inv255"], &["image_n"], vec![]),
-        node(
-            "ReduceMean",
-            "mean_hw",
-            &["image_n"],
-            &["mean"],
-            vec![attr_ints("axes", &[1, 2]), attr_int("keepdims", 0)],
-        ),
-        node(
-            "MatMul",
-            "action_mm",
-            &["mean", "action_w"],
-            &["action_mm"],
-            vec![],
-        ),
-        node(
-            "Add",
-            "action_bias",
-            &["action_mm", "action_b"],
-            &["action_z"],
-            vec![],
-        ),
-    ];
-    let mut initializer = vec![
-        float_tensor("inv255", &[], vec![1.0 / 255.0]),
-        float_tensor(
-            "action_w",
-            &[3, 4],
-            spec.action_weights.iter().flatten().copied().collect(),
-        ),
-        float_tensor("action_b", &[4], spec.action_bias.to_vec()),
-    ];
-    let mut inputs = vec![value_info("image", DataType::Uint8, &[1, h, w, 3])];
+    let mut g = GraphParts::trunk(spec);
     if let Some(cw) = &spec.context_weights {
-        // action_z = (mean . W_a + b_a) + context . W_c
-        nodes.last_mut().expect("bias node").output = vec!["action_z0".into()];
-        nodes.push(node(
-            "MatMul",
-            "context_mm",
-            &["context", "context_w"],
-            &["context_mm"],
-            vec![],
-        ));
-        nodes.push(node(
-            "Add",
-            "context_add",
-            &["action_z0", "context_mm"],
-            &["action_z"],
-            vec![],
-        ));
-        let n = cw.len() as i64;
-        initializer.push(float_tensor(
-            "context_w",
-            &[n, 4],
-            cw.iter().flatten().copied().collect(),
-        ));
-        inputs.push(value_info("context", DataType::Float, &[1, n]));
+        g.context_term(cw);
     }
-    let mut outputs = vec![value_info("action", DataType::Float, &[1, 4])];
     if spec.nan_output || spec.nan_before_activation {
-        initializer.push(float_tensor("nan", &[], vec![f32::NAN]));
+        g.initializer.push(float_tensor("nan", &[], vec![f32::NAN]));
     }
-    // Chain: z [-> *NaN] -> Tanh [-> *NaN] -> action.
-    let mut cur = "action_z".to_string();
-    if spec.nan_before_activation {
-        nodes.push(node(
-            "Mul",
-            "action_nan_pre",
-            &[&cur, "nan"],
-            &["action_zn"],
-            vec![],
-        ));
-        cur = "action_zn".into();
-    }
-    let tanh_out = if spec.nan_output {
-        "action_t"
-    } else {
-        "action"
-    };
-    nodes.push(node("Tanh", "action_tanh", &[&cur], &[tanh_out], vec![]));
-    if spec.nan_output {
-        nodes.push(node(
-            "Mul",
-            "action_nan_post",
-            &["action_t", "nan"],
-            &["action"],
-            vec![],
-        ));
-    }
+    g.activation(spec, "action", "Tanh");
+    g.outputs.push(value_info("action", DataType::Float, &[1, 4]));
     if spec.with_gaze {
-        nodes.push(node(
-            "MatMul",
-            "gaze_mm",
-            &["mean", "gaze_w"],
-            &["gaze_mm"],
-            vec![],
-        ));
-        nodes.push(node(
-            "Add",
-            "gaze_bias",
-            &["gaze_mm", "gaze_b"],
-            &["gaze_z"],
-            vec![],
-        ));
-        initializer.push(float_tensor(
-            "gaze_w",
-            &[3, 2],
-            spec.gaze_weights.iter().flatten().copied().collect(),
-        ));
-        initializer.push(float_tensor("gaze_b", &[2], spec.gaze_bias.to_vec()));
-        let mut cur = "gaze_z".to_string();
-        if spec.nan_before_activation {
-            nodes.push(node(
-                "Mul",
-                "gaze_nan_pre",
-                &[&cur, "nan"],
-                &["gaze_zn"],
-                vec![],
-            ));
-            cur = "gaze_zn".into();
-        }
-        let sig_out = if spec.nan_output { "gaze_s" } else { "gaze" };
-        nodes.push(node("Sigmoid", "gaze_sigmoid", &[&cur], &[sig_out], vec![]));
-        if spec.nan_output {
-            nodes.push(node(
-                "Mul",
-                "gaze_nan_post",
-                &["gaze_s", "nan"],
-                &["gaze"],
-                vec![],
-            ));
-        }
-        outputs.push(value_info("gaze", DataType::Float, &[1, 2]));
+        g.nodes.push(node("MatMul", "gaze_mm", &["mean", "gaze_w"], &["gaze_mm"], vec![]));
+        g.nodes.push(node("Add", "gaze_bias", &["gaze_mm", "gaze_b"], &["gaze_z"], vec![]));
+        g.initializer.push(float_tensor("gaze_w", &[3, 2], spec.gaze_weights.iter().flatten().copied().collect()));
+        g.initializer.push(float_tensor("gaze_b", &[2], spec.gaze_bias.to_vec()));
+        g.activation(spec, "gaze", "Sigmoid");
+        g.outputs.push(value_info("gaze", DataType::Float, &[1, 2]));
     }
     let graph = pb::GraphProto {
-        node: nodes,
+        node: g.nodes,
         name: "gril_test_model".into(),
-        initializer,
-        input: inputs,
-        output: outputs,
+        initializer: g.initializer,
+        input: g.inputs,
+        output: g.outputs,
         ..Default::default()
     };
     let mut proto = pb::ModelProto {
         ir_version: 8,
-        opset_import: vec![pb::OperatorSetIdProto {
-            domain: String::new(),
-            version: 17,
-        }],
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
         producer_name: "gril-pilot testmodel".into(),
         graph: Some(graph),
         ..Default::default()
     };
-    set_metadata(&mut proto, "gril.method", spec.method.as_str());
-    set_metadata(&mut proto, "gril.action_order", super::ACTION_ORDER);
-    set_metadata(
-        &mut proto,
-        "gril.input",
-        &format!("rgb8_nhwc_{}x{}", spec.height, spec.width),
-    );
-    set_metadata(&mut proto, "gril.quantization", &spec.quantization);
-    set_metadata(&mut proto, "gril.dataset", "testmodel (no data)");
-    set_metadata(&mut proto, "gril.train_config", "{\"test_model\": true}");
-    if let Some(cw) = &spec.context_weights {
-        let kind = if cw.len() == 3 {
-            "turn_memory+body_velocity"
-        } else {
-            "turn_memory"
-        };
-        set_metadata(&mut proto, super::context::CONTEXT_KEY, kind);
-        set_metadata(
-            &mut proto,
-            super::context::THRESHOLD_KEY,
-            &spec.context_threshold.to_string(),
-        );
-    }
+    set_contract_metadata(&mut proto, spec);
     proto
+}
+
+/// The test graph as it is built: nodes, initializers, inputs, outputs.
+struct GraphParts {
+    nodes: Vec<pb::NodeProto>,
+    initializer: Vec<pb::TensorProto>,
+    inputs: Vec<pb::ValueInfoProto>,
+    outputs: Vec<pb::ValueInfoProto>,
+}
+
+impl GraphParts {
+    /// image (uint8 NHWC) -> /255 -> mean over H and W -> `mean` [1, 3] -> `action_z` =
+    /// mean . W_a + b_a.
+    fn trunk(spec: &TestModelSpec) -> GraphParts {
+        use pb::tensor_proto::DataType;
+        let (h, w) = (spec.height as i64, spec.width as i64);
+        GraphParts {
+            nodes: vec![
+                node("Cast", "cast", &["image"], &["image_f"], vec![attr_int("to", DataType::Float as i64)]),
+                node("Mul", "scale", &["image_f", "inv255"], &["image_n"], vec![]),
+                node(
+                    "ReduceMean",
+                    "mean_hw",
+                    &["image_n"],
+                    &["mean"],
+                    vec![attr_ints("axes", &[1, 2]), attr_int("keepdims", 0)],
+                ),
+                node("MatMul", "action_mm", &["mean", "action_w"], &["action_mm"], vec![]),
+                node("Add", "action_bias", &["action_mm", "action_b"], &["action_z"], vec![]),
+            ],
+            initializer: vec![
+                float_tensor("inv255", &[], vec![1.0 / 255.0]),
+                float_tensor("action_w", &[3, 4], spec.action_weights.iter().flatten().copied().collect()),
+                float_tensor("action_b", &[4], spec.action_bias.to_vec()),
+            ],
+            inputs: vec![value_info("image", DataType::Uint8, &[1, h, w, 3])],
+            outputs: Vec::new(),
+        }
+    }
+
+    /// The context input: action_z = (mean . W_a + b_a) + context . W_c.
+    fn context_term(&mut self, cw: &[[f32; 4]]) {
+        use pb::tensor_proto::DataType;
+        self.nodes.last_mut().expect("bias node").output = vec!["action_z0".into()];
+        self.nodes.push(node("MatMul", "context_mm", &["context", "context_w"], &["context_mm"], vec![]));
+        self.nodes.push(node("Add", "context_add", &["action_z0", "context_mm"], &["action_z"], vec![]));
+        let n = cw.len() as i64;
+        self.initializer.push(float_tensor("context_w", &[n, 4], cw.iter().flatten().copied().collect()));
+        self.inputs.push(value_info("context", DataType::Float, &[1, n]));
+    }
+
+    /// `{name}_z` [-> * NaN] -> `op` [-> * NaN] -> `name` (the spec's NaN faults).
+    fn activation(&mut self, spec: &TestModelSpec, name: &str, op: &str) {
+        let mut cur = format!("{name}_z");
+        if spec.nan_before_activation {
+            let zn = format!("{name}_zn");
+            self.nodes.push(node("Mul", &format!("{name}_nan_pre"), &[&cur, "nan"], &[&zn], vec![]));
+            cur = zn;
+        }
+        let act = if spec.nan_output { format!("{name}_{}", &op[..1].to_lowercase()) } else { name.to_string() };
+        self.nodes.push(node(op, &format!("{name}_{}", op.to_lowercase()), &[&cur], &[&act], vec![]));
+        if spec.nan_output {
+            self.nodes.push(node("Mul", &format!("{name}_nan_post"), &[&act, "nan"], &[name], vec![]));
+        }
+    }
+}
+
+/// The `gril.*` metadata of the model contract for `spec`.
+fn set_contract_metadata(proto: &mut pb::ModelProto, spec: &TestModelSpec) {
+    set_metadata(proto, "gril.method", spec.method.as_str());
+    set_metadata(proto, "gril.action_order", super::ACTION_ORDER);
+    set_metadata(proto, "gril.input", &format!("rgb8_nhwc_{}x{}", spec.height, spec.width));
+    set_metadata(proto, "gril.quantization", &spec.quantization);
+    set_metadata(proto, "gril.dataset", "testmodel (no data)");
+    set_metadata(proto, "gril.train_config", "{\"test_model\": true}");
+    if let Some(cw) = &spec.context_weights {
+        let kind = if cw.len() == 3 { "turn_memory+body_velocity" } else { "turn_memory" };
+        set_metadata(proto, super::context::CONTEXT_KEY, kind);
+        set_metadata(proto, super::context::THRESHOLD_KEY, &spec.context_threshold.to_string());
+    }
 }
 
 /// Encodes `proto` as ONNX file bytes.
