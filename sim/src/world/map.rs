@@ -25,6 +25,8 @@ const DIGITS: [[u8; 5]; 10] = [
 
 /// A bird's-eye map ([`render_map`]) to draw on in world coordinates (trajectory figures).
 pub struct MapCanvas {
+    /// Side, px.
+    px: u32,
     img: RgbImage,
     half_m: f64,
     m_per_px: f64,
@@ -36,7 +38,7 @@ impl MapCanvas {
         let img = render_map(world, task, px);
         let half_m = world.config.half_extent_m;
         let m_per_px = 2.0 * half_m / img.width() as f64;
-        MapCanvas { img, half_m, m_per_px }
+        MapCanvas { px: img.width(), img, half_m, m_per_px }
     }
     /// The picture.
     pub fn into_image(self) -> RgbImage {
@@ -134,14 +136,27 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
         img: RgbImage::new(px, px),
         half_m: half,
         m_per_px: 2.0 * half / px as f64,
+        px,
     };
+    draw_terrain(&mut cv, world);
+    draw_rocks(&mut cv, world);
+    draw_trees(&mut cv, world);
+    draw_truck(&mut cv, world, task);
+    draw_starts(&mut cv, world);
+    draw_scale_bar(&mut cv);
+    cv.img
+}
+
+/// Hill-shaded terrain, lit from the north-west, tinted by height.
+fn draw_terrain(cv: &mut MapCanvas, world: &World) {
+    let half = cv.half_m;
     let light = nalgebra::Vector3::new(0.5, -0.5, -0.7071).normalize(); // from the north-west, up
     let (hmin, hmax) = (
         world.terrain.min_h,
         world.terrain.max_h.max(world.terrain.min_h + 1e-6),
     );
-    for r in 0..px {
-        for c in 0..px {
+    for r in 0..cv.px {
+        for c in 0..cv.px {
             let e = -half + (c as f64 + 0.5) * cv.m_per_px;
             let n = half - (r as f64 + 0.5) * cv.m_per_px;
             let h = world.ground_height_m(n, e);
@@ -153,11 +168,19 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
             cv.img.put_pixel(c, r, Rgb(rgb));
         }
     }
+}
+
+/// Rocks: grey discs.
+fn draw_rocks(cv: &mut MapCanvas, world: &World) {
     for rk in &world.rocks {
         let (x, y) = cv.to_px(rk.center_ned.x, rk.center_ned.y);
         let rad = (rk.radius_m / cv.m_per_px).max(0.8);
         cv.disc(x, y, rad, [150, 148, 142], Some([95, 95, 90]));
     }
+}
+
+/// Trees from the lowest canopy to the highest: lit crowns, dark rims, trunks.
+fn draw_trees(cv: &mut MapCanvas, world: &World) {
     let mut order: Vec<usize> = (0..world.trees.len()).collect();
     order.sort_by(|&a, &b| {
         world.trees[a]
@@ -168,7 +191,7 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
         let t = &world.trees[k];
         let (x, y) = cv.to_px(t.north_m, t.east_m);
         let rad = t.canopy_radius_m / cv.m_per_px;
-        if x < -rad || y < -rad || x > px as f64 + rad || y > px as f64 + rad {
+        if x < -rad || y < -rad || x > cv.px as f64 + rad || y > cv.px as f64 + rad {
             continue;
         }
         let base = match t.kind {
@@ -202,6 +225,11 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
             None,
         );
     }
+}
+
+/// The truck: its dashed circular path (moving task), the reach ring, the body.
+fn draw_truck(cv: &mut MapCanvas, world: &World, task: Task) {
+    let half = cv.half_m;
     // Truck path and reach ring.
     let pose = world.truck_pose(task, 0.0);
     if task == Task::Moving {
@@ -215,7 +243,7 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
             let a1 = std::f64::consts::TAU * (k + 1) as f64 / steps as f64;
             let (x0, y0) = cv.to_px(cn + rad * a0.cos(), ce + rad * a0.sin());
             let (x1, y1) = cv.to_px(cn + rad * a1.cos(), ce + rad * a1.sin());
-            cv.line(x0, y0, x1, y1, (px as f64 / 400.0).max(1.0), [250, 150, 20]);
+            cv.line(x0, y0, x1, y1, (cv.px as f64 / 400.0).max(1.0), [250, 150, 20]);
         }
     }
     let (tx, ty) = cv.to_px(pose.center_ned.x, pose.center_ned.y);
@@ -251,9 +279,13 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
             }
         }
     }
+}
+
+/// Start points: discs, heading ticks, index labels.
+fn draw_starts(cv: &mut MapCanvas, world: &World) {
     // Starts.
-    let dot = (px as f64 / 140.0).max(3.0);
-    let scale = ((px as f64) / 420.0).round().max(1.0) as i64;
+    let dot = (cv.px as f64 / 140.0).max(3.0);
+    let scale = ((cv.px as f64) / 420.0).round().max(1.0) as i64;
     for (set, rgb) in [
         (world.train_starts(), TRAIN_START_RGB),
         (world.eval_starts(), EVAL_START_RGB),
@@ -272,9 +304,13 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
             );
         }
     }
-    // 20 m scale bar, bottom left.
+}
+
+/// A 20 m scale bar, bottom left.
+fn draw_scale_bar(cv: &mut MapCanvas) {
+    let scale = ((cv.px as f64) / 420.0).round().max(1.0) as i64;
     let bar = 20.0 / cv.m_per_px;
-    let (bx, by) = (10.0, px as f64 - 12.0);
+    let (bx, by) = (10.0, cv.px as f64 - 12.0);
     cv.line(bx, by, bx + bar, by, 3.0, [0, 0, 0]);
     cv.line(bx, by, bx + bar, by, 1.0, [255, 255, 255]);
     cv.label(
@@ -283,5 +319,5 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
         "20",
         scale,
     );
-    cv.img
 }
+
