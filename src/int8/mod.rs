@@ -314,148 +314,13 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
         .map(|n| n.id)
         .collect();
     for id in candidates {
-        let node = model.node(id).clone();
-        let conv = node.op_as::<Conv>().context("conv downcast")?.clone();
-        let dq_node = model.node(node.inputs[0].node).clone();
-        let succ = &node.outputs[0].successors;
-        let q_node = if succ.len() == 1 && !model.output_outlets()?.contains(&OutletId::new(id, 0)) {
-            Some(model.node(succ[0].node))
-        } else {
-            None
-        };
-        let (Some((x_scale, x_zp)), Some(outq)) = (dequant_params(&dq_node), q_node.and_then(quant_params)) else {
-            report.not_sandwiched += 1;
-            continue;
-        };
-        let q_id = q_node.map(|n| n.id).context("q node")?;
-        if conv.group != 1 && opts.int8_depthwise {
-            match rewrite_depthwise(model, id, q_id, (x_scale, x_zp), outq, opts.weight_grid_tolerance)? {
-                Some(true) => {
-                    report.depthwise_rewritten += 1;
-                    continue;
-                }
-                Some(false) => {
-                    report.weights_not_int8 += 1;
-                    continue;
-                }
-                None => (),
-            }
+        match rewrite_conv(model, id, opts)? {
+            ConvRewrite::NotSandwiched => report.not_sandwiched += 1,
+            ConvRewrite::Depthwise => report.depthwise_rewritten += 1,
+            ConvRewrite::WeightsNotInt8 => report.weights_not_int8 += 1,
+            ConvRewrite::GroupedLeftFloat => report.grouped_left_float += 1,
+            ConvRewrite::Rewritten => report.convs_rewritten += 1,
         }
-        if conv.group != 1 && !opts.quantize_grouped {
-            report.grouped_left_float += 1;
-            continue;
-        }
-        let x_outlet = dq_node.inputs[0];
-        let x_dt = model.outlet_fact(x_outlet)?.datum_type.unquantized();
-        let (Some(kernel), Some(bias)) = (
-            model.outlet_fact(node.inputs[1])?.konst.clone(),
-            model.outlet_fact(node.inputs[2])?.konst.clone(),
-        ) else {
-            report.weights_not_int8 += 1;
-            continue;
-        };
-        if kernel.datum_type() != f32::datum_type()
-            || bias.datum_type() != f32::datum_type()
-            || !(x_dt == u8::datum_type() || x_dt == i8::datum_type())
-        {
-            report.weights_not_int8 += 1;
-            continue;
-        }
-        // Kernel layout: output channels first for OIHW / OHWI (what ONNX import produces).
-        use tract_onnx::tract_core::ops::cnn::KernelFormat;
-        if conv.kernel_fmt == KernelFormat::HWIO {
-            report.weights_not_int8 += 1;
-            continue;
-        }
-        let Some((k_i8, k_scale)) = weights_to_i8(&kernel, opts.weight_grid_tolerance)? else {
-            report.weights_not_int8 += 1;
-            continue;
-        };
-        let co = conv.output_channels();
-        let k_scales = k_scale.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
-        let k_scales = if k_scales.len() == 1 {
-            vec![k_scales[0]; co]
-        } else {
-            k_scales
-        };
-        let b = bias.cast_to::<f32>()?;
-        let b = b.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
-        let bias_i32: Vec<i32> = (0..co)
-            .map(|c| {
-                let bv = if b.len() == 1 { b[0] } else { b[c] };
-                (bv / (x_scale * k_scales[c])).round() as i32
-            })
-            .collect();
-
-        if opts.int8_pointwise && x_dt == u8::datum_type() {
-            if let Some(patch) = full_conv_as_matmul(model, &node, &conv, x_outlet, (x_scale, x_zp), outq, &k_i8, &k_scales, &bias_i32)? {
-                patch.apply(model)?;
-                report.convs_rewritten += 1;
-                continue;
-            }
-        }
-        let mut patch = TypedModelPatch::new(format!("int8 rewrite of {}", node.name));
-        let x = patch.tap_model(model, x_outlet)?;
-        let name = &node.name;
-        let k = patch.add_const(format!("{name}.int8.kernel"), k_i8)?;
-        let bias = patch.add_const(format!("{name}.int8.bias"), tensor1(&bias_i32))?;
-        let x0 = patch.add_const(format!("{name}.int8.x0"), tensor0(x_zp))?;
-        let xs = patch.add_const(format!("{name}.int8.x_scale"), tensor0(x_scale))?;
-        let k0 = patch.add_const(format!("{name}.int8.k0"), tensor0(0i32))?;
-        let ks = patch.add_const(format!("{name}.int8.k_scale"), k_scale)?;
-        let y0 = patch.add_const(format!("{name}.int8.y0"), tensor0(outq.zero_point))?;
-        let ys = patch.add_const(format!("{name}.int8.y_scale"), tensor0(outq.scale))?;
-        let x_shape = model.outlet_fact(x_outlet)?.shape.as_concrete().map(|s| s.to_vec());
-        let out = match x_shape.filter(|s| pointwise(&conv, s)) {
-            // 1x1 stride-1 unpadded conv on one image: a single [HW, Ci] x [Co, Ci] quantized
-            // matmul (tract's own quantized Conv batches over H: H small matmuls).
-            Some(shape) => {
-                let c_last = conv.pool_spec.data_format.c_is_last();
-                let ci = if c_last { shape[shape.len() - 1] } else { shape[1] };
-                let hw: usize = shape.iter().product::<usize>() / ci;
-                let from: TVec<TDim> = shape.iter().map(|d| d.to_dim()).collect();
-                let flat: TVec<TDim> = if c_last {
-                    tvec![hw.to_dim(), ci.to_dim()]
-                } else {
-                    tvec![ci.to_dim(), hw.to_dim()]
-                };
-                let x2 = patch.wire_node(
-                    format!("{name}.int8.flatten"),
-                    AxisOp::Reshape(0, from.clone(), flat),
-                    &[x],
-                )?[0];
-                let k_shape: TVec<TDim> = patch.outlet_fact(k)?.shape.iter().cloned().collect();
-                let k2 = patch.wire_node(
-                    format!("{name}.int8.kernel2d"),
-                    AxisOp::Reshape(0, k_shape, tvec![co.to_dim(), ci.to_dim()]),
-                    &[k],
-                )?[0];
-                let ks_axes = if patch.outlet_fact(ks)?.rank() == 1 { "m" } else { "" };
-                let (x_axes, y_axes) = if c_last { ("nk", "nm") } else { ("kn", "mn") };
-                let axes: AxesMapping = format!("{x_axes},mk,m,,,,{ks_axes},,->{y_axes}").parse()?;
-                let op = EinSum::newq(axes, i32::datum_type(), outq.dt);
-                let y2 = patch.wire_node(format!("{name}.int8"), op, &[x2, k2, bias, x0, xs, k0, ks, y0, ys])?[0];
-                let y_flat: TVec<TDim> = if c_last {
-                    tvec![hw.to_dim(), co.to_dim()]
-                } else {
-                    tvec![co.to_dim(), hw.to_dim()]
-                };
-                let mut to = from;
-                let c_axis = if c_last { to.len() - 1 } else { 1 };
-                to[c_axis] = co.to_dim();
-                patch.wire_node(format!("{name}.int8.unflatten"), AxisOp::Reshape(0, y_flat, to), &[y2])?[0]
-            }
-            None => {
-                let qconv = Conv {
-                    q_params: Some(outq.dt),
-                    ..conv.clone()
-                };
-                patch.wire_node(format!("{name}.int8"), qconv, &[x, k, bias, x0, xs, k0, ks, y0, ys])?[0]
-            }
-        };
-        patch.shunt_outside(model, OutletId::new(q_id, 0), out)?;
-        patch.apply(model)?;
-        report.convs_rewritten += 1;
     }
     // Drop the dead float convs (and their DQ nodes), so that the matmul pass below sees the
     // depthwise ops' axis moves as the only consumers of the tensors they read.
@@ -481,6 +346,154 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
     let cleaned = model.clone().into_compact()?;
     *model = cleaned;
     Ok(report)
+}
+
+/// What [`rewrite_conv`] did with one float conv.
+enum ConvRewrite {
+    /// Not between a DequantizeLinear and a QuantizeLinear.
+    NotSandwiched,
+    /// A depthwise conv, rewritten as [`QDepthWise`].
+    Depthwise,
+    /// Weights or bias not constant f32 on the int8 grid, or a layout this pass does not take.
+    WeightsNotInt8,
+    /// A grouped conv left in float (`quantize_grouped` off).
+    GroupedLeftFloat,
+    /// Rewritten as an int8 conv or matmul.
+    Rewritten,
+}
+
+/// One float conv of a QDQ sandwich as int8: depthwise ([`rewrite_depthwise`]), a full conv as
+/// im2col + matmul, a pointwise conv as one 2-D quantized matmul, or tract's quantized conv.
+fn rewrite_conv(model: &mut TypedModel, id: usize, opts: &RewriteOptions) -> TractResult<ConvRewrite> {
+    let node = model.node(id).clone();
+    let conv = node.op_as::<Conv>().context("conv downcast")?.clone();
+    let dq_node = model.node(node.inputs[0].node).clone();
+    let succ = &node.outputs[0].successors;
+    let q_node = if succ.len() == 1 && !model.output_outlets()?.contains(&OutletId::new(id, 0)) {
+        Some(model.node(succ[0].node))
+    } else {
+        None
+    };
+    let (Some((x_scale, x_zp)), Some(outq)) = (dequant_params(&dq_node), q_node.and_then(quant_params)) else {
+        return Ok(ConvRewrite::NotSandwiched);
+    };
+    let q_id = q_node.map(|n| n.id).context("q node")?;
+    if conv.group != 1 && opts.int8_depthwise {
+        match rewrite_depthwise(model, id, q_id, (x_scale, x_zp), outq, opts.weight_grid_tolerance)? {
+            Some(true) => return Ok(ConvRewrite::Depthwise),
+            Some(false) => return Ok(ConvRewrite::WeightsNotInt8),
+            None => (),
+        }
+    }
+    if conv.group != 1 && !opts.quantize_grouped {
+        return Ok(ConvRewrite::GroupedLeftFloat);
+    }
+    let x_outlet = dq_node.inputs[0];
+    let x_dt = model.outlet_fact(x_outlet)?.datum_type.unquantized();
+    let (Some(kernel), Some(bias)) = (
+        model.outlet_fact(node.inputs[1])?.konst.clone(),
+        model.outlet_fact(node.inputs[2])?.konst.clone(),
+    ) else {
+        return Ok(ConvRewrite::WeightsNotInt8);
+    };
+    if kernel.datum_type() != f32::datum_type()
+        || bias.datum_type() != f32::datum_type()
+        || !(x_dt == u8::datum_type() || x_dt == i8::datum_type())
+    {
+        return Ok(ConvRewrite::WeightsNotInt8);
+    }
+    // Kernel layout: output channels first for OIHW / OHWI (what ONNX import produces).
+    use tract_onnx::tract_core::ops::cnn::KernelFormat;
+    if conv.kernel_fmt == KernelFormat::HWIO {
+        return Ok(ConvRewrite::WeightsNotInt8);
+    }
+    let Some((k_i8, k_scale)) = weights_to_i8(&kernel, opts.weight_grid_tolerance)? else {
+        return Ok(ConvRewrite::WeightsNotInt8);
+    };
+    let co = conv.output_channels();
+    let k_scales = k_scale.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+    let k_scales = if k_scales.len() == 1 {
+        vec![k_scales[0]; co]
+    } else {
+        k_scales
+    };
+    let b = bias.cast_to::<f32>()?;
+    let b = b.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+    let bias_i32: Vec<i32> = (0..co)
+        .map(|c| {
+            let bv = if b.len() == 1 { b[0] } else { b[c] };
+            (bv / (x_scale * k_scales[c])).round() as i32
+        })
+        .collect();
+
+    if opts.int8_pointwise && x_dt == u8::datum_type() {
+        if let Some(patch) = full_conv_as_matmul(model, &node, &conv, x_outlet, (x_scale, x_zp), outq, &k_i8, &k_scales, &bias_i32)? {
+            patch.apply(model)?;
+            return Ok(ConvRewrite::Rewritten);
+        }
+    }
+    let mut patch = TypedModelPatch::new(format!("int8 rewrite of {}", node.name));
+    let x = patch.tap_model(model, x_outlet)?;
+    let name = &node.name;
+    let k = patch.add_const(format!("{name}.int8.kernel"), k_i8)?;
+    let bias = patch.add_const(format!("{name}.int8.bias"), tensor1(&bias_i32))?;
+    let x0 = patch.add_const(format!("{name}.int8.x0"), tensor0(x_zp))?;
+    let xs = patch.add_const(format!("{name}.int8.x_scale"), tensor0(x_scale))?;
+    let k0 = patch.add_const(format!("{name}.int8.k0"), tensor0(0i32))?;
+    let ks = patch.add_const(format!("{name}.int8.k_scale"), k_scale)?;
+    let y0 = patch.add_const(format!("{name}.int8.y0"), tensor0(outq.zero_point))?;
+    let ys = patch.add_const(format!("{name}.int8.y_scale"), tensor0(outq.scale))?;
+    let x_shape = model.outlet_fact(x_outlet)?.shape.as_concrete().map(|s| s.to_vec());
+    let out = match x_shape.filter(|s| pointwise(&conv, s)) {
+        // 1x1 stride-1 unpadded conv on one image: a single [HW, Ci] x [Co, Ci] quantized
+        // matmul (tract's own quantized Conv batches over H: H small matmuls).
+        Some(shape) => {
+            let c_last = conv.pool_spec.data_format.c_is_last();
+            let ci = if c_last { shape[shape.len() - 1] } else { shape[1] };
+            let hw: usize = shape.iter().product::<usize>() / ci;
+            let from: TVec<TDim> = shape.iter().map(|d| d.to_dim()).collect();
+            let flat: TVec<TDim> = if c_last {
+                tvec![hw.to_dim(), ci.to_dim()]
+            } else {
+                tvec![ci.to_dim(), hw.to_dim()]
+            };
+            let x2 = patch.wire_node(
+                format!("{name}.int8.flatten"),
+                AxisOp::Reshape(0, from.clone(), flat),
+                &[x],
+            )?[0];
+            let k_shape: TVec<TDim> = patch.outlet_fact(k)?.shape.iter().cloned().collect();
+            let k2 = patch.wire_node(
+                format!("{name}.int8.kernel2d"),
+                AxisOp::Reshape(0, k_shape, tvec![co.to_dim(), ci.to_dim()]),
+                &[k],
+            )?[0];
+            let ks_axes = if patch.outlet_fact(ks)?.rank() == 1 { "m" } else { "" };
+            let (x_axes, y_axes) = if c_last { ("nk", "nm") } else { ("kn", "mn") };
+            let axes: AxesMapping = format!("{x_axes},mk,m,,,,{ks_axes},,->{y_axes}").parse()?;
+            let op = EinSum::newq(axes, i32::datum_type(), outq.dt);
+            let y2 = patch.wire_node(format!("{name}.int8"), op, &[x2, k2, bias, x0, xs, k0, ks, y0, ys])?[0];
+            let y_flat: TVec<TDim> = if c_last {
+                tvec![hw.to_dim(), co.to_dim()]
+            } else {
+                tvec![co.to_dim(), hw.to_dim()]
+            };
+            let mut to = from;
+            let c_axis = if c_last { to.len() - 1 } else { 1 };
+            to[c_axis] = co.to_dim();
+            patch.wire_node(format!("{name}.int8.unflatten"), AxisOp::Reshape(0, y_flat, to), &[y2])?[0]
+        }
+        None => {
+            let qconv = Conv {
+                q_params: Some(outq.dt),
+                ..conv.clone()
+            };
+            patch.wire_node(format!("{name}.int8"), qconv, &[x, k, bias, x0, xs, k0, ks, y0, ys])?[0]
+        }
+    };
+    patch.shunt_outside(model, OutletId::new(q_id, 0), out)?;
+    patch.apply(model)?;
+    Ok(ConvRewrite::Rewritten)
 }
 
 /// A full (ungrouped) conv on u8 activations as [`QIm2col`] + [`QPointwise`] (the VNNI
@@ -687,11 +700,34 @@ fn rewrite_depthwise(
     Ok(Some(true))
 }
 
-/// A float matmul-like `EinSum` (a pointwise conv or a Gemm as tract declutters them: data x
-/// const weights, optional per-output-channel bias `Add`) between a DequantizeLinear and a
-/// QuantizeLinear, rewritten as one 2-D quantized `EinSum`. `None`: not that pattern;
-/// `Some(false)`: the pattern, but weights off the int8 grid; `Some(true)`: rewritten.
-fn rewrite_einsum(model: &mut TypedModel, id: usize, opts: &RewriteOptions) -> TractResult<Option<bool>> {
+/// The matched pattern of [`rewrite_einsum`]: the data (dequantized from u8/i8 at `x_scale`,
+/// `x_zp`), the constant f32 weights, the layout, the optional bias, the QuantizeLinear node.
+struct EinsumSandwich {
+    node_name: String,
+    x_scale: f32,
+    x_zp: i32,
+    x_outlet: OutletId,
+    x_shape: Vec<usize>,
+    w: Arc<Tensor>,
+    /// Axis of the weights that is O (the other is I).
+    w_o_pos: usize,
+    co: usize,
+    ci: usize,
+    bias_f: Option<Vec<f32>>,
+    /// I's axis in the data, O's in the output, and their ranks.
+    i_pos: usize,
+    o_pos: usize,
+    x_rank: usize,
+    out_rank: usize,
+    /// Whether I is first (after unit axes) in the data, O first in the output (else last).
+    in_first: bool,
+    out_first: bool,
+    q_id: usize,
+    outq: OutQ,
+}
+
+/// Matches [`rewrite_einsum`]'s pattern at node `id`; `None` when it is not that pattern.
+fn einsum_sandwich(model: &TypedModel, id: usize) -> TractResult<Option<EinsumSandwich>> {
     let node = model.node(id).clone();
     let Some(op) = node.op_as::<EinSum>() else {
         return Ok(None);
@@ -790,9 +826,58 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize, opts: &RewriteOptions) -> T
     let Some(outq) = quant_params(model.node(next)) else {
         return Ok(None);
     };
-    let q_id = next;
+    Ok(Some(EinsumSandwich {
+        node_name: node.name.clone(),
+        x_scale,
+        x_zp,
+        x_outlet,
+        x_shape,
+        w,
+        w_o_pos: o_ax.inputs[1][0],
+        co,
+        ci,
+        bias_f,
+        i_pos,
+        o_pos,
+        x_rank,
+        out_rank,
+        in_first,
+        out_first,
+        q_id: next,
+        outq,
+    }))
+}
+
+/// A float matmul-like `EinSum` (a pointwise conv or a Gemm as tract declutters them: data x
+/// const weights, optional per-output-channel bias `Add`) between a DequantizeLinear and a
+/// QuantizeLinear, rewritten as one 2-D quantized `EinSum`. `None`: not that pattern;
+/// `Some(false)`: the pattern, but weights off the int8 grid; `Some(true)`: rewritten.
+fn rewrite_einsum(model: &mut TypedModel, id: usize, opts: &RewriteOptions) -> TractResult<Option<bool>> {
+    let Some(EinsumSandwich {
+        node_name,
+        x_scale,
+        x_zp,
+        x_outlet,
+        x_shape,
+        w,
+        w_o_pos,
+        co,
+        ci,
+        bias_f,
+        i_pos,
+        o_pos,
+        x_rank,
+        out_rank,
+        in_first,
+        out_first,
+        q_id,
+        outq,
+    }) = einsum_sandwich(model, id)?
+    else {
+        return Ok(None);
+    };
     // Weights as [Co, Ci].
-    let w_oi = if o_ax.inputs[1][0] == 0 {
+    let w_oi = if w_o_pos == 0 {
         w.into_tensor()
     } else {
         w.into_tensor().permute_axes(&[1, 0])?
@@ -846,7 +931,7 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize, opts: &RewriteOptions) -> T
             }
         }
     }
-    let name = node.name.trim_end_matches(".einsum").to_string();
+    let name = node_name.trim_end_matches(".einsum").to_string();
     let mut patch = TypedModelPatch::new(format!("int8 rewrite of {name}"));
     let x = patch.tap_model(model, x_outlet)?;
     let from: TVec<TDim> = x_shape.iter().map(|d| d.to_dim()).collect();
@@ -904,8 +989,7 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize, opts: &RewriteOptions) -> T
     let y = patch.wire_node(format!("{name}.int8.unflatten"), AxisOp::Reshape(0, y_flat, to), &[y2])?[0];
     patch.shunt_outside(model, q_out, y)?;
     patch.apply(model)?;
-    Ok(Some(true))
-}
+    Ok(Some(true))}
 
 /// Keeps tract's int8 matmuls off AMX-INT8 (uses AVX-512 VNNI instead) on CPUs that have both.
 ///
