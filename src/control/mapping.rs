@@ -6,6 +6,7 @@
 //! WPNAV_SPEED_DN), so thrust = 0.5 + 0.5 * throttle; with GUID_OPTIONS bit 3 it is raw thrust.
 //! Raw thrust (and PX4) maps throttle -1 / 0 / +1 piecewise-linearly to 0 / hover_thrust / 1.
 
+use nalgebra::{Quaternion, UnitQuaternion};
 use crate::config::{MappingConfig, Profile, VerticalSetting};
 use std::f64::consts::PI;
 
@@ -343,26 +344,18 @@ pub struct Setpoint {
     pub time_boot_ms: u32,
 }
 
-/// Quaternion (w, x, y, z) of ZYX Euler angles (roll, pitch, yaw), body->NED, as MAVLink uses.
+/// Quaternion (w, x, y, z) of ZYX Euler angles (roll, pitch, yaw), body->NED, as MAVLink uses
+/// (nalgebra's `UnitQuaternion::from_euler_angles`: the same half-angle products).
 pub fn quaternion_from_euler(roll_rad: f64, pitch_rad: f64, yaw_rad: f64) -> [f64; 4] {
-    let (sr, cr) = (roll_rad * 0.5).sin_cos();
-    let (sp, cp) = (pitch_rad * 0.5).sin_cos();
-    let (sy, cy) = (yaw_rad * 0.5).sin_cos();
-    [
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ]
+    let q = UnitQuaternion::from_euler_angles(roll_rad, pitch_rad, yaw_rad);
+    [q.w, q.i, q.j, q.k]
 }
 
-/// ZYX Euler angles (roll, pitch, yaw) of a quaternion (w, x, y, z), like MAVLink ATTITUDE.
+/// ZYX Euler angles (roll, pitch, yaw) of a quaternion (w, x, y, z), like MAVLink ATTITUDE
+/// (normalized first).
 pub fn euler_from_quaternion(q: [f64; 4]) -> (f64, f64, f64) {
     let [w, x, y, z] = q;
-    let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
-    let pitch = (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin();
-    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
-    (roll, pitch, yaw)
+    UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)).euler_angles()
 }
 
 /// Builds the SET_ATTITUDE_TARGET fields from a gated command and the yaw target.
