@@ -692,20 +692,19 @@ fn flight_ticks(text: &str) -> Vec<String> {
 }
 
 /// Issue 3: the shipped GRIL model (int8, hash pinned in config/sitl.toml) flies to the truck
-/// from an evaluation start, in lockstep, through the main job's `sitl` path. Eval start 8
-/// (about 50 m from the truck, truck out of view at the start) is one from which it reaches it.
-/// Lockstep is deterministic (ARCHITECTURE.md "Time and lockstep": start hold, frames answered
-/// at their capture time, link repeats filtered), so the flight is flown twice and must be the
+/// from an evaluation start, in lockstep, through the main job's `sitl` path. Lockstep is
+/// deterministic (docs/architecture.md "Determinism": start hold, frames answered at their capture
+/// time, the frame marker, link repeats filtered), so the flight is flown twice and must be the
 /// same flight, tick for tick: same images, same model outputs, same setpoints, same outcome.
 #[test]
-fn shipped_gril_flies_to_the_truck_from_training_start_1_and_lockstep_repeats_it_exactly() {
-    // The shipped (on-policy, context) GRIL reaches the truck from training start 1 in the
-    // windless `sitl` flight (32.0 s); from the evaluation starts it reaches 24 % of the seeded-wind
-    // rollouts but none of the ten windless ones (reports/2026-12-16-context). The offline model
-    // shipped before it reached from eval start 8.
+fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exactly() {
+    // The shipped GRIL (DAgger round 3 with the turn-memory search labels,
+    // reports/2026-12-18-memory-rule) reaches the truck from eval start 8 in the windless `sitl`
+    // flight (25.7 s); windless it reaches from 7 of eval starts 0 and 2-9 (eval:0 times out,
+    // eval:9 hits a tree), and 60 % of the seeded-wind evaluation rollouts.
     let _serial = serial();
-    let first = run_sitl("train:1");
-    let second = run_sitl("train:1");
+    let first = run_sitl("eval:8");
+    let second = run_sitl("eval:8");
     for text in [&first, &second] {
         let outcome = summary_field(text, "outcome");
         let closest_m: f64 = summary_field(text, "min truck dist").parse().expect("min truck dist is a number");
@@ -720,8 +719,8 @@ fn shipped_gril_flies_to_the_truck_from_training_start_1_and_lockstep_repeats_it
         assert_eq!(summary_field(&first, field), summary_field(&second, field), "{field} differs");
     }
     let (a, b) = (flight_ticks(&first), flight_ticks(&second));
-    // Take-off to the truck: the shipped model reaches it in 32 s, 481 ticks at 15 Hz.
-    assert!(a.len() > 400, "a whole flight: {} ticks", a.len());
+    // Take-off to the truck: the shipped model reaches it in 25.7 s, about 390 ticks at 15 Hz.
+    assert!(a.len() > 350, "a whole flight: {} ticks", a.len());
     assert_eq!(a.len(), b.len(), "tick count differs");
     if let Some((i, (x, y))) = a.iter().zip(&b).enumerate().find(|(_, (x, y))| x != y) {
         panic!("tick {i} differs:\n{x}\n{y}");

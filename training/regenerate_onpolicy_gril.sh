@@ -14,8 +14,12 @@
 #     (RUNS/dagger_ctx8/round1)
 #  6. r5vel:  r4ctx8 fine-tuned with turn memory + body velocity, plus step 5's flights
 #  7. DAgger from r5vel, 2 rounds, expert takeover at 2 m (RUNS/dagger_vel)
+#  8. DAgger from step 7's round 1 (the model shipped on 2026-12-16; its weights imported from
+#     its fp32 ONNX, as they were on 2026-12-18 when the checkpoint was gone) with the shadow
+#     expert's turn-memory search rule, 48 measurement rollouts per round (RUNS/dagger_mem;
+#     reports/2026-12-18-memory-rule)
 #
-# About 4 hours on 2 cores (steps 1 and 7 are most of it). Every flight is lockstep SITL on the
+# About 5.5 hours on 2 cores (steps 1, 7 and 8 are most of it). Every flight is lockstep SITL on the
 # training starts only; the evaluation starts are never used here.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -87,5 +91,12 @@ build r5vel "$runs/ctx/r4ctx8/runs/gril_r4ctx8/best.pt" "${base[@]}" --data "$C/
     --extra-data "$D/round1/onpolicy" --extra-data "$D/round1/mixed" --extra-data "$D/round2/onpolicy" \
     --extra-data "$D/round3/onpolicy" --extra-data "$C/onpolicy" --extra-data "$C8/onpolicy" \
     --extra-data "$C8/mixed" --jobs 2
-echo "models: $runs/ctx/{r4ctx,r4ctx8,r5vel}/gril_int8.onnx, $runs/dagger_vel/round{1,2}/gril_int8.onnx"
+# 8. Turn-memory search labels from the 2026-12-16 shipped model on.
+[[ -f "$runs/shipped_gril_import/best.pt" ]] || "$py" -m gril_train import-onnx "$runs/dagger_vel/round1/gril_fp32.onnx" \
+    --data data/demos --out "$runs/shipped_gril_import"
+"$py" -m gril_train dagger --method gril --demos data/demos --out "$runs/dagger_mem" --rounds 3 \
+    --round0-model "$runs/dagger_vel/round1/gril_int8.onnx" --round0-init "$runs/shipped_gril_import/best.pt" \
+    --measure-rollouts 2 --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0 --search-rule turn-memory \
+    --set model.context=turn_memory+body_velocity --set model.context_gain=8 --jobs 2
+echo "models: $runs/ctx/{r4ctx,r4ctx8,r5vel}/gril_int8.onnx, $runs/dagger_vel/round{1,2}/gril_int8.onnx, $runs/dagger_mem/round{1,2,3}/gril_int8.onnx"
 echo "ship one: $py -m gril_train ship --record $runs/dagger_vel/round1/gril.json --made-by '...'"
