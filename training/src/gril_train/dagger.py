@@ -15,6 +15,11 @@ Round r >= 1:
    times), fine-tuned from the round r-1 weights (round 1: from scratch, or from ``--init``),
    exported and quantized (``gril_train build``).
 
+``--search-rule turn-memory`` makes the shadow expert label the search as a steady turn the way
+the pilot last turned (its turn-memory context), not the demonstrations' sweeps the short way.
+``--round0-init`` takes a ``best.pt``; ``gril_train import-onnx`` makes one from a shipped
+``*_fp32.onnx``.
+
 Every round's model, data size, stage wall times and training-start success go to
 ``<out>/dagger.csv`` (plotted to ``dagger.png``). The evaluation starts are never flown here.
 A finished stage (its output folder holds its manifest / model) is not run again, so the command
