@@ -234,9 +234,12 @@ def main(argv: list[str] | None = None) -> int:
         prev_model = rd / f"{m}_int8.onnx"
         prev_init = str(rec["checkpoint"])
         mixed_done = (mixed / "manifest.json").is_file()
+        # The mixing as it was flown (a resumed loop may run with other options than the round's).
+        flown = json.loads((mixed / "manifest.json").read_text()).get("collection", {}) if mixed_done else {}
         row.update(onpolicy_frames=frames, onpolicy_frames_total=sum(manifest_frames(p)[0] for p in onpolicy),
                    expert_frames=expert_frames, weight=args.weight, sample_budget=budget,
-                   beta=beta if mixed_done else "", takeover_clearance_m=args.takeover_clearance_m if mixed_done else "")
+                   beta=flown.get("beta", beta) if mixed_done else "",
+                   takeover_clearance_m=flown.get("takeover_clearance_m", args.takeover_clearance_m) if mixed_done else "")
         if t_collect:
             row["collect_s"] = f"{t_collect:.0f}"
         if t_train:
