@@ -164,11 +164,6 @@ impl ShadowRecorder {
         }
     }
 
-    /// The pilot's turn memory as reconstructed (0 with the human search rule).
-    pub fn turn_memory(&self) -> f64 {
-        self.turn_memory
-    }
-
     /// One served frame at capture time `t_s` (rendered into `rgb`, `w` x `h`) in `state`:
     /// labels and writes it, and returns the expert's SET_ATTITUDE_TARGET when the expert's
     /// command is to fly this frame instead of the pilot's (stamped with the frame's
