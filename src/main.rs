@@ -98,11 +98,43 @@ enum Cmd {
         /// Free-running real time instead of lockstep.
         #[arg(long)]
         realtime: bool,
+        /// Flight stack: builtin (gril-sim's ArduCopter-like stack, lockstep or real time) or
+        /// ardupilot (real ArduCopter SITL flying our vehicle through the JSON backend; real
+        /// time).
+        #[arg(long, default_value = "builtin")]
+        fc: FcChoice,
+        /// With --fc ardupilot: the folder with `arducopter` and `copter.parm` (default:
+        /// $GRIL_ARDUPILOT_SITL, else ../shared/peers/ardupilot-sitl next to the checkout).
+        #[arg(long)]
+        ardupilot: Option<PathBuf>,
+        /// With --fc ardupilot: ArduCopter parameter NAME=VALUE on top of copter.parm (repeatable).
+        #[arg(long = "ap-param", value_parser = parse_ap_param)]
+        ap_params: Vec<(String, f64)>,
     },
     /// Closed-loop evaluation: every model x task x eval start x rollout flown in lockstep SITL
     /// (same code path as `fly`); writes results.csv, table.md (Table 1), figures, config.json.
     #[cfg(feature = "sitl")]
     Eval(sitl::EvalArgs),
+}
+
+/// The flight stack a SITL flight uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum FcChoice {
+    /// gril-sim's own ArduCopter-like flight stack (lockstep or real time).
+    Builtin,
+    /// Real ArduCopter SITL through gril-sim's JSON physics backend (real time).
+    Ardupilot,
+}
+
+/// `NAME=VALUE` of an ArduCopter parameter.
+fn parse_ap_param(s: &str) -> std::result::Result<(String, f64), String> {
+    let (k, v) = s.split_once('=').ok_or_else(|| format!("{s:?}: expected NAME=VALUE"))?;
+    let v: f64 = v.trim().parse().map_err(|_| format!("{s:?}: {v:?} is not a number"))?;
+    let k = k.trim();
+    if k.is_empty() || !k.chars().all(|c| c.is_ascii_uppercase() || c.is_ascii_digit() || c == '_') || !v.is_finite() {
+        return Err(format!("{s:?}: expected an ArduPilot parameter name (A-Z, 0-9, _) and a finite value"));
+    }
+    Ok((k.to_string(), v))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -196,7 +228,13 @@ fn main() -> ExitCode {
             model,
             sha256,
             realtime,
-        } => sitl::cmd_sitl(&config, task, start, seed, model, sha256, realtime),
+            fc,
+            ardupilot,
+            ap_params,
+        } => match fc {
+            FcChoice::Builtin => sitl::cmd_sitl(&config, task, start, seed, model, sha256, realtime),
+            FcChoice::Ardupilot => sitl::cmd_sitl_ardupilot(&config, task, start, seed, model, sha256, ardupilot, ap_params),
+        },
         #[cfg(feature = "sitl")]
         Cmd::Eval(args) => sitl::cmd_eval(args),
     };
@@ -440,6 +478,79 @@ mod sitl {
         println!(
             "  frames served    {} ({} lockstep guard trips), wall {:.1} s for {:.1} sim s",
             served.stats.frames, served.stats.guard_trips, served.stats.wall_s, served.stats.sim_s
+        );
+        println!("  flight log       {}", summary.tlog_path.display());
+        Ok(())
+    }
+
+    /// `gril-pilot sitl --fc ardupilot`: the pilot flies real ArduCopter SITL, which flies our
+    /// quadrotor in the forest through gril-sim's JSON backend (real time).
+    #[allow(clippy::too_many_arguments)]
+    pub fn cmd_sitl_ardupilot(
+        config: &Path,
+        task: Option<String>,
+        start: Option<String>,
+        seed: Option<u64>,
+        model: Option<PathBuf>,
+        sha256: Option<String>,
+        ardupilot: Option<PathBuf>,
+        ap_params: Vec<(String, f64)>,
+    ) -> Result<()> {
+        use gril_pilot::eval::ardupilot::{fly_episode_ardupilot, ArduPilotStack};
+        use gril_sim::ardupilot::JsonBackendOptions;
+        let mut cfg = PilotConfig::load(config)?;
+        let mut s: SitlConfig = cfg.sitl.clone().unwrap_or_default();
+        if let Some(t) = task {
+            s.task = match t.as_str() {
+                "stationary" => SitlTask::Stationary,
+                "moving" => SitlTask::Moving,
+                other => bail!("--task {other:?}: expected stationary or moving"),
+            };
+        }
+        if let Some(st) = start {
+            s.start = st;
+        }
+        if let Some(seed) = seed {
+            s.seed = seed;
+        }
+        s.lockstep = false;
+        cfg.sitl = Some(s.clone());
+        cfg.validate().context("after command-line overrides")?;
+        let (model_path, _) = pilot::model_identity(&cfg.model, model.as_deref(), sha256.as_deref())?;
+        if !model_path.exists() {
+            bail!("model {} is missing: refusing to fly", model_path.display());
+        }
+        let mut stack = ArduPilotStack::locate(ardupilot.as_deref())?;
+        stack.params = ap_params;
+        let start_ref: StartRef = s.start.parse().map_err(anyhow::Error::msg)?;
+        let world = Arc::new(World::generate(s.seed));
+        let backend = JsonBackendOptions {
+            task: match s.task {
+                SitlTask::Stationary => Task::Stationary,
+                SitlTask::Moving => Task::Moving,
+            },
+            start: start_ref,
+            ..JsonBackendOptions::default()
+        };
+        log::info!("ArduCopter SITL from {} flying world seed {} task {:?} start {}", stack.sitl_dir.display(), s.seed, s.task, s.start);
+        let (flown, ep) = fly_episode_ardupilot(
+            &cfg,
+            world,
+            backend,
+            &stack,
+            FlyOptions { stop: stop_flag(), model_path: model, model_sha256: sha256, log_prefix: "ardupilot".into(), ..FlyOptions::default() },
+        )?;
+        let summary = flown?;
+        println!("{summary}");
+        let r = &ep.served.report;
+        println!("ArduCopter SITL episode (real time, {} seed {}):", s.start, s.seed);
+        println!("  outcome          {}", r.outcome_name());
+        println!("  time             {:.2} s from arming (SITL armed at {:.1} s of its time)", r.duration_s, ep.armed_at_s.unwrap_or(f64::NAN));
+        println!("  path length      {:.1} m", r.path_length_m);
+        println!("  min truck dist   {:.2} m", r.min_truck_distance_m);
+        println!(
+            "  JSON exchange    {} servo frames ({} resent, {} lost, {} bad), {} camera frames, wall {:.1} s",
+            ep.exchange.frames, ep.exchange.resent, ep.exchange.lost, ep.exchange.bad_packets, ep.served.stats.frames, ep.served.stats.wall_s
         );
         println!("  flight log       {}", summary.tlog_path.display());
         Ok(())

@@ -34,6 +34,10 @@ pub struct EpisodeConfig {
     pub takeoff_clear_agl_m: f64,
     /// Ground contact in LAND mode (a controlled landing) is not a collision (default true).
     pub land_mode_ground_ok: bool,
+    /// Ground contact slower than this (m/s, descending) is a touchdown, not a collision, in any
+    /// mode (default 0: off). For an external flight controller whose mode the episode does not
+    /// see (ArduPilot SITL through the JSON backend), in place of `land_mode_ground_ok`.
+    pub touchdown_ok_mps: f64,
     /// MAVLink system id of the vehicle (default 1).
     pub sysid: u8,
     /// Trajectory sampling rate, Hz (default 10).
@@ -48,6 +52,7 @@ impl Default for EpisodeConfig {
             collision_radius_m: 0.3,
             takeoff_clear_agl_m: 1.0,
             land_mode_ground_ok: true,
+            touchdown_ok_mps: 0.0,
             sysid: 1,
             trajectory_hz: 10.0,
         }
@@ -76,6 +81,8 @@ pub struct Episode {
     cfg: EpisodeConfig,
     fc: FlightStack,
     steps: u64,
+    /// Step rate, Hz: [`PHYSICS_HZ`], or the external flight controller's frame rate.
+    step_hz: f64,
     traj_every: u64,
     outcome: Option<Outcome>,
     airborne: bool,
@@ -110,6 +117,7 @@ impl Episode {
             cfg,
             fc,
             steps: 0,
+            step_hz: PHYSICS_HZ,
             traj_every,
             outcome: None,
             airborne: false,
@@ -137,9 +145,23 @@ impl Episode {
         }
     }
 
-    /// Simulated time since the start, s (physics steps / [`PHYSICS_HZ`]).
+    /// Simulated time since the start, s (physics steps / the step rate, [`PHYSICS_HZ`] unless
+    /// [`Episode::set_step_hz`] changed it).
     pub fn t_s(&self) -> f64 {
-        self.steps as f64 / PHYSICS_HZ
+        self.steps as f64 / self.step_hz
+    }
+
+    /// Steps at `hz` instead of [`PHYSICS_HZ`] (an external flight controller's frame rate,
+    /// e.g. ArduPilot SITL's 1200 Hz, one step per frame). Only before the first step; returns
+    /// whether it was applied (`hz` in 50..=20000).
+    pub fn set_step_hz(&mut self, hz: f64) -> bool {
+        if self.steps != 0 || !(50.0..=20_000.0).contains(&hz) {
+            return false;
+        }
+        let traj_hz = PHYSICS_HZ / self.traj_every as f64;
+        self.step_hz = hz;
+        self.traj_every = ((hz / traj_hz).round() as u64).max(1);
+        true
     }
 
     /// Physics steps taken.
@@ -226,13 +248,27 @@ impl Episode {
     /// One physics step (1 / [`PHYSICS_HZ`] s), then the outcome rules. Does nothing once the
     /// episode has ended; returns the outcome when there is one.
     pub fn step_physics(&mut self) -> Option<Outcome> {
+        self.step_with(None)
+    }
+
+    /// One step (1 / the step rate) with the motors commanded by an external flight controller
+    /// (normalized thrust 0..1, ArduPilot motor order; [`FlightStack::step_external`]), then the
+    /// outcome rules, as [`Episode::step_physics`].
+    pub fn step_motors(&mut self, motor_cmd: &[f64; 4]) -> Option<Outcome> {
+        self.step_with(Some(motor_cmd))
+    }
+
+    fn step_with(&mut self, motor_cmd: Option<&[f64; 4]>) -> Option<Outcome> {
         if self.outcome.is_some() {
             return self.outcome;
         }
         let p0 = self.fc.state().pos_ned;
         self.steps += 1;
         let t = self.t_s();
-        self.fc.step(1.0 / PHYSICS_HZ, &*self.world, t);
+        match motor_cmd {
+            Some(m) => self.fc.step_external(m, &*self.world, t, 1.0 / self.step_hz),
+            None => self.fc.step(1.0 / PHYSICS_HZ, &*self.world, t),
+        }
         let p = self.fc.state().pos_ned;
         self.path_length_m += (p.x - p0.x).hypot(p.y - p0.y);
         let agl = -p.z - self.world.ground_height_m(p.x, p.y);
@@ -251,8 +287,10 @@ impl Episode {
         if !p.iter().all(|v| v.is_finite()) {
             return Some(Outcome::Collision(HitKind::Ground));
         }
-        let ground_ok =
-            !self.airborne || (self.cfg.land_mode_ground_ok && self.fc.mode() == mode::LAND);
+        let descent_mps = self.fc.state().vel_ned.z;
+        let ground_ok = !self.airborne
+            || (self.cfg.land_mode_ground_ok && self.fc.mode() == mode::LAND)
+            || (self.cfg.touchdown_ok_mps > 0.0 && descent_mps < self.cfg.touchdown_ok_mps);
         let r = self.cfg.collision_radius_m;
         let mut hit = self.world.collision(p, r, self.task, t);
         if hit == Some(HitKind::Ground) && ground_ok {

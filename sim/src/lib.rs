@@ -19,3 +19,4 @@ pub mod expert;
 pub mod episode;
 pub mod server;
 pub mod dataset;
+pub mod ardupilot;

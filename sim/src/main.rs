@@ -1,6 +1,7 @@
 //! `gril-sim`: the software-in-the-loop world for gril-pilot.
 //!
-//! Subcommands: `serve` (one episode over MAVLink TCP + MJPEG camera), `map`, `render`,
+//! Subcommands: `serve` (one episode over MAVLink TCP + MJPEG camera), `json-backend` (real
+//! ArduCopter SITL flies our vehicle through ArduPilot's JSON physics interface), `map`, `render`,
 //! `demos` (gaze-augmented demonstrations), `demos-view` (gaze overlay strip), `bench`.
 
 use std::path::PathBuf;
@@ -77,6 +78,48 @@ enum Cmd {
         /// `--param GUID_OPTIONS=8` for raw-thrust SET_ATTITUDE_TARGET.
         #[arg(long = "param", value_parser = parse_param)]
         params: Vec<(String, f32)>,
+    },
+    /// ArduPilot JSON physics backend: real ArduCopter SITL (`arducopter --model
+    /// JSON:127.0.0.1`) flies our quadrotor in the forest; the camera is served as MJPEG. The
+    /// pilot connects to ArduCopter's MAVLink port, not to this.
+    JsonBackend {
+        /// stationary | moving
+        #[arg(long, default_value = "stationary")]
+        task: Task,
+        /// Start point: train:N (0-23) or eval:N (0-9).
+        #[arg(long, default_value = "eval:0")]
+        start: StartRef,
+        /// World seed.
+        #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
+        seed: u64,
+        /// UDP address SITL sends its servo packets to (9002 + 10 x its -I instance).
+        #[arg(long, default_value = "127.0.0.1:9002")]
+        fdm: String,
+        /// Camera HTTP listen address.
+        #[arg(long, default_value = "127.0.0.1:5600")]
+        camera: String,
+        /// Camera frame rate, Hz.
+        #[arg(long, default_value_t = 15.0)]
+        camera_hz: f64,
+        /// Time limit of the episode from arming, simulated seconds.
+        #[arg(long, default_value_t = 60.0)]
+        max_time_s: f64,
+        /// Do not slow SITL to real time once armed (its own --speedup alone paces it).
+        #[arg(long)]
+        no_realtime: bool,
+        /// Stop this long (wall s) after the outcome (default: when the motors are disarmed
+        /// after the flight, so the pilot can still land).
+        #[arg(long)]
+        linger_s: Option<f64>,
+        /// Keep serving after the motors are disarmed (until interrupted or --linger-s).
+        #[arg(long)]
+        keep_after_disarm: bool,
+        /// Write the episode report (JSON) here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Print the parameters ArduCopter needs to fly this airframe (a --defaults file) and exit.
+        #[arg(long)]
+        print_params: bool,
     },
     /// Bird's-eye map of the world with the truck and the start points.
     Map {
@@ -251,6 +294,59 @@ fn main() -> Result<()> {
                 if !repeat {
                     break;
                 }
+            }
+        }
+        Cmd::JsonBackend { task, start, seed, fdm, camera, camera_hz, max_time_s, no_realtime, linger_s, keep_after_disarm, report, print_params } => {
+            use gril_sim::ardupilot::{process, protocol::MotorCurve, JsonBackend, JsonBackendOptions};
+            if print_params {
+                for (k, v) in process::backend_params(&gril_sim::vehicle::AirframeParams::default(), &MotorCurve::default()) {
+                    println!("{k} {v}");
+                }
+                return Ok(());
+            }
+            if !(max_time_s > 0.0 && max_time_s <= 3600.0) {
+                bail!("--max-time-s {max_time_s}: must be in (0, 3600]");
+            }
+            if !(camera_hz > 0.0 && camera_hz <= 120.0) {
+                bail!("--camera-hz {camera_hz}: must be in (0, 120]");
+            }
+            let world = Arc::new(World::generate(seed));
+            let defaults = JsonBackendOptions::default();
+            let opts = JsonBackendOptions {
+                task,
+                start,
+                fdm_addr: fdm,
+                camera_addr: camera,
+                camera_hz,
+                episode: gril_sim::episode::EpisodeConfig { max_time_s, ..defaults.episode.clone() },
+                realtime_when_armed: !no_realtime,
+                linger_s,
+                stop_on_disarm: !keep_after_disarm,
+                ..defaults
+            };
+            let backend = JsonBackend::bind(world, opts)?;
+            println!(
+                "gril-sim: JSON backend for ArduCopter SITL on udp {}, camera http://{}/stream; world seed {seed}, task {task}, start {start}",
+                backend.fdm_addr(),
+                backend.camera_addr()
+            );
+            println!("  start SITL with: arducopter --model JSON:127.0.0.1 --defaults copter.parm,<gril-sim json-backend --print-params> ...");
+            let stop = AtomicBool::new(false);
+            let ep = backend.run(&stop);
+            let r = &ep.served.report;
+            println!(
+                "gril-sim: outcome {} at t = {:.1} s after arming, path {:.1} m, min distance to truck {:.1} m ({} servo frames, {} resent, {} lost, {} bad)",
+                r.outcome_name(),
+                r.duration_s,
+                r.path_length_m,
+                r.min_truck_distance_m,
+                ep.exchange.frames,
+                ep.exchange.resent,
+                ep.exchange.lost,
+                ep.exchange.bad_packets
+            );
+            if let Some(p) = &report {
+                std::fs::write(p, serde_json::to_string_pretty(r)?).with_context(|| format!("writing {}", p.display()))?;
             }
         }
         Cmd::Map { out, seed, task, px } => {

@@ -13,6 +13,7 @@
 //! (an answer that took longer than the guard, counted per rollout in `results.csv`). The
 //! rollouts of one start differ by their seeded wind.
 //!
+pub mod ardupilot;
 pub mod expert;
 pub mod report;
 pub mod stats;

@@ -787,6 +787,18 @@ impl FlightStack {
         self.emit_due_telemetry();
     }
 
+    /// Physics only, with the motors commanded by an external flight controller (ArduPilot SITL
+    /// through the JSON backend, [`crate::ardupilot`]): a step of `dt_s` (sub-stepped to at
+    /// least [`PHYSICS_HZ`]) to sim time `now_s`, with this stack's wind (SIM_WIND_*). Its own
+    /// modes, controllers and telemetry are not run; the external controller owns them.
+    pub fn step_external(&mut self, motor_cmd: &[f64; 4], terrain: &impl Terrain, now_s: f64, dt_s: f64) {
+        self.now_s = now_s;
+        self.apply_sim_params();
+        let p = self.quad.state.pos_ned;
+        let ground = terrain.ground_height_m(p.x, p.y);
+        self.quad.step_motors(dt_s, motor_cmd, ground);
+    }
+
     fn apply_sim_params(&mut self) {
         let spd = self.params.get("SIM_WIND_SPD").unwrap_or(0.0) as f64;
         let dir = (self.params.get("SIM_WIND_DIR").unwrap_or(0.0) as f64).to_radians();

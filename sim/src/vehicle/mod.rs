@@ -257,6 +257,31 @@ impl Quadrotor {
         }
     }
 
+    /// Advance by `dt_s` with the motors commanded directly (normalized thrust 0..1 each, ArduPilot
+    /// motor order), bypassing this vehicle's own controllers: an external flight controller
+    /// (ArduPilot SITL through its JSON physics backend, [`crate::ardupilot`]) closes the loops.
+    /// Sub-stepped at [`PHYSICS_HZ`] like [`Quadrotor::step`].
+    pub fn step_motors(&mut self, dt_s: f64, motor_cmd: &[f64; 4], ground_height_m: f64) {
+        if !(dt_s.is_finite() && dt_s > 0.0) {
+            return;
+        }
+        self.reset_controllers();
+        let n = (dt_s * PHYSICS_HZ - 1e-9).ceil().max(1.0) as usize;
+        let h = dt_s / n as f64;
+        for _ in 0..n {
+            self.motor_cmd = *motor_cmd;
+            let info = dynamics::integrate(
+                &self.params.airframe,
+                &mut self.state,
+                motor_cmd,
+                &self.wind_ned_mps,
+                ground_height_m,
+                h,
+            );
+            self.last_info = Some(info);
+        }
+    }
+
     fn substep(&mut self, dt: f64, target: &AttitudeTarget, ground_height_m: f64) {
         let c = self.params.control;
         let a = self.params.airframe;
