@@ -15,15 +15,8 @@ use gril_pilot::policy::{sha256_hex, Method};
 use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
-fn bin(name: &str) -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/release").join(name);
-    assert!(p.exists(), "{} missing: cargo build --release --workspace --bins", p.display());
-    p
-}
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
+mod common;
+use common::{bin, read_ticks, read_tlog, root, sigterm, tmpdir, wait};
 
 struct Sim {
     child: Child,
@@ -100,24 +93,6 @@ fn start_pilot(cfg: &Path) -> Child {
         .expect("spawn gril-pilot")
 }
 
-/// Waits for `child` at most `limit`; returns its exit status (None when it had to be killed).
-fn wait(child: &mut Child, limit: Duration) -> Option<std::process::ExitStatus> {
-    let t0 = Instant::now();
-    while t0.elapsed() < limit {
-        if let Ok(Some(st)) = child.try_wait() {
-            return Some(st);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    None
-}
-
-fn sigterm(child: &Child) {
-    let _ = Command::new("kill").arg("-TERM").arg(child.id().to_string()).status();
-}
-
 struct Outputs {
     pilot_status: Option<std::process::ExitStatus>,
     pilot_out: String,
@@ -160,31 +135,6 @@ fn collect(dir: &Path, mut sim: Sim, mut pilot: Child, limit: Duration) -> Outpu
     Outputs { pilot_status, pilot_out, episode, tlog, ticks, tlog_path }
 }
 
-/// Parses a .tlog (8-byte big-endian µs timestamp + MAVLink frame, repeated) with the mavlink
-/// crate's resynchronising reader; `true` = sent by the flight controller (compid 1).
-fn read_tlog(path: &Path) -> Vec<(bool, MavMessage)> {
-    let bytes = std::fs::read(path).unwrap();
-    let mut reader = mavlink::MavlinkReader::new(&bytes[..]);
-    let mut out = Vec::new();
-    loop {
-        match reader.read_any_message::<MavMessage>() {
-            Ok((hdr, msg)) => out.push((hdr.component_id == 1, msg)),
-            Err(mavlink::error::MessageReadError::Io(_)) => break,
-            Err(_) => continue,
-        }
-    }
-    out
-}
-
-fn read_ticks(path: &Path) -> Vec<std::collections::HashMap<String, String>> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
-    lines
-        .map(|l| header.iter().cloned().zip(l.split(',').map(String::from)).collect())
-        .collect()
-}
-
 fn states(o: &Outputs) -> Vec<String> {
     let mut v: Vec<String> = Vec::new();
     for t in &o.ticks {
@@ -219,13 +169,6 @@ static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|p| p.into_inner())
-}
-
-fn tmpdir(name: &str) -> PathBuf {
-    let d = root().join("target/hil").join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
 }
 
 #[test]

@@ -639,10 +639,31 @@ mod sitl {
         /// heading (measures the approach without the search; not Table 1).
         #[arg(long)]
         pub face_truck: bool,
+        /// Flight stack: builtin (lockstep) or ardupilot (real ArduCopter SITL through the JSON
+        /// backend, real time; use --jobs 1 on a small machine).
+        #[arg(long, default_value = "builtin")]
+        pub fc: super::FcChoice,
+        /// With --fc ardupilot: the SITL folder (see `gril-pilot sitl --help`).
+        #[arg(long)]
+        pub ardupilot: Option<PathBuf>,
+        /// With --fc ardupilot: ArduCopter parameter NAME=VALUE (repeatable).
+        #[arg(long = "ap-param", value_parser = super::parse_ap_param)]
+        pub ap_params: Vec<(String, f64)>,
     }
 
     pub fn cmd_eval(a: EvalArgs) -> Result<()> {
         let cfg = PilotConfig::load(&a.config)?;
+        let ardupilot = match a.fc {
+            super::FcChoice::Builtin => None,
+            super::FcChoice::Ardupilot => {
+                if a.expert || a.collect.is_some() {
+                    bail!("--fc ardupilot: the expert and on-policy collection fly the built-in stack only");
+                }
+                let mut st = gril_pilot::eval::ardupilot::ArduPilotStack::locate(a.ardupilot.as_deref())?;
+                st.params = a.ap_params.clone();
+                Some(st)
+            }
+        };
         let tasks = match a.task.as_str() {
             "stationary" => vec![Task::Stationary],
             "moving" => vec![Task::Moving],
@@ -697,6 +718,7 @@ mod sitl {
                 a.rollout_gaze_s.clone()
             },
             face_truck: a.face_truck,
+            ardupilot,
             start_set: a.start_set.parse().map_err(|e| anyhow::anyhow!("--start-set: {e}"))?,
             heading_seed: a.heading_seed,
             collect: match &a.collect {

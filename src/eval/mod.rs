@@ -274,6 +274,10 @@ pub struct EvalOptions {
     /// the start's seeded heading, so the search phase is skipped and only the approach is
     /// measured. Off for Table 1.
     pub face_truck: bool,
+    /// The flight stack: `None`, gril-sim's own (lockstep); `Some`, real ArduCopter SITL through
+    /// the JSON backend (real time: the rollouts are not bit-reproducible, and the expert and
+    /// on-policy collection are not available there).
+    pub ardupilot: Option<ardupilot::ArduPilotStack>,
 }
 
 /// On-policy collection with the shadow expert ([`gril_sim::dataset::shadow`]).
@@ -459,6 +463,9 @@ pub fn fly_rollout(
     }
     let start = o.start_ref(spec.start);
     let heading = start_heading_rad(world, o, spec)?;
+    if let Some(stack) = &o.ardupilot {
+        return fly_ardupilot_rollout(cfg, world, o, spec, stack, stop, heading, wind);
+    }
     let shadow = match (&o.collect, route) {
         (Some(c), Some(route)) => {
             let n = spec.model * o.rollouts + spec.rollout;
@@ -537,6 +544,55 @@ pub fn fly_rollout(
         wall_s: served.stats.wall_s,
         snapshots: served.snapshots.clone(),
         shadow,
+        ..RolloutResult::from_report(spec, outcome, r, wind)
+    })
+}
+
+/// One rollout on real ArduCopter SITL ([`ardupilot::fly_episode_ardupilot`]): the same start,
+/// heading and wind as on the built-in stack, in real time.
+#[allow(clippy::too_many_arguments)]
+fn fly_ardupilot_rollout(
+    cfg: &PilotConfig,
+    world: &Arc<World>,
+    o: &EvalOptions,
+    spec: &RolloutSpec,
+    stack: &ardupilot::ArduPilotStack,
+    stop: &Arc<AtomicBool>,
+    heading: f64,
+    wind: Option<Wind>,
+) -> Result<RolloutResult, EvalError> {
+    let m = &o.models[spec.model];
+    let mut backend = gril_sim::ardupilot::JsonBackendOptions {
+        task: spec.task,
+        start: o.start_ref(spec.start),
+        heading_rad: Some(heading),
+        wind,
+        ..Default::default()
+    };
+    backend.episode.max_time_s = o.max_time_s;
+    let fly = FlyOptions {
+        clock: ClockChoice::Monotonic,
+        mission_done: Arc::new(AtomicBool::new(false)),
+        stop: Arc::clone(stop),
+        model_path: Some(m.path.clone()),
+        model_sha256: Some(m.sha256.clone()),
+        log_prefix: rollout_file_stem(o, spec),
+    };
+    let (flown, ep) = ardupilot::fly_episode_ardupilot(cfg, Arc::clone(world), backend, stack, fly)?;
+    let r = &ep.served.report;
+    let (outcome, transitions, exit) = match &flown {
+        Ok(s) => (classify(r), s.transitions.len() as u64 + s.transitions_dropped, format!("{} ({:?})", s.exit.as_str(), s.final_state)),
+        Err(e) => {
+            let text = error_chain(e);
+            (RolloutOutcome::Error(text.clone()), 0, format!("error: {text}"))
+        }
+    };
+    Ok(RolloutResult {
+        failsafe_transitions: transitions,
+        pilot_exit: exit,
+        guard_trips: 0,
+        frames: ep.served.stats.frames,
+        wall_s: ep.served.stats.wall_s,
         ..RolloutResult::from_report(spec, outcome, r, wind)
     })
 }

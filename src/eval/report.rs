@@ -323,7 +323,16 @@ pub fn config_json(o: &EvalOptions, world: &World) -> serde_json::Value {
         "wind_max_mps": o.wind_max_mps,
         "face_truck": o.face_truck,
         "wind": "per rollout: steady wind, speed uniform in [0, wind_max_mps], direction uniform; seeded by (world seed, task, start, rollout), the same for every model",
-        "lockstep": true,
+        "flight_stack": match &o.ardupilot {
+            None => serde_json::json!("builtin (gril-sim's ArduCopter-like stack, lockstep)"),
+            Some(a) => serde_json::json!({
+                "kind": "ArduCopter SITL through gril-sim's JSON physics backend (real time)",
+                "sitl_dir": a.sitl_dir.display().to_string(),
+                "boot_speedup": a.boot_speedup,
+                "params": a.params.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>(),
+            }),
+        },
+        "lockstep": o.ardupilot.is_none(),
         "determinism": "lockstep SITL (start hold, frames answered at their capture time, link repeats filtered): fixed world seed, start and heading; a rollout is reproducible bit for bit unless a lockstep guard trips (counted in results.csv); rollouts of a start differ by their seeded wind. int8 models give the same outputs on every x86_64 CPU (integer kernels with one arithmetic on every path, machine-independent tanh/sigmoid), so their rollouts repeat across machines; the float model's matmuls are tract's per-CPU kernels",
         "cpu": crate::bench::cpu_info(),
         "models": o.models.iter().map(|m| serde_json::json!({

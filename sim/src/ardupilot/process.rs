@@ -87,6 +87,15 @@ pub fn backend_params(airframe: &AirframeParams, curve: &MotorCurve) -> Vec<(&'s
         ("MOT_SPIN_MAX", curve.spin_max),
         ("MOT_THST_EXPO", curve.thrust_expo),
         ("MOT_THST_HOVER", airframe.hover_thrust_fraction()),
+        // Yaw tuned for this airframe: its yaw authority (reaction torque 0.016 N m per N of
+        // thrust, I_zz 0.037 kg m^2) is about 8 rad/s^2 per unit of ArduCopter's yaw output, so
+        // the default rate P of 0.18 is a 0.7 s loop; with it and the 2.5 Hz error filter the
+        // yaw rate lagged the pilot's command by 225-325 ms and overshot (measured, eval:8).
+        // These gave 175 ms, correlation 0.91 (the built-in stack: 75 ms, 0.95).
+        ("ATC_RAT_YAW_P", 0.8),
+        ("ATC_RAT_YAW_I", 0.08),
+        ("ATC_RAT_YAW_FLTE", 10.0),
+        ("ATC_ACCEL_Y_MAX", 40000.0),
     ]
 }
 

@@ -1,0 +1,417 @@
+//! Scenarios against real ArduCopter SITL (ArduPilot's own `arducopter` build): it flies our
+//! quadrotor in the forest through `gril-sim json-backend` (ArduPilot's JSON physics
+//! interface), and the real `gril-pilot fly` binary flies it over MAVLink on SERIAL0, as it
+//! would a flight controller. Three processes over real sockets, in real time (SITL boots at
+//! `--speedup 5`; the backend holds it to real time from arming).
+//!
+//! The build is found at `$GRIL_ARDUPILOT_SITL`, else at `../shared/peers/ardupilot-sitl` next
+//! to the checkout; without one every scenario is skipped with a message saying so.
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use gril_pilot::policy::testmodel::{build_test_model, TestModelSpec};
+use gril_pilot::policy::{sha256_hex, Method};
+use gril_sim::ardupilot::process::{locate, InstancePorts};
+use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
+use mavlink::{MavConnection, MavHeader};
+
+mod common;
+use common::{bin, read_ticks, read_tlog, root, sigterm, tmpdir, wait};
+
+/// ArduCopter SITL, if this machine has it.
+fn sitl_dir() -> Option<PathBuf> {
+    match locate(None) {
+        Ok(d) => Some(d),
+        Err(e) => {
+            eprintln!("SKIPPED (no real ArduCopter SITL here): {e}");
+            None
+        }
+    }
+}
+
+/// One flight's processes: the JSON backend and ArduCopter (killed when dropped).
+struct Ap {
+    backend: Child,
+    sitl: Child,
+    ports: InstancePorts,
+    cam: String,
+    report: PathBuf,
+}
+
+impl Drop for Ap {
+    fn drop(&mut self) {
+        for c in [&mut self.sitl, &mut self.backend] {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Scenarios run one at a time: each is three real-time processes.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Starts the backend at `start` and ArduCopter SITL (copter.parm + the backend's parameters +
+/// `params`) on a free instance.
+fn start_ap(sitl: &Path, dir: &Path, start: &str, params: &[(&str, f64)]) -> Ap {
+    let (ports, sock) = InstancePorts::claim(20..60).expect("a free SITL instance");
+    drop(sock);
+    let report = dir.join("episode.json");
+    let mut backend = Command::new(bin("gril-sim"))
+        .args(["json-backend", "--seed", "7", "--start", start, "--camera", "127.0.0.1:0", "--fdm"])
+        .arg(format!("127.0.0.1:{}", ports.fdm))
+        .arg("--report")
+        .arg(&report)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn gril-sim json-backend");
+    let mut out = BufReader::new(backend.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).expect("backend banner");
+    let cam = line.split("camera http://").nth(1).and_then(|s| s.split('/').next()).expect(&line).to_string();
+    std::thread::spawn(move || {
+        let mut sink = String::new();
+        let _ = out.read_to_string(&mut sink);
+    });
+    let printed = Command::new(bin("gril-sim")).args(["json-backend", "--print-params"]).output().unwrap();
+    let mut parm = String::from_utf8(printed.stdout).unwrap();
+    for (k, v) in params {
+        parm.push_str(&format!("{k} {v}\n"));
+    }
+    let work = dir.join("sitl");
+    std::fs::create_dir_all(&work).unwrap();
+    std::fs::write(work.join("gril.parm"), parm).unwrap();
+    let log = std::fs::File::create(work.join("arducopter.log")).unwrap();
+    let sitl_child = Command::new(sitl.join("arducopter"))
+        .args(["--model", "JSON:127.0.0.1", "--speedup", "5", "--defaults"])
+        .arg(format!("{},{}", sitl.join("copter.parm").display(), work.join("gril.parm").display()))
+        .arg("-I")
+        .arg(ports.instance.to_string())
+        .current_dir(&work)
+        .stdout(log.try_clone().unwrap())
+        .stderr(log)
+        .spawn()
+        .expect("spawn arducopter");
+    Ap { backend, sitl: sitl_child, ports, cam, report }
+}
+
+/// The pilot's config (config/sitl.toml, real time) pointed at `ap`, flying `model`
+/// (`None`: the shipped GRIL, models/gril_int8.onnx) for `mission_s`.
+fn pilot_config(dir: &Path, ap: &Ap, model: Option<&TestModelSpec>, mission_s: f64, edits: &[(&str, &str)]) -> PathBuf {
+    let (model_path, sha) = match model {
+        Some(spec) => {
+            let p = dir.join("model.onnx");
+            let bytes = build_test_model(spec);
+            std::fs::write(&p, &bytes).unwrap();
+            (p, Some(sha256_hex(&bytes)))
+        }
+        None => (root().join("models/gril_int8.onnx"), None),
+    };
+    let base = std::fs::read_to_string(root().join("config/sitl.toml")).unwrap();
+    let mut cfg = String::new();
+    let mut section = String::new();
+    for l in base.lines() {
+        if l.starts_with('[') {
+            section = l.to_string();
+        }
+        let key = l.split('=').next().unwrap_or("").trim().to_string();
+        let l2 = match (section.as_str(), key.as_str()) {
+            ("[link]", "url") => format!("url = \"tcp:127.0.0.1:{}\"", ap.ports.serial0),
+            ("[camera]", "url") => format!("url = \"http://{}/stream\"", ap.cam),
+            ("[model]", "path") => format!("path = {:?}", model_path.display().to_string()),
+            ("[model]", "sha256") => match &sha {
+                Some(h) => format!("sha256 = \"{h}\""),
+                None => l.to_string(),
+            },
+            ("[log]", "dir") => format!("dir = {:?}", dir.join("logs").display().to_string()),
+            ("[failsafe]", "mission_max_s") => format!("mission_max_s = {mission_s}"),
+            ("[sitl]", "lockstep") => "lockstep = false".to_string(),
+            _ => l.to_string(),
+        };
+        cfg.push_str(&l2);
+        cfg.push('\n');
+    }
+    for (from, to) in edits {
+        assert!(cfg.contains(from), "config has no {from:?}");
+        cfg = cfg.replace(from, to);
+    }
+    let path = dir.join("pilot.toml");
+    std::fs::write(&path, cfg).unwrap();
+    path
+}
+
+fn start_pilot(cfg: &Path) -> Child {
+    Command::new(bin("gril-pilot"))
+        .args(["fly", "--config"])
+        .arg(cfg)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn gril-pilot")
+}
+
+struct Flown {
+    status: Option<std::process::ExitStatus>,
+    out: String,
+    episode: serde_json::Value,
+    tlog: Vec<(bool, MavMessage)>,
+    ticks: Vec<std::collections::HashMap<String, String>>,
+}
+
+/// Waits for the pilot (at most `limit`), then for the backend to end (it stops a second after
+/// the motors are disarmed), and reads the logs and the episode report.
+fn finish(dir: &Path, mut ap: Ap, mut pilot: Child, limit: Duration) -> Flown {
+    let status = wait(&mut pilot, limit);
+    let mut out = String::new();
+    if let Some(mut o) = pilot.stdout.take() {
+        let _ = o.read_to_string(&mut out);
+    }
+    if let Some(mut e) = pilot.stderr.take() {
+        let _ = e.read_to_string(&mut out);
+    }
+    if wait(&mut ap.backend, Duration::from_secs(15)).is_none() {
+        sigterm(&ap.backend);
+    }
+    let episode = std::fs::read_to_string(&ap.report)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(serde_json::Value::Null);
+    let logs = dir.join("logs");
+    let find = |ext: &str| -> Option<PathBuf> {
+        std::fs::read_dir(&logs).ok()?.filter_map(|e| e.ok().map(|e| e.path())).find(|p| p.to_string_lossy().ends_with(ext))
+    };
+    let tlog = find(".tlog").map(|p| read_tlog(&p)).unwrap_or_default();
+    let ticks = find(".ticks.csv").map(|p| read_ticks(&p)).unwrap_or_default();
+    assert!(!out.contains("panicked"), "the pilot panicked:\n{out}");
+    Flown { status, out, episode, tlog, ticks }
+}
+
+fn engaged_ticks(f: &Flown) -> usize {
+    f.ticks.iter().filter(|t| t["failsafe_state"] == "NOMINAL").count()
+}
+
+fn fc_modes(f: &Flown) -> Vec<u32> {
+    let mut v = Vec::new();
+    for (from_fc, m) in &f.tlog {
+        if let (true, MavMessage::HEARTBEAT(h)) = (from_fc, m) {
+            if v.last() != Some(&h.custom_mode) {
+                v.push(h.custom_mode);
+            }
+        }
+    }
+    v
+}
+
+/// Heights (m, up) from ArduCopter's LOCAL_POSITION_NED in the pilot's log.
+fn heights(f: &Flown) -> Vec<f64> {
+    f.tlog
+        .iter()
+        .filter_map(|(fc, m)| match (fc, m) {
+            (true, MavMessage::LOCAL_POSITION_NED(p)) => Some(-f64::from(p.z)),
+            _ => None,
+        })
+        .collect()
+}
+
+/// The nominal flight: the shipped GRIL (int8, tract) flies real ArduCopter in the forest from
+/// eval:8. ArduCopter's own EKF, arming checks, GUIDED_NOGPS and LAND; our airframe, world and
+/// camera. What is asserted is the flight, not its outcome (a real-time flight is not
+/// reproducible): the pilot waited for readiness, armed, took off to its 3 m, flew the policy
+/// with every setpoint accepted, landed at mission end and disarmed; the world recorded the
+/// trajectory it flew.
+#[test]
+fn shipped_gril_flies_real_arducopter_in_the_forest_and_lands() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(sitl) = sitl_dir() else { return };
+    let dir = tmpdir("ap_nominal");
+    let ap = start_ap(&sitl, &dir, "eval:8", &[]);
+    let cfg = pilot_config(&dir, &ap, None, 20.0, &[]);
+    let pilot = start_pilot(&cfg);
+    let f = finish(&dir, ap, pilot, Duration::from_secs(150));
+    assert!(f.status.is_some_and(|s| s.success()), "{:?}\n{}", f.status, f.out);
+    assert!(f.out.contains("exit       done"), "{}", f.out);
+    assert!(f.out.contains("take-off complete"), "{}", f.out);
+    assert!(f.out.contains("(0 refused)"), "every setpoint accepted:\n{}", f.out);
+    let modes = fc_modes(&f);
+    assert!(modes.contains(&20) && modes.contains(&9), "GUIDED_NOGPS then LAND: {modes:?}");
+    // ~15 frames/s of the policy for most of the 20 s mission (or until the world's outcome).
+    let inferences: usize = f.ticks.iter().filter(|t| !t["infer_ms"].is_empty()).count();
+    assert!(engaged_ticks(&f) > 100 && inferences > 100, "{} engaged ticks, {inferences} inferences", engaged_ticks(&f));
+    let h = heights(&f);
+    let max_h = h.iter().cloned().fold(f64::MIN, f64::max);
+    assert!((2.5..6.0).contains(&max_h), "ArduCopter climbed to {max_h:.1} m (take-off to 3 m)");
+    let ep = &f.episode;
+    let outcome = ep["outcome"].as_str().unwrap_or("?");
+    let path_m = ep["path_length_m"].as_f64().unwrap_or(0.0);
+    // `none`: the 20 s mission ended first and the pilot landed it (a touchdown, not a crash).
+    assert!(["reached", "collision", "timeout", "none"].contains(&outcome), "outcome {outcome:?}");
+    assert!(path_m > 5.0, "the vehicle flew in the world: {path_m:.1} m");
+    if outcome == "none" {
+        let last = ep["trajectory"].as_array().and_then(|t| t.last()).expect("trajectory");
+        assert!(last["pos_ned"][2].as_f64().is_some(), "landed where it was");
+    }
+    eprintln!("ArduCopter eval:8: {} after {:.1} s, {:.1} m flown", outcome, ep["duration_s"], ep["path_length_m"]);
+}
+
+/// Issue 16's high-severity defect, on the real firmware: raw-thrust mode (GUID_OPTIONS = 8).
+/// The pilot reads ArduCopter's MOT_THST_HOVER (0.4 for this airframe) and a model that asks
+/// for a steady climb stays under the 8 m ceiling.
+#[test]
+fn raw_thrust_mode_on_arducopter_reads_mot_thst_hover_and_the_ceiling_holds() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(sitl) = sitl_dir() else { return };
+    let dir = tmpdir("ap_raw_thrust");
+    let ap = start_ap(&sitl, &dir, "eval:2", &[("GUID_OPTIONS", 8.0)]);
+    let climb = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.0, 0.0, 0.6]);
+    let cfg = pilot_config(&dir, &ap, Some(&climb), 25.0, &[("alt_ceiling_m = 30.0", "alt_ceiling_m = 8.0")]);
+    let pilot = start_pilot(&cfg);
+    let f = finish(&dir, ap, pilot, Duration::from_secs(150));
+    assert!(f.out.contains("hover thrust 0.400"), "flew on the vehicle's MOT_THST_HOVER:\n{}", f.out);
+    assert!(engaged_ticks(&f) > 100, "{}", f.out);
+    let h = heights(&f);
+    let max_h = h.iter().cloned().fold(f64::MIN, f64::max);
+    assert!(max_h > 7.0, "the climb reached the ceiling ({max_h:.1} m), so the check means something");
+    assert!(max_h < 9.5, "climbed to {max_h:.1} m through the 8 m ceiling in raw-thrust mode");
+}
+
+/// A ground station on SERIAL2 switches the vehicle to ALT_HOLD (a pilot taking over) while
+/// the policy flies: the pilot stops commanding at once and for good; then, on a second flight,
+/// kill -9 of the pilot: ArduCopter's GUID_TIMEOUT levels the vehicle about 3 s after the last
+/// setpoint.
+#[test]
+fn takeover_on_serial2_stops_the_pilot_and_kill_9_is_caught_by_guid_timeout() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(sitl) = sitl_dir() else { return };
+    let forward = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.2027, 0.0, 0.0]);
+
+    // 1. Takeover.
+    let dir = tmpdir("ap_takeover");
+    let ap = start_ap(&sitl, &dir, "eval:2", &[]);
+    let cfg = pilot_config(&dir, &ap, Some(&forward), 40.0, &[]);
+    let pilot = start_pilot(&cfg);
+    let gcs = connect_gcs(ap.ports.serial2);
+    let engaged = wait_engaged(&gcs, Duration::from_secs(90));
+    assert!(engaged, "the pilot never flew in GUIDED_NOGPS");
+    std::thread::sleep(Duration::from_secs(3));
+    let cmd = MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
+        param1: 1.0, // MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        param2: 2.0, // ALT_HOLD
+        command: apm::MavCmd::MAV_CMD_DO_SET_MODE,
+        target_system: 1,
+        target_component: 1,
+        ..Default::default()
+    });
+    gcs.send(&gcs_header(), &cmd).unwrap();
+    let f = finish(&dir, ap, pilot, Duration::from_secs(60));
+    let modes = fc_modes(&f);
+    assert!(modes.contains(&2), "ALT_HOLD seen: {modes:?}");
+    // After the ALT_HOLD heartbeat in the pilot's log, no setpoint left it.
+    let i = f
+        .tlog
+        .iter()
+        .position(|(fc, m)| *fc && matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == 2))
+        .unwrap();
+    let after = f.tlog[i..].iter().filter(|(fc, m)| !*fc && matches!(m, MavMessage::SET_ATTITUDE_TARGET(_))).count();
+    assert_eq!(after, 0, "setpoints after the takeover");
+    assert!(f.out.contains("PILOT_OVERRIDE"), "{}", f.out);
+
+    // 2. kill -9 while flying forward (pitch 4 deg nose down).
+    let dir = tmpdir("ap_kill9");
+    let ap = start_ap(&sitl, &dir, "eval:2", &[]);
+    let cfg = pilot_config(&dir, &ap, Some(&forward), 40.0, &[]);
+    let mut pilot = start_pilot(&cfg);
+    let gcs = connect_gcs(ap.ports.serial2);
+    assert!(wait_engaged(&gcs, Duration::from_secs(90)), "the pilot never flew in GUIDED_NOGPS");
+    request_attitude(&gcs);
+    std::thread::sleep(Duration::from_secs(4));
+    let _ = pilot.kill(); // SIGKILL: no landing, no goodbye
+    let _ = pilot.wait();
+    let killed = Instant::now();
+    let mut samples = Vec::new();
+    while killed.elapsed() < Duration::from_secs(6) {
+        if let Ok((_, MavMessage::ATTITUDE(a))) = gcs.recv() {
+            samples.push((killed.elapsed().as_secs_f64(), f64::from(a.pitch).to_degrees()));
+        }
+    }
+    drop(ap);
+    let pitch_at = |t0: f64, t1: f64| -> Vec<f64> { samples.iter().filter(|(t, _)| *t >= t0 && *t < t1).map(|s| s.1).collect() };
+    let early = pitch_at(0.5, 2.0);
+    let late = pitch_at(4.5, 6.0);
+    assert!(!early.is_empty() && !late.is_empty(), "{} ATTITUDE samples", samples.len());
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    assert!(mean(&early) < -2.0, "still on the last setpoint (4 deg nose down) right after the kill: {:.1}", mean(&early));
+    assert!(mean(&late).abs() < 1.5, "levelled by GUID_TIMEOUT: {:.1} deg", mean(&late));
+}
+
+/// Arming refused (BATT_ARM_VOLT above the simulated 12.6 V battery): the pilot logs
+/// ArduCopter's own PreArm reason, retries, and gives up after `link.ready_timeout_s` without
+/// ever flying.
+#[test]
+fn arducopter_refusing_to_arm_is_retried_with_its_reason_then_given_up() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(sitl) = sitl_dir() else { return };
+    let dir = tmpdir("ap_arm_refused");
+    let ap = start_ap(&sitl, &dir, "eval:2", &[("BATT_ARM_VOLT", 13.0)]);
+    let forward = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.2027, 0.0, 0.0]);
+    let cfg = pilot_config(&dir, &ap, Some(&forward), 20.0, &[("[link]\n", "[link]\nready_timeout_s = 25.0\n")]);
+    let pilot = start_pilot(&cfg);
+    let f = finish(&dir, ap, pilot, Duration::from_secs(90));
+    assert!(f.status.is_some_and(|s| !s.success()), "must fail: {:?}\n{}", f.status, f.out);
+    assert!(f.out.contains("Battery 1 below minimum arming voltage"), "{}", f.out);
+    assert!(f.out.contains("attempt 2 refused"), "retried: {}", f.out);
+    assert!(!f.out.contains("NOMINAL (engaged)"), "{}", f.out);
+}
+
+fn gcs_header() -> MavHeader {
+    MavHeader { system_id: 255, component_id: 190, sequence: 0 }
+}
+
+fn connect_gcs(port: u16) -> impl MavConnection<MavMessage> {
+    let t0 = Instant::now();
+    loop {
+        match mavlink::connect::<MavMessage>(&format!("tcpout:127.0.0.1:{port}")) {
+            Ok(c) => return c,
+            Err(e) if t0.elapsed() < Duration::from_secs(30) => {
+                let _ = e;
+                std::thread::sleep(Duration::from_millis(200));
+            }
+            Err(e) => panic!("SERIAL2 on {port}: {e}"),
+        }
+    }
+}
+
+/// Waits for three heartbeats armed in GUIDED_NOGPS (the pilot has taken off and flies).
+fn wait_engaged(gcs: &impl MavConnection<MavMessage>, limit: Duration) -> bool {
+    let t0 = Instant::now();
+    let mut beats = 0;
+    while t0.elapsed() < limit {
+        if let Ok((_, MavMessage::HEARTBEAT(h))) = gcs.recv() {
+            let armed = h.base_mode.contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+            if armed && h.custom_mode == 20 && h.autopilot == apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA {
+                beats += 1;
+                if beats >= 8 {
+                    return true;
+                }
+            }
+        }
+    }
+    false
+}
+
+/// Asks for ATTITUDE at 20 Hz on this link.
+fn request_attitude(gcs: &impl MavConnection<MavMessage>) {
+    let cmd = MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
+        param1: 30.0,
+        param2: 50_000.0,
+        command: apm::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+        target_system: 1,
+        target_component: 1,
+        ..Default::default()
+    });
+    gcs.send(&gcs_header(), &cmd).unwrap();
+}

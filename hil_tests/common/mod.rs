@@ -1,0 +1,71 @@
+//! Helpers shared by the SITL test binaries (hil_tests/sitl.rs: gril-sim's own flight stack;
+//! hil_tests/ardupilot.rs: real ArduCopter SITL): the built binaries, child processes, the
+//! pilot's flight logs.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::ardupilotmega::MavMessage;
+
+pub fn bin(name: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/release").join(name);
+    assert!(p.exists(), "{} missing: cargo build --release --workspace --bins", p.display());
+    p
+}
+
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Waits for `child` at most `limit`; returns its exit status (None when it had to be killed).
+pub fn wait(child: &mut Child, limit: Duration) -> Option<std::process::ExitStatus> {
+    let t0 = Instant::now();
+    while t0.elapsed() < limit {
+        if let Ok(Some(st)) = child.try_wait() {
+            return Some(st);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    None
+}
+
+pub fn sigterm(child: &Child) {
+    let _ = Command::new("kill").arg("-TERM").arg(child.id().to_string()).status();
+}
+
+/// Parses a .tlog (8-byte big-endian µs timestamp + MAVLink frame, repeated) with the mavlink
+/// crate's resynchronising reader; `true` = sent by the flight controller (compid 1).
+pub fn read_tlog(path: &Path) -> Vec<(bool, MavMessage)> {
+    let bytes = std::fs::read(path).unwrap();
+    let mut reader = mavlink::MavlinkReader::new(&bytes[..]);
+    let mut out = Vec::new();
+    loop {
+        match reader.read_any_message::<MavMessage>() {
+            Ok((hdr, msg)) => out.push((hdr.component_id == 1, msg)),
+            Err(mavlink::error::MessageReadError::Io(_)) => break,
+            Err(_) => continue,
+        }
+    }
+    out
+}
+
+pub fn read_ticks(path: &Path) -> Vec<std::collections::HashMap<String, String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    lines
+        .map(|l| header.iter().cloned().zip(l.split(',').map(String::from)).collect())
+        .collect()
+}
+
+pub fn tmpdir(name: &str) -> PathBuf {
+    let d = root().join("target/hil").join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
