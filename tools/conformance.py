@@ -32,7 +32,15 @@ LAND = 9
 
 class Exchange:
     def __init__(self, url: str):
-        self.m = mavutil.mavlink_connection(url, source_system=255, source_component=190, autoreconnect=False)
+        end = time.monotonic() + 60.0  # a stack that is still starting refuses for a while
+        while True:
+            try:
+                self.m = mavutil.mavlink_connection(url, source_system=255, source_component=190, autoreconnect=False)
+                break
+            except ConnectionRefusedError:
+                if time.monotonic() > end:
+                    raise
+                time.sleep(0.5)
         self.t0 = time.monotonic()
         self.unsolicited: dict[str, int] = {}
         self.statustext: list[str] = []

@@ -19,15 +19,32 @@ pids+=($!)
 sleep 1
 "$py" tools/conformance.py --url tcp:127.0.0.1:5811 --label "gril-sim built-in stack" --out "$out/builtin.json"
 
-# ArduCopter SITL (instance 7: MAVLink 5830, JSON 9072), booting at speedup 1 like a real one.
+# ArduCopter SITL on the first instance whose ports bind now (SITL does not reuse a port in
+# TIME_WAIT), booting at speedup 1 like a real one.
+inst=$("$py" - <<'PY'
+import socket
+for i in range(7, 50):
+    try:
+        for port, kind in [(5760 + 10 * i, socket.SOCK_STREAM), (5762 + 10 * i, socket.SOCK_STREAM),
+                           (5763 + 10 * i, socket.SOCK_STREAM), (9002 + 10 * i, socket.SOCK_DGRAM), (9003 + 10 * i, socket.SOCK_DGRAM)]:
+            s = socket.socket(socket.AF_INET, kind)
+            s.bind(("127.0.0.1", port))
+            s.close()
+        print(i)
+        break
+    except OSError:
+        continue
+PY
+)
+mav=$((5760 + 10 * inst)); fdm=$((9002 + 10 * inst))
 work="$out/arducopter"
 rm -rf "$work" && mkdir -p "$work"
 ./target/release/gril-sim json-backend --print-params > "$work/gril.parm"
-./target/release/gril-sim json-backend --start eval:2 --fdm 127.0.0.1:9072 --camera 127.0.0.1:0 --keep-after-disarm > "$out/ardupilot_backend.log" 2>&1 &
+./target/release/gril-sim json-backend --start eval:2 --fdm "127.0.0.1:$fdm" --camera 127.0.0.1:0 --keep-after-disarm > "$out/ardupilot_backend.log" 2>&1 &
 pids+=($!)
-(cd "$work" && exec "$sitl/arducopter" --model JSON:127.0.0.1 --speedup 1 --defaults "$sitl/copter.parm,$work/gril.parm" -I7 > arducopter.log 2>&1) &
+(cd "$work" && exec "$sitl/arducopter" --model JSON:127.0.0.1 --speedup 1 --defaults "$sitl/copter.parm,$work/gril.parm" -I"$inst" > arducopter.log 2>&1) &
 pids+=($!)
 sleep 2
-"$py" tools/conformance.py --url tcp:127.0.0.1:5830 --label "ArduCopter SITL (JSON backend)" --out "$out/ardupilot.json"
+"$py" tools/conformance.py --url "tcp:127.0.0.1:$mav" --label "ArduCopter SITL (JSON backend)" --out "$out/ardupilot.json"
 "$py" tools/conformance.py --table "$out/builtin.json" "$out/ardupilot.json" > "$out/conformance.md"
 cat "$out/conformance.md"

@@ -144,6 +144,8 @@ pub struct FlightStack {
     streams: BTreeMap<u32, Stream>,
     next_heartbeat_s: f64,
     outgoing: Vec<MavMessage>,
+    /// The mode changed: a heartbeat goes out after the message's answer (like ArduCopter).
+    mode_heartbeat_due: bool,
     rng: ChaCha8Rng,
     now_s: f64,
     physics_accum_s: f64,
@@ -217,6 +219,7 @@ impl FlightStack {
             streams: BTreeMap::new(),
             next_heartbeat_s: 0.0,
             outgoing: Vec::new(),
+            mode_heartbeat_due: false,
             rng: ChaCha8Rng::seed_from_u64(seed),
             now_s: 0.0,
             physics_accum_s: 0.0,
@@ -332,8 +335,17 @@ impl FlightStack {
         }));
     }
 
+    /// Queues the heartbeat of a mode change, after whatever answered the message.
+    fn flush_mode_heartbeat(&mut self) {
+        if std::mem::take(&mut self.mode_heartbeat_due) {
+            let hb = self.heartbeat();
+            self.outgoing.push(hb);
+        }
+    }
+
     /// Take everything queued for sending (SIM_LINK_DROP applied here).
     pub fn drain_outgoing(&mut self) -> Vec<MavMessage> {
+        self.flush_mode_heartbeat();
         let drop_p = self.params.get("SIM_LINK_DROP").unwrap_or(0.0) as f64;
         let msgs = std::mem::take(&mut self.outgoing);
         if drop_p <= 0.0 {
@@ -606,6 +618,11 @@ impl FlightStack {
         };
         log::info!("mode {name}");
         self.mode = new_mode;
+        // Like ArduCopter (its GCS sends MSG_HEARTBEAT on a mode change): a heartbeat with the
+        // new mode goes out at once after the answer, not at the next 1 Hz beat, so a companion
+        // computer sees a takeover within milliseconds (measured on ArduCopter SITL: 0-7 ms
+        // after the COMMAND_ACK).
+        self.mode_heartbeat_due = true;
         self.hold_yaw_rad = self.quad.state.euler_rad().2;
         self.quad.reset_controllers();
         if new_mode == mode::GUIDED || new_mode == mode::GUIDED_NOGPS {

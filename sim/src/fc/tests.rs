@@ -219,6 +219,37 @@ fn modes_via_command_and_set_mode() {
     assert_eq!(s.fc.stats().rx_not_for_us, 1);
 }
 
+/// Issue 16: ArduCopter sends a heartbeat at once on a mode change (measured on its SITL: 2-7 ms
+/// after DO_SET_MODE); ours waited for the 1 Hz beat, so a takeover was seen up to 1 s late.
+#[test]
+fn a_mode_change_sends_a_heartbeat_at_once() {
+    let mut s = Sim::new();
+    s.run(0.1);
+    for (m, how) in [(mode::GUIDED_NOGPS, "command"), (mode::ALT_HOLD, "SET_MODE")] {
+        s.out.clear();
+        if how == "command" {
+            assert_eq!(s.set_mode(m), MavResult::MAV_RESULT_ACCEPTED);
+        } else {
+            s.send(MavMessage::SET_MODE(SET_MODE_DATA {
+                custom_mode: m,
+                target_system: 1,
+                base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            }));
+        }
+        let beat = s.out.iter().position(|x| matches!(x, MavMessage::HEARTBEAT(h) if h.custom_mode == m));
+        assert!(beat.is_some(), "{how}: heartbeat with the new mode in the same answer");
+        // After the COMMAND_ACK, as ArduCopter sends them.
+        let ack = s.out.iter().position(|x| matches!(x, MavMessage::COMMAND_ACK(_)));
+        if let Some(a) = ack {
+            assert!(a < beat.unwrap(), "ACK first");
+        }
+    }
+    // The same mode again: no extra heartbeat.
+    s.out.clear();
+    s.set_mode(mode::ALT_HOLD);
+    assert_eq!(s.count("HEARTBEAT"), 0);
+}
+
 #[test]
 fn arming_rules_follow_arducopter() {
     let mut s = Sim::new();
