@@ -19,7 +19,7 @@ use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
 mod common;
-use common::{bin, read_ticks, read_tlog, root, sigterm, tmpdir, wait};
+use common::{bin, read_ticks, read_tlog, root, sigterm, start_pilot, tmpdir, wait};
 
 /// ArduCopter SITL, if this machine has it.
 fn sitl_dir() -> Option<PathBuf> {
@@ -142,17 +142,6 @@ fn pilot_config(dir: &Path, ap: &Ap, model: Option<&TestModelSpec>, mission_s: f
     let path = dir.join("pilot.toml");
     std::fs::write(&path, cfg).unwrap();
     path
-}
-
-fn start_pilot(cfg: &Path) -> Child {
-    Command::new(bin("gril-pilot"))
-        .args(["fly", "--config"])
-        .arg(cfg)
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn gril-pilot")
 }
 
 struct Flown {

@@ -16,7 +16,7 @@ use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
 mod common;
-use common::{bin, read_ticks, read_tlog, root, sigterm, tmpdir, wait};
+use common::{bin, read_ticks, read_tlog, root, sigterm, start_pilot, tmpdir, wait};
 
 struct Sim {
     child: Child,
@@ -80,17 +80,6 @@ fn pilot_config(dir: &Path, sim: &Sim, spec: &TestModelSpec, lockstep: bool) -> 
     let path = dir.join("pilot.toml");
     std::fs::write(&path, cfg).unwrap();
     (path, model, sha)
-}
-
-fn start_pilot(cfg: &Path) -> Child {
-    Command::new(bin("gril-pilot"))
-        .args(["fly", "--config"])
-        .arg(cfg)
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn gril-pilot")
 }
 
 struct Outputs {

@@ -380,16 +380,15 @@ mod sitl {
     use gril_sim::server::{ServeOptions, StartRef};
     use gril_sim::world::{Task, World};
 
-    #[allow(clippy::too_many_arguments)]
-    pub fn cmd_sitl(
+    /// The pilot config of a SITL flight with the command line's overrides (`lockstep`: keep the
+    /// config's choice; false: real time), validated.
+    fn sitl_config(
         config: &Path,
         task: Option<String>,
         start: Option<String>,
         seed: Option<u64>,
-        model: Option<PathBuf>,
-        sha256: Option<String>,
-        realtime: bool,
-    ) -> Result<()> {
+        lockstep: bool,
+    ) -> Result<(PilotConfig, SitlConfig)> {
         let mut cfg = PilotConfig::load(config)?;
         let mut s: SitlConfig = cfg.sitl.clone().unwrap_or_default();
         if let Some(t) = task {
@@ -405,11 +404,25 @@ mod sitl {
         if let Some(seed) = seed {
             s.seed = seed;
         }
-        if realtime {
+        if !lockstep {
             s.lockstep = false;
         }
         cfg.sitl = Some(s.clone());
         cfg.validate().context("after command-line overrides")?;
+        Ok((cfg, s))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn cmd_sitl(
+        config: &Path,
+        task: Option<String>,
+        start: Option<String>,
+        seed: Option<u64>,
+        model: Option<PathBuf>,
+        sha256: Option<String>,
+        realtime: bool,
+    ) -> Result<()> {
+        let (cfg, s) = sitl_config(config, task, start, seed, !realtime)?;
 
         // Refuse before starting anything when the model is not there (no fake models).
         let (model_path, _) =
@@ -498,24 +511,7 @@ mod sitl {
     ) -> Result<()> {
         use gril_pilot::eval::ardupilot::{fly_episode_ardupilot, ArduPilotStack};
         use gril_sim::ardupilot::JsonBackendOptions;
-        let mut cfg = PilotConfig::load(config)?;
-        let mut s: SitlConfig = cfg.sitl.clone().unwrap_or_default();
-        if let Some(t) = task {
-            s.task = match t.as_str() {
-                "stationary" => SitlTask::Stationary,
-                "moving" => SitlTask::Moving,
-                other => bail!("--task {other:?}: expected stationary or moving"),
-            };
-        }
-        if let Some(st) = start {
-            s.start = st;
-        }
-        if let Some(seed) = seed {
-            s.seed = seed;
-        }
-        s.lockstep = false;
-        cfg.sitl = Some(s.clone());
-        cfg.validate().context("after command-line overrides")?;
+        let (cfg, s) = sitl_config(config, task, start, seed, false)?;
         let (model_path, _) = pilot::model_identity(&cfg.model, model.as_deref(), sha256.as_deref())?;
         if !model_path.exists() {
             bail!("model {} is missing: refusing to fly", model_path.display());

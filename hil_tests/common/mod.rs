@@ -4,7 +4,7 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::MavMessage;
@@ -69,3 +69,15 @@ pub fn tmpdir(name: &str) -> PathBuf {
     d
 }
 
+
+/// Starts `gril-pilot fly --config CFG` with its output piped.
+pub fn start_pilot(cfg: &Path) -> Child {
+    Command::new(bin("gril-pilot"))
+        .args(["fly", "--config"])
+        .arg(cfg)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn gril-pilot")
+}

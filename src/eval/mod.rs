@@ -525,17 +525,7 @@ pub fn fly_rollout(
         Some(Err(e)) => return Err(EvalError::BadOptions(format!("on-policy collection: {e}"))),
         None => None,
     };
-    let (outcome, transitions, exit) = match &flown {
-        Ok(s) => (
-            classify(r),
-            s.transitions.len() as u64 + s.transitions_dropped,
-            format!("{} ({:?})", s.exit.as_str(), s.final_state),
-        ),
-        Err(e) => {
-            let text = error_chain(e);
-            (RolloutOutcome::Error(text.clone()), 0, format!("error: {text}"))
-        }
-    };
+    let (outcome, transitions, exit) = pilot_outcome(&flown, r);
     Ok(RolloutResult {
         failsafe_transitions: transitions,
         pilot_exit: exit,
@@ -580,13 +570,7 @@ fn fly_ardupilot_rollout(
     };
     let (flown, ep) = ardupilot::fly_episode_ardupilot(cfg, Arc::clone(world), backend, stack, fly)?;
     let r = &ep.served.report;
-    let (outcome, transitions, exit) = match &flown {
-        Ok(s) => (classify(r), s.transitions.len() as u64 + s.transitions_dropped, format!("{} ({:?})", s.exit.as_str(), s.final_state)),
-        Err(e) => {
-            let text = error_chain(e);
-            (RolloutOutcome::Error(text.clone()), 0, format!("error: {text}"))
-        }
-    };
+    let (outcome, transitions, exit) = pilot_outcome(&flown, r);
     Ok(RolloutResult {
         failsafe_transitions: transitions,
         pilot_exit: exit,
@@ -633,6 +617,22 @@ impl RolloutResult {
 }
 
 /// `e` and its sources, joined by ": " (what failed and why, for results.csv).
+/// A rollout's outcome from the episode report and the pilot's result: (outcome, failsafe
+/// transitions, the pilot's exit line).
+fn pilot_outcome(flown: &Result<FlightSummary, PilotError>, r: &EpisodeReport) -> (RolloutOutcome, u64, String) {
+    match flown {
+        Ok(s) => (
+            classify(r),
+            s.transitions.len() as u64 + s.transitions_dropped,
+            format!("{} ({:?})", s.exit.as_str(), s.final_state),
+        ),
+        Err(e) => {
+            let text = error_chain(e);
+            (RolloutOutcome::Error(text.clone()), 0, format!("error: {text}"))
+        }
+    }
+}
+
 fn error_chain(e: &dyn std::error::Error) -> String {
     let mut s = e.to_string();
     let mut cur = e.source();
