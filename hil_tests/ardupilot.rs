@@ -356,6 +356,104 @@ fn arducopter_refusing_to_arm_is_retried_with_its_reason_then_given_up() {
     assert!(!f.out.contains("NOMINAL (engaged)"), "{}", f.out);
 }
 
+/// The operator flow (`auto_arm = false`) on the real firmware: the pilot sends nothing while
+/// an operator on SERIAL2 arms ArduCopter in ALT_HOLD and climbs on the throttle stick
+/// (RC_CHANNELS_OVERRIDE, as a ground station's joystick does); it engages only when the
+/// operator hands over by switching to GUIDED_NOGPS, and never arms or switches modes itself.
+#[test]
+fn operator_takes_off_on_serial2_and_hands_over_in_guided_nogps() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(sitl) = sitl_dir() else { return };
+    let dir = tmpdir("ap_operator");
+    let ap = start_ap(&sitl, &dir, "eval:2", &[]);
+    let forward = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.1, 0.0, 0.0]);
+    let cfg = pilot_config(&dir, &ap, Some(&forward), 12.0, &[("auto_arm = true", "auto_arm = false")]);
+    let pilot = start_pilot(&cfg);
+    let gcs = connect_gcs(ap.ports.serial2);
+    let sticks = |throttle: u16| {
+        MavMessage::RC_CHANNELS_OVERRIDE(apm::RC_CHANNELS_OVERRIDE_DATA {
+            chan1_raw: 1500,
+            chan2_raw: 1500,
+            chan3_raw: throttle,
+            chan4_raw: 1500,
+            target_system: 1,
+            target_component: 1,
+            ..Default::default()
+        })
+    };
+    // ALT_HOLD, then arm (retried while the pre-arm checks still fail), throttle low.
+    let t0 = Instant::now();
+    let mut stage = 0;
+    let mut last_try = Instant::now() - Duration::from_secs(5);
+    while stage < 2 && t0.elapsed() < Duration::from_secs(90) {
+        if last_try.elapsed() > Duration::from_millis(700) {
+            last_try = Instant::now();
+            gcs.send(&gcs_header(), &sticks(1000)).unwrap();
+            let (command, p1, p2) = match stage {
+                0 => (apm::MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 2.0),
+                _ => (apm::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0),
+            };
+            let cmd = MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
+                param1: p1,
+                param2: p2,
+                command,
+                target_system: 1,
+                target_component: 1,
+                ..Default::default()
+            });
+            gcs.send(&gcs_header(), &cmd).unwrap();
+        }
+        if let Ok((_, MavMessage::COMMAND_ACK(a))) = gcs.recv() {
+            if a.result == apm::MavResult::MAV_RESULT_ACCEPTED {
+                stage += 1;
+                last_try = Instant::now() - Duration::from_secs(5);
+            }
+        }
+    }
+    assert_eq!(stage, 2, "the operator could not arm in ALT_HOLD");
+    // Climb on the stick for 4 s, then centre it (ALT_HOLD holds the height).
+    for i in 0..60 {
+        gcs.send(&gcs_header(), &sticks(if i < 40 { 1800 } else { 1500 })).unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let hand_over = MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
+        param1: 1.0,
+        param2: 20.0,
+        command: apm::MavCmd::MAV_CMD_DO_SET_MODE,
+        target_system: 1,
+        target_component: 1,
+        ..Default::default()
+    });
+    gcs.send(&gcs_header(), &hand_over).unwrap();
+    std::thread::spawn(move || while gcs.recv().is_ok() {});
+    let f = finish(&dir, ap, pilot, Duration::from_secs(90));
+    assert!(f.out.contains("operator selected"), "engaged on the hand-over:\n{}", f.out);
+    assert!(engaged_ticks(&f) > 50, "{} engaged ticks", engaged_ticks(&f));
+    // Nothing from the pilot before the GUIDED_NOGPS heartbeat: no setpoint, no arm, no mode.
+    let handed = f
+        .tlog
+        .iter()
+        .position(|(fc, m)| *fc && matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == 20))
+        .expect("GUIDED_NOGPS heartbeat in the log");
+    let before: Vec<_> = f.tlog[..handed]
+        .iter()
+        .filter(|(fc, m)| {
+            !*fc && match m {
+                MavMessage::SET_ATTITUDE_TARGET(_) => true,
+                // Stream requests are fine; arming or a mode change is not.
+                MavMessage::COMMAND_LONG(c) => matches!(
+                    c.command,
+                    apm::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM | apm::MavCmd::MAV_CMD_DO_SET_MODE | apm::MavCmd::MAV_CMD_NAV_TAKEOFF
+                ),
+                _ => false,
+            }
+        })
+        .collect();
+    assert!(before.is_empty(), "the pilot commanded before the hand-over: {} messages", before.len());
+    let h = heights(&f);
+    assert!(h.iter().cloned().fold(f64::MIN, f64::max) > 2.0, "the operator's take-off climbed");
+}
+
 fn gcs_header() -> MavHeader {
     MavHeader { system_id: 255, component_id: 190, sequence: 0 }
 }
