@@ -317,23 +317,37 @@ fn takeover_on_serial2_stops_the_pilot_and_kill_9_is_caught_by_guid_timeout() {
     let gcs = connect_gcs(ap.ports.serial2);
     assert!(wait_engaged(&gcs, Duration::from_secs(90)), "the pilot never flew in GUIDED_NOGPS");
     request_attitude(&gcs);
-    std::thread::sleep(Duration::from_secs(4));
+    let mut samples = Vec::new();
+    let record = |until: Instant, t0: Instant, samples: &mut Vec<(f64, f64)>| {
+        while Instant::now() < until {
+            if let Ok((_, MavMessage::ATTITUDE(a))) = gcs.recv() {
+                samples.push((Instant::now().duration_since(t0).as_secs_f64(), f64::from(a.pitch).to_degrees()));
+            }
+        }
+    };
+    let t0 = Instant::now();
+    record(t0 + Duration::from_secs(4), t0, &mut samples);
     let _ = pilot.kill(); // SIGKILL: no landing, no goodbye
     let _ = pilot.wait();
-    let killed = Instant::now();
-    let mut samples = Vec::new();
-    while killed.elapsed() < Duration::from_secs(6) {
-        if let Ok((_, MavMessage::ATTITUDE(a))) = gcs.recv() {
-            samples.push((killed.elapsed().as_secs_f64(), f64::from(a.pitch).to_degrees()));
-        }
-    }
+    let killed_s = t0.elapsed().as_secs_f64();
+    record(Instant::now() + Duration::from_secs(6), t0, &mut samples);
     drop(ap);
-    let pitch_at = |t0: f64, t1: f64| -> Vec<f64> { samples.iter().filter(|(t, _)| *t >= t0 && *t < t1).map(|s| s.1).collect() };
+    let pitch_at = |a: f64, b: f64| -> Vec<f64> {
+        samples.iter().filter(|(t, _)| *t >= killed_s + a && *t < killed_s + b).map(|s| s.1).collect()
+    };
+    let before = pitch_at(-1.5, 0.0);
     let early = pitch_at(0.5, 2.0);
     let late = pitch_at(4.5, 6.0);
-    assert!(!early.is_empty() && !late.is_empty(), "{} ATTITUDE samples", samples.len());
+    assert!(!before.is_empty() && !early.is_empty() && !late.is_empty(), "{} ATTITUDE samples", samples.len());
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    assert!(mean(&early) < -2.0, "still on the last setpoint (4 deg nose down) right after the kill: {:.1}", mean(&early));
+    assert!(mean(&before) < -2.0, "flying nose down before the kill: {:.1} deg", mean(&before));
+    // ArduCopter holds the last setpoint until GUID_TIMEOUT (3 s), then levels.
+    assert!(
+        (mean(&early) - mean(&before)).abs() < 1.0,
+        "still on the last setpoint right after the kill: {:.1} deg before, {:.1} after",
+        mean(&before),
+        mean(&early)
+    );
     assert!(mean(&late).abs() < 1.5, "levelled by GUID_TIMEOUT: {:.1} deg", mean(&late));
 }
 

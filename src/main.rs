@@ -652,8 +652,8 @@ mod sitl {
         let ardupilot = match a.fc {
             super::FcChoice::Builtin => None,
             super::FcChoice::Ardupilot => {
-                if a.expert || a.collect.is_some() {
-                    bail!("--fc ardupilot: the expert and on-policy collection fly the built-in stack only");
+                if a.collect.is_some() {
+                    bail!("--fc ardupilot: on-policy collection flies the built-in stack only (lockstep)");
                 }
                 let mut st = gril_pilot::eval::ardupilot::ArduPilotStack::locate(a.ardupilot.as_deref())?;
                 st.params = a.ap_params.clone();

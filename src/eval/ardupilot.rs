@@ -96,3 +96,44 @@ pub fn fly_episode_ardupilot(
     }
     Ok((flown, ep))
 }
+
+/// The built-in expert (clean: no disturbances, its route map) flying ArduCopter SITL as its
+/// companion computer ([`gril_sim::ardupilot::expert::SitlExpert`]): the table's ceiling row on
+/// the real firmware. Returns the backend's episode; `Err` when SITL or the link could not start.
+pub fn fly_expert_ardupilot(
+    world: Arc<World>,
+    mut backend: JsonBackendOptions,
+    stack: &ArduPilotStack,
+    seed: u64,
+    stop: &Arc<AtomicBool>,
+) -> Result<JsonEpisode, EvalError> {
+    use gril_sim::ardupilot::expert::SitlExpert;
+    use gril_sim::expert::{DisturbanceConfig, ExpertPilot, ExpertSettings};
+    let (ports, sock) = InstancePorts::claim(1..60).map_err(|e| EvalError::BadOptions(e.to_string()))?;
+    backend.camera_addr = "127.0.0.1:0".into();
+    backend.stop_on_disarm = true;
+    // A wreck may never disarm: the episode is over 20 s of wall time after its outcome.
+    backend.linger_s = Some(20.0);
+    let mut settings = ExpertSettings::default().for_camera(&backend.camera);
+    settings.disturbance = DisturbanceConfig::none();
+    let route = Arc::new(ExpertPilot::route_map(&world, &settings));
+    let pilot = ExpertPilot::new(settings, seed).with_route_map(route);
+    let curve = backend.curve;
+    let b = JsonBackend::with_socket(world, backend, sock)?;
+    let work_dir = std::env::temp_dir().join(format!("gril-ardupilot-expert-{}-I{}", std::process::id(), ports.instance));
+    let _ = std::fs::remove_dir_all(&work_dir);
+    let opts = SitlProcessOptions {
+        sitl_dir: stack.sitl_dir.clone(),
+        work_dir: work_dir.clone(),
+        speedup: stack.boot_speedup,
+        params: stack.params.clone(),
+    };
+    let mut sitl = ArduCopterSitl::spawn(&opts, ports, &AirframeParams::default(), &curve)
+        .map_err(|e| EvalError::BadOptions(e.to_string()))?;
+    let expert = SitlExpert::connect(&sitl.mavlink_url().replace("tcp:", "tcpout:"), pilot, std::time::Duration::from_secs(60))
+        .map_err(|e| EvalError::BadOptions(format!("expert link to ArduCopter SITL: {e}")))?;
+    let ep = b.run_with_expert(stop, Some(expert));
+    sitl.stop();
+    let _ = std::fs::remove_dir_all(&work_dir);
+    Ok(ep)
+}

@@ -459,6 +459,9 @@ pub fn fly_rollout(
     let m = &o.models[spec.model];
     let wind = rollout_wind(o, spec);
     if m.expert {
+        if let Some(stack) = &o.ardupilot {
+            return fly_expert_ardupilot_rollout(world, o, spec, stack, stop, wind);
+        }
         return fly_expert_rollout(world, o, spec, wind);
     }
     let start = o.start_ref(spec.start);
@@ -616,7 +619,6 @@ impl RolloutResult {
     }
 }
 
-/// `e` and its sources, joined by ": " (what failed and why, for results.csv).
 /// A rollout's outcome from the episode report and the pilot's result: (outcome, failsafe
 /// transitions, the pilot's exit line).
 fn pilot_outcome(flown: &Result<FlightSummary, PilotError>, r: &EpisodeReport) -> (RolloutOutcome, u64, String) {
@@ -633,6 +635,7 @@ fn pilot_outcome(flown: &Result<FlightSummary, PilotError>, r: &EpisodeReport) -
     }
 }
 
+/// `e` and its sources, joined by ": " (what failed and why, for results.csv).
 fn error_chain(e: &dyn std::error::Error) -> String {
     let mut s = e.to_string();
     let mut cur = e.source();
@@ -669,6 +672,35 @@ fn fly_expert_rollout(
         frames,
         wall_s: t0.elapsed().as_secs_f64(),
         ..RolloutResult::from_report(spec, classify(&r), &r, wind)
+    })
+}
+
+/// The expert's rollout on real ArduCopter SITL (real time; same start, heading, wind and
+/// expert seed as on the built-in stack).
+fn fly_expert_ardupilot_rollout(
+    world: &Arc<World>,
+    o: &EvalOptions,
+    spec: &RolloutSpec,
+    stack: &ardupilot::ArduPilotStack,
+    stop: &Arc<AtomicBool>,
+    wind: Option<Wind>,
+) -> Result<RolloutResult, EvalError> {
+    let seed = expert::expert_seed(o.world_seed, spec.task, spec.start, spec.rollout);
+    let mut backend = gril_sim::ardupilot::JsonBackendOptions {
+        task: spec.task,
+        start: o.start_ref(spec.start),
+        heading_rad: Some(start_heading_rad(world, o, spec)?),
+        wind,
+        ..Default::default()
+    };
+    backend.episode.max_time_s = o.max_time_s;
+    let ep = ardupilot::fly_expert_ardupilot(Arc::clone(world), backend, stack, seed, stop)?;
+    let r = &ep.served.report;
+    Ok(RolloutResult {
+        pilot_exit: format!("expert (seed {seed}) on ArduCopter SITL"),
+        frames: ep.served.stats.frames,
+        wall_s: ep.served.stats.wall_s,
+        ..RolloutResult::from_report(spec, classify(r), r, wind)
     })
 }
 

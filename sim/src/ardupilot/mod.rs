@@ -22,6 +22,7 @@
 //! rates and velocity); after `reached` or `timeout` the physics goes on without outcome rules,
 //! so ArduCopter can still land when the pilot commands it.
 
+pub mod expert;
 pub mod process;
 pub mod protocol;
 
@@ -180,7 +181,15 @@ impl JsonBackend {
     /// Serves SITL frame by frame until `stop` (or `linger_s` after the outcome, or no SITL
     /// within `sitl_wait_s`).
     pub fn run(self, stop: &AtomicBool) -> JsonEpisode {
+        self.run_with_expert(stop, None)
+    }
+
+    /// As [`JsonBackend::run`], with the built-in expert as ArduCopter's companion computer
+    /// (already connected to SERIAL0): it sets GUIDED_NOGPS and arms, flies from the true state
+    /// at every camera frame from arming, and commands LAND at the outcome.
+    pub fn run_with_expert(self, stop: &AtomicBool, expert: Option<expert::SitlExpert>) -> JsonEpisode {
         let mut run = BackendRun::new(self);
+        run.expert = expert;
         run.serve(stop);
         run.finish()
     }
@@ -207,6 +216,7 @@ struct BackendRun {
     disarmed_at_s: Option<f64>,
     ended_at: Option<Instant>,
     motors: [f64; 4],
+    expert: Option<expert::SitlExpert>,
 }
 
 impl BackendRun {
@@ -235,6 +245,7 @@ impl BackendRun {
             disarmed_at_s: None,
             ended_at: None,
             motors: [0.0; 4],
+            expert: None,
             origin_ned,
             ep,
             b,
@@ -278,6 +289,9 @@ impl BackendRun {
                 }
             };
             self.on_packet(&pkt);
+            if let Some(e) = self.expert.as_mut() {
+                e.preflight();
+            }
             self.pace();
             self.reply(from);
             if self.b.opts.stop_on_disarm && self.disarmed_at_s.is_some_and(|t| self.t_s - t >= 1.0) {
@@ -354,6 +368,9 @@ impl BackendRun {
                     if let Some(f) = &self.b.opts.outcome_flag {
                         f.store(true, Ordering::SeqCst);
                     }
+                    if let Some(e) = self.expert.as_mut() {
+                        e.land();
+                    }
                     log::info!("JSON backend: outcome {:?} at {:.2} s", self.ep.outcome(), self.ep.t_s());
                 }
             }
@@ -428,6 +445,9 @@ impl BackendRun {
             self.b.camera.publish(EncodedFrame { seq: self.seq, t_s: t_ms as f64 / 1000.0, jpeg });
             self.seq += 1;
             self.stats.frames += 1;
+        }
+        if let (Some(e), Some(_)) = (self.expert.as_mut(), self.armed_at) {
+            e.on_frame(&self.b.world, &self.b.renderer, o.task, self.ep.t_s(), self.ep.state());
         }
         self.next_frame_s += self.frame_period_s;
     }
