@@ -120,10 +120,17 @@ impl InstancePorts {
         InstancePorts { instance: i, serial0: 5760 + 10 * i, serial1: 5762 + 10 * i, serial2: 5763 + 10 * i, fdm: 9002 + 10 * i }
     }
 
-    /// The first instance in `range` whose ports are free now, with its JSON backend socket
-    /// already bound (so two runs on one machine do not pick the same one).
+    /// A free instance in `range`, with its JSON backend socket already bound (so two runs on
+    /// one machine do not pick the same one). Successive claims in one process start from the
+    /// next instance each time: a SITL that was just stopped leaves its TCP ports in TIME_WAIT
+    /// for a minute, which SITL's own bind refuses, and this check (std's listener sets
+    /// SO_REUSEADDR) cannot see.
     pub fn claim(range: std::ops::Range<u16>) -> Result<(InstancePorts, UdpSocket), SitlProcessError> {
-        for i in range.clone() {
+        static NEXT: std::sync::atomic::AtomicU16 = std::sync::atomic::AtomicU16::new(0);
+        let len = range.end.saturating_sub(range.start).max(1);
+        let first = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed) % len;
+        for k in 0..len {
+            let i = range.start + (first + k) % len;
             let p = InstancePorts::of(i);
             let Ok(sock) = UdpSocket::bind(("127.0.0.1", p.fdm)) else { continue };
             let tcp_free = [p.serial0, p.serial1, p.serial2, p.serial2 + 1]
@@ -270,6 +277,15 @@ mod tests {
     fn instance_ports_follow_ardupilots_offsets() {
         let p = InstancePorts::of(3);
         assert_eq!((p.serial0, p.serial1, p.serial2, p.fdm), (5790, 5792, 5793, 9032));
+    }
+
+    #[test]
+    fn successive_claims_take_successive_instances() {
+        let (a, sa) = InstancePorts::claim(40..50).unwrap();
+        drop(sa);
+        let (b, sb) = InstancePorts::claim(40..50).unwrap();
+        drop(sb);
+        assert_ne!(a.instance, b.instance, "a just-stopped instance is not reused at once");
     }
 
     #[test]
