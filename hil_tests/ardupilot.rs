@@ -7,9 +7,9 @@
 //! The build is found at `$GRIL_ARDUPILOT_SITL`, else at `../shared/peers/ardupilot-sitl` next
 //! to the checkout; without one every scenario is skipped with a message saying so.
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use gril_pilot::policy::testmodel::{build_test_model, TestModelSpec};
@@ -19,7 +19,7 @@ use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
 mod common;
-use common::{bin, read_ticks, read_tlog, root, sigterm, start_pilot, tmpdir, wait};
+use common::{banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
 
 /// ArduCopter SITL, if this machine has it.
 fn sitl_dir() -> Option<PathBuf> {
@@ -59,24 +59,12 @@ fn start_ap(sitl: &Path, dir: &Path, start: &str, params: &[(&str, f64)]) -> Ap 
     let (ports, sock) = InstancePorts::claim(20..60).expect("a free SITL instance");
     drop(sock);
     let report = dir.join("episode.json");
-    let mut backend = Command::new(bin("gril-sim"))
-        .args(["json-backend", "--seed", "7", "--start", start, "--camera", "127.0.0.1:0", "--fdm"])
-        .arg(format!("127.0.0.1:{}", ports.fdm))
-        .arg("--report")
-        .arg(&report)
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn gril-sim json-backend");
-    let mut out = BufReader::new(backend.stdout.take().unwrap());
-    let mut line = String::new();
-    out.read_line(&mut line).expect("backend banner");
-    let cam = line.split("camera http://").nth(1).and_then(|s| s.split('/').next()).expect(&line).to_string();
-    std::thread::spawn(move || {
-        let mut sink = String::new();
-        let _ = out.read_to_string(&mut sink);
-    });
+    let (fdm, report_s) = (format!("127.0.0.1:{}", ports.fdm), report.display().to_string());
+    let (backend, line) = spawn_sim(
+        &["json-backend", "--seed", "7", "--start", start, "--camera", "127.0.0.1:0", "--fdm", &fdm, "--report", &report_s],
+        "info",
+    );
+    let cam = banner_camera(&line);
     let printed = Command::new(bin("gril-sim")).args(["json-backend", "--print-params"]).output().unwrap();
     let mut parm = String::from_utf8(printed.stdout).unwrap();
     for (k, v) in params {

@@ -5,9 +5,9 @@
 //! for tests) and checks the pilot's flight log (.tlog parsed with the mavlink crate, and the
 //! per-tick CSV), the episode report of the simulator and, once, the .tlog with pymavlink.
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use gril_pilot::policy::testmodel::{build_test_model, TestModelSpec};
@@ -16,7 +16,7 @@ use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
 mod common;
-use common::{bin, read_ticks, read_tlog, root, sigterm, start_pilot, tmpdir, wait};
+use common::{banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
 
 struct Sim {
     child: Child,
@@ -28,26 +28,14 @@ struct Sim {
 /// Starts `gril-sim serve` on free ports; returns once it printed its addresses.
 fn start_sim(dir: &Path, extra: &[&str]) -> Sim {
     let report = dir.join("episode.json");
-    let mut child = Command::new(bin("gril-sim"))
-        .args(["serve", "--mavlink", "127.0.0.1:0", "--camera", "127.0.0.1:0", "--seed", "7"])
-        .args(extra)
-        .arg("--report")
-        .arg(&report)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn gril-sim");
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    out.read_line(&mut line).expect("gril-sim banner");
+    let report_s = report.display().to_string();
+    let mut args = vec!["serve", "--mavlink", "127.0.0.1:0", "--camera", "127.0.0.1:0", "--seed", "7"];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&["--report", &report_s]);
+    let (child, line) = spawn_sim(&args, "warn");
     // "gril-sim: world seed 7, ...; MAVLink tcp:127.0.0.1:P camera http://127.0.0.1:Q/stream"
     let mav = line.split("MAVLink tcp:").nth(1).and_then(|s| s.split_whitespace().next()).expect(&line).to_string();
-    let cam = line.split("camera http://").nth(1).and_then(|s| s.split('/').next()).expect(&line).to_string();
-    std::thread::spawn(move || {
-        let mut sink = String::new();
-        let _ = out.read_to_string(&mut sink);
-    });
+    let cam = banner_camera(&line);
     Sim { child, mav, cam, report }
 }
 

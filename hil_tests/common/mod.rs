@@ -4,6 +4,7 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
+use std::io::{BufRead, BufReader, Read};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -80,4 +81,29 @@ pub fn start_pilot(cfg: &Path) -> Child {
         .stderr(Stdio::piped())
         .spawn()
         .expect("spawn gril-pilot")
+}
+
+/// Spawns `gril-sim ARGS` (stdout piped, `RUST_LOG` = `log`), reads its first line (the banner
+/// with its addresses) and drains the rest in a thread; returns the child and the banner.
+pub fn spawn_sim(args: &[&str], log: &str) -> (Child, String) {
+    let mut child = Command::new(bin("gril-sim"))
+        .args(args)
+        .env("RUST_LOG", log)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn gril-sim");
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).expect("gril-sim banner");
+    std::thread::spawn(move || {
+        let mut sink = String::new();
+        let _ = out.read_to_string(&mut sink);
+    });
+    (child, line)
+}
+
+/// The `camera http://HOST:PORT/stream` address in a gril-sim banner.
+pub fn banner_camera(line: &str) -> String {
+    line.split("camera http://").nth(1).and_then(|s| s.split('/').next()).expect(line).to_string()
 }

@@ -38,6 +38,19 @@ impl ArduPilotStack {
         let sitl_dir = process::locate(explicit).map_err(|e| EvalError::BadOptions(e.to_string()))?;
         Ok(ArduPilotStack { sitl_dir, boot_speedup: 5.0, params: Vec::new(), keep_dir: None })
     }
+
+    /// Starts `arducopter` for instance `ports` in a fresh `work_dir`, at the boot speed-up,
+    /// with this stack's extra parameters.
+    fn spawn(&self, work_dir: &std::path::Path, ports: InstancePorts, airframe: &AirframeParams, curve: &gril_sim::ardupilot::protocol::MotorCurve) -> Result<ArduCopterSitl, EvalError> {
+        let _ = std::fs::remove_dir_all(work_dir);
+        let opts = SitlProcessOptions {
+            sitl_dir: self.sitl_dir.clone(),
+            work_dir: work_dir.to_path_buf(),
+            speedup: self.boot_speedup,
+            params: self.params.clone(),
+        };
+        ArduCopterSitl::spawn(&opts, ports, airframe, curve).map_err(|e| EvalError::BadOptions(e.to_string()))
+    }
 }
 
 /// Flies one episode on ArduCopter SITL: claims a free SITL instance (its ports), binds the
@@ -64,15 +77,7 @@ pub fn fly_episode_ardupilot(
         Some(d) => d.join(format!("{}_I{}", fly.log_prefix, ports.instance)),
         None => std::env::temp_dir().join(format!("gril-ardupilot-{}-I{}", std::process::id(), ports.instance)),
     };
-    let _ = std::fs::remove_dir_all(&work_dir);
-    let opts = SitlProcessOptions {
-        sitl_dir: stack.sitl_dir.clone(),
-        work_dir: work_dir.clone(),
-        speedup: stack.boot_speedup,
-        params: stack.params.clone(),
-    };
-    let mut sitl = ArduCopterSitl::spawn(&opts, ports, &airframe, &curve)
-        .map_err(|e| EvalError::BadOptions(e.to_string()))?;
+    let mut sitl = stack.spawn(&work_dir, ports, &airframe, &curve)?;
     let mut cfg = cfg.clone();
     cfg.link.url = sitl.mavlink_url();
     cfg.link.auto_arm = true;
@@ -121,15 +126,7 @@ pub fn fly_expert_ardupilot(
     let curve = backend.curve;
     let b = JsonBackend::with_socket(world, backend, sock)?;
     let work_dir = std::env::temp_dir().join(format!("gril-ardupilot-expert-{}-I{}", std::process::id(), ports.instance));
-    let _ = std::fs::remove_dir_all(&work_dir);
-    let opts = SitlProcessOptions {
-        sitl_dir: stack.sitl_dir.clone(),
-        work_dir: work_dir.clone(),
-        speedup: stack.boot_speedup,
-        params: stack.params.clone(),
-    };
-    let mut sitl = ArduCopterSitl::spawn(&opts, ports, &AirframeParams::default(), &curve)
-        .map_err(|e| EvalError::BadOptions(e.to_string()))?;
+    let mut sitl = stack.spawn(&work_dir, ports, &AirframeParams::default(), &curve)?;
     let expert = SitlExpert::connect(&sitl.mavlink_url().replace("tcp:", "tcpout:"), pilot, std::time::Duration::from_secs(60))
         .map_err(|e| EvalError::BadOptions(format!("expert link to ArduCopter SITL: {e}")))?;
     let ep = b.run_with_expert(stop, Some(expert));
