@@ -452,6 +452,48 @@ fn operator_takes_off_on_serial2_and_hands_over_in_guided_nogps() {
     assert!(h.iter().cloned().fold(f64::MIN, f64::max) > 2.0, "the operator's take-off climbed");
 }
 
+/// Issue 16's design gap on the real firmware: ArduCopter without GPS (SIM_GPS1_ENABLE 0,
+/// GPS1_TYPE 0, EKF on barometer and compass only) sends no LOCAL_POSITION_NED. With
+/// `safety.height_source = "auto"` the pilot takes its height from GLOBAL_POSITION_INT's
+/// barometric relative_alt; it retries the arm (setting GUIDED_NOGPS again each time, as
+/// ArduCopter leaves it after a refusal while its EKF starts), takes off, and a model asking
+/// for a climb stays under the 8 m ceiling.
+#[test]
+fn without_gps_the_pilot_flies_arducopter_on_the_barometric_height() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(sitl) = sitl_dir() else { return };
+    let dir = tmpdir("ap_no_gps");
+    let no_gps = [("SIM_GPS1_ENABLE", 0.0), ("GPS1_TYPE", 0.0), ("EK3_SRC1_POSXY", 0.0), ("EK3_SRC1_VELXY", 0.0), ("EK3_SRC1_VELZ", 0.0)];
+    let ap = start_ap(&sitl, &dir, "eval:2", &no_gps);
+    let climb = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.0, 0.0, 0.6]);
+    let cfg = pilot_config(
+        &dir,
+        &ap,
+        Some(&climb),
+        20.0,
+        &[("alt_ceiling_m = 30.0", "alt_ceiling_m = 8.0"), ("[safety]\n", "[safety]\nheight_source = \"auto\"\n")],
+    );
+    let pilot = start_pilot(&cfg);
+    let f = finish(&dir, ap, pilot, Duration::from_secs(150));
+    assert!(f.out.contains("height     auto"), "{}", f.out);
+    assert!(f.out.contains("take-off complete"), "took off on the barometric height:\n{}", f.out);
+    assert!(
+        !f.tlog.iter().any(|(fc, m)| *fc && matches!(m, MavMessage::LOCAL_POSITION_NED(_))),
+        "ArduCopter had no GPS, so no LOCAL_POSITION_NED"
+    );
+    let h: Vec<f64> = f
+        .tlog
+        .iter()
+        .filter_map(|(fc, m)| match (fc, m) {
+            (true, MavMessage::GLOBAL_POSITION_INT(g)) => Some(f64::from(g.relative_alt) * 1e-3),
+            _ => None,
+        })
+        .collect();
+    let max_h = h.iter().cloned().fold(f64::MIN, f64::max);
+    assert!(engaged_ticks(&f) > 100, "{} engaged ticks", engaged_ticks(&f));
+    assert!(max_h > 7.0 && max_h < 9.5, "max barometric height {max_h:.1} m under an 8 m ceiling");
+}
+
 fn gcs_header() -> MavHeader {
     MavHeader { system_id: 255, component_id: 190, sequence: 0 }
 }

@@ -20,11 +20,18 @@ use super::*;
 use crate::camera::{CaptureHandle, LatestFrame};
 
 /// Arms, retrying a refusal (the FC's reason logged each time) every `retry_s` until `ready_s`
-/// have passed or `stop` is set; a link failure (no ACK, lost link) is not retried.
-fn arm_with_retries(link: &Link, ready_s: f64, retry_s: f64, stop: &AtomicBool) -> Result<(), LinkError> {
+/// have passed or `stop` is set; a link failure (no ACK, lost link) is not retried. Each retry
+/// sets `mode` again first: ArduCopter leaves GUIDED_NOGPS after a refused arm while its EKF
+/// is not ready (seen without GPS).
+fn arm_with_retries(link: &Link, mode: u32, ready_s: f64, retry_s: f64, stop: &AtomicBool) -> Result<(), LinkError> {
     let t0 = Instant::now();
     let mut attempt = 1u32;
     loop {
+        if attempt > 1 && link.telemetry().custom_mode != mode {
+            if let Err(e) = link.set_mode(mode) {
+                log::warn!("auto_arm: setting the mode again before attempt {attempt}: {e}");
+            }
+        }
         match link.arm() {
             Ok(()) => return Ok(()),
             Err(e @ (LinkError::CommandRejected { .. } | LinkError::ArmNotConfirmed { .. }))
@@ -452,7 +459,8 @@ impl Flight {
             let mut arm_job = cfg.link.auto_arm.then(|| {
                 let (ready_s, retry_s) = (cfg.link.ready_timeout_s, cfg.link.arm_retry_s);
                 let stop_flag = Arc::clone(&opts.stop);
-                scope.spawn(move || arm_with_retries(link_ref, ready_s, retry_s, &stop_flag))
+                let mode = *commanded_mode;
+                scope.spawn(move || arm_with_retries(link_ref, mode, ready_s, retry_s, &stop_flag))
             });
             let mut land_job: Option<std::thread::ScopedJoinHandle<'_, Result<(), LinkError>>> = None;
             loop {

@@ -318,10 +318,37 @@ mod tests {
         assert_eq!(sp.time_boot_ms, 1000);
     }
 
+    /// Issue 16 (no-GPS probe on ArduCopter): before the FC has confirmed the pilot's own arm,
+    /// the FC reverting the mode after a refused arm is part of the arming sequence (the retry
+    /// sets it again), not a takeover; once armed, a mode change is one.
+    #[test]
+    fn a_mode_reverted_by_the_fc_before_the_first_arm_is_not_a_takeover() {
+        let mut c = core();
+        c.begin_takeoff(0.0);
+        for (k, (mode, armed)) in [(GUIDED_NOGPS, false), (0, false), (GUIDED_NOGPS, false), (0, false)].into_iter().enumerate() {
+            let mut i = inputs(k as f64 * 0.1);
+            i.fc_mode = Some(mode);
+            i.armed = armed;
+            i.altitude = AltitudeInfo::new(0.0, 0.05);
+            let o = c.tick(&i);
+            assert_eq!(o.decision.state, State::Startup, "tick {k}: mode {mode}");
+            assert!(!o.stop_setpoints, "the take-off setpoints keep coming for the retry");
+        }
+        c.armed_at(0.5);
+        let mut i = inputs(0.6);
+        i.altitude = AltitudeInfo::new(0.5, 0.05);
+        assert_eq!(c.tick(&i).decision.state, State::Startup);
+        i.now_s = 0.7;
+        i.fc_mode = Some(2);
+        let o = c.tick(&i);
+        assert!(matches!(o.decision.state, State::PilotOverride { .. }), "{:?}", o.decision.state);
+    }
+
     #[test]
     fn takeoff_climbs_then_engages() {
         let mut c = core();
         c.begin_takeoff(0.0);
+        c.armed_at(0.0);
         let mut i = inputs(0.0);
         i.altitude = AltitudeInfo::new(0.0, 0.05);
         let o = c.tick(&i);
@@ -353,6 +380,7 @@ mod tests {
     fn takeoff_timeout_lands_and_retries_until_confirmed() {
         let mut c = core();
         c.begin_takeoff(0.0);
+        c.armed_at(0.0);
         let limit = takeoff_timeout_s(3.0);
         let mut i = inputs(limit + 0.01);
         i.altitude = AltitudeInfo::new(0.5, 0.05);

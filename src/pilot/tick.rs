@@ -127,6 +127,11 @@ pub struct TickCore {
     yaw: YawIntegrator,
     failsafe: Failsafe,
     phase: Phase,
+    /// The FC has confirmed the pilot's own arming (auto_arm). Until then its mode and armed
+    /// state belong to the arming sequence: a flight controller that reverts the mode after a
+    /// refused arm (ArduCopter leaves GUIDED_NOGPS for STABILIZE while its EKF is not ready)
+    /// is not a takeover; the arm retry sets the mode again.
+    arm_confirmed: bool,
     output_finite: bool,
     last_gate_s: Option<f64>,
     commanding: bool,
@@ -161,6 +166,7 @@ impl TickCore {
             yaw: YawIntegrator::new(),
             failsafe: Failsafe::new(&cfg.failsafe),
             phase: Phase::WaitOperator,
+            arm_confirmed: false,
             output_finite: true,
             last_gate_s: None,
             commanding: false,
@@ -179,6 +185,7 @@ impl TickCore {
     /// The flight controller has confirmed arming (perhaps after refusals and retries): the
     /// take-off's time limit counts from now.
     pub fn armed_at(&mut self, now_s: f64) {
+        self.arm_confirmed = true;
         if let Phase::Takeoff { .. } = self.phase {
             self.phase = Phase::Takeoff { started_s: now_s };
         }
@@ -268,6 +275,7 @@ impl TickCore {
         let fc_engaged = i.armed && i.fc_mode == Some(self.commanded_mode);
         let (engage, masked) = match self.phase {
             Phase::WaitOperator => (fc_engaged, !fc_engaged),
+            Phase::Takeoff { .. } if !self.arm_confirmed => (false, true),
             Phase::Takeoff { started_s } => {
                 let h = i.altitude.height_m;
                 let reached =
