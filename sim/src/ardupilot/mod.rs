@@ -18,9 +18,10 @@
 //! The episode (its time limit, the moving truck, the trajectory) starts when the motors arm;
 //! before that the vehicle sits on its start pad while SITL boots.
 //!
-//! After the outcome the world does not end SITL's time: a crashed vehicle lies still (zero
-//! rates and velocity); after `reached` or `timeout` the physics goes on without outcome rules,
-//! so ArduCopter can still land when the pilot commands it.
+//! After the outcome the world does not end SITL's time: a crashed vehicle's motors are dead
+//! (it falls and comes to rest on the ground); after `reached` or `timeout` the physics goes on
+//! without outcome rules, so ArduCopter can still land when the pilot commands it. The camera
+//! goes on serving frames either way.
 
 pub mod expert;
 pub mod process;
@@ -341,8 +342,9 @@ impl BackendRun {
         let rate = f64::from(pkt.frame_rate_hz);
         let dt = if (50.0..=20_000.0).contains(&rate) { 1.0 / rate } else { 1.0 / PHYSICS_HZ };
         self.physics_step(dt);
-        // Camera frames at camera_hz of the episode's time (SITL's before arming).
-        let t_cam = if self.armed_at.is_some() { self.ep.t_s() } else { self.t_s };
+        // Camera frames at camera_hz of the time since arming (SITL's before arming; after the
+        // outcome the episode's clock stops, the camera does not: the pilot still flies).
+        let t_cam = self.armed_at.map_or(self.t_s, |(t_arm, _)| self.t_s - t_arm);
         if t_cam + 1e-9 >= self.next_frame_s {
             self.serve_frame();
         }
@@ -375,10 +377,9 @@ impl BackendRun {
                 }
             }
             Some(Outcome::Collision(_)) => {
-                // A wreck lies still.
-                let q = self.ep.flight_stack_mut().vehicle_mut();
-                q.state.vel_ned = Vector3::zeros();
-                q.state.rates_body_rads = Vector3::zeros();
+                // A wreck: its motors are dead, it falls and comes to rest on the ground (where
+                // ArduCopter can see it landed and disarm).
+                self.ep.flight_stack_mut().step_external(&[0.0; 4], &*world, self.t_s, dt);
             }
             Some(_) => {
                 // Reached or timed out: the vehicle flies on (the pilot lands it), no more rules.
@@ -401,10 +402,7 @@ impl BackendRun {
     fn state(&self) -> FdmState {
         let q = self.ep.flight_stack().vehicle();
         let s = &q.state;
-        let accel_ned = match (self.ep.outcome(), q.last_step()) {
-            (Some(Outcome::Collision(_)), _) | (_, None) => Vector3::zeros(),
-            (_, Some(info)) => info.accel_ned_mps2,
-        };
+        let accel_ned = q.last_step().map_or(Vector3::zeros(), |info| info.accel_ned_mps2);
         let max = self.b.opts.rangefinder_max_m;
         let rangefinder_m = (max > 0.0).then(|| {
             let ground = self.b.world.ground_height_m(s.pos_ned.x, s.pos_ned.y);

@@ -108,7 +108,7 @@ fn answers_every_frame_with_the_state_sitl_needs_and_flies_on_its_motors() {
 }
 
 #[test]
-fn motors_off_after_take_off_is_a_ground_collision_and_the_wreck_lies_still() {
+fn motors_off_after_take_off_is_a_ground_collision_and_the_wreck_comes_to_rest() {
     let (b, _) = backend(StartRef::Train(0));
     let to = b.fdm_addr();
     let stop = Arc::new(AtomicBool::new(false));
@@ -125,7 +125,7 @@ fn motors_off_after_take_off_is_a_ground_collision_and_the_wreck_lies_still() {
     for _ in 0..2000 {
         last = sitl.frame(1000, false);
     }
-    assert!(v3(&last["velocity"]).norm() < 1e-9, "wreck at rest");
+    assert!(v3(&last["velocity"]).norm() < 1e-6, "wreck at rest on the ground");
     let t0 = last["timestamp"].as_f64().unwrap();
     let later = sitl.frame(1000, false);
     assert!(later["timestamp"].as_f64().unwrap() > t0, "SITL's time goes on after the outcome");
