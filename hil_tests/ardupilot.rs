@@ -56,16 +56,23 @@ static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 /// Starts the backend at `start` and ArduCopter SITL (copter.parm + the backend's parameters +
 /// `params`) on a free instance.
 fn start_ap(sitl: &Path, dir: &Path, start: &str, params: &[(&str, f64)]) -> Ap {
+    start_ap_with(sitl, dir, start, params, &[])
+}
+
+/// [`start_ap`] with extra `gril-sim json-backend` arguments (fault injection).
+fn start_ap_with(sitl: &Path, dir: &Path, start: &str, params: &[(&str, f64)], backend_args: &[&str]) -> Ap {
     let (ports, sock) = InstancePorts::claim(20..60).expect("a free SITL instance");
     drop(sock);
     let report = dir.join("episode.json");
     let (fdm, report_s) = (format!("127.0.0.1:{}", ports.fdm), report.display().to_string());
-    let (backend, line) = spawn_sim(
-        // --linger-s: after a crash ArduCopter may never disarm the wreck; the episode (and its
-        // report) still ends.
-        &["json-backend", "--seed", "7", "--start", start, "--camera", "127.0.0.1:0", "--fdm", &fdm, "--report", &report_s, "--linger-s", "30"],
-        "info",
-    );
+    // --linger-s: after a crash ArduCopter may never disarm the wreck; the episode (and its
+    // report) still ends.
+    let mut args = vec!["json-backend", "--seed", "7", "--start", start, "--camera", "127.0.0.1:0", "--fdm", &fdm, "--report", &report_s];
+    if !backend_args.contains(&"--linger-s") {
+        args.extend_from_slice(&["--linger-s", "30"]);
+    }
+    args.extend_from_slice(backend_args);
+    let (backend, line) = spawn_sim(&args, "info");
     let cam = banner_camera(&line);
     let printed = Command::new(bin("gril-sim")).args(["json-backend", "--print-params"]).output().unwrap();
     let mut parm = String::from_utf8(printed.stdout).unwrap();
@@ -213,10 +220,12 @@ fn shipped_gril_flies_real_arducopter_in_the_forest_and_lands() {
     let pilot = start_pilot(&cfg);
     let f = finish(&dir, ap, pilot, Duration::from_secs(150));
     let crashed = f.episode["outcome"].as_str() == Some("collision");
-    if !crashed {
-        // A crashed vehicle may never be disarmed by ArduCopter, so the pilot's LAND does not
-        // finish; otherwise it lands and exits cleanly.
-        assert!(f.status.is_some_and(|s| s.success()), "{:?}\n{}", f.status, f.out);
+    assert!(f.status.is_some_and(|s| s.success()), "{:?}\n{}", f.status, f.out);
+    if crashed {
+        // The wreck tips over and ArduCopter's crash check disarms it (see the wreck scenario):
+        // a takeover for the pilot, before or after its mission-end LAND.
+        assert!(f.out.contains("exit       taken over, then disarmed") || f.out.contains("exit       done"), "{}", f.out);
+    } else {
         assert!(f.out.contains("exit       done"), "{}", f.out);
         assert!(f.out.contains("(0 refused)"), "every setpoint accepted:\n{}", f.out);
     }
@@ -240,6 +249,51 @@ fn shipped_gril_flies_real_arducopter_in_the_forest_and_lands() {
         assert!(last["pos_ned"][2].as_f64().is_some(), "landed where it was");
     }
     eprintln!("ArduCopter eval:8: {} after {:.1} s, {:.1} m flown", outcome, ep["duration_s"], ep["path_length_m"]);
+}
+
+/// The crash branch on purpose, deterministic: 10 s after arming (6 s into the policy's flight)
+/// the vehicle collides (gril-sim's fault injection `--crash-after-s`). The wreck's motors die,
+/// it falls and tips onto its side. ArduCopter's own crash check disarms it ("Crash:
+/// Disarming"); the pilot reads the disarm it did not command as a takeover, sends nothing
+/// more, and exits cleanly with the vehicle disarmed. (Before the wreck tipped over, it rested
+/// level and ignored every command: ArduCopter's LAND never saw it landed and it stayed armed
+/// for good, the failure of the nominal scenario in the clean-clone run of 2026-12-18.)
+#[test]
+fn a_wreck_on_arducopter_is_disarmed_by_its_crash_check_and_the_pilot_stops() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(sitl) = sitl_dir() else { return };
+    let dir = tmpdir("ap_wreck");
+    let ap = start_ap_with(&sitl, &dir, "eval:8", &[], &["--crash-after-s", "10"]);
+    let slow_ahead = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.1, 0.0, 0.0]);
+    let cfg = pilot_config(&dir, &ap, Some(&slow_ahead), 40.0, &[]);
+    let pilot = start_pilot(&cfg);
+    let f = finish(&dir, ap, pilot, Duration::from_secs(150));
+    assert_eq!(f.episode["outcome"].as_str(), Some("collision"), "{}", f.episode);
+    assert!(f.out.contains("Crash: Disarming"), "ArduCopter's crash check disarmed the wreck:\n{}", f.out);
+    assert!(f.out.contains("PILOT_OVERRIDE (disarmed)"), "{}", f.out);
+    assert!(f.status.is_some_and(|s| s.success()), "{:?}\n{}", f.status, f.out);
+    assert!(f.out.contains("exit       taken over, then disarmed"), "{}", f.out);
+    // Nothing commanded after the disarm: no setpoint from the pilot after the FC's disarmed
+    // heartbeat (the takeover latch), and no mode change or arm command of its own.
+    let (mut was_armed, mut disarmed_at, mut after) = (false, None, 0);
+    for (i, (from_fc, m)) in f.tlog.iter().enumerate() {
+        match (from_fc, m) {
+            (true, MavMessage::HEARTBEAT(h)) if disarmed_at.is_none() => {
+                let armed = h.base_mode.contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                if was_armed && !armed {
+                    disarmed_at = Some(i);
+                }
+                was_armed |= armed;
+            }
+            (false, MavMessage::SET_ATTITUDE_TARGET(_)) if disarmed_at.is_some() => after += 1,
+            (false, MavMessage::COMMAND_LONG(c)) if disarmed_at.is_some() => panic!("a command after the disarm: {c:?}"),
+            _ => {}
+        }
+    }
+    assert!(disarmed_at.is_some(), "the FC's disarmed heartbeat is in the log");
+    assert!(after <= 2, "{after} setpoints after the FC's disarm (at most the ones already in flight)");
+    let done_s = f.episode["duration_s"].as_f64().unwrap_or(f64::NAN);
+    eprintln!("ArduCopter wreck: collision at {done_s:.1} s after arming, disarmed by its crash check");
 }
 
 /// Issue 16's high-severity defect, on the real firmware: raw-thrust mode (GUID_OPTIONS = 8).

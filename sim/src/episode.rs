@@ -321,6 +321,15 @@ impl Episode {
         None
     }
 
+    /// Ends the episode now with `o`, unless it has ended already (a fault injection: the JSON
+    /// backend's `crash_after_s` makes a wreck without a tree, so the crash branch of a real
+    /// firmware's flight can be tested on purpose).
+    pub fn end_with(&mut self, o: Outcome) {
+        if self.outcome.is_none() {
+            self.finish(o);
+        }
+    }
+
     fn finish(&mut self, o: Outcome) {
         self.outcome = Some(o);
         let (sev, text) = match o {

@@ -1,7 +1,8 @@
 //! `gril-sim`: the software-in-the-loop world for gril-pilot.
 //!
 //! Subcommands: `serve` (one episode over MAVLink TCP + MJPEG camera), `json-backend` (real
-//! ArduCopter SITL flies our vehicle through ArduPilot's JSON physics interface), `map`, `render`,
+//! ArduCopter SITL flies our vehicle through ArduPilot's JSON physics interface), `clearance`
+//! (privileged look-ahead clearances of a dataset, a training-only target), `map`, `render`,
 //! `demos` (gaze-augmented demonstrations), `demos-view` (gaze overlay strip), `bench`.
 
 use std::path::PathBuf;
@@ -114,12 +115,29 @@ enum Cmd {
         /// Keep serving after the motors are disarmed (until interrupted or --linger-s).
         #[arg(long)]
         keep_after_disarm: bool,
+        /// Fault injection: the vehicle counts as collided this many seconds after arming (a
+        /// wreck without a tree: its motors die and it falls), to test the crash branch.
+        #[arg(long)]
+        crash_after_s: Option<f64>,
         /// Write the episode report (JSON) here.
         #[arg(long)]
         report: Option<PathBuf>,
         /// Print the parameters ArduCopter needs to fly this airframe (a --defaults file) and exit.
         #[arg(long)]
         print_params: bool,
+    },
+    /// Write the expert's look-ahead clearances (privileged depth, m) beside every episode's
+    /// log.csv under each dataset folder, as clearance.csv: a training-only auxiliary target.
+    Clearance {
+        /// Dataset folders (demonstrations or on-policy collections).
+        #[arg(required = true)]
+        roots: Vec<PathBuf>,
+        /// World seed the datasets were recorded in.
+        #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
+        seed: u64,
+        /// Recompute episodes whose clearance.csv is already newer than log.csv.
+        #[arg(long)]
+        force: bool,
     },
     /// Bird's-eye map of the world with the truck and the start points.
     Map {
@@ -296,7 +314,7 @@ fn main() -> Result<()> {
                 }
             }
         }
-        Cmd::JsonBackend { task, start, seed, fdm, camera, camera_hz, max_time_s, no_realtime, linger_s, keep_after_disarm, report, print_params } => {
+        Cmd::JsonBackend { task, start, seed, fdm, camera, camera_hz, max_time_s, no_realtime, linger_s, keep_after_disarm, crash_after_s, report, print_params } => {
             use gril_sim::ardupilot::{process, protocol::MotorCurve, JsonBackend, JsonBackendOptions};
             if print_params {
                 for (k, v) in process::backend_params(&gril_sim::vehicle::AirframeParams::default(), &MotorCurve::default()) {
@@ -322,6 +340,7 @@ fn main() -> Result<()> {
                 realtime_when_armed: !no_realtime,
                 linger_s,
                 stop_on_disarm: !keep_after_disarm,
+                crash_after_s,
                 ..defaults
             };
             let backend = JsonBackend::bind(world, opts)?;
@@ -348,6 +367,20 @@ fn main() -> Result<()> {
             if let Some(p) = &report {
                 std::fs::write(p, serde_json::to_string_pretty(r)?).with_context(|| format!("writing {}", p.display()))?;
             }
+        }
+        Cmd::Clearance { roots, seed, force } => {
+            let world = World::generate(seed);
+            let cfg = gril_sim::expert::perception::PerceptionConfig::default();
+            let t0 = std::time::Instant::now();
+            let s = gril_sim::dataset::clearance::write_clearances(&world, &cfg, &roots, force)?;
+            println!(
+                "clearances (world {seed}): {} episodes, {} rows ({} with a bad pose, NaN), {} already up to date, {:.1} s",
+                s.episodes,
+                s.rows,
+                s.bad_rows,
+                s.up_to_date,
+                t0.elapsed().as_secs_f64()
+            );
         }
         Cmd::Map { out, seed, task, px } => {
             let world = World::generate(seed);

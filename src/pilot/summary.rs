@@ -8,7 +8,8 @@ use super::*;
 pub enum ExitReason {
     /// LAND completed and the vehicle disarmed (or the mission ended on the ground): DONE.
     Done,
-    /// Someone else took over and the vehicle is disarmed.
+    /// Someone else took over (a mode change or a disarm the pilot did not command: an operator,
+    /// or the flight controller's own crash check) and the vehicle is disarmed.
     OverrideDisarmed,
     /// Stop requested (SIGINT/SIGTERM).
     StopRequested,
@@ -21,7 +22,7 @@ impl ExitReason {
     pub fn as_str(self) -> &'static str {
         match self {
             ExitReason::Done => "done (landed and disarmed, or mission over on the ground)",
-            ExitReason::OverrideDisarmed => "pilot took over and disarmed",
+            ExitReason::OverrideDisarmed => "taken over, then disarmed (by an operator or by the flight controller itself, e.g. its crash check)",
             ExitReason::StopRequested => "stop requested",
             ExitReason::LinkGoneAfterMission => "flight-controller link gone after mission end",
         }

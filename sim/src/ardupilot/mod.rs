@@ -39,7 +39,7 @@ use crate::episode::{Episode, EpisodeConfig};
 use crate::render::{CameraConfig, Renderer};
 use crate::server::{EpisodeReport, ServeError, ServeStats, ServedEpisode, StartRef, Wind};
 use crate::vehicle::PHYSICS_HZ;
-use crate::world::{Outcome, StartPoint, Task, World};
+use crate::world::{HitKind, Outcome, StartPoint, Task, World};
 use protocol::{specific_force_body, FdmState, MotorCurve, ServoPacket};
 
 /// Options of one episode flown by ArduCopter SITL through the JSON backend.
@@ -81,6 +81,10 @@ pub struct JsonBackendOptions {
     pub sitl_wait_s: f64,
     /// Set at the outcome (the pilot's `mission_done`: it lands).
     pub outcome_flag: Option<Arc<AtomicBool>>,
+    /// Fault injection: the vehicle collides (with nothing; outcome `collision:tree`) this many
+    /// physics seconds after arming, if the episode has not ended before. The wreck's motors die
+    /// as after any collision. `None` (default): off.
+    pub crash_after_s: Option<f64>,
 }
 
 impl Default for JsonBackendOptions {
@@ -103,9 +107,13 @@ impl Default for JsonBackendOptions {
             stop_on_disarm: false,
             sitl_wait_s: 180.0,
             outcome_flag: None,
+            crash_after_s: None,
         }
     }
 }
+
+/// Roll of a wreck at rest on the ground: on its side (80 deg; a frame lies on two arms).
+pub const WRECK_REST_ROLL_RAD: f64 = 80.0 * std::f64::consts::PI / 180.0;
 
 /// Counters of the exchange with SITL.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -365,6 +373,9 @@ impl BackendRun {
         match self.ep.outcome() {
             None => {
                 self.ep.step_motors(&self.motors);
+                if self.b.opts.crash_after_s.is_some_and(|c| self.ep.t_s() >= c) {
+                    self.ep.end_with(Outcome::Collision(HitKind::Tree));
+                }
                 if self.ep.outcome().is_some() {
                     self.ended_at = Some(Instant::now());
                     if let Some(f) = &self.b.opts.outcome_flag {
@@ -377,9 +388,13 @@ impl BackendRun {
                 }
             }
             Some(Outcome::Collision(_)) => {
-                // A wreck: its motors are dead, it falls and comes to rest on the ground (where
-                // ArduCopter can see it landed and disarm).
-                self.ep.flight_stack_mut().step_external(&[0.0; 4], &*world, self.t_s, dt);
+                // A wreck: its motors are dead, it falls and comes to rest on its side on the
+                // ground. (Resting level, it ignored every attitude command: ArduCopter's LAND
+                // then never saw it landed nor crashed, and kept it armed for good. Tipped
+                // over, ArduCopter's crash check disarms it.)
+                let fc = self.ep.flight_stack_mut();
+                fc.vehicle_mut().state.rest_roll_rad = WRECK_REST_ROLL_RAD;
+                fc.step_external(&[0.0; 4], &*world, self.t_s, dt);
             }
             Some(_) => {
                 // Reached or timed out: the vehicle flies on (the pilot lands it), no more rules.

@@ -16,6 +16,7 @@
 //! The dataset id is the SHA-256 over the sorted list of `<relative path>\0<sha256 of file>\n`
 //! lines of every file except `manifest.json`.
 
+pub mod clearance;
 pub mod shadow;
 pub mod view;
 

@@ -106,6 +106,41 @@ pub fn obstacle_radius_at(world: &World, kind: HitKind, index: usize, u_m: f64) 
     }
 }
 
+/// An obstacle's radius for the look-ahead fan of a vehicle at elevation `u_m`: the largest over
+/// the band from `fan_low_offset_m` below to `fan_high_offset_m` above it.
+fn fan_radius(world: &World, cfg: &PerceptionConfig, kind: HitKind, index: usize, u_m: f64) -> f64 {
+    [u_m - cfg.fan_low_offset_m, u_m, u_m + cfg.fan_high_offset_m]
+        .iter()
+        .map(|&h| obstacle_radius_at(world, kind, index, h))
+        .fold(0.0, f64::max)
+}
+
+/// The expert's look-ahead fan alone for a vehicle at `pos_ned` heading `yaw_rad`: the free
+/// distance along each probe direction, exactly as [`perceive`] gives it to the expert. It is
+/// the privileged depth that training may use as an auxiliary target (`gril-sim clearance`).
+pub fn clearance_fan(world: &World, cfg: &PerceptionConfig, pos_ned: &Vector3<f64>, yaw_rad: f64) -> Vec<super::brain::FanRay> {
+    let (sy, cy) = yaw_rad.sin_cos();
+    let u = -pos_ned.z;
+    let obstacles: Vec<NearObstacle> = world
+        .obstacles_near(pos_ned, cfg.obstacle_range_m)
+        .into_iter()
+        .filter_map(|o| {
+            let r = fan_radius(world, cfg, o.kind, o.index, u);
+            let (dn, de) = (o.center_ned.x - pos_ned.x, o.center_ned.y - pos_ned.y);
+            (r > 0.0).then(|| NearObstacle {
+                id: o.index as u32,
+                ahead_m: dn * cy + de * sy,
+                lateral_m: -dn * sy + de * cy,
+                radius_m: r,
+                dist_m: dn.hypot(de) - r,
+                image_xy: None,
+                in_path: false,
+            })
+        })
+        .collect();
+    fan_from_obstacles(&obstacles, cfg.fan_half_deg, cfg.fan_step_deg, cfg.fan_range_m, cfg.inflate_m)
+}
+
 /// The truck as the camera sees it.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct TruckSighting {
@@ -231,10 +266,7 @@ pub fn perceive(
                 }
             }
         }
-        let r = [u - cfg.fan_low_offset_m, u, u + cfg.fan_high_offset_m]
-            .iter()
-            .map(|&h| obstacle_radius_at(world, o.kind, o.index, h))
-            .fold(0.0, f64::max);
+        let r = fan_radius(world, cfg, o.kind, o.index, u);
         if r <= 0.0 {
             continue;
         }

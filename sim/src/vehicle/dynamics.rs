@@ -235,13 +235,22 @@ pub fn integrate(
         } else {
             acc -= ah.normalize() * fric;
         }
-        // Sitting on its gear: roll and pitch settle level, rotation damped; yaw keeps its torque
-        // balance against friction only when thrust is low.
+        // Sitting on its gear: roll and pitch settle level (a wreck: on its side, at
+        // `rest_roll_rad`), rotation damped; yaw keeps its torque balance against friction only
+        // when thrust is low.
         let (_, _, yaw) = state.att.euler_angles();
-        let level = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
-        state.att = state.att.slerp(&level, (dt_s * 20.0).min(1.0));
-        state.rates_body_rads.x = 0.0;
-        state.rates_body_rads.y = 0.0;
+        let rest = UnitQuaternion::from_euler_angles(state.rest_roll_rad, 0.0, yaw);
+        if state.rest_roll_rad == 0.0 {
+            state.att = state.att.slerp(&rest, (dt_s * 20.0).min(1.0));
+            state.rates_body_rads.x = 0.0;
+            state.rates_body_rads.y = 0.0;
+        } else {
+            // Tipping over onto its side: a real rotation (the gyro sees it), at most 3 rad/s.
+            let to_rest = (state.att.inverse() * rest).scaled_axis() * 8.0;
+            let rates = if to_rest.norm() > 3.0 { to_rest * (3.0 / to_rest.norm()) } else { to_rest };
+            state.rates_body_rads.x = rates.x;
+            state.rates_body_rads.y = rates.y;
+        }
         ang_acc.x = 0.0;
         ang_acc.y = 0.0;
         let yaw_hold = p.ground_friction * normal_accel * p.mass_kg * p.arm_length_m;

@@ -75,6 +75,9 @@ pub struct VehicleState {
     pub motor_speed: [f64; 4],
     /// Resting on the ground with thrust not lifting it off.
     pub landed: bool,
+    /// Roll it settles to when resting on the ground (rad): 0 on its gear; a wreck lies on its
+    /// side (the JSON backend sets it at a collision).
+    pub rest_roll_rad: f64,
 }
 
 impl VehicleState {
@@ -87,6 +90,7 @@ impl VehicleState {
             rates_body_rads: Vector3::zeros(),
             motor_speed: [0.0; 4],
             landed: false,
+            rest_roll_rad: 0.0,
         }
     }
 

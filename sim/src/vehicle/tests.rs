@@ -197,6 +197,27 @@ fn ground_contact_supports_and_lands() {
 }
 
 #[test]
+fn a_wreck_tips_onto_its_side_with_rates_the_gyro_sees() {
+    // Dropped from 3 m with dead motors and a rest roll of 80 deg (the JSON backend's wreck).
+    let mut q = Quadrotor::new(QuadParams::default(), Vector3::new(0.0, 0.0, -3.0), 0.5).unwrap();
+    q.state.rest_roll_rad = 80f64.to_radians();
+    let mut integrated_roll = 0.0;
+    let mut max_rate: f64 = 0.0;
+    for _ in 0..(3.0 / DT) as usize {
+        q.step_motors(DT, &[0.0; 4], 0.0);
+        integrated_roll += q.state.rates_body_rads.x * DT;
+        max_rate = max_rate.max(q.state.rates_body_rads.norm());
+    }
+    let (roll, pitch, yaw) = q.state.euler_rad();
+    assert!((roll.to_degrees() - 80.0).abs() < 1.0, "on its side: roll {:.1} deg", roll.to_degrees());
+    assert!(pitch.abs() < 0.02 && (yaw - 0.5).abs() < 0.02, "pitch {pitch}, yaw {yaw}");
+    // The attitude changed through the body rates, not behind the gyro's back.
+    assert!((integrated_roll - roll).abs() < 0.05, "integrated rate {integrated_roll} vs roll {roll}");
+    assert!(max_rate <= 3.0 + 1e-9 && q.state.rates_body_rads.norm() < 0.01, "{max_rate}");
+    assert!(q.state.pos_ned.z <= 1e-12 && q.state.vel_ned.norm() < 1e-6);
+}
+
+#[test]
 fn long_steps_are_subdivided_and_bad_input_is_harmless() {
     let mut a = hovering_at(-10.0);
     let mut b = hovering_at(-10.0);

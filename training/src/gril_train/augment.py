@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .data import Dataset
+from .data import CLEARANCE_COLUMNS, Dataset
 
 # Action components: 0 roll, 1 pitch, 2 yaw_rate, 3 throttle.
 FLIP_ACTION_SIGN = np.array([-1.0, 1.0, -1.0, 1.0], dtype=np.float32)
@@ -32,22 +32,27 @@ class Samples:
     # [n, CONTEXT_COLUMNS] float32: turn memory (-1, 0, +1), forward and right body velocity
     # (scaled); zeros when absent. A model uses the first `context_dim` columns.
     context: np.ndarray | None = None
+    # [n, CLEARANCE_COLUMNS] float32: the expert's look-ahead clearance per probe (m, -90..+90
+    # degrees), NaN where the episode has no clearance.csv. A training-only target.
+    clearance: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.context is None:
             self.context = np.zeros((len(self.frame), CONTEXT_COLUMNS), dtype=np.float32)
+        if self.clearance is None:
+            self.clearance = np.full((len(self.frame), CLEARANCE_COLUMNS), np.nan, dtype=np.float32)
 
     def __len__(self) -> int:
         return int(self.frame.shape[0])
 
     def subset(self, idx: np.ndarray) -> "Samples":
         return Samples(self.frame[idx], self.flip[idx], self.action[idx], self.gaze[idx],
-                       self.gaze_valid[idx], self.episode[idx], self.context[idx])
+                       self.gaze_valid[idx], self.episode[idx], self.context[idx], self.clearance[idx])
 
     @staticmethod
     def concat(parts: list["Samples"]) -> "Samples":
         return Samples(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                         ("frame", "flip", "action", "gaze", "gaze_valid", "episode", "context")))
+                         ("frame", "flip", "action", "gaze", "gaze_valid", "episode", "context", "clearance")))
 
 
 def turn_memory(yaw: np.ndarray, threshold: float) -> np.ndarray:
@@ -78,11 +83,12 @@ def episode_samples(ds: Dataset, episode_ids: list[int], context_threshold: floa
                              flip=np.zeros(n, dtype=bool), action=ep.actions.copy(), gaze=ep.gaze.copy(),
                              gaze_valid=ep.gaze_valid.copy(), episode=np.full(n, i, dtype=np.int64),
                              context=np.column_stack([turn_memory(ep.ctx_yaw, context_threshold),
-                                                      ep.body_vel]).astype(np.float32)))
+                                                      ep.body_vel]).astype(np.float32),
+                             clearance=ep.clearance.copy()))
     if not parts:
         return Samples(np.zeros(0, np.int64), np.zeros(0, bool), np.zeros((0, 4), np.float32),
                        np.zeros((0, 2), np.float32), np.zeros(0, bool), np.zeros(0, np.int64),
-                       np.zeros((0, CONTEXT_COLUMNS), np.float32))
+                       np.zeros((0, CONTEXT_COLUMNS), np.float32), np.zeros((0, CLEARANCE_COLUMNS), np.float32))
     return Samples.concat(parts)
 
 
@@ -104,12 +110,13 @@ def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[lis
 
 def flipped(s: Samples) -> Samples:
     """Horizontally mirrored copy: gaze_x -> 1 - gaze_x, roll and yaw negated, pitch/throttle kept,
-    the turn memory and the rightward velocity negated (a mirrored left turn is a right turn)."""
+    the turn memory and the rightward velocity negated (a mirrored left turn is a right turn), the
+    clearance profile reversed (the probe at +a degrees becomes the one at -a)."""
     gaze = s.gaze.copy()
     gaze[:, 0] = np.where(s.gaze_valid, 1.0 - gaze[:, 0], np.nan)
     return Samples(frame=s.frame.copy(), flip=~s.flip, action=s.action * FLIP_ACTION_SIGN, gaze=gaze,
                    gaze_valid=s.gaze_valid.copy(), episode=s.episode.copy(),
-                   context=s.context * FLIP_CONTEXT_SIGN)
+                   context=s.context * FLIP_CONTEXT_SIGN, clearance=s.clearance[:, ::-1].copy())
 
 
 def undersample_zero_yaw(s: Samples, reject_fraction: float, eps: float, seed: int) -> Samples:

@@ -85,6 +85,20 @@ class LossConfig:
     gaze_lambda: float = 0.1
     # Gaze heatmap kernel size in pixels of a 224-pixel-wide image (appendix C: 10).
     heatmap_kernel_px: float = 10.0
+    # Training-only clearance targets (issue 14), from `gril-sim clearance` (clearance.csv beside
+    # each log.csv: the expert's look-ahead free distance per 5-degree probe, privileged depth).
+    # clearance_lambda > 0 adds an auxiliary head to GRIL/BC/BC+CGL that predicts the clearance
+    # profile over +-clearance_half_deg (divided by CLEARANCE_RANGE_M, MSE) from the image
+    # features; it is not exported, so the onboard contract is unchanged. Episodes without the
+    # file contribute nothing to that term.
+    clearance_lambda: float = 0.0
+    clearance_half_deg: float = 45.0
+    # Up-weighting near obstacles: a sample whose least clearance within +-near_half_deg is
+    # below near_m counts near_weight times in the action loss (1 = off; the loss is normalized
+    # by the batch's total weight, so only the emphasis moves).
+    near_weight: float = 1.0
+    near_m: float = 2.0
+    near_half_deg: float = 30.0
 
 
 @dataclass
@@ -180,6 +194,10 @@ class Config:
         _check(len(lo.action_weights) == 4 and all(w >= 0 for w in lo.action_weights),
                "loss.action_weights: 4 non-negative numbers")
         _check(lo.action_lambda >= 0 and lo.gaze_lambda >= 0, "loss lambdas >= 0")
+        _check(lo.clearance_lambda >= 0, "loss.clearance_lambda >= 0")
+        _check(0 < lo.clearance_half_deg <= 90 and 0 < lo.near_half_deg <= 90,
+               "loss.clearance_half_deg and loss.near_half_deg in (0, 90]")
+        _check(lo.near_weight >= 1 and lo.near_m > 0, "loss.near_weight >= 1 and loss.near_m > 0")
         _check(0.5 <= lo.heatmap_kernel_px <= 224, "loss.heatmap_kernel_px in [0.5, 224]")
         _check(1 <= t.epochs <= 10_000, "train.epochs in [1, 10000]")
         _check(1 <= t.batch_size <= 4096, "train.batch_size in [1, 4096]")

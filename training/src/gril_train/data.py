@@ -31,6 +31,20 @@ ACTION_ORDER = "roll,pitch,yaw_rate,throttle"
 ACTION_LIMIT = 1.0 + 1e-3
 
 
+#: `clearance.csv` (written by `gril-sim clearance` beside log.csv): the expert's look-ahead free
+#: distance along each probe, one column per direction relative to the heading (+ = right).
+CLEARANCE_DEG = tuple(range(-90, 91, 5))
+CLEARANCE_COLUMNS = len(CLEARANCE_DEG)
+CLEARANCE_HEADER = tuple(f"clear_m_{d}" for d in CLEARANCE_DEG)
+#: The probes' range (perception `fan_range_m`): a clearance is at most this, m.
+CLEARANCE_RANGE_M = 20.0
+
+
+def clearance_columns(half_deg: float) -> np.ndarray:
+    """Indices of the clearance probes within +-half_deg of the heading."""
+    return np.flatnonzero(np.abs(np.asarray(CLEARANCE_DEG, dtype=np.float64)) <= half_deg + 1e-9)
+
+
 class DatasetError(ValueError):
     """The demonstration folder is missing, malformed, or has too many invalid rows."""
 
@@ -53,12 +67,17 @@ class Episode:
     # [n, 2] float32: horizontal velocity in the heading frame (forward, right) / VELOCITY_SCALE_MPS,
     # clamped to +-VELOCITY_CLAMP, from the log's vx, vy, yaw (zeros where the log has none).
     body_vel: np.ndarray | None = None
+    # [n, CLEARANCE_COLUMNS] float32: the episode's clearance.csv rows for the valid rows (m);
+    # NaN where the episode has none (a training-only auxiliary target).
+    clearance: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.ctx_yaw is None:
             self.ctx_yaw = self.actions[:, 2].copy()
         if self.body_vel is None:
             self.body_vel = np.zeros((len(self.frames), 2), dtype=np.float32)
+        if self.clearance is None:
+            self.clearance = np.full((len(self.frames), CLEARANCE_COLUMNS), np.nan, dtype=np.float32)
 
 
 @dataclass
@@ -152,6 +171,9 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
     except UnicodeDecodeError as e:
         raise DatasetError(f"{log_path}: not UTF-8 text: {e}") from e
 
+    clear_rows = read_clearance(ep_dir, report)
+    clearance: list[np.ndarray] = []
+    data_row = -1
     frames: list[Path] = []
     actions: list[list[float]] = []
     gaze: list[list[float]] = []
@@ -164,6 +186,7 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
     for line_no, row in enumerate(rows, start=2):
         if not row or all(not c.strip() for c in row):
             continue
+        data_row += 1
         report.rows_total += 1
         if len(row) < len(header):
             report.rows_bad_value += 1
@@ -215,6 +238,8 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
             except ValueError:
                 pass
         body_vel.append(bv)
+        clearance.append(clear_rows[data_row] if clear_rows is not None and data_row < len(clear_rows)
+                         else np.full(CLEARANCE_COLUMNS, np.nan, dtype=np.float32))
         frames.append(frame)
         ctx_yaw.append(executed)
         by_policy.append(derive)
@@ -224,6 +249,10 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
         gaze.append([gx, gy] if g_ok else [math.nan, math.nan])
         valid.append(g_ok)
     _yaw_from_heading(ctx_yaw, by_policy, heading, times)
+    if clear_rows is not None and len(clear_rows) != data_row + 1:
+        report.problems.append(f"{ep_dir / 'clearance.csv'}: {len(clear_rows)} rows, log.csv has {data_row + 1}; "
+                               "not used (run `gril-sim clearance --force`)")
+        clearance = [np.full(CLEARANCE_COLUMNS, np.nan, dtype=np.float32)] * len(frames)
     report.rows_used += len(frames)
     if not frames:
         report.problems.append(f"{ep_dir}: no usable rows")
@@ -233,7 +262,38 @@ def read_episode(root: Path, ep_dir: Path, report: ValidationReport) -> Episode 
                    gaze=np.asarray(gaze, dtype=np.float32),
                    gaze_valid=np.asarray(valid, dtype=bool), meta=meta,
                    ctx_yaw=np.asarray(ctx_yaw, dtype=np.float32),
-                   body_vel=np.asarray(body_vel, dtype=np.float32).reshape(-1, 2))
+                   body_vel=np.asarray(body_vel, dtype=np.float32).reshape(-1, 2),
+                   clearance=np.asarray(clearance, dtype=np.float32).reshape(-1, CLEARANCE_COLUMNS))
+
+
+def read_clearance(ep_dir: Path, report: ValidationReport) -> np.ndarray | None:
+    """The episode's ``clearance.csv`` as [rows, CLEARANCE_COLUMNS] float32 (m), or None when it
+    has none. A file with another header, or a row count unlike log.csv's, is not used (counted
+    in ``report.problems``): the clearances are an optional training-only target."""
+    path = ep_dir / "clearance.csv"
+    if not path.is_file():
+        return None
+    try:
+        with path.open(newline="") as f:
+            lines = [ln for ln in f.read().splitlines() if ln.strip()]
+    except (OSError, UnicodeDecodeError) as e:
+        report.problems.append(f"{path}: unreadable, not used: {e}")
+        return None
+    header = tuple(h.strip() for h in lines[0].split(",")) if lines else ()
+    if header != CLEARANCE_HEADER:
+        report.problems.append(f"{path}: header is not {CLEARANCE_HEADER[0]}..{CLEARANCE_HEADER[-1]}, not used")
+        return None
+    try:
+        a = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]], dtype=np.float32)
+    except ValueError:
+        report.problems.append(f"{path}: non-numeric value, not used")
+        return None
+    if a.size == 0:
+        return np.zeros((0, CLEARANCE_COLUMNS), dtype=np.float32)
+    if a.ndim != 2 or a.shape[1] != CLEARANCE_COLUMNS:
+        report.problems.append(f"{path}: rows of {a.shape[-1]} values, expected {CLEARANCE_COLUMNS}, not used")
+        return None
+    return a
 
 
 #: The pilot's yaw rate at a yaw action of 1 (config `mapping.max_yaw_rate_dps`, default 90): how

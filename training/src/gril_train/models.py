@@ -16,6 +16,7 @@ import torch.nn.functional as F
 import torchvision
 
 from .config import CONTEXT_WIDTHS, Config
+from .data import clearance_columns
 from .losses import expected_coordinate
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -126,6 +127,10 @@ class GrilNet(nn.Module):
         self.ctx_gain = float(cfg.model.context_gain)
         self.action_head = _head(fin + self.ctx_dim, m.head_hidden, 4, m.dropout, nn.Tanh())
         self.gaze_head = _head(fin, m.head_hidden, 2, m.dropout, nn.Sigmoid()) if with_gaze else None
+        # Training-only auxiliary head (loss.clearance_lambda > 0): the clearance profile ahead as a
+        # fraction of the probe range. Not part of the exported contract.
+        rays = len(clearance_columns(cfg.loss.clearance_half_deg)) if cfg.loss.clearance_lambda > 0 else 0
+        self.clearance_head = _head(fin, m.head_hidden, rays, m.dropout, nn.Sigmoid()) if rays else None
 
     def forward(self, x01: torch.Tensor, ctx: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """``ctx``: [b, context_dim] (None = zeros); it feeds the action head only, the gaze head
@@ -135,6 +140,8 @@ class GrilNet(nn.Module):
         out = {"action": self.action_head(_with_context(flat, ctx, self.ctx_dim, self.ctx_gain)), "features": f}
         if self.gaze_head is not None:
             out["gaze"] = self.gaze_head(flat)
+        if self.clearance_head is not None:
+            out["clearance"] = self.clearance_head(flat)
         return out
 
 

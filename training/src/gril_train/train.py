@@ -26,8 +26,8 @@ import torch
 
 from .augment import Samples, augment_train, episode_samples, gather_images, split_episodes
 from .config import METHODS, TRAINING_DIR, Config
-from .data import (ConcatFrames, DataRoot, Dataset, Episode, ValidationReport, combined_identity, frame_cache,
-                   load_dataset, parse_data_specs)
+from .data import (CLEARANCE_RANGE_M, ConcatFrames, DataRoot, Dataset, Episode, ValidationReport, clearance_columns,
+                   combined_identity, frame_cache, load_dataset, parse_data_specs)
 from .losses import (REFERENCE_WIDTH_PX, coverage_gaze_loss, gaze_heatmap, kl_heatmap, masked_gaze_mse,
                      weighted_action_mse)
 from .models import AgilNet, build_model, has_gaze_output
@@ -93,7 +93,8 @@ def _prepare_root(root: DataRoot, cfg: Config) -> _RootPart:
 
 
 def _shift(s: Samples, frame_off: int, episode_off: int) -> Samples:
-    return Samples(s.frame + frame_off, s.flip, s.action, s.gaze, s.gaze_valid, s.episode + episode_off, s.context)
+    return Samples(s.frame + frame_off, s.flip, s.action, s.gaze, s.gaze_valid, s.episode + episode_off, s.context,
+                   s.clearance)
 
 
 def _merged_report(reports: list[ValidationReport]) -> ValidationReport:
@@ -186,6 +187,7 @@ def batch_tensors(p: Prepared, s: Samples, idx: np.ndarray, channels_last: bool)
         "gaze_raw": torch.from_numpy(s.gaze[idx]),
         "valid": torch.from_numpy(s.gaze_valid[idx]),
         "ctx": torch.from_numpy(np.ascontiguousarray(s.context[idx], dtype=np.float32)),
+        "clearance": torch.from_numpy(np.ascontiguousarray(s.clearance[idx], dtype=np.float32)),
     }
 
 
@@ -211,6 +213,30 @@ class MethodLoss:
         self.method = method
         self.cfg = cfg
         self.w = torch.tensor(cfg.loss.action_weights, dtype=torch.float32)
+        self.clear_cols = torch.from_numpy(clearance_columns(cfg.loss.clearance_half_deg))
+        self.near_cols = torch.from_numpy(clearance_columns(cfg.loss.near_half_deg))
+
+    def action_loss(self, pred: torch.Tensor, b: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The weighted action MSE; with ``loss.near_weight`` > 1 the samples nearer an obstacle
+        than ``loss.near_m`` (least clearance over +-near_half_deg) count that many times."""
+        lo = self.cfg.loss
+        if lo.near_weight <= 1 or "clearance" not in b:
+            return weighted_action_mse(pred, b["action"], self.w)
+        least = b["clearance"][:, self.near_cols].amin(dim=1)  # NaN (no clearance) compares False
+        sw = torch.where(least < lo.near_m, torch.full_like(least, lo.near_weight), torch.ones_like(least))
+        per = ((pred - b["action"]) ** 2 * self.w).sum(dim=1)
+        return (per * sw).sum() / sw.sum()
+
+    def clearance_loss(self, out: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """MSE of the auxiliary clearance head (fraction of the probe range) over the samples with
+        clearances; None without the head."""
+        if "clearance" not in out or "clearance" not in b:
+            return None
+        target = b["clearance"][:, self.clear_cols] / CLEARANCE_RANGE_M
+        ok = torch.isfinite(target).all(dim=1)
+        if not ok.any():
+            return out["clearance"].sum() * 0.0
+        return ((out["clearance"][ok] - target[ok].clamp(0.0, 1.0)) ** 2).mean()
 
     def __call__(self, model: torch.nn.Module, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         lo = self.cfg.loss
@@ -225,19 +251,25 @@ class MethodLoss:
             with torch.no_grad():
                 lm = model.gaze_net(b["x"])
             act = model.policy(b["x"], lm, b.get("ctx"))
-            bc = weighted_action_mse(act, b["action"], self.w)
+            bc = self.action_loss(act, b)
             return bc, {"bc": float(bc.detach())}
         out = model(b["x"], b.get("ctx"))
-        bc = weighted_action_mse(out["action"], b["action"], self.w)
+        bc = self.action_loss(out["action"], b)
         if self.method == "bc":
-            return bc, {"bc": float(bc.detach())}
-        if self.method == "gril":
+            loss, comps = bc, {"bc": float(bc.detach())}
+        elif self.method == "gril":
             gp = masked_gaze_mse(out["gaze"], b["gaze"], b["valid"])
-            return lo.action_lambda * bc + lo.gaze_lambda * gp, {"bc": float(bc.detach()), "gaze_mse": float(gp.detach())}
-        if self.method == "cgl":
+            loss, comps = lo.action_lambda * bc + lo.gaze_lambda * gp, {"bc": float(bc.detach()), "gaze_mse": float(gp.detach())}
+        elif self.method == "cgl":
             cg = coverage_gaze_loss(out["features"], b["gaze_raw"], b["valid"], lo.heatmap_kernel_px)
-            return lo.action_lambda * bc + lo.gaze_lambda * cg, {"bc": float(bc.detach()), "cgl": float(cg.detach())}
-        raise TrainError(f"unknown method {self.method!r}")
+            loss, comps = lo.action_lambda * bc + lo.gaze_lambda * cg, {"bc": float(bc.detach()), "cgl": float(cg.detach())}
+        else:
+            raise TrainError(f"unknown method {self.method!r}")
+        cl = self.clearance_loss(out, b)
+        if cl is not None:
+            loss = loss + lo.clearance_lambda * cl
+            comps["clearance_mse"] = float(cl.detach())
+        return loss, comps
 
 
 @torch.no_grad()
@@ -464,8 +496,14 @@ def build_run_model(method: str, cfg: Config, init_ck: dict | None = None) -> to
         return build_model(method, cfg)
     # The weights come from the checkpoint: no ImageNet backbone file is needed or read.
     model = build_model(method, dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, pretrained_path="")))
+    state = _widen_for_context(init_ck["state_dict"], model.state_dict())
+    fresh = [k for k in model.state_dict() if k.startswith("clearance_head.") and k not in state]
+    for k in fresh:  # the training-only auxiliary head starts fresh on an init without one
+        state[k] = model.state_dict()[k]
+    if fresh:
+        log.info("init: the clearance head (%d tensors) starts fresh", len(fresh))
     try:
-        model.load_state_dict(_widen_for_context(init_ck["state_dict"], model.state_dict()))
+        model.load_state_dict(state)
     except RuntimeError as e:
         raise TrainError(f"init checkpoint does not fit the {method} model: {e}") from e
     return model
