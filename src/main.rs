@@ -604,8 +604,9 @@ mod sitl {
         /// Collection: the shadow expert's search rule while the truck is out of view: `human`
         /// (the demonstrations' sweeps and pauses, the short way round) or `turn-memory` (a steady
         /// turn the way the pilot last turned, as its turn-memory context carries it: its last
-        /// yaw action beyond 0.25, the default `gril.context_threshold`).
-        #[arg(long, default_value = "human", value_parser = ["human", "turn-memory"])]
+        /// yaw action beyond 0.25, the default `gril.context_threshold`) or `turn-memory-detour`
+        /// (also a detour around what blocks the way passes on the side of that memory).
+        #[arg(long, default_value = "human", value_parser = ["human", "turn-memory", "turn-memory-detour"])]
         pub search_rule: String,
         /// Collection: a note recorded in meta.json and the manifest (e.g. the DAgger round).
         #[arg(long, default_value = "")]
@@ -734,9 +735,10 @@ mod sitl {
                         takeover_clearance_m: a.takeover_clearance_m,
                         drop_before_collision_s: a.drop_before_collision_s,
                         search_rule: match a.search_rule.as_str() {
-                            "turn-memory" => gril_sim::dataset::shadow::SearchRule::TurnMemory {
+                            rule @ ("turn-memory" | "turn-memory-detour") => gril_sim::dataset::shadow::SearchRule::TurnMemory {
                                 threshold: f64::from(gril_pilot::policy::context::DEFAULT_THRESHOLD),
                                 full_scale_dps: cfg.mapping.max_yaw_rate_dps,
+                                detour: rule == "turn-memory-detour",
                             },
                             _ => gril_sim::dataset::shadow::SearchRule::Human,
                         },

@@ -140,7 +140,7 @@ fn turn_memory_search_rule_keeps_turning_the_way_the_pilot_turns_at_a_steady_rat
     let yaw0 = s0.euler_rad().2 + truck_bearing_rel(&world, &s0);
     // Facing away, the truck 150 degrees to the left (the short way is left).
     let away = with_yaw(&s0, yaw0 + 150f64.to_radians());
-    let rule = SearchRule::TurnMemory { threshold: 0.25, full_scale_dps: 90.0 };
+    let rule = SearchRule::TurnMemory { threshold: 0.25, full_scale_dps: 90.0, detour: false };
     let yaws = |rows: &[[f64; 4]]| rows.iter().map(|a| a[2]).collect::<Vec<_>>();
     // The pilot turns right (45 deg/s = action 0.5 > 0.25; its memory is set from its answer to
     // the first frame): after the hand's delay the labels turn right, at a steady rate (no

@@ -70,7 +70,16 @@ pub enum SearchRule {
     /// command beyond `threshold` (as its `turn_memory` context input, src/policy/context.rs),
     /// the short way while it has none. `full_scale_dps`: the yaw rate of a yaw action of 1
     /// (the pilot's `mapping.max_yaw_rate_dps`), to read the action back from its setpoints.
-    TurnMemory { threshold: f64, full_scale_dps: f64 },
+    /// With `detour`, the memory also picks the side of a detour around what blocks the way to
+    /// the truck ([`crate::expert::brain::Brain::set_detour_memory`]): a trunk straight ahead is
+    /// passed on the side the pilot last turned to, not on the side of the expert's own earlier
+    /// choice, which no frame shows.
+    TurnMemory {
+        threshold: f64,
+        full_scale_dps: f64,
+        #[serde(default)]
+        detour: bool,
+    },
 }
 
 /// The turn memory after a yaw action `yaw` (normalized, +-1 full scale): its sign when beyond
@@ -132,7 +141,7 @@ impl ShadowRecorder {
                 opts.takeover_clearance_m
             )));
         }
-        if let SearchRule::TurnMemory { threshold, full_scale_dps } = opts.search_rule {
+        if let SearchRule::TurnMemory { threshold, full_scale_dps, .. } = opts.search_rule {
             if !((0.0..1.0).contains(&threshold) && full_scale_dps.is_finite() && full_scale_dps > 0.0) {
                 return Err(DatasetError::Options(format!(
                     "turn-memory search rule: threshold {threshold} must be in [0, 1), full scale {full_scale_dps} deg/s > 0"
@@ -159,7 +168,7 @@ impl ShadowRecorder {
     /// A setpoint the pilot sent (whether it flew or the expert's did): with the turn-memory
     /// search rule its yaw rate updates the pilot's turn memory as the pilot's own does.
     pub fn on_pilot_yaw_rate(&mut self, yaw_rate_rads: f64) {
-        if let SearchRule::TurnMemory { threshold, full_scale_dps } = self.opts.search_rule {
+        if let SearchRule::TurnMemory { threshold, full_scale_dps, .. } = self.opts.search_rule {
             self.turn_memory = update_turn_memory(self.turn_memory, yaw_rate_rads.to_degrees() / full_scale_dps, threshold);
         }
     }
@@ -182,8 +191,9 @@ impl ShadowRecorder {
         sysid: u8,
     ) -> Result<Option<MavMessage>, DatasetError> {
         let view = VehicleView { pos_ned: state.pos_ned, vel_ned: state.vel_ned, att: state.att, landed: state.landed };
-        if matches!(self.opts.search_rule, SearchRule::TurnMemory { .. }) {
+        if let SearchRule::TurnMemory { detour, .. } = self.opts.search_rule {
             self.pilot.set_turn_memory(Some(self.turn_memory));
+            self.pilot.set_detour_memory(detour.then_some(self.turn_memory));
         }
         let tick = self.pilot.tick(world, renderer, task, t_s, &view);
         let near = nearest_obstacle_m(&tick.percept.perception);

@@ -329,7 +329,17 @@ pub struct Brain {
     /// context input carries), the expert's believed direction while `m` is 0. `None`: the
     /// demonstrations' human search (sweeps and pauses, the short way round).
     turn_memory: Option<f64>,
+    /// Detour rule of a shadow expert: `Some(m)` with `m` = +-1 (the pilot's turn memory) makes a
+    /// detour around what blocks the goal prefer the side `m` (costing the other side
+    /// [`DETOUR_SIDE_PENALTY_RAD`] more) instead of the expert's own earlier choice, which no
+    /// frame shows: the left/right tie of a trunk straight ahead, which the mirrored data turns
+    /// into "straight on" for a regressor, is then broken by what the student receives.
+    detour_memory: Option<f64>,
 }
+
+/// How much a detour against the pilot's turn memory costs more (rad of direction error) in the
+/// detour rule: a tie goes the memory's way, a clearly better other side still wins.
+pub const DETOUR_SIDE_PENALTY_RAD: f64 = 0.4;
 
 impl Brain {
     /// A fresh pilot on the ground.
@@ -348,6 +358,7 @@ impl Brain {
             dir_chosen: false,
             last_dir_world: None,
             turn_memory: None,
+            detour_memory: None,
         }
     }
 
@@ -355,6 +366,12 @@ impl Brain {
     /// shadow expert that follows the learned pilot's turn memory, `None` for the human search.
     pub fn set_turn_memory(&mut self, memory: Option<f64>) {
         self.turn_memory = memory.map(|m| if m > 0.0 { 1.0 } else if m < 0.0 { -1.0 } else { 0.0 });
+    }
+
+    /// Sets the detour rule (see the `detour_memory` field): `Some(memory)` before each tick of a
+    /// shadow expert whose detours follow the pilot's turn memory, `None` for the expert's own.
+    pub fn set_detour_memory(&mut self, memory: Option<f64>) {
+        self.detour_memory = memory.map(|m| if m > 0.0 { 1.0 } else if m < 0.0 { -1.0 } else { 0.0 });
     }
 
     /// The steady search yaw stick of the memory rule: the middle of `search_yaw`.
@@ -434,6 +451,18 @@ impl Brain {
         goal_rel_rad: f64,
         prev_rel_rad: Option<f64>,
     ) -> f64 {
+        self.choose_direction_sided(p, goal_rel_rad, prev_rel_rad, None)
+    }
+
+    /// [`Brain::choose_direction_from`] with a preferred detour side `side` (+1 right, -1 left):
+    /// a direction that passes the goal on the other side costs [`DETOUR_SIDE_PENALTY_RAD`] more.
+    pub fn choose_direction_sided(
+        &self,
+        p: &Perception,
+        goal_rel_rad: f64,
+        prev_rel_rad: Option<f64>,
+        side: Option<f64>,
+    ) -> f64 {
         if p.fan.is_empty() {
             return goal_rel_rad;
         }
@@ -442,8 +471,8 @@ impl Brain {
         for r in &p.fan {
             let block = ((need - r.clear_m) / need).max(0.0);
             let stick = prev_rel_rad.map_or(0.0, |q| 0.5 * (r.rel_rad - q).abs());
-            let cost =
-                (r.rel_rad - goal_rel_rad).abs() + 0.3 * r.rel_rad.abs() + stick + 6.0 * block;
+            let against = side.map_or(0.0, |m| if (r.rel_rad - goal_rel_rad) * m < -1e-9 { DETOUR_SIDE_PENALTY_RAD } else { 0.0 });
+            let cost = (r.rel_rad - goal_rel_rad).abs() + 0.3 * r.rel_rad.abs() + stick + against + 6.0 * block;
             if cost < best.0 {
                 best = (cost, r.rel_rad);
             }
@@ -682,8 +711,11 @@ impl Brain {
         } else {
             p.route_bearing_rel_rad.unwrap_or(truck_goal)
         };
-        let prev = self.last_dir_world.map(|d| wrap_pi(d - p.yaw_rad));
-        let dir = self.choose_direction_from(p, goal, prev);
+        // The detour rule replaces the expert's commitment to its earlier side (not in any
+        // frame) by the pilot's turn memory (in its context input), when it has one.
+        let side = self.detour_memory.filter(|m| *m != 0.0);
+        let prev = if side.is_some() { None } else { self.last_dir_world.map(|d| wrap_pi(d - p.yaw_rad)) };
+        let dir = self.choose_direction_sided(p, goal, prev, side);
         self.last_dir_world = Some(wrap_pi(p.yaw_rad + dir));
         let mut yaw = self.heading_yaw(dir);
         // Occasional over-correction: a short extra nudge the pilot then takes back.
@@ -996,6 +1028,26 @@ mod tests {
         // Free path: fly at the goal.
         p.fan = fan(|_| 20.0);
         assert!((b.choose_direction(&p, 0.1) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_detour_rule_passes_a_centred_trunk_on_the_side_of_the_turn_memory() {
+        let b = Brain::new(ExpertConfig::default());
+        let mut p = cruising();
+        // A trunk dead ahead on the goal line: both sides equally free.
+        p.fan = fan(|a| if a.abs() < 11f64.to_radians() { 6.0 } else { 20.0 });
+        let right = b.choose_direction_sided(&p, 0.0, None, Some(1.0));
+        let left = b.choose_direction_sided(&p, 0.0, None, Some(-1.0));
+        assert!(right > 10f64.to_radians() && right < 25f64.to_radians(), "{}", right.to_degrees());
+        assert!((left + right).abs() < 1e-12, "mirror-symmetric: {} vs {}", left.to_degrees(), right.to_degrees());
+        // Even with the goal a little left, memory "right" passes right (a tie, broken by memory)...
+        assert!(b.choose_direction_sided(&p, -3f64.to_radians(), None, Some(1.0)) > 0.0);
+        // ...but a clearly better left (the right side blocked wide) still wins.
+        p.fan = fan(|a| if a > -11f64.to_radians() && a < 60f64.to_radians() { 5.0 } else { 20.0 });
+        assert!(b.choose_direction_sided(&p, 0.0, None, Some(1.0)) < 0.0);
+        // A free goal needs no detour whatever the memory.
+        p.fan = fan(|_| 20.0);
+        assert_eq!(b.choose_direction_sided(&p, 0.05, None, Some(-1.0)), 0.05);
     }
 
     #[test]

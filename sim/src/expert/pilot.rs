@@ -243,6 +243,11 @@ impl ExpertPilot {
         RouteMap::build(world, settings.expert.cruise_agl_m, settings.route.clone())
     }
 
+    /// The detour rule for the next ticks (see [`super::brain::Brain::set_detour_memory`]).
+    pub fn set_detour_memory(&mut self, memory: Option<f64>) {
+        self.brain.set_detour_memory(memory);
+    }
+
     /// The search rule for the next ticks (see [`super::brain::Brain::set_turn_memory`]).
     pub fn set_turn_memory(&mut self, memory: Option<f64>) {
         self.brain.set_turn_memory(memory);

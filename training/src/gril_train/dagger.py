@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mixed-rollouts", type=int, default=1)
     ap.add_argument("--beta0", type=float, default=0.5, help="round r mixes with beta = beta0 ** r")
     ap.add_argument("--takeover-clearance-m", type=float, default=1.0)
-    ap.add_argument("--search-rule", default="human", choices=["human", "turn-memory"],
+    ap.add_argument("--search-rule", default="human", choices=["human", "turn-memory", "turn-memory-detour"],
                     help="the shadow expert's search labels: the demonstrations' human search, or a steady "
                          "turn the way the pilot last turned (its turn-memory context)")
     ap.add_argument("--weight", type=int, default=3, help="repetition of each on-policy set in training")
