@@ -447,6 +447,36 @@ fn refused_arming_is_retried_with_the_reason_logged_until_ready_timeout() {
     assert!(!out.contains("NOMINAL (engaged)"), "{out}");
 }
 
+/// Issue 16: ArduCopter needs 24-42 s after boot before its EKF gives a position and lets it
+/// arm; our stack models that (`SIM_EKF_READY_S`). The pilot's auto_arm waits for the
+/// estimate (LOCAL_POSITION_NED) instead of arming into a refusal, arms once it is there and flies.
+#[test]
+fn auto_arm_waits_for_the_position_estimate_of_the_flight_stack() {
+    let _serial = serial();
+    let dir = tmpdir("ekf_ready");
+    let sim = start_sim(&dir, &["--start", "eval:2", "--max-time-s", "16", "--param", "SIM_EKF_READY_S=6"]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), true);
+    let pilot = start_pilot(&cfg);
+    let o = collect(&dir, sim, pilot, Duration::from_secs(90));
+    no_panic(&o);
+    assert!(!o.pilot_out.contains("Need Position Estimate"), "never armed into the refusal:\n{}", o.pilot_out);
+    // It waited: the arm comes 5-6 s after the FC's first heartbeat (log stamps, whole seconds).
+    let stamp = |needle: &str| -> i64 {
+        let line = o.pilot_out.lines().find(|l| l.contains(needle)).unwrap_or_else(|| panic!("no {needle:?}:\n{}", o.pilot_out));
+        let hms = &line[line.find('T').expect("a log stamp") + 1..][..8];
+        hms.split(':').fold(0, |acc, v| acc * 60 + v.parse::<i64>().unwrap())
+    };
+    let waited = stamp("auto_arm: arming") - stamp("FC heartbeat: type");
+    assert!((4..=9).contains(&waited), "armed {waited} s after the first heartbeat:\n{}", o.pilot_out);
+    assert!(states(&o).iter().any(|s| s.starts_with("NOMINAL")), "flew once ready: {:?}", states(&o));
+    // The first arm command comes after the first LOCAL_POSITION_NED.
+    let first = |pred: &dyn Fn(&(bool, MavMessage)) -> bool| o.tlog.iter().position(|m| pred(m));
+    let lpos = first(&|(fc, m)| *fc && matches!(m, MavMessage::LOCAL_POSITION_NED(_))).expect("position after readiness");
+    let arm = first(&|(fc, m)| !*fc && matches!(m, MavMessage::COMMAND_LONG(c) if c.command == apm::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM))
+        .expect("an arm command");
+    assert!(arm > lpos, "armed only with a position estimate ({arm} vs {lpos})");
+}
+
 /// Issue 16 (design gap): without GPS ArduCopter sends no LOCAL_POSITION_NED, and the pilot
 /// could neither take off (auto_arm waited for it) nor climb (every setpoint `alt_unknown`).
 /// With `safety.height_source = "auto"` it falls back to GLOBAL_POSITION_INT.relative_alt

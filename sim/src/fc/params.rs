@@ -61,6 +61,7 @@ impl Default for ParamTable {
                 def("LAND_SPEED_HIGH", 0.0, 0.0, 500.0, MAV_PARAM_TYPE_REAL32, "descent speed above LAND_ALT_LOW, cm/s (0 = WPNAV_SPEED_DN)"),
                 def("MOT_THST_HOVER", 0.35, 0.125, 0.6875, MAV_PARAM_TYPE_REAL32, "motor thrust needed to hover, 0..1 (set from the airframe at start, as ArduCopter learns it)"),
                 def("SIM_ATT_NOISE", 0.0, 0.0, 10.0, MAV_PARAM_TYPE_REAL32, "sim: std-dev of noise on reported attitude, deg"),
+                def("SIM_EKF_READY_S", 0.0, 0.0, 120.0, MAV_PARAM_TYPE_REAL32, "sim: seconds after boot before the position estimate is ready (ArduCopter SITL needs 24-42 s): no LOCAL_POSITION_NED before, and arming refused with \"Arm: Need Position Estimate\" (0 = ready at boot)"),
                 def("SIM_GPS_DISABLE", 0.0, 0.0, 1.0, MAV_PARAM_TYPE_INT8, "sim: 1 = no GPS (no position estimate: LOCAL_POSITION_NED is not sent; GLOBAL_POSITION_INT keeps the barometric relative_alt)"),
                 def("SIM_LINK_DROP", 0.0, 0.0, 1.0, MAV_PARAM_TYPE_REAL32, "sim: probability that a MAVLink message (either way) is lost"),
                 def("SIM_WIND_DIR", 0.0, 0.0, 360.0, MAV_PARAM_TYPE_REAL32, "sim: direction the wind blows from, deg"),

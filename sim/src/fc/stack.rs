@@ -662,6 +662,11 @@ impl FlightStack {
                 self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, "Arm: Leaning");
                 return false;
             }
+            // SIM_EKF_READY_S: ArduCopter refuses to arm until its EKF has a position estimate.
+            if !self.estimate_ready() {
+                self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, "Arm: Need Position Estimate");
+                return false;
+            }
             // ArduCopter's battery arming check (BATT_ARM_VOLT, 0 = off) against the resting
             // voltage SYS_STATUS reports.
             let arm_volt = self.params.get("BATT_ARM_VOLT").unwrap_or(0.0);
@@ -681,6 +686,12 @@ impl FlightStack {
         }
         self.statustext(MavSeverity::MAV_SEVERITY_INFO, "Arming motors");
         true
+    }
+
+    /// Whether the position estimate is ready (`SIM_EKF_READY_S` after boot; ArduCopter SITL's
+    /// EKF takes 24-42 s), as far as LOCAL_POSITION_NED and the arming check are concerned.
+    pub fn estimate_ready(&self) -> bool {
+        self.now_s >= f64::from(self.params.get("SIM_EKF_READY_S").unwrap_or(0.0))
     }
 
     /// Disarm like ArduCopter: refused in flight unless forced.
@@ -1052,7 +1063,7 @@ impl FlightStack {
     pub fn telemetry_message(&mut self, id: u32) -> Option<MavMessage> {
         // SIM_GPS_DISABLE: no position estimate, so no LOCAL_POSITION_NED (as ArduCopter without
         // GPS); GLOBAL_POSITION_INT still carries the barometric relative_alt.
-        if id == 32 && self.params.get("SIM_GPS_DISABLE").unwrap_or(0.0) >= 1.0 {
+        if id == 32 && (self.params.get("SIM_GPS_DISABLE").unwrap_or(0.0) >= 1.0 || !self.estimate_ready()) {
             return None;
         }
         let s = self.quad.state;

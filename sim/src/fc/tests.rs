@@ -251,6 +251,20 @@ fn a_mode_change_sends_a_heartbeat_at_once() {
 }
 
 #[test]
+fn before_the_estimate_is_ready_there_is_no_local_position_and_no_arming() {
+    let mut s = Sim::new();
+    s.fc.set_param("SIM_EKF_READY_S", 5.0).unwrap();
+    s.set_mode(mode::GUIDED_NOGPS);
+    assert!(s.fc.telemetry_message(32).is_none(), "no LOCAL_POSITION_NED at boot");
+    assert!(s.fc.telemetry_message(33).is_some(), "GLOBAL_POSITION_INT (relative_alt) still comes");
+    assert_eq!(s.arm(true, 0.0), MavResult::MAV_RESULT_FAILED);
+    assert!(s.texts().iter().any(|t| t == "Arm: Need Position Estimate"), "{:?}", s.texts());
+    s.run(5.1);
+    assert!(s.fc.estimate_ready() && s.fc.telemetry_message(32).is_some());
+    assert_eq!(s.arm(true, 0.0), MavResult::MAV_RESULT_ACCEPTED);
+}
+
+#[test]
 fn arming_rules_follow_arducopter() {
     let mut s = Sim::new();
     s.set_mode(mode::LAND);
