@@ -2,7 +2,7 @@
 # Issue 14 study: training-only clearance targets (gril-sim clearance), round-4 protocol of
 # reports/2026-12-18-loss-weights (fine-tune round 3 on the same aggregate, 40k samples),
 # measured on the 24 training starts x 2 rollouts, heading seed 9000. Variants (arguments):
-# clr, near, both (fine-tuned from round 3); s96, s96clr, s128, s128clr (from scratch).
+# clr, near, both, ft120k (fine-tuned from round 3); s96, s96clr, s128, s128clr (from scratch).
 # Needs training/runs/dagger_mem (training/regenerate_onpolicy_gril.sh) and release binaries.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -19,6 +19,7 @@ for v in "$@"; do
     both) SETS=(--set loss.clearance_lambda=0.3 --set loss.near_weight=4 --set loss.near_m=2.0) ;;
     # From scratch on the same aggregate (no --init), 120k samples at lr 3e-4: does the
     # auxiliary target shape the features when it is there from the start? And 128 px.
+    ft120k) SETS=() ;;  # the control's recipe with 3x the samples (a longer fine-tune)
     s96) SETS=() ;;
     s96clr) SETS=(--set loss.clearance_lambda=0.3) ;;
     s128) SETS=(--set data.height_px=128 --set data.width_px=128) ;;
@@ -27,6 +28,7 @@ for v in "$@"; do
   esac
   case $v in
     s*) INIT=() ; TRAIN=(--set train.max_train_samples=120000 --set train.lr=0.0003) ;;
+    ft120k) INIT=(--init $D/round3/runs/gril_round3/best.pt) ; TRAIN=(--set train.max_train_samples=120000 --set train.lr=0.00015) ;;
     *) INIT=(--init $D/round3/runs/gril_round3/best.pt) ; TRAIN=(--set train.max_train_samples=40000 --set train.lr=0.00015) ;;
   esac
   if [ ! -f $OUT/$v/gril_int8.onnx ]; then
