@@ -19,7 +19,7 @@ use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
 mod common;
-use common::{banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
+use common::{relative_alts_m, banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
 
 /// ArduCopter SITL, if this machine has it.
 fn sitl_dir() -> Option<PathBuf> {
@@ -552,14 +552,7 @@ fn without_gps_the_pilot_flies_arducopter_on_the_barometric_height() {
         !f.tlog.iter().any(|(fc, m)| *fc && matches!(m, MavMessage::LOCAL_POSITION_NED(_))),
         "ArduCopter had no GPS, so no LOCAL_POSITION_NED"
     );
-    let h: Vec<f64> = f
-        .tlog
-        .iter()
-        .filter_map(|(fc, m)| match (fc, m) {
-            (true, MavMessage::GLOBAL_POSITION_INT(g)) => Some(f64::from(g.relative_alt) * 1e-3),
-            _ => None,
-        })
-        .collect();
+    let h = relative_alts_m(&f.tlog);
     let max_h = h.iter().cloned().fold(f64::MIN, f64::max);
     assert!(engaged_ticks(&f) > 100, "{} engaged ticks", engaged_ticks(&f));
     assert!(max_h > 7.0 && max_h < 9.5, "max barometric height {max_h:.1} m under an 8 m ceiling");

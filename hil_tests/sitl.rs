@@ -16,7 +16,7 @@ use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
 mod common;
-use common::{banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
+use common::{relative_alts_m, banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
 
 struct Sim {
     child: Child,
@@ -503,14 +503,7 @@ fn without_gps_the_height_comes_from_relative_alt_and_the_ceiling_holds() {
         !o.tlog.iter().any(|(fc, m)| *fc && matches!(m, MavMessage::LOCAL_POSITION_NED(_))),
         "the flight stack had no GPS"
     );
-    let heights: Vec<f64> = o
-        .tlog
-        .iter()
-        .filter_map(|(fc, m)| match (fc, m) {
-            (true, MavMessage::GLOBAL_POSITION_INT(g)) => Some(f64::from(g.relative_alt) * 1e-3),
-            _ => None,
-        })
-        .collect();
+    let heights = relative_alts_m(&o.tlog);
     assert!(heights.len() > 100, "{} GLOBAL_POSITION_INT", heights.len());
     assert!(states(&o).iter().any(|s| s.starts_with("NOMINAL")), "engaged: {:?}", states(&o));
     let max_h = heights.iter().cloned().fold(f64::MIN, f64::max);

@@ -38,6 +38,17 @@ pub fn sigterm(child: &Child) {
     let _ = Command::new("kill").arg("-TERM").arg(child.id().to_string()).status();
 }
 
+/// Barometric heights (m, up) from the FC's GLOBAL_POSITION_INT.relative_alt in a tlog read by
+/// [`read_tlog`] (the height without GPS).
+pub fn relative_alts_m(tlog: &[(bool, MavMessage)]) -> Vec<f64> {
+    tlog.iter()
+        .filter_map(|(fc, m)| match (fc, m) {
+            (true, MavMessage::GLOBAL_POSITION_INT(g)) => Some(f64::from(g.relative_alt) * 1e-3),
+            _ => None,
+        })
+        .collect()
+}
+
 /// Parses a .tlog (8-byte big-endian µs timestamp + MAVLink frame, repeated) with the mavlink
 /// crate's resynchronising reader; `true` = sent by the flight controller (compid 1).
 pub fn read_tlog(path: &Path) -> Vec<(bool, MavMessage)> {
