@@ -29,7 +29,7 @@ fn main() {
         return;
     }
     for m in &models {
-        match run_bench(m, FrameSet::default(), runs, threads) {
+        match run_bench(m, FrameSet::default(), runs, threads, gril_pilot::config::CameraConfig::default().jpeg_dct_min_ratio) {
             Ok(r) => println!("{r}\n"),
             Err(e) => {
                 println!("{}: {e}\n", m.display());

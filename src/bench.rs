@@ -192,6 +192,10 @@ pub struct BenchReport {
     pub threads: usize,
     /// Source frame size `(width, height)` of the first frame.
     pub frame_size: (u32, u32),
+    /// `camera.jpeg_dct_min_ratio` used (0 = full decode).
+    pub jpeg_dct_min_ratio: f64,
+    /// DCT scale denominator of the first frame's decode (1 = full, 2, 4 or 8).
+    pub dct_denominator: u32,
     /// Distinct frames cycled through.
     pub distinct_frames: usize,
     /// Timed iterations (after warm-up).
@@ -249,6 +253,15 @@ impl fmt::Display for BenchReport {
             f,
             "  frames     {} distinct, {}x{} JPEG, {} timed iterations",
             self.distinct_frames, self.frame_size.0, self.frame_size.1, self.iterations
+        )?;
+        let (fw, fh) = self.frame_size;
+        let k = self.dct_denominator.max(1);
+        writeln!(
+            f,
+            "  decode     at 1/{k} DCT scale ({}x{}; camera.jpeg_dct_min_ratio = {})",
+            fw.div_ceil(k),
+            fh.div_ceil(k),
+            self.jpeg_dct_min_ratio
         )?;
         writeln!(
             f,
@@ -358,14 +371,16 @@ pub fn reference_mapping(
 
 /// Runs the pipeline `n` times (after `n / 10` warm-up iterations, at least 3) on `frames` with
 /// the model at `model` and [`reference_mapping`].
+/// `jpeg_dct_min_ratio` is `camera.jpeg_dct_min_ratio` (0: every frame decoded in full).
 pub fn run_bench(
     model: &Path,
     frames: FrameSet,
     n: usize,
     threads: usize,
+    jpeg_dct_min_ratio: f64,
 ) -> Result<BenchReport, BenchError> {
     let mut yaw = 0.0f32;
-    run_bench_with_mapping(model, frames, n, threads, move |inf| {
+    run_bench_with_mapping(model, frames, n, threads, jpeg_dct_min_ratio, move |inf| {
         reference_mapping(inf, &mut yaw, 0.05)
     })
 }
@@ -377,6 +392,7 @@ pub fn run_bench_with_mapping(
     frames: FrameSet,
     n: usize,
     threads: usize,
+    jpeg_dct_min_ratio: f64,
     mut map: impl FnMut(&Inference) -> SET_ATTITUDE_TARGET_DATA,
 ) -> Result<BenchReport, BenchError> {
     let jpegs = prepare_frames(&frames)?;
@@ -395,6 +411,8 @@ pub fn run_bench_with_mapping(
     let first = crate::camera::preprocess::read_jpeg_size(&jpegs[0])
         .map_err(|e| BenchError::Frames(e.to_string()))?;
     let mut pre = Preprocessor::new(first.0, first.1, w, h);
+    pre.set_dct_min_ratio(jpeg_dct_min_ratio);
+    let dct_denominator = pre.dct_denominator(first.0, first.1);
     let mut rgb = vec![0u8; policy.frame_len()];
     let mut wire: Vec<u8> = Vec::with_capacity(300);
     let header = mavlink::MavHeader {
@@ -457,6 +475,8 @@ pub fn run_bench_with_mapping(
         model_load_s: policy.load_time_s(),
         threads: threads.max(1),
         frame_size: first,
+        jpeg_dct_min_ratio,
+        dct_denominator,
         distinct_frames: jpegs.len(),
         iterations: n,
         decode: StageStats::from_samples(&mut s_dec),
@@ -620,9 +640,11 @@ mod tests {
             },
             20,
             1,
+            0.0,
         )
         .unwrap();
         assert_eq!(r.iterations, 20);
+        assert_eq!(r.dct_denominator, 1);
         assert_eq!(r.model_input_hw, (64, 64));
         assert_eq!(r.frame_size, (160, 120));
         assert!(r.end_to_end.p50_ms > 0.0 && r.fps > 0.0);

@@ -510,6 +510,13 @@ pub struct CameraConfig {
     /// No frame for this long on the MJPEG connection -> reconnect. s, default 2.0,
     /// range [0.1, 60].
     pub read_timeout_s: f64,
+    /// A JPEG frame at least this many times the model input on both sides is decoded at 1/2,
+    /// 1/4 or 1/8 scale in the DCT domain (the largest that keeps it at least the model's size),
+    /// then resized: a 640x480 camera for a 96x96 model decodes at 160x120, several times
+    /// cheaper. Frames nearer the model's size decode in full (the simulator's 224x224 for a
+    /// 96 px model is 2.33x, decoded as in training). 0 = always decode in full. Default 3.0,
+    /// range 0 or [1, 64]. Needs the `jpeg-dct-scaling` build feature (default on).
+    pub jpeg_dct_min_ratio: f64,
 }
 
 impl Default for CameraConfig {
@@ -526,6 +533,7 @@ impl Default for CameraConfig {
             replay_fps: 10.0,
             replay_loop: false,
             read_timeout_s: 2.0,
+            jpeg_dct_min_ratio: 3.0,
         }
     }
 }
@@ -554,6 +562,10 @@ impl CameraConfig {
         check_u32("camera.fps", self.fps, 1, 240)?;
         check_f64("camera.replay_fps", self.replay_fps, 0.1, 240.0)?;
         check_f64("camera.read_timeout_s", self.read_timeout_s, 0.1, 60.0)?;
+        let r = self.jpeg_dct_min_ratio;
+        if !(r == 0.0 || (1.0..=64.0).contains(&r)) {
+            return Err(invalid("camera.jpeg_dct_min_ratio", r, "must be 0 (always decode in full) or in [1, 64]"));
+        }
         if self.source == CameraSource::Replay && self.replay_dir.is_empty() {
             return Err(invalid(
                 "camera.replay_dir",
@@ -1262,6 +1274,21 @@ mod tests {
         let e = PilotConfig::from_toml_str(&with_hash("[camera]\nurl = \"rtsp://cam/stream\"\n"))
             .unwrap_err();
         assert_eq!(e.key(), Some("camera.url"));
+    }
+
+    #[test]
+    fn jpeg_dct_min_ratio_is_zero_or_in_range() {
+        for bad in ["0.5", "-1.0", "65.0", "nan"] {
+            let e = PilotConfig::from_toml_str(&with_hash(&format!("[camera]\njpeg_dct_min_ratio = {bad}\n")))
+                .unwrap_err();
+            assert_eq!(e.key(), Some("camera.jpeg_dct_min_ratio"), "{bad}: {e}");
+            assert!(e.to_string().contains("must be 0"), "{e}");
+        }
+        for ok in ["0.0", "1.0", "3.0", "64.0"] {
+            let c = PilotConfig::from_toml_str(&with_hash(&format!("[camera]\njpeg_dct_min_ratio = {ok}\n")));
+            assert!(c.is_ok(), "{ok}");
+        }
+        assert_eq!(CameraConfig::default().jpeg_dct_min_ratio, 3.0);
     }
 
     #[test]

@@ -73,6 +73,10 @@ enum Cmd {
         /// Inference threads.
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// camera.jpeg_dct_min_ratio: JPEGs at least this many times the model input decode at a
+        /// reduced DCT scale (0 = always in full; default: the config default).
+        #[arg(long, default_value_t = gril_pilot::config::CameraConfig::default().jpeg_dct_min_ratio)]
+        jpeg_dct_min_ratio: f64,
     },
     /// Fly the built-in SITL world on loopback (same code path as `fly`) and print the outcome.
     #[cfg(feature = "sitl")]
@@ -127,6 +131,7 @@ pub enum FcChoice {
 }
 
 /// `NAME=VALUE` of an ArduCopter parameter.
+#[cfg(feature = "sitl")]
 fn parse_ap_param(s: &str) -> std::result::Result<(String, f64), String> {
     let (k, v) = s.split_once('=').ok_or_else(|| format!("{s:?}: expected NAME=VALUE"))?;
     let v: f64 = v.trim().parse().map_err(|_| format!("{s:?}: {v:?} is not a number"))?;
@@ -218,7 +223,8 @@ fn main() -> ExitCode {
             frames,
             frames_dir,
             threads,
-        } => cmd_bench(&model, frames, frames_dir, threads),
+            jpeg_dct_min_ratio,
+        } => cmd_bench(&model, frames, frames_dir, threads, jpeg_dct_min_ratio),
         #[cfg(feature = "sitl")]
         Cmd::Sitl {
             config,
@@ -362,12 +368,13 @@ fn cmd_bench(
     frames: usize,
     frames_dir: Option<PathBuf>,
     threads: usize,
+    jpeg_dct_min_ratio: f64,
 ) -> Result<()> {
     let set = match frames_dir {
         Some(d) => FrameSet::Dir(d),
         None => FrameSet::default(),
     };
-    let report = run_bench(model, set, frames, threads)?;
+    let report = run_bench(model, set, frames, threads, jpeg_dct_min_ratio)?;
     println!("{report}");
     Ok(())
 }
@@ -750,8 +757,23 @@ mod sitl {
         };
         let n = eval::rollout_plan(&opts).len();
         eprintln!("evaluating {n} rollouts over {jobs} jobs -> {}", out_dir.display());
+        let (wall0, cpu0) = (std::time::Instant::now(), eval::report::process_cpu_s());
         let results = eval::run_eval(&cfg, &opts, stop_flag())?;
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let tp = eval::report::Throughput::of(
+            &results,
+            wall0.elapsed().as_secs_f64(),
+            eval::report::process_cpu_s() - cpu0,
+            jobs,
+            cpus,
+        );
         print!("{}", eval::report::table_markdown(&opts, &results));
+        let tp_path = out_dir.join("throughput.json");
+        let tp_json = serde_json::json!({ "throughput": tp, "cpu": gril_pilot::bench::cpu_info().model });
+        if let Err(e) = std::fs::write(&tp_path, format!("{tp_json:#}\n")) {
+            log::warn!("{}: {e}", tp_path.display());
+        }
+        println!("{tp}");
         println!("report: {}", out_dir.display());
         Ok(())
     }

@@ -82,34 +82,49 @@ fn policy_inference_allocations_per_frame() {
     }
 }
 
+/// Warms `pre` on `jpeg`, then counts 50 decodes and 50 resizes: (decode allocations per frame,
+/// decode bytes per frame, resize allocations per frame).
+fn decode_and_resize_counts(pre: &mut Preprocessor, jpeg: &[u8], out: &mut [u8]) -> (f64, f64, f64) {
+    for _ in 0..5 {
+        pre.process(jpeg, out).unwrap();
+    }
+    let (dec_allocs, dec_bytes) = count(|| {
+        for _ in 0..50 {
+            pre.decode(jpeg).unwrap();
+        }
+    });
+    let (res_allocs, _) = count(|| {
+        for _ in 0..50 {
+            pre.resize_decoded(out).unwrap();
+        }
+    });
+    (dec_allocs as f64 / 50.0, dec_bytes as f64 / 50.0, res_allocs as f64 / 50.0)
+}
+
 #[test]
 fn jpeg_decode_and_resize_allocations_per_frame() {
     let jpeg = encode_jpeg(&synthetic_scene(640, 480, 2), 640, 480, 85).unwrap();
     let mut pre = Preprocessor::new(640, 480, 224, 224);
     let mut out = vec![0u8; 224 * 224 * 3];
-    for _ in 0..5 {
-        pre.process(&jpeg, &mut out).unwrap();
-    }
-    let (dec_allocs, dec_bytes) = count(|| {
-        for _ in 0..50 {
-            pre.decode(&jpeg).unwrap();
-        }
-    });
-    let (res_allocs, _) = count(|| {
-        for _ in 0..50 {
-            pre.resize_decoded(&mut out).unwrap();
-        }
-    });
+    let (dec_allocs, dec_bytes, res_allocs) = decode_and_resize_counts(&mut pre, &jpeg, &mut out);
     println!(
-        "jpeg decode 640x480: {:.1} allocations ({:.0} bytes) per frame inside zune-jpeg; resize to 224x224: {:.1} allocations per frame",
-        dec_allocs as f64 / 50.0,
-        dec_bytes as f64 / 50.0,
-        res_allocs as f64 / 50.0
+        "jpeg decode 640x480: {dec_allocs:.1} allocations ({dec_bytes:.0} bytes) per frame inside zune-jpeg; resize to 224x224: {res_allocs:.1} allocations per frame"
     );
-    assert_eq!(res_allocs, 0, "resize allocated");
+    assert_eq!(res_allocs, 0.0, "resize allocated");
     // The decoder's own scratch (tables, one MCU row) is small next to the frame it decodes.
-    assert!(
-        (dec_bytes as f64 / 50.0) < (640 * 480 * 3) as f64,
-        "decode copies frame-sized buffers"
+    assert!(dec_bytes < (640 * 480 * 3) as f64, "decode copies frame-sized buffers");
+
+    // DCT-scaled decode (640x480 -> 160x120 for a 96 px model): the Rust side allocates only the
+    // wrapper's small per-frame state; libjpeg's own pools come from libc's malloc, which this
+    // counter does not see (a few per frame, freed at the end of the frame).
+    let mut pre = Preprocessor::new(640, 480, 96, 96);
+    pre.set_dct_min_ratio(3.0);
+    let mut out = vec![0u8; 96 * 96 * 3];
+    let (dec_allocs, dec_bytes, res_allocs) = decode_and_resize_counts(&mut pre, &jpeg, &mut out);
+    println!(
+        "jpeg decode 640x480 at 1/{} DCT scale: {dec_allocs:.1} Rust allocations ({dec_bytes:.0} bytes) per frame; resize 160x120 -> 96x96: {res_allocs:.1}",
+        pre.last_dct_denominator()
     );
+    assert_eq!(res_allocs, 0.0, "resize allocated");
+    assert!(dec_bytes < (160 * 120 * 3) as f64, "scaled decode copies frame-sized buffers");
 }

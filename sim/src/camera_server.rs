@@ -42,22 +42,22 @@ struct Shared {
     stop: AtomicBool,
 }
 
-/// Encodes RGB frames to JPEG with a reused encoder buffer.
+/// Encodes RGB frames to JPEG: [`crate::jpeg::FrameEncoder`], byte for byte what `image`'s
+/// encoder writes, with its headers and tables kept between frames of one size.
 pub struct JpegEncoder {
     quality: u8,
+    inner: crate::jpeg::FrameEncoder,
 }
 
 impl JpegEncoder {
     /// `quality` in 1..=100 (clamped).
     pub fn new(quality: u8) -> Self {
-        Self { quality: quality.clamp(1, 100) }
+        Self { quality: quality.clamp(1, 100), inner: crate::jpeg::FrameEncoder::new() }
     }
 
-    /// Encodes a `width x height` RGB8 frame (row-major, top row first).
-    pub fn encode(&self, rgb: &[u8], width: u32, height: u32, out: &mut Vec<u8>) -> image::ImageResult<()> {
-        out.clear();
-        let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut *out, self.quality);
-        image::ImageEncoder::write_image(enc, rgb, width, height, image::ExtendedColorType::Rgb8)
+    /// Encodes a `width x height` RGB8 frame (row-major, top row first) into `out`.
+    pub fn encode(&mut self, rgb: &[u8], width: u32, height: u32, out: &mut Vec<u8>) -> Result<(), crate::jpeg::JpegError> {
+        self.inner.encode(rgb, width, height, self.quality, out)
     }
 }
 
@@ -268,7 +268,7 @@ mod tests {
     use std::io::Read;
 
     fn frame(seq: u64, t_s: f64) -> EncodedFrame {
-        let enc = JpegEncoder::new(85);
+        let mut enc = JpegEncoder::new(85);
         let rgb: Vec<u8> = (0..32 * 24 * 3).map(|i| (i % 251) as u8).collect();
         let mut jpeg = Vec::new();
         enc.encode(&rgb, 32, 24, &mut jpeg).unwrap();

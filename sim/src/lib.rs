@@ -15,6 +15,7 @@ pub mod render;
 pub mod vehicle;
 pub mod fc;
 pub mod camera_server;
+pub mod jpeg;
 pub mod expert;
 pub mod episode;
 pub mod server;

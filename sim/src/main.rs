@@ -435,8 +435,21 @@ fn main() -> Result<()> {
         }
         Cmd::Bench { frames, sim_seconds, seed } => {
             let world = Arc::new(World::generate(seed));
-            let rb = gril_sim::render::bench_render(world, CameraConfig::default(), frames);
+            let rb = gril_sim::render::bench_render(world.clone(), CameraConfig::default(), frames);
             println!("{rb}");
+            let model_px = CameraConfig { width_px: 96, height_px: 96, ..CameraConfig::default() };
+            let rb96 = gril_sim::render::bench_render(world.clone(), model_px, frames);
+            println!("{rb96} (the shipped model's input size)");
+            let r = gril_sim::render::Renderer::new(world.clone(), CameraConfig::default());
+            let views: Vec<_> = world
+                .eval_starts()
+                .iter()
+                .map(|s| r.render_start(s, 2.5, gril_sim::world::Task::Stationary))
+                .collect();
+            let (fast_ms, reference_ms) = gril_sim::jpeg::bench_encoders(&views, 85, 40);
+            println!(
+                "jpeg encode 224x224 q85: {fast_ms:.3} ms per frame (image crate's encoder, same bytes: {reference_ms:.3} ms)"
+            );
             let rate = gril_sim::fc::bench_physics(sim_seconds);
             println!("physics + flight stack at 400 Hz: {rate:.0} simulated s per wall s (one core)");
         }

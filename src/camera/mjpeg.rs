@@ -395,7 +395,8 @@ pub fn parse_http_url(url: &str) -> Result<(String, u16, String), CameraError> {
 pub struct MjpegTiming {
     /// Socket read timeout (how often the capture thread can notice a stop), seconds.
     pub read_timeout_s: f64,
-    /// Reconnect when nothing arrived for this long, seconds.
+    /// Reconnect when no decodable frame arrived for this long, seconds (bytes that never
+    /// complete a frame, a stream without boundaries, or only corrupt JPEGs count as nothing).
     pub stall_timeout_s: f64,
     /// First reconnect delay, seconds (doubles per failed attempt).
     pub backoff_initial_s: f64,
@@ -427,7 +428,8 @@ pub struct MjpegSource {
     pre: Preprocessor,
     backoff_s: f64,
     next_attempt: Instant,
-    last_data: Instant,
+    /// Last decoded frame (or the connection's start): the stall watchdog's reference.
+    last_frame: Instant,
     local_seq: u64,
 }
 
@@ -455,7 +457,7 @@ impl MjpegSource {
             pre: Preprocessor::new(src_w, src_h, dst_w, dst_h),
             backoff_s: 0.0,
             next_attempt: Instant::now(),
-            last_data: Instant::now(),
+            last_frame: Instant::now(),
             local_seq: 0,
         })
     }
@@ -493,7 +495,7 @@ impl MjpegSource {
             .map_err(|e| CameraError::Disconnected(format!("send request: {e}")))?;
         self.parser.reset();
         self.stream = Some(s);
-        self.last_data = Instant::now();
+        self.last_frame = Instant::now();
         log::info!(
             "camera connected to {}:{}{}",
             self.host,
@@ -510,14 +512,30 @@ impl MjpegSource {
 }
 
 impl FrameSource for MjpegSource {
+    fn set_jpeg_dct_min_ratio(&mut self, ratio: f64) {
+        self.pre.set_dct_min_ratio(ratio);
+    }
+
     fn name(&self) -> &str {
         &self.name
     }
 
     fn next_frame(&mut self, out: &mut Frame) -> Result<(), CameraError> {
+        let entered = Instant::now();
+        let slice = Duration::from_secs_f64(self.timing.read_timeout_s.max(0.01));
         loop {
             if self.stream.is_none() {
                 self.connect()?;
+            }
+            // No decodable frame for the stall timeout, whatever bytes arrive: reconnect.
+            if self.last_frame.elapsed().as_secs_f64() > self.timing.stall_timeout_s {
+                self.drop_connection();
+                // The next connection gets its own full timeout.
+                self.last_frame = Instant::now();
+                return Err(CameraError::Disconnected(format!(
+                    "no frame for {:.1} s",
+                    self.timing.stall_timeout_s
+                )));
             }
             // Parts already buffered first.
             match self.parser.next_part() {
@@ -528,6 +546,7 @@ impl FrameSource for MjpegSource {
                     }
                     let received = mono_now_s();
                     self.pre.process(body, &mut out.rgb)?;
+                    self.last_frame = Instant::now();
                     self.local_seq += 1;
                     out.seq = info.seq.unwrap_or(self.local_seq);
                     out.capture_time_s = info.timestamp_s.unwrap_or(received);
@@ -550,7 +569,11 @@ impl FrameSource for MjpegSource {
                 }
                 Ok(n) => {
                     self.parser.feed(&self.read_buf[..n]);
-                    self.last_data = Instant::now();
+                    // A stream that keeps sending without completing a frame must not keep the
+                    // capture thread from its stop check: hand back every read timeout.
+                    if entered.elapsed() >= slice {
+                        return Err(CameraError::Timeout);
+                    }
                 }
                 Err(e)
                     if matches!(
@@ -558,13 +581,7 @@ impl FrameSource for MjpegSource {
                         std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
                     ) =>
                 {
-                    if self.last_data.elapsed().as_secs_f64() > self.timing.stall_timeout_s {
-                        self.drop_connection();
-                        return Err(CameraError::Disconnected(format!(
-                            "no data for {:.1} s",
-                            self.timing.stall_timeout_s
-                        )));
-                    }
+                    // Silence is caught by the no-frame watchdog at the top of the loop.
                     return Err(CameraError::Timeout);
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}

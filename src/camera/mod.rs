@@ -105,6 +105,9 @@ pub trait FrameSource: Send {
     /// [`CameraError::Disconnected`], [`CameraError::Timeout`], ...) may be followed by
     /// further calls; [`CameraError::End`] and [`CameraError::Config`] end the source.
     fn next_frame(&mut self, out: &mut Frame) -> Result<(), CameraError>;
+    /// JPEGs at least `ratio` times the model input on both sides decode at a reduced DCT scale
+    /// (`camera.jpeg_dct_min_ratio`; 0 = never). Sources that decode no JPEG ignore it.
+    fn set_jpeg_dct_min_ratio(&mut self, _ratio: f64) {}
 }
 
 /// Counters of a capture (a snapshot).

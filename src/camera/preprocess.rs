@@ -5,6 +5,18 @@
 //! resizing uses [`RgbResizer`] (antialiased bilinear, like PIL's `BILINEAR`), whose tables are
 //! built once per source size, so it allocates nothing per frame. A frame already at the
 //! model's size is decoded straight into the output.
+//!
+//! **DCT-domain downscaling.** A JPEG much larger than the model input (at least
+//! `camera.jpeg_dct_min_ratio` times on both sides; a 640x480 camera for a 96x96 model) is
+//! decoded at 1/2, 1/4 or 1/8 scale directly by libjpeg-turbo's scaled inverse DCT (through the
+//! `mozjpeg` crate, feature `jpeg-dct-scaling`, on by default): the largest factor that leaves
+//! the image at least the model's size on both sides, then the same antialiased resize. The
+//! scaled IDCT keeps the lowest frequencies of each 8x8 block, a proper low-pass, so the result
+//! is close to a full decode then resize at a fraction of the cost (entropy decoding remains).
+//! Frames nearer the model's size (the simulator's 224x224 for a 96 px model: 2.33x) decode in
+//! full, exactly as the training pipeline saw them. libjpeg allocates its decoder state per
+//! frame (the camera thread, not the control tick), and its errors unwind out of the C code into
+//! a [`PreprocessError::Decode`] here, never a panic.
 
 use super::resize::RgbResizer;
 use zune_jpeg::zune_core::bytestream::ZCursor;
@@ -52,6 +64,11 @@ pub struct Preprocessor {
     src_h: u32,
     decoded: Vec<u8>,
     resizer: Option<RgbResizer>,
+    /// Sources at least this many times the output on both sides decode at a reduced DCT scale
+    /// (0 = never); see the module docs.
+    dct_min_ratio: f64,
+    /// The DCT scale denominator of the last decode (1 = full).
+    last_dct_denom: u32,
 }
 
 impl std::fmt::Debug for Preprocessor {
@@ -83,7 +100,35 @@ impl Preprocessor {
             decoded: vec![0; src_w as usize * src_h as usize * 3],
             resizer: (src_w > 0 && src_h > 0 && (src_w, src_h) != (dst_w, dst_h))
                 .then(|| RgbResizer::new(src_w, src_h, dst_w, dst_h)),
+            dct_min_ratio: 0.0,
+            last_dct_denom: 1,
         }
+    }
+
+    /// Enables DCT-domain downscaling for sources at least `ratio` times the output on both
+    /// sides (0 or a non-finite value: never). Without the `jpeg-dct-scaling` feature every
+    /// frame decodes in full.
+    pub fn set_dct_min_ratio(&mut self, ratio: f64) {
+        self.dct_min_ratio = if ratio.is_finite() && ratio > 0.0 { ratio.max(1.0) } else { 0.0 };
+        // Size the buffers for the expected camera's scaled decode now, not on the first frame.
+        let denom = self.dct_denominator(self.src_w, self.src_h);
+        if denom > 1 {
+            let (w, h) = (self.src_w.div_ceil(denom), self.src_h.div_ceil(denom));
+            self.decoded.resize(w as usize * h as usize * 3, 0);
+            if (w, h) != (self.dst_w, self.dst_h) {
+                self.resizer = Some(RgbResizer::new(w, h, self.dst_w, self.dst_h));
+            }
+        }
+    }
+
+    /// The DCT scale denominator (1, 2, 4 or 8) that a `w x h` JPEG decodes at.
+    pub fn dct_denominator(&self, w: u32, h: u32) -> u32 {
+        dct_denominator(w, h, self.dst_w, self.dst_h, self.dct_min_ratio)
+    }
+
+    /// The DCT scale denominator of the last decode (1 = full decode).
+    pub fn last_dct_denominator(&self) -> u32 {
+        self.last_dct_denom
     }
 
     /// Output size `(width, height)`.
@@ -100,12 +145,14 @@ impl Preprocessor {
         self.dst_w as usize * self.dst_h as usize * 3
     }
 
-    /// Decodes `jpeg` and resizes it into `out` (`dst_w * dst_h * 3` bytes).
+    /// Decodes `jpeg` and resizes it into `out` (`dst_w * dst_h * 3` bytes). A JPEG without its
+    /// end-of-image marker (cut short) is an error, not a partly grey frame.
     pub fn process(&mut self, jpeg: &[u8], out: &mut [u8]) -> Result<(), PreprocessError> {
         self.check_out(out)?;
         let (w, h) = read_jpeg_size(jpeg)?;
         if (w, h) == (self.dst_w, self.dst_h) {
             // Already model-sized: decode straight into the output.
+            check_complete(jpeg)?;
             decode_into(jpeg, out)?;
             self.src_w = w;
             self.src_h = h;
@@ -115,12 +162,17 @@ impl Preprocessor {
         self.resize_decoded(out)
     }
 
-    /// Decodes `jpeg` into the internal buffer; returns its `(width, height)`.
+    /// Decodes `jpeg` into the internal buffer (at a reduced DCT scale where enabled and the
+    /// source is large enough); returns the decoded `(width, height)`.
     pub fn decode(&mut self, jpeg: &[u8]) -> Result<(u32, u32), PreprocessError> {
-        let (w, h) = read_jpeg_size(jpeg)?;
+        check_complete(jpeg)?;
+        let (full_w, full_h) = read_jpeg_size(jpeg)?;
+        let denom = self.dct_denominator(full_w, full_h);
+        self.last_dct_denom = denom;
+        let (w, h) = (full_w.div_ceil(denom), full_h.div_ceil(denom));
         let len = w as usize * h as usize * 3;
         if self.decoded.len() != len {
-            if (w, h) != (self.src_w, self.src_h) {
+            if denom == 1 && (w, h) != (self.src_w, self.src_h) {
                 log::info!(
                     "camera frames are {w}x{h} (expected {}x{}); adapting",
                     self.src_w,
@@ -129,7 +181,11 @@ impl Preprocessor {
             }
             self.decoded.resize(len, 0);
         }
-        decode_into(jpeg, &mut self.decoded)?;
+        if denom > 1 {
+            scaled::decode_into(jpeg, denom, w, h, &mut self.decoded)?;
+        } else {
+            decode_into(jpeg, &mut self.decoded)?;
+        }
         self.src_w = w;
         self.src_h = h;
         Ok((w, h))
@@ -229,6 +285,94 @@ fn decode_into(jpeg: &[u8], out: &mut [u8]) -> Result<(), PreprocessError> {
     }
     dec.decode_into(out)
         .map_err(|e| PreprocessError::Decode(format!("{e:?}")))
+}
+
+/// The largest DCT scale denominator `k` in {1, 2, 4, 8} for a `sw x sh` JPEG and a `dw x dh`
+/// output: the source must be at least `min_ratio` times the output on both sides (else 1), and
+/// the decoded `ceil(sw / k) x ceil(sh / k)` must still cover the output. Always 1 when
+/// `min_ratio` is 0 or the `jpeg-dct-scaling` feature is off.
+pub fn dct_denominator(sw: u32, sh: u32, dw: u32, dh: u32, min_ratio: f64) -> u32 {
+    if !scaled::AVAILABLE || !(min_ratio > 0.0) || dw == 0 || dh == 0 {
+        return 1;
+    }
+    if f64::from(sw) < min_ratio * f64::from(dw) || f64::from(sh) < min_ratio * f64::from(dh) {
+        return 1;
+    }
+    [8u32, 4, 2]
+        .into_iter()
+        .find(|&k| sw.div_ceil(k) >= dw && sh.div_ceil(k) >= dh)
+        .unwrap_or(1)
+}
+
+#[cfg(feature = "jpeg-dct-scaling")]
+mod scaled {
+    //! libjpeg-turbo's scaled decode (the `mozjpeg` crate).
+    use super::PreprocessError;
+
+    pub const AVAILABLE: bool = true;
+
+    /// Decodes `jpeg` at `1/denom` scale into `out` (`w * h * 3` bytes, `w x h` the scaled size).
+    pub fn decode_into(jpeg: &[u8], denom: u32, w: u32, h: u32, out: &mut [u8]) -> Result<(), PreprocessError> {
+        let bad = |m: String| PreprocessError::Decode(m);
+        // libjpeg reports errors by unwinding out of the C code (the crate's error manager);
+        // they end here as an error (resume_unwind does not run the panic hook).
+        let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| -> Result<(), PreprocessError> {
+            let mut d = mozjpeg::Decompress::new_mem(jpeg).map_err(|e| bad(e.to_string()))?;
+            d.scale((8 / denom) as u8);
+            let mut s = d.rgb().map_err(|e| bad(e.to_string()))?;
+            if (s.width(), s.height()) != (w as usize, h as usize) {
+                return Err(PreprocessError::BufferSize {
+                    what: "scaled decode",
+                    expected: w as usize * h as usize * 3,
+                    got: s.width() * s.height() * 3,
+                });
+            }
+            let got = s.read_scanlines_into(out).map_err(|e| bad(e.to_string()))?.len();
+            if got != out.len() {
+                return Err(bad(format!("truncated JPEG: {} of {} rows", got / (w as usize * 3), h)));
+            }
+            s.finish().map_err(|e| bad(e.to_string()))
+        }));
+        match run {
+            Ok(r) => r,
+            Err(payload) => {
+                let msg = payload
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_else(|| "libjpeg error".into());
+                Err(bad(msg))
+            }
+        }
+    }
+}
+
+#[cfg(not(feature = "jpeg-dct-scaling"))]
+mod scaled {
+    use super::PreprocessError;
+
+    pub const AVAILABLE: bool = false;
+
+    pub fn decode_into(_: &[u8], _: u32, _: u32, _: u32, _: &mut [u8]) -> Result<(), PreprocessError> {
+        Err(PreprocessError::Decode("built without the jpeg-dct-scaling feature".into()))
+    }
+}
+
+/// A complete JPEG ends with its end-of-image marker (0xFF 0xD9), followed only by padding if
+/// any (zeros, CR, LF, spaces: some cameras pad their buffers). In entropy-coded data 0xFF is always stuffed or a restart
+/// marker, so a frame cut anywhere after its header fails this check; decoders fill the missing
+/// rows with grey instead of failing.
+pub fn check_complete(jpeg: &[u8]) -> Result<(), PreprocessError> {
+    let end = jpeg
+        .iter()
+        .rposition(|&b| !matches!(b, 0 | b'\r' | b'\n' | b' '))
+        .map_or(0, |i| i + 1);
+    if end < 4 || jpeg[end - 2..end] != [0xFF, 0xD9] {
+        return Err(PreprocessError::Decode(
+            "incomplete JPEG: no end-of-image marker (frame cut short)".into(),
+        ));
+    }
+    Ok(())
 }
 
 /// Reads a JPEG's `(width, height)` from its SOF marker without decoding.
@@ -417,5 +561,111 @@ mod tests {
         let mut out2 = vec![0u8; 50 * 40 * 3];
         same.process_rgb(&rgb, 50, 40, &mut out2).unwrap();
         assert_eq!(out2, rgb);
+    }
+
+    #[test]
+    fn dct_scale_is_the_largest_that_still_covers_the_model_input() {
+        let on = scaled::AVAILABLE;
+        let k = |sw, sh, dw, dh, r| dct_denominator(sw, sh, dw, dh, r);
+        // A 640x480 camera for a 96 px model: 1/4 (160x120); 1/8 would be 80x60 < 96.
+        assert_eq!(k(640, 480, 96, 96, 3.0), if on { 4 } else { 1 });
+        assert_eq!(k(640, 480, 32, 32, 3.0), if on { 8 } else { 1 });
+        assert_eq!(k(1280, 720, 224, 224, 3.0), if on { 2 } else { 1 });
+        // The simulator's 224x224 for a 96 px model (2.33x) decodes in full, as in training.
+        assert_eq!(k(224, 224, 96, 96, 3.0), 1);
+        assert_eq!(k(224, 224, 96, 96, 2.0), if on { 2 } else { 1 });
+        // Disabled, degenerate and too-small inputs.
+        assert_eq!(k(640, 480, 96, 96, 0.0), 1);
+        assert_eq!(k(640, 480, 96, 96, f64::NAN), 1);
+        assert_eq!(k(640, 480, 0, 0, 3.0), 1);
+        assert_eq!(k(100, 80, 96, 96, 1.0), 1);
+        // Odd sizes round up like libjpeg's scaled output (ceil).
+        assert_eq!(k(767, 385, 96, 96, 3.0), if on { 4 } else { 1 });
+    }
+
+    /// Mean absolute difference between two images of equal size.
+    fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {
+        a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).abs()).sum::<f64>() / a.len() as f64
+    }
+
+    #[test]
+    fn a_dct_scaled_decode_matches_the_full_decode_and_resize() {
+        if !scaled::AVAILABLE {
+            return;
+        }
+        let (w, h) = (640, 480);
+        let mut full = Preprocessor::new(w, h, 96, 96);
+        let mut fast = Preprocessor::new(w, h, 96, 96);
+        fast.set_dct_min_ratio(3.0);
+        let (mut a, mut b) = (vec![0u8; 96 * 96 * 3], vec![0u8; 96 * 96 * 3]);
+        for seed in 0..4 {
+            let jpeg = encode_jpeg(&synthetic_scene(w, h, seed), w, h, 85).unwrap();
+            full.process(&jpeg, &mut a).unwrap();
+            fast.process(&jpeg, &mut b).unwrap();
+            assert_eq!(full.last_dct_denominator(), 1);
+            assert_eq!(fast.last_dct_denominator(), 4);
+            assert_eq!(fast.src_size(), (160, 120));
+            let d = mean_abs_diff(&a, &b);
+            assert!(d < 3.0, "seed {seed}: mean |full - scaled| = {d}");
+        }
+        // A frame of another size on the same preprocessor adapts (and below the ratio decodes
+        // in full).
+        let jpeg = encode_jpeg(&synthetic_scene(200, 150, 1), 200, 150, 85).unwrap();
+        fast.process(&jpeg, &mut b).unwrap();
+        assert_eq!((fast.last_dct_denominator(), fast.src_size()), (1, (200, 150)));
+    }
+
+    #[test]
+    fn bad_jpegs_on_the_scaled_path_are_errors_not_panics() {
+        let (w, h) = (320, 240);
+        let mut p = Preprocessor::new(w, h, 32, 24);
+        p.set_dct_min_ratio(3.0);
+        let mut out = vec![0u8; 32 * 24 * 3];
+        let jpeg = encode_jpeg(&synthetic_scene(w, h, 2), w, h, 80).unwrap();
+        p.process(&jpeg, &mut out).unwrap();
+        assert_eq!(p.last_dct_denominator(), if scaled::AVAILABLE { 8 } else { 1 });
+        // Truncated after the header, corrupted entropy data, a lying SOF: errors or a damaged
+        // image, never a panic (libjpeg's errors unwind out of the C code into an error).
+        for cut in (200..jpeg.len()).step_by(53) {
+            let _ = p.process(&jpeg[..cut], &mut out);
+        }
+        let mut bad = jpeg.clone();
+        for i in (300..bad.len()).step_by(7) {
+            bad[i] ^= 0xA5;
+        }
+        let _ = p.process(&bad, &mut out);
+        // Header intact, scan data replaced by garbage markers.
+        let sos = jpeg.windows(2).position(|m| m == [0xFF, 0xDA]).unwrap();
+        let mut garbage = jpeg[..sos].to_vec();
+        garbage.extend_from_slice(&[0xFF, 0xDA, 0x00, 0x02, 0xFF, 0xC0, 0x00, 0x01]);
+        assert!(p.process(&garbage, &mut out).is_err());
+        // Still decodes a good frame afterwards.
+        p.process(&jpeg, &mut out).unwrap();
+    }
+
+    #[test]
+    fn a_jpeg_cut_short_is_a_bad_frame() {
+        let jpeg = encode_jpeg(&synthetic_scene(160, 120, 4), 160, 120, 85).unwrap();
+        for ratio in [0.0, 1.0] {
+            let mut p = Preprocessor::new(160, 120, 40, 30);
+            p.set_dct_min_ratio(ratio);
+            let mut out = vec![0u8; 40 * 30 * 3];
+            p.process(&jpeg, &mut out).unwrap();
+            // Cut anywhere after the header (half a frame, all but the last byte): refused.
+            for cut in [jpeg.len() / 2, jpeg.len() - 1, jpeg.len() - 2, 700] {
+                let e = p.process(&jpeg[..cut], &mut out).unwrap_err();
+                assert!(e.to_string().contains("end-of-image"), "{cut}: {e}");
+                assert!(p.decode(&jpeg[..cut]).is_err());
+            }
+            // Padding after the marker is accepted.
+            let mut padded = jpeg.clone();
+            padded.extend_from_slice(b"\r\n");
+            padded.extend_from_slice(&[0u8; 300]);
+            p.process(&padded, &mut out).unwrap();
+            // Garbage after the marker is not a complete frame either.
+            let mut trailing = jpeg.clone();
+            trailing.extend_from_slice(b"xyz");
+            assert!(p.process(&trailing, &mut out).is_err());
+        }
     }
 }

@@ -194,6 +194,10 @@ impl ReplaySource {
 }
 
 impl FrameSource for ReplaySource {
+    fn set_jpeg_dct_min_ratio(&mut self, ratio: f64) {
+        self.pre.set_dct_min_ratio(ratio);
+    }
+
     fn name(&self) -> &str {
         &self.name
     }

@@ -152,6 +152,10 @@ pub fn yuyv_to_rgb(
 }
 
 impl FrameSource for V4l2Source {
+    fn set_jpeg_dct_min_ratio(&mut self, ratio: f64) {
+        self.pre.set_dct_min_ratio(ratio);
+    }
+
     fn name(&self) -> &str {
         &self.name
     }

@@ -37,7 +37,7 @@ use gril_sim::world::{Task, World};
 use crate::clock::SimClock;
 use crate::config::{CameraSource, PilotConfig};
 use crate::pilot::{self, ClockChoice, FlightSummary, FlyOptions, PilotError};
-use crate::policy::sha256_hex;
+use crate::policy::{sha256_hex, PolicyPrototype};
 
 pub use stats::{classify, mean_se, rate_stats, time_to_reach_s, RateStats, RolloutOutcome};
 
@@ -109,10 +109,15 @@ pub fn fly_episode(
 
     let sim_stop = Arc::new(AtomicBool::new(false));
     let (done2, stop2) = (Arc::clone(&fly.mission_done), Arc::clone(&sim_stop));
+    let gone2 = Arc::clone(&fly.fc_gone);
     let sim = std::thread::Builder::new()
         .name("sitl-world".into())
         .spawn(move || {
             let served = server.run(&stop2);
+            // The simulated FC has closed its link: the pilot need not wait out the heartbeat
+            // timeout to know it (stored before `mission_done`, so a tick that sees the end of
+            // the mission sees this too).
+            gone2.store(true, Ordering::SeqCst);
             done2.store(true, Ordering::SeqCst);
             served
         })
@@ -455,6 +460,7 @@ pub fn fly_rollout(
     spec: &RolloutSpec,
     stop: &Arc<AtomicBool>,
     route: Option<&Arc<RouteMap>>,
+    preloaded: Option<&PolicyPrototype>,
 ) -> Result<RolloutResult, EvalError> {
     let m = &o.models[spec.model];
     let wind = rollout_wind(o, spec);
@@ -516,10 +522,12 @@ pub fn fly_rollout(
     let fly = FlyOptions {
         clock: ClockChoice::Monotonic, // replaced by fly_episode (lockstep)
         mission_done: Arc::new(AtomicBool::new(false)),
+        fc_gone: Arc::new(AtomicBool::new(false)),
         stop: Arc::clone(stop),
         model_path: Some(m.path.clone()),
         model_sha256: Some(m.sha256.clone()),
         log_prefix: rollout_file_stem(o, spec),
+        preloaded: preloaded.cloned(),
     };
     let (flown, served) = fly_episode(cfg, Arc::clone(world), serve, fly)?;
     let r = &served.report;
@@ -566,10 +574,12 @@ fn fly_ardupilot_rollout(
     let fly = FlyOptions {
         clock: ClockChoice::Monotonic,
         mission_done: Arc::new(AtomicBool::new(false)),
+        fc_gone: Arc::new(AtomicBool::new(false)),
         stop: Arc::clone(stop),
         model_path: Some(m.path.clone()),
         model_sha256: Some(m.sha256.clone()),
         log_prefix: rollout_file_stem(o, spec),
+        preloaded: None,
     };
     let (flown, ep) = ardupilot::fly_episode_ardupilot(cfg, Arc::clone(world), backend, stack, fly)?;
     let r = &ep.served.report;
@@ -753,6 +763,19 @@ pub fn run_eval(
     std::fs::create_dir_all(&o.out_dir).map_err(io_err(&o.out_dir))?;
     let mut cfg = cfg.clone();
     cfg.log.dir = o.out_dir.join("flightlogs").to_string_lossy().into_owned();
+    // Each learned model is loaded, verified and optimized once; every rollout flies a fresh
+    // state on that plan (bit for bit a new load). A model that fails to load here is loaded by
+    // each rollout again, which then reports the error as before.
+    let protos: Vec<Option<PolicyPrototype>> = o
+        .models
+        .iter()
+        .map(|m| {
+            (!m.expert && cfg.model.threads <= 1)
+                .then(|| pilot::load_policy(&cfg.model, Some(&m.path), Some(&m.sha256)).ok())
+                .flatten()
+                .map(|p| p.prototype())
+        })
+        .collect();
     let plan = rollout_plan(o);
     let total = plan.len();
     let next = AtomicUsize::new(0);
@@ -768,7 +791,8 @@ pub fn run_eval(
                 }
                 let i = next.fetch_add(1, Ordering::SeqCst);
                 let Some(spec) = plan.get(i) else { return };
-                let r = fly_rollout(&cfg, &world, o, spec, &stop, route.as_ref());
+                let proto = protos.get(spec.model).and_then(Option::as_ref);
+                let r = fly_rollout(&cfg, &world, o, spec, &stop, route.as_ref(), proto);
                 let k = done.fetch_add(1, Ordering::SeqCst) + 1;
                 if o.progress {
                     let what = match &r {

@@ -362,3 +362,120 @@ pub fn utc_date() -> String {
     let y = yoe + era * 400 + i64::from(m <= 2);
     format!("{y:04}-{m:02}-{d:02}")
 }
+
+/// How fast a campaign flew: simulated episode time against wall and CPU time.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Throughput {
+    /// Rollouts flown.
+    pub rollouts: usize,
+    /// Sum of the rollouts' episode durations (simulated s).
+    pub simulated_s: f64,
+    /// Camera frames the pilots processed.
+    pub frames: u64,
+    /// Wall time of the whole campaign (s).
+    pub wall_s: f64,
+    /// CPU time of this process over the campaign, all threads (s): the world, the camera
+    /// server, the flight stack and the pilots all run in it.
+    pub cpu_s: f64,
+    /// Parallel rollouts.
+    pub jobs: usize,
+    /// Logical CPUs of the machine.
+    pub cpus: usize,
+}
+
+impl Throughput {
+    /// Sums `results`; `wall_s` and `cpu_s` are measured around the campaign by the caller.
+    pub fn of(results: &[RolloutResult], wall_s: f64, cpu_s: f64, jobs: usize, cpus: usize) -> Self {
+        Throughput {
+            rollouts: results.len(),
+            simulated_s: results.iter().map(|r| r.duration_s).sum(),
+            frames: results.iter().map(|r| r.frames).sum(),
+            wall_s,
+            cpu_s,
+            jobs,
+            cpus,
+        }
+    }
+
+    /// Simulated seconds per wall second.
+    pub fn real_time_factor(&self) -> f64 {
+        self.simulated_s / self.wall_s.max(1e-9)
+    }
+
+    /// Simulated seconds per wall second per core in use (`min(jobs, cpus)`): the figure that
+    /// compares machines and job counts.
+    pub fn per_core(&self) -> f64 {
+        self.real_time_factor() / self.jobs.min(self.cpus).max(1) as f64
+    }
+
+    /// Simulated seconds per CPU second.
+    pub fn per_cpu_s(&self) -> f64 {
+        self.simulated_s / self.cpu_s.max(1e-9)
+    }
+
+    /// CPU milliseconds per processed frame (everything: render, encode, decode, inference...).
+    pub fn cpu_ms_per_frame(&self) -> f64 {
+        1e3 * self.cpu_s / (self.frames.max(1) as f64)
+    }
+}
+
+impl std::fmt::Display for Throughput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "throughput: {} rollouts, {:.1} s simulated in {:.1} s wall on {} job(s) / {} CPU(s): {:.2}x real time, {:.2}x per core; {:.1} s CPU: {:.2}x real time per CPU second, {:.2} ms CPU per frame ({} frames)",
+            self.rollouts,
+            self.simulated_s,
+            self.wall_s,
+            self.jobs,
+            self.cpus,
+            self.real_time_factor(),
+            self.per_core(),
+            self.cpu_s,
+            self.per_cpu_s(),
+            self.cpu_ms_per_frame(),
+            self.frames
+        )
+    }
+}
+
+/// CPU time of this process, all threads (s).
+pub fn process_cpu_s() -> f64 {
+    let t = rustix::time::clock_gettime(rustix::time::ClockId::ProcessCPUTime);
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn throughput_factors() {
+        let t = Throughput { rollouts: 4, simulated_s: 160.0, frames: 2400, wall_s: 20.0, cpu_s: 40.0, jobs: 2, cpus: 2 };
+        assert!((t.real_time_factor() - 8.0).abs() < 1e-12);
+        assert!((t.per_core() - 4.0).abs() < 1e-12);
+        assert!((t.per_cpu_s() - 4.0).abs() < 1e-12);
+        assert!((t.cpu_ms_per_frame() - 1e3 * 40.0 / 2400.0).abs() < 1e-12);
+        // More jobs than cores: per core counts the cores.
+        let t4 = Throughput { jobs: 4, ..t };
+        assert!((t4.per_core() - 4.0).abs() < 1e-12);
+        let s = t.to_string();
+        assert!(s.contains("8.00x real time") && s.contains("4.00x per core"), "{s}");
+        // Degenerate inputs stay finite.
+        let z = Throughput { rollouts: 0, simulated_s: 0.0, frames: 0, wall_s: 0.0, cpu_s: 0.0, jobs: 0, cpus: 0 };
+        assert!(z.real_time_factor().is_finite() && z.per_core().is_finite() && z.cpu_ms_per_frame().is_finite());
+    }
+
+    #[test]
+    fn process_cpu_time_counts_work() {
+        let c0 = process_cpu_s();
+        let mut x = 0u64;
+        let t = std::time::Instant::now();
+        while t.elapsed().as_secs_f64() < 0.05 {
+            x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+        }
+        std::hint::black_box(x);
+        let used = process_cpu_s() - c0;
+        assert!(used > 0.01, "{used}");
+    }
+}

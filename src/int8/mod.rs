@@ -275,11 +275,12 @@ fn weights_to_i8_grid(w: &Tensor, tol: f32, per_tensor: bool) -> TractResult<Opt
     let data = w.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
     let mut q = Vec::with_capacity(data.len());
     let mut scales = Vec::with_capacity(co);
+    let abs_max = |vals: &[f32]| vals.iter().fold(0f32, |m, v| m.max(v.abs()));
+    // Per tensor: one maximum for all rows (computed once; per row it made the load quadratic).
+    let tensor_amax = per_tensor.then(|| abs_max(&data));
     for c in 0..co {
         let row = &data[c * per..(c + 1) * per];
-        let amax = if per_tensor { &data[..] } else { row }
-            .iter()
-            .fold(0f32, |m, v| m.max(v.abs()));
+        let amax = tensor_amax.unwrap_or_else(|| abs_max(row));
         let s = if amax > 0.0 { amax / 127.0 } else { 1.0 };
         for &v in row {
             let r = (v / s).round();

@@ -194,6 +194,9 @@ pub struct LinkOptions {
     pub global_position: bool,
     /// Optional lockstep clock feed (see [`TimeCallback`]).
     pub on_time_boot_ms: Option<TimeCallback>,
+    /// When set (the pilot's stop request), [`Link::start`] stops retrying a refused TCP
+    /// connection and returns [`LinkError::Aborted`].
+    pub abort: Option<Arc<AtomicBool>>,
 }
 
 impl Default for LinkOptions {
@@ -215,6 +218,7 @@ impl Default for LinkOptions {
             confirm_timeout_s: 3.0,
             global_position: false,
             on_time_boot_ms: None,
+            abort: None,
         }
     }
 }
@@ -375,6 +379,12 @@ pub enum LinkError {
         /// The OS error.
         #[source]
         source: std::io::Error,
+    },
+    /// Opening was abandoned on a stop request.
+    #[error("opening link {url} abandoned: stop requested")]
+    Aborted {
+        /// The address.
+        url: String,
     },
     /// No FC heartbeat in time.
     #[error(
@@ -632,13 +642,21 @@ impl Link {
         opts.validate()?;
         let deadline = Instant::now() + Duration::from_secs_f64(opts.connect_timeout_s);
         let mut backoff = RECONNECT_BACKOFF_MIN;
+        let aborted = |o: &LinkOptions| o.abort.as_ref().is_some_and(|a| a.load(Ordering::SeqCst));
         let conn = loop {
             let left = deadline.saturating_duration_since(Instant::now());
             match open_conn(url, left.min(Duration::from_secs(2))) {
                 Ok(c) => break c,
                 Err(e) if url.is_tcp() && Instant::now() + backoff < deadline => {
                     log::info!("link {url}: {e}; retrying in {:?}", backoff);
-                    std::thread::sleep(backoff);
+                    // Sleep in short steps so that a stop request is seen.
+                    let wake = Instant::now() + backoff;
+                    while Instant::now() < wake {
+                        if aborted(&opts) {
+                            return Err(LinkError::Aborted { url: url.to_string() });
+                        }
+                        std::thread::sleep(wake.saturating_duration_since(Instant::now()).min(Duration::from_millis(50)));
+                    }
                     backoff = (backoff * 2).min(RECONNECT_BACKOFF_MAX);
                 }
                 Err(e) => {

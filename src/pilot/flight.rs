@@ -213,7 +213,12 @@ impl Loaded {
     /// Loads the model (refusing to fly on any contract or hash error), opens the flight log and
     /// starts the camera capture.
     fn load(cfg: &PilotConfig, opts: &FlyOptions) -> Result<Loaded, PilotError> {
-        let policy = load_policy(&cfg.model, opts.model_path.as_deref(), opts.model_sha256.as_deref())?;
+        let policy = load_or_reuse_policy(
+            &cfg.model,
+            opts.model_path.as_deref(),
+            opts.model_sha256.as_deref(),
+            opts.preloaded.as_ref(),
+        )?;
         let (in_h, in_w) = policy.input_hw();
         let feeds_velocity = policy.context_spec().is_some_and(|c| c.kind.needs_velocity());
         log::info!(
@@ -266,16 +271,19 @@ impl Loaded {
             command_retries: cfg.link.command_retries,
             global_position: cfg.safety.height_source != HeightSource::LocalPosition,
             on_time_boot_ms: time_cb,
+            abort: Some(Arc::clone(&opts.stop)),
             ..LinkOptions::default()
         };
         let sink = TlogSink { log: Arc::clone(&self.flog), errors: 0 };
-        let link = Link::start(&url, link_opts, Some(Box::new(sink))).map_err(link_err("open"))?;
+        let link = match Link::start(&url, link_opts, Some(Box::new(sink))) {
+            Ok(l) => l,
+            Err(LinkError::Aborted { .. }) => return Err(PilotError::Interrupted("while connecting to the FC")),
+            Err(e) => return Err(link_err("open")(e)),
+        };
         if stopped(opts) {
             return Err(PilotError::Interrupted("after opening the link"));
         }
-        let tel = link
-            .wait_heartbeat(Duration::from_secs_f64(cfg.link.connect_timeout_s))
-            .map_err(link_err("wait for FC heartbeat"))?;
+        let tel = wait_first_heartbeat(&link, cfg.link.connect_timeout_s, opts)?;
         log::info!(
             "FC heartbeat: type {} autopilot {} mode {} {}",
             tel.mav_type,
@@ -285,6 +293,27 @@ impl Loaded {
         );
         link.request_telemetry().map_err(link_err("request telemetry"))?;
         Ok(Connected { loaded: self, timebase, link })
+    }
+}
+
+/// Waits up to `timeout_s` for the FC's first heartbeat, in short slices so that a stop request
+/// (SIGINT, SIGTERM) ends the wait at once instead of after the whole timeout.
+fn wait_first_heartbeat(link: &Link, timeout_s: f64, opts: &FlyOptions) -> Result<Telemetry, PilotError> {
+    let deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
+    loop {
+        if stopped(opts) {
+            return Err(PilotError::Interrupted("while waiting for the FC's first heartbeat"));
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        let slice = left.min(Duration::from_millis(200));
+        match link.wait_heartbeat(slice) {
+            Ok(tel) => return Ok(tel),
+            Err(_) if left > slice => {}
+            Err(LinkError::NoHeartbeat { sysid, compid, .. }) => {
+                return Err(link_err("wait for FC heartbeat")(LinkError::NoHeartbeat { sysid, compid, timeout_s }))
+            }
+            Err(e) => return Err(link_err("wait for FC heartbeat")(e)),
+        }
     }
 }
 
@@ -490,7 +519,8 @@ impl Flight {
                 // Carry it out: setpoint first (so LAND goes out with a level setpoint streaming).
                 let (posted, total_ms) = t.post_setpoint(&io, &out, got, map_ms);
                 t.announce(&io, &out);
-                let link_gone = tel.heartbeat_age_s(io.link.mono_s()) > cfg.failsafe.fc_heartbeat_timeout_s;
+                let link_gone = opts.fc_gone.load(Ordering::SeqCst)
+                    || tel.heartbeat_age_s(io.link.mono_s()) > cfg.failsafe.fc_heartbeat_timeout_s;
                 if out.land && link_gone {
                     // A LAND command cannot get through a dead link; it goes out once heartbeats
                     // return (LAND stays pending, level setpoints keep streaming).

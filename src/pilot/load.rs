@@ -56,9 +56,7 @@ pub fn load_policy(
     sha256_override: Option<&str>,
 ) -> Result<Policy, PilotError> {
     let (path, hash) = model_identity(cfg, path_override, sha256_override)?;
-    if !path.exists() {
-        return Err(PilotError::ModelMissing(path));
-    }
+    check_model_path(&path)?;
     if hash.is_none() {
         log::warn!(
             "model {}: hash NOT verified (model.allow_unverified = true)",
@@ -77,8 +75,56 @@ pub fn load_policy(
     Ok(policy)
 }
 
-/// Opens the configured frame source, frames resized to `width x height` (the model input).
+/// A model path that names nothing is missing; one that names something unreadable (a symlink
+/// loop or a dangling link, a folder, no permission) says why.
+fn check_model_path(path: &Path) -> Result<(), PilotError> {
+    let unreadable = |reason: String| PilotError::ModelUnreadable { path: path.to_path_buf(), reason };
+    // `symlink_metadata` sees the name itself, `metadata` what it resolves to.
+    let is_link = std::fs::symlink_metadata(path).map(|m| m.file_type().is_symlink());
+    match (std::fs::metadata(path), is_link) {
+        (Ok(m), _) if m.is_file() => Ok(()),
+        (Ok(_), _) => Err(unreadable("not a regular file".into())),
+        (Err(_), Err(_)) => Err(PilotError::ModelMissing(path.to_path_buf())),
+        (Err(e), Ok(true)) => Err(unreadable(format!("a symbolic link that does not resolve ({e})"))),
+        (Err(e), Ok(false)) => Err(unreadable(e.to_string())),
+    }
+}
+
+/// Like [`load_policy`], reusing `preloaded` when it is the same file with the same verified
+/// hash (and the method `cfg` expects): a new state on its plan, no second read or optimization.
+/// Anything else loads the file as usual.
+pub fn load_or_reuse_policy(
+    cfg: &ModelConfig,
+    path_override: Option<&Path>,
+    sha256_override: Option<&str>,
+    preloaded: Option<&PolicyPrototype>,
+) -> Result<Policy, PilotError> {
+    if let Some(proto) = preloaded {
+        let (path, hash) = model_identity(cfg, path_override, sha256_override)?;
+        let method_ok = cfg.expect_method.as_ref().is_none_or(|m| proto.method().as_str().eq_ignore_ascii_case(m));
+        // Threads are part of the plan: only single-threaded plans (the evaluation's) are shared.
+        if path == proto.path() && hash.as_deref() == Some(proto.sha256()) && method_ok && cfg.threads <= 1 {
+            return Ok(proto.instantiate()?);
+        }
+        log::info!("preloaded model {} does not match {}: loading it", proto.path().display(), path.display());
+    }
+    load_policy(cfg, path_override, sha256_override)
+}
+
+/// Opens the configured camera for a `width x height` model input, with the JPEG decode options
+/// of `cfg` applied.
 pub fn open_camera(
+    cfg: &CameraConfig,
+    width: u32,
+    height: u32,
+) -> Result<Box<dyn FrameSource>, CameraError> {
+    let mut source = open_camera_source(cfg, width, height)?;
+    source.set_jpeg_dct_min_ratio(cfg.jpeg_dct_min_ratio);
+    Ok(source)
+}
+
+/// The configured frame source, frames resized to `width x height` (the model input).
+fn open_camera_source(
     cfg: &CameraConfig,
     width: u32,
     height: u32,

@@ -76,7 +76,7 @@ use crate::link::{
     Link, LinkError, LinkOptions, LinkSetpoint, LinkStats, LinkUrl, PacketDirection, PacketSink,
     Severity, Telemetry,
 };
-use crate::policy::{Inference, Policy, PolicyError, PolicyOptions};
+use crate::policy::{Inference, Policy, PolicyError, PolicyOptions, PolicyPrototype};
 
 /// Longest time between two ticks without a frame, s (failsafe checks at >= 50 Hz).
 pub const TICK_PERIOD_S: f64 = 0.02;
@@ -138,6 +138,10 @@ pub struct FlyOptions {
     pub clock: ClockChoice,
     /// Set when the mission is over (e.g. the SITL episode ended): the pilot lands.
     pub mission_done: Arc<AtomicBool>,
+    /// Set by a harness that knows the flight controller has shut down (the SITL episode's
+    /// server has ended and closed its link): the link counts as gone at once instead of after
+    /// `failsafe.fc_heartbeat_timeout_s` without heartbeats (a real vehicle never sets it).
+    pub fc_gone: Arc<AtomicBool>,
     /// Set to stop the pilot (SIGINT/SIGTERM): it lands if commanding and returns.
     pub stop: Arc<AtomicBool>,
     /// Fly this model instead of `model.path`.
@@ -146,6 +150,9 @@ pub struct FlyOptions {
     pub model_sha256: Option<String>,
     /// Flight-log file name prefix (`<prefix>_<UTC>.tlog`).
     pub log_prefix: String,
+    /// A model already loaded and verified (an evaluation's, reused over its rollouts): flown
+    /// instead of loading the file again when it is the same file with the same hash.
+    pub preloaded: Option<PolicyPrototype>,
 }
 
 impl Default for FlyOptions {
@@ -153,10 +160,12 @@ impl Default for FlyOptions {
         FlyOptions {
             clock: ClockChoice::Monotonic,
             mission_done: Arc::new(AtomicBool::new(false)),
+            fc_gone: Arc::new(AtomicBool::new(false)),
             stop: Arc::new(AtomicBool::new(false)),
             model_path: None,
             model_sha256: None,
             log_prefix: "flight".into(),
+            preloaded: None,
         }
     }
 }
@@ -170,6 +179,15 @@ pub enum PilotError {
     /// The model file does not exist.
     #[error("model {} is missing: refusing to fly (train and export it, or point model.path / --model at a model)", .0.display())]
     ModelMissing(PathBuf),
+    /// The model path exists as a name but cannot be opened (a symlink loop or a dangling
+    /// link, no permission, not a file).
+    #[error("model {} cannot be opened: {reason}: refusing to fly", path.display())]
+    ModelUnreadable {
+        /// The model path.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
     /// The model's hash is not known for an overridden model path.
     #[error("no sha256 known for model {}: give it explicitly or list it in {} (refusing an unverified model)", path.display(), card.display())]
     ModelHashUnknown {

@@ -292,29 +292,86 @@ struct ContextState {
     velocity: [f32; 2],
 }
 
-/// A loaded, checked and optimized policy with one spawned tract state.
-pub struct Policy {
-    state: TypedSimpleState,
-    input: Arc<Tensor>,
+/// A loaded, checked and optimized model without a running state: cheap to clone and to share
+/// between threads. [`PolicyPrototype::instantiate`] makes a [`Policy`] from it without reading,
+/// verifying or optimizing the model again (an evaluation reuses one load over many rollouts).
+#[derive(Clone)]
+pub struct PolicyPrototype {
+    plan: Arc<tract_onnx::prelude::TypedSimplePlan>,
     image_ix: usize,
-    context: Option<ContextState>,
+    /// Context input: index, tensor shape, memory rule (reset).
+    context: Option<(usize, Vec<usize>, TurnMemory)>,
     input_hw: (u32, u32),
     action_ix: usize,
     gaze_ix: Option<usize>,
     metadata: ModelMetadata,
     sha256: String,
     path: PathBuf,
+}
+
+impl std::fmt::Debug for PolicyPrototype {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PolicyPrototype").field("path", &self.path).field("sha256", &self.sha256).finish()
+    }
+}
+
+impl PolicyPrototype {
+    /// The model file it was loaded from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// sha256 of the model file (verified when it was loaded).
+    pub fn sha256(&self) -> &str {
+        &self.sha256
+    }
+
+    /// The model's `gril.method`.
+    pub fn method(&self) -> Method {
+        self.metadata.method
+    }
+
+    /// A policy on this plan: a fresh tract state, zeroed inputs, a reset context, warmed by one
+    /// run (as at load). Its outputs are bit for bit those of a newly loaded copy.
+    pub fn instantiate(&self) -> Result<Policy, PolicyError> {
+        let t0 = Instant::now();
+        let state = self.plan.spawn().map_err(tract_err("spawn a state for"))?;
+        let (h, w) = self.input_hw;
+        let input = Tensor::zero::<u8>(&[1, h as usize, w as usize, 3]).map_err(tract_err("allocate the input of"))?;
+        let context = match &self.context {
+            Some((ix, shape, memory)) => {
+                let tensor = Tensor::zero::<f32>(shape).map_err(tract_err("allocate the context of"))?;
+                Some(ContextState { ix: *ix, tensor: Arc::new(tensor), memory: *memory, velocity: [0.0; 2] })
+            }
+            None => None,
+        };
+        let mut p = Policy { proto: self.clone(), state, input: Arc::new(input), context, load_time_s: 0.0 };
+        let zeros = vec![0u8; h as usize * w as usize * 3];
+        p.infer(&zeros)?;
+        p.reset_context();
+        p.load_time_s = t0.elapsed().as_secs_f64();
+        Ok(p)
+    }
+}
+
+/// A loaded, checked and optimized policy with one spawned tract state.
+pub struct Policy {
+    /// The model's identity, contract indices and plan (shared by every copy).
+    proto: PolicyPrototype,
+    state: TypedSimpleState,
+    input: Arc<Tensor>,
+    context: Option<ContextState>,
     load_time_s: f64,
 }
 
 impl fmt::Debug for Policy {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("Policy")
-            .field("path", &self.path)
-            .field("input_hw", &self.input_hw)
-            .field("method", &self.metadata.method)
-            .field("quantization", &self.metadata.quantization)
-            .field("sha256", &self.sha256)
+            .field("path", &self.proto.path)
+            .field("input_hw", &self.proto.input_hw)
+            .field("method", &self.proto.metadata.method)
+            .field("quantization", &self.proto.metadata.quantization)
+            .field("sha256", &self.proto.sha256)
             .finish()
     }
 }
@@ -377,40 +434,23 @@ impl Policy {
         let plan = typed
             .into_runnable_with_options(&run_options)
             .map_err(tract_err("plan"))?;
-        let state = plan.spawn().map_err(tract_err("spawn a state for"))?;
-        let input = Tensor::zero::<u8>(&[1, h as usize, w as usize, 3])
-            .map_err(tract_err("allocate the input of"))?;
-        let context = match (inputs.context, context) {
-            (Some(ix), Some(spec)) => Some(ContextState {
-                ix,
-                tensor: Arc::new(
-                    Tensor::zero::<f32>(&[1, spec.kind.width()])
-                        .map_err(tract_err("allocate the context of"))?,
-                ),
-                memory: TurnMemory::new(spec.threshold),
-                velocity: [0.0; 2],
-            }),
-            _ => None,
-        };
-        let mut policy = Policy {
-            state,
-            input: Arc::new(input),
+        let proto = PolicyPrototype {
+            plan,
             image_ix: inputs.image,
-            context,
+            context: match (inputs.context, context) {
+                (Some(ix), Some(spec)) => Some((ix, vec![1, spec.kind.width()], TurnMemory::new(spec.threshold))),
+                _ => None,
+            },
             input_hw: (h, w),
             action_ix: outputs.action,
             gaze_ix: outputs.gaze,
             metadata,
             sha256,
             path: path.to_path_buf(),
-            load_time_s: 0.0,
         };
-        // One run at load: surfaces run-time failures now rather than in flight, and warms
-        // tract's scratch buffers.
-        let zeros = vec![0u8; h as usize * w as usize * 3];
-        policy.infer(&zeros)?;
-        policy.reset_context();
-        Ok(policy)
+        // One run at load (in `instantiate`): surfaces run-time failures now rather than in
+        // flight, and warms tract's scratch buffers.
+        proto.instantiate()
     }
 
     /// Writes the memory's value into the reused context tensor (no allocation, as for the image).
@@ -443,7 +483,7 @@ impl Policy {
             None => tvec![image],
             Some(c) => {
                 let ctx = TValue::from_const(Arc::clone(&c.tensor));
-                if c.ix < self.image_ix {
+                if c.ix < self.proto.image_ix {
                     tvec![ctx, image]
                 } else {
                     tvec![image, ctx]
@@ -454,7 +494,7 @@ impl Policy {
 
     /// The context the model declares (`None` for an image-only model).
     pub fn context_spec(&self) -> Option<ContextSpec> {
-        self.metadata.context
+        self.proto.metadata.context
     }
 
     /// The value the next inference feeds the context input (`None`: no context input).
@@ -472,6 +512,16 @@ impl Policy {
                 None => [0.0; 2],
             };
         }
+    }
+
+    /// A second policy on the same optimized plan (see [`PolicyPrototype`]).
+    pub fn fresh_copy(&self) -> Result<Policy, PolicyError> {
+        self.prototype().instantiate()
+    }
+
+    /// What it takes to make more policies like this one without loading the model again.
+    pub fn prototype(&self) -> PolicyPrototype {
+        self.proto.clone()
     }
 
     /// Clears the context memory: the pilot calls it when the policy engages, so a flight starts
@@ -512,8 +562,8 @@ impl Policy {
         let inputs = self.run_inputs();
         let outputs = self.state.run(inputs).map_err(tract_err("run"))?;
         let mut action = [0f32; 4];
-        read_output(&outputs, self.action_ix, ACTION_OUTPUT, &mut action)?;
-        let gaze = match self.gaze_ix {
+        read_output(&outputs, self.proto.action_ix, ACTION_OUTPUT, &mut action)?;
+        let gaze = match self.proto.gaze_ix {
             Some(ix) => {
                 let mut g = [0f32; 2];
                 read_output(&outputs, ix, GAZE_OUTPUT, &mut g)?;
@@ -529,35 +579,35 @@ impl Policy {
 
     /// Model input size `(height, width)` in pixels.
     pub fn input_hw(&self) -> (u32, u32) {
-        self.input_hw
+        self.proto.input_hw
     }
     /// Bytes one frame must have (`H * W * 3`).
     pub fn frame_len(&self) -> usize {
-        self.input_hw.0 as usize * self.input_hw.1 as usize * 3
+        self.proto.input_hw.0 as usize * self.proto.input_hw.1 as usize * 3
     }
     /// Training method.
     pub fn method(&self) -> Method {
-        self.metadata.method
+        self.proto.metadata.method
     }
     /// Quantization of the weights.
     pub fn quantization(&self) -> Quantization {
-        self.metadata.quantization
+        self.proto.metadata.quantization
     }
     /// Whether the model has a gaze output.
     pub fn has_gaze(&self) -> bool {
-        self.gaze_ix.is_some()
+        self.proto.gaze_ix.is_some()
     }
     /// The validated metadata.
     pub fn metadata(&self) -> &ModelMetadata {
-        &self.metadata
+        &self.proto.metadata
     }
     /// sha256 of the loaded file (lower-case hex).
     pub fn sha256(&self) -> &str {
-        &self.sha256
+        &self.proto.sha256
     }
     /// Path (or origin name) of the loaded model.
     pub fn path(&self) -> &Path {
-        &self.path
+        &self.proto.path
     }
     /// Seconds spent reading, checking, optimizing and warming up the model.
     pub fn load_time_s(&self) -> f64 {

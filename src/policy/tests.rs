@@ -564,3 +564,32 @@ fn velocity_context_model_gets_the_body_velocity() {
         "{out:?}"
     );
 }
+
+#[test]
+fn a_fresh_copy_on_the_same_plan_flies_like_a_new_load() {
+    for spec in [mixed_spec(Method::Gril), context_spec()] {
+        let bytes = build_test_model(&spec);
+        let mut used = load(&bytes).unwrap();
+        let f = frame(48, 64);
+        // Run the original a few times first (its context memory moves), then copy it.
+        for _ in 0..3 {
+            used.infer(&f).unwrap();
+        }
+        let proto = used.prototype();
+        assert_eq!(proto.sha256(), used.sha256());
+        let mut copy = used.fresh_copy().unwrap();
+        let mut fresh = load(&bytes).unwrap();
+        assert_eq!(copy.context_value(), fresh.context_value());
+        let g = frame(48, 64).into_iter().rev().collect::<Vec<_>>();
+        for input in [&f, &g, &f, &f] {
+            let (a, b) = (copy.infer(input).unwrap(), fresh.infer(input).unwrap());
+            assert_eq!(a.action.map(f32::to_bits), b.action.map(f32::to_bits));
+            assert_eq!(a.gaze.map(|g| g.map(f32::to_bits)), b.gaze.map(|g| g.map(f32::to_bits)));
+            assert_eq!(copy.context_value(), fresh.context_value());
+        }
+        // Instances are independent: the copy's runs did not move the original's memory.
+        let mut second = proto.instantiate().unwrap();
+        let mut third = load(&bytes).unwrap();
+        assert_eq!(second.infer(&f).unwrap().action, third.infer(&f).unwrap().action);
+    }
+}

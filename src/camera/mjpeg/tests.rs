@@ -2,6 +2,8 @@ use super::*;
 use crate::camera::preprocess::{encode_jpeg, synthetic_scene};
 use crate::camera::spawn_capture;
 use std::net::TcpListener;
+use std::sync::atomic::AtomicUsize;
+use std::sync::Arc;
 
 const HEAD: &[u8] = b"HTTP/1.1 200 OK\r\nContent-Type: multipart/x-mixed-replace; boundary=grilframe\r\nCache-Control: no-cache\r\n\r\n";
 
@@ -325,4 +327,97 @@ fn reads_the_simulator_camera_server() {
     }
     let (seq, t) = got.expect("no frame from the simulator's camera server");
     assert!((t - (1.25 + seq as f64)).abs() < 1e-6, "{seq} {t}");
+}
+
+/// A server whose every connection sends `prefix`, then `chunk` every 10 ms until the client
+/// goes away; returns the URL and a connection counter.
+fn trickle_server(prefix: Vec<u8>, chunk: Vec<u8>) -> (String, Arc<AtomicUsize>) {
+
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let url = format!("http://{}/stream", listener.local_addr().unwrap());
+    let conns = Arc::new(AtomicUsize::new(0));
+    let c2 = Arc::clone(&conns);
+    std::thread::spawn(move || {
+        for s in listener.incoming() {
+            let Ok(mut s) = s else { return };
+            c2.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            let (prefix, chunk) = (prefix.clone(), chunk.clone());
+            std::thread::spawn(move || {
+                let mut req = [0u8; 1024];
+                let _ = s.read(&mut req);
+                if s.write_all(&prefix).is_err() {
+                    return;
+                }
+                while s.write_all(&chunk).is_ok() {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            });
+        }
+    });
+    (url, conns)
+}
+
+/// Drives `src` for `secs`: (frames, "no frame" disconnects, longest single call).
+fn drive(src: &mut MjpegSource, secs: f64) -> (usize, usize, Duration) {
+    let mut frame = Frame::new(48, 36);
+    let (mut frames, mut stalls, mut longest) = (0, 0, Duration::ZERO);
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() < secs {
+        let t = Instant::now();
+        match src.next_frame(&mut frame) {
+            Ok(()) => frames += 1,
+            Err(CameraError::Disconnected(m)) if m.contains("no frame") => stalls += 1,
+            Err(_) => {}
+        }
+        longest = longest.max(t.elapsed());
+    }
+    (frames, stalls, longest)
+}
+
+fn stall_timing() -> MjpegTiming {
+    MjpegTiming { read_timeout_s: 0.05, stall_timeout_s: 0.4, backoff_initial_s: 0.02, backoff_max_s: 0.05 }
+}
+
+#[test]
+fn bytes_that_never_complete_a_frame_trip_the_stall_watchdog() {
+    // A part that announces a huge Content-Length, then a trickle that never completes it; and a
+    // stream with no boundary at all.
+    let mut lying = HEAD.to_vec();
+    lying.extend_from_slice(b"--grilframe\r\nContent-Type: image/jpeg\r\nContent-Length: 900000000\r\n\r\n");
+    for prefix in [lying, HEAD.to_vec()] {
+        let (url, conns) = trickle_server(prefix, b"\x00\x11garbage".to_vec());
+        let mut src = MjpegSource::new(&url, 96, 72, 48, 36, stall_timing()).unwrap();
+        let (frames, stalls, longest) = drive(&mut src, 1.5);
+        assert_eq!(frames, 0);
+        // Reconnected for want of frames although bytes kept coming.
+        assert!(stalls >= 2, "{stalls} stall reconnects");
+        assert!(conns.load(std::sync::atomic::Ordering::SeqCst) >= 2);
+        // Every call returns within about a read timeout, so a stop request is seen.
+        assert!(longest < Duration::from_millis(300), "{longest:?}");
+    }
+}
+
+#[test]
+fn a_camera_of_half_frames_is_bad_frames_then_a_reconnect() {
+    let good = encode_jpeg(&synthetic_scene(96, 72, 1), 96, 72, 85).unwrap();
+    let half = good[..good.len() / 2].to_vec();
+    let (url, _conns) = trickle_server(HEAD.to_vec(), part(1, "1.0", &half, true));
+    let mut src = MjpegSource::new(&url, 96, 72, 48, 36, stall_timing()).unwrap();
+    let mut frame = Frame::new(48, 36);
+    let (mut decode_errors, mut frames, mut stalls) = (0, 0, 0);
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() < 1.0 {
+        match src.next_frame(&mut frame) {
+            Ok(()) => frames += 1,
+            Err(CameraError::Decode(m)) => {
+                assert!(m.contains("end-of-image"), "{m}");
+                decode_errors += 1;
+            }
+            Err(CameraError::Disconnected(m)) if m.contains("no frame") => stalls += 1,
+            Err(_) => {}
+        }
+    }
+    assert_eq!(frames, 0);
+    assert!(decode_errors > 10, "{decode_errors}");
+    assert!(stalls >= 1, "{stalls}");
 }
