@@ -606,3 +606,77 @@ fn request_attitude(gcs: &impl MavConnection<MavMessage>) {
     });
     gcs.send(&gcs_header(), &cmd).unwrap();
 }
+
+/// Issue 19 on the real firmware. `gril-pilot signing setup` gives ArduCopter a fresh key over
+/// SERIAL0 (SETUP_SIGNING; ArduPilot stores it and signs on every port from then on). The pilot
+/// then flies signed on SERIAL1 with `require_signed`: everything it accepted was validly
+/// signed. On SERIAL2 a ground station nobody here wrote (pymavlink, hil_tests/gcs_probe.py)
+/// that holds the key receives the pilot's attention telemetry (GAZE_X ...), which ArduPilot
+/// forwards from the pilot's port (to ports where it has heard a system: the ground station's
+/// signed heartbeats); and an intruder without the key on the same port tries to take the
+/// vehicle over with an unsigned DO_SET_MODE ALT_HOLD every second: ArduPilot ignores it (not
+/// channel 0, not signed), the mode stays GUIDED_NOGPS and the pilot flies its mission to the
+/// end.
+#[test]
+fn signing_on_arducopter_a_signed_flight_an_unsigned_intruder_ignored_and_gaze_forwarded() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(sitl) = sitl_dir() else { return };
+    let dir = tmpdir("ap_signed");
+    let ap = start_ap(&sitl, &dir, "eval:2", &[]);
+    let key = dir.join("fc.key");
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::write(&key, gril_pilot::link::SigningKey([0x3c; 32]).to_hex()).unwrap();
+        std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600)).unwrap();
+    }
+    // Hovers where it took off (no tree to meet: this flight is about the link).
+    let hover = TestModelSpec::constant_action(Method::Gril, 32, 32, [0.0, 0.0, 0.0, 0.0]);
+    let link_key = format!("[link]\nsigning_key_file = {:?}\nattention_rate_hz = 5.0\n", key.display().to_string());
+    let cfg = pilot_config(&dir, &ap, Some(&hover), 20.0, &[("[link]\n", &link_key)]);
+    // 1. The key, over SERIAL0 (which also lets SITL boot: it waits for a client there).
+    let setup = Command::new(bin("gril-pilot"))
+        .args(["signing", "setup", "--timeout-s", "60", "--config"])
+        .arg(&cfg)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let setup_out = String::from_utf8_lossy(&setup.stdout).into_owned() + &String::from_utf8_lossy(&setup.stderr);
+    assert!(setup.status.success() && setup_out.contains("signs with the key now"), "{setup_out}");
+    // 2. Fly on SERIAL1, signed.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let serial0 = format!("tcp:127.0.0.1:{}\"", ap.ports.serial0);
+    assert!(text.contains(&serial0));
+    std::fs::write(&cfg, text.replace(&serial0, &format!("tcp:127.0.0.1:{}\"", ap.ports.serial1))).unwrap();
+    let pilot = start_pilot(&cfg);
+    // 3. The unsigned ground station on SERIAL2.
+    let py = std::env::var("GRIL_PYTHON").unwrap_or_else(|_| root().join("training/.venv/bin/python").display().to_string());
+    let mut probe = Command::new(&py)
+        .arg(root().join("hil_tests/gcs_probe.py"))
+        .args(["--url", &format!("tcp:127.0.0.1:{}", ap.ports.serial2), "--duration-s", "240", "--inject-mode", "2", "--key-file"])
+        .arg(&key)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot run {py}: {e} (scripts/test.sh sets GRIL_PYTHON)"));
+    let f = finish(&dir, ap, pilot, Duration::from_secs(150));
+    // It ends when ArduCopter closes SERIAL2 (finish() has stopped it).
+    let _ = wait(&mut probe, Duration::from_secs(30));
+    let mut probe_out = String::new();
+    probe.stdout.take().unwrap().read_to_string(&mut probe_out).unwrap();
+    let report: serde_json::Value = probe_out.lines().last().and_then(|l| serde_json::from_str(l).ok()).unwrap_or_else(|| panic!("gcs_probe: {probe_out}"));
+    eprintln!("gcs_probe on SERIAL2: {report}");
+    assert!(f.status.is_some_and(|s| s.success()), "{:?}\n{}", f.status, f.out);
+    assert!(engaged_ticks(&f) > 100, "{}", f.out);
+    // The intruder's ALT_HOLD never took.
+    assert!(report["injected"].as_u64().unwrap_or(0) >= 3, "the probe tried: {report}");
+    let modes = fc_modes(&f);
+    assert!(!modes.contains(&2) && !f.out.contains("PILOT_OVERRIDE"), "an unsigned mode change took: {modes:?}\n{}", f.out);
+    assert!(f.out.contains("exit       done"), "{}", f.out);
+    // Everything the pilot accepted from ArduCopter was signed with the key.
+    let line = f.out.lines().find(|l| l.trim_start().starts_with("signing ")).unwrap_or_else(|| panic!("no signing line:\n{}", f.out));
+    let nums: Vec<u64> = line.split(|c: char| !c.is_ascii_digit()).filter_map(|s| s.parse().ok()).collect();
+    assert!(nums.len() == 4 && nums[0] > 500 && nums[2] == 0 && nums[3] == 0, "{line}");
+    eprintln!("ArduCopter signed flight on SERIAL1: {}", line.trim());
+    // The attention telemetry reached the unsigned ground station through ArduPilot's routing.
+    let gaze_n = report["named"]["GAZE_X"].as_u64().unwrap_or(0);
+    assert!(gaze_n >= 20 && report["named"]["ACT_PITCH"].as_u64().unwrap_or(0) >= 20, "{report}");
+}

@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Check that a gril-pilot flight log (.tlog) opens with pymavlink and holds a real flight.
 
-Usage: check_tlog.py FLIGHT.tlog [--require TYPE ...] [--min-count TYPE=N ...] [--quiet]
+Usage: check_tlog.py FLIGHT.tlog [--require TYPE ...] [--min-count TYPE=N ...]
+                    [--min-named NAME=N ...] [--quiet]
 
 Opens the file with pymavlink's mavutil.mavlink_connection (the same reader MAVExplorer uses),
 counts message types, checks every record's timestamp is plausible (2000..2100, never more than
@@ -31,6 +32,9 @@ def main() -> int:
                          "default HEARTBEAT and SET_ATTITUDE_TARGET")
     ap.add_argument("--min-count", action="append", default=[], metavar="TYPE=N",
                     help="require at least N messages of TYPE (repeatable)")
+    ap.add_argument("--min-named", action="append", default=[], metavar="NAME=N",
+                    help="require at least N NAMED_VALUE_FLOAT named NAME, e.g. GAZE_X=10 (the "
+                         "pilot's attention telemetry; repeatable)")
     ap.add_argument("--quiet", action="store_true", help="print only failures")
     args = ap.parse_args()
     required = args.require or ["HEARTBEAT", "SET_ATTITUDE_TARGET"]
@@ -45,6 +49,7 @@ def main() -> int:
         return 2
 
     counts = collections.Counter()
+    named = collections.Counter()
     senders = collections.Counter()
     bad = 0
     t_first = t_last = None
@@ -62,6 +67,8 @@ def main() -> int:
             bad += 1
             continue
         counts[mtype] += 1
+        if mtype == "NAMED_VALUE_FLOAT":
+            named[msg.name] += 1
         senders[(msg.get_srcSystem(), msg.get_srcComponent())] += 1
         t = getattr(msg, "_timestamp", None)
         if t is None or not (T_MIN <= t <= T_MAX):
@@ -94,6 +101,16 @@ def main() -> int:
         if counts[name] < need:
             failures.append(f"{counts[name]} {name} < {need}")
 
+    for spec in args.min_named:
+        name, _, n = spec.partition("=")
+        try:
+            need = int(n)
+        except ValueError:
+            print(f"check_tlog: bad --min-named {spec!r} (want NAME=N)", file=sys.stderr)
+            return 2
+        if named[name] < need:
+            failures.append(f"{named[name]} NAMED_VALUE_FLOAT {name} < {need}")
+
     if not args.quiet or failures:
         span = (t_last - t_first) if total else 0.0
         print(f"{args.tlog}: {total} messages, {len(counts)} types, {span:.2f} s")
@@ -101,6 +118,8 @@ def main() -> int:
             print(f"  {name:28s} {n:8d}")
         print("  senders (sysid, compid): " + ", ".join(
             f"({s},{c}) x{n}" for (s, c), n in sorted(senders.items())))
+        if named:
+            print("  NAMED_VALUE_FLOAT: " + ", ".join(f"{k} x{v}" for k, v in sorted(named.items())))
         if span >= 1.0 and counts["SET_ATTITUDE_TARGET"]:
             print(f"  SET_ATTITUDE_TARGET rate: {counts['SET_ATTITUDE_TARGET'] / span:.1f} Hz")
     if failures:

@@ -669,3 +669,313 @@ fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exa
         panic!("tick {i} differs:\n{x}\n{y}");
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Issue 19: MAVLink 2 signing, source filtering, attention telemetry.
+
+/// Sets `key = value` (TOML text) in `[section]` of the config at `path`: replaces the key's
+/// line in that section, or adds it after the section's header.
+fn set_cfg(path: &Path, section: &str, key: &str, value: &str) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let header = format!("[{section}]");
+    let (mut out, mut in_section, mut done) = (String::new(), false, false);
+    for l in text.lines() {
+        if l.starts_with('[') {
+            if in_section && !done {
+                out.push_str(&format!("{key} = {value}\n"));
+                done = true;
+            }
+            in_section = l.trim() == header;
+        }
+        if in_section && !done && l.split('=').next().is_some_and(|k| k.trim() == key) {
+            out.push_str(&format!("{key} = {value}\n"));
+            done = true;
+            continue;
+        }
+        out.push_str(l);
+        out.push('\n');
+    }
+    if in_section && !done {
+        out.push_str(&format!("{key} = {value}\n"));
+        done = true;
+    }
+    assert!(done, "no [{section}] in {}", path.display());
+    std::fs::write(path, out).unwrap();
+}
+
+/// Writes a signing key file (mode 600) holding `key`'s 64 hex digits.
+fn key_file(dir: &Path, name: &str, key: [u8; 32]) -> PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let p = dir.join(name);
+    std::fs::write(&p, gril_pilot::link::SigningKey(key).to_hex()).unwrap();
+    std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).unwrap();
+    p
+}
+
+/// `key = value` numbers of the summary's `signing` line: validly signed, unsigned, bad
+/// signature, replayed.
+fn signing_counts(out: &str) -> [u64; 4] {
+    let line = out.lines().find(|l| l.trim_start().starts_with("signing ")).unwrap_or_else(|| panic!("no signing line:\n{out}"));
+    let nums: Vec<u64> = line.split(|c: char| !c.is_ascii_digit()).filter(|s| !s.is_empty()).filter_map(|s| s.parse().ok()).collect();
+    assert_eq!(nums.len(), 4, "{line}");
+    [nums[0], nums[1], nums[2], nums[3]]
+}
+
+/// A model whose gaze and action follow the image (so the attention telemetry carries values
+/// that change from frame to frame).
+fn image_following_model() -> TestModelSpec {
+    let mut s = TestModelSpec::new(Method::Gril, 32, 32);
+    s.action_weights = [[0.3, 0.0, 0.2, 0.0], [0.0, 0.0, -0.2, 0.1], [0.0, 0.0, 0.1, 0.0]];
+    s.action_bias = [-0.1, 0.2, 0.0, 0.0];
+    s.gaze_weights = [[0.6, -0.3], [-0.4, 0.5], [0.2, 0.2]];
+    s.gaze_bias = [0.0, 0.1];
+    s
+}
+
+/// `gril-pilot signing setup` gives a fresh key to gril-sim's flight stack (SETUP_SIGNING);
+/// from then on the stack signs everything and ignores unsigned frames, and the pilot flies it
+/// signed with `require_signed`: every frame it accepted was validly signed, none was refused.
+/// The same flight checks the attention telemetry: every GAZE_X/GAZE_Y/ACT_* sample the pilot
+/// sent (its .tlog, read with the viewer's reader) equals the model's outputs for the frame
+/// the sample names (the tick log), at most 20 per wall second (the rate set); pymavlink finds
+/// them in the .tlog; and the viewer draws the trace.
+#[test]
+fn signing_setup_then_a_signed_flight_with_attention_telemetry() {
+    let _serial = serial();
+    let dir = tmpdir("signed");
+    let sim = start_sim(&dir, &["--lockstep", "--start", "eval:2", "--max-time-s", "15"]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &image_following_model(), true);
+    let key = dir.join("fc.key");
+    let k = Command::new(bin("gril-pilot")).args(["signing", "keygen", "--out"]).arg(&key).output().unwrap();
+    assert!(k.status.success(), "{}", String::from_utf8_lossy(&k.stderr));
+    {
+        use std::os::unix::fs::PermissionsExt;
+        assert_eq!(std::fs::metadata(&key).unwrap().permissions().mode() & 0o777, 0o600);
+    }
+    let again = Command::new(bin("gril-pilot")).args(["signing", "keygen", "--out"]).arg(&key).output().unwrap();
+    assert!(!again.status.success(), "keygen must not overwrite a key without --force");
+    set_cfg(&cfg, "link", "signing_key_file", &format!("{:?}", key.display().to_string()));
+    // 20 Hz: lockstep with this small model flies the 15 s in a few wall seconds.
+    set_cfg(&cfg, "link", "attention_rate_hz", "20.0");
+    let setup = Command::new(bin("gril-pilot")).args(["signing", "setup", "--config"]).arg(&cfg).env("RUST_LOG", "warn").output().unwrap();
+    let setup_out = String::from_utf8_lossy(&setup.stdout).into_owned() + &String::from_utf8_lossy(&setup.stderr);
+    assert!(setup.status.success(), "signing setup failed:\n{setup_out}");
+    assert!(setup_out.contains("signs with the key now"), "{setup_out}");
+    let pilot = start_pilot(&cfg);
+    let o = collect(&dir, sim, pilot, Duration::from_secs(120));
+    no_panic(&o);
+    let st = states(&o);
+    assert!(st.iter().any(|s| s.starts_with("NOMINAL")), "the signed pilot flew: {st:?}\n{}", o.pilot_out);
+    let [ok, unsigned, bad, replayed] = signing_counts(&o.pilot_out);
+    assert!(ok > 500, "{ok} validly signed frames");
+    assert_eq!((unsigned, bad, replayed), (0, 0, 0), "everything the flight stack sent was signed:\n{}", o.pilot_out);
+    // Attention: what went on the wire is what the model computed for that frame.
+    let points = gril_pilot::attention::read_tlog(&o.tlog_path).unwrap();
+    let sent: Vec<_> = points.iter().filter(|p| p.source.1 == 191).collect();
+    assert!(sent.len() >= 10, "{} attention samples sent", sent.len());
+    let col = |t: &std::collections::HashMap<String, String>, c: &str| t[c].parse::<f32>().ok();
+    let mut matched = 0;
+    for p in &sent {
+        let gaze = p.gaze.expect("a GRIL model sends its gaze");
+        let tick = o
+            .ticks
+            .iter()
+            .find(|t| {
+                col(t, "frame_capture_s").is_some_and(|c| ((c as f64 * 1e3).round() as i64 - i64::from(p.time_boot_ms)).abs() <= 1)
+                    && col(t, "gaze_x").is_some()
+            })
+            .unwrap_or_else(|| panic!("no tick with the frame of sample {p:?}"));
+        let want = [col(tick, "gaze_x"), col(tick, "gaze_y"), col(tick, "act_roll"), col(tick, "act_pitch"), col(tick, "act_yaw_rate"), col(tick, "act_throttle")];
+        let got = [Some(gaze[0]), Some(gaze[1]), p.action[0], p.action[1], p.action[2], p.action[3]];
+        for (w, g) in want.iter().zip(got) {
+            assert!((w.unwrap() - g.unwrap()).abs() < 1e-4, "sample {p:?} vs tick {tick:?}");
+        }
+        matched += 1;
+    }
+    let distinct: std::collections::BTreeSet<i64> = sent.iter().map(|p| (p.gaze.unwrap()[0] * 1e4) as i64).collect();
+    assert!(distinct.len() > 3, "the gaze moved with the image: {distinct:?}");
+    for w in sent.windows(2) {
+        let dt_s = (w[1].unix_us - w[0].unix_us) as f64 * 1e-6;
+        assert!(dt_s > 0.045, "two samples {dt_s:.3} s apart: over the 20 Hz rate");
+    }
+    eprintln!("attention: {matched} samples checked against the tick log");
+    // A tool nobody here wrote reads them from the log.
+    let py = std::env::var("GRIL_PYTHON").unwrap_or_else(|_| root().join("training/.venv/bin/python").display().to_string());
+    let status = Command::new(&py)
+        .arg(root().join("hil_tests/check_tlog.py"))
+        .arg(&o.tlog_path)
+        .args(["--quiet", "--min-named", "GAZE_X=10", "--min-named", "GAZE_Y=10", "--min-named", "ACT_YAW=10"])
+        .status()
+        .unwrap_or_else(|e| panic!("cannot run {py}: {e} (scripts/test.sh sets GRIL_PYTHON)"));
+    assert!(status.success(), "pymavlink did not find the attention telemetry in {}", o.tlog_path.display());
+    // The viewer reads the same log.
+    let view = dir.join("view");
+    let v = Command::new(bin("gril-pilot")).args(["gaze-view", "--tlog"]).arg(&o.tlog_path).arg("--out").arg(&view).output().unwrap();
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
+    assert!(view.join("trace.png").exists() && view.join("attention.csv").exists());
+}
+
+/// A pilot holding another key than the flight stack's refuses to fly, with an error that
+/// says why and what to do.
+#[test]
+fn a_wrong_key_is_refused_with_a_clear_error() {
+    let _serial = serial();
+    let dir = tmpdir("wrong_key");
+    let fc_key = key_file(&dir, "fc.key", [7; 32]);
+    let sim = start_sim(&dir, &["--lockstep", "--start", "eval:2", "--max-time-s", "10", "--signing-key-file", &fc_key.display().to_string()]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), true);
+    let ours = key_file(&dir, "pilot.key", [9; 32]);
+    set_cfg(&cfg, "link", "signing_key_file", &format!("{:?}", ours.display().to_string()));
+    set_cfg(&cfg, "link", "connect_timeout_s", "3.0");
+    let mut pilot = start_pilot(&cfg);
+    let status = wait(&mut pilot, Duration::from_secs(30)).expect("the pilot gives up");
+    let mut out = String::new();
+    pilot.stderr.take().unwrap().read_to_string(&mut out).unwrap();
+    let mut sim = sim;
+    let _ = sim.child.kill();
+    let _ = sim.child.wait();
+    assert!(!status.success(), "a pilot with the wrong key must not fly:\n{out}");
+    assert!(out.contains("bad signature") && out.contains("another key"), "{out}");
+    assert!(!out.contains("panicked"), "{out}");
+    // A key file others can read is refused before anything is sent.
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&ours, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let check = Command::new(bin("gril-pilot")).args(["check", "--config"]).arg(&cfg).output().unwrap();
+    let text = String::from_utf8_lossy(&check.stderr);
+    assert!(!check.status.success() && text.contains("link.signing_key_file") && text.contains("chmod 600"), "{text}");
+}
+
+/// What a man in the middle injects into the flight stack's stream to the pilot.
+#[derive(Default, Debug, Clone, Copy)]
+struct Injected {
+    unsigned: u64,
+    replayed: u64,
+    foreign: u64,
+}
+
+/// A TCP man in the middle between the pilot and gril-sim's flight stack: forwards every
+/// byte both ways, and every 20th frame to the pilot adds (a) an unsigned HEARTBEAT "from the
+/// FC" in ALT_HOLD, armed (a takeover, were it believed), (b) a replay of the FC's first signed
+/// HEARTBEAT (disarmed, STABILIZE), (c) a HEARTBEAT in ALT_HOLD and an ATTITUDE rolled 1 rad
+/// from system 42, validly signed with the key (a second vehicle that holds it).
+fn start_mitm(upstream: String, key: [u8; 32]) -> (String, std::sync::Arc<std::sync::Mutex<Injected>>) {
+    use gril_pilot::link::signing::{now_timestamp, Signer};
+    use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw};
+    use std::io::Write;
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap().to_string();
+    let stats = std::sync::Arc::new(std::sync::Mutex::new(Injected::default()));
+    let st = stats.clone();
+    std::thread::spawn(move || {
+        let Ok((mut pilot, _)) = listener.accept() else { return };
+        let fc = std::net::TcpStream::connect(&upstream).unwrap();
+        let (mut p_rx, mut fc_tx) = (pilot.try_clone().unwrap(), fc.try_clone().unwrap());
+        std::thread::spawn(move || {
+            let _ = std::io::copy(&mut p_rx, &mut fc_tx);
+        });
+        let mut reader = mavlink::MavlinkReader::new(fc);
+        let hb = |mode: u32, armed: bool| {
+            let mut base = apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+            if armed {
+                base |= apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+            }
+            MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+                custom_mode: mode,
+                mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
+                autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+                base_mode: base,
+                system_status: apm::MavState::MAV_STATE_ACTIVE,
+                mavlink_version: 3,
+            })
+        };
+        let mut signer = Signer::new(gril_pilot::link::SigningKey(key), 0);
+        let mut first_hb: Option<Vec<u8>> = None;
+        let mut n = 0u64;
+        loop {
+            let raw = match reader.read_any_raw_message::<MavMessage>() {
+                Ok(MAVLinkMessageRaw::V2(r)) => r,
+                Ok(_) | Err(mavlink::error::MessageReadError::Parse(_)) => continue,
+                Err(_) => return,
+            };
+            if raw.message_id() == 0 && first_hb.is_none() {
+                first_hb = Some(raw.raw_bytes().to_vec());
+            }
+            if pilot.write_all(raw.raw_bytes()).is_err() {
+                return;
+            }
+            n += 1;
+            if n % 20 != 0 {
+                continue;
+            }
+            let mut out: Vec<u8> = Vec::new();
+            let mut r = MAVLinkV2MessageRaw::new();
+            r.serialize_message(MavHeader { system_id: 1, component_id: 1, sequence: 0 }, &hb(2, true));
+            out.extend_from_slice(r.raw_bytes());
+            if let Some(b) = &first_hb {
+                out.extend_from_slice(b);
+            }
+            let h42 = MavHeader { system_id: 42, component_id: 1, sequence: 0 };
+            signer.serialize_signed(&mut r, h42, &hb(2, true), now_timestamp());
+            out.extend_from_slice(r.raw_bytes());
+            let att = MavMessage::ATTITUDE(apm::ATTITUDE_DATA { time_boot_ms: 1, roll: 1.0, ..apm::ATTITUDE_DATA::DEFAULT });
+            signer.serialize_signed(&mut r, h42, &att, now_timestamp());
+            out.extend_from_slice(r.raw_bytes());
+            if pilot.write_all(&out).is_err() {
+                return;
+            }
+            let mut s = st.lock().unwrap();
+            s.unsigned += 1;
+            s.replayed += u64::from(first_hb.is_some());
+            s.foreign += 2;
+        }
+    });
+    (addr, stats)
+}
+
+/// Issue 19's attacks on a signed link, through a man in the middle (see [`start_mitm`]): an
+/// unsigned takeover heartbeat, a replayed heartbeat of the FC and a second (validly signed)
+/// system's HEARTBEAT and ATTITUDE. None changes the pilot's state: it flies its mission to
+/// the end with no takeover, counts each kind, and reports them (log and STATUSTEXT). The model
+/// has no gaze head (BC): its attention telemetry carries the action only.
+#[test]
+fn a_man_in_the_middle_cannot_steer_the_signed_pilot() {
+    let _serial = serial();
+    let dir = tmpdir("mitm");
+    let key = [0x5a; 32];
+    let fc_key = key_file(&dir, "fc.key", key);
+    let mut sim = start_sim(&dir, &["--lockstep", "--start", "eval:2", "--max-time-s", "12", "--signing-key-file", &fc_key.display().to_string()]);
+    let (mitm, injected) = start_mitm(sim.mav.clone(), key);
+    let upstream = std::mem::replace(&mut sim.mav, mitm);
+    let bc = TestModelSpec::constant_action(Method::Bc, 32, 32, [0.0, 0.2027, 0.0, 0.0]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &bc, true);
+    set_cfg(&cfg, "link", "signing_key_file", &format!("{:?}", fc_key.display().to_string()));
+    let pilot = start_pilot(&cfg);
+    let o = collect(&dir, sim, pilot, Duration::from_secs(120));
+    no_panic(&o);
+    let inj = *injected.lock().unwrap();
+    eprintln!("injected via {upstream}: {inj:?}");
+    assert!(inj.unsigned >= 5 && inj.replayed >= 5 && inj.foreign >= 10, "{inj:?}");
+    let st = states(&o);
+    assert!(st.iter().any(|s| s.starts_with("NOMINAL")), "{st:?}");
+    assert!(!st.iter().any(|s| s.starts_with("PILOT_OVERRIDE")), "a forged frame took the pilot over: {st:?}\n{}", o.pilot_out);
+    let nominal = o.ticks.iter().filter(|t| t["failsafe_state"] == "NOMINAL").count();
+    assert!(nominal > 100, "the policy flew on through the injections: {nominal} ticks");
+    let [ok, unsigned, bad, replayed] = signing_counts(&o.pilot_out);
+    assert!(ok > 500 && bad == 0, "{}", o.pilot_out);
+    assert!(unsigned >= inj.unsigned.saturating_sub(2) && unsigned <= inj.unsigned, "unsigned {unsigned} of {inj:?}");
+    assert!(replayed >= inj.replayed.saturating_sub(2) && replayed <= inj.replayed, "replayed {replayed} of {inj:?}");
+    let foreign: u64 = o
+        .pilot_out
+        .lines()
+        .find(|l| l.trim_start().starts_with("link "))
+        .and_then(|l| l.split(" foreign dropped").next()?.rsplit(' ').next()?.parse().ok())
+        .expect("link line");
+    assert!(foreign >= inj.foreign.saturating_sub(4), "{foreign} foreign dropped of {inj:?}");
+    assert!(o.pilot_out.contains("ignored") && o.pilot_out.contains("replayed frames since the last report"), "{}", o.pilot_out);
+    let told = o.tlog.iter().any(|(fc, m)| !fc && matches!(m, MavMessage::STATUSTEXT(t) if t.text.to_str().unwrap_or("").starts_with("GRIL ignored")));
+    assert!(told, "the ground station was told (STATUSTEXT)");
+    // No gaze head: actions only.
+    let points = gril_pilot::attention::read_tlog(&o.tlog_path).unwrap();
+    let sent: Vec<_> = points.iter().filter(|p| p.source.1 == 191).collect();
+    assert!(!sent.is_empty() && sent.iter().all(|p| p.gaze.is_none() && p.action.iter().all(|a| a.is_some())), "{sent:?}");
+}

@@ -287,7 +287,7 @@ impl PilotConfig {
                 ),
             ));
         }
-        if self.link.own_compid == self.link.fc_compid {
+        if self.link.own_compid == self.link.fc_compid && self.link.fc_compid != 0 {
             return Err(invalid(
                 "link.own_compid",
                 self.link.own_compid,
@@ -363,9 +363,13 @@ pub struct LinkConfig {
     /// `udpin:<addr>:<port>`, `udpout:<host>:<port>`.
     /// Default `serial:/dev/ttyAMA0:921600`. See [`LinkUrl`].
     pub url: String,
-    /// Flight controller system id; only its messages are accepted. Default 1, range [1, 255].
+    /// Flight controller system id; only its messages are accepted. 0 (the default) = the
+    /// sender of the first autopilot HEARTBEAT, then locked for the flight; range [0, 255].
+    /// Pin it where the FC's id is known (and sign the link: an unsigned link lets anyone who
+    /// speaks first be the FC).
     pub fc_sysid: u8,
-    /// Flight controller component id. Default 1 (autopilot), range [1, 255].
+    /// Flight controller component id. 0 (the default) = that of the first autopilot
+    /// HEARTBEAT (from `fc_sysid` where set); range [0, 255].
     pub fc_compid: u8,
     /// The pilot's component id. Default 191 (MAV_COMP_ID_ONBOARD_COMPUTER), range [1, 255],
     /// must differ from `fc_compid`.
@@ -397,14 +401,29 @@ pub struct LinkConfig {
     /// Flight mode the pilot commands in: ArduPilot `GUIDED_NOGPS` (default) or `GUIDED`;
     /// PX4 `OFFBOARD`.
     pub mode: String,
+    /// MAVLink 2 signing key file: 64 hex digits or the base64 of 32 bytes, readable by its
+    /// owner only (chmod 600; `gril-pilot signing keygen` writes one). Empty (the default) =
+    /// no signing. With a key the pilot signs every frame it sends; `gril-pilot signing setup`
+    /// gives the same key to the flight controller (SETUP_SIGNING).
+    pub signing_key_file: String,
+    /// With a signing key: ignore every received frame that is unsigned, badly signed or
+    /// replayed (counted in the flight summary, reported every 5 s in the log and by
+    /// STATUSTEXT). Default true; false accepts unsigned frames (a migration step).
+    pub require_signed: bool,
+    /// Link id in our signatures. Default 0, range [0, 255].
+    pub signing_link_id: u8,
+    /// Attention telemetry: the policy's predicted gaze and raw action sent to the ground
+    /// station as NAMED_VALUE_FLOAT (GAZE_X, GAZE_Y, ACT_ROLL, ACT_PITCH, ACT_YAW, ACT_THR) at
+    /// this rate. Hz, default 5, 0 = off, else range [0.2, 50].
+    pub attention_rate_hz: f64,
 }
 
 impl Default for LinkConfig {
     fn default() -> Self {
         LinkConfig {
             url: "serial:/dev/ttyAMA0:921600".into(),
-            fc_sysid: 1,
-            fc_compid: 1,
+            fc_sysid: 0,
+            fc_compid: 0,
             own_compid: 191,
             setpoint_rate_hz: 50.0,
             telemetry_rate_hz: 20.0,
@@ -416,6 +435,10 @@ impl Default for LinkConfig {
             arm_retry_s: 2.0,
             takeoff_alt_m: 3.0,
             mode: "GUIDED_NOGPS".into(),
+            signing_key_file: String::new(),
+            require_signed: true,
+            signing_link_id: 0,
+            attention_rate_hz: 5.0,
         }
     }
 }
@@ -423,15 +446,13 @@ impl Default for LinkConfig {
 impl LinkConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         self.endpoint()?;
-        for (key, v) in [
-            ("link.fc_sysid", self.fc_sysid),
-            ("link.fc_compid", self.fc_compid),
-            ("link.own_compid", self.own_compid),
-        ] {
-            if v == 0 {
-                return Err(invalid(key, v, "must be in [1, 255] (0 is broadcast)"));
-            }
+        if self.own_compid == 0 {
+            return Err(invalid("link.own_compid", 0, "must be in [1, 255] (0 is broadcast)"));
         }
+        if self.attention_rate_hz != 0.0 {
+            check_f64("link.attention_rate_hz", self.attention_rate_hz, 0.2, 50.0)?;
+        }
+        self.signing_key()?;
         check_f64("link.setpoint_rate_hz", self.setpoint_rate_hz, 1.0, 200.0)?;
         check_f64("link.telemetry_rate_hz", self.telemetry_rate_hz, 1.0, 200.0)?;
         check_f64("link.connect_timeout_s", self.connect_timeout_s, 1.0, 600.0)?;
@@ -446,6 +467,17 @@ impl LinkConfig {
         check_f64("link.ready_timeout_s", self.ready_timeout_s, 1.0, 600.0)?;
         check_f64("link.arm_retry_s", self.arm_retry_s, 0.2, 60.0)?;
         Ok(())
+    }
+
+    /// The signing key from `signing_key_file` (`None` when empty); the error names the key
+    /// and the reason (missing file, readable by others, not a key).
+    pub fn signing_key(&self) -> Result<Option<crate::link::SigningKey>, ConfigError> {
+        if self.signing_key_file.is_empty() {
+            return Ok(None);
+        }
+        crate::link::SigningKey::from_file(Path::new(&self.signing_key_file))
+            .map(Some)
+            .map_err(|e| invalid("link.signing_key_file", quoted(&self.signing_key_file), e.to_string()))
     }
 
     /// The parsed connection endpoint, with the link's own parser (valid after
@@ -1211,8 +1243,16 @@ mod tests {
         let e = PilotConfig::from_toml_str(&with_hash("[failsafe]\nstale_frame_s = nan\n"))
             .unwrap_err();
         assert_eq!(e.key(), Some("failsafe.stale_frame_s"));
-        let e = PilotConfig::from_toml_str(&with_hash("[link]\nfc_sysid = 0\n")).unwrap_err();
-        assert_eq!(e.key(), Some("link.fc_sysid"));
+        let e = PilotConfig::from_toml_str(&with_hash("[link]\nown_compid = 0\n")).unwrap_err();
+        assert_eq!(e.key(), Some("link.own_compid"));
+        let e = PilotConfig::from_toml_str(&with_hash("[link]\nattention_rate_hz = 0.1\n")).unwrap_err();
+        assert_eq!(e.key(), Some("link.attention_rate_hz"));
+        let e = PilotConfig::from_toml_str(&with_hash("[link]\nsigning_key_file = \"/nonexistent/key\"\n"))
+            .unwrap_err();
+        assert_eq!(e.key(), Some("link.signing_key_file"));
+        // 0 = learn the FC's ids from its first heartbeat (the default).
+        let c = PilotConfig::from_toml_str(&with_hash("[link]\nfc_sysid = 0\n")).unwrap();
+        assert_eq!((c.link.fc_sysid, c.link.fc_compid), (0, 0));
     }
 
     #[test]
@@ -1241,8 +1281,10 @@ mod tests {
         let e =
             PilotConfig::from_toml_str(&with_hash("[link]\ntakeoff_alt_m = 0.6\n")).unwrap_err();
         assert_eq!(e.key(), Some("link.takeoff_alt_m"));
-        let e = PilotConfig::from_toml_str(&with_hash("[link]\nown_compid = 1\n")).unwrap_err();
+        let e = PilotConfig::from_toml_str(&with_hash("[link]\nfc_compid = 1\nown_compid = 1\n")).unwrap_err();
         assert_eq!(e.key(), Some("link.own_compid"));
+        // With the FC's compid learned (0), any own compid but 0 is accepted here.
+        assert!(PilotConfig::from_toml_str(&with_hash("[link]\nown_compid = 1\n")).is_ok());
     }
 
     #[test]

@@ -13,6 +13,7 @@ pub mod flightlog;
 pub mod policy;
 pub mod camera;
 pub mod link;
+pub mod attention;
 pub mod bench;
 pub mod int8;
 pub mod pilot;

@@ -3,6 +3,9 @@
 //! - `fly --config F`: fly (a real vehicle, or any MAVLink + MJPEG endpoint the config names);
 //! - `check --config F [--model M]`: validate the config and the model without flying;
 //! - `bench --model M [--frames N] [--frames-dir D]`: per-stage latency of the pipeline;
+//! - `signing keygen --out F`, `signing setup --config F`: MAVLink 2 signing key, given to the FC;
+//! - `gaze-view --tlog F --out D` or `gaze-view --link URL --camera URL --out D`: the pilot's
+//!   attention telemetry, as a trace or drawn on the camera stream;
 //! - `sitl [...]` (feature `sitl`): start the built-in world on loopback and fly it with the same
 //!   code path as `fly`, then print the outcome.
 //!
@@ -78,6 +81,14 @@ enum Cmd {
         #[arg(long, default_value_t = gril_pilot::config::CameraConfig::default().jpeg_dct_min_ratio)]
         jpeg_dct_min_ratio: f64,
     },
+    /// MAVLink 2 signing: make a key, give it to the flight controller.
+    Signing {
+        #[command(subcommand)]
+        cmd: SigningCmd,
+    },
+    /// Attention telemetry viewer: the pilot's predicted gaze (GAZE_X, GAZE_Y) and raw action
+    /// (ACT_*) from a flight log, or live from a MAVLink stream drawn on the camera stream.
+    GazeView(GazeViewArgs),
     /// Fly the built-in SITL world on loopback (same code path as `fly`) and print the outcome.
     #[cfg(feature = "sitl")]
     Sitl {
@@ -119,6 +130,64 @@ enum Cmd {
     /// (same code path as `fly`); writes results.csv, table.md (Table 1), figures, config.json.
     #[cfg(feature = "sitl")]
     Eval(sitl::EvalArgs),
+}
+
+#[derive(Subcommand)]
+enum SigningCmd {
+    /// Write a new random 32-byte key (64 hex digits, mode 0600) for `link.signing_key_file`.
+    Keygen {
+        /// The key file to create (refused if it exists, unless --force).
+        #[arg(long)]
+        out: PathBuf,
+        /// Overwrite an existing file.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Give the key to the flight controller (SETUP_SIGNING; on the ground, disarmed) over the
+    /// config's link, then check that the FC signs with it.
+    Setup {
+        /// Configuration file (its [link]: url, ids, signing_key_file).
+        #[arg(long)]
+        config: PathBuf,
+        /// The key file (default: link.signing_key_file).
+        #[arg(long)]
+        key_file: Option<PathBuf>,
+        /// How long to wait for the FC's heartbeat and then for its signed frames, s.
+        #[arg(long, default_value_t = 10.0)]
+        timeout_s: f64,
+    },
+}
+
+/// `gaze-view`: from a flight log, or live.
+#[derive(clap::Args)]
+struct GazeViewArgs {
+    /// A flight log (.tlog: the pilot's own, or a ground station's): writes attention.csv and
+    /// trace.png (gaze x/y and the raw action over time).
+    #[arg(long, conflicts_with_all = ["link", "camera"], required_unless_present = "link")]
+    tlog: Option<PathBuf>,
+    /// Live: where the pilot's telemetry can be heard, in the mavlink crate's address form
+    /// (tcpout:HOST:PORT, e.g. a ground-station port of the flight controller, which forwards
+    /// it; udpin:0.0.0.0:14550).
+    #[arg(long, requires = "camera")]
+    link: Option<String>,
+    /// Live: the camera's MJPEG stream (http://HOST:PORT/PATH); the gaze is drawn on it.
+    #[arg(long)]
+    camera: Option<String>,
+    /// Live: frame size to draw on (the stream is resized to it).
+    #[arg(long, default_value_t = 320)]
+    width: u32,
+    /// Live: see --width.
+    #[arg(long, default_value_t = 240)]
+    height: u32,
+    /// Live: frames to write before stopping.
+    #[arg(long, default_value_t = 40)]
+    frames: usize,
+    /// Live: give up after this long, s.
+    #[arg(long, default_value_t = 60.0)]
+    timeout_s: f64,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 /// The flight stack a SITL flight uses.
@@ -225,6 +294,11 @@ fn main() -> ExitCode {
             threads,
             jpeg_dct_min_ratio,
         } => cmd_bench(&model, frames, frames_dir, threads, jpeg_dct_min_ratio),
+        Cmd::Signing { cmd: SigningCmd::Keygen { out, force } } => cmd_signing_keygen(&out, force),
+        Cmd::Signing { cmd: SigningCmd::Setup { config, key_file, timeout_s } } => {
+            cmd_signing_setup(&config, key_file.as_deref(), timeout_s)
+        }
+        Cmd::GazeView(a) => cmd_gaze_view(a),
         #[cfg(feature = "sitl")]
         Cmd::Sitl {
             config,
@@ -279,18 +353,31 @@ fn cmd_check(config: &Path, model: Option<&Path>, sha256: Option<&str>) -> Resul
     let cfg = PilotConfig::load(config)?;
     println!("config {}: valid", config.display());
     println!(
-        "  link     {} (FC {}/{}, we are compid {}), mode {}, auto_arm {}",
+        "  link     {} ({}, we are compid {}), mode {}, auto_arm {}",
         cfg.link.url,
-        cfg.link.fc_sysid,
-        cfg.link.fc_compid,
+        match (cfg.link.fc_sysid, cfg.link.fc_compid) {
+            (0, 0) => "FC = the first autopilot heartbeat's sender, then locked".to_string(),
+            (s, c) => format!("FC {}/{}", auto_id(s), auto_id(c)),
+        },
         cfg.link.own_compid,
         cfg.link.mode,
         cfg.link.auto_arm
     );
     println!(
-        "  streams  setpoints {} Hz, telemetry {} Hz",
-        cfg.link.setpoint_rate_hz, cfg.link.telemetry_rate_hz
+        "  streams  setpoints {} Hz, telemetry {} Hz, attention {}",
+        cfg.link.setpoint_rate_hz,
+        cfg.link.telemetry_rate_hz,
+        if cfg.link.attention_rate_hz > 0.0 { format!("{} Hz", cfg.link.attention_rate_hz) } else { "off".into() }
     );
+    match cfg.link.signing_key()? {
+        Some(_) => println!(
+            "  signing  MAVLink 2, key {} (link id {}; {})",
+            cfg.link.signing_key_file,
+            cfg.link.signing_link_id,
+            if cfg.link.require_signed { "unsigned frames ignored" } else { "unsigned frames accepted" }
+        ),
+        None => println!("  signing  off (link.signing_key_file empty): anyone on the link is believed"),
+    }
     let cam = &cfg.camera;
     let cam_desc = match cam.source {
         gril_pilot::config::CameraSource::Mjpeg => format!("mjpeg {}", cam.url),
@@ -360,6 +447,237 @@ fn cmd_check(config: &Path, model: Option<&Path>, sha256: Option<&str>) -> Resul
         policy.node_count(),
         policy.load_time_s() * 1e3
     );
+    Ok(())
+}
+
+/// A configured id, 0 shown as what it means.
+fn auto_id(v: u8) -> String {
+    if v == 0 {
+        "auto".into()
+    } else {
+        v.to_string()
+    }
+}
+
+fn cmd_signing_keygen(out: &Path, force: bool) -> Result<()> {
+    use std::io::{Read, Write};
+    use std::os::unix::fs::OpenOptionsExt;
+    let mut key = [0u8; 32];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut key))
+        .context("reading /dev/urandom")?;
+    let key = gril_pilot::link::SigningKey(key);
+    let mut opts = std::fs::OpenOptions::new();
+    opts.write(true).mode(0o600);
+    if force {
+        opts.create(true).truncate(true);
+    } else {
+        opts.create_new(true);
+    }
+    let mut f = opts
+        .open(out)
+        .with_context(|| format!("creating {} (--force overwrites an existing key)", out.display()))?;
+    // An existing file keeps its mode through truncate: make it the owner's alone.
+    std::fs::set_permissions(out, std::os::unix::fs::PermissionsExt::from_mode(0o600))?;
+    writeln!(f, "{}", key.to_hex()).with_context(|| format!("writing {}", out.display()))?;
+    println!("signing key written to {} (mode 600): set link.signing_key_file to it, then run `gril-pilot signing setup`", out.display());
+    Ok(())
+}
+
+fn cmd_signing_setup(config: &Path, key_file: Option<&Path>, timeout_s: f64) -> Result<()> {
+    use gril_pilot::link::{Link, LinkOptions, LinkUrl, SigningKey, SigningOptions};
+    if !(timeout_s > 0.0 && timeout_s <= 600.0) {
+        bail!("--timeout-s {timeout_s}: must be in (0, 600]");
+    }
+    let cfg = PilotConfig::load(config)?;
+    let key = match key_file {
+        Some(p) => SigningKey::from_file(p)?,
+        None => cfg.link.signing_key()?.ok_or_else(|| {
+            anyhow::anyhow!("link.signing_key_file is empty in {}: name the key there or with --key-file", config.display())
+        })?,
+    };
+    let url = LinkUrl::parse(&cfg.link.url).context("link.url")?;
+    // Our frames are signed (an FC without a key accepts them; one with this key needs them),
+    // and the FC's are accepted either way, so the link works before and after the setup.
+    let opts = LinkOptions {
+        fc_sysid: cfg.link.fc_sysid,
+        fc_compid: cfg.link.fc_compid,
+        own_compid: cfg.link.own_compid,
+        connect_timeout_s: timeout_s,
+        signing: Some(SigningOptions { key: key.clone(), link_id: cfg.link.signing_link_id, require_signed: false }),
+        ..LinkOptions::default()
+    };
+    let link = Link::start(&url, opts, None).with_context(|| format!("connecting to {url}"))?;
+    let timeout = Duration::from_secs_f64(timeout_s);
+    link.wait_heartbeat(timeout).context("waiting for the flight controller's heartbeat")?;
+    let (sys, comp) = link.fc_ids().unwrap_or_default();
+    let before = link.stats();
+    link.setup_signing(&key).context("SETUP_SIGNING")?;
+    // The FC signs from the next frame on: wait for validly signed frames after the setup.
+    let deadline = std::time::Instant::now() + timeout;
+    let mut signed = 0;
+    while std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+        let now = link.stats();
+        signed = now.signed_ok - before.signed_ok;
+        if signed >= 3 && link.wait_heartbeat(Duration::from_millis(10)).is_ok() {
+            break;
+        }
+    }
+    let after = link.stats();
+    link.close();
+    if signed == 0 {
+        let bad = after.bad_signature - before.bad_signature;
+        if bad > 0 {
+            bail!(
+                "the flight controller {sys}/{comp} signs with another key ({bad} frames with a bad signature): \
+                 it refused SETUP_SIGNING from a link it does not trust; clear its key (ArduPilot: over its USB \
+                 port, SERIAL0, which accepts unsigned frames) and run this again"
+            );
+        }
+        bail!(
+            "the flight controller {sys}/{comp} does not sign after SETUP_SIGNING ({} unsigned frames since): \
+             is it armed, or does it not support MAVLink 2 signing?",
+            after.unsigned - before.unsigned
+        );
+    }
+    println!(
+        "flight controller {sys}/{comp} signs with the key now ({signed} validly signed frames); \
+         fly with link.signing_key_file = the same key and require_signed = true"
+    );
+    Ok(())
+}
+
+fn cmd_gaze_view(a: GazeViewArgs) -> Result<()> {
+    use gril_pilot::attention::{self, AttentionPoint};
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let write_csv = |points: &[AttentionPoint]| -> Result<()> {
+        let mut csv = String::from(attention::CSV_HEADER);
+        csv.push('\n');
+        for p in points {
+            csv.push_str(&attention::csv_row(p));
+            csv.push('\n');
+        }
+        let path = a.out.join("attention.csv");
+        std::fs::write(&path, csv).with_context(|| format!("writing {}", path.display()))
+    };
+    let summary = |points: &[AttentionPoint]| {
+        let with_gaze = points.iter().filter(|p| p.gaze.is_some()).count();
+        let span_s = match (points.first(), points.last()) {
+            (Some(f), Some(l)) => (l.unix_us.saturating_sub(f.unix_us)) as f64 * 1e-6,
+            _ => 0.0,
+        };
+        let rate = if span_s > 0.0 { (points.len() - 1) as f64 / span_s } else { 0.0 };
+        println!("{} attention samples ({with_gaze} with gaze) over {span_s:.1} s, {rate:.2} Hz", points.len());
+    };
+    if let Some(tlog) = &a.tlog {
+        let points = attention::read_tlog(tlog)?;
+        if points.is_empty() {
+            bail!(
+                "{}: no attention telemetry (GAZE_X/GAZE_Y/ACT_* NAMED_VALUE_FLOAT): was link.attention_rate_hz 0?",
+                tlog.display()
+            );
+        }
+        write_csv(&points)?;
+        let trace = a.out.join("trace.png");
+        attention::trace_image(&points, 800, 400).save(&trace).with_context(|| format!("writing {}", trace.display()))?;
+        summary(&points);
+        println!("wrote {} and {}", a.out.join("attention.csv").display(), trace.display());
+        return Ok(());
+    }
+    let (Some(link_url), Some(camera)) = (a.link.as_deref(), a.camera.as_deref()) else {
+        bail!("gaze-view needs --tlog F, or --link URL with --camera URL");
+    };
+    gaze_view_live(&a, link_url, camera, &write_csv, &summary)
+}
+
+/// `gaze-view --link --camera`: a thread reads the pilot's NAMED_VALUE_FLOATs, the main thread
+/// draws the newest gaze on each camera frame and writes it.
+fn gaze_view_live(
+    a: &GazeViewArgs,
+    link_url: &str,
+    camera: &str,
+    write_csv: &dyn Fn(&[gril_pilot::attention::AttentionPoint]) -> Result<()>,
+    summary: &dyn Fn(&[gril_pilot::attention::AttentionPoint]),
+) -> Result<()> {
+    use gril_pilot::attention::{self, Assembler, AttentionPoint};
+    use gril_pilot::camera::{mjpeg::{MjpegSource, MjpegTiming}, Frame, FrameSource};
+    use mavlink::dialects::ardupilotmega::MavMessage;
+    use mavlink::MavConnection;
+    use std::sync::Mutex;
+    if a.width < 16 || a.height < 16 || a.width > 4096 || a.height > 4096 {
+        bail!("--width/--height {}x{}: must be in [16, 4096]", a.width, a.height);
+    }
+    let conn = mavlink::connect::<MavMessage>(link_url).with_context(|| format!("--link {link_url}"))?;
+    let points: Arc<Mutex<Vec<AttentionPoint>>> = Arc::default();
+    let done = Arc::new(AtomicBool::new(false));
+    {
+        let (points, done) = (Arc::clone(&points), Arc::clone(&done));
+        std::thread::Builder::new().name("gaze-view-link".into()).spawn(move || {
+            let mut asm = Assembler::default();
+            while !done.load(Ordering::Relaxed) {
+                match conn.recv() {
+                    Ok((hdr, MavMessage::NAMED_VALUE_FLOAT(n))) => {
+                        let now_us = std::time::SystemTime::now()
+                            .duration_since(std::time::UNIX_EPOCH)
+                            .map_or(0, |d| d.as_micros() as u64);
+                        if let Some(p) = asm.push((hdr.system_id as u8, hdr.component_id), now_us, &n) {
+                            points.lock().unwrap_or_else(|p| p.into_inner()).push(p);
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(mavlink::error::MessageReadError::Io(e)) if e.kind() != std::io::ErrorKind::WouldBlock => {
+                        log::warn!("gaze-view: link closed: {e}");
+                        return;
+                    }
+                    Err(_) => {}
+                }
+            }
+        })?;
+    }
+    let mut cam = MjpegSource::new(camera, a.width, a.height, a.width, a.height, MjpegTiming::default())?;
+    let mut frame = Frame::new(a.width, a.height);
+    let deadline = std::time::Instant::now() + Duration::from_secs_f64(a.timeout_s);
+    let (mut written, mut with_gaze) = (0usize, 0usize);
+    let mut strip: Vec<image::RgbImage> = Vec::new();
+    while written < a.frames && std::time::Instant::now() < deadline {
+        if let Err(e) = cam.next_frame(&mut frame) {
+            log::warn!("gaze-view: camera: {e}");
+            continue;
+        }
+        let mut img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb.clone())
+            .context("camera frame size")?;
+        // The newest gaze, if it is recent (a second): the pilot streams at a few Hz.
+        let latest = points.lock().unwrap_or_else(|p| p.into_inner()).last().copied();
+        let fresh_us = 1_000_000;
+        let now_us = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64);
+        if let Some(g) = latest.filter(|p| now_us.saturating_sub(p.unix_us) < fresh_us).and_then(|p| p.gaze) {
+            attention::draw_crosshair(&mut img, g, [255, 0, 255]);
+            with_gaze += 1;
+        }
+        let path = a.out.join(format!("frame_{written:04}.png"));
+        img.save(&path).with_context(|| format!("writing {}", path.display()))?;
+        if written % (a.frames / 8).max(1) == 0 && strip.len() < 8 {
+            strip.push(img);
+        }
+        written += 1;
+    }
+    done.store(true, Ordering::Relaxed);
+    if !strip.is_empty() {
+        let (w, h) = (a.width, a.height);
+        let mut s = image::RgbImage::new(w * strip.len() as u32, h);
+        for (i, img) in strip.iter().enumerate() {
+            image::imageops::replace(&mut s, img, i64::from(w) * i as i64, 0);
+        }
+        s.save(a.out.join("strip.png"))?;
+    }
+    let points = points.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    write_csv(&points)?;
+    summary(&points);
+    println!("{written} frames written to {} ({with_gaze} with the gaze drawn)", a.out.display());
+    if written == 0 {
+        bail!("no camera frame from {camera} in {} s", a.timeout_s);
+    }
     Ok(())
 }
 
@@ -454,6 +772,9 @@ mod sitl {
             lockstep: s.lockstep,
             compute_latency_s: s.compute_latency_s,
             speedup: s.speedup,
+            // With link.signing_key_file, the built-in flight stack holds the same key (as if
+            // `gril-pilot signing setup` had run): the flight is signed both ways.
+            signing_key: cfg.link.signing_key()?.map(|k| k.0),
             ..ServeOptions::default()
         };
         log::info!(

@@ -79,6 +79,10 @@ enum Cmd {
         /// `--param GUID_OPTIONS=8` for raw-thrust SET_ATTITUDE_TARGET.
         #[arg(long = "param", value_parser = parse_param)]
         params: Vec<(String, f32)>,
+        /// MAVLink 2 signing: the flight stack starts with this key (a file of 64 hex digits),
+        /// signs every frame and ignores unsigned ones, as ArduPilot does after SETUP_SIGNING.
+        #[arg(long)]
+        signing_key_file: Option<PathBuf>,
     },
     /// ArduPilot JSON physics backend: real ArduCopter SITL (`arducopter --model
     /// JSON:127.0.0.1`) flies our quadrotor in the forest; the camera is served as MJPEG. The
@@ -228,6 +232,20 @@ fn parse_start_arg(s: &str) -> Result<StartRef> {
 }
 
 /// `NAME=VALUE` of `--param`.
+/// Reads a MAVLink 2 signing key file: 64 hex digits (white space around them ignored).
+fn read_hex_key(path: &std::path::Path) -> Result<[u8; 32]> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("signing key file {}", path.display()))?;
+    let t = text.trim();
+    if t.len() != 64 || !t.bytes().all(|b| b.is_ascii_hexdigit()) {
+        bail!("signing key file {}: expected 64 hex digits", path.display());
+    }
+    let mut key = [0u8; 32];
+    for (i, k) in key.iter_mut().enumerate() {
+        *k = u8::from_str_radix(&t[2 * i..2 * i + 2], 16)?;
+    }
+    Ok(key)
+}
+
 fn parse_param(s: &str) -> std::result::Result<(String, f32), String> {
     let (name, value) = s.split_once('=').ok_or_else(|| format!("{s:?}: expected NAME=VALUE"))?;
     let v: f32 = value.trim().parse().map_err(|e| format!("{s:?}: value: {e}"))?;
@@ -255,7 +273,12 @@ fn main() -> Result<()> {
             fault_link_cut_s,
             fault_garbage_bytes,
             params,
+            signing_key_file,
         } => {
+            let signing_key = match &signing_key_file {
+                None => None,
+                Some(p) => Some(read_hex_key(p)?),
+            };
             if !(max_time_s > 0.0 && max_time_s <= 3600.0) {
                 bail!("--max-time-s {max_time_s}: must be in (0, 3600]");
             }
@@ -284,6 +307,7 @@ fn main() -> Result<()> {
                         garbage_bytes_per_frame: fault_garbage_bytes,
                     },
                     params: params.clone(),
+                    signing_key,
                     ..ServeOptions::default()
                 };
                 let server = EpisodeServer::bind(world.clone(), opts)?;
@@ -298,13 +322,18 @@ fn main() -> Result<()> {
                 let served = server.run(&stop);
                 let r = &served.report;
                 println!(
-                    "gril-sim: outcome {} at t = {:.1} s, path {:.1} m, min distance to truck {:.1} m ({} frames, {:.1} s wall)",
+                    "gril-sim: outcome {} at t = {:.1} s, path {:.1} m, min distance to truck {:.1} m ({} frames, {:.1} s wall{})",
                     r.outcome_name(),
                     r.duration_s,
                     r.path_length_m,
                     r.min_truck_distance_m,
                     served.stats.frames,
-                    served.stats.wall_s
+                    served.stats.wall_s,
+                    if served.stats.signing_rejects > 0 || signing_key.is_some() {
+                        format!("; {} frames ignored, not validly signed", served.stats.signing_rejects)
+                    } else {
+                        String::new()
+                    }
                 );
                 if let Some(p) = &report {
                     std::fs::write(p, serde_json::to_string_pretty(r)?).with_context(|| format!("writing {}", p.display()))?;

@@ -146,6 +146,9 @@ pub struct ServeOptions {
     /// Keep the served frame (before JPEG) at these times after the vehicle is first commanded,
     /// s, ascending (for reports; default none).
     pub snapshot_times_s: Vec<f64>,
+    /// A MAVLink 2 signing key the flight stack already holds (as if set by SETUP_SIGNING
+    /// before): frames sent are signed, frames received must be (default none).
+    pub signing_key: Option<[u8; 32]>,
 }
 
 /// The pilot's last setpoint as the server saw it: its stamp (lockstep repeat filter) and a yaw
@@ -242,6 +245,7 @@ impl Default for ServeOptions {
             params: Vec::new(),
             shadow: None,
             snapshot_times_s: Vec::new(),
+            signing_key: None,
         }
     }
 }
@@ -269,6 +273,8 @@ pub struct ServeStats {
     pub repeats_dropped: u64,
     /// Pilot setpoints not applied because the shadow expert flew that frame.
     pub expert_setpoints: u64,
+    /// Frames the flight stack ignored because signing was on and they were not validly signed.
+    pub signing_rejects: u64,
     /// Wall seconds the episode took.
     pub wall_s: f64,
     /// Simulated seconds.
@@ -372,6 +378,9 @@ impl EpisodeServer {
             addr: opts.mavlink_addr.clone(),
             source: std::io::Error::other(e.to_string()),
         })?;
+        if opts.signing_key.is_some() {
+            fc.set_signing_key(opts.signing_key);
+        }
         let camera = CameraServer::bind(&opts.camera_addr).map_err(|source| ServeError::Bind {
             what: "camera",
             addr: opts.camera_addr.clone(),
@@ -573,7 +582,7 @@ impl EpisodeRun {
         // 2. Release held setpoints whose time has come.
         while self.held.front().is_some_and(|(at, _, _)| *at <= now_s + 1e-9) {
             if let Some((_, hdr, msg)) = self.held.pop_front() {
-                self.ep.handle(&hdr, &msg);
+                self.deliver(&hdr, &msg);
             }
         }
         // 3. Lockstep gate: active while the vehicle is commanded, a camera client is
@@ -790,7 +799,7 @@ impl EpisodeRun {
                 self.srv.fc.send(&msg);
             }
             if let Some((hdr, msg)) = self.srv.fc.recv_timeout(Duration::from_millis(10)) {
-                self.ep.handle(&hdr, &msg);
+                self.deliver(&hdr, &msg);
             }
         }
         for msg in self.ep.drain_outgoing() {
@@ -802,6 +811,7 @@ impl EpisodeRun {
     fn finish(mut self) -> ServedEpisode {
         self.stats.wall_s = self.wall0.elapsed().as_secs_f64();
         self.stats.sim_s = self.ep.t_s();
+        self.stats.signing_rejects = self.srv.fc.signing_rejects();
         let o = &self.srv.opts;
         let report = EpisodeReport::from_episode(&self.ep, o.start, self.commanded_at_s);
         let shadow = match (self.shadow, self.shadow_error) {
@@ -838,6 +848,15 @@ impl EpisodeRun {
         self.stats.frames += 1;
         if lockstep_pending && srv.camera.stream_clients() > 0 {
             self.pending.push_back(t_ms);
+        }
+    }
+
+    /// Hands a message to the flight stack and applies a signing key it accepted
+    /// (SETUP_SIGNING) to the transport.
+    fn deliver(&mut self, hdr: &MavHeader, msg: &MavMessage) {
+        self.ep.handle(hdr, msg);
+        if let Some(key) = self.ep.flight_stack_mut().take_signing_key() {
+            self.srv.fc.set_signing_key(Some(key));
         }
     }
 
@@ -882,6 +901,6 @@ impl EpisodeRun {
                 }
             }
         }
-        self.ep.handle(&hdr, &msg);
+        self.deliver(&hdr, &msg);
     }
 }

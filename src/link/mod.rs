@@ -16,6 +16,7 @@
 //! COMMAND_ACK. Outgoing frames are always MAVLink 2, serialized into one reused buffer; every
 //! frame sent or received can be copied to a [`PacketSink`] (the flight log's `.tlog`).
 
+pub mod signing;
 mod telemetry;
 mod url;
 
@@ -25,11 +26,14 @@ mod tests;
 #[cfg(all(test, feature = "sitl"))]
 mod sim_tests;
 
+pub use signing::{SigningKey, SigningKeyError};
 pub use telemetry::*;
 pub use url::*;
 
+use signing::{Signer, Verdict, Verifier};
+
 use std::net::{TcpStream, ToSocketAddrs};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -158,9 +162,11 @@ impl Severity {
 /// Link settings. `Default` gives the ArduPilot defaults (FC 1/1, compid 191, 1 Hz heartbeat,
 /// 50 Hz setpoints).
 pub struct LinkOptions {
-    /// Flight controller system id, 1..=255 (default 1).
+    /// Flight controller system id, 1..=255 (default 1); 0 = the sender of the first autopilot
+    /// HEARTBEAT (one whose `autopilot` is not MAV_AUTOPILOT_INVALID), then locked.
     pub fc_sysid: u8,
-    /// Flight controller component id, 1..=255 (default 1, MAV_COMP_ID_AUTOPILOT1).
+    /// Flight controller component id, 1..=255 (default 1, MAV_COMP_ID_AUTOPILOT1); 0 = taken
+    /// from the first autopilot HEARTBEAT (with `fc_sysid`, or alone).
     pub fc_compid: u8,
     /// Our system id; `None` = the FC's (the onboard convention).
     pub own_sysid: Option<u8>,
@@ -197,7 +203,43 @@ pub struct LinkOptions {
     /// When set (the pilot's stop request), [`Link::start`] stops retrying a refused TCP
     /// connection and returns [`LinkError::Aborted`].
     pub abort: Option<Arc<AtomicBool>>,
+    /// MAVLink 2 signing: sign every frame sent, and with `require_signed` ignore every frame
+    /// received that is unsigned, badly signed or replayed. `None`: no signing.
+    pub signing: Option<SigningOptions>,
+    /// Attention telemetry ([`Link::post_attention`]) rate, [0, 50] Hz; 0 = off (default).
+    pub attention_rate_hz: f64,
 }
+
+/// One frame's policy outputs for the attention telemetry ([`Link::post_attention`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttentionSample {
+    /// The FC time of the frame's tick, ms (NAMED_VALUE_FLOAT's `time_boot_ms`).
+    pub time_boot_ms: u32,
+    /// Predicted gaze, normalised image coordinates (x right, y down, 0..1), if the model has
+    /// a gaze head.
+    pub gaze: Option<[f32; 2]>,
+    /// The policy's raw action: roll, pitch, yaw rate, throttle (model units, before mapping
+    /// and the safety gate).
+    pub action: [f32; 4],
+}
+
+/// NAMED_VALUE_FLOAT names of the attention telemetry, in send order: gaze x, gaze y (only
+/// with a gaze head), then the raw action.
+pub const ATTENTION_NAMES: [&str; 6] = ["GAZE_X", "GAZE_Y", "ACT_ROLL", "ACT_PITCH", "ACT_YAW", "ACT_THR"];
+
+/// MAVLink 2 signing settings (see [`signing`]).
+#[derive(Debug, Clone)]
+pub struct SigningOptions {
+    /// The secret key shared with the flight controller.
+    pub key: SigningKey,
+    /// Our link id in the signature block, 0..=255.
+    pub link_id: u8,
+    /// Ignore (count, never act on) frames that are not validly signed and new.
+    pub require_signed: bool,
+}
+
+/// How often the link logs a summary of the frames it rejected for their signature, s.
+pub const REJECT_REPORT_PERIOD_S: f64 = 5.0;
 
 impl Default for LinkOptions {
     fn default() -> Self {
@@ -219,6 +261,8 @@ impl Default for LinkOptions {
             global_position: false,
             on_time_boot_ms: None,
             abort: None,
+            signing: None,
+            attention_rate_hz: 0.0,
         }
     }
 }
@@ -241,6 +285,7 @@ impl std::fmt::Debug for LinkOptions {
             .field("command_retries", &self.command_retries)
             .field("confirm_timeout_s", &self.confirm_timeout_s)
             .field("on_time_boot_ms", &self.on_time_boot_ms.is_some())
+            .field("signing", &self.signing)
             .finish()
     }
 }
@@ -266,18 +311,6 @@ impl LinkOptions {
                 })
             }
         }
-        if self.fc_sysid == 0 {
-            return Err(LinkError::BadOption {
-                name: "fc_sysid",
-                reason: "0 is broadcast".into(),
-            });
-        }
-        if self.fc_compid == 0 {
-            return Err(LinkError::BadOption {
-                name: "fc_compid",
-                reason: "0 is broadcast".into(),
-            });
-        }
         if self.own_sysid == Some(0) {
             return Err(LinkError::BadOption {
                 name: "own_sysid",
@@ -298,6 +331,7 @@ impl LinkOptions {
             10.0,
         )?;
         range("setpoint_rate_hz", self.setpoint_rate_hz, 0.0, false, 500.0)?;
+        range("attention_rate_hz", self.attention_rate_hz, 0.0, true, 50.0)?;
         range(
             "telemetry_rate_hz",
             self.telemetry_rate_hz,
@@ -462,6 +496,21 @@ pub enum LinkError {
     /// No connection (TCP reconnecting, or no UDP peer has spoken yet).
     #[error("not connected")]
     NotConnected,
+    /// The FC is armed (SETUP_SIGNING is refused in flight).
+    #[error("the flight controller is armed: signing is set up on the ground, disarmed")]
+    Armed,
+    /// No heartbeat was accepted, and the signature check rejected what came: a wrong key, or
+    /// a flight controller that does not sign.
+    #[error("no validly signed heartbeat from the flight controller in {timeout_s} s: {reason}")]
+    SignatureRejected {
+        /// How long we waited.
+        timeout_s: f64,
+        /// What was rejected and what to do about it.
+        reason: String,
+    },
+    /// The FC's ids are to be learned and no autopilot heartbeat has come yet.
+    #[error("flight controller not identified yet (no autopilot HEARTBEAT received)")]
+    FcUnknown,
 }
 
 /// Name of a MAV_RESULT value.
@@ -518,11 +567,14 @@ struct Slot {
     latest: Option<LinkSetpoint>,
     posted_seq: u64,
     posted_at: Option<Instant>,
+    /// Latest attention sample not yet sent (newest wins).
+    attention: Option<AttentionSample>,
 }
 
 struct TxState {
     seq: u8,
     raw: MAVLinkMessageRaw,
+    signer: Option<Signer>,
 }
 
 #[derive(Default)]
@@ -532,22 +584,47 @@ struct Counters {
     send_skipped: AtomicU64,
     heartbeats_sent: AtomicU64,
     setpoints_sent: AtomicU64,
+    attention_sent: AtomicU64,
     setpoints_posted: AtomicU64,
     received: AtomicU64,
     dropped_foreign: AtomicU64,
     garbage: AtomicU64,
     read_errors: AtomicU64,
     reconnects: AtomicU64,
+    signed_ok: AtomicU64,
+    unsigned: AtomicU64,
+    bad_signature: AtomicU64,
+    replayed: AtomicU64,
 }
+
+/// The reader's signature check and its rate-limited report of what it rejected.
+struct RxSigning {
+    verifier: Verifier,
+    require_signed: bool,
+    /// Rejections since the last report: unsigned, bad signature, replayed.
+    pending: [u64; 3],
+    /// The first rejected frame since the last report: (sysid, compid, msgid).
+    first: Option<(u8, u8, u32)>,
+    last_report_s: f64,
+}
+
+/// Bit set in [`Inner::fc_ids`] once the flight controller's ids are known.
+const FC_KNOWN: u32 = 1 << 16;
 
 struct Inner {
     url: LinkUrl,
-    fc_sysid: u8,
-    fc_compid: u8,
-    own_sysid: u8,
+    /// The configured FC ids (0 = learn from the first autopilot heartbeat).
+    fc_sysid_cfg: u8,
+    fc_compid_cfg: u8,
+    /// The FC's ids once known: [`FC_KNOWN`] | sysid << 8 | compid; 0 until then.
+    fc_ids: AtomicU32,
+    /// Our configured system id (`None`: the FC's).
+    own_sysid_cfg: Option<u8>,
     own_compid: u8,
     heartbeat_period: Duration,
     setpoint_period: Duration,
+    /// `None`: attention telemetry off.
+    attention_period: Option<Duration>,
     telemetry_rate_hz: f64,
     sys_status_rate_hz: f64,
     fc_heartbeat_timeout_s: f64,
@@ -667,14 +744,29 @@ impl Link {
                 }
             }
         };
+        let fc_ids = if opts.fc_sysid != 0 && opts.fc_compid != 0 {
+            FC_KNOWN | u32::from(opts.fc_sysid) << 8 | u32::from(opts.fc_compid)
+        } else {
+            0
+        };
+        let signer = opts.signing.as_ref().map(|s| Signer::new(s.key.clone(), s.link_id));
+        let rx_signing = opts.signing.as_ref().map(|s| RxSigning {
+            verifier: Verifier::new(s.key.clone()),
+            require_signed: s.require_signed,
+            pending: [0; 3],
+            first: None,
+            last_report_s: 0.0,
+        });
         let inner = Arc::new(Inner {
             url: url.clone(),
-            fc_sysid: opts.fc_sysid,
-            fc_compid: opts.fc_compid,
-            own_sysid: opts.own_sysid.unwrap_or(opts.fc_sysid),
+            fc_sysid_cfg: opts.fc_sysid,
+            fc_compid_cfg: opts.fc_compid,
+            fc_ids: AtomicU32::new(fc_ids),
+            own_sysid_cfg: opts.own_sysid,
             own_compid: opts.own_compid,
             heartbeat_period: Duration::from_secs_f64(1.0 / opts.heartbeat_rate_hz),
             setpoint_period: Duration::from_secs_f64(1.0 / opts.setpoint_rate_hz),
+            attention_period: (opts.attention_rate_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / opts.attention_rate_hz)),
             telemetry_rate_hz: opts.telemetry_rate_hz,
             sys_status_rate_hz: opts.sys_status_rate_hz,
             fc_heartbeat_timeout_s: opts.fc_heartbeat_timeout_s,
@@ -699,6 +791,7 @@ impl Link {
                 latest: None,
                 posted_seq: 0,
                 posted_at: None,
+                attention: None,
             }),
             slot_cv: Condvar::new(),
             setpoint_gate: Mutex::new(()),
@@ -708,6 +801,7 @@ impl Link {
             tx: Mutex::new(TxState {
                 seq: 0,
                 raw: MAVLinkMessageRaw::V2(MAVLinkV2MessageRaw::new()),
+                signer,
             }),
             sink: Mutex::new(sink),
             counters: Counters::default(),
@@ -716,7 +810,7 @@ impl Link {
         let r = Arc::clone(&inner);
         let reader = std::thread::Builder::new()
             .name("mav-reader".into())
-            .spawn(move || reader_loop(&r, time_cb))
+            .spawn(move || reader_loop(&r, time_cb, rx_signing))
             .map_err(|e| LinkError::Open {
                 url: url.to_string(),
                 source: e,
@@ -729,12 +823,21 @@ impl Link {
                 url: url.to_string(),
                 source: e,
             })?;
+        let id = |v: u8| if v == 0 { "auto".to_string() } else { v.to_string() };
         log::info!(
-            "link {url} open: FC {}/{}, we are {}/{}",
-            inner.fc_sysid,
-            inner.fc_compid,
-            inner.own_sysid,
-            inner.own_compid
+            "link {url} open: FC {}/{}, we are {}/{}{}",
+            id(inner.fc_sysid_cfg),
+            id(inner.fc_compid_cfg),
+            inner.own_sysid_cfg.map_or_else(|| "the FC's".to_string(), |v| v.to_string()),
+            inner.own_compid,
+            match &opts.signing {
+                None => String::new(),
+                Some(s) => format!(
+                    "; MAVLink 2 signing on (link id {}, {})",
+                    s.link_id,
+                    if s.require_signed { "unsigned frames ignored" } else { "unsigned frames accepted" }
+                ),
+            }
         );
         Ok(Link {
             inner,
@@ -753,9 +856,16 @@ impl Link {
         &self.inner.url
     }
 
-    /// Our (sysid, compid) on the wire.
+    /// Our (sysid, compid) on the wire (sysid 0 while it is to be the FC's and the FC is not
+    /// identified yet).
     pub fn own_ids(&self) -> (u8, u8) {
-        (self.inner.own_sysid, self.inner.own_compid)
+        (self.inner.own_sysid().unwrap_or(0), self.inner.own_compid)
+    }
+
+    /// The flight controller's (sysid, compid): configured, or learned from its first autopilot
+    /// heartbeat; `None` until then.
+    pub fn fc_ids(&self) -> Option<(u8, u8)> {
+        self.inner.fc()
     }
 
     /// Copy of the latest telemetry.
@@ -778,12 +888,17 @@ impl Link {
             send_skipped: g(&c.send_skipped),
             heartbeats_sent: g(&c.heartbeats_sent),
             setpoints_sent: g(&c.setpoints_sent),
+            attention_sent: g(&c.attention_sent),
             setpoints_posted: g(&c.setpoints_posted),
             received: g(&c.received),
             dropped_foreign: g(&c.dropped_foreign),
             garbage: g(&c.garbage),
             read_errors: g(&c.read_errors),
             reconnects: g(&c.reconnects),
+            signed_ok: g(&c.signed_ok),
+            unsigned: g(&c.unsigned),
+            bad_signature: g(&c.bad_signature),
+            replayed: g(&c.replayed),
         }
     }
 
@@ -810,6 +925,18 @@ impl Link {
             .fetch_add(1, Ordering::Relaxed);
         self.inner.slot_cv.notify_one();
         Ok(())
+    }
+
+    /// Posts one frame's policy outputs for the attention telemetry: the sender thread sends the
+    /// newest sample as NAMED_VALUE_FLOATs ([`ATTENTION_NAMES`]) at most at
+    /// `attention_rate_hz`; samples in between are dropped (newest wins). Never blocks on I/O;
+    /// a no-op when the rate is 0.
+    pub fn post_attention(&self, sample: AttentionSample) {
+        if self.inner.attention_period.is_none() {
+            return;
+        }
+        lock(&self.inner.slot).attention = Some(sample);
+        self.inner.slot_cv.notify_one();
     }
 
     /// One-way latch (pilot takeover): once this returns, no SET_ATTITUDE_TARGET leaves this link
@@ -846,10 +973,37 @@ impl Link {
             fresh.then_some(rx.tel)
         });
         got.ok_or(LinkError::NoHeartbeat {
-            sysid: self.inner.fc_sysid,
-            compid: self.inner.fc_compid,
+            sysid: self.inner.fc_sysid_cfg,
+            compid: self.inner.fc_compid_cfg,
             timeout_s: timeout.as_secs_f64(),
         })
+    }
+
+    /// Why nothing from the FC was accepted, if the signature check is the reason: frames with
+    /// a bad signature (the FC holds another key) or unsigned ones (the FC does not sign).
+    /// `None` when signing is off or rejected nothing.
+    pub fn signing_diagnosis(&self) -> Option<String> {
+        let c = &self.inner.counters;
+        let (bad, unsigned, replayed) = (
+            c.bad_signature.load(Ordering::Relaxed),
+            c.unsigned.load(Ordering::Relaxed),
+            c.replayed.load(Ordering::Relaxed),
+        );
+        if bad > 0 {
+            Some(format!(
+                "{bad} frames had a bad signature: the flight controller holds another key \
+                 (give it this one with `gril-pilot signing setup`, or fix link.signing_key_file)"
+            ))
+        } else if unsigned > 0 {
+            Some(format!(
+                "{unsigned} frames were unsigned: the flight controller does not sign \
+                 (run `gril-pilot signing setup` once, disarmed, or set link.require_signed = false)"
+            ))
+        } else if replayed > 0 {
+            Some(format!("{replayed} frames were replays (timestamps not newer than ones seen before)"))
+        } else {
+            None
+        }
     }
 
     /// Waits until a message stamped `time_boot_ms` or later has been read (every message
@@ -899,10 +1053,11 @@ impl Link {
         let attempts = self.inner.command_retries + 1;
         for attempt in 0..attempts {
             let seq0 = lock(&self.inner.rx).param_seq;
+            let (target_system, target_component) = self.inner.fc().ok_or(LinkError::FcUnknown)?;
             let msg = MavMessage::PARAM_REQUEST_READ(apm::PARAM_REQUEST_READ_DATA {
                 param_index: -1,
-                target_system: self.inner.fc_sysid,
-                target_component: self.inner.fc_compid,
+                target_system,
+                target_component,
                 param_id: CharArray::new(id),
                 ..apm::PARAM_REQUEST_READ_DATA::DEFAULT
             });
@@ -982,18 +1137,30 @@ impl Link {
     /// Sends a STATUSTEXT from our component; text longer than 50 bytes is cut at a character
     /// boundary.
     pub fn send_statustext(&self, severity: Severity, text: &str) -> Result<(), LinkError> {
-        let mut n = text.len().min(STATUSTEXT_MAX_LEN);
-        while !text.is_char_boundary(n) {
-            n -= 1;
+        self.inner.send_statustext_msg(severity, text)
+    }
+
+    /// Gives the flight controller a MAVLink 2 signing key (SETUP_SIGNING, initial timestamp
+    /// now). MAVLink defines no acknowledgement: the FC signs its frames from then on, which a
+    /// link opened with the same key sees ([`LinkStats::signed_ok`]). ArduPilot refuses while
+    /// armed, and so does this (the FC's heartbeat says armed: [`LinkError::Armed`]).
+    pub fn setup_signing(&self, key: &SigningKey) -> Result<(), LinkError> {
+        let (target_system, target_component) = self.inner.fc().ok_or(LinkError::FcUnknown)?;
+        if self.telemetry().armed {
+            return Err(LinkError::Armed);
         }
-        let mut buf = [0u8; STATUSTEXT_MAX_LEN];
-        buf[..n].copy_from_slice(&text.as_bytes()[..n]);
-        let msg = MavMessage::STATUSTEXT(apm::STATUSTEXT_DATA {
-            severity: severity.to_mav(),
-            text: CharArray::new(buf),
-            ..apm::STATUSTEXT_DATA::DEFAULT
+        let msg = MavMessage::SETUP_SIGNING(apm::SETUP_SIGNING_DATA {
+            initial_timestamp: signing::now_timestamp(),
+            target_system,
+            target_component,
+            secret_key: key.0,
         });
-        self.inner.send(&msg)
+        // Sent a few times: nothing acknowledges it, and a serial link may drop a frame.
+        for _ in 0..3 {
+            self.inner.send(&msg)?;
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        Ok(())
     }
 
     /// Sends any message from our sysid/compid (for commands the helpers do not cover).
@@ -1011,6 +1178,7 @@ impl Link {
                 let rx = lock(&self.inner.rx);
                 (rx.ack_seq, rx.text_seq)
             };
+            let (target_system, target_component) = self.inner.fc().ok_or(LinkError::FcUnknown)?;
             let msg = MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
                 param1: params[0],
                 param2: params[1],
@@ -1020,8 +1188,8 @@ impl Link {
                 param6: params[5],
                 param7: params[6],
                 command,
-                target_system: self.inner.fc_sysid,
-                target_component: self.inner.fc_compid,
+                target_system,
+                target_component,
                 confirmation: attempt.min(255) as u8,
                 ..apm::COMMAND_LONG_DATA::DEFAULT
             });
@@ -1135,6 +1303,17 @@ impl Inner {
         }
     }
 
+    /// The FC's (sysid, compid) once known.
+    fn fc(&self) -> Option<(u8, u8)> {
+        let v = self.fc_ids.load(Ordering::SeqCst);
+        (v & FC_KNOWN != 0).then_some(((v >> 8) as u8, v as u8))
+    }
+
+    /// Our system id: configured, or the FC's once known.
+    fn own_sysid(&self) -> Option<u8> {
+        self.own_sysid_cfg.or_else(|| self.fc().map(|f| f.0))
+    }
+
     fn current_conn(&self) -> Option<Arc<Conn>> {
         lock(&self.conn).clone()
     }
@@ -1147,15 +1326,22 @@ impl Inner {
             c.send_skipped.fetch_add(1, Ordering::Relaxed);
             return Err(LinkError::NotConnected);
         };
+        let Some(own_sysid) = self.own_sysid() else {
+            c.send_skipped.fetch_add(1, Ordering::Relaxed);
+            return Err(LinkError::FcUnknown);
+        };
         let mut tx = lock(&self.tx);
         let header = MavHeader {
-            system_id: u32::from(self.own_sysid),
+            system_id: u32::from(own_sysid),
             component_id: self.own_compid,
             sequence: tx.seq,
         };
-        let TxState { seq, raw } = &mut *tx;
+        let TxState { seq, raw, signer } = &mut *tx;
         if let MAVLinkMessageRaw::V2(r) = raw {
-            r.serialize_message(header, msg);
+            match signer {
+                Some(sg) => sg.serialize_signed(r, header, msg, signing::now_timestamp()),
+                None => r.serialize_message(header, msg),
+            }
         }
         match conn.send_raw(raw) {
             Ok(0) => {
@@ -1193,6 +1379,7 @@ impl Inner {
     }
 
     fn setpoint_msg(&self, sp: &LinkSetpoint) -> MavMessage {
+        let (target_system, target_component) = self.fc().unwrap_or((0, 0));
         MavMessage::SET_ATTITUDE_TARGET(apm::SET_ATTITUDE_TARGET_DATA {
             time_boot_ms: sp.time_boot_ms,
             q: sp.q,
@@ -1200,8 +1387,8 @@ impl Inner {
             body_pitch_rate: 0.0,
             body_yaw_rate: sp.body_yaw_rate_rads,
             thrust: sp.thrust,
-            target_system: self.fc_sysid,
-            target_component: self.fc_compid,
+            target_system,
+            target_component,
             type_mask: apm::AttitudeTargetTypemask::from_bits_truncate(sp.type_mask),
             ..apm::SET_ATTITUDE_TARGET_DATA::DEFAULT
         })
@@ -1211,7 +1398,7 @@ impl Inner {
     /// with respect to `stop_setpoints`.
     fn send_setpoint(&self, sp: &LinkSetpoint) {
         let _gate = lock(&self.setpoint_gate);
-        if self.stopped.load(Ordering::SeqCst) {
+        if self.stopped.load(Ordering::SeqCst) || self.fc().is_none() {
             return;
         }
         let msg = self.setpoint_msg(sp);
@@ -1225,18 +1412,77 @@ impl Inner {
         self.rx_cv.notify_all();
     }
 
+    /// Checks a frame's signature (when signing is on); `false`: it is to be ignored. Counts
+    /// every verdict and reports rejections at most every [`REJECT_REPORT_PERIOD_S`].
+    fn check_signature(&self, raw: &MAVLinkMessageRaw, signing: &mut RxSigning) -> bool {
+        let verdict = match raw {
+            MAVLinkMessageRaw::V1(_) => Verdict::Unsigned,
+            MAVLinkMessageRaw::V2(r) => signing.verifier.check(r, signing::now_timestamp()),
+        };
+        let c = &self.counters;
+        let slot = match verdict {
+            Verdict::Valid => {
+                c.signed_ok.fetch_add(1, Ordering::Relaxed);
+                return true;
+            }
+            Verdict::Unsigned => {
+                c.unsigned.fetch_add(1, Ordering::Relaxed);
+                0
+            }
+            Verdict::BadSignature => {
+                c.bad_signature.fetch_add(1, Ordering::Relaxed);
+                1
+            }
+            Verdict::Replayed => {
+                c.replayed.fetch_add(1, Ordering::Relaxed);
+                2
+            }
+        };
+        if !signing.require_signed {
+            return true;
+        }
+        signing.pending[slot] += 1;
+        signing.first.get_or_insert((raw.system_id() as u8, raw.component_id(), raw.message_id()));
+        false
+    }
+
+    /// Logs (and tells the ground station, by STATUSTEXT) what the signature check rejected
+    /// since the last report, at most every [`REJECT_REPORT_PERIOD_S`].
+    fn report_rejections(&self, signing: &mut RxSigning, now_s: f64) {
+        let [u, b, r] = signing.pending;
+        if u + b + r == 0 || now_s - signing.last_report_s < REJECT_REPORT_PERIOD_S {
+            return;
+        }
+        let (sys, comp, msg) = signing.first.unwrap_or_default();
+        log::warn!(
+            "link: ignored {u} unsigned, {b} badly signed and {r} replayed frames since the last report \
+             (the first from sysid {sys} compid {comp}, message {msg})"
+        );
+        let mut text = heapless::String::<STATUSTEXT_MAX_LEN>::new();
+        let _ = std::fmt::Write::write_fmt(&mut text, format_args!("GRIL ignored {u} unsigned {b} badsig {r} replay"));
+        let _ = self.send_statustext_msg(Severity::Warning, &text);
+        signing.pending = [0; 3];
+        signing.first = None;
+        signing.last_report_s = now_s;
+    }
+
     /// Handles one CRC-valid frame.
-    fn on_frame(&self, raw: &MAVLinkMessageRaw, time_cb: &mut Option<TimeCallback>) {
+    fn on_frame(&self, raw: &MAVLinkMessageRaw, time_cb: &mut Option<TimeCallback>, signing: Option<&mut RxSigning>) {
         let now_s = self.mono_s();
+        let trusted = match signing {
+            Some(sg) => {
+                let ok = self.check_signature(raw, sg);
+                self.report_rejections(sg, now_s);
+                ok
+            }
+            None => true,
+        };
         // The takeover latch acts on the FC's heartbeat before anything else, the flight log
         // included: a setpoint being written holds the gate, so in the log every setpoint sent
         // comes before the heartbeat that latched, and none after it.
         let latch = self.takeover_mode.load(Ordering::SeqCst);
-        if latch != 0
-            && raw.message_id() == 0
-            && raw.system_id() == u32::from(self.fc_sysid)
-            && raw.component_id() == self.fc_compid
-        {
+        let from_fc = self.fc() == Some((raw.system_id() as u8, raw.component_id())) && raw.system_id() <= 255;
+        if trusted && latch != 0 && raw.message_id() == 0 && from_fc {
             if let Ok(MavMessage::HEARTBEAT(h)) = MavMessage::parse(raw.version(), 0, raw.payload()) {
                 let armed = h.base_mode.contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
                 if u64::from(h.custom_mode) + 1 != latch || !armed {
@@ -1251,8 +1497,14 @@ impl Inner {
             };
             sink.on_packet(PacketDirection::Received, now_s, bytes);
         }
+        if !trusted {
+            return;
+        }
         let c = &self.counters;
-        if raw.system_id() != u32::from(self.fc_sysid) || raw.component_id() != self.fc_compid {
+        if self.fc().is_none() && raw.message_id() == 0 {
+            self.maybe_lock_fc(raw);
+        }
+        if self.fc() != Some((raw.system_id() as u8, raw.component_id())) || raw.system_id() > 255 {
             c.dropped_foreign.fetch_add(1, Ordering::Relaxed);
             return;
         }
@@ -1382,6 +1634,53 @@ impl Inner {
     }
 }
 
+impl Inner {
+    /// Learns the FC's ids from an autopilot HEARTBEAT (one that names an autopilot, from the
+    /// configured sysid / compid where one is configured), once.
+    fn maybe_lock_fc(&self, raw: &MAVLinkMessageRaw) {
+        let (sys, comp) = (raw.system_id(), raw.component_id());
+        if sys == 0 || sys > 255 || comp == 0 {
+            return;
+        }
+        let sys = sys as u8;
+        if (self.fc_sysid_cfg != 0 && self.fc_sysid_cfg != sys) || (self.fc_compid_cfg != 0 && self.fc_compid_cfg != comp) {
+            return;
+        }
+        let Ok(MavMessage::HEARTBEAT(h)) = MavMessage::parse(raw.version(), 0, raw.payload()) else {
+            return;
+        };
+        if h.autopilot == apm::MavAutopilot::MAV_AUTOPILOT_INVALID
+            || matches!(h.mavtype, apm::MavType::MAV_TYPE_GCS | apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER)
+        {
+            return;
+        }
+        let ids = FC_KNOWN | u32::from(sys) << 8 | u32::from(comp);
+        if self.fc_ids.compare_exchange(0, ids, Ordering::SeqCst, Ordering::SeqCst).is_ok() {
+            log::info!(
+                "link {}: flight controller is sysid {sys} compid {comp} ({:?}); locked, other systems ignored",
+                self.url,
+                h.autopilot
+            );
+        }
+    }
+
+    /// A STATUSTEXT from our component (see [`Link::send_statustext`]).
+    fn send_statustext_msg(&self, severity: Severity, text: &str) -> Result<(), LinkError> {
+        let mut n = text.len().min(STATUSTEXT_MAX_LEN);
+        while !text.is_char_boundary(n) {
+            n -= 1;
+        }
+        let mut buf = [0u8; STATUSTEXT_MAX_LEN];
+        buf[..n].copy_from_slice(&text.as_bytes()[..n]);
+        let msg = MavMessage::STATUSTEXT(apm::STATUSTEXT_DATA {
+            severity: severity.to_mav(),
+            text: CharArray::new(buf),
+            ..apm::STATUSTEXT_DATA::DEFAULT
+        });
+        self.send(&msg)
+    }
+}
+
 fn is_disconnect(e: &std::io::Error) -> bool {
     use std::io::ErrorKind as K;
     matches!(
@@ -1394,7 +1693,7 @@ fn is_disconnect(e: &std::io::Error) -> bool {
     )
 }
 
-fn reader_loop(inner: &Inner, mut time_cb: Option<TimeCallback>) {
+fn reader_loop(inner: &Inner, mut time_cb: Option<TimeCallback>, mut signing: Option<RxSigning>) {
     let c = &inner.counters;
     while !inner.shutdown.load(Ordering::SeqCst) {
         let Some(conn) = inner.current_conn() else {
@@ -1402,7 +1701,7 @@ fn reader_loop(inner: &Inner, mut time_cb: Option<TimeCallback>) {
             continue;
         };
         match conn.recv_raw() {
-            Ok(raw) => inner.on_frame(&raw, &mut time_cb),
+            Ok(raw) => inner.on_frame(&raw, &mut time_cb, signing.as_mut()),
             Err(MessageReadError::Io(e))
                 if matches!(
                     e.kind(),
@@ -1454,16 +1753,48 @@ fn reconnect(inner: &Inner) {
     }
 }
 
+/// The NAMED_VALUE_FLOATs of one attention sample, in [`ATTENTION_NAMES`] order (no gaze
+/// values without a gaze head).
+pub fn attention_messages(sample: &AttentionSample) -> impl Iterator<Item = MavMessage> + '_ {
+    let gaze = sample.gaze.map_or([None, None], |g| [Some(g[0]), Some(g[1])]);
+    let values = [gaze[0], gaze[1], Some(sample.action[0]), Some(sample.action[1]), Some(sample.action[2]), Some(sample.action[3])];
+    ATTENTION_NAMES.iter().zip(values).filter_map(move |(name, v)| {
+        let mut id = [0u8; 10];
+        id[..name.len()].copy_from_slice(name.as_bytes());
+        v.map(|value| {
+            MavMessage::NAMED_VALUE_FLOAT(apm::NAMED_VALUE_FLOAT_DATA {
+                time_boot_ms: sample.time_boot_ms,
+                value,
+                name: CharArray::new(id),
+            })
+        })
+    })
+}
+
 fn sender_loop(inner: &Inner) {
     let hb_msg = inner.heartbeat_msg();
     let mut next_hb = Instant::now();
     let mut next_sp = Instant::now() + inner.setpoint_period;
+    let mut next_att = Instant::now();
     let mut sent_seq = 0u64;
     loop {
         if inner.shutdown.load(Ordering::SeqCst) {
             return;
         }
         let now = Instant::now();
+        if let Some(period) = inner.attention_period {
+            if now >= next_att {
+                let sample = lock(&inner.slot).attention.take();
+                if let Some(sample) = sample {
+                    for msg in attention_messages(&sample) {
+                        if inner.send(&msg).is_ok() {
+                            inner.counters.attention_sent.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                    next_att = now + period;
+                }
+            }
+        }
         if now >= next_hb {
             if inner.send(&hb_msg).is_ok() {
                 inner
@@ -1501,10 +1832,17 @@ fn sender_loop(inner: &Inner) {
         if due {
             next_sp = now + inner.setpoint_period;
         }
-        let wake = next_hb.min(next_sp);
+        let mut wake = next_hb.min(next_sp);
+        let attention_due = inner.attention_period.is_some() && slot.attention.is_some();
+        if attention_due {
+            wake = wake.min(next_att);
+        }
         let wait = wake.saturating_duration_since(Instant::now());
+        let att_on = inner.attention_period.is_some();
         let _unused = inner.slot_cv.wait_timeout_while(slot, wait, |s| {
-            s.posted_seq == sent_seq && !inner.shutdown.load(Ordering::SeqCst)
+            s.posted_seq == sent_seq
+                && !(att_on && !attention_due && s.attention.is_some())
+                && !inner.shutdown.load(Ordering::SeqCst)
         });
     }
 }

@@ -247,6 +247,8 @@ pub struct LinkStats {
     pub heartbeats_sent: u64,
     /// SET_ATTITUDE_TARGETs sent.
     pub setpoints_sent: u64,
+    /// Attention telemetry NAMED_VALUE_FLOATs sent.
+    pub attention_sent: u64,
     /// Setpoints posted by the pilot loop.
     pub setpoints_posted: u64,
     /// Valid packets from the configured FC sysid/compid.
@@ -261,4 +263,15 @@ pub struct LinkStats {
     pub read_errors: u64,
     /// Successful TCP reconnects.
     pub reconnects: u64,
+    /// With signing on: frames with a valid signature and a new timestamp.
+    pub signed_ok: u64,
+    /// With signing on: unsigned frames (MAVLink 1, or 2 without signature); ignored when
+    /// `require_signed`.
+    pub unsigned: u64,
+    /// With signing on: frames whose signature does not match the key; ignored when
+    /// `require_signed`.
+    pub bad_signature: u64,
+    /// With signing on: correctly signed frames with an old timestamp (replays); ignored when
+    /// `require_signed`.
+    pub replayed: u64,
 }

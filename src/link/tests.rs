@@ -25,6 +25,8 @@ struct PeerState {
     v1_frames: u64,
     frames: u64,
     statustexts: Vec<String>,
+    /// (arrival, name, value, time_boot_ms) of every NAMED_VALUE_FLOAT.
+    named: Vec<(Instant, String, f32, u32)>,
     connections: u32,
     time_boot_ms: u32,
 }
@@ -208,6 +210,10 @@ fn serve(s: TcpStream, st: &Mutex<PeerState>, rx: &mpsc::Receiver<PeerCmd>, stop
                 MavMessage::STATUSTEXT(t) => g
                     .statustexts
                     .push(t.text.to_str().unwrap_or("").to_string()),
+                MavMessage::NAMED_VALUE_FLOAT(n) => {
+                    let name = n.name.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+                    g.named.push((Instant::now(), name, n.value, n.time_boot_ms));
+                }
                 MavMessage::PARAM_REQUEST_READ(p) => {
                     if p.param_id.to_str().unwrap_or("") == "GUID_OPTIONS" {
                         reply.push(MavMessage::PARAM_VALUE(apm::PARAM_VALUE_DATA {
@@ -825,4 +831,103 @@ fn link_is_shareable_between_threads() {
     fn assert_send_sync<T: Send + Sync>() {}
     assert_send_sync::<Link>();
     assert_send_sync::<Telemetry>();
+}
+
+#[test]
+fn fc_ids_are_learned_from_the_first_autopilot_heartbeat_then_locked() {
+    let peer = Peer::start();
+    let o = LinkOptions { fc_sysid: 0, fc_compid: 0, ..opts() };
+    let link = Link::start(&peer.url(), o, None).unwrap();
+    link.wait_heartbeat(Duration::from_secs(3)).unwrap();
+    assert_eq!(link.fc_ids(), Some((FC_SYS, FC_COMP)));
+    assert_eq!(link.own_ids(), (FC_SYS, 191));
+    // Another autopilot (a second vehicle) and a ground station never become the FC, never
+    // change the telemetry.
+    let hb = |autopilot, mavtype| {
+        MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+            custom_mode: 77,
+            autopilot,
+            mavtype,
+            base_mode: apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+            ..apm::HEARTBEAT_DATA::DEFAULT
+        })
+    };
+    let att = MavMessage::ATTITUDE(apm::ATTITUDE_DATA { roll: 1.0, ..apm::ATTITUDE_DATA::DEFAULT });
+    for _ in 0..5 {
+        let ap = hb(apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, apm::MavType::MAV_TYPE_QUADROTOR);
+        peer.cmds.send(PeerCmd::Foreign(42, 1, ap)).unwrap();
+        peer.cmds.send(PeerCmd::Foreign(42, 1, att.clone())).unwrap();
+        let gcs = hb(apm::MavAutopilot::MAV_AUTOPILOT_INVALID, apm::MavType::MAV_TYPE_GCS);
+        peer.cmds.send(PeerCmd::Foreign(255, 190, gcs)).unwrap();
+    }
+    assert!(wait_until(Duration::from_secs(2), || link.stats().dropped_foreign >= 15));
+    assert_eq!(link.fc_ids(), Some((FC_SYS, FC_COMP)), "locked");
+    let t = link.telemetry();
+    assert_ne!(t.custom_mode, 77);
+    assert!(!t.armed);
+    assert!(t.attitude.is_none_or(|a| a.roll_rad != 1.0), "a foreign ATTITUDE reached the telemetry");
+}
+
+#[test]
+fn attention_telemetry_is_rate_limited_newest_wins_and_gaze_only_with_a_gaze_head() {
+    let peer = Peer::start();
+    let o = LinkOptions { attention_rate_hz: 5.0, ..opts() };
+    let link = Link::start(&peer.url(), o, None).unwrap();
+    link.wait_heartbeat(Duration::from_secs(3)).unwrap();
+    // Posted at 200 Hz for 1.3 s, value = post index: at most ~7 samples go out, each one
+    // newer than the last, at least 200 ms apart.
+    let t0 = Instant::now();
+    let mut i = 0u32;
+    while t0.elapsed() < Duration::from_millis(1300) {
+        let v = i as f32;
+        link.post_attention(AttentionSample { time_boot_ms: i, gaze: Some([v, -v]), action: [v, 0.5, -0.5, 0.25] });
+        i += 1;
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let named = peer.st().named.clone();
+    let gx: Vec<_> = named.iter().filter(|n| n.1 == "GAZE_X").collect();
+    assert!((5..=8).contains(&gx.len()), "{} GAZE_X in 1.3 s at 5 Hz", gx.len());
+    for w in gx.windows(2) {
+        assert!(w[1].0.duration_since(w[0].0) >= Duration::from_millis(190), "rate limit");
+        assert!(w[1].2 > w[0].2, "newest wins: {} then {}", w[0].2, w[1].2);
+    }
+    // One sample = six values with one stamp, GAZE_Y = -GAZE_X, the action as posted.
+    let last = gx.last().unwrap();
+    let of = |name: &str| named.iter().rev().find(|n| n.1 == name && n.3 == last.3).map(|n| n.2);
+    assert_eq!(of("GAZE_Y"), Some(-last.2));
+    assert_eq!((of("ACT_ROLL"), of("ACT_PITCH"), of("ACT_YAW"), of("ACT_THR")), (Some(last.2), Some(0.5), Some(-0.5), Some(0.25)));
+    assert_eq!(link.stats().attention_sent, named.len() as u64);
+    // A model without a gaze head: actions only.
+    let n0 = named.len();
+    link.post_attention(AttentionSample { time_boot_ms: 99_999, gaze: None, action: [0.0; 4] });
+    assert!(wait_until(Duration::from_secs(1), || peer.st().named.len() >= n0 + 4));
+    std::thread::sleep(Duration::from_millis(100));
+    let names: Vec<String> = peer.st().named[n0..].iter().map(|n| n.1.clone()).collect();
+    assert_eq!(names, ["ACT_ROLL", "ACT_PITCH", "ACT_YAW", "ACT_THR"]);
+    // Rate 0: nothing.
+    drop(link);
+    let off = Link::start(&peer.url(), opts(), None).unwrap();
+    off.post_attention(AttentionSample { time_boot_ms: 1, gaze: Some([0.5, 0.5]), action: [0.0; 4] });
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(off.stats().attention_sent, 0);
+}
+
+#[test]
+fn nothing_is_sent_before_the_fc_is_known() {
+    use std::io::Read;
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let url = LinkUrl::parse(&format!("tcp:127.0.0.1:{}", listener.local_addr().unwrap().port())).unwrap();
+    let link = Link::start(&url, LinkOptions { fc_sysid: 0, fc_compid: 0, ..opts() }, None).unwrap();
+    let (s, _) = listener.accept().unwrap();
+    assert!(matches!(link.send_statustext(Severity::Info, "x"), Err(LinkError::FcUnknown)));
+    assert!(matches!(link.setup_signing(&SigningKey([1; 32])), Err(LinkError::FcUnknown)));
+    link.post_setpoint(sp(1)).unwrap();
+    std::thread::sleep(Duration::from_millis(1200));
+    // Not even a heartbeat: our system id is to be the FC's.
+    s.set_nonblocking(true).unwrap();
+    let mut buf = [0u8; 64];
+    assert!(matches!((&s).read(&mut buf), Err(e) if e.kind() == std::io::ErrorKind::WouldBlock));
+    assert_eq!(link.own_ids(), (0, 191));
+    assert!(link.stats().send_skipped > 0);
 }

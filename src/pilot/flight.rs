@@ -259,6 +259,11 @@ impl Loaded {
             }
         };
         let url = LinkUrl::parse(&cfg.link.url).map_err(|e| link_err("parse link.url")(LinkError::Url(e)))?;
+        let signing = cfg
+            .link
+            .signing_key()
+            .map_err(|e| PilotError::Startup(e.to_string()))?
+            .map(|key| SigningOptions { key, link_id: cfg.link.signing_link_id, require_signed: cfg.link.require_signed });
         let link_opts = LinkOptions {
             fc_sysid: cfg.link.fc_sysid,
             fc_compid: cfg.link.fc_compid,
@@ -272,6 +277,8 @@ impl Loaded {
             global_position: cfg.safety.height_source != HeightSource::LocalPosition,
             on_time_boot_ms: time_cb,
             abort: Some(Arc::clone(&opts.stop)),
+            signing,
+            attention_rate_hz: cfg.link.attention_rate_hz,
             ..LinkOptions::default()
         };
         let sink = TlogSink { log: Arc::clone(&self.flog), errors: 0 };
@@ -310,7 +317,11 @@ fn wait_first_heartbeat(link: &Link, timeout_s: f64, opts: &FlyOptions) -> Resul
             Ok(tel) => return Ok(tel),
             Err(_) if left > slice => {}
             Err(LinkError::NoHeartbeat { sysid, compid, .. }) => {
-                return Err(link_err("wait for FC heartbeat")(LinkError::NoHeartbeat { sysid, compid, timeout_s }))
+                let e = match link.signing_diagnosis() {
+                    Some(reason) => LinkError::SignatureRejected { timeout_s, reason },
+                    None => LinkError::NoHeartbeat { sysid, compid, timeout_s },
+                };
+                return Err(link_err("wait for FC heartbeat")(e));
             }
             Err(e) => return Err(link_err("wait for FC heartbeat")(e)),
         }
@@ -501,6 +512,9 @@ impl Flight {
                 let tel = io.link.telemetry();
                 t.before_first_frame(&io, &tel);
                 let (inference, infer_ms) = t.infer(&io, core, policy, feeds_velocity, got, &tel, link_mono);
+                if let Some(inf) = inference.filter(|x| x.finite) {
+                    io.link.post_attention(AttentionSample { time_boot_ms: t.last_stamp_ms, gaze: inf.gaze, action: inf.action });
+                }
                 let map0 = Instant::now();
                 let inputs = TickInputs {
                     now_s,

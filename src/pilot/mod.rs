@@ -73,8 +73,8 @@ use crate::control::{
 use crate::failsafe::{Command, Failsafe, FailsafeDecision, FailsafeInputs, State, Transition};
 use crate::flightlog::{FlightLog, FlightLogError, LoggedSetpoint, StageLatencies, TickRecord};
 use crate::link::{
-    Link, LinkError, LinkOptions, LinkSetpoint, LinkStats, LinkUrl, PacketDirection, PacketSink,
-    Severity, Telemetry,
+    AttentionSample, Link, LinkError, LinkOptions, LinkSetpoint, LinkStats, LinkUrl, PacketDirection, PacketSink,
+    Severity, SigningOptions, Telemetry,
 };
 use crate::policy::{Inference, Policy, PolicyError, PolicyOptions, PolicyPrototype};
 

@@ -164,6 +164,17 @@ impl fmt::Display for FlightSummary {
             self.link.garbage,
             self.link.reconnects
         )?;
+        let l = &self.link;
+        if l.signed_ok + l.unsigned + l.bad_signature + l.replayed > 0 {
+            writeln!(
+                f,
+                "  signing    {} validly signed; {} unsigned, {} bad signature, {} replayed",
+                l.signed_ok, l.unsigned, l.bad_signature, l.replayed
+            )?;
+        }
+        if l.attention_sent > 0 {
+            writeln!(f, "  attention  {} NAMED_VALUE_FLOAT sent (gaze, raw action)", l.attention_sent)?;
+        }
         if self.land_attempts > 0 {
             writeln!(
                 f,

@@ -144,6 +144,8 @@ pub struct FlightStack {
     streams: BTreeMap<u32, Stream>,
     next_heartbeat_s: f64,
     outgoing: Vec<MavMessage>,
+    /// A SETUP_SIGNING key accepted (disarmed), for the transport to apply.
+    signing_key_request: Option<[u8; 32]>,
     /// The mode changed: a heartbeat goes out after the message's answer (like ArduCopter).
     mode_heartbeat_due: bool,
     rng: ChaCha8Rng,
@@ -219,6 +221,7 @@ impl FlightStack {
             streams: BTreeMap::new(),
             next_heartbeat_s: 0.0,
             outgoing: Vec::new(),
+            signing_key_request: None,
             mode_heartbeat_due: false,
             rng: ChaCha8Rng::seed_from_u64(seed),
             now_s: 0.0,
@@ -343,6 +346,12 @@ impl FlightStack {
         }
     }
 
+    /// The key of an accepted SETUP_SIGNING, once (all zero: signing off); the transport signs
+    /// with it from then on ([`super::transport::FcServer::set_signing_key`]).
+    pub fn take_signing_key(&mut self) -> Option<[u8; 32]> {
+        self.signing_key_request.take()
+    }
+
     /// Take everything queued for sending (SIM_LINK_DROP applied here).
     pub fn drain_outgoing(&mut self) -> Vec<MavMessage> {
         self.flush_mode_heartbeat();
@@ -381,6 +390,18 @@ impl FlightStack {
         }
         match msg {
             MavMessage::HEARTBEAT(_) => {}
+            MavMessage::SETUP_SIGNING(k) => {
+                if !self.for_us(k.target_system, k.target_component) {
+                    self.stats.rx_not_for_us += 1;
+                    return;
+                }
+                if self.armed() {
+                    // ArduPilot's own refusal.
+                    self.statustext(MavSeverity::MAV_SEVERITY_ERROR, "ERROR: Won't setup signing when armed");
+                    return;
+                }
+                self.signing_key_request = Some(k.secret_key);
+            }
             MavMessage::COMMAND_LONG(c) => {
                 if !self.for_us(c.target_system, c.target_component) {
                     self.stats.rx_not_for_us += 1;

@@ -2,6 +2,18 @@
 //! reader thread each (MAVLink 1 and 2 frames), one writer thread each (MAVLink 2 out), and a
 //! channel of received `(MavHeader, MavMessage)` for the runtime loop to drain.
 //! Garbage, bad CRCs, unknown message ids and clients vanishing mid-frame are logged and skipped.
+//!
+//! **Routing**, as ArduPilot's MAVLink router does between its channels: a frame from one
+//! client that targets no system (HEARTBEAT, STATUSTEXT, NAMED_VALUE_FLOAT, ...), every system
+//! other than the flight stack's is forwarded, bytes unchanged, to every other client; frames
+//! for the flight stack itself are not. So a ground station beside the pilot sees the pilot's
+//! heartbeat and telemetry.
+//!
+//! **MAVLink 2 signing**, as ArduPilot does it once a key is set (SETUP_SIGNING, handled by the
+//! flight stack, or `--signing-key-file`): every frame sent is signed (link id 0), and every
+//! frame received must be validly signed with a new timestamp (the mavlink crate's
+//! verification); the rest are dropped and counted ([`FcServer::signing_rejects`]). An all-zero
+//! key turns signing off.
 
 use std::io::Write;
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
@@ -13,7 +25,7 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::error::MessageReadError;
-use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkReader};
+use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, Message, MavlinkReader, SigningConfig, SigningData};
 
 /// ArduPilot SITL's SERIAL0 address.
 pub const DEFAULT_ADDR: &str = "127.0.0.1:5760";
@@ -46,6 +58,32 @@ struct Shared {
     shutdown: AtomicBool,
     rx_frames: AtomicU64,
     rx_errors: AtomicU64,
+    /// The signing state once a key is set (`None`: signing off).
+    signing: Mutex<Option<SigningData>>,
+    /// Frames dropped for their signature (unsigned, bad, replayed) while signing is on.
+    rx_sign_rejects: AtomicU64,
+    /// The flight stack's system id (frames for it are not forwarded).
+    sysid: AtomicU8,
+}
+
+/// Forwards a received frame, bytes unchanged, to every client but its sender.
+fn forward(shared: &Shared, from: u64, raw: &MAVLinkMessageRaw) {
+    let clients = lock(&shared.clients);
+    if clients.len() < 2 {
+        return;
+    }
+    let bytes = match raw {
+        MAVLinkMessageRaw::V1(r) => r.raw_bytes(),
+        MAVLinkMessageRaw::V2(r) => r.raw_bytes(),
+    };
+    let frame = Arc::new(bytes.to_vec());
+    for c in clients.iter().filter(|c| c.id != from && c.alive.load(Ordering::Relaxed)) {
+        let _ = c.tx.try_send(frame.clone());
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// The TCP MAVLink server. Dropping it closes every connection and stops its threads.
@@ -85,6 +123,9 @@ impl FcServer {
             shutdown: AtomicBool::new(false),
             rx_frames: AtomicU64::new(0),
             rx_errors: AtomicU64::new(0),
+            signing: Mutex::new(None),
+            rx_sign_rejects: AtomicU64::new(0),
+            sysid: AtomicU8::new(1),
         });
         let (tx, rx) = mpsc::channel();
         let sh = shared.clone();
@@ -108,6 +149,7 @@ impl FcServer {
     pub fn set_ids(&mut self, sysid: u8, compid: u8) {
         self.sysid = sysid;
         self.compid = compid;
+        self.shared.sysid.store(sysid, Ordering::Relaxed);
     }
 
     /// The bound address.
@@ -125,7 +167,28 @@ impl FcServer {
         self.rx.recv_timeout(timeout).ok()
     }
 
-    /// Send `msg` as a MAVLink 2 frame to every connected client.
+    /// Sets the MAVLink 2 signing key (ArduPilot's SETUP_SIGNING): from now on every frame
+    /// sent is signed and every frame received must be validly signed. `None` or an all-zero
+    /// key turns signing off.
+    pub fn set_signing_key(&self, key: Option<[u8; 32]>) {
+        let data = key
+            .filter(|k| *k != [0u8; 32])
+            .map(|k| SigningData::from_config(SigningConfig::new(k, 0, true, false)));
+        log::info!("MAVLink signing {}", if data.is_some() { "on: unsigned frames are ignored" } else { "off" });
+        *lock(&self.shared.signing) = data;
+    }
+
+    /// Whether a signing key is set.
+    pub fn signing_enabled(&self) -> bool {
+        lock(&self.shared.signing).is_some()
+    }
+
+    /// Frames dropped so far because signing is on and they were not validly signed.
+    pub fn signing_rejects(&self) -> u64 {
+        self.shared.rx_sign_rejects.load(Ordering::Relaxed)
+    }
+
+    /// Send `msg` as a MAVLink 2 frame (signed when signing is on) to every connected client.
     pub fn send(&self, msg: &MavMessage) {
         let header = MavHeader {
             system_id: self.sysid as u32,
@@ -133,7 +196,13 @@ impl FcServer {
             sequence: self.seq.fetch_add(1, Ordering::Relaxed),
         };
         let mut raw = MAVLinkV2MessageRaw::new();
-        raw.serialize_message(header, msg);
+        match lock(&self.shared.signing).as_ref() {
+            Some(sd) => {
+                raw.serialize_message_for_signing(header, msg);
+                sd.sign_message(&mut raw);
+            }
+            None => raw.serialize_message(header, msg),
+        }
         self.send_raw(raw.raw_bytes());
     }
 
@@ -276,11 +345,47 @@ fn read_loop(id: u64, stream: TcpStream, shared: &Shared, tx: Sender<(MavHeader,
         if shared.shutdown.load(Ordering::Relaxed) {
             return;
         }
-        match reader.read_any_message::<MavMessage>() {
-            Ok((header, msg)) => {
-                shared.rx_frames.fetch_add(1, Ordering::Relaxed);
-                if tx.send((header, msg)).is_err() {
-                    return; // server dropped
+        match reader.read_any_raw_message::<MavMessage>() {
+            Ok(raw) => {
+                let accepted = match lock(&shared.signing).as_ref() {
+                    None => true,
+                    Some(sd) => match &raw {
+                        MAVLinkMessageRaw::V1(_) => false,
+                        MAVLinkMessageRaw::V2(r) => sd.verify_signature(r),
+                    },
+                };
+                if !accepted {
+                    let n = shared.rx_sign_rejects.fetch_add(1, Ordering::Relaxed);
+                    if n.is_power_of_two() || n == 0 {
+                        log::warn!(
+                            "client {id}: ignored a frame that is not validly signed (message {} from {}/{}; {} so far)",
+                            raw.message_id(),
+                            raw.system_id(),
+                            raw.component_id(),
+                            n + 1
+                        );
+                    }
+                    continue;
+                }
+                let header = MavHeader {
+                    system_id: raw.system_id(),
+                    component_id: raw.component_id(),
+                    sequence: raw.sequence(),
+                };
+                match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
+                    Ok(msg) => {
+                        shared.rx_frames.fetch_add(1, Ordering::Relaxed);
+                        if msg.target_system_id().is_none_or(|t| t != shared.sysid.load(Ordering::Relaxed)) {
+                            forward(shared, id, &raw);
+                        }
+                        if tx.send((header, msg)).is_err() {
+                            return; // server dropped
+                        }
+                    }
+                    Err(e) => {
+                        shared.rx_errors.fetch_add(1, Ordering::Relaxed);
+                        log::debug!("client {id}: skipped undecodable frame: {e}");
+                    }
                 }
             }
             Err(MessageReadError::Parse(e)) => {
