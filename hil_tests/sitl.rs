@@ -155,7 +155,29 @@ fn nominal_flight_realtime_handshake_stream_rate_and_attitude_following() {
     let sim = start_sim(&dir, &["--start", "eval:0", "--max-time-s", "14"]);
     let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), false);
     let pilot = start_pilot(&cfg);
+    // A live attention viewer beside it: the flight stack forwards the pilot's telemetry to
+    // its other clients (as ArduPilot's router does); the gaze is drawn on the camera stream.
+    let view = dir.join("gaze_view");
+    let mut viewer = Command::new(bin("gril-pilot"))
+        .args(["gaze-view", "--link", &format!("tcpout:{}", sim.mav), "--camera", &format!("http://{}/stream", sim.cam)])
+        .args(["--frames", "30", "--timeout-s", "40", "--out"])
+        .arg(&view)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
     let o = collect(&dir, sim, pilot, Duration::from_secs(60));
+    let viewer_ok = wait(&mut viewer, Duration::from_secs(30)).is_some_and(|s| s.success());
+    let mut view_out = String::new();
+    viewer.stdout.take().unwrap().read_to_string(&mut view_out).unwrap();
+    assert!(viewer_ok, "gaze-view failed: {view_out}");
+    let drawn: usize = view_out
+        .split(" with the gaze drawn")
+        .next()
+        .and_then(|s| s.rsplit('(').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("{view_out}"));
+    assert!(drawn >= 10, "gaze drawn on {drawn} of 30 live frames: {view_out}");
+    assert!(view.join("strip.png").exists() && view.join("frame_0029.png").exists());
     let st = states(&o);
     assert!(st.iter().any(|s| s.starts_with("NOMINAL")), "states {st:?}\n{}", o.pilot_out);
     // Handshake: SET_MESSAGE_INTERVAL, PARAM_REQUEST_READ GUID_OPTIONS, DO_SET_MODE 20, ARM.
