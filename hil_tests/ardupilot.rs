@@ -19,7 +19,7 @@ use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
 mod common;
-use common::{relative_alts_m, banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
+use common::{python, relative_alts_m, banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
 
 /// ArduCopter SITL, if this machine has it.
 fn sitl_dir() -> Option<PathBuf> {
@@ -649,7 +649,7 @@ fn signing_on_arducopter_a_signed_flight_an_unsigned_intruder_ignored_and_gaze_f
     std::fs::write(&cfg, text.replace(&serial0, &format!("tcp:127.0.0.1:{}\"", ap.ports.serial1))).unwrap();
     let pilot = start_pilot(&cfg);
     // 3. The unsigned ground station on SERIAL2.
-    let py = std::env::var("GRIL_PYTHON").unwrap_or_else(|_| root().join("training/.venv/bin/python").display().to_string());
+    let py = python();
     let mut probe = Command::new(&py)
         .arg(root().join("hil_tests/gcs_probe.py"))
         .args(["--url", &format!("tcp:127.0.0.1:{}", ap.ports.serial2), "--duration-s", "240", "--inject-mode", "2", "--key-file"])

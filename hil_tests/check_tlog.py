@@ -91,25 +91,17 @@ def main() -> int:
     for r in required:
         if counts[r] == 0:
             failures.append(f"no {r}")
-    for spec in args.min_count:
-        name, _, n = spec.partition("=")
-        try:
-            need = int(n)
-        except ValueError:
-            print(f"check_tlog: bad --min-count {spec!r} (want TYPE=N)", file=sys.stderr)
-            return 2
-        if counts[name] < need:
-            failures.append(f"{counts[name]} {name} < {need}")
-
-    for spec in args.min_named:
-        name, _, n = spec.partition("=")
-        try:
-            need = int(n)
-        except ValueError:
-            print(f"check_tlog: bad --min-named {spec!r} (want NAME=N)", file=sys.stderr)
-            return 2
-        if named[name] < need:
-            failures.append(f"{named[name]} NAMED_VALUE_FLOAT {name} < {need}")
+    for flag, specs, have, what in (("--min-count", args.min_count, counts, ""),
+                                     ("--min-named", args.min_named, named, "NAMED_VALUE_FLOAT ")):
+        for spec in specs:
+            name, _, n = spec.partition("=")
+            try:
+                need = int(n)
+            except ValueError:
+                print(f"check_tlog: bad {flag} {spec!r} (want NAME=N)", file=sys.stderr)
+                return 2
+            if have[name] < need:
+                failures.append(f"{have[name]} {what}{name} < {need}")
 
     if not args.quiet or failures:
         span = (t_last - t_first) if total else 0.0

@@ -16,7 +16,7 @@ use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
 mod common;
-use common::{relative_alts_m, banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
+use common::{python, relative_alts_m, banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
 
 struct Sim {
     child: Child,
@@ -212,7 +212,7 @@ fn nominal_flight_realtime_handshake_stream_rate_and_attitude_following() {
     assert!(nose_down > pitches.len() / 4, "vehicle should follow the 4 deg nose-down command: {nose_down}/{}", pitches.len());
     assert!(o.pilot_status.is_some_and(|s| s.success()), "pilot exit {:?}\n{}", o.pilot_status, o.pilot_out);
     // The flight log opens with pymavlink (a tool nobody here wrote).
-    let py = std::env::var("GRIL_PYTHON").unwrap_or_else(|_| root().join("training/.venv/bin/python").display().to_string());
+    let py = python();
     let status = Command::new(&py)
         .arg(root().join("hil_tests/check_tlog.py"))
         .arg(&o.tlog_path)
@@ -822,7 +822,7 @@ fn signing_setup_then_a_signed_flight_with_attention_telemetry() {
     }
     eprintln!("attention: {matched} samples checked against the tick log");
     // A tool nobody here wrote reads them from the log.
-    let py = std::env::var("GRIL_PYTHON").unwrap_or_else(|_| root().join("training/.venv/bin/python").display().to_string());
+    let py = python();
     let status = Command::new(&py)
         .arg(root().join("hil_tests/check_tlog.py"))
         .arg(&o.tlog_path)

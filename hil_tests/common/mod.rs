@@ -34,6 +34,11 @@ pub fn wait(child: &mut Child, limit: Duration) -> Option<std::process::ExitStat
     None
 }
 
+/// The Python with pymavlink (scripts/test.sh sets `GRIL_PYTHON`; else the training venv).
+pub fn python() -> String {
+    std::env::var("GRIL_PYTHON").unwrap_or_else(|_| root().join("training/.venv/bin/python").display().to_string())
+}
+
 pub fn sigterm(child: &Child) {
     let _ = Command::new("kill").arg("-TERM").arg(child.id().to_string()).status();
 }
