@@ -16,7 +16,7 @@ use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
 mod common;
-use common::{python, relative_alts_m, banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tmpdir, wait};
+use common::{python, relative_alts_m, banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tlog_record_times_us, tmpdir, wait};
 
 struct Sim {
     child: Child,
@@ -1000,4 +1000,101 @@ fn a_man_in_the_middle_cannot_steer_the_signed_pilot() {
     let points = gril_pilot::attention::read_tlog(&o.tlog_path).unwrap();
     let sent: Vec<_> = points.iter().filter(|p| p.source.1 == 191).collect();
     assert!(!sent.is_empty() && sent.iter().all(|p| p.gaze.is_none() && p.action.iter().all(|a| a.is_some())), "{sent:?}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Issue 17: flight-log durability.
+
+/// The newest file with extension `ext` in `dir`.
+fn newest(dir: &Path, ext: &str) -> PathBuf {
+    std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.to_string_lossy().ends_with(ext))
+        .max()
+        .unwrap_or_else(|| panic!("no {ext} in {}", dir.display()))
+}
+
+/// `kill -9` of the pilot in flight (no flush, no goodbye): the .tlog and the tick log lose at
+/// most the last second (they are flushed every 0.5 s of wall time), what remains opens in
+/// pymavlink, and the tick log ends where the .tlog's setpoints do.
+#[test]
+fn kill_9_in_flight_loses_at_most_a_second_of_the_flight_log() {
+    let _serial = serial();
+    let dir = tmpdir("kill9_log");
+    let mut sim = start_sim(&dir, &["--start", "eval:2", "--max-time-s", "40"]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), false);
+    let mut pilot = start_pilot(&cfg);
+    // Drain the pilot's output (it must not block on a full pipe while we wait).
+    let (out, err) = (pilot.stdout.take().unwrap(), pilot.stderr.take().unwrap());
+    for mut r in [Box::new(out) as Box<dyn Read + Send>, Box::new(err)] {
+        std::thread::spawn(move || std::io::copy(&mut r, &mut std::io::sink()));
+    }
+    std::thread::sleep(Duration::from_secs(12)); // take-off (~4 s), then the policy flies
+    let _ = pilot.kill(); // SIGKILL
+    let killed_us = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_micros() as u64;
+    let _ = pilot.wait();
+    let _ = sim.child.kill();
+    let _ = sim.child.wait();
+    let logs = dir.join("logs");
+    let tlog = newest(&logs, ".tlog");
+    let times = tlog_record_times_us(&tlog);
+    assert!(times.len() > 500, "{} records", times.len());
+    let lost_s = (killed_us - *times.last().unwrap()) as f64 * 1e-6;
+    eprintln!("kill -9: the .tlog's last record is {lost_s:.3} s before the kill ({} records)", times.len());
+    assert!((0.0..=1.0).contains(&lost_s), "the .tlog lost {lost_s:.3} s");
+    let status = Command::new(python()).arg(root().join("hil_tests/check_tlog.py")).arg(&tlog).arg("--quiet").status().unwrap();
+    assert!(status.success(), "pymavlink could not read the .tlog of a killed pilot");
+    // The tick log ends within a second of the newest setpoint in the .tlog (both stamped with
+    // the frame's capture time).
+    let ticks = read_ticks(&newest(&logs, ".ticks.csv"));
+    assert!(ticks.iter().any(|t| t["failsafe_state"] == "NOMINAL"), "the policy was flying when killed");
+    let last_capture_s: f64 = ticks.iter().rev().find_map(|t| t["frame_capture_s"].parse().ok()).expect("a tick with a frame");
+    let newest_sp_s = read_tlog(&tlog)
+        .iter()
+        .filter_map(|(fc, m)| match (fc, m) {
+            (false, MavMessage::SET_ATTITUDE_TARGET(t)) => Some(f64::from(t.time_boot_ms) * 1e-3),
+            _ => None,
+        })
+        .fold(0.0, f64::max);
+    eprintln!("kill -9: tick log to {last_capture_s:.3} s, setpoints in the .tlog to {newest_sp_s:.3} s (frame time)");
+    assert!((newest_sp_s - last_capture_s).abs() <= 1.0, "tick log {last_capture_s} s vs .tlog {newest_sp_s} s");
+}
+
+/// A full disk, simulated with RLIMIT_FSIZE (`ulimit -f 40`: every log file stops at 40 KiB
+/// and further writes fail with EFBIG, as they would with ENOSPC; SIGXFSZ ignored, as a
+/// deployment's full disk sends none): the pilot flies on to the end of its mission, says so
+/// once (log line and STATUSTEXT), and counts the failed writes in its summary.
+#[test]
+fn a_full_disk_does_not_stop_the_flight_and_is_said_once() {
+    let _serial = serial();
+    let dir = tmpdir("full_disk");
+    let sim = start_sim(&dir, &["--start", "eval:2", "--max-time-s", "16"]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), false);
+    let pilot = Command::new("bash")
+        .args(["-c", "trap '' XFSZ; ulimit -f 40; exec \"$0\" fly --config \"$1\""])
+        .arg(bin("gril-pilot"))
+        .arg(&cfg)
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let o = collect(&dir, sim, pilot, Duration::from_secs(60));
+    no_panic(&o);
+    let said = o.pilot_out.matches("flight log: writing failed").count();
+    assert_eq!(said, 1, "said once:\n{}", o.pilot_out);
+    let errors: u64 = o
+        .pilot_out
+        .lines()
+        .find(|l| l.trim_start().starts_with("errors "))
+        .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        .unwrap_or_else(|| panic!("no errors line:\n{}", o.pilot_out));
+    eprintln!("full disk: {errors} failed log writes counted, the flight went on");
+    assert!(errors > 10, "{errors} failed writes counted");
+    assert!(std::fs::metadata(&o.tlog_path).unwrap().len() <= 40 * 1024, "the limit held");
+    // The vehicle flew the whole episode: the world saw it fly on after the log filled.
+    let flight_s = o.episode["flight_time_s"].as_f64().unwrap_or(0.0);
+    assert!(flight_s > 10.0, "flown {flight_s:.1} s of the 16 s episode");
+    assert!(o.pilot_out.contains("engaged"), "{}", o.pilot_out);
 }

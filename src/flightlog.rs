@@ -134,6 +134,8 @@ pub struct FlightLog {
     last_flush: Instant,
     packets: u64,
     tick_count: u64,
+    /// Writes and flushes that failed (a full disk, a removed card): counted, never fatal.
+    write_errors: u64,
 }
 
 /// UTC civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
@@ -239,6 +241,7 @@ impl FlightLog {
             ticks,
             frame: [0; mavlink::consts::MAX_FRAME_SIZE],
             last_flush: Instant::now(),
+            write_errors: 0,
             packets: 0,
             tick_count: 0,
         };
@@ -259,6 +262,19 @@ impl FlightLog {
     /// Packets logged so far.
     pub fn packets_logged(&self) -> u64 {
         self.packets
+    }
+
+    /// Writes (packets, ticks) and flushes that failed so far, e.g. on a full disk. The log
+    /// goes on trying; what could not be written is lost, the flight is not affected.
+    pub fn write_errors(&self) -> u64 {
+        self.write_errors
+    }
+
+    fn counted<T>(&mut self, r: Result<T, FlightLogError>) -> Result<T, FlightLogError> {
+        if r.is_err() {
+            self.write_errors += 1;
+        }
+        r
     }
 
     /// Tick records written so far.
@@ -304,6 +320,11 @@ impl FlightLog {
     }
 
     fn write_record(&mut self, unix_us: u64, len: usize) -> Result<(), FlightLogError> {
+        let r = self.write_record_inner(unix_us, len);
+        self.counted(r)
+    }
+
+    fn write_record_inner(&mut self, unix_us: u64, len: usize) -> Result<(), FlightLogError> {
         let r = self
             .tlog
             .write_all(&unix_us.to_be_bytes())
@@ -318,6 +339,11 @@ impl FlightLog {
 
     /// Writes one tick record (no-op if tick records are off).
     pub fn log_tick(&mut self, r: &TickRecord) -> Result<(), FlightLogError> {
+        let res = self.log_tick_inner(r);
+        self.counted(res)
+    }
+
+    fn log_tick_inner(&mut self, r: &TickRecord) -> Result<(), FlightLogError> {
         let Some(w) = self.ticks.as_mut() else {
             return Ok(());
         };
@@ -376,7 +402,7 @@ impl FlightLog {
 
     fn maybe_flush(&mut self) -> Result<(), FlightLogError> {
         if self.last_flush.elapsed().as_secs_f64() >= FLUSH_INTERVAL_S {
-            self.flush()
+            self.flush_inner()
         } else {
             Ok(())
         }
@@ -384,6 +410,11 @@ impl FlightLog {
 
     /// Flushes both files to the OS.
     pub fn flush(&mut self) -> Result<(), FlightLogError> {
+        let r = self.flush_inner();
+        self.counted(r)
+    }
+
+    fn flush_inner(&mut self) -> Result<(), FlightLogError> {
         self.last_flush = Instant::now();
         self.tlog.flush().map_err(|source| FlightLogError::Io {
             path: self.tlog_path.clone(),

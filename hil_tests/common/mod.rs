@@ -70,13 +70,34 @@ pub fn read_tlog(path: &Path) -> Vec<(bool, MavMessage)> {
     out
 }
 
+/// The tick CSV's rows as column -> value maps. A last line cut short (a killed pilot, a full
+/// disk) is left out: only complete rows.
 pub fn read_ticks(path: &Path) -> Vec<std::collections::HashMap<String, String>> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    let bytes = std::fs::read(path).unwrap();
+    let text = String::from_utf8_lossy(&bytes);
+    let complete = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    let mut lines = complete.lines();
+    let header: Vec<String> = lines.next().unwrap_or("").split(',').map(String::from).collect();
     lines
+        .filter(|l| l.split(',').count() == header.len())
         .map(|l| header.iter().cloned().zip(l.split(',').map(String::from)).collect())
         .collect()
+}
+
+/// Timestamps (µs since the Unix epoch) of the complete records of a .tlog, in file order (a
+/// record cut short at the end is left out).
+pub fn tlog_record_times_us(path: &Path) -> Vec<u64> {
+    let b = std::fs::read(path).unwrap();
+    let (mut i, mut out) = (0, Vec::new());
+    while i + 8 + 12 <= b.len() && b[i + 8] == 0xFD {
+        let len = 12 + b[i + 9] as usize + if b[i + 10] & 1 != 0 { 13 } else { 0 };
+        if i + 8 + len > b.len() {
+            break;
+        }
+        out.push(u64::from_be_bytes(b[i..i + 8].try_into().unwrap()));
+        i += 8 + len;
+    }
+    out
 }
 
 pub fn tmpdir(name: &str) -> PathBuf {

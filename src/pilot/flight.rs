@@ -47,9 +47,10 @@ fn arm_with_retries(link: &Link, mode: u32, ready_s: f64, retry_s: f64, stop: &A
 }
 
 /// Adapts the link's packet copies to the shared flight log's `.tlog`.
+/// Copies every link frame into the flight log; a failed write is counted by the log
+/// ([`FlightLog::write_errors`]) and reported once by the loop (`Ticker::log_tick`).
 struct TlogSink {
     log: Arc<Mutex<FlightLog>>,
-    errors: u64,
 }
 
 fn lock_log(log: &Mutex<FlightLog>) -> MutexGuard<'_, FlightLog> {
@@ -58,12 +59,7 @@ fn lock_log(log: &Mutex<FlightLog>) -> MutexGuard<'_, FlightLog> {
 
 impl PacketSink for TlogSink {
     fn on_packet(&mut self, _direction: PacketDirection, _mono_s: f64, bytes: &[u8]) {
-        if let Err(e) = lock_log(&self.log).log_raw(bytes) {
-            self.errors += 1;
-            if self.errors == 1 || self.errors % 1000 == 0 {
-                log::warn!("tlog: {e} ({} errors)", self.errors);
-            }
-        }
+        let _ = lock_log(&self.log).log_raw(bytes);
     }
 }
 
@@ -281,7 +277,7 @@ impl Loaded {
             attention_rate_hz: cfg.link.attention_rate_hz,
             ..LinkOptions::default()
         };
-        let sink = TlogSink { log: Arc::clone(&self.flog), errors: 0 };
+        let sink = TlogSink { log: Arc::clone(&self.flog) };
         let link = match Link::start(&url, link_opts, Some(Box::new(sink))) {
             Ok(l) => l,
             Err(LinkError::Aborted { .. }) => return Err(PilotError::Interrupted("while connecting to the FC")),
@@ -581,8 +577,9 @@ impl Flight {
         let link_stats = link.stats();
         if let Err(e) = lock_log(&loaded.flog).flush() {
             log::warn!("flight log flush: {e}");
-            stats.log_errors += 1;
         }
+        // Every failed write of the flight: ticks, link frames, flushes.
+        stats.log_errors = lock_log(&loaded.flog).write_errors();
         link.close();
         FlightSummary {
             exit,
@@ -653,7 +650,9 @@ struct Ticker {
     sync_timeouts: u64,
     sync_misses: u32,
     warn_infer: Throttle,
-    warn_log: Throttle,
+    /// The flight log's failures were reported (once per flight).
+    log_failure_reported: bool,
+    last_log_error: Option<String>,
     warn_post: Throttle,
     ticks: u64,
     frames: u64,
@@ -689,7 +688,8 @@ impl Ticker {
             sync_timeouts: 0,
             sync_misses: 0,
             warn_infer: Throttle::new(),
-            warn_log: Throttle::new(),
+            log_failure_reported: false,
+            last_log_error: None,
             warn_post: Throttle::new(),
             ticks: 0,
             frames: 0,
@@ -964,10 +964,24 @@ impl Ticker {
             command: out.effective,
             latency,
         };
-        if let Err(e) = lock_log(io.flog).log_tick(&record) {
+        let mut log = lock_log(io.flog);
+        let res = log.log_tick(&record);
+        let write_errors = log.write_errors();
+        drop(log);
+        if let Err(e) = res {
             self.log_errors += 1;
-            if let Some(s) = self.warn_log.ready() {
-                log::warn!("tick log ({s} more not shown): {e}");
+            if self.last_log_error.is_none() {
+                self.last_log_error = Some(e.to_string()); // the first one only: no allocation per tick
+            }
+        }
+        // A full disk (or any failing write, the link's frames included) is said once, to the
+        // log and to the ground station; the flight goes on, the summary counts the failures.
+        if write_errors > 0 && !self.log_failure_reported {
+            self.log_failure_reported = true;
+            let why = self.last_log_error.as_deref().unwrap_or("a link frame could not be written");
+            log::error!("flight log: writing failed ({why}); flying on, what cannot be written is lost");
+            if io.link.send_statustext(Severity::Warning, "GRIL: flight log write failed, flying on").is_err() {
+                self.statustext_errors += 1;
             }
         }
         self.h_tick.record_ms(self.work0.elapsed().as_secs_f64() * 1e3);
