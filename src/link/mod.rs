@@ -744,68 +744,8 @@ impl Link {
                 }
             }
         };
-        let fc_ids = if opts.fc_sysid != 0 && opts.fc_compid != 0 {
-            FC_KNOWN | u32::from(opts.fc_sysid) << 8 | u32::from(opts.fc_compid)
-        } else {
-            0
-        };
-        let signer = opts.signing.as_ref().map(|s| Signer::new(s.key.clone(), s.link_id));
-        let rx_signing = opts.signing.as_ref().map(|s| RxSigning {
-            verifier: Verifier::new(s.key.clone()),
-            require_signed: s.require_signed,
-            pending: [0; 3],
-            first: None,
-            last_report_s: 0.0,
-        });
-        let inner = Arc::new(Inner {
-            url: url.clone(),
-            fc_sysid_cfg: opts.fc_sysid,
-            fc_compid_cfg: opts.fc_compid,
-            fc_ids: AtomicU32::new(fc_ids),
-            own_sysid_cfg: opts.own_sysid,
-            own_compid: opts.own_compid,
-            heartbeat_period: Duration::from_secs_f64(1.0 / opts.heartbeat_rate_hz),
-            setpoint_period: Duration::from_secs_f64(1.0 / opts.setpoint_rate_hz),
-            attention_period: (opts.attention_rate_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / opts.attention_rate_hz)),
-            telemetry_rate_hz: opts.telemetry_rate_hz,
-            sys_status_rate_hz: opts.sys_status_rate_hz,
-            fc_heartbeat_timeout_s: opts.fc_heartbeat_timeout_s,
-            setpoint_max_age: Duration::from_secs_f64(opts.setpoint_max_age_s),
-            command_timeout: Duration::from_secs_f64(opts.command_timeout_s),
-            command_retries: opts.command_retries,
-            confirm_timeout: Duration::from_secs_f64(opts.confirm_timeout_s),
-            global_position: opts.global_position,
-            start: Instant::now(),
-            conn: Mutex::new(Some(Arc::new(conn))),
-            rx: Mutex::new(RxState {
-                tel: Telemetry::default(),
-                acks: Ring::new(),
-                params: Ring::new(),
-                texts: Ring::new(),
-                ack_seq: 0,
-                param_seq: 0,
-                text_seq: 0,
-            }),
-            rx_cv: Condvar::new(),
-            slot: Mutex::new(Slot {
-                latest: None,
-                posted_seq: 0,
-                posted_at: None,
-                attention: None,
-            }),
-            slot_cv: Condvar::new(),
-            setpoint_gate: Mutex::new(()),
-            stopped: AtomicBool::new(false),
-            takeover_mode: AtomicU64::new(0),
-            shutdown: AtomicBool::new(false),
-            tx: Mutex::new(TxState {
-                seq: 0,
-                raw: MAVLinkMessageRaw::V2(MAVLinkV2MessageRaw::new()),
-                signer,
-            }),
-            sink: Mutex::new(sink),
-            counters: Counters::default(),
-        });
+        let (inner, rx_signing) = Inner::new(url, &opts, Some(conn), sink);
+        let inner = Arc::new(inner);
         let time_cb = opts.on_time_boot_ms.take();
         let r = Arc::clone(&inner);
         let reader = std::thread::Builder::new()
@@ -1635,6 +1575,76 @@ impl Inner {
 }
 
 impl Inner {
+    /// The link's shared state for `opts` (validated) on `conn` (`None`: not connected, as the
+    /// fuzzing harness uses it), and the reader's signature check.
+    fn new(url: &LinkUrl, opts: &LinkOptions, conn: Option<Conn>, sink: Option<Box<dyn PacketSink>>) -> (Inner, Option<RxSigning>) {
+        let fc_ids = if opts.fc_sysid != 0 && opts.fc_compid != 0 {
+            FC_KNOWN | u32::from(opts.fc_sysid) << 8 | u32::from(opts.fc_compid)
+        } else {
+            0
+        };
+        let signer = opts.signing.as_ref().map(|s| Signer::new(s.key.clone(), s.link_id));
+        let rx_signing = opts.signing.as_ref().map(|s| RxSigning {
+            verifier: Verifier::new(s.key.clone()),
+            require_signed: s.require_signed,
+            pending: [0; 3],
+            first: None,
+            last_report_s: 0.0,
+        });
+        let inner = Inner {
+            url: url.clone(),
+            fc_sysid_cfg: opts.fc_sysid,
+            fc_compid_cfg: opts.fc_compid,
+            fc_ids: AtomicU32::new(fc_ids),
+            own_sysid_cfg: opts.own_sysid,
+            own_compid: opts.own_compid,
+            heartbeat_period: Duration::from_secs_f64(1.0 / opts.heartbeat_rate_hz),
+            setpoint_period: Duration::from_secs_f64(1.0 / opts.setpoint_rate_hz),
+            attention_period: (opts.attention_rate_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / opts.attention_rate_hz)),
+            telemetry_rate_hz: opts.telemetry_rate_hz,
+            sys_status_rate_hz: opts.sys_status_rate_hz,
+            fc_heartbeat_timeout_s: opts.fc_heartbeat_timeout_s,
+            setpoint_max_age: Duration::from_secs_f64(opts.setpoint_max_age_s),
+            command_timeout: Duration::from_secs_f64(opts.command_timeout_s),
+            command_retries: opts.command_retries,
+            confirm_timeout: Duration::from_secs_f64(opts.confirm_timeout_s),
+            global_position: opts.global_position,
+            start: Instant::now(),
+            conn: Mutex::new(conn.map(Arc::new)),
+            rx: Mutex::new(RxState {
+                tel: Telemetry::default(),
+                acks: Ring::new(),
+                params: Ring::new(),
+                texts: Ring::new(),
+                ack_seq: 0,
+                param_seq: 0,
+                text_seq: 0,
+            }),
+            rx_cv: Condvar::new(),
+            slot: Mutex::new(Slot {
+                latest: None,
+                posted_seq: 0,
+                posted_at: None,
+                attention: None,
+            }),
+            slot_cv: Condvar::new(),
+            setpoint_gate: Mutex::new(()),
+            stopped: AtomicBool::new(false),
+            takeover_mode: AtomicU64::new(0),
+            shutdown: AtomicBool::new(false),
+            tx: Mutex::new(TxState {
+                seq: 0,
+                raw: MAVLinkMessageRaw::V2(MAVLinkV2MessageRaw::new()),
+                signer,
+            }),
+            sink: Mutex::new(sink),
+            counters: Counters::default(),
+        };
+        (inner, rx_signing)
+    }
+}
+
+impl Inner {
     /// Learns the FC's ids from an autopilot HEARTBEAT (one that names an autopilot, from the
     /// configured sysid / compid where one is configured), once.
     fn maybe_lock_fc(&self, raw: &MAVLinkMessageRaw) {
@@ -1844,5 +1854,73 @@ fn sender_loop(inner: &Inner) {
                 && !(att_on && !attention_due && s.attention.is_some())
                 && !inner.shutdown.load(Ordering::SeqCst)
         });
+    }
+}
+
+/// Fuzzing entry points (`fuzz/`): the pilot's receive path without threads or sockets.
+#[doc(hidden)]
+pub mod fuzzing {
+    use super::*;
+
+    /// The reader's side of a link: frames found in a byte stream (the mavlink crate's framing,
+    /// MAVLink 1 and 2, as the connection reads them) go through the same `on_frame` as on a
+    /// real link: signature check, takeover latch, FC-id lock, source filter, telemetry.
+    pub struct RxHarness {
+        inner: Inner,
+        signing: Option<RxSigning>,
+        time_cb: Option<TimeCallback>,
+    }
+
+    impl RxHarness {
+        /// With `key`: signing on (`require_signed` as given). `auto_ids`: FC ids learned from
+        /// the first autopilot heartbeat (else 1/1). `engaged_mode`: the takeover latch armed
+        /// for that mode.
+        pub fn new(key: Option<[u8; 32]>, require_signed: bool, auto_ids: bool, engaged_mode: Option<u32>) -> RxHarness {
+            let url = LinkUrl::Tcp { host: "fuzz".into(), port: 1 };
+            let opts = LinkOptions {
+                fc_sysid: if auto_ids { 0 } else { 1 },
+                fc_compid: if auto_ids { 0 } else { 1 },
+                signing: key.map(|k| SigningOptions { key: SigningKey(k), link_id: 0, require_signed }),
+                attention_rate_hz: 5.0,
+                ..LinkOptions::default()
+            };
+            let (inner, signing) = Inner::new(&url, &opts, None, None);
+            if let Some(m) = engaged_mode {
+                inner.takeover_mode.store(u64::from(m) + 1, Ordering::SeqCst);
+            }
+            let time_cb: Option<TimeCallback> = Some(Box::new(|_ms| {}));
+            RxHarness { inner, signing, time_cb }
+        }
+
+        /// Feeds a byte stream; returns the frames handled.
+        pub fn feed(&mut self, bytes: &[u8]) -> usize {
+            let mut reader = mavlink::MavlinkReader::new(bytes);
+            let mut n = 0;
+            loop {
+                match reader.read_any_raw_message::<MavMessage>() {
+                    Ok(raw) => {
+                        self.inner.on_frame(&raw, &mut self.time_cb, self.signing.as_mut());
+                        n += 1;
+                    }
+                    Err(MessageReadError::Io(_)) => return n,
+                    Err(_) => {}
+                }
+            }
+        }
+
+        /// The telemetry so far.
+        pub fn telemetry(&self) -> Telemetry {
+            lock(&self.inner.rx).tel
+        }
+
+        /// Whether the takeover latch stopped the setpoint stream.
+        pub fn stopped(&self) -> bool {
+            self.inner.stopped.load(Ordering::SeqCst)
+        }
+
+        /// The FC's ids, once known.
+        pub fn fc_ids(&self) -> Option<(u8, u8)> {
+            self.inner.fc()
+        }
     }
 }

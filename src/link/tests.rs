@@ -931,3 +931,36 @@ fn nothing_is_sent_before_the_fc_is_known() {
     assert_eq!(link.own_ids(), (0, 191));
     assert!(link.stats().send_skipped > 0);
 }
+
+/// The fuzzing harness's receive path is the link's: a takeover heartbeat latches, an
+/// unsigned one does not when signing is required, garbage around frames is skipped.
+#[test]
+fn the_fuzzing_harness_reads_frames_like_the_link() {
+    use super::fuzzing::RxHarness;
+    let hb = |mode: u32| {
+        MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+            custom_mode: mode,
+            autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
+            base_mode: apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+            ..apm::HEARTBEAT_DATA::DEFAULT
+        })
+    };
+    let frame = |m: &MavMessage| {
+        let mut r = MAVLinkV2MessageRaw::new();
+        r.serialize_message(MavHeader { system_id: 1, component_id: 1, sequence: 0 }, m);
+        r.raw_bytes().to_vec()
+    };
+    let mut stream = b"garbage\xfd\x01".to_vec();
+    stream.extend(frame(&hb(20)));
+    stream.extend(b"\xfe\x00junk");
+    stream.extend(frame(&hb(2))); // ALT_HOLD: someone took over
+    let mut rx = RxHarness::new(None, false, true, Some(20));
+    assert_eq!(rx.feed(&stream), 2);
+    assert_eq!(rx.fc_ids(), Some((1, 1)));
+    assert!(rx.stopped(), "the takeover heartbeat latched the stream");
+    assert_eq!(rx.telemetry().custom_mode, 2);
+    let mut signed_rx = RxHarness::new(Some([0x5a; 32]), true, true, Some(20));
+    signed_rx.feed(&stream);
+    assert!(!signed_rx.stopped() && signed_rx.fc_ids().is_none(), "unsigned frames are not believed");
+}

@@ -423,7 +423,19 @@ impl Policy {
         let (inputs, outputs, metadata) = check_contract(&proto, options)?;
         let (h, w) = (inputs.h, inputs.w);
         let context = metadata.context;
-        let typed = optimized_model(&proto, &inputs, context, metadata.quantization, options, path)?;
+        // tract is a third-party importer of untrusted bytes: a panic inside it is a refusal
+        // with a clear error, not a crash of the pilot.
+        let typed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            optimized_model(&proto, &inputs, context, metadata.quantization, options, path)
+        }))
+        .map_err(|p| {
+            let what = p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "a panic".into());
+            PolicyError::Protobuf(format!("the ONNX importer failed on this model: {what}"))
+        })??;
         check_inferred_outputs(&typed, &outputs)?;
         let mut run_options = RunOptions::default();
         if options.threads > 1 {
@@ -1002,6 +1014,19 @@ struct OutputSlots {
 }
 
 fn check_outputs(graph: &pb::GraphProto) -> Result<OutputSlots, PolicyError> {
+    // Every graph output must be produced by something: tract's importer indexes its name
+    // table with them and panics on a dangling name (found by fuzz/ model_onnx).
+    for o in &graph.output {
+        let produced = graph.node.iter().any(|n| n.output.iter().any(|x| *x == o.name))
+            || graph.input.iter().any(|i| i.name == o.name)
+            || graph.initializer.iter().any(|t| t.name == o.name);
+        if !produced {
+            return Err(PolicyError::Protobuf(format!(
+                "graph output {:?} is produced by no node, input or initializer",
+                o.name
+            )));
+        }
+    }
     let mut action = None;
     let mut gaze = None;
     for (ix, o) in graph.output.iter().enumerate() {

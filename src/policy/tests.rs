@@ -593,3 +593,23 @@ fn a_fresh_copy_on_the_same_plan_flies_like_a_new_load() {
         assert_eq!(second.infer(&f).unwrap().action, third.infer(&f).unwrap().action);
     }
 }
+
+/// Every model the fuzzer (fuzz/ model_onnx) found a crash with is refused with an error, not
+/// a panic: fuzz/regressions/model_onnx/.
+#[test]
+fn fuzzer_found_models_are_refused_cleanly() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions/model_onnx");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        let bytes = std::fs::read(&path).unwrap();
+        let r = std::panic::catch_unwind(|| load(&bytes).map(|_| ()));
+        match r {
+            Ok(Err(e)) => eprintln!("{}: refused: {e}", path.display()),
+            Ok(Ok(())) => panic!("{}: a corrupt model loaded", path.display()),
+            Err(_) => panic!("{} panicked the loader", path.display()),
+        }
+        n += 1;
+    }
+    assert!(n >= 1, "the regression seeds are in {}", dir.display());
+}
