@@ -992,6 +992,7 @@ fn a_man_in_the_middle_cannot_steer_the_signed_pilot() {
         .find(|l| l.trim_start().starts_with("link "))
         .and_then(|l| l.split(" foreign dropped").next()?.rsplit(' ').next()?.parse().ok())
         .expect("link line");
+    eprintln!("the pilot counted {ok} validly signed, {unsigned} unsigned, {replayed} replayed, {foreign} foreign dropped");
     assert!(foreign >= inj.foreign.saturating_sub(4), "{foreign} foreign dropped of {inj:?}");
     assert!(o.pilot_out.contains("ignored") && o.pilot_out.contains("replayed frames since the last report"), "{}", o.pilot_out);
     let told = o.tlog.iter().any(|(fc, m)| !fc && matches!(m, MavMessage::STATUSTEXT(t) if t.text.to_str().unwrap_or("").starts_with("GRIL ignored")));

@@ -126,8 +126,10 @@ pub fn boundary_of(content_type: &[u8]) -> Option<Vec<u8>> {
     }
     for p in parts {
         let p = p.trim();
-        if p.len() > 9 && p[..9].eq_ignore_ascii_case("boundary=") {
-            let b = p[9..].trim().trim_matches('"');
+        // Bytes, not a str slice: a non-ASCII character across byte 9 must not panic (found
+        // by fuzz/ mjpeg_frame).
+        if p.len() > 9 && p.as_bytes()[..9].eq_ignore_ascii_case(b"boundary=") {
+            let b = p["boundary=".len()..].trim().trim_matches('"');
             // Some servers declare the boundary with its leading dashes.
             let b = b.strip_prefix("--").unwrap_or(b);
             if b.is_empty() {

@@ -421,3 +421,30 @@ fn a_camera_of_half_frames_is_bad_frames_then_a_reconnect() {
     assert!(decode_errors > 10, "{decode_errors}");
     assert!(stalls >= 1, "{stalls}");
 }
+
+/// Found by fuzz/ mjpeg_frame: a non-ASCII character across the 9th byte of a Content-Type
+/// parameter panicked the parser (a str slice inside a character). Every reproducer in
+/// fuzz/regressions/mjpeg_frame/ (first byte: the fuzzer's chunk size) now parses without a
+/// panic.
+#[test]
+fn fuzzer_found_streams_do_not_panic_the_parser() {
+    assert!(boundary_of("multipart/x-mixed-replace; boundaryə=frame".as_bytes()).is_none());
+    assert!(boundary_of("multipart/x-mixed-replace; ə".as_bytes()).is_none());
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions/mjpeg_frame");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let bytes = std::fs::read(entry.unwrap().path()).unwrap();
+        let Some((&chunk, stream)) = bytes.split_first() else { continue };
+        let mut p = MultipartParser::new();
+        let mut pre = Preprocessor::new(224, 224, 96, 96);
+        let mut out = vec![0u8; 96 * 96 * 3];
+        for piece in stream.chunks(usize::from(chunk).max(1) * 7) {
+            p.feed(piece);
+            while let Ok(Some((_, jpeg))) = p.next_part() {
+                let _ = pre.process(jpeg, &mut out);
+            }
+        }
+        n += 1;
+    }
+    assert!(n >= 1);
+}
