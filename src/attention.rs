@@ -118,22 +118,15 @@ pub fn read_tlog(path: &Path) -> Result<Vec<AttentionPoint>, AttentionError> {
     let bytes = std::fs::read(path).map_err(|source| AttentionError::Io { path: name.clone(), source })?;
     let mut asm = Assembler::default();
     let mut out = Vec::new();
-    let mut i = 0;
-    while i + 8 + 12 <= bytes.len() {
-        let unix_us = u64::from_be_bytes(bytes[i..i + 8].try_into().unwrap_or_default());
-        let f = &bytes[i + 8..];
-        if f[0] != mavlink::MAV_STX_V2 {
-            return Err(AttentionError::Format { path: name, offset: i + 8, reason: format!("byte 0x{:02x}, not 0xFD", f[0]) });
-        }
-        let signed = f[2] & crate::link::signing::IFLAG_SIGNED != 0;
-        let len = 12 + f[1] as usize + if signed { 13 } else { 0 };
-        if f.len() < len {
-            break; // cut last record
-        }
+    for record in crate::flightlog::tlog_records(&bytes) {
+        let (unix_us, frame) = record.map_err(|offset| AttentionError::Format {
+            path: name.clone(),
+            offset,
+            reason: format!("byte 0x{:02x}, not 0xFD", bytes[offset]),
+        })?;
         let mut buf = [0u8; mavlink::consts::MAX_FRAME_SIZE];
-        buf[..len].copy_from_slice(&f[..len]);
+        buf[..frame.len()].copy_from_slice(frame);
         let raw = MAVLinkV2MessageRaw::from_bytes_unparsed(buf);
-        i += 8 + len;
         if raw.message_id() != NAMED_VALUE_FLOAT_DATA::ID || !raw.has_valid_crc::<MavMessage>() {
             continue;
         }

@@ -165,6 +165,32 @@ fn utc_stamp(unix_s: u64) -> String {
     )
 }
 
+/// The records of a `.tlog` held in memory, in order: `Ok((unix_us, frame))` for each whole
+/// MAVLink 2 record, `Err(offset)` once where a record does not start with a MAVLink 2 frame
+/// (then nothing more). A record cut short at the end (a killed pilot, a full disk) ends the
+/// iteration quietly.
+pub fn tlog_records(bytes: &[u8]) -> impl Iterator<Item = Result<(u64, &[u8]), usize>> + '_ {
+    let mut i = 0;
+    std::iter::from_fn(move || {
+        if i + 8 + 12 > bytes.len() {
+            return None;
+        }
+        let unix_us = u64::from_be_bytes(bytes[i..i + 8].try_into().ok()?);
+        let f = &bytes[i + 8..];
+        if f[0] != mavlink::MAV_STX_V2 {
+            let at = i + 8;
+            i = bytes.len();
+            return Some(Err(at));
+        }
+        let len = 12 + f[1] as usize + if f[2] & crate::link::signing::IFLAG_SIGNED != 0 { 13 } else { 0 };
+        if f.len() < len {
+            return None;
+        }
+        i += 8 + len;
+        Some(Ok((unix_us, &f[..len])))
+    })
+}
+
 /// Microseconds since the Unix epoch now (0 if the system clock is before 1970).
 pub fn unix_now_us() -> u64 {
     SystemTime::now()

@@ -548,28 +548,33 @@ fn cmd_signing_setup(config: &Path, key_file: Option<&Path>, timeout_s: f64) -> 
     Ok(())
 }
 
-fn cmd_gaze_view(a: GazeViewArgs) -> Result<()> {
-    use gril_pilot::attention::{self, AttentionPoint};
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let write_csv = |points: &[AttentionPoint]| -> Result<()> {
-        let mut csv = String::from(attention::CSV_HEADER);
+/// attention.csv in `out`.
+fn write_attention_csv(out: &Path, points: &[gril_pilot::attention::AttentionPoint]) -> Result<()> {
+    use gril_pilot::attention;
+    let mut csv = String::from(attention::CSV_HEADER);
+    csv.push('\n');
+    for p in points {
+        csv.push_str(&attention::csv_row(p));
         csv.push('\n');
-        for p in points {
-            csv.push_str(&attention::csv_row(p));
-            csv.push('\n');
-        }
-        let path = a.out.join("attention.csv");
-        std::fs::write(&path, csv).with_context(|| format!("writing {}", path.display()))
+    }
+    let path = out.join("attention.csv");
+    std::fs::write(&path, csv).with_context(|| format!("writing {}", path.display()))
+}
+
+/// One line: how many samples, how many with gaze, over how long, at what rate.
+fn print_attention_summary(points: &[gril_pilot::attention::AttentionPoint]) {
+    let with_gaze = points.iter().filter(|p| p.gaze.is_some()).count();
+    let span_s = match (points.first(), points.last()) {
+        (Some(f), Some(l)) => (l.unix_us.saturating_sub(f.unix_us)) as f64 * 1e-6,
+        _ => 0.0,
     };
-    let summary = |points: &[AttentionPoint]| {
-        let with_gaze = points.iter().filter(|p| p.gaze.is_some()).count();
-        let span_s = match (points.first(), points.last()) {
-            (Some(f), Some(l)) => (l.unix_us.saturating_sub(f.unix_us)) as f64 * 1e-6,
-            _ => 0.0,
-        };
-        let rate = if span_s > 0.0 { (points.len() - 1) as f64 / span_s } else { 0.0 };
-        println!("{} attention samples ({with_gaze} with gaze) over {span_s:.1} s, {rate:.2} Hz", points.len());
-    };
+    let rate = if span_s > 0.0 { (points.len() - 1) as f64 / span_s } else { 0.0 };
+    println!("{} attention samples ({with_gaze} with gaze) over {span_s:.1} s, {rate:.2} Hz", points.len());
+}
+
+fn cmd_gaze_view(a: GazeViewArgs) -> Result<()> {
+    use gril_pilot::attention;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     if let Some(tlog) = &a.tlog {
         let points = attention::read_tlog(tlog)?;
         if points.is_empty() {
@@ -578,29 +583,24 @@ fn cmd_gaze_view(a: GazeViewArgs) -> Result<()> {
                 tlog.display()
             );
         }
-        write_csv(&points)?;
+        write_attention_csv(&a.out, &points)?;
         let trace = a.out.join("trace.png");
         attention::trace_image(&points, 800, 400).save(&trace).with_context(|| format!("writing {}", trace.display()))?;
-        summary(&points);
+        print_attention_summary(&points);
         println!("wrote {} and {}", a.out.join("attention.csv").display(), trace.display());
         return Ok(());
     }
     let (Some(link_url), Some(camera)) = (a.link.as_deref(), a.camera.as_deref()) else {
         bail!("gaze-view needs --tlog F, or --link URL with --camera URL");
     };
-    gaze_view_live(&a, link_url, camera, &write_csv, &summary)
+    gaze_view_live(&a, link_url, camera)
 }
 
 /// `gaze-view --link --camera`: a thread reads the pilot's NAMED_VALUE_FLOATs, the main thread
 /// draws the newest gaze on each camera frame and writes it.
-fn gaze_view_live(
-    a: &GazeViewArgs,
-    link_url: &str,
-    camera: &str,
-    write_csv: &dyn Fn(&[gril_pilot::attention::AttentionPoint]) -> Result<()>,
-    summary: &dyn Fn(&[gril_pilot::attention::AttentionPoint]),
-) -> Result<()> {
+fn gaze_view_live(a: &GazeViewArgs, link_url: &str, camera: &str) -> Result<()> {
     use gril_pilot::attention::{self, Assembler, AttentionPoint};
+    use gril_pilot::flightlog::unix_now_us;
     use gril_pilot::camera::{mjpeg::{MjpegSource, MjpegTiming}, Frame, FrameSource};
     use mavlink::dialects::ardupilotmega::MavMessage;
     use mavlink::MavConnection;
@@ -618,10 +618,7 @@ fn gaze_view_live(
             while !done.load(Ordering::Relaxed) {
                 match conn.recv() {
                     Ok((hdr, MavMessage::NAMED_VALUE_FLOAT(n))) => {
-                        let now_us = std::time::SystemTime::now()
-                            .duration_since(std::time::UNIX_EPOCH)
-                            .map_or(0, |d| d.as_micros() as u64);
-                        if let Some(p) = asm.push((hdr.system_id as u8, hdr.component_id), now_us, &n) {
+                        if let Some(p) = asm.push((hdr.system_id as u8, hdr.component_id), unix_now_us(), &n) {
                             points.lock().unwrap_or_else(|p| p.into_inner()).push(p);
                         }
                     }
@@ -650,8 +647,7 @@ fn gaze_view_live(
         // The newest gaze, if it is recent (a second): the pilot streams at a few Hz.
         let latest = points.lock().unwrap_or_else(|p| p.into_inner()).last().copied();
         let fresh_us = 1_000_000;
-        let now_us = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64);
-        if let Some(g) = latest.filter(|p| now_us.saturating_sub(p.unix_us) < fresh_us).and_then(|p| p.gaze) {
+        if let Some(g) = latest.filter(|p| unix_now_us().saturating_sub(p.unix_us) < fresh_us).and_then(|p| p.gaze) {
             attention::draw_crosshair(&mut img, g, [255, 0, 255]);
             with_gaze += 1;
         }
@@ -672,8 +668,8 @@ fn gaze_view_live(
         s.save(a.out.join("strip.png"))?;
     }
     let points = points.lock().unwrap_or_else(|p| p.into_inner()).clone();
-    write_csv(&points)?;
-    summary(&points);
+    write_attention_csv(&a.out, &points)?;
+    print_attention_summary(&points);
     println!("{written} frames written to {} ({with_gaze} with the gaze drawn)", a.out.display());
     if written == 0 {
         bail!("no camera frame from {camera} in {} s", a.timeout_s);

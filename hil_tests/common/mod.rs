@@ -88,16 +88,7 @@ pub fn read_ticks(path: &Path) -> Vec<std::collections::HashMap<String, String>>
 /// record cut short at the end is left out).
 pub fn tlog_record_times_us(path: &Path) -> Vec<u64> {
     let b = std::fs::read(path).unwrap();
-    let (mut i, mut out) = (0, Vec::new());
-    while i + 8 + 12 <= b.len() && b[i + 8] == 0xFD {
-        let len = 12 + b[i + 9] as usize + if b[i + 10] & 1 != 0 { 13 } else { 0 };
-        if i + 8 + len > b.len() {
-            break;
-        }
-        out.push(u64::from_be_bytes(b[i..i + 8].try_into().unwrap()));
-        i += 8 + len;
-    }
-    out
+    gril_pilot::flightlog::tlog_records(&b).map_while(Result::ok).map(|(t, _)| t).collect()
 }
 
 pub fn tmpdir(name: &str) -> PathBuf {

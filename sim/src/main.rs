@@ -231,7 +231,6 @@ fn parse_start_arg(s: &str) -> Result<StartRef> {
     s.parse::<StartRef>().map_err(anyhow::Error::msg)
 }
 
-/// `NAME=VALUE` of `--param`.
 /// Reads a MAVLink 2 signing key file: 64 hex digits (white space around them ignored).
 fn read_hex_key(path: &std::path::Path) -> Result<[u8; 32]> {
     let text = std::fs::read_to_string(path).with_context(|| format!("signing key file {}", path.display()))?;
@@ -246,6 +245,7 @@ fn read_hex_key(path: &std::path::Path) -> Result<[u8; 32]> {
     Ok(key)
 }
 
+/// `NAME=VALUE` of `--param`.
 fn parse_param(s: &str) -> std::result::Result<(String, f32), String> {
     let (name, value) = s.split_once('=').ok_or_else(|| format!("{s:?}: expected NAME=VALUE"))?;
     let v: f32 = value.trim().parse().map_err(|e| format!("{s:?}: value: {e}"))?;

@@ -1421,7 +1421,7 @@ impl Inner {
         // included: a setpoint being written holds the gate, so in the log every setpoint sent
         // comes before the heartbeat that latched, and none after it.
         let latch = self.takeover_mode.load(Ordering::SeqCst);
-        let from_fc = self.fc() == Some((raw.system_id() as u8, raw.component_id())) && raw.system_id() <= 255;
+        let from_fc = raw.system_id() <= 255 && self.fc() == Some((raw.system_id() as u8, raw.component_id()));
         if trusted && latch != 0 && raw.message_id() == 0 && from_fc {
             if let Ok(MavMessage::HEARTBEAT(h)) = MavMessage::parse(raw.version(), 0, raw.payload()) {
                 let armed = h.base_mode.contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
@@ -1444,7 +1444,8 @@ impl Inner {
         if self.fc().is_none() && raw.message_id() == 0 {
             self.maybe_lock_fc(raw);
         }
-        if self.fc() != Some((raw.system_id() as u8, raw.component_id())) || raw.system_id() > 255 {
+        // The ids may have been learned from this very frame (re-read, not `from_fc`).
+        if !(raw.system_id() <= 255 && self.fc() == Some((raw.system_id() as u8, raw.component_id()))) {
             c.dropped_foreign.fetch_add(1, Ordering::Relaxed);
             return;
         }
