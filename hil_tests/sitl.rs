@@ -16,13 +16,15 @@ use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
 mod common;
-use common::{python, relative_alts_m, banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim, start_pilot, tlog_record_times_us, tmpdir, wait};
+use common::{python, relative_alts_m, banner_camera, bin, read_ticks, read_tlog, root, sigterm, spawn_sim_capture, start_pilot, tlog_record_times_us, tmpdir, wait};
 
 struct Sim {
     child: Child,
     mav: String,
     cam: String,
     report: PathBuf,
+    /// The rest of gril-sim's standard output (its summary lines), once it exits.
+    rest: std::thread::JoinHandle<String>,
 }
 
 /// Starts `gril-sim serve` on free ports; returns once it printed its addresses.
@@ -32,11 +34,11 @@ fn start_sim(dir: &Path, extra: &[&str]) -> Sim {
     let mut args = vec!["serve", "--mavlink", "127.0.0.1:0", "--camera", "127.0.0.1:0", "--seed", "7"];
     args.extend_from_slice(extra);
     args.extend_from_slice(&["--report", &report_s]);
-    let (child, line) = spawn_sim(&args, "warn");
+    let (child, line, rest) = spawn_sim_capture(&args, "warn");
     // "gril-sim: world seed 7, ...; MAVLink tcp:127.0.0.1:P camera http://127.0.0.1:Q/stream"
     let mav = line.split("MAVLink tcp:").nth(1).and_then(|s| s.split_whitespace().next()).expect(&line).to_string();
     let cam = banner_camera(&line);
-    Sim { child, mav, cam, report }
+    Sim { child, mav, cam, report, rest }
 }
 
 /// Writes a model and a pilot config pointing at `sim`; returns the config path.
@@ -73,6 +75,8 @@ fn pilot_config(dir: &Path, sim: &Sim, spec: &TestModelSpec, lockstep: bool) -> 
 struct Outputs {
     pilot_status: Option<std::process::ExitStatus>,
     pilot_out: String,
+    /// gril-sim's summary lines (after its banner).
+    sim_out: String,
     episode: serde_json::Value,
     tlog: Vec<(bool, MavMessage)>,
     ticks: Vec<std::collections::HashMap<String, String>>,
@@ -98,6 +102,7 @@ fn collect(dir: &Path, mut sim: Sim, mut pilot: Child, limit: Duration) -> Outpu
     }
     let episode: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&sim.report).expect("episode report")).unwrap();
+    let sim_out = sim.rest.join().unwrap_or_default();
     let logs = dir.join("logs");
     let find = |ext: &str| -> PathBuf {
         std::fs::read_dir(&logs)
@@ -109,7 +114,7 @@ fn collect(dir: &Path, mut sim: Sim, mut pilot: Child, limit: Duration) -> Outpu
     let tlog_path = find(".tlog");
     let tlog = read_tlog(&tlog_path);
     let ticks = read_ticks(&find(".ticks.csv"));
-    Outputs { pilot_status, pilot_out, episode, tlog, ticks, tlog_path }
+    Outputs { pilot_status, pilot_out, sim_out, episode, tlog, ticks, tlog_path }
 }
 
 fn states(o: &Outputs) -> Vec<String> {
@@ -603,14 +608,37 @@ fn mode_change_by_someone_else_stops_commanding_for_good() {
 /// Runs `gril-pilot sitl --task stationary --start START` (the README's main job) from the repo
 /// root, asserts it exited 0, and returns its stdout and stderr.
 fn run_sitl(start: &str) -> String {
-    let out = Command::new(bin("gril-pilot"))
+    run_sitl_with(start, &[], |_| {})
+}
+
+/// [`run_sitl`] with `extra` arguments; `on_line` sees every line the pilot writes to stderr
+/// while it flies (as it writes it).
+fn run_sitl_with(start: &str, extra: &[&str], mut on_line: impl FnMut(&str)) -> String {
+    use std::io::BufRead;
+    let mut child = Command::new(bin("gril-pilot"))
         .current_dir(root())
         .args(["sitl", "--task", "stationary", "--start", start])
+        .args(extra)
         .env("RUST_LOG", "warn")
-        .output()
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
         .expect("run gril-pilot sitl");
-    let text = String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "gril-pilot sitl failed:\n{text}");
+    let mut stdout = child.stdout.take().unwrap();
+    let out_reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = stdout.read_to_string(&mut s);
+        s
+    });
+    let mut err_text = String::new();
+    for line in std::io::BufReader::new(child.stderr.take().unwrap()).lines().map_while(Result::ok) {
+        on_line(&line);
+        err_text.push_str(&line);
+        err_text.push('\n');
+    }
+    let status = child.wait().expect("wait for gril-pilot sitl");
+    let text = out_reader.join().unwrap() + &err_text;
+    assert!(status.success(), "gril-pilot sitl failed:\n{text}");
     text
 }
 
@@ -662,14 +690,44 @@ fn flight_ticks(text: &str) -> Vec<String> {
 /// time, the frame marker, link repeats filtered), so the flight is flown twice and must be the
 /// same flight, tick for tick: same images, same model outputs, same setpoints, same outcome.
 #[test]
-fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exactly() {
+fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exactly_with_the_model_file_replaced_in_flight() {
     // The shipped GRIL (DAgger round 3 with the turn-memory search labels,
     // reports/2026-12-18-memory-rule) reaches the truck from eval start 8 in the windless `sitl`
     // flight (25.7 s); windless it reaches from 7 of eval starts 0 and 2-9 (eval:0 times out,
     // eval:9 hits a tree), and 60 % of the seeded-wind evaluation rollouts.
     let _serial = serial();
     let first = run_sitl("eval:8");
-    let second = run_sitl("eval:8");
+    // Issue 17: the second flight flies a copy of the shipped file, and that file is overwritten
+    // with garbage as soon as the policy is engaged. The pilot verified and loaded the model at
+    // startup (read once into memory, sha256 checked on those bytes), so the flight must be the
+    // same flight tick for tick; the next start refuses the changed file.
+    let dir = tmpdir("model_replaced");
+    let model = dir.join("gril_int8.onnx");
+    let shipped = root().join("models/gril_int8.onnx");
+    std::fs::copy(&shipped, &model).unwrap();
+    let sha = sha256_hex(&std::fs::read(&shipped).unwrap());
+    let model_s = model.display().to_string();
+    let args = ["--model", model_s.as_str(), "--sha256", sha.as_str()];
+    let mut replaced = false;
+    let second = run_sitl_with("eval:8", &args, |line| {
+        if !replaced && line.contains("engaged, policy flying") {
+            // In place (same inode, truncated and rewritten), the harsher case for a reader
+            // that kept the file open or mapped.
+            std::fs::write(&model, vec![0xA5u8; 4096]).unwrap();
+            replaced = true;
+        }
+    });
+    assert!(replaced, "the policy never engaged:\n{second}");
+    let refused = Command::new(bin("gril-pilot"))
+        .current_dir(root())
+        .args(["sitl", "--task", "stationary", "--start", "eval:8"])
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let refused_text = String::from_utf8_lossy(&refused.stderr).into_owned();
+    assert!(!refused.status.success(), "a replaced model file must not fly:\n{refused_text}");
+    assert!(refused_text.contains("sha256") && refused_text.contains(&model_s), "{refused_text}");
     for text in [&first, &second] {
         let outcome = summary_field(text, "outcome");
         let closest_m: f64 = summary_field(text, "min truck dist").parse().expect("min truck dist is a number");
@@ -1098,4 +1156,210 @@ fn a_full_disk_does_not_stop_the_flight_and_is_said_once() {
     let flight_s = o.episode["flight_time_s"].as_f64().unwrap_or(0.0);
     assert!(flight_s > 10.0, "flown {flight_s:.1} s of the 16 s episode");
     assert!(o.pilot_out.contains("engaged"), "{}", o.pilot_out);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Issue 17: faults the flight stack and the camera really have, in real time (as on a vehicle):
+// gril-sim injects them (`gril-sim serve --help`, "Fault:"), the pilot is the shipped binary.
+
+/// Runs a real-time scenario from eval start 2 with the constant forward model; returns the outputs.
+fn realtime(name: &str, sim_args: &[&str]) -> Outputs {
+    let _serial = serial();
+    let dir = tmpdir(name);
+    let mut args = vec!["--start", "eval:2"];
+    args.extend_from_slice(sim_args);
+    let sim = start_sim(&dir, &args);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), false);
+    let pilot = start_pilot(&cfg);
+    collect(&dir, sim, pilot, Duration::from_secs(120))
+}
+
+/// The number before `label` on the summary line that starts with `line` (e.g. `frames`,
+/// `out of order`).
+fn summary_count(o: &Outputs, line: &str, label: &str) -> u64 {
+    let l = o
+        .pilot_out
+        .lines()
+        .find(|l| l.trim_start().starts_with(line))
+        .unwrap_or_else(|| panic!("no {line} line in the summary:\n{}", o.pilot_out));
+    let before = l.split(label).next().unwrap_or_else(|| panic!("no {label} in {l}"));
+    assert_ne!(before.len(), l.len(), "no {label} in {l}");
+    before.split(|c: char| !c.is_ascii_digit()).filter(|w| !w.is_empty()).last().unwrap().parse().unwrap()
+}
+
+/// The ticks of the episode itself (its world stops at the outcome; after that the camera
+/// stops, which is a stale frame of its own): by the newest frame's capture time, i.e. the
+/// simulator's clock, as in `garbage_bytes_on_the_link_do_not_disturb_the_flight`.
+fn during_episode(o: &Outputs) -> Vec<std::collections::HashMap<String, String>> {
+    let end_s = o.episode["duration_s"].as_f64().unwrap();
+    o.ticks.iter().filter(|t| t["frame_capture_s"].parse::<f64>().unwrap_or(0.0) < end_s - 0.2).cloned().collect()
+}
+
+#[test]
+fn camera_clock_running_back_costs_one_stale_hold_then_the_policy_flies_on() {
+    // At 4 s the camera's clock runs back 5 s (a camera restart). Frames stamped before the
+    // last flown one are not flown while it is fresh; once it is stale (0.3 s), the stale-frame
+    // failsafe holds level and the pilot follows the camera's new time: the policy flies again.
+    let o = realtime("cam_clock_back", &["--max-time-s", "14", "--fault-camera-clock-back-s", "4"]);
+    no_panic(&o);
+    let st = states(&o);
+    let i = st.iter().position(|s| s == "HOLD:stale_frame").unwrap_or_else(|| panic!("states {st:?}\n{}", o.pilot_out));
+    assert!(st[..i].iter().any(|s| s.starts_with("NOMINAL")), "flew before the fault: {st:?}");
+    assert!(st[i + 1].starts_with("NOMINAL"), "the policy flies again after the reset: {st:?}");
+    assert_eq!(summary_count(&o, "frames", "camera clock resets"), 1, "{}", o.pilot_out);
+    // About stale_frame_s of frames at 15 Hz were dropped, not flown.
+    let dropped = summary_count(&o, "frames", "out of order");
+    assert!((2..=10).contains(&dropped), "{dropped} out-of-order frames:\n{}", o.pilot_out);
+    // The clock ran back 5 s less the time the pilot waited for an in-order frame.
+    let back: f64 = o.pilot_out.split("camera: its clock ran back ").nth(1).and_then(|r| r.split(' ').next()?.parse().ok()).unwrap_or_else(|| panic!("{}", o.pilot_out));
+    assert!((4.5..=5.0).contains(&back), "ran back {back} s");
+    assert_ne!(o.episode["outcome"], "collision", "{}", o.episode["outcome"]);
+}
+
+#[test]
+fn a_camera_that_sends_every_frame_twice_flies_each_frame_once() {
+    let o = realtime("cam_repeat", &["--max-time-s", "10", "--fault-camera-repeat"]);
+    no_panic(&o);
+    let ticks = during_episode(&o);
+    let st = states(&Outputs { ticks: ticks.clone(), ..o });
+    assert!(st.iter().any(|s| s.starts_with("NOMINAL")), "{st:?}");
+    assert!(!st.iter().any(|s| s.starts_with("HOLD") || s.starts_with("LINK_LOST")), "{st:?}");
+    // Each frame the policy flew, it flew once.
+    let seqs: Vec<&String> = ticks.iter().filter(|t| !t["infer_ms"].is_empty()).map(|t| &t["frame_seq"]).collect();
+    let unique: std::collections::HashSet<_> = seqs.iter().collect();
+    assert!(seqs.len() > 60, "{} inferences", seqs.len());
+    assert_eq!(unique.len(), seqs.len(), "a frame was flown twice");
+}
+
+#[test]
+fn a_2_hz_camera_is_said_and_never_flown_stale_then_the_pilot_lands() {
+    // Every frame is older than failsafe.stale_frame_s (0.3 s) before the next comes: the
+    // failsafe holds level in every period, recovers max_recoveries (3) times, then lands; the
+    // pilot says why.
+    let o = realtime("cam_2hz", &["--max-time-s", "20", "--camera-hz", "2"]);
+    no_panic(&o);
+    let st = states(&o);
+    assert!(st.iter().any(|s| s == "HOLD:stale_frame"), "{st:?}");
+    assert!(st.iter().any(|s| s.starts_with("LAND")), "{st:?}\n{}", o.pilot_out);
+    assert!(fc_modes(&o).contains(&9), "the FC was put in LAND: {:?}", fc_modes(&o));
+    assert!(summary_count(&o, "frames", "low-rate warnings") >= 1, "{}", o.pilot_out);
+    assert!(o.pilot_out.contains("camera: 2.0 frames/s, below 3.3"), "{}", o.pilot_out);
+    for t in o.ticks.iter().filter(|t| t["failsafe_state"] == "NOMINAL" && !t["infer_ms"].is_empty()) {
+        let age: f64 = t["frame_age_s"].parse().unwrap();
+        assert!(age <= 0.3, "the policy flew a frame {age} s old");
+    }
+    assert_ne!(o.episode["outcome"], "collision", "{}", o.episode["outcome"]);
+}
+
+#[test]
+fn a_slow_lossy_link_200_ms_and_20_percent_loss_keeps_the_policy_flying() {
+    // Every message, both ways, 200 ms late and lost with probability 0.2: heartbeats (1 Hz)
+    // are lost twice in a row now and then, the telemetry (20 Hz) keeps arriving, so the link
+    // is alive; the setpoint stream reaches the flight stack at about 40 Hz, late.
+    let o = realtime("link_slow_lossy", &["--max-time-s", "14", "--fault-link-delay-ms", "200", "--fault-link-loss", "0.2"]);
+    no_panic(&o);
+    let line = o.sim_out.lines().find(|l| l.contains("link fault")).unwrap_or_else(|| panic!("{}", o.sim_out));
+    let lost: Vec<u64> = line.rsplit(':').next().unwrap().split(|c: char| !c.is_ascii_digit()).filter(|w| !w.is_empty()).map(|w| w.parse().unwrap()).collect();
+    assert!(lost.len() == 2 && lost[0] > 20 && lost[1] > 20, "{line}");
+    let ticks = during_episode(&o);
+    let (out, ep) = (o.pilot_out.clone(), o.episode["outcome"].to_string() + " " + &o.episode["duration_s"].to_string());
+    let st = states(&Outputs { ticks, ..o });
+    assert!(st.iter().any(|s| s.starts_with("NOMINAL")), "{st:?}");
+    assert!(!st.iter().any(|s| s.starts_with("HOLD") || s.starts_with("LINK_LOST") || s.starts_with("PILOT")), "{st:?} {ep}\n{out}");
+}
+
+#[test]
+fn a_flight_controller_reboot_in_flight_is_never_armed_or_commanded_again() {
+    // At 5 s the flight controller loses power (the motors stop: the vehicle falls) and boots
+    // again 3 s later, disarmed in STABILIZE. The pilot sees the link go (LINK_LOST, level
+    // setpoints to nobody), then a flight controller that is not armed and not in its mode:
+    // someone else's now. It must never arm it, switch its mode or stream setpoints to it.
+    let o = realtime("fc_reboot", &["--max-time-s", "30", "--fault-fc-reboot-s", "5", "--linger-s", "8"]);
+    assert!(!o.pilot_out.contains("panicked"), "{}", o.pilot_out);
+    let st = states(&o);
+    let lost = st.iter().position(|s| s.starts_with("LINK_LOST")).unwrap_or_else(|| panic!("{st:?}\n{}", o.pilot_out));
+    assert!(st[lost + 1..].iter().any(|s| s.starts_with("PILOT_OVERRIDE")), "{st:?}");
+    // What the flight stack received once it had booted again: no arm, no mode change; at most
+    // a setpoint or two of the level stream that were on their way before its first heartbeat
+    // reached the pilot (a STABILIZE flight controller ignores them).
+    let line = o.sim_out.lines().find(|l| l.contains("rebooted at")).unwrap_or_else(|| panic!("{}", o.sim_out));
+    let n: Vec<u64> = line.rsplit("sent").next().unwrap().split(|c: char| !c.is_ascii_digit()).filter(|w| !w.is_empty()).map(|w| w.parse().unwrap()).collect();
+    assert!(n.len() == 3 && n[0] <= 2 && n[1] == 0 && n[2] == 0, "{line}\n{}", o.pilot_out);
+    // In the pilot's own log order: after the first heartbeat of the rebooted flight controller
+    // (STABILIZE, disarmed, after the flight in GUIDED_NOGPS), nothing that commands at all.
+    let flying = o
+        .tlog
+        .iter()
+        .rposition(|(fc, m)| *fc && matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == 20))
+        .expect("heartbeats in GUIDED_NOGPS");
+    let first = flying
+        + o.tlog[flying..]
+            .iter()
+            .position(|(fc, m)| *fc && matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == 0))
+            .expect("a heartbeat of the rebooted flight controller in the log");
+    let commands = o.tlog[first..]
+        .iter()
+        .filter(|(fc, m)| !fc && matches!(m, MavMessage::SET_ATTITUDE_TARGET(_) | MavMessage::COMMAND_LONG(_)))
+        .count();
+    assert_eq!(commands, 0, "commands to the rebooted flight controller");
+}
+
+#[test]
+fn the_wall_clock_set_back_an_hour_in_flight_does_not_touch_the_loop() {
+    // The pilot runs with a shim (hil_tests/clock_jump_shim.c, LD_PRELOAD) that sets its wall
+    // clock back an hour 9 s after it started, in flight. The loop runs on the monotonic clock:
+    // the flight goes on as before (no hold, no link loss, the setpoint stream at its rate). The
+    // .tlog keeps the wall clock's time of each record (the .tlog convention), so it shows the
+    // jump: that is how this test knows the jump happened.
+    let _serial = serial();
+    let dir = tmpdir("clock_jump");
+    let shim = dir.join("libclockjump.so");
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
+    let built = Command::new(&cc)
+        .args(["-shared", "-fPIC", "-O2", "-o"])
+        .arg(&shim)
+        .arg(root().join("hil_tests/clock_jump_shim.c"))
+        .arg("-ldl")
+        .status()
+        .unwrap_or_else(|e| panic!("C compiler {cc}: {e}"));
+    assert!(built.success(), "building the clock shim failed");
+    let sim = start_sim(&dir, &["--start", "eval:2", "--max-time-s", "16"]);
+    let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), false);
+    let pilot = Command::new(bin("gril-pilot"))
+        .args(["fly", "--config"])
+        .arg(&cfg)
+        .env("RUST_LOG", "info")
+        .env("LD_PRELOAD", &shim)
+        .env("GRIL_CLOCK_JUMP_AFTER_S", "9")
+        .env("GRIL_CLOCK_JUMP_S", "3600")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn gril-pilot");
+    let o = collect(&dir, sim, pilot, Duration::from_secs(120));
+    no_panic(&o);
+    let times = tlog_record_times_us(&o.tlog_path);
+    let jumps: Vec<(usize, u64)> =
+        times.windows(2).enumerate().filter(|(_, w)| w[1] + 1_000_000 < w[0]).map(|(i, w)| (i + 1, w[0] - w[1])).collect();
+    assert_eq!(jumps.len(), 1, "one jump back of the wall clock in the .tlog: {jumps:?}");
+    let (at, back_us) = jumps[0];
+    assert!((3_590_000_000..=3_600_100_000).contains(&back_us), "set back {back_us} us");
+    // The setpoint stream after the jump, on the new wall clock: at its rate (50 Hz).
+    // SET_ATTITUDE_TARGET (id 82) records the pilot wrote (component id not the FC's 1), read
+    // from the raw frames (MAVLink 2: id in bytes 7-9, component in byte 6; MAVLink 1: 5 and 4).
+    let bytes = std::fs::read(&o.tlog_path).unwrap();
+    let is_setpoint = |f: &[u8]| match f.first() {
+        Some(0xFD) if f.len() > 9 => u32::from_le_bytes([f[7], f[8], f[9], 0]) == 82 && f[6] != 1,
+        Some(0xFE) if f.len() > 5 => f[5] == 82 && f[4] != 1,
+        _ => false,
+    };
+    let sp_after = gril_pilot::flightlog::tlog_records(&bytes).map_while(Result::ok).skip(at).filter(|(_, f)| is_setpoint(f)).count();
+    let span_s = (times[times.len() - 1] - times[at]) as f64 * 1e-6;
+    let rate = sp_after as f64 / span_s.max(1e-3);
+    assert!(span_s > 3.0 && rate > 35.0 && rate < 70.0, "{sp_after} setpoints in {span_s:.1} s after the jump: {rate:.1} Hz");
+    // The loop itself: the policy flew through the jump, nothing held or lost.
+    let ticks = during_episode(&o);
+    let st = states(&Outputs { ticks, ..o });
+    assert!(st.iter().any(|s| s.starts_with("NOMINAL")), "{st:?}");
+    assert!(!st.iter().any(|s| s.starts_with("HOLD") || s.starts_with("LINK_LOST")), "{st:?}");
 }

@@ -916,7 +916,8 @@ pub struct FailsafeConfig {
     pub inference_overrun_s: f64,
     /// This many consecutive overruns -> HOLD. Default 3, range [1, 100].
     pub overrun_count: u32,
-    /// No flight-controller heartbeat for this long -> link lost. s, default 2.0, range [0.5, 30].
+    /// Nothing from the flight controller (no heartbeat, no telemetry) for this long -> link
+    /// lost. s, default 2.0, range [0.5, 30].
     pub fc_heartbeat_timeout_s: f64,
     /// Level hover time in HOLD before LAND (a cleared glitch returns to the policy within it).
     /// s, default 3.0, range [0, 60].

@@ -6,7 +6,7 @@
 //!     │                 │  ▲                                         │ │
 //!     │                 │  └────── cause cleared within hover_s ─────┘ │ (frame/NaN/overrun only,
 //!     │                 │          (at most max_recoveries times)      │  at most max_recoveries)
-//!     │                 ├──FC heartbeat lost──► LinkLost ──link back──► Hold(LinkLost) ──► Land
+//!     │                 ├──FC link lost─────► LinkLost ──link back──► Hold(LinkLost) ──► Land
 //!     │                 ├──mission end──► Land
 //!     └─────────────────┴──mode changed / disarmed by someone else──► PilotOverride (forever)
 //! ```
@@ -15,7 +15,8 @@
 //! - **Glitches recover, briefly.** A stale frame, an inference overrun streak or a non-finite
 //!   output puts the vehicle in a level hover (`Hold`). If the cause clears before `hover_s`
 //!   runs out, the policy flies again, at most `max_recoveries` times per flight; otherwise LAND.
-//! - **Link loss never returns to the policy.** While no FC heartbeat arrives (`LinkLost`) the
+//! - **Link loss never returns to the policy.** While nothing arrives from the FC for
+//!   `fc_heartbeat_timeout_s` (no heartbeat and no telemetry: `LinkLost`) the
 //!   pilot keeps streaming *level* setpoints: if only the downlink died the FC still gets them,
 //!   and if the uplink died too ArduPilot's GUID_TIMEOUT levels the vehicle itself. Nothing
 //!   else can be done without a link, so the state waits. When heartbeats return (and the mode is
@@ -46,7 +47,7 @@ pub enum Reason {
     InferenceOverrun,
     /// The model produced NaN or infinity.
     NonFiniteOutput,
-    /// No FC heartbeat for `fc_heartbeat_timeout_s`.
+    /// Nothing from the FC (heartbeat or telemetry) for `fc_heartbeat_timeout_s`.
     LinkLost,
     /// FC heartbeats are back after a link loss.
     LinkRestored,
@@ -120,7 +121,7 @@ pub enum State {
         /// Entered at (clock seconds).
         since_s: f64,
     },
-    /// No FC heartbeat since `since_s`; level setpoints keep going out.
+    /// Nothing from the FC since `since_s`; level setpoints keep going out.
     LinkLost {
         /// Entered at (clock seconds).
         since_s: f64,
@@ -242,8 +243,9 @@ pub struct FailsafeInputs {
     pub inference_s: Option<f64>,
     /// The newest model output is finite.
     pub output_finite: bool,
-    /// Age of the newest FC heartbeat, s (`f64::INFINITY` if none yet).
-    pub fc_heartbeat_age_s: f64,
+    /// Age of the newest frame from the FC, any message (heartbeat or telemetry), s
+    /// (`f64::INFINITY` before the first heartbeat).
+    pub fc_link_age_s: f64,
     /// FC custom_mode from its newest heartbeat.
     pub fc_mode: Option<u32>,
     /// The custom_mode the pilot commanded (e.g. 20 = GUIDED_NOGPS), once commanded.
@@ -321,7 +323,7 @@ impl Failsafe {
     }
 
     fn link_ok(&self, i: &FailsafeInputs) -> bool {
-        i.fc_heartbeat_age_s <= self.cfg.fc_heartbeat_timeout_s
+        i.fc_link_age_s <= self.cfg.fc_heartbeat_timeout_s
     }
 
     fn frame_ok(&self, i: &FailsafeInputs) -> bool {
@@ -374,11 +376,11 @@ impl Failsafe {
             }
             (State::Hold { .. }, r) => write!(w, "GRIL HOLD: {}", r.text()),
             (State::LinkLost { .. }, _) => {
-                if i.fc_heartbeat_age_s.is_finite() {
+                if i.fc_link_age_s.is_finite() {
                     write!(
                         w,
                         "GRIL: FC link lost ({:.1}s), levelling",
-                        i.fc_heartbeat_age_s
+                        i.fc_link_age_s
                     )
                 } else {
                     write!(w, "GRIL: FC link lost, levelling")
@@ -543,7 +545,7 @@ mod tests {
             frame_age_s: Some(0.05),
             inference_s: Some(0.03),
             output_finite: true,
-            fc_heartbeat_age_s: 0.2,
+            fc_link_age_s: 0.2,
             fc_mode: Some(GUIDED_NOGPS),
             commanded_mode: Some(GUIDED_NOGPS),
             armed: true,
@@ -571,7 +573,7 @@ mod tests {
         // No heartbeat, not engaged, mode not set, not armed: stays in Startup, sends nothing.
         let mut i = ok(0.0);
         i.engage = false;
-        i.fc_heartbeat_age_s = f64::INFINITY;
+        i.fc_link_age_s = f64::INFINITY;
         i.fc_mode = None;
         i.commanded_mode = None;
         i.armed = false;
@@ -580,7 +582,7 @@ mod tests {
             (d.state, d.command, d.transition.is_none()),
             (State::Startup, Command::Stop, true)
         );
-        i.fc_heartbeat_age_s = 0.1;
+        i.fc_link_age_s = 0.1;
         i.fc_mode = Some(0);
         assert_eq!(f.step(&i).state, State::Startup);
         i.commanded_mode = Some(GUIDED_NOGPS);
@@ -609,7 +611,7 @@ mod tests {
             let mut f = Failsafe::new(&cfg());
             let mut i = ok(0.0);
             match k {
-                0 => i.fc_heartbeat_age_s = 5.0,
+                0 => i.fc_link_age_s = 5.0,
                 1 => i.fc_mode = Some(0),
                 _ => i.armed = false,
             }
@@ -924,9 +926,9 @@ mod tests {
     fn link_lost_levels_then_hold_then_land_never_policy() {
         let mut f = engaged();
         let mut i = ok(1.0);
-        i.fc_heartbeat_age_s = 2.0;
+        i.fc_link_age_s = 2.0;
         assert_eq!(f.step(&i).state, State::Nominal, "2.0 s is not > 2.0 s");
-        i.fc_heartbeat_age_s = 2.1;
+        i.fc_link_age_s = 2.1;
         let d = f.step(&i);
         assert_eq!(
             (d.state, d.command),
@@ -937,7 +939,7 @@ mod tests {
         // While lost: level, whatever the other (stale) inputs say.
         for k in 0..100 {
             i.now_s = 1.0 + k as f64 * 0.1;
-            i.fc_heartbeat_age_s = 2.1 + k as f64 * 0.1;
+            i.fc_link_age_s = 2.1 + k as f64 * 0.1;
             i.fc_mode = Some(LOITER); // old heartbeat data means nothing
             i.armed = k % 2 == 0;
             i.mission_done = true;
@@ -973,7 +975,7 @@ mod tests {
     fn link_back_in_other_mode_or_disarmed_is_override() {
         let mut f = engaged();
         let mut i = ok(1.0);
-        i.fc_heartbeat_age_s = f64::INFINITY;
+        i.fc_link_age_s = f64::INFINITY;
         f.step(&i);
         let mut back = ok(5.0);
         back.fc_mode = Some(LOITER);
@@ -985,7 +987,7 @@ mod tests {
         );
 
         let mut f = engaged();
-        i.fc_heartbeat_age_s = f64::NAN;
+        i.fc_link_age_s = f64::NAN;
         assert_eq!(f.step(&i).state.name(), "LINK_LOST", "NaN age is lost");
         let mut back = ok(5.0);
         back.armed = false;
@@ -1003,7 +1005,7 @@ mod tests {
         let mut i = ok(1.0);
         i.output_finite = false;
         f.step(&i);
-        i.fc_heartbeat_age_s = 3.0;
+        i.fc_link_age_s = 3.0;
         assert_eq!(f.step(&i).state.name(), "LINK_LOST");
         assert_eq!(
             f.step(&ok(2.0)).state,
@@ -1031,7 +1033,7 @@ mod tests {
             }, // from Hold
             |f| {
                 let mut i = ok(1.0);
-                i.fc_heartbeat_age_s = 9.0;
+                i.fc_link_age_s = 9.0;
                 f.step(&i);
                 ok(1.1)
             }, // from LinkLost
@@ -1066,7 +1068,7 @@ mod tests {
                     1 => j.fc_mode = Some(GUIDED_NOGPS),
                     2 => j.frame_age_s = None,
                     3 => j.output_finite = false,
-                    4 => j.fc_heartbeat_age_s = 100.0,
+                    4 => j.fc_link_age_s = 100.0,
                     5 => j.mission_done = true,
                     6 => j.armed = false,
                     _ => j.inference_s = Some(9.0),
@@ -1152,12 +1154,12 @@ mod tests {
         // policy faults (NaN before stale before overrun).
         let mut f = engaged();
         let mut i = ok(1.0);
-        i.fc_heartbeat_age_s = 9.0;
+        i.fc_link_age_s = 9.0;
         i.fc_mode = Some(LOITER);
         i.output_finite = false;
         assert_eq!(f.step(&i).state.name(), "LINK_LOST");
         let mut f = engaged();
-        i.fc_heartbeat_age_s = 0.1;
+        i.fc_link_age_s = 0.1;
         i.armed = false;
         assert_eq!(f.step(&i).state.reason(), Some(Reason::ModeChangedByOther));
         let mut f = engaged();
@@ -1183,7 +1185,7 @@ mod tests {
         let mut i = ok(1.0);
         i.frame_age_s = Some(123456.789);
         i.inference_s = Some(99999.0);
-        i.fc_heartbeat_age_s = 1e9;
+        i.fc_link_age_s = 1e9;
         let reasons = [
             Reason::Engaged,
             Reason::StaleFrame,

@@ -211,6 +211,17 @@ fn parse_ap_param(s: &str) -> std::result::Result<(String, f64), String> {
     Ok((k.to_string(), v))
 }
 
+/// `KEY=VALUE` with a dotted lower-case settings path (`expert.cruise_speed_mps`) and a finite number.
+fn parse_setting(s: &str) -> std::result::Result<(String, f64), String> {
+    let (k, v) = s.split_once('=').ok_or_else(|| format!("{s:?}: expected KEY=VALUE"))?;
+    let v: f64 = v.trim().parse().map_err(|_| format!("{s:?}: {v:?} is not a number"))?;
+    let k = k.trim();
+    if k.is_empty() || !k.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '.') || !v.is_finite() {
+        return Err(format!("{s:?}: expected a settings path (a-z, 0-9, _, .) and a finite value"));
+    }
+    Ok((k.to_string(), v))
+}
+
 // ---------------------------------------------------------------------------------------------
 // SIGINT / SIGTERM -> stop flag (std only: the handler just stores an atomic).
 
@@ -932,6 +943,11 @@ mod sitl {
         /// (also a detour around what blocks the way passes on the side of that memory).
         #[arg(long, default_value = "human", value_parser = ["human", "turn-memory", "turn-memory-detour"])]
         pub search_rule: String,
+        /// Collection: a shadow-expert setting KEY=VALUE (repeatable), KEY its path in the
+        /// `expert` record of meta.json, e.g. `expert.cruise_speed_mps=3` or
+        /// `perception.inflate_m=1.1` (a more conservative labeller).
+        #[arg(long = "shadow-set", value_parser = super::parse_setting)]
+        pub shadow_set: Vec<(String, f64)>,
         /// Collection: a note recorded in meta.json and the manifest (e.g. the DAgger round).
         #[arg(long, default_value = "")]
         pub collect_note: String,
@@ -1066,7 +1082,8 @@ mod sitl {
                             },
                             _ => gril_sim::dataset::shadow::SearchRule::Human,
                         },
-                        meta: serde_json::json!({ "note": a.collect_note }),
+                        settings: eval::shadow_settings_with(&a.shadow_set)?,
+                        meta: serde_json::json!({ "note": a.collect_note, "shadow_set": a.shadow_set }),
                     })
                 }
                 None => None,

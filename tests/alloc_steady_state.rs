@@ -155,7 +155,7 @@ fn pilot_tick_pipeline_steady_state_allocations() {
             now_s,
             frame_age_s: Some((now_s - frame.capture_time_s).max(0.0)),
             inference: Some(inference),
-            fc_heartbeat_age_s: 0.2 + 0.1 * f64::from(k % 5),
+            fc_link_age_s: 0.2 + 0.1 * f64::from(k % 5),
             fc_mode: Some(20),
             armed: true,
             yaw_rad: Some(0.3 + 0.01 * f64::from(k % 17)),

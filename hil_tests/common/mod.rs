@@ -114,6 +114,12 @@ pub fn start_pilot(cfg: &Path) -> Child {
 /// Spawns `gril-sim ARGS` (stdout piped, `RUST_LOG` = `log`), reads its first line (the banner
 /// with its addresses) and drains the rest in a thread; returns the child and the banner.
 pub fn spawn_sim(args: &[&str], log: &str) -> (Child, String) {
+    let (child, line, _rest) = spawn_sim_capture(args, log);
+    (child, line)
+}
+
+/// [`spawn_sim`], also returning the rest of its standard output (once it exits).
+pub fn spawn_sim_capture(args: &[&str], log: &str) -> (Child, String, std::thread::JoinHandle<String>) {
     let mut child = Command::new(bin("gril-sim"))
         .args(args)
         .env("RUST_LOG", log)
@@ -124,11 +130,12 @@ pub fn spawn_sim(args: &[&str], log: &str) -> (Child, String) {
     let mut out = BufReader::new(child.stdout.take().unwrap());
     let mut line = String::new();
     out.read_line(&mut line).expect("gril-sim banner");
-    std::thread::spawn(move || {
+    let rest = std::thread::spawn(move || {
         let mut sink = String::new();
         let _ = out.read_to_string(&mut sink);
+        sink
     });
-    (child, line)
+    (child, line, rest)
 }
 
 /// The `camera http://HOST:PORT/stream` address in a gril-sim banner.

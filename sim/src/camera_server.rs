@@ -40,6 +40,8 @@ struct Shared {
     cond: Condvar,
     clients: AtomicUsize,
     stop: AtomicBool,
+    /// Fault: every stream part is sent twice.
+    repeat_parts: AtomicBool,
 }
 
 /// Encodes RGB frames to JPEG: [`crate::jpeg::FrameEncoder`], byte for byte what `image`'s
@@ -77,6 +79,7 @@ impl CameraServer {
             cond: Condvar::new(),
             clients: AtomicUsize::new(0),
             stop: AtomicBool::new(false),
+            repeat_parts: AtomicBool::new(false),
         });
         let sh = shared.clone();
         thread::Builder::new().name("mjpeg-accept".into()).spawn(move || {
@@ -99,6 +102,12 @@ impl CameraServer {
         })?;
         log::info!("camera server on http://{local}/stream");
         Ok(CameraServer { shared, addr: local })
+    }
+
+    /// Fault: send every stream part twice (same sequence number and stamp), as a camera or
+    /// proxy that resends.
+    pub fn set_repeat_parts(&self, on: bool) {
+        self.shared.repeat_parts.store(on, Ordering::Relaxed);
     }
 
     /// The bound address.
@@ -255,9 +264,12 @@ fn stream_frames(out: &mut TcpStream, sh: &Shared) -> io::Result<()> {
             format_timestamp(f.t_s),
             f.seq
         );
-        out.write_all(part_head.as_bytes())?;
-        out.write_all(&f.jpeg)?;
-        out.write_all(b"\r\n")?;
+        let times = if sh.repeat_parts.load(Ordering::Relaxed) { 2 } else { 1 };
+        for _ in 0..times {
+            out.write_all(part_head.as_bytes())?;
+            out.write_all(&f.jpeg)?;
+            out.write_all(b"\r\n")?;
+        }
         out.flush()?;
     }
 }

@@ -75,6 +75,26 @@ enum Cmd {
         /// Fault: inject this many garbage bytes into the MAVLink stream with every frame.
         #[arg(long, default_value_t = 0)]
         fault_garbage_bytes: usize,
+        /// Fault: the camera's clock runs back 5 s this long after the vehicle is first
+        /// commanded (a camera restart), s. Real time only.
+        #[arg(long)]
+        fault_camera_clock_back_s: Option<f64>,
+        /// Fault: the camera server sends every frame twice (same sequence number and stamp).
+        #[arg(long)]
+        fault_camera_repeat: bool,
+        /// Fault: every MAVLink message, both ways, arrives this much later, ms. Real time only.
+        #[arg(long, default_value_t = 0.0)]
+        fault_link_delay_ms: f64,
+        /// Fault: every MAVLink message, both ways, is lost with this probability. Real time only.
+        #[arg(long, default_value_t = 0.0)]
+        fault_link_loss: f64,
+        /// Fault: the flight controller loses power this long after the vehicle is first
+        /// commanded (motors off) and boots again 3 s later, disarmed in STABILIZE, s. Real time only.
+        #[arg(long)]
+        fault_fc_reboot_s: Option<f64>,
+        /// Keep the sockets open this long (wall s) after the outcome.
+        #[arg(long, default_value_t = 0.5)]
+        linger_s: f64,
         /// Flight-stack parameter NAME=VALUE set before the episode (repeatable), e.g.
         /// `--param GUID_OPTIONS=8` for raw-thrust SET_ATTITUDE_TARGET.
         #[arg(long = "param", value_parser = parse_param)]
@@ -272,6 +292,12 @@ fn main() -> Result<()> {
             fault_camera_stop_s,
             fault_link_cut_s,
             fault_garbage_bytes,
+            fault_camera_clock_back_s,
+            fault_camera_repeat,
+            fault_link_delay_ms,
+            fault_link_loss,
+            fault_fc_reboot_s,
+            linger_s,
             params,
             signing_key_file,
         } => {
@@ -287,6 +313,9 @@ fn main() -> Result<()> {
             }
             if !(camera_hz > 0.0 && camera_hz <= 120.0) {
                 bail!("--camera-hz {camera_hz}: must be in (0, 120]");
+            }
+            if !(0.0..=3600.0).contains(&linger_s) {
+                bail!("--linger-s {linger_s}: must be in [0, 3600]");
             }
             let world = Arc::new(World::generate(seed));
             let stop = AtomicBool::new(false);
@@ -305,7 +334,13 @@ fn main() -> Result<()> {
                         camera_stop_s: fault_camera_stop_s,
                         link_cut_s: fault_link_cut_s,
                         garbage_bytes_per_frame: fault_garbage_bytes,
+                        camera_clock_back_s: fault_camera_clock_back_s,
+                        camera_repeat_parts: fault_camera_repeat,
+                        link_delay_s: fault_link_delay_ms / 1000.0,
+                        link_loss: fault_link_loss,
+                        fc_reboot_s: fault_fc_reboot_s,
                     },
+                    linger_s,
                     params: params.clone(),
                     signing_key,
                     ..ServeOptions::default()
@@ -335,6 +370,22 @@ fn main() -> Result<()> {
                         String::new()
                     }
                 );
+                let st = &served.stats;
+                if fault_link_loss > 0.0 || fault_link_delay_ms > 0.0 {
+                    println!(
+                        "gril-sim: link fault: {} ms delay, {} of messages lost: {} to the client, {} from it",
+                        fault_link_delay_ms, fault_link_loss, st.link_lost_out, st.link_lost_in
+                    );
+                }
+                if fault_fc_reboot_s.is_some() {
+                    match st.rebooted_at_s {
+                        Some(t) => println!(
+                            "gril-sim: flight controller rebooted at t = {t:.2} s; after that the client sent {} setpoints, {} arm/disarm commands, {} mode changes",
+                            st.after_reboot_setpoints, st.after_reboot_arm_commands, st.after_reboot_mode_commands
+                        ),
+                        None => println!("gril-sim: flight controller powered off, not yet booted again when the episode ended"),
+                    }
+                }
                 if let Some(p) = &report {
                     std::fs::write(p, serde_json::to_string_pretty(r)?).with_context(|| format!("writing {}", p.display()))?;
                 }

@@ -36,6 +36,8 @@ use crate::render::{CameraConfig, Renderer};
 use crate::dataset::shadow::{ShadowEpisode, ShadowOptions, ShadowRecorder};
 use crate::expert::route::RouteMap;
 use crate::vehicle::PHYSICS_HZ;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use crate::world::{StartPoint, Task, World};
 
 /// Which start point an episode uses.
@@ -93,6 +95,10 @@ pub enum ServeError {
     BadLatency(f64),
     #[error("flight-stack parameter {name} = {value}: {source}")]
     BadParam { name: String, value: f32, source: crate::fc::ParamError },
+    #[error("fault {0}: needs the real-time clock (not --lockstep)")]
+    FaultNeedsRealtime(&'static str),
+    #[error("fault {what} = {value}: must be in {range}")]
+    BadFault { what: &'static str, value: f64, range: &'static str },
 }
 
 /// Options of one served episode.
@@ -219,6 +225,46 @@ pub struct Faults {
     pub link_cut_s: Option<f64>,
     /// Inject this many garbage bytes into the MAVLink stream at every camera frame.
     pub garbage_bytes_per_frame: usize,
+    /// The camera's clock runs back [`CAMERA_CLOCK_BACK_S`] this long after commanding starts
+    /// (a camera restart), and on from there. Real time only.
+    pub camera_clock_back_s: Option<f64>,
+    /// The camera server sends every multipart part twice (same sequence number and stamp: a
+    /// camera or proxy that resends).
+    pub camera_repeat_parts: bool,
+    /// Every MAVLink message, both ways, is delivered this much later, s (a slow radio). Real
+    /// time only.
+    pub link_delay_s: f64,
+    /// Every MAVLink message, both ways, is lost with this probability (seeded by the world
+    /// seed and the start). Real time only.
+    pub link_loss: f64,
+    /// The flight controller loses power this long after commanding starts (motors off, no
+    /// messages), and boots again [`FC_REBOOT_S`] later: disarmed, STABILIZE, `time_boot_ms`
+    /// from 0. Real time only.
+    pub fc_reboot_s: Option<f64>,
+}
+
+/// How far the camera's clock runs back with [`Faults::camera_clock_back_s`], s.
+pub const CAMERA_CLOCK_BACK_S: f64 = 5.0;
+/// How long the flight controller is silent with [`Faults::fc_reboot_s`], s (ArduCopter on a
+/// flight controller boots in about that).
+pub const FC_REBOOT_S: f64 = 3.0;
+
+impl Faults {
+    /// Whether a fault needs the real-time clock (it changes time stamps or delivery times,
+    /// which lockstep's frame-by-frame exchange is built on).
+    pub fn need_realtime(&self) -> Option<&'static str> {
+        if self.camera_clock_back_s.is_some() {
+            Some("camera clock back")
+        } else if self.link_delay_s > 0.0 {
+            Some("link delay")
+        } else if self.link_loss > 0.0 {
+            Some("link loss")
+        } else if self.fc_reboot_s.is_some() {
+            Some("flight-controller reboot")
+        } else {
+            None
+        }
+    }
 }
 
 impl Default for ServeOptions {
@@ -275,6 +321,16 @@ pub struct ServeStats {
     pub expert_setpoints: u64,
     /// Frames the flight stack ignored because signing was on and they were not validly signed.
     pub signing_rejects: u64,
+    /// MAVLink messages lost by [`Faults::link_loss`] (to the client / from it).
+    pub link_lost_out: u64,
+    pub link_lost_in: u64,
+    /// [`Faults::fc_reboot_s`]: when the flight controller booted again (sim s), and what the
+    /// client sent it from then on: setpoints, arm/disarm commands, mode changes (DO_SET_MODE or
+    /// SET_MODE).
+    pub rebooted_at_s: Option<f64>,
+    pub after_reboot_setpoints: u64,
+    pub after_reboot_arm_commands: u64,
+    pub after_reboot_mode_commands: u64,
     /// Wall seconds the episode took.
     pub wall_s: f64,
     /// Simulated seconds.
@@ -364,6 +420,16 @@ impl EpisodeServer {
         if !(0.0..1.0).contains(&opts.compute_latency_s) {
             return Err(ServeError::BadLatency(opts.compute_latency_s));
         }
+        let f = &opts.faults;
+        if !(0.0..=5.0).contains(&f.link_delay_s) {
+            return Err(ServeError::BadFault { what: "link delay (s)", value: f.link_delay_s, range: "[0, 5]" });
+        }
+        if !(0.0..1.0).contains(&f.link_loss) {
+            return Err(ServeError::BadFault { what: "link loss", value: f.link_loss, range: "[0, 1)" });
+        }
+        if let (true, Some(what)) = (opts.lockstep, f.need_realtime()) {
+            return Err(ServeError::FaultNeedsRealtime(what));
+        }
         let start = opts.start.resolve(&world)?;
         let mut table = crate::fc::ParamTable::default();
         for (name, value) in &opts.params {
@@ -386,6 +452,7 @@ impl EpisodeServer {
             addr: opts.camera_addr.clone(),
             source,
         })?;
+        camera.set_repeat_parts(opts.faults.camera_repeat_parts);
         let renderer = Renderer::new(world.clone(), opts.camera.clone());
         Ok(EpisodeServer { opts, world, renderer, fc, camera, start })
     }
@@ -431,6 +498,9 @@ enum Step {
 struct ActiveFaults {
     link_cut: bool,
     camera_stopped: bool,
+    camera_clock_back: bool,
+    /// The flight controller is powered off (rebooting).
+    fc_off: bool,
 }
 
 /// One served episode in progress: the server, the episode, and the state of its lockstep
@@ -467,6 +537,14 @@ struct EpisodeRun {
     hold: bool,
     hold_wall0: Instant,
     hold_heartbeat: Option<Instant>,
+    /// Link delay ([`Faults::link_delay_s`]): messages to the client and from it, with the
+    /// sim time they are due.
+    delayed_out: VecDeque<(f64, MavMessage)>,
+    delayed_in: VecDeque<(f64, MavHeader, MavMessage)>,
+    /// Link loss draws ([`Faults::link_loss`]).
+    fault_rng: ChaCha8Rng,
+    /// [`Faults::fc_reboot_s`]: when the flight controller lost power (wall clock).
+    fc_off_since: Option<Instant>,
 }
 
 impl EpisodeRun {
@@ -530,11 +608,15 @@ impl EpisodeRun {
             hold: o.lockstep,
             hold_wall0: Instant::now(),
             hold_heartbeat: None,
+            delayed_out: VecDeque::new(),
+            delayed_in: VecDeque::new(),
+            fault_rng: ChaCha8Rng::seed_from_u64(0x11f2_5eed ^ o.start.to_string().bytes().fold(0u64, |h, b| h.wrapping_mul(31).wrapping_add(u64::from(b)))),
+            fc_off_since: None,
             ep,
             srv,
         };
         if run.hold {
-            run.serve_frame(0.0, false);
+            run.serve_frame(0.0, false, false);
             run.next_frame_s = run.frame_period_s;
         }
         run
@@ -544,9 +626,14 @@ impl EpisodeRun {
     fn faults(&self, now_s: f64) -> ActiveFaults {
         let f = &self.srv.opts.faults;
         let since_cmd = self.commanded_at_s.map(|t0| now_s - t0);
+        let after = |at: Option<f64>| matches!((at, since_cmd), (Some(c), Some(s)) if s >= c);
+        let fc_off = after(f.fc_reboot_s) && self.stats.rebooted_at_s.is_none();
         ActiveFaults {
-            link_cut: matches!((f.link_cut_s, since_cmd), (Some(c), Some(s)) if s >= c),
-            camera_stopped: matches!((f.camera_stop_s, since_cmd), (Some(c), Some(s)) if s >= c),
+            // A powered-off flight controller neither sends nor receives.
+            link_cut: after(f.link_cut_s) || fc_off,
+            camera_stopped: after(f.camera_stop_s),
+            camera_clock_back: after(f.camera_clock_back_s),
+            fc_off,
         }
     }
 
@@ -572,9 +659,17 @@ impl EpisodeRun {
         // speed. One setpoint per frame then reaches the flight stack, as the expert's do in
         // the demonstrations.
         let dedupe = !self.hold && self.waits(faults);
-        // 1. Incoming MAVLink (a cut link loses everything).
+        // 0. Flight-controller reboot (fault): power off, then boot again.
+        self.reboot_fault(faults, now_s);
+        // 1. Incoming MAVLink (a cut link loses everything; a slow or lossy one delays or loses
+        // some).
         while let Some((hdr, msg)) = self.srv.fc.try_recv() {
-            self.route(faults.link_cut, dedupe, hdr, msg, now_s);
+            self.incoming(faults.link_cut, dedupe, hdr, msg, now_s);
+        }
+        while self.delayed_in.front().is_some_and(|(at, _, _)| *at <= now_s) {
+            if let Some((_, hdr, msg)) = self.delayed_in.pop_front() {
+                self.route(faults.link_cut, dedupe, hdr, msg, now_s);
+            }
         }
         if self.hold && self.start_hold(now_s) {
             return Step::Waited;
@@ -613,9 +708,10 @@ impl EpisodeRun {
         // capture time when it gets the frame.
         for msg in self.ep.drain_outgoing() {
             if !faults.link_cut {
-                self.srv.fc.send(&msg);
+                self.outgoing(msg, t_s);
             }
         }
+        self.release_outgoing(t_s, faults.link_cut);
         // 7. Camera.
         if t_s + 1e-9 >= self.next_frame_s {
             if faults.camera_stopped {
@@ -748,7 +844,7 @@ impl EpisodeRun {
                 self.srv.fc.send(&m);
             }
         }
-        self.serve_frame(t_s, lockstep_pending);
+        self.serve_frame(t_s, lockstep_pending, faults.camera_clock_back);
         self.shadow_label(t_s);
         if let Some(since_command_s) = snapshot_since_s {
             let (width, height) = (self.srv.opts.camera.width_px, self.srv.opts.camera.height_px);
@@ -791,15 +887,31 @@ impl EpisodeRun {
     /// STATUSTEXT (and may still command, e.g. LAND, which the frozen world ignores).
     fn linger(&mut self, stop: &AtomicBool) {
         let linger0 = Instant::now();
+        let mut heartbeat_at: Option<Instant> = None;
         while self.ep.outcome().is_some()
             && linger0.elapsed().as_secs_f64() < self.srv.opts.linger_s
             && !stop.load(Ordering::Relaxed)
         {
+            // The world has stopped; a flight controller rebooting (fault) still boots, and
+            // then sends its heartbeat (1 Hz of wall time), as a real one on a crashed vehicle.
+            let now_s = self.ep.t_s();
+            let faults = self.faults(now_s);
+            self.reboot_fault(faults, now_s);
+            if self.stats.rebooted_at_s.is_some() && heartbeat_at.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+                heartbeat_at = Some(Instant::now());
+                let hb = self.ep.flight_stack().heartbeat();
+                self.srv.fc.send(&hb);
+            }
             for msg in self.ep.drain_outgoing() {
-                self.srv.fc.send(&msg);
+                if !faults.fc_off {
+                    self.srv.fc.send(&msg);
+                }
             }
             if let Some((hdr, msg)) = self.srv.fc.recv_timeout(Duration::from_millis(10)) {
-                self.deliver(&hdr, &msg);
+                if !faults.fc_off {
+                    self.count_after_reboot(&msg);
+                    self.deliver(&hdr, &msg);
+                }
             }
         }
         for msg in self.ep.drain_outgoing() {
@@ -832,7 +944,7 @@ impl EpisodeRun {
     /// Renders the camera at `t_s` into the frame buffer, JPEG-encodes and publishes it
     /// (stamped with its capture time in whole ms); `lockstep_pending`: the world waits for its
     /// answer.
-    fn serve_frame(&mut self, t_s: f64, lockstep_pending: bool) {
+    fn serve_frame(&mut self, t_s: f64, lockstep_pending: bool, clock_back: bool) {
         let srv = &self.srv;
         let (w, h) = (srv.opts.camera.width_px, srv.opts.camera.height_px);
         let st = self.ep.state();
@@ -843,7 +955,9 @@ impl EpisodeRun {
             return;
         }
         let t_ms = FlightStack::time_boot_ms(t_s);
-        srv.camera.publish(EncodedFrame { seq: self.seq, t_s: t_ms as f64 / 1000.0, jpeg });
+        // The camera's own clock: the flight stack's, or run back by the fault.
+        let stamp_s = t_ms as f64 / 1000.0 - if clock_back { CAMERA_CLOCK_BACK_S } else { 0.0 };
+        srv.camera.publish(EncodedFrame { seq: self.seq, t_s: stamp_s.max(0.0), jpeg });
         self.seq += 1;
         self.stats.frames += 1;
         if lockstep_pending && srv.camera.stream_clients() > 0 {
@@ -860,6 +974,89 @@ impl EpisodeRun {
         }
     }
 
+    /// A message from the client, through the link's faults (loss, delay) to [`Self::route`].
+    fn incoming(&mut self, link_cut: bool, dedupe: bool, hdr: MavHeader, msg: MavMessage, now_s: f64) {
+        let f = &self.srv.opts.faults;
+        if link_cut {
+            return;
+        }
+        if f.link_loss > 0.0 && self.fault_rng.random::<f64>() < f.link_loss {
+            self.stats.link_lost_in += 1;
+            return;
+        }
+        if f.link_delay_s > 0.0 {
+            self.delayed_in.push_back((now_s + f.link_delay_s, hdr, msg));
+            return;
+        }
+        self.route(link_cut, dedupe, hdr, msg, now_s);
+    }
+
+    /// A message to the client, through the link's faults (loss, delay).
+    fn outgoing(&mut self, msg: MavMessage, now_s: f64) {
+        let f = &self.srv.opts.faults;
+        if f.link_loss > 0.0 && self.fault_rng.random::<f64>() < f.link_loss {
+            self.stats.link_lost_out += 1;
+            return;
+        }
+        if f.link_delay_s > 0.0 {
+            self.delayed_out.push_back((now_s + f.link_delay_s, msg));
+        } else {
+            self.srv.fc.send(&msg);
+        }
+    }
+
+    /// Sends the delayed messages to the client that are due at `now_s` (lost if the link is cut).
+    fn release_outgoing(&mut self, now_s: f64, link_cut: bool) {
+        while self.delayed_out.front().is_some_and(|(at, _)| *at <= now_s) {
+            if let Some((_, msg)) = self.delayed_out.pop_front() {
+                if !link_cut {
+                    self.srv.fc.send(&msg);
+                }
+            }
+        }
+    }
+
+    /// [`Faults::fc_reboot_s`]: powers the flight controller off when the fault begins and boots
+    /// it [`FC_REBOOT_S`] (wall clock) later.
+    fn reboot_fault(&mut self, faults: ActiveFaults, now_s: f64) {
+        if !faults.fc_off {
+            return;
+        }
+        match self.fc_off_since {
+            None => {
+                log::warn!("fault: flight controller powered off at t = {now_s:.2} s (motors stop)");
+                self.ep.flight_stack_mut().power_off();
+                self.fc_off_since = Some(Instant::now());
+            }
+            Some(t) if t.elapsed().as_secs_f64() >= FC_REBOOT_S => {
+                log::warn!("fault: flight controller booted again at t = {now_s:.2} s (disarmed, STABILIZE)");
+                self.ep.flight_stack_mut().reboot();
+                self.stats.rebooted_at_s = Some(now_s);
+            }
+            Some(_) => {}
+        }
+    }
+
+    /// Counts what the client sends a rebooted flight controller (see [`ServeStats`]).
+    fn count_after_reboot(&mut self, msg: &MavMessage) {
+        use mavlink::dialects::ardupilotmega::MavCmd;
+        if self.stats.rebooted_at_s.is_none() {
+            return;
+        }
+        match msg {
+            MavMessage::SET_ATTITUDE_TARGET(_) => self.stats.after_reboot_setpoints += 1,
+            #[allow(deprecated)] // the old SET_MODE: still a mode change if a client sends it
+            MavMessage::SET_MODE(_) => self.stats.after_reboot_mode_commands += 1,
+            MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
+                self.stats.after_reboot_arm_commands += 1
+            }
+            MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_DO_SET_MODE => {
+                self.stats.after_reboot_mode_commands += 1
+            }
+            _ => {}
+        }
+    }
+
     /// A message from the client: a pilot's setpoint answers the frames up to its stamp
     /// (lockstep bookkeeping), is dropped as a repeat or where the shadow expert flies that
     /// frame, or is held for the compute latency; everything else goes to the flight stack.
@@ -867,6 +1064,7 @@ impl EpisodeRun {
         if link_cut {
             return;
         }
+        self.count_after_reboot(&msg);
         if let MavMessage::SET_ATTITUDE_TARGET(sp) = &msg {
             let answered_ms = sp.time_boot_ms;
             if dedupe && self.last_sp.ms == Some(answered_ms) {

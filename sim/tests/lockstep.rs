@@ -185,3 +185,36 @@ fn lockstep_episode_is_reproducible() {
         assert_eq!(x, y, "trajectory sample");
     }
 }
+
+/// Faults that move stamps or delivery times (issue 17) need the real-time clock; their
+/// ranges are checked at bind, by name.
+#[test]
+fn timing_faults_are_refused_in_lockstep_and_out_of_range_values_everywhere() {
+    use gril_sim::server::{Faults, ServeError};
+    let world = std::sync::Arc::new(gril_sim::world::World::generate(7));
+    let bind = |lockstep: bool, faults: Faults| {
+        let opts = ServeOptions {
+            lockstep,
+            mavlink_addr: "127.0.0.1:0".into(),
+            camera_addr: "127.0.0.1:0".into(),
+            faults,
+            ..ServeOptions::default()
+        };
+        EpisodeServer::bind(world.clone(), opts).err()
+    };
+    for f in [
+        Faults { camera_clock_back_s: Some(1.0), ..Faults::default() },
+        Faults { link_delay_s: 0.2, ..Faults::default() },
+        Faults { link_loss: 0.2, ..Faults::default() },
+        Faults { fc_reboot_s: Some(5.0), ..Faults::default() },
+    ] {
+        assert!(matches!(bind(true, f.clone()), Some(ServeError::FaultNeedsRealtime(_))), "{f:?}");
+        assert!(bind(false, f).is_none());
+    }
+    // Repeating camera parts changes no time: fine in lockstep too.
+    assert!(bind(true, Faults { camera_repeat_parts: true, ..Faults::default() }).is_none());
+    let e = bind(false, Faults { link_loss: 1.0, ..Faults::default() }).unwrap().to_string();
+    assert!(e.contains("link loss") && e.contains("[0, 1)"), "{e}");
+    let e = bind(false, Faults { link_delay_s: 9.0, ..Faults::default() }).unwrap().to_string();
+    assert!(e.contains("link delay"), "{e}");
+}

@@ -300,6 +300,9 @@ pub struct CollectOptions {
     /// How the shadow expert labels the search (the demonstrations' human search, or a steady
     /// turn that follows the pilot's own turn memory).
     pub search_rule: SearchRule,
+    /// The shadow expert's settings ([`shadow_settings`], or those with overrides from
+    /// [`shadow_settings_with`]); recorded in every episode's `meta.json`.
+    pub settings: ExpertSettings,
     /// Recorded in every `meta.json` and the manifest (round, what produced the data).
     pub meta: serde_json::Value,
 }
@@ -452,6 +455,31 @@ pub fn shadow_settings() -> ExpertSettings {
     s
 }
 
+/// [`shadow_settings`] with `overrides` applied: each `(key, value)` sets one numeric field,
+/// named by its path in the settings' JSON form (`expert.cruise_speed_mps`,
+/// `perception.inflate_m`, ...; the names of `meta.json`'s `expert` record). An unknown key,
+/// a field that is not a number, or a value the settings do not accept is refused by name.
+pub fn shadow_settings_with(overrides: &[(String, f64)]) -> Result<ExpertSettings, EvalError> {
+    let base = shadow_settings();
+    if overrides.is_empty() {
+        return Ok(base);
+    }
+    let bad = |k: &str, why: String| EvalError::BadOptions(format!("shadow expert setting {k:?}: {why}"));
+    let mut v = serde_json::to_value(&base).map_err(|e| bad("", e.to_string()))?;
+    for (key, value) in overrides {
+        if !value.is_finite() {
+            return Err(bad(key, format!("{value} is not a finite number")));
+        }
+        let ptr = format!("/{}", key.replace('.', "/"));
+        let slot = v.pointer_mut(&ptr).ok_or_else(|| bad(key, "no such setting".into()))?;
+        if !slot.is_number() {
+            return Err(bad(key, format!("not a number setting (it is {slot})")));
+        }
+        *slot = serde_json::json!(value);
+    }
+    serde_json::from_value(v).map_err(|e| bad(&overrides[0].0, e.to_string()))
+}
+
 /// Flies one rollout.
 pub fn fly_rollout(
     cfg: &PilotConfig,
@@ -481,7 +509,7 @@ pub fn fly_rollout(
             Some(ShadowServe {
                 opts: ShadowOptions {
                     dir: c.out_dir.join(format!("{}_l{}/fly{n}", spec.task, spec.start)),
-                    settings: shadow_settings(),
+                    settings: c.settings.clone(),
                     seed: expert::expert_seed(o.world_seed, spec.task, spec.start, spec.rollout)
                         ^ o.heading_seed.unwrap_or(0),
                     beta: c.beta,
@@ -744,7 +772,7 @@ pub fn run_eval(
                 return Err(EvalError::BadOptions(format!("{} holds a dataset already", c.out_dir.display())));
             }
             std::fs::create_dir_all(&c.out_dir).map_err(io_err(&c.out_dir))?;
-            Some(Arc::new(gril_sim::expert::ExpertPilot::route_map(&world, &shadow_settings())))
+            Some(Arc::new(gril_sim::expert::ExpertPilot::route_map(&world, &c.settings)))
         }
         None => None,
     };
@@ -876,5 +904,28 @@ mod tests {
         assert!(close(bearing_rad(0.0, 0.0, 0.0, 10.0), FRAC_PI_2));
         assert!(close(bearing_rad(5.0, 5.0, -5.0, 5.0), PI));
         assert!(close(bearing_rad(0.0, 0.0, 0.0, -3.0), 3.0 * FRAC_PI_2));
+    }
+
+    #[test]
+    fn shadow_settings_overrides_set_the_named_field_and_refuse_the_rest() {
+        use super::{shadow_settings, shadow_settings_with};
+        assert_eq!(shadow_settings_with(&[]).unwrap(), shadow_settings());
+        let s = shadow_settings_with(&[("expert.cruise_speed_mps".into(), 3.0), ("perception.inflate_m".into(), 1.1)])
+            .unwrap();
+        assert_eq!(s.expert.cruise_speed_mps, 3.0);
+        assert_eq!(s.perception.inflate_m, 1.1);
+        // Everything else is the default.
+        let mut back = s.clone();
+        back.expert.cruise_speed_mps = shadow_settings().expert.cruise_speed_mps;
+        back.perception.inflate_m = shadow_settings().perception.inflate_m;
+        assert_eq!(back, shadow_settings());
+        for (k, v, why) in [
+            ("expert.no_such_field", 1.0, "no such setting"),
+            ("expert", 1.0, "not a number"),
+            ("expert.cruise_speed_mps", f64::NAN, "finite"),
+        ] {
+            let e = shadow_settings_with(&[(k.into(), v)]).unwrap_err().to_string();
+            assert!(e.contains(k) && e.contains(why), "{k}: {e}");
+        }
     }
 }

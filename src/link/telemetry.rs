@@ -232,6 +232,16 @@ impl Telemetry {
         self.fc_heartbeat_mono_s
             .map_or(f64::INFINITY, |t| (now_mono_s - t).max(0.0))
     }
+
+    /// Seconds since the last frame from the FC of any kind (heartbeat or telemetry) at
+    /// link-monotonic time `now_mono_s`; infinite before the first heartbeat (until then the
+    /// link is not up).
+    pub fn fc_frame_age_s(&self, now_mono_s: f64) -> f64 {
+        match (self.fc_heartbeat_mono_s, self.last_rx_mono_s) {
+            (Some(_), Some(t)) => (now_mono_s - t).max(0.0),
+            _ => f64::INFINITY,
+        }
+    }
 }
 
 /// Link counters (monotonically increasing).
@@ -274,4 +284,23 @@ pub struct LinkStats {
     /// With signing on: correctly signed frames with an old timestamp (replays); ignored when
     /// `require_signed`.
     pub replayed: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Telemetry;
+
+    #[test]
+    fn the_link_age_counts_any_fc_frame_once_a_heartbeat_came() {
+        let mut t = Telemetry::default();
+        // Telemetry before any heartbeat: the link is not up.
+        t.last_rx_mono_s = Some(1.0);
+        assert_eq!(t.fc_frame_age_s(2.0), f64::INFINITY);
+        t.fc_heartbeat_mono_s = Some(1.0);
+        t.last_rx_mono_s = Some(2.5);
+        // Heartbeat 3 s old, telemetry 0.5 s: the link is alive (a lost heartbeat on a lossy radio).
+        assert_eq!(t.heartbeat_age_s(4.0), 3.0);
+        assert_eq!(t.fc_frame_age_s(4.0), 1.5);
+        assert_eq!(t.fc_frame_age_s(2.0), 0.0);
+    }
 }

@@ -17,6 +17,7 @@
 //! nothing (`tests/alloc_steady_state.rs`).
 
 use super::*;
+use super::frame_gate::{self, RateMonitor, Verdict};
 use crate::camera::{CaptureHandle, LatestFrame};
 
 /// Arms, retrying a refusal (the FC's reason logged each time) every `retry_s` until `ready_s`
@@ -117,14 +118,17 @@ impl Timebase {
         self.clock.now_s()
     }
 
-    fn heartbeat_age_s(&self, tel: &Telemetry, link_mono_s: f64) -> f64 {
-        let wall = tel.heartbeat_age_s(link_mono_s);
+    /// Age of the newest frame from the FC (`FailsafeInputs::fc_link_age_s`): on the link's
+    /// monotonic clock, and in lockstep on the simulator's (the newest FC time stamp), whichever
+    /// is older beyond the wall-clock slack.
+    fn link_age_s(&self, tel: &Telemetry, link_mono_s: f64) -> f64 {
+        let wall = tel.fc_frame_age_s(link_mono_s);
         if !self.lockstep {
             return wall;
         }
-        let sim = match tel.fc_heartbeat_boot_ms {
-            Some(ms) => (self.now_s() - f64::from(ms) * 1e-3).max(0.0),
-            None => wall,
+        let sim = match (tel.fc_heartbeat_boot_ms, tel.last_time_boot_ms) {
+            (Some(_), Some(ms)) => (self.now_s() - f64::from(ms) * 1e-3).max(0.0),
+            _ => wall,
         };
         sim.max(wall - LOCKSTEP_WALL_SLACK_S)
     }
@@ -380,6 +384,7 @@ impl Connected {
         let core = TickCore::new(&cfg, vertical)?;
         let commanded_mode = core.commanded_mode();
         let (in_h, in_w) = self.loaded.policy.input_hw();
+        let stale_frame_s = cfg.failsafe.stale_frame_s;
         Ok(Flight {
             cfg,
             loaded: self.loaded,
@@ -389,7 +394,7 @@ impl Connected {
             guid_options,
             core,
             commanded_mode,
-            ticker: Ticker::new(in_w, in_h),
+            ticker: Ticker::new(in_w, in_h, stale_frame_s),
         })
     }
 }
@@ -516,7 +521,7 @@ impl Flight {
                     now_s,
                     frame_age_s: t.have_frame.then(|| io.timebase.frame_age_s(t.cur_capture_s, t.cur_rx_mono_s)),
                     inference,
-                    fc_heartbeat_age_s: io.timebase.heartbeat_age_s(&tel, link_mono),
+                    fc_link_age_s: io.timebase.link_age_s(&tel, link_mono),
                     fc_mode: tel.fc_heartbeat_mono_s.map(|_| tel.custom_mode),
                     armed: tel.armed,
                     yaw_rad: tel.attitude.map(|a| f64::from(a.yaw_rad)),
@@ -530,7 +535,7 @@ impl Flight {
                 let (posted, total_ms) = t.post_setpoint(&io, &out, got, map_ms);
                 t.announce(&io, &out);
                 let link_gone = opts.fc_gone.load(Ordering::SeqCst)
-                    || tel.heartbeat_age_s(io.link.mono_s()) > cfg.failsafe.fc_heartbeat_timeout_s;
+                    || tel.fc_frame_age_s(io.link.mono_s()) > cfg.failsafe.fc_heartbeat_timeout_s;
                 if out.land && link_gone {
                     // A LAND command cannot get through a dead link; it goes out once heartbeats
                     // return (LAND stays pending, level setpoints keep streaming).
@@ -587,6 +592,9 @@ impl Flight {
             ticks: stats.ticks,
             frames: stats.frames,
             duplicate_frames: stats.duplicate_frames,
+            out_of_order_frames: stats.out_of_order_frames,
+            camera_clock_resets: stats.camera_clock_resets,
+            camera_rate_warnings: stats.rate.warnings,
             telemetry_sync_timeouts: stats.sync_timeouts,
             inferences: stats.inferences,
             inference_errors: stats.inference_errors,
@@ -657,6 +665,10 @@ struct Ticker {
     ticks: u64,
     frames: u64,
     duplicate_frames: u64,
+    out_of_order_frames: u64,
+    camera_clock_resets: u64,
+    warn_order: Throttle,
+    rate: RateMonitor,
     inferences: u64,
     inference_errors: u64,
     setpoints_posted: u64,
@@ -674,7 +686,7 @@ struct Ticker {
 }
 
 impl Ticker {
-    fn new(in_w: u32, in_h: u32) -> Ticker {
+    fn new(in_w: u32, in_h: u32, stale_frame_s: f64) -> Ticker {
         Ticker {
             frame: Frame::new(in_w, in_h),
             have_frame: false,
@@ -694,6 +706,10 @@ impl Ticker {
             ticks: 0,
             frames: 0,
             duplicate_frames: 0,
+            out_of_order_frames: 0,
+            camera_clock_resets: 0,
+            warn_order: Throttle::new(),
+            rate: RateMonitor::new(1.0 / stale_frame_s),
             inferences: 0,
             inference_errors: 0,
             setpoints_posted: 0,
@@ -726,11 +742,39 @@ impl Ticker {
         }
         self.work0 = Instant::now();
         self.deadline = self.work0 + Duration::from_secs_f64(TICK_PERIOD_S);
-        if got && self.have_frame && self.frame.seq == self.cur_seq && self.frame.capture_time_s == self.cur_capture_s {
-            // The same image again (e.g. a camera server resending its last frame to a
-            // reconnecting client): not new, and it must not make a frozen camera look fresh.
-            got = false;
-            self.duplicate_frames += 1;
+        if got && self.have_frame {
+            // Judged against the last flown frame (frame_gate's module docs).
+            let stale_s = io.cfg.failsafe.stale_frame_s;
+            let age_s = io.timebase.frame_age_s(self.cur_capture_s, self.cur_rx_mono_s);
+            match frame_gate::judge(self.cur_seq, self.cur_capture_s, self.frame.seq, self.frame.capture_time_s, age_s, stale_s) {
+                Verdict::New => {}
+                // The same image again (e.g. a camera server resending its last frame to a
+                // reconnecting client): not new, and it must not make a frozen camera look fresh.
+                Verdict::Duplicate => {
+                    got = false;
+                    self.duplicate_frames += 1;
+                }
+                Verdict::OutOfOrder { back_s } => {
+                    got = false;
+                    self.out_of_order_frames += 1;
+                    if let Some(more) = self.warn_order.ready() {
+                        log::warn!(
+                            "camera: frame {} stamped {back_s:.3} s before the last flown one: not flown ({more} more not shown)",
+                            self.frame.seq
+                        );
+                    }
+                }
+                Verdict::ClockReset { back_s } => {
+                    self.camera_clock_resets += 1;
+                    self.rate.restart();
+                    log::warn!(
+                        "camera: its clock ran back {back_s:.3} s, after {age_s:.2} s without a newer frame: following its new time"
+                    );
+                    if io.link.send_statustext(Severity::Warning, "GRIL: camera clock ran back").is_err() {
+                        self.statustext_errors += 1;
+                    }
+                }
+            }
         }
         if !got
             && io.timebase.lockstep
@@ -744,6 +788,15 @@ impl Ticker {
         self.ticks += 1;
         if got {
             self.frames += 1;
+            if let Some(rate_hz) = self.rate.on_frame(io.timebase.now_s()) {
+                log::warn!(
+                    "camera: {rate_hz:.1} frames/s, below {:.1} (1 / failsafe.stale_frame_s): every frame goes stale before the next, so the failsafe holds",
+                    self.rate.min_rate_hz()
+                );
+                if io.link.send_statustext(Severity::Warning, "GRIL: camera frame rate too low").is_err() {
+                    self.statustext_errors += 1;
+                }
+            }
             self.have_frame = true;
             self.cur_seq = self.frame.seq;
             self.cur_capture_s = self.frame.capture_time_s;

@@ -248,6 +248,7 @@ pub(crate) fn stopped(opts: &FlyOptions) -> bool {
 }
 
 mod flight;
+pub mod frame_gate;
 mod latency;
 mod load;
 mod summary;
@@ -300,7 +301,7 @@ mod tests {
                 finite: true,
                 duration_s: Some(0.02),
             }),
-            fc_heartbeat_age_s: 0.1,
+            fc_link_age_s: 0.1,
             fc_mode: Some(GUIDED_NOGPS),
             armed: true,
             yaw_rad: Some(1.0),

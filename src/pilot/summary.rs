@@ -42,6 +42,13 @@ pub struct FlightSummary {
     pub frames: u64,
     /// Frames received again with the same sequence number and stamp (ignored).
     pub duplicate_frames: u64,
+    /// Frames stamped earlier than the last flown one while it was fresh (not flown;
+    /// [`crate::pilot::frame_gate`]).
+    pub out_of_order_frames: u64,
+    /// Times the camera's clock ran back and the loop followed its new time.
+    pub camera_clock_resets: u64,
+    /// Warnings that the camera's frame rate was below `1 / failsafe.stale_frame_s`.
+    pub camera_rate_warnings: u64,
     /// Lockstep: new frames whose telemetry up to their capture time did not arrive within
     /// [`LOCKSTEP_SYNC_WAIT_S`] (0 in a deterministic lockstep flight).
     pub telemetry_sync_timeouts: u64,
@@ -152,6 +159,11 @@ impl fmt::Display for FlightSummary {
             self.camera.decode_errors,
             self.camera.stream_errors,
             if self.camera.ended { ", ended" } else { "" }
+        )?;
+        writeln!(
+            f,
+            "  frames     {} out of order (not flown), {} camera clock resets, {} low-rate warnings",
+            self.out_of_order_frames, self.camera_clock_resets, self.camera_rate_warnings
         )?;
         writeln!(
             f,

@@ -78,8 +78,10 @@ pub struct TickInputs {
     pub frame_age_s: Option<f64>,
     /// Inference that finished this tick.
     pub inference: Option<TickInference>,
-    /// Age of the newest FC heartbeat, s (infinite before the first).
-    pub fc_heartbeat_age_s: f64,
+    /// Age of the newest frame from the FC (any message: heartbeat or telemetry), s (infinite
+    /// before the first heartbeat). The failsafe's link-lost test: on a lossy radio a heartbeat
+    /// (1 Hz) can be lost twice in a row while the 20 Hz telemetry keeps arriving.
+    pub fc_link_age_s: f64,
     /// FC custom_mode (`None` before the first heartbeat).
     pub fc_mode: Option<u32>,
     /// FC armed.
@@ -301,7 +303,7 @@ impl TickCore {
             frame_age_s: i.frame_age_s,
             inference_s: i.inference.and_then(|x| x.duration_s),
             output_finite: self.output_finite,
-            fc_heartbeat_age_s: i.fc_heartbeat_age_s,
+            fc_link_age_s: i.fc_link_age_s,
             fc_mode: if masked { None } else { i.fc_mode },
             commanded_mode: Some(self.commanded_mode),
             armed: !masked && i.armed,

@@ -150,6 +150,8 @@ pub struct FlightStack {
     mode_heartbeat_due: bool,
     rng: ChaCha8Rng,
     now_s: f64,
+    /// Sim time of the last boot ([`Self::reboot`]); `time_boot_ms` counts from it.
+    boot_s: f64,
     physics_accum_s: f64,
     landed_since_s: Option<f64>,
     auto_disarm_begin_s: f64,
@@ -225,6 +227,7 @@ impl FlightStack {
             mode_heartbeat_due: false,
             rng: ChaCha8Rng::seed_from_u64(seed),
             now_s: 0.0,
+            boot_s: 0.0,
             physics_accum_s: 0.0,
             landed_since_s: if on_ground {
                 Some(f64::NEG_INFINITY)
@@ -712,7 +715,39 @@ impl FlightStack {
     /// Whether the position estimate is ready (`SIM_EKF_READY_S` after boot; ArduCopter SITL's
     /// EKF takes 24-42 s), as far as LOCAL_POSITION_NED and the arming check are concerned.
     pub fn estimate_ready(&self) -> bool {
-        self.now_s >= f64::from(self.params.get("SIM_EKF_READY_S").unwrap_or(0.0))
+        self.now_s - self.boot_s >= f64::from(self.params.get("SIM_EKF_READY_S").unwrap_or(0.0))
+    }
+
+    /// Power lost (a brown-out, or the moment a reboot begins): the motors stop at once, in
+    /// flight too, and nothing is sent or answered until [`Self::reboot`] (the server stops
+    /// routing messages meanwhile). The vehicle's physics go on: a flying vehicle falls.
+    pub fn power_off(&mut self) {
+        self.armed = false;
+        self.outgoing.clear();
+    }
+
+    /// Boots again (after [`Self::power_off`]): disarmed in STABILIZE, no failsafe, no guided
+    /// target, no requested streams, `time_boot_ms` from 0 again; the parameters (SYSID_THISMAV,
+    /// SIM_*) and the vehicle's state are kept. The first heartbeat is due at once.
+    pub fn reboot(&mut self) {
+        self.armed = false;
+        self.mode = mode::STABILIZE;
+        self.failsafe = false;
+        self.guided_timed_out = false;
+        self.init_guided(self.now_s);
+        self.streams.clear();
+        self.outgoing.clear();
+        self.mode_heartbeat_due = false;
+        self.signing_key_request = None;
+        self.last_setpoint_time_boot_ms = None;
+        self.last_reject = None;
+        self.boot_s = self.now_s;
+        self.next_heartbeat_s = self.now_s;
+    }
+
+    /// Sim time of the last boot, s (0 unless [`Self::reboot`]ed).
+    pub fn boot_s(&self) -> f64 {
+        self.boot_s
     }
 
     /// Disarm like ArduCopter: refused in flight unless forced.
@@ -1088,7 +1123,7 @@ impl FlightStack {
             return None;
         }
         let s = self.quad.state;
-        let t_ms = Self::time_boot_ms(self.now_s);
+        let t_ms = Self::time_boot_ms(self.now_s - self.boot_s);
         Some(match id {
             0 => self.heartbeat(),
             1 => {

@@ -656,3 +656,29 @@ fn bench_physics_runs() {
     eprintln!("bench_physics: {rate:.0} simulated s per wall s (informational, not asserted)");
     assert!(rate.is_finite() && rate > 0.0);
 }
+
+#[test]
+fn power_off_stops_the_motors_in_flight_and_reboot_comes_back_disarmed_with_a_new_boot_time() {
+    let mut s = flying_guided_nogps();
+    assert!(s.fc.armed() && s.fc.mode() == mode::GUIDED_NOGPS);
+    let z0 = s.fc.state().pos_ned.z;
+    s.fc.power_off();
+    assert!(!s.fc.armed());
+    // It was climbing: up a little, then down (1.5 s unpowered: about 7 m).
+    s.run(1.5);
+    assert!(s.fc.state().pos_ned.z > z0 + 4.0, "unpowered, the vehicle falls: z {z0} -> {}", s.fc.state().pos_ned.z);
+    let before_ms = FlightStack::time_boot_ms(s.t);
+    s.fc.reboot();
+    s.out.clear();
+    s.run(1.2);
+    assert!(!s.fc.armed());
+    assert_eq!(s.fc.mode(), mode::STABILIZE);
+    assert!((s.fc.boot_s() - (s.t - 1.2)).abs() < 1e-9);
+    // Heartbeats again (the first at once), and the clock counts from the new boot.
+    assert!(s.out.iter().filter(|m| matches!(m, MavMessage::HEARTBEAT(_))).count() >= 2);
+    let t_ms = match s.fc.telemetry_message(2) {
+        Some(MavMessage::SYSTEM_TIME(t)) => t.time_boot_ms,
+        other => panic!("{other:?}"),
+    };
+    assert!(t_ms <= 1_300 && t_ms < before_ms, "time_boot_ms {t_ms} after the reboot (was {before_ms})");
+}
