@@ -1171,7 +1171,11 @@ fn realtime(name: &str, sim_args: &[&str]) -> Outputs {
     let sim = start_sim(&dir, &args);
     let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), false);
     let pilot = start_pilot(&cfg);
-    collect(&dir, sim, pilot, Duration::from_secs(120))
+    let o = collect(&dir, sim, pilot, Duration::from_secs(120));
+    // The figures of the scenario (shown with --nocapture, and with a failure).
+    let summary: Vec<&str> = o.pilot_out.lines().skip_while(|l| !l.starts_with("gril-pilot flight summary")).take_while(|l| !l.contains("tick log")).collect();
+    println!("{name}:\n{}{}", o.sim_out, summary.join("\n"));
+    o
 }
 
 /// The number before `label` on the summary line that starts with `line` (e.g. `frames`,
