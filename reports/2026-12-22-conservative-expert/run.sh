@@ -16,6 +16,7 @@ PILOT=target/release/gril-pilot
 export RUST_LOG="${RUST_LOG:-warn}"
 mkdir -p "$OUT"
 stamp() { echo "$(date -u +%FT%TZ) $*" | tee -a "$OUT/times.log"; }
+. reports/2026-12-22-conservative-expert/measure.sh
 SHIP_SHA=$(sha256sum models/gril_int8.onnx | cut -d' ' -f1)
 # The conservative labeller: obstacles inflated 1.2 m instead of 0.85 (the fan it steers and slows by),
 # a 1.6 m pass margin instead of 1.2, reflex braking from 0.8 m instead of 0.55, cruise 3.5 m/s instead of 4.
@@ -60,13 +61,5 @@ for v in "$@"; do
   fi
 done
 for v in "$@"; do
-  M="$OUT/$v/model"
-  if [ ! -f "$OUT/$v/measure/results.csv" ]; then
-    stamp "$v measure start"
-    SHA=$(sha256sum "$M/gril_int8.onnx" | cut -d' ' -f1)
-    $PILOT eval --models "$(realpath "$M/gril_int8.onnx")" --sha256 "$SHA" --task stationary --start-set train \
-      --starts 24 --rollouts 2 --heading-seed 9000 --seed 7 --jobs 2 --no-gaze-strips --out "$(realpath -m "$OUT/$v/measure")" \
-      --search-rule turn-memory > "$OUT/$v/measure.log" 2>&1
-    stamp "$v measure done"
-  fi
+  measure "$OUT/$v/model/gril_int8.onnx" "$OUT/$v/measure"
 done

@@ -11,6 +11,7 @@ PY=training/.venv/bin/python
 PILOT=target/release/gril-pilot
 export RUST_LOG="${RUST_LOG:-warn}"
 stamp() { echo "$(date -u +%FT%TZ) $*" | tee -a "$OUT/times.log"; }
+. reports/2026-12-22-conservative-expert/measure.sh
 CONS=(--shadow-set perception.inflate_m=1.2 --shadow-set expert.pass_margin_m=1.6
       --shadow-set expert.reflex_inflate_m=0.8 --shadow-set expert.cruise_speed_mps=3.5)
 R1="$OUT/cons/model/gril_int8.onnx"
@@ -41,11 +42,4 @@ if [ ! -f "$M/gril_int8.onnx" ]; then
     --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$M.log" 2>&1
   stamp "$V train done"
 fi
-if [ ! -f "$OUT/$V/measure/results.csv" ]; then
-  stamp "$V measure start"
-  SHA=$(sha256sum "$M/gril_int8.onnx" | cut -d' ' -f1)
-  $PILOT eval --models "$(realpath "$M/gril_int8.onnx")" --sha256 "$SHA" --task stationary --start-set train \
-    --starts 24 --rollouts 2 --heading-seed 9000 --seed 7 --jobs 2 --no-gaze-strips --out "$(realpath -m "$OUT/$V/measure")" \
-    --search-rule turn-memory > "$OUT/$V/measure.log" 2>&1
-  stamp "$V measure done"
-fi
+measure "$M/gril_int8.onnx" "$OUT/$V/measure"

@@ -988,7 +988,7 @@ impl EpisodeRun {
             self.delayed_in.push_back((now_s + f.link_delay_s, hdr, msg));
             return;
         }
-        self.route(link_cut, dedupe, hdr, msg, now_s);
+        self.route(false, dedupe, hdr, msg, now_s);
     }
 
     /// A message to the client, through the link's faults (loss, delay).

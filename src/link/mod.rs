@@ -842,9 +842,10 @@ impl Link {
         }
     }
 
-    /// True while the last FC heartbeat is younger than `fc_heartbeat_timeout_s`.
+    /// True while the newest frame from the FC (any message, once a heartbeat came) is younger
+    /// than `fc_heartbeat_timeout_s`: the failsafe's definition of a live link.
     pub fn fc_alive(&self) -> bool {
-        self.telemetry().heartbeat_age_s(self.mono_s()) < self.inner.fc_heartbeat_timeout_s
+        self.telemetry().fc_frame_age_s(self.mono_s()) < self.inner.fc_heartbeat_timeout_s
     }
 
     /// Posts the setpoint to stream: sent at once and then repeated at `setpoint_rate_hz` until

@@ -115,8 +115,8 @@ impl RateMonitor {
         }
     }
 
-    /// Time without a flown frame is not measured as a window (a stopped camera is the
-    /// stale-frame failsafe's business, not a rate): the next frame starts a new window.
+    /// Drops the open window: the next frame starts a new one (the loop calls it when the
+    /// camera's clock runs back, so no window spans two timelines).
     pub fn restart(&mut self) {
         self.window_start_s = None;
         self.frames = 0;
