@@ -5,6 +5,8 @@
 #
 #   bash scripts/fuzz.sh                 # every target for 30 s (the short run CI can call)
 #   bash scripts/fuzz.sh 3600 link_rx    # one target for an hour
+#   FUZZ_RUNS=10000000 bash scripts/fuzz.sh 3600   # each target for 10 M executions or an hour,
+#                                                  # whichever comes first
 #
 # Needs a nightly toolchain (rustup) and cargo-fuzz (`cargo install cargo-fuzz`, installed here
 # when missing); without nightly it says so and exits 0. Seeds: fuzz/corpus/<target>/ (committed);
@@ -15,6 +17,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds="${1:-30}"
+runs="${FUZZ_RUNS:--1}"
 shift || true
 targets=("$@")
 [ ${#targets[@]} -eq 0 ] && targets=(link_rx mjpeg_frame config_toml model_onnx sim_fc_input)
@@ -40,7 +43,7 @@ for t in "${targets[@]}"; do
     log="fuzz/artifacts/$t/last_run.log"
     set +e
     cargo +nightly fuzz run "$t" "$work" "$seeds" -- \
-        -max_total_time="$seconds" -max_len="${max_len[$t]}" -rss_limit_mb=2048 -malloc_limit_mb=1024 \
+        -max_total_time="$seconds" -runs="$runs" -max_len="${max_len[$t]}" -rss_limit_mb=2048 -malloc_limit_mb=1024 \
         -timeout=10 -print_final_stats=1 -artifact_prefix="fuzz/artifacts/$t/" >"$log" 2>&1
     rc=$?
     set -e
@@ -48,7 +51,7 @@ for t in "${targets[@]}"; do
     speed=$(grep -o 'stat::average_exec_per_sec: *[0-9]*' "$log" | grep -o '[0-9]*$' || echo "?")
     cov=$(grep -o 'cov: [0-9]*' "$log" | tail -1 | grep -o '[0-9]*' || echo "?")
     if [ $rc -eq 0 ]; then
-        echo "fuzz: $t: ${seconds} s, $execs executions ($speed/s), coverage $cov edges, 0 crashes"
+        echo "fuzz: $t: $(grep -o 'Done [0-9]* runs in [0-9]* second' "$log" | grep -o '[0-9]* second' || echo "${seconds} s limit"), $execs executions ($speed/s), coverage $cov edges, 0 crashes"
     else
         echo "fuzz: $t: FAILED after $execs executions (rc $rc); see $log and fuzz/artifacts/$t/"
         grep -m3 -E "panicked|ERROR: |SUMMARY" "$log" || true

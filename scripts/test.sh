@@ -12,6 +12,8 @@ jobs="${CARGO_BUILD_JOBS:-$(nproc)}"
 echo "== python venv (training + pymavlink), installed once and reused =="
 bash training/setup_venv.sh
 export GRIL_PYTHON="$PWD/training/.venv/bin/python"
+# The Ray campaign tests (training/tests/test_campaign.py) must run here, not skip.
+export GRIL_CAMPAIGN_TEST=1
 
 echo "== build (release) =="
 cargo build --release --workspace --bins -j "$jobs"

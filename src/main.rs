@@ -986,6 +986,20 @@ mod sitl {
         /// With --fc ardupilot: ArduCopter parameter NAME=VALUE (repeatable).
         #[arg(long = "ap-param", value_parser = super::parse_ap_param)]
         pub ap_params: Vec<(String, f64)>,
+        /// Campaign (one plan over many processes or machines): print the plan of these options
+        /// as JSON lines (index, file stem, model, task, start, rollout, key) and fly nothing.
+        #[arg(long, conflicts_with_all = ["rollout_index", "assemble"])]
+        pub list_rollouts: bool,
+        /// Campaign: fly only these indices of the plan (comma-separated, see --list-rollouts)
+        /// and write one record each under OUT/rollouts/ (and their collected frames under
+        /// --collect, no manifest) instead of the report.
+        #[arg(long, value_delimiter = ',', conflicts_with = "assemble")]
+        pub rollout_index: Vec<usize>,
+        /// Campaign: fly nothing; read the records of the whole plan from OUT/rollouts/ (written
+        /// by --rollout-index runs of the same options) and write the report (and, with
+        /// --collect, the collection's manifest) as a local run does.
+        #[arg(long)]
+        pub assemble: bool,
     }
 
     pub fn cmd_eval(a: EvalArgs) -> Result<()> {
@@ -1089,7 +1103,40 @@ mod sitl {
                 None => None,
             },
         };
-        let n = eval::rollout_plan(&opts).len();
+        let config_bytes = std::fs::read(&a.config).with_context(|| format!("{}", a.config.display()))?;
+        let key = eval::shard::campaign_key(&opts, &config_bytes);
+        let plan = eval::rollout_plan(&opts);
+        if a.list_rollouts {
+            for (i, spec) in plan.iter().enumerate() {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "index": i, "stem": eval::rollout_file_stem(&opts, spec), "model": spec.model,
+                        "label": opts.models[spec.model].label, "task": spec.task.to_string(),
+                        "start": spec.start, "rollout": spec.rollout, "key": key,
+                    })
+                );
+            }
+            return Ok(());
+        }
+        if a.assemble {
+            let prepared = eval::prepare_eval(&cfg, &opts, false)?;
+            let results = eval::shard::read_plan(&opts, &key, &plan)?;
+            eval::finish_eval(&prepared.world, &opts, &results)?;
+            print!("{}", eval::report::table_markdown(&opts, &results));
+            println!("report: {} (assembled from {} records)", out_dir.display(), results.len());
+            return Ok(());
+        }
+        if !a.rollout_index.is_empty() {
+            let prepared = eval::prepare_eval(&cfg, &opts, true)?;
+            let results = eval::fly_plan(&prepared, &opts, &a.rollout_index, &stop_flag())?;
+            for (&i, r) in a.rollout_index.iter().zip(&results) {
+                let p = eval::shard::write_record(&opts, &key, i, r)?;
+                println!("rollout #{i}: {} -> {}", r.outcome.as_str(), p.display());
+            }
+            return Ok(());
+        }
+        let n = plan.len();
         eprintln!("evaluating {n} rollouts over {jobs} jobs -> {}", out_dir.display());
         let (wall0, cpu0) = (std::time::Instant::now(), eval::report::process_cpu_s());
         let results = eval::run_eval(&cfg, &opts, stop_flag())?;

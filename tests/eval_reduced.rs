@@ -465,3 +465,90 @@ fn turn_memory_search_labels_follow_the_pilots_own_turn() {
         assert!(steady * 10 >= search.len() * 8, "{name}: {steady} of {} at the steady rate: {search:?}", search.len());
     }
 }
+
+/// The plan split over processes (a campaign's workers): `--rollout-index` runs write one record
+/// per rollout, `--assemble` writes the report from them, and the report equals a local run's
+/// (lockstep flights are deterministic: every `results.csv` field but the wall time, the
+/// trajectories, the table and the figures). Assembly names a rollout that has no record and
+/// refuses a record of another plan.
+#[test]
+fn sharded_evaluation_assembles_the_same_report() {
+    let base = root().join("target/eval_shard_test");
+    let _ = std::fs::remove_dir_all(&base);
+    let (model, _) = write_model(&base.join("models"));
+    let common: Vec<String> = [
+        "eval", "--expert", "--task", "stationary", "--starts", "2", "--rollouts", "1", "--max-time-s", "8",
+        "--models",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain([model.display().to_string()])
+    .collect();
+    let run = |extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
+            .current_dir(root())
+            .env("RUST_LOG", "warn")
+            .args(&common)
+            .args(extra)
+            .output()
+            .expect("run gril-pilot eval");
+        let text = format!("{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        (o.status.success(), text)
+    };
+    let (local, sharded) = (base.join("local"), base.join("sharded"));
+    let (ok, text) = run(&["--jobs", "2", "--out", local.to_str().unwrap()]);
+    assert!(ok, "{text}");
+
+    let (ok, plan) = run(&["--list-rollouts", "--out", sharded.to_str().unwrap()]);
+    assert!(ok, "{plan}");
+    let rows: Vec<serde_json::Value> =
+        plan.lines().filter(|l| l.starts_with('{')).map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(rows.len(), 4, "{plan}");
+    assert_eq!(rows[3]["stem"], "m1_expert_stationary_s1_r0");
+    assert!(!sharded.exists(), "--list-rollouts flies and writes nothing");
+    // Two "workers", each with its share of the plan, into the same folder.
+    for share in ["3,0", "1,2"] {
+        let (ok, text) = run(&["--jobs", "1", "--rollout-index", share, "--out", sharded.to_str().unwrap()]);
+        assert!(ok, "{text}");
+        assert!(!sharded.join("results.csv").exists(), "a shard writes records, not the report");
+    }
+    let (ok, text) = run(&["--assemble", "--out", sharded.to_str().unwrap()]);
+    assert!(ok, "{text}");
+    let rows_of = |dir: &Path| -> Vec<Vec<String>> {
+        let csv = std::fs::read_to_string(dir.join("results.csv")).unwrap();
+        let header = split_csv(csv.lines().next().unwrap());
+        let wall = header.iter().position(|h| h == "wall_s").unwrap();
+        csv.lines().map(|l| split_csv(l).into_iter().enumerate().filter(|(i, _)| *i != wall).map(|(_, v)| v).collect()).collect()
+    };
+    assert_eq!(rows_of(&local), rows_of(&sharded));
+    assert_eq!(rows_of(&local).len(), 5);
+    for f in [
+        "table.md",
+        "trajectories_stationary.png",
+        "gaze_test_gril.png",
+        "gaze_rollouts/m0_test_gril_stationary_s0_r0.png",
+        "trajectories/m0_test_gril_stationary_s1_r0.csv",
+        "trajectories/m1_expert_stationary_s0_r0.csv",
+    ] {
+        assert_eq!(std::fs::read(local.join(f)).unwrap(), std::fs::read(sharded.join(f)).unwrap(), "{f}");
+    }
+
+    // A missing record is named; a record of other options (here another time limit) refused.
+    let rec = sharded.join("rollouts/m0_test_gril_stationary_s1_r0.json");
+    let kept = std::fs::read(&rec).unwrap();
+    std::fs::remove_file(&rec).unwrap();
+    let (ok, text) = run(&["--assemble", "--out", sharded.to_str().unwrap()]);
+    assert!(!ok && text.contains("1 of 4 rollouts have no record") && text.contains("#1 m0_test_gril_stationary_s1_r0"), "{text}");
+    std::fs::write(&rec, &kept).unwrap();
+    let mut other = common.clone();
+    let i = other.iter().position(|a| a == "8").unwrap();
+    other[i] = "9".into();
+    let o = Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
+        .current_dir(root())
+        .args(&other)
+        .args(["--assemble", "--out", sharded.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && text.contains("flown by another plan"), "{text}");
+}

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Create training/.venv and install gril_train (editable, with dev extras) into it.
+# Create training/.venv and install gril_train (editable, with the dev and campaign extras) into it.
 # Idempotent: does nothing when the venv exists and pyproject.toml is unchanged since the last
 # install (sha256 stamp in training/.venv/.gril_deps.sha256). Never deletes an existing venv.
 set -euo pipefail
@@ -19,6 +19,6 @@ if [[ ! -x "$venv/bin/python" ]]; then
     "$venv/bin/pip" install --quiet --upgrade pip
 fi
 echo "installing gril_train and its pinned dependencies (torch is a large download, once)"
-"$venv/bin/pip" install -e "$here[dev]"
+"$venv/bin/pip" install -e "$here[dev,campaign]"
 echo "$want" > "$stamp"
 echo "training venv ready ($venv)"

@@ -16,6 +16,7 @@
 pub mod ardupilot;
 pub mod expert;
 pub mod report;
+pub mod shard;
 pub mod stats;
 
 use std::path::{Path, PathBuf};
@@ -742,14 +743,20 @@ fn fly_expert_ardupilot_rollout(
     })
 }
 
-/// Flies every rollout of `o` over `o.jobs` worker threads (results in plan order) and writes
-/// the report folder. `cfg` is the pilot config (its link/camera are replaced per rollout; its
-/// log dir is moved into the report folder). Returns the results.
-pub fn run_eval(
-    cfg: &PilotConfig,
-    o: &EvalOptions,
-    stop: Arc<AtomicBool>,
-) -> Result<Vec<RolloutResult>, EvalError> {
+/// What every rollout of a plan shares, made once: the world, the route map of the shadow
+/// expert (with collection), the pilot config with its log folder in the report folder, and each
+/// learned model loaded and verified.
+pub struct PreparedEval {
+    /// The world of `o.world_seed`.
+    pub world: Arc<World>,
+    route: Option<Arc<RouteMap>>,
+    cfg: PilotConfig,
+    protos: Vec<Option<PolicyPrototype>>,
+}
+
+/// Checks `o` and makes what its rollouts share ([`PreparedEval`]). With `fly` false (assembly
+/// of a campaign's records) the models are not loaded and the route map is not built.
+pub fn prepare_eval(cfg: &PilotConfig, o: &EvalOptions, fly: bool) -> Result<PreparedEval, EvalError> {
     if o.models.is_empty() || o.tasks.is_empty() {
         return Err(EvalError::BadOptions(
             "nothing to evaluate: no models or no tasks".into(),
@@ -772,7 +779,7 @@ pub fn run_eval(
                 return Err(EvalError::BadOptions(format!("{} holds a dataset already", c.out_dir.display())));
             }
             std::fs::create_dir_all(&c.out_dir).map_err(io_err(&c.out_dir))?;
-            Some(Arc::new(gril_sim::expert::ExpertPilot::route_map(&world, &c.settings)))
+            fly.then(|| Arc::new(gril_sim::expert::ExpertPilot::route_map(&world, &c.settings)))
         }
         None => None,
     };
@@ -798,14 +805,28 @@ pub fn run_eval(
         .models
         .iter()
         .map(|m| {
-            (!m.expert && cfg.model.threads <= 1)
+            (fly && !m.expert && cfg.model.threads <= 1)
                 .then(|| pilot::load_policy(&cfg.model, Some(&m.path), Some(&m.sha256)).ok())
                 .flatten()
                 .map(|p| p.prototype())
         })
         .collect();
+    Ok(PreparedEval { world, route, cfg, protos })
+}
+
+/// Flies the rollouts of the plan ([`rollout_plan`]) whose indices are in `indices` over
+/// `o.jobs` worker threads, with a progress line each; results in the order of `indices`.
+pub fn fly_plan(
+    p: &PreparedEval,
+    o: &EvalOptions,
+    indices: &[usize],
+    stop: &Arc<AtomicBool>,
+) -> Result<Vec<RolloutResult>, EvalError> {
     let plan = rollout_plan(o);
-    let total = plan.len();
+    if let Some(&bad) = indices.iter().find(|&&i| i >= plan.len()) {
+        return Err(EvalError::BadOptions(format!("rollout index {bad}: the plan has {} rollouts (0..{})", plan.len(), plan.len())));
+    }
+    let total = indices.len();
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Result<RolloutResult, EvalError>>>> =
@@ -818,9 +839,9 @@ pub fn run_eval(
                     return;
                 }
                 let i = next.fetch_add(1, Ordering::SeqCst);
-                let Some(spec) = plan.get(i) else { return };
-                let proto = protos.get(spec.model).and_then(Option::as_ref);
-                let r = fly_rollout(&cfg, &world, o, spec, &stop, route.as_ref(), proto);
+                let Some(spec) = indices.get(i).map(|&k| &plan[k]) else { return };
+                let proto = p.protos.get(spec.model).and_then(Option::as_ref);
+                let r = fly_rollout(&p.cfg, &p.world, o, spec, stop, p.route.as_ref(), proto);
                 let k = done.fetch_add(1, Ordering::SeqCst) + 1;
                 if o.progress {
                     let what = match &r {
@@ -856,6 +877,13 @@ pub fn run_eval(
             }
         }
     }
+    Ok(out)
+}
+
+/// Writes what a whole plan's results make: the collection's manifest (with `o.collect`), the
+/// gaze strips and rollout frames, and the report folder ([`report::write_report`]). `results`
+/// in plan order, from [`fly_plan`] or a campaign's records ([`shard::read_plan`]).
+pub fn finish_eval(world: &Arc<World>, o: &EvalOptions, out: &[RolloutResult]) -> Result<(), EvalError> {
     if let Some(c) = &o.collect {
         let eps: Vec<ShadowEpisode> = out.iter().filter_map(|r| r.shadow.clone()).collect();
         let collection = serde_json::json!({
@@ -880,15 +908,29 @@ pub fn run_eval(
     }
     let mut strips = Vec::new();
     if o.gaze_strips && o.models.iter().any(|m| m.has_gaze) {
-        let frames = expert::strip_frames(&world, o.start_ref(o.plot_start), o.world_seed, 6)?;
+        let frames = expert::strip_frames(world, o.start_ref(o.plot_start), o.world_seed, 6)?;
         for p in expert::write_gaze_strips(&o.out_dir, &o.models, &frames)? {
             strips.push(p.strip_prefix(&o.out_dir).unwrap_or(&p).to_string_lossy().into_owned());
         }
     }
-    for p in expert::write_rollout_gaze(&o.out_dir, o, &out)? {
+    for p in expert::write_rollout_gaze(&o.out_dir, o, out)? {
         strips.push(p.strip_prefix(&o.out_dir).unwrap_or(&p).to_string_lossy().into_owned());
     }
-    report::write_report(&world, o, &out, &strips)?;
+    report::write_report(world, o, out, &strips)
+}
+
+/// Flies every rollout of `o` over `o.jobs` worker threads (results in plan order) and writes
+/// the report folder. `cfg` is the pilot config (its link/camera are replaced per rollout; its
+/// log dir is moved into the report folder). Returns the results.
+pub fn run_eval(
+    cfg: &PilotConfig,
+    o: &EvalOptions,
+    stop: Arc<AtomicBool>,
+) -> Result<Vec<RolloutResult>, EvalError> {
+    let p = prepare_eval(cfg, o, true)?;
+    let all: Vec<usize> = (0..rollout_plan(o).len()).collect();
+    let out = fly_plan(&p, o, &all, &stop)?;
+    finish_eval(&p.world, o, &out)?;
     Ok(out)
 }
 

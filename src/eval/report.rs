@@ -120,12 +120,12 @@ pub fn write_report(
     if !gaze_strips.is_empty() {
         let _ = writeln!(
             table,
-            "\n## Gaze\n\n`gaze_<model>.png`: frames of the expert's flight from eval start {} (stationary \
+            "\n## Gaze\n\n`gaze_<model>.png`: frames of the expert's flight from {} start {} (stationary \
              task), expert gaze as a magenta ring, the model's predicted gaze on the same frames as a \
              cyan disc. `gaze_rollouts/`: the frames served to the pilot in each rollout from that \
              start at {:?} s after the first command (those it lived to), with the model's predicted \
              gaze (cyan; there is no human gaze in the model's own flight).\n",
-            o.plot_start, o.rollout_gaze_times_s
+            o.start_set, o.plot_start, o.rollout_gaze_times_s
         );
         for f in gaze_strips {
             let _ = writeln!(table, "![{f}]({f})\n");
@@ -251,8 +251,8 @@ pub fn table_markdown(o: &EvalOptions, results: &[RolloutResult]) -> String {
     for t in &o.tasks {
         let _ = writeln!(
             s,
-            "![{t}: rollouts from eval start {}](trajectories_{t}.png)",
-            o.plot_start
+            "![{t}: rollouts from {} start {}](trajectories_{t}.png)",
+            o.start_set, o.plot_start
         );
     }
     s

@@ -10,6 +10,8 @@
     check      FILE.onnx --method M
     diagnose   --data DIR --models A.onnx,B.onnx --out FILE.md   (offline per-phase diagnosis)
     dagger     --demos DIR --out LOOP_DIR [--rounds N] ...   (on-policy loop, see gril_train.dagger)
+    campaign   --out DIR [--workers N | --address ADDR] -- EVAL OPTIONS   (gril-pilot eval on Ray,
+               see gril_train.campaign; needs the `campaign` extra)
 
 ``--data`` may be repeated and/or comma-separated: several dataset roots (the demonstrations and
 DAgger rounds), each split and augmented on its own, then aggregated. ``PATH@K`` (K >= 1 integer)
@@ -38,6 +40,10 @@ def _cfg(args):
 def main(argv: list[str] | None = None) -> int:
     if argv is None:
         argv = sys.argv[1:]
+    if argv[:1] == ["campaign"]:
+        # Ray campaigns have their own options (gril_train.campaign; needs the `campaign` extra).
+        from .campaign import main as campaign_main
+        return campaign_main(argv[1:])
     if argv[:1] == ["dagger"]:
         # The on-policy loop has its own options (gril_train.dagger).
         from .dagger import main as dagger_main
