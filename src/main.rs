@@ -1024,9 +1024,13 @@ mod sitl {
         if !a.sha256.is_empty() && a.sha256.len() != a.models.len() {
             bail!("--sha256 has {} hashes for {} models", a.sha256.len(), a.models.len());
         }
+        // A local run loads every model here (once for all its rollouts); planning, a shard
+        // and assembly only check hash and contract here (a shard loads what it flies).
+        let whole = a.rollout_index.is_empty() && !a.assemble && !a.list_rollouts;
         let mut models = Vec::new();
         for (i, m) in a.models.iter().enumerate() {
-            let entry = ModelEntry::load(&cfg, m, a.sha256.get(i).map(String::as_str))
+            let sha = a.sha256.get(i).map(String::as_str);
+            let entry = if whole { ModelEntry::load(&cfg, m, sha) } else { ModelEntry::inspect(&cfg, m, sha) }
                 .with_context(|| format!("model {}", m.display()))?;
             models.push(entry);
         }
@@ -1120,7 +1124,7 @@ mod sitl {
             return Ok(());
         }
         if a.assemble {
-            let prepared = eval::prepare_eval(&cfg, &opts, false)?;
+            let prepared = eval::prepare_eval(&cfg, &opts, None)?;
             let results = eval::shard::read_plan(&opts, &key, &plan)?;
             eval::finish_eval(&prepared.world, &opts, &results)?;
             print!("{}", eval::report::table_markdown(&opts, &results));
@@ -1128,7 +1132,7 @@ mod sitl {
             return Ok(());
         }
         if !a.rollout_index.is_empty() {
-            let prepared = eval::prepare_eval(&cfg, &opts, true)?;
+            let prepared = eval::prepare_eval(&cfg, &opts, Some(&a.rollout_index))?;
             let results = eval::fly_plan(&prepared, &opts, &a.rollout_index, &stop_flag())?;
             for (&i, r) in a.rollout_index.iter().zip(&results) {
                 let p = eval::shard::write_record(&opts, &key, i, r)?;

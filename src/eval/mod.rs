@@ -152,6 +152,9 @@ pub struct ModelEntry {
     pub expert: bool,
     /// The model has a `gaze` output.
     pub has_gaze: bool,
+    /// The model as [`ModelEntry::load`] loaded it (single-threaded inference only): the
+    /// evaluation flies every rollout on this plan instead of loading the file again.
+    pub prototype: Option<PolicyPrototype>,
 }
 
 impl ModelEntry {
@@ -173,6 +176,24 @@ impl ModelEntry {
             label: md.method.as_str().to_string(),
             expert: false,
             has_gaze: policy.has_gaze(),
+            prototype: (cfg.model.threads <= 1).then(|| policy.prototype()),
+        })
+    }
+
+    /// Like [`ModelEntry::load`] without building the model ([`crate::policy::Policy::inspect`]:
+    /// hash and contract only, no prototype): for the models a campaign's shard does not fly,
+    /// and for planning and assembly.
+    pub fn inspect(cfg: &PilotConfig, path: &Path, sha256: Option<&str>) -> Result<ModelEntry, EvalError> {
+        let (sha, md, has_gaze) = pilot::inspect_policy(&cfg.model, Some(path), sha256)?;
+        Ok(ModelEntry {
+            path: path.to_path_buf(),
+            sha256: sha,
+            method: md.method.as_str().to_string(),
+            quantization: md.quantization.as_str().to_string(),
+            label: md.method.as_str().to_string(),
+            expert: false,
+            has_gaze,
+            prototype: None,
         })
     }
 
@@ -186,6 +207,7 @@ impl ModelEntry {
             label: "expert".into(),
             expert: true,
             has_gaze: false,
+            prototype: None,
         }
     }
 
@@ -754,9 +776,10 @@ pub struct PreparedEval {
     protos: Vec<Option<PolicyPrototype>>,
 }
 
-/// Checks `o` and makes what its rollouts share ([`PreparedEval`]). With `fly` false (assembly
-/// of a campaign's records) the models are not loaded and the route map is not built.
-pub fn prepare_eval(cfg: &PilotConfig, o: &EvalOptions, fly: bool) -> Result<PreparedEval, EvalError> {
+/// Checks `o` and makes what its rollouts share ([`PreparedEval`]) for flying the plan indices
+/// `fly` (the models of those rollouts are loaded, when their entries do not hold them yet).
+/// `None` (assembly of a campaign's records): no model is loaded and no route map built.
+pub fn prepare_eval(cfg: &PilotConfig, o: &EvalOptions, fly: Option<&[usize]>) -> Result<PreparedEval, EvalError> {
     if o.models.is_empty() || o.tasks.is_empty() {
         return Err(EvalError::BadOptions(
             "nothing to evaluate: no models or no tasks".into(),
@@ -779,7 +802,7 @@ pub fn prepare_eval(cfg: &PilotConfig, o: &EvalOptions, fly: bool) -> Result<Pre
                 return Err(EvalError::BadOptions(format!("{} holds a dataset already", c.out_dir.display())));
             }
             std::fs::create_dir_all(&c.out_dir).map_err(io_err(&c.out_dir))?;
-            fly.then(|| Arc::new(gril_sim::expert::ExpertPilot::route_map(&world, &c.settings)))
+            fly.map(|_| Arc::new(gril_sim::expert::ExpertPilot::route_map(&world, &c.settings)))
         }
         None => None,
     };
@@ -798,17 +821,22 @@ pub fn prepare_eval(cfg: &PilotConfig, o: &EvalOptions, fly: bool) -> Result<Pre
     std::fs::create_dir_all(&o.out_dir).map_err(io_err(&o.out_dir))?;
     let mut cfg = cfg.clone();
     cfg.log.dir = o.out_dir.join("flightlogs").to_string_lossy().into_owned();
-    // Each learned model is loaded, verified and optimized once; every rollout flies a fresh
-    // state on that plan (bit for bit a new load). A model that fails to load here is loaded by
-    // each rollout again, which then reports the error as before.
+    // Each learned model is loaded, verified and optimized once (by ModelEntry::load, or here);
+    // every rollout flies a fresh state on that plan (bit for bit a new load). A model that
+    // fails to load here is loaded by each rollout again, which then reports the error as before.
+    let plan = rollout_plan(o);
+    let flown = |model: usize| fly.is_some_and(|ix| ix.iter().any(|&i| plan.get(i).is_some_and(|s| s.model == model)));
     let protos: Vec<Option<PolicyPrototype>> = o
         .models
         .iter()
-        .map(|m| {
-            (fly && !m.expert && cfg.model.threads <= 1)
-                .then(|| pilot::load_policy(&cfg.model, Some(&m.path), Some(&m.sha256)).ok())
-                .flatten()
-                .map(|p| p.prototype())
+        .enumerate()
+        .map(|(k, m)| {
+            if !(flown(k) && !m.expert && cfg.model.threads <= 1) {
+                return None;
+            }
+            m.prototype.clone().or_else(|| {
+                pilot::load_policy(&cfg.model, Some(&m.path), Some(&m.sha256)).ok().map(|p| p.prototype())
+            })
         })
         .collect();
     Ok(PreparedEval { world, route, cfg, protos })
@@ -927,8 +955,8 @@ pub fn run_eval(
     o: &EvalOptions,
     stop: Arc<AtomicBool>,
 ) -> Result<Vec<RolloutResult>, EvalError> {
-    let p = prepare_eval(cfg, o, true)?;
     let all: Vec<usize> = (0..rollout_plan(o).len()).collect();
+    let p = prepare_eval(cfg, o, Some(&all))?;
     let out = fly_plan(&p, o, &all, &stop)?;
     finish_eval(&p.world, o, &out)?;
     Ok(out)

@@ -75,6 +75,24 @@ pub fn load_policy(
     Ok(policy)
 }
 
+/// [`load_policy`]'s checks without building the model ([`Policy::inspect`]): the sha256, the
+/// metadata and whether it has a gaze output.
+pub fn inspect_policy(
+    cfg: &ModelConfig,
+    path_override: Option<&Path>,
+    sha256_override: Option<&str>,
+) -> Result<(String, crate::policy::ModelMetadata, bool), PilotError> {
+    let (path, hash) = model_identity(cfg, path_override, sha256_override)?;
+    check_model_path(&path)?;
+    let options = PolicyOptions {
+        expected_sha256: hash,
+        expect_method: cfg.expect_method.clone(),
+        threads: cfg.threads as usize,
+        int8_rewrite: true,
+    };
+    Ok(Policy::inspect(&path, &options)?)
+}
+
 /// A model path that names nothing is missing; one that names something unreadable (a symlink
 /// loop or a dangling link, a folder, no permission) says why.
 fn check_model_path(path: &Path) -> Result<(), PilotError> {

@@ -401,6 +401,19 @@ impl Policy {
         Ok(policy)
     }
 
+    /// What [`Policy::load`] checks before it builds anything: the file's hash against
+    /// `options`, the ONNX contract (inputs, outputs, `gril.*` metadata, the expected method);
+    /// returns the sha256, the metadata and whether the model has a gaze output. No tract model
+    /// is built (an evaluation shard reads the models it does not fly this way).
+    pub fn inspect(path: impl AsRef<Path>, options: &PolicyOptions) -> Result<(String, ModelMetadata, bool), PolicyError> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|source| PolicyError::Io { path: path.to_path_buf(), source })?;
+        let sha256 = verify_hash(&bytes, path, options)?;
+        let proto = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| PolicyError::Protobuf(e.to_string()))?;
+        let (_, outputs, metadata) = check_contract(&proto, options)?;
+        Ok((sha256, metadata, outputs.gaze.is_some()))
+    }
+
     /// Like [`Policy::load`] for a model already in memory (`origin` names it in errors).
     pub fn from_bytes(
         bytes: &[u8],

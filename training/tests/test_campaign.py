@@ -1,7 +1,8 @@
 """Ray campaigns (gril_train.campaign): a campaign of 4 lockstep rollouts on a local Ray with 2
 workers gives the same results.csv rows (wall times aside) as `gril-pilot eval` of the same
 options; a worker killed mid-rollout is retried and its row appears once; a second run resumes
-(flies nothing); an on-policy collection on Ray writes the same dataset (same id) as a local one.
+(flies nothing); an on-policy collection on Ray (workers on the shared checkout) writes the same
+dataset (same id) as a local one.
 
 Needs the `campaign` extra (ray) and the release binary (scripts/test.sh builds it first and sets
 GRIL_CAMPAIGN_TEST=1, which turns a missing one into a failure instead of a skip)."""
@@ -66,6 +67,10 @@ def test_campaign_rows_equal_eval_and_a_killed_worker_is_retried(reference, tmp_
     assert s["status"] == "assembled" and s["ray"]["cluster_cpus"] == 2
     assert [(f["index"], f["attempt"], f["error"]) for f in s["failures"]] == [(1, 0, "WorkerCrashedError")]
     assert (s["flown"], s["resumed"], s["lost"]) == (4, 0, [])
+    # The workers ran the shipped copies (Ray's runtime env), not this checkout's files.
+    for w in s["ray"]["workers"]:
+        assert not w["code"].startswith(str(ROOT)) and not w["exe"].startswith(str(ROOT)), w
+        assert w["exe"].endswith("bin/gril-pilot"), w
     rows = _rows(out)
     assert rows == _rows(reference)
     assert len({(r["start"], r["rollout"]) for r in rows}) == len(rows) == 4
@@ -93,8 +98,11 @@ def test_collection_on_ray_writes_the_same_dataset(tmp_path):
     from gril_train.campaign import run_campaign
     extra = ["--beta", "0.3", "--collect-note", "campaign test"]
     _eval(tmp_path / "local", "--collect", str(tmp_path / "data_local"), *extra)
-    s = run_campaign([*ARGS, *extra], tmp_path / "ray", collect=tmp_path / "data_ray", workers=2, progress=False)
+    # This one with --ship shared: the workers run this checkout's binary in place.
+    s = run_campaign([*ARGS, *extra], tmp_path / "ray", collect=tmp_path / "data_ray", workers=2, ship="shared",
+                     progress=False)
     assert s["status"] == "assembled"
+    assert {w["exe"] for w in s["ray"]["workers"]} == {str(BIN.resolve())}
     a = json.loads((tmp_path / "data_local" / "manifest.json").read_text())
     b = json.loads((tmp_path / "data_ray" / "manifest.json").read_text())
     assert a["frames"] > 100 and a["dataset_id"] == b["dataset_id"]

@@ -189,7 +189,8 @@ def fly_one(index: int, attempt: int, eval_args: list[str], collect: bool, workd
                 for f in sorted(base.rglob("*")):
                     if f.is_file():
                         files[key][f.relative_to(base).as_posix()] = f.read_bytes()
-        return {"index": index, "attempt": attempt, "node": socket.gethostname(), "wall_s": wall_s, "files": files}
+        return {"index": index, "attempt": attempt, "node": socket.gethostname(), "wall_s": wall_s,
+                "code": __file__, "exe": str(exe), "files": files}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -268,10 +269,14 @@ def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None
     else:
         init_kw["num_cpus"] = workers or os.cpu_count() or 1
     stage_dir = None
+    # This package goes with the job (Ray uploads it), so workers need Python and ray, not
+    # gril_train installed.
+    runtime_env: dict = {"py_modules": [str(Path(__file__).resolve().parent)], "excludes": ["__pycache__"]}
+    init_kw["runtime_env"] = runtime_env
     if ship == "runtime-env":
         stage_dir = Path(tempfile.mkdtemp(prefix="gril-campaign-stage-"))
         staged = stage(binary, eval_args, root, stage_dir)
-        init_kw["runtime_env"] = {"working_dir": str(stage_dir)}
+        runtime_env["working_dir"] = str(stage_dir)
         workdir, exe = None, None
     else:
         staged = []
@@ -279,6 +284,7 @@ def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None
     failures: list[dict] = []
     lost: list[int] = []
     flown_stems: set[str] = set()
+    workers_ran: set[tuple[str, str, str]] = set()
     t_ray = time.monotonic()
     ray.init(**init_kw)
     try:
@@ -319,6 +325,7 @@ def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None
                 continue
             store(result, out, collect)
             flown_stems.add(by_index[index]["stem"])
+            workers_ran.add((result["node"], result["code"], result["exe"]))
             if bar is not None:
                 bar.update(1)
         fly_wall_s = time.monotonic() - t_fly
@@ -336,7 +343,8 @@ def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None
         "key": key,
         "eval_args": eval_args,
         "collect": str(collect) if collect else None,
-        "ray": {"address": address or "local", "cluster_cpus": cluster_cpus, "ship": ship, "staged": staged},
+        "ray": {"address": address or "local", "cluster_cpus": cluster_cpus, "ship": ship, "staged": staged,
+                "workers": [{"node": n, "code": c, "exe": e} for n, c, e in sorted(workers_ran)]},
         "rollouts": len(rows), "flown": len(flown_stems), "resumed": resumed,
         "failures": failures, "retries_allowed": retries, "lost": sorted(lost),
         "throughput": {
