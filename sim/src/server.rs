@@ -537,6 +537,8 @@ struct EpisodeRun {
     hold: bool,
     hold_wall0: Instant,
     hold_heartbeat: Option<Instant>,
+    /// Wall time of the last frame marker sent during the start hold.
+    hold_marker: Option<Instant>,
     /// Link delay ([`Faults::link_delay_s`]): messages to the client and from it, with the
     /// sim time they are due.
     delayed_out: VecDeque<(f64, MavMessage)>,
@@ -608,6 +610,7 @@ impl EpisodeRun {
             hold: o.lockstep,
             hold_wall0: Instant::now(),
             hold_heartbeat: None,
+            hold_marker: None,
             delayed_out: VecDeque::new(),
             delayed_in: VecDeque::new(),
             fault_rng: ChaCha8Rng::seed_from_u64(0x11f2_5eed ^ o.start.to_string().bytes().fold(0u64, |h, b| h.wrapping_mul(31).wrapping_add(u64::from(b)))),
@@ -759,6 +762,14 @@ impl EpisodeRun {
         self.ep.flight_stack_mut().emit_due_telemetry();
         for msg in self.ep.drain_outgoing() {
             self.srv.fc.send(&msg);
+        }
+        // The hold frame's marker (its capture time is the frozen 0): everything up to it has
+        // been sent; every 50 ms of wall time, for a client that connects or asks late.
+        if o.lockstep && self.hold_marker.is_none_or(|t| t.elapsed() >= Duration::from_millis(50)) {
+            self.hold_marker = Some(Instant::now());
+            if let Some(m) = self.ep.flight_stack_mut().telemetry_message(2) {
+                self.srv.fc.send(&m);
+            }
         }
         if let Some((hdr, msg)) = self.srv.fc.recv_timeout(Duration::from_millis(5)) {
             self.route(false, false, hdr, msg, now_s);

@@ -947,12 +947,16 @@ impl Link {
         }
     }
 
-    /// Waits until a message stamped `time_boot_ms` or later has been read (every message
-    /// before it on the link is then in [`Link::telemetry`]); `false` on `timeout`.
-    pub fn wait_time_boot_ms(&self, time_boot_ms: u32, timeout: Duration) -> bool {
+    /// Waits until a SYSTEM_TIME stamped `time_boot_ms` or later has been read: the lockstep
+    /// simulator's frame marker, which it sends after every telemetry message up to the frame's
+    /// capture time, so all of those are then in [`Link::telemetry`]; `false` on `timeout`.
+    /// (Any message stamped that late is not enough: the ATTITUDE of the frame's own physics
+    /// step comes before its LOCAL_POSITION_NED, and a reader woken between the two would give
+    /// the frame the previous velocity.)
+    pub fn wait_frame_marker(&self, time_boot_ms: u32, timeout: Duration) -> bool {
         let deadline = Instant::now() + timeout;
         self.inner
-            .wait_for(deadline, |rx| rx.tel.last_time_boot_ms.is_some_and(|t| t >= time_boot_ms).then_some(()))
+            .wait_for(deadline, |rx| rx.tel.last_marker_boot_ms.is_some_and(|t| t >= time_boot_ms).then_some(()))
             .is_some()
     }
 
@@ -1520,7 +1524,10 @@ impl Inner {
                         rx_mono_s: now_s,
                     });
                 }
-                MavMessage::SYSTEM_TIME(t) => boot_ms = Some(t.time_boot_ms),
+                MavMessage::SYSTEM_TIME(t) => {
+                    boot_ms = Some(t.time_boot_ms);
+                    tel.last_marker_boot_ms = Some(tel.last_marker_boot_ms.map_or(t.time_boot_ms, |l| l.max(t.time_boot_ms)));
+                }
                 MavMessage::SYS_STATUS(s) => {
                     tel.battery = Some(BatterySample {
                         voltage_v: (s.voltage_battery != u16::MAX)

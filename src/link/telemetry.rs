@@ -219,6 +219,9 @@ pub struct Telemetry {
     pub last_param: Option<ParamValue>,
     /// Largest `time_boot_ms` seen in any FC message.
     pub last_time_boot_ms: Option<u32>,
+    /// Largest `time_boot_ms` of a SYSTEM_TIME: the lockstep simulator's frame marker, sent
+    /// after all the telemetry up to a frame's capture time (see [`crate::link::Link::wait_frame_marker`]).
+    pub last_marker_boot_ms: Option<u32>,
     /// Link-monotonic time of the last message of any kind from the FC.
     pub last_rx_mono_s: Option<f64>,
     /// Connection state.

@@ -818,7 +818,7 @@ impl Ticker {
         if self.sync_misses >= LOCKSTEP_SYNC_MAX_MISSES {
             return;
         }
-        if io.link.wait_time_boot_ms(self.last_stamp_ms, Duration::from_secs_f64(LOCKSTEP_SYNC_WAIT_S)) {
+        if io.link.wait_frame_marker(self.last_stamp_ms, Duration::from_secs_f64(LOCKSTEP_SYNC_WAIT_S)) {
             self.sync_misses = 0;
             return;
         }
