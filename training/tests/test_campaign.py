@@ -71,6 +71,9 @@ def test_campaign_rows_equal_eval_and_a_killed_worker_is_retried(reference, tmp_
     for w in s["ray"]["workers"]:
         assert not w["code"].startswith(str(ROOT)) and not w["exe"].startswith(str(ROOT)), w
         assert w["exe"].endswith("bin/gril-pilot"), w
+        # Ray's workers run at niceness 15; the flights at the campaign's own where allowed.
+        if os.geteuid() == 0:
+            assert w["nice"] == os.getpriority(os.PRIO_PROCESS, 0), w
     rows = _rows(out)
     assert rows == _rows(reference)
     assert len({(r["start"], r["rollout"]) for r in rows}) == len(rows) == 4

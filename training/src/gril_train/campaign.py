@@ -19,6 +19,10 @@ which the campaign sets. How it runs:
 3. ``gril-pilot eval OPTIONS --assemble`` writes ``results.csv``, ``table.md``, the figures (and the
    collection's ``manifest.json``) with the same code as a local run.
 
+Ray runs its workers at niceness 15; each flight is set back to the niceness of the process that
+started the campaign where the OS allows it (root, or RLIMIT_NICE), so that beside other work it
+gets the CPU a local ``gril-pilot eval`` would; ``campaign.json`` records what each node ran at.
+
 Resumable: a rollout whose record is in ``DIR/rollouts/`` with this plan's key is not flown again.
 A task that fails (the binary exits non-zero, or the worker dies: its flight is killed with it) is
 counted, logged and submitted again, up to ``--retries`` times; a rollout still failing is named and
@@ -140,18 +144,26 @@ def stage(binary: Path, eval_args: list[str], root: Path, dest: Path) -> list[st
     return staged
 
 
-def _die_with_parent() -> None:
+def _child_setup() -> None:
     """In the child: SIGKILL when the Ray worker that started it dies (Linux prctl), so a killed
-    worker leaves no flight behind."""
+    worker leaves no flight behind; and the niceness of the process that started the campaign
+    where the OS allows it (Ray runs its workers at niceness 15, so beside any other work a
+    flight would get a fraction of the CPU a local `gril-pilot eval` gets)."""
     try:
         import ctypes
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+    want = os.environ.get("GRIL_CAMPAIGN_NICE")
+    if want is not None:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, int(want))
+        except (OSError, ValueError):
+            pass  # not allowed (RLIMIT_NICE): the flight runs at the worker's niceness
 
 
 def fly_one(index: int, attempt: int, eval_args: list[str], collect: bool, workdir: str | None,
-            binary: str | None, kill_worker_after_s: float | None) -> dict:
+            binary: str | None, nice: int | None, kill_worker_after_s: float | None) -> dict:
     """One rollout on this worker: the real binary into a scratch folder; returns its files.
     ``workdir``/``binary`` None: the runtime env's working_dir (the current folder) and its
     ``bin/gril-pilot``; else the shared repository and binary. ``kill_worker_after_s`` (fault
@@ -170,8 +182,14 @@ def fly_one(index: int, attempt: int, eval_args: list[str], collect: bool, workd
         env.setdefault("RUST_LOG", "warn")
         t0 = time.monotonic()
         with open(tmp / "stderr.log", "wb") as err:
+            if nice is not None:
+                env["GRIL_CAMPAIGN_NICE"] = str(nice)
             child = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=err, env=env,
-                                     preexec_fn=_die_with_parent)
+                                     preexec_fn=_child_setup)
+            try:
+                child_nice = os.getpriority(os.PRIO_PROCESS, child.pid)
+            except OSError:
+                child_nice = None
             if kill_worker_after_s is not None:
                 try:
                     child.wait(timeout=kill_worker_after_s)
@@ -190,7 +208,7 @@ def fly_one(index: int, attempt: int, eval_args: list[str], collect: bool, workd
                     if f.is_file():
                         files[key][f.relative_to(base).as_posix()] = f.read_bytes()
         return {"index": index, "attempt": attempt, "node": socket.gethostname(), "wall_s": wall_s,
-                "code": __file__, "exe": str(exe), "files": files}
+                "code": __file__, "exe": str(exe), "nice": child_nice, "files": files}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -284,7 +302,8 @@ def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None
     failures: list[dict] = []
     lost: list[int] = []
     flown_stems: set[str] = set()
-    workers_ran: set[tuple[str, str, str]] = set()
+    workers_ran: set[tuple[str, str, str, int | None]] = set()
+    my_nice = os.getpriority(os.PRIO_PROCESS, 0)
     t_ray = time.monotonic()
     ray.init(**init_kw)
     try:
@@ -295,7 +314,7 @@ def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None
 
         def submit(index: int, attempt: int) -> None:
             k = kill_after_s if (attempt == 0 and index in kill) else None
-            ref = task.remote(index, attempt, eval_args, collect is not None, workdir, exe, k)
+            ref = task.remote(index, attempt, eval_args, collect is not None, workdir, exe, my_nice, k)
             pending[ref] = (index, attempt)
 
         t_fly = time.monotonic()
@@ -325,7 +344,7 @@ def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None
                 continue
             store(result, out, collect)
             flown_stems.add(by_index[index]["stem"])
-            workers_ran.add((result["node"], result["code"], result["exe"]))
+            workers_ran.add((result["node"], result["code"], result["exe"], result["nice"]))
             if bar is not None:
                 bar.update(1)
         fly_wall_s = time.monotonic() - t_fly
@@ -344,7 +363,7 @@ def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None
         "eval_args": eval_args,
         "collect": str(collect) if collect else None,
         "ray": {"address": address or "local", "cluster_cpus": cluster_cpus, "ship": ship, "staged": staged,
-                "workers": [{"node": n, "code": c, "exe": e} for n, c, e in sorted(workers_ran)]},
+                "workers": [{"node": n, "code": c, "exe": e, "nice": ni} for n, c, e, ni in sorted(workers_ran, key=str)]},
         "rollouts": len(rows), "flown": len(flown_stems), "resumed": resumed,
         "failures": failures, "retries_allowed": retries, "lost": sorted(lost),
         "throughput": {
