@@ -144,7 +144,7 @@ def stage(binary: Path, eval_args: list[str], root: Path, dest: Path) -> list[st
     return staged
 
 
-def _child_setup() -> None:
+def _child_setup(nice: int | None) -> None:
     """In the child: SIGKILL when the Ray worker that started it dies (Linux prctl), so a killed
     worker leaves no flight behind; and the niceness of the process that started the campaign
     where the OS allows it (Ray runs its workers at niceness 15, so beside any other work a
@@ -154,11 +154,10 @@ def _child_setup() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except OSError:
         pass
-    want = os.environ.get("GRIL_CAMPAIGN_NICE")
-    if want is not None:
+    if nice is not None:
         try:
-            os.setpriority(os.PRIO_PROCESS, 0, int(want))
-        except (OSError, ValueError):
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+        except OSError:
             pass  # not allowed (RLIMIT_NICE): the flight runs at the worker's niceness
 
 
@@ -182,10 +181,8 @@ def fly_one(index: int, attempt: int, eval_args: list[str], collect: bool, workd
         env.setdefault("RUST_LOG", "warn")
         t0 = time.monotonic()
         with open(tmp / "stderr.log", "wb") as err:
-            if nice is not None:
-                env["GRIL_CAMPAIGN_NICE"] = str(nice)
             child = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=err, env=env,
-                                     preexec_fn=_child_setup)
+                                     preexec_fn=lambda: _child_setup(nice))
             try:
                 child_nice = os.getpriority(os.PRIO_PROCESS, child.pid)
             except OSError:
