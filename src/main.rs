@@ -1002,8 +1002,60 @@ mod sitl {
         pub assemble: bool,
     }
 
-    pub fn cmd_eval(a: EvalArgs) -> Result<()> {
-        let cfg = PilotConfig::load(&a.config)?;
+    /// The collection's options (`--collect` and the settings that only it uses).
+    fn collect_options(a: &EvalArgs, cfg: &PilotConfig) -> Result<Option<eval::CollectOptions>> {
+        let Some(dir) = &a.collect else { return Ok(None) };
+        if !(0.0..=1.0).contains(&a.beta) {
+            bail!("--beta {}: must be in [0, 1]", a.beta);
+        }
+        if !(a.takeover_clearance_m.is_finite() && (0.0..=20.0).contains(&a.takeover_clearance_m)) {
+            bail!("--takeover-clearance-m {}: must be in [0, 20]", a.takeover_clearance_m);
+        }
+        if !(a.drop_before_collision_s.is_finite() && (0.0..=10.0).contains(&a.drop_before_collision_s)) {
+            bail!("--drop-before-collision-s {}: must be in [0, 10]", a.drop_before_collision_s);
+        }
+        Ok(Some(eval::CollectOptions {
+            out_dir: dir.clone(),
+            beta: a.beta,
+            takeover_clearance_m: a.takeover_clearance_m,
+            drop_before_collision_s: a.drop_before_collision_s,
+            search_rule: match a.search_rule.as_str() {
+                rule @ ("turn-memory" | "turn-memory-detour") => gril_sim::dataset::shadow::SearchRule::TurnMemory {
+                    threshold: f64::from(gril_pilot::policy::context::DEFAULT_THRESHOLD),
+                    full_scale_dps: cfg.mapping.max_yaw_rate_dps,
+                    detour: rule == "turn-memory-detour",
+                },
+                _ => gril_sim::dataset::shadow::SearchRule::Human,
+            },
+            settings: eval::shadow_settings_with(&a.shadow_set)?,
+            meta: serde_json::json!({ "note": a.collect_note, "shadow_set": a.shadow_set }),
+        }))
+    }
+
+    /// The models of `--models` (and `--expert`), with distinct labels. A local run loads every
+    /// model here (once for all its rollouts); planning, a shard and assembly only check hash
+    /// and contract (a shard loads what it flies).
+    fn eval_models(a: &EvalArgs, cfg: &PilotConfig) -> Result<Vec<ModelEntry>> {
+        if !a.sha256.is_empty() && a.sha256.len() != a.models.len() {
+            bail!("--sha256 has {} hashes for {} models", a.sha256.len(), a.models.len());
+        }
+        let whole = a.rollout_index.is_empty() && !a.assemble && !a.list_rollouts;
+        let mut models = Vec::new();
+        for (i, m) in a.models.iter().enumerate() {
+            let sha = a.sha256.get(i).map(String::as_str);
+            let entry = if whole { ModelEntry::load(cfg, m, sha) } else { ModelEntry::inspect(cfg, m, sha) }
+                .with_context(|| format!("model {}", m.display()))?;
+            models.push(entry);
+        }
+        if a.expert {
+            models.push(ModelEntry::expert());
+        }
+        eval::disambiguate_labels(&mut models);
+        Ok(models)
+    }
+
+    /// The evaluation the command line asks for, checked.
+    fn eval_options(a: &EvalArgs, cfg: &PilotConfig) -> Result<EvalOptions> {
         let ardupilot = match a.fc {
             super::FcChoice::Builtin => None,
             super::FcChoice::Ardupilot => {
@@ -1021,22 +1073,6 @@ mod sitl {
             "both" => vec![Task::Stationary, Task::Moving],
             other => bail!("--task {other:?}: expected stationary, moving or both"),
         };
-        if !a.sha256.is_empty() && a.sha256.len() != a.models.len() {
-            bail!("--sha256 has {} hashes for {} models", a.sha256.len(), a.models.len());
-        }
-        // A local run loads every model here (once for all its rollouts); planning, a shard
-        // and assembly only check hash and contract here (a shard loads what it flies).
-        let whole = a.rollout_index.is_empty() && !a.assemble && !a.list_rollouts;
-        let mut models = Vec::new();
-        for (i, m) in a.models.iter().enumerate() {
-            let sha = a.sha256.get(i).map(String::as_str);
-            let entry = if whole { ModelEntry::load(&cfg, m, sha) } else { ModelEntry::inspect(&cfg, m, sha) }
-                .with_context(|| format!("model {}", m.display()))?;
-            models.push(entry);
-        }
-        if a.expert {
-            models.push(ModelEntry::expert());
-        }
         if !(a.wind_max_mps.is_finite() && (0.0..=10.0).contains(&a.wind_max_mps)) {
             bail!("--wind-max-mps {}: must be in [0, 10]", a.wind_max_mps);
         }
@@ -1045,102 +1081,86 @@ mod sitl {
         {
             bail!("--rollout-gaze-s {:?}: times must be finite, >= 0 and ascending", a.rollout_gaze_s);
         }
-        eval::disambiguate_labels(&mut models);
-        let jobs = a
-            .jobs
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-        let out_dir = a
-            .out
-            .unwrap_or_else(|| PathBuf::from(format!("reports/{}-eval", eval::report::utc_date())));
-        let opts = EvalOptions {
+        let models = eval_models(a, cfg)?;
+        Ok(EvalOptions {
             models,
             tasks,
             starts: a.starts,
             rollouts: a.rollouts,
             world_seed: a.seed.unwrap_or_else(|| cfg.sitl.as_ref().map_or(7, |s| s.seed)),
-            jobs,
+            jobs: a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
             max_time_s: a.max_time_s,
             plot_start: a.plot_start,
-            out_dir: out_dir.clone(),
+            out_dir: a
+                .out
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(format!("reports/{}-eval", eval::report::utc_date()))),
             command: std::env::args().collect(),
             config_path: a.config.clone(),
             progress: true,
             wind_max_mps: a.wind_max_mps,
             gaze_strips: !a.no_gaze_strips,
-            rollout_gaze_times_s: if a.no_gaze_strips {
-                Vec::new()
-            } else {
-                a.rollout_gaze_s.clone()
-            },
+            rollout_gaze_times_s: if a.no_gaze_strips { Vec::new() } else { a.rollout_gaze_s.clone() },
             face_truck: a.face_truck,
             ardupilot,
             start_set: a.start_set.parse().map_err(|e| anyhow::anyhow!("--start-set: {e}"))?,
             heading_seed: a.heading_seed,
-            collect: match &a.collect {
-                Some(dir) => {
-                    if !(0.0..=1.0).contains(&a.beta) {
-                        bail!("--beta {}: must be in [0, 1]", a.beta);
-                    }
-                    if !(a.takeover_clearance_m.is_finite() && (0.0..=20.0).contains(&a.takeover_clearance_m)) {
-                        bail!("--takeover-clearance-m {}: must be in [0, 20]", a.takeover_clearance_m);
-                    }
-                    if !(a.drop_before_collision_s.is_finite() && (0.0..=10.0).contains(&a.drop_before_collision_s)) {
-                        bail!("--drop-before-collision-s {}: must be in [0, 10]", a.drop_before_collision_s);
-                    }
-                    Some(eval::CollectOptions {
-                        out_dir: dir.clone(),
-                        beta: a.beta,
-                        takeover_clearance_m: a.takeover_clearance_m,
-                        drop_before_collision_s: a.drop_before_collision_s,
-                        search_rule: match a.search_rule.as_str() {
-                            rule @ ("turn-memory" | "turn-memory-detour") => gril_sim::dataset::shadow::SearchRule::TurnMemory {
-                                threshold: f64::from(gril_pilot::policy::context::DEFAULT_THRESHOLD),
-                                full_scale_dps: cfg.mapping.max_yaw_rate_dps,
-                                detour: rule == "turn-memory-detour",
-                            },
-                            _ => gril_sim::dataset::shadow::SearchRule::Human,
-                        },
-                        settings: eval::shadow_settings_with(&a.shadow_set)?,
-                        meta: serde_json::json!({ "note": a.collect_note, "shadow_set": a.shadow_set }),
-                    })
-                }
-                None => None,
-            },
-        };
+            collect: collect_options(a, cfg)?,
+        })
+    }
+
+    /// `eval --list-rollouts`: the plan as JSON lines.
+    fn list_rollouts(opts: &EvalOptions, key: &str) {
+        for (i, spec) in eval::rollout_plan(opts).iter().enumerate() {
+            println!(
+                "{}",
+                serde_json::json!({
+                    "index": i, "stem": eval::rollout_file_stem(opts, spec), "model": spec.model,
+                    "label": opts.models[spec.model].label, "task": spec.task.to_string(),
+                    "start": spec.start, "rollout": spec.rollout, "key": key,
+                })
+            );
+        }
+    }
+
+    /// `eval --rollout-index I,J`: those rollouts flown, one record each.
+    fn fly_shard(cfg: &PilotConfig, opts: &EvalOptions, indices: &[usize], key: &str) -> Result<()> {
+        let prepared = eval::prepare_eval(cfg, opts, Some(indices))?;
+        let results = eval::fly_plan(&prepared, opts, indices, &stop_flag())?;
+        for (&i, r) in indices.iter().zip(&results) {
+            let p = eval::shard::write_record(opts, key, i, r)?;
+            println!("rollout #{i}: {} -> {}", r.outcome.as_str(), p.display());
+        }
+        Ok(())
+    }
+
+    /// `eval --assemble`: the report from the records of the whole plan.
+    fn assemble(cfg: &PilotConfig, opts: &EvalOptions, key: &str) -> Result<()> {
+        let prepared = eval::prepare_eval(cfg, opts, None)?;
+        let results = eval::shard::read_plan(opts, key, &eval::rollout_plan(opts))?;
+        eval::finish_eval(&prepared.world, opts, &results)?;
+        print!("{}", eval::report::table_markdown(opts, &results));
+        println!("report: {} (assembled from {} records)", opts.out_dir.display(), results.len());
+        Ok(())
+    }
+
+    pub fn cmd_eval(a: EvalArgs) -> Result<()> {
+        let cfg = PilotConfig::load(&a.config)?;
+        let opts = eval_options(&a, &cfg)?;
         let config_bytes = std::fs::read(&a.config).with_context(|| format!("{}", a.config.display()))?;
         let key = eval::shard::campaign_key(&opts, &config_bytes);
-        let plan = eval::rollout_plan(&opts);
         if a.list_rollouts {
-            for (i, spec) in plan.iter().enumerate() {
-                println!(
-                    "{}",
-                    serde_json::json!({
-                        "index": i, "stem": eval::rollout_file_stem(&opts, spec), "model": spec.model,
-                        "label": opts.models[spec.model].label, "task": spec.task.to_string(),
-                        "start": spec.start, "rollout": spec.rollout, "key": key,
-                    })
-                );
-            }
+            list_rollouts(&opts, &key);
             return Ok(());
         }
         if a.assemble {
-            let prepared = eval::prepare_eval(&cfg, &opts, None)?;
-            let results = eval::shard::read_plan(&opts, &key, &plan)?;
-            eval::finish_eval(&prepared.world, &opts, &results)?;
-            print!("{}", eval::report::table_markdown(&opts, &results));
-            println!("report: {} (assembled from {} records)", out_dir.display(), results.len());
-            return Ok(());
+            return assemble(&cfg, &opts, &key);
         }
         if !a.rollout_index.is_empty() {
-            let prepared = eval::prepare_eval(&cfg, &opts, Some(&a.rollout_index))?;
-            let results = eval::fly_plan(&prepared, &opts, &a.rollout_index, &stop_flag())?;
-            for (&i, r) in a.rollout_index.iter().zip(&results) {
-                let p = eval::shard::write_record(&opts, &key, i, r)?;
-                println!("rollout #{i}: {} -> {}", r.outcome.as_str(), p.display());
-            }
-            return Ok(());
+            return fly_shard(&cfg, &opts, &a.rollout_index, &key);
         }
-        let n = plan.len();
+        let (jobs, out_dir) = (opts.jobs, opts.out_dir.clone());
+        let n = eval::rollout_plan(&opts).len();
         eprintln!("evaluating {n} rollouts over {jobs} jobs -> {}", out_dir.display());
         let (wall0, cpu0) = (std::time::Instant::now(), eval::report::process_cpu_s());
         let results = eval::run_eval(&cfg, &opts, stop_flag())?;

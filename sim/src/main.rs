@@ -29,127 +29,11 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Serve one episode: MAVLink 2 on TCP (like ArduPilot SITL SERIAL0) and the camera as MJPEG.
-    Serve {
-        /// stationary | moving
-        #[arg(long, default_value = "stationary")]
-        task: Task,
-        /// Start point: train:N (0-23) or eval:N (0-9).
-        #[arg(long, default_value = "eval:0")]
-        start: StartRef,
-        /// World seed.
-        #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
-        seed: u64,
-        /// Lockstep: the world waits for the setpoint answering each frame.
-        #[arg(long)]
-        lockstep: bool,
-        /// Real-time speed-up factor (real-time mode).
-        #[arg(long, default_value_t = 1.0)]
-        speedup: f64,
-        /// Modelled onboard compute latency in lockstep, seconds.
-        #[arg(long, default_value_t = 0.05)]
-        compute_latency_s: f64,
-        /// Camera frame rate, Hz.
-        #[arg(long, default_value_t = 15.0)]
-        camera_hz: f64,
-        /// MAVLink TCP listen address.
-        #[arg(long, default_value = "127.0.0.1:5760")]
-        mavlink: String,
-        /// Camera HTTP listen address.
-        #[arg(long, default_value = "127.0.0.1:5600")]
-        camera: String,
-        /// Serve episodes back to back until interrupted (a new episode after each outcome).
-        #[arg(long)]
-        repeat: bool,
-        /// Write the episode report (JSON) here.
-        #[arg(long)]
-        report: Option<PathBuf>,
-        /// Time limit of the episode, simulated seconds.
-        #[arg(long, default_value_t = 60.0)]
-        max_time_s: f64,
-        /// Fault: stop the camera this long after the vehicle is first commanded, s.
-        #[arg(long)]
-        fault_camera_stop_s: Option<f64>,
-        /// Fault: cut the MAVLink link this long after the vehicle is first commanded, s.
-        #[arg(long)]
-        fault_link_cut_s: Option<f64>,
-        /// Fault: inject this many garbage bytes into the MAVLink stream with every frame.
-        #[arg(long, default_value_t = 0)]
-        fault_garbage_bytes: usize,
-        /// Fault: the camera's clock runs back 5 s this long after the vehicle is first
-        /// commanded (a camera restart), s. Real time only.
-        #[arg(long)]
-        fault_camera_clock_back_s: Option<f64>,
-        /// Fault: the camera server sends every frame twice (same sequence number and stamp).
-        #[arg(long)]
-        fault_camera_repeat: bool,
-        /// Fault: every MAVLink message, both ways, arrives this much later, ms. Real time only.
-        #[arg(long, default_value_t = 0.0)]
-        fault_link_delay_ms: f64,
-        /// Fault: every MAVLink message, both ways, is lost with this probability. Real time only.
-        #[arg(long, default_value_t = 0.0)]
-        fault_link_loss: f64,
-        /// Fault: the flight controller loses power this long after the vehicle is first
-        /// commanded (motors off) and boots again 3 s later, disarmed in STABILIZE, s. Real time only.
-        #[arg(long)]
-        fault_fc_reboot_s: Option<f64>,
-        /// Keep the sockets open this long (wall s) after the outcome.
-        #[arg(long, default_value_t = 0.5)]
-        linger_s: f64,
-        /// Flight-stack parameter NAME=VALUE set before the episode (repeatable), e.g.
-        /// `--param GUID_OPTIONS=8` for raw-thrust SET_ATTITUDE_TARGET.
-        #[arg(long = "param", value_parser = parse_param)]
-        params: Vec<(String, f32)>,
-        /// MAVLink 2 signing: the flight stack starts with this key (a file of 64 hex digits),
-        /// signs every frame and ignores unsigned ones, as ArduPilot does after SETUP_SIGNING.
-        #[arg(long)]
-        signing_key_file: Option<PathBuf>,
-    },
+    Serve(ServeArgs),
     /// ArduPilot JSON physics backend: real ArduCopter SITL (`arducopter --model
     /// JSON:127.0.0.1`) flies our quadrotor in the forest; the camera is served as MJPEG. The
     /// pilot connects to ArduCopter's MAVLink port, not to this.
-    JsonBackend {
-        /// stationary | moving
-        #[arg(long, default_value = "stationary")]
-        task: Task,
-        /// Start point: train:N (0-23) or eval:N (0-9).
-        #[arg(long, default_value = "eval:0")]
-        start: StartRef,
-        /// World seed.
-        #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
-        seed: u64,
-        /// UDP address SITL sends its servo packets to (9002 + 10 x its -I instance).
-        #[arg(long, default_value = "127.0.0.1:9002")]
-        fdm: String,
-        /// Camera HTTP listen address.
-        #[arg(long, default_value = "127.0.0.1:5600")]
-        camera: String,
-        /// Camera frame rate, Hz.
-        #[arg(long, default_value_t = 15.0)]
-        camera_hz: f64,
-        /// Time limit of the episode from arming, simulated seconds.
-        #[arg(long, default_value_t = 60.0)]
-        max_time_s: f64,
-        /// Do not slow SITL to real time once armed (its own --speedup alone paces it).
-        #[arg(long)]
-        no_realtime: bool,
-        /// Stop this long (wall s) after the outcome (default: when the motors are disarmed
-        /// after the flight, so the pilot can still land).
-        #[arg(long)]
-        linger_s: Option<f64>,
-        /// Keep serving after the motors are disarmed (until interrupted or --linger-s).
-        #[arg(long)]
-        keep_after_disarm: bool,
-        /// Fault injection: the vehicle counts as collided this many seconds after arming (a
-        /// wreck without a tree: its motors die and it falls), to test the crash branch.
-        #[arg(long)]
-        crash_after_s: Option<f64>,
-        /// Write the episode report (JSON) here.
-        #[arg(long)]
-        report: Option<PathBuf>,
-        /// Print the parameters ArduCopter needs to fly this airframe (a --defaults file) and exit.
-        #[arg(long)]
-        print_params: bool,
-    },
+    JsonBackend(JsonBackendArgs),
     /// Write the expert's look-ahead clearances (privileged depth, m) beside every episode's
     /// log.csv under each dataset folder, as clearance.csv: a training-only auxiliary target.
     Clearance {
@@ -244,6 +128,130 @@ enum Cmd {
     },
 }
 
+/// Options of `gril-sim serve`.
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// stationary | moving
+    #[arg(long, default_value = "stationary")]
+    task: Task,
+    /// Start point: train:N (0-23) or eval:N (0-9).
+    #[arg(long, default_value = "eval:0")]
+    start: StartRef,
+    /// World seed.
+    #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
+    seed: u64,
+    /// Lockstep: the world waits for the setpoint answering each frame.
+    #[arg(long)]
+    lockstep: bool,
+    /// Real-time speed-up factor (real-time mode).
+    #[arg(long, default_value_t = 1.0)]
+    speedup: f64,
+    /// Modelled onboard compute latency in lockstep, seconds.
+    #[arg(long, default_value_t = 0.05)]
+    compute_latency_s: f64,
+    /// Camera frame rate, Hz.
+    #[arg(long, default_value_t = 15.0)]
+    camera_hz: f64,
+    /// MAVLink TCP listen address.
+    #[arg(long, default_value = "127.0.0.1:5760")]
+    mavlink: String,
+    /// Camera HTTP listen address.
+    #[arg(long, default_value = "127.0.0.1:5600")]
+    camera: String,
+    /// Serve episodes back to back until interrupted (a new episode after each outcome).
+    #[arg(long)]
+    repeat: bool,
+    /// Write the episode report (JSON) here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Time limit of the episode, simulated seconds.
+    #[arg(long, default_value_t = 60.0)]
+    max_time_s: f64,
+    /// Fault: stop the camera this long after the vehicle is first commanded, s.
+    #[arg(long)]
+    fault_camera_stop_s: Option<f64>,
+    /// Fault: cut the MAVLink link this long after the vehicle is first commanded, s.
+    #[arg(long)]
+    fault_link_cut_s: Option<f64>,
+    /// Fault: inject this many garbage bytes into the MAVLink stream with every frame.
+    #[arg(long, default_value_t = 0)]
+    fault_garbage_bytes: usize,
+    /// Fault: the camera's clock runs back 5 s this long after the vehicle is first
+    /// commanded (a camera restart), s. Real time only.
+    #[arg(long)]
+    fault_camera_clock_back_s: Option<f64>,
+    /// Fault: the camera server sends every frame twice (same sequence number and stamp).
+    #[arg(long)]
+    fault_camera_repeat: bool,
+    /// Fault: every MAVLink message, both ways, arrives this much later, ms. Real time only.
+    #[arg(long, default_value_t = 0.0)]
+    fault_link_delay_ms: f64,
+    /// Fault: every MAVLink message, both ways, is lost with this probability. Real time only.
+    #[arg(long, default_value_t = 0.0)]
+    fault_link_loss: f64,
+    /// Fault: the flight controller loses power this long after the vehicle is first
+    /// commanded (motors off) and boots again 3 s later, disarmed in STABILIZE, s. Real time only.
+    #[arg(long)]
+    fault_fc_reboot_s: Option<f64>,
+    /// Keep the sockets open this long (wall s) after the outcome.
+    #[arg(long, default_value_t = 0.5)]
+    linger_s: f64,
+    /// Flight-stack parameter NAME=VALUE set before the episode (repeatable), e.g.
+    /// `--param GUID_OPTIONS=8` for raw-thrust SET_ATTITUDE_TARGET.
+    #[arg(long = "param", value_parser = parse_param)]
+    params: Vec<(String, f32)>,
+    /// MAVLink 2 signing: the flight stack starts with this key (a file of 64 hex digits),
+    /// signs every frame and ignores unsigned ones, as ArduPilot does after SETUP_SIGNING.
+    #[arg(long)]
+    signing_key_file: Option<PathBuf>,
+}
+
+/// Options of `gril-sim json-backend`.
+#[derive(clap::Args)]
+struct JsonBackendArgs {
+    /// stationary | moving
+    #[arg(long, default_value = "stationary")]
+    task: Task,
+    /// Start point: train:N (0-23) or eval:N (0-9).
+    #[arg(long, default_value = "eval:0")]
+    start: StartRef,
+    /// World seed.
+    #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
+    seed: u64,
+    /// UDP address SITL sends its servo packets to (9002 + 10 x its -I instance).
+    #[arg(long, default_value = "127.0.0.1:9002")]
+    fdm: String,
+    /// Camera HTTP listen address.
+    #[arg(long, default_value = "127.0.0.1:5600")]
+    camera: String,
+    /// Camera frame rate, Hz.
+    #[arg(long, default_value_t = 15.0)]
+    camera_hz: f64,
+    /// Time limit of the episode from arming, simulated seconds.
+    #[arg(long, default_value_t = 60.0)]
+    max_time_s: f64,
+    /// Do not slow SITL to real time once armed (its own --speedup alone paces it).
+    #[arg(long)]
+    no_realtime: bool,
+    /// Stop this long (wall s) after the outcome (default: when the motors are disarmed
+    /// after the flight, so the pilot can still land).
+    #[arg(long)]
+    linger_s: Option<f64>,
+    /// Keep serving after the motors are disarmed (until interrupted or --linger-s).
+    #[arg(long)]
+    keep_after_disarm: bool,
+    /// Fault injection: the vehicle counts as collided this many seconds after arming (a
+    /// wreck without a tree: its motors die and it falls), to test the crash branch.
+    #[arg(long)]
+    crash_after_s: Option<f64>,
+    /// Write the episode report (JSON) here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Print the parameters ArduCopter needs to fly this airframe (a --defaults file) and exit.
+    #[arg(long)]
+    print_params: bool,
+}
+
 fn parse_start_arg(s: &str) -> Result<StartRef> {
     if let Ok(n) = s.parse::<usize>() {
         return Ok(StartRef::Train(n));
@@ -272,182 +280,178 @@ fn parse_param(s: &str) -> std::result::Result<(String, f32), String> {
     Ok((name.trim().to_string(), v))
 }
 
-fn main() -> Result<()> {
-    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
-    let cli = Cli::parse();
-    match cli.cmd {
-        Cmd::Serve {
+/// `gril-sim serve`: episodes over MAVLink TCP and the MJPEG camera, one after another with
+/// `--repeat`.
+fn serve(a: ServeArgs) -> Result<()> {
+    let ServeArgs {
+        task, start, seed, lockstep, speedup, compute_latency_s, camera_hz, mavlink, camera, repeat,
+        report, max_time_s, fault_camera_stop_s, fault_link_cut_s, fault_garbage_bytes,
+        fault_camera_clock_back_s, fault_camera_repeat, fault_link_delay_ms, fault_link_loss,
+        fault_fc_reboot_s, linger_s, params, signing_key_file,
+    } = a;
+    let signing_key = match &signing_key_file {
+        None => None,
+        Some(p) => Some(read_hex_key(p)?),
+    };
+    if !(max_time_s > 0.0 && max_time_s <= 3600.0) {
+        bail!("--max-time-s {max_time_s}: must be in (0, 3600]");
+    }
+    if !(speedup > 0.0 && speedup <= 1000.0) {
+        bail!("--speedup {speedup}: must be in (0, 1000]");
+    }
+    if !(camera_hz > 0.0 && camera_hz <= 120.0) {
+        bail!("--camera-hz {camera_hz}: must be in (0, 120]");
+    }
+    if !(0.0..=3600.0).contains(&linger_s) {
+        bail!("--linger-s {linger_s}: must be in [0, 3600]");
+    }
+    let world = Arc::new(World::generate(seed));
+    let stop = AtomicBool::new(false);
+    loop {
+        let opts = ServeOptions {
             task,
             start,
-            seed,
             lockstep,
             speedup,
             compute_latency_s,
             camera_hz,
-            mavlink,
-            camera,
-            repeat,
-            report,
-            max_time_s,
-            fault_camera_stop_s,
-            fault_link_cut_s,
-            fault_garbage_bytes,
-            fault_camera_clock_back_s,
-            fault_camera_repeat,
-            fault_link_delay_ms,
-            fault_link_loss,
-            fault_fc_reboot_s,
+            mavlink_addr: mavlink.clone(),
+            camera_addr: camera.clone(),
+            episode: gril_sim::episode::EpisodeConfig { max_time_s, ..Default::default() },
+            faults: gril_sim::server::Faults {
+                camera_stop_s: fault_camera_stop_s,
+                link_cut_s: fault_link_cut_s,
+                garbage_bytes_per_frame: fault_garbage_bytes,
+                camera_clock_back_s: fault_camera_clock_back_s,
+                camera_repeat_parts: fault_camera_repeat,
+                link_delay_s: fault_link_delay_ms / 1000.0,
+                link_loss: fault_link_loss,
+                fc_reboot_s: fault_fc_reboot_s,
+            },
             linger_s,
-            params,
-            signing_key_file,
-        } => {
-            let signing_key = match &signing_key_file {
-                None => None,
-                Some(p) => Some(read_hex_key(p)?),
-            };
-            if !(max_time_s > 0.0 && max_time_s <= 3600.0) {
-                bail!("--max-time-s {max_time_s}: must be in (0, 3600]");
+            params: params.clone(),
+            signing_key,
+            ..ServeOptions::default()
+        };
+        let server = EpisodeServer::bind(world.clone(), opts)?;
+        use std::io::Write as _;
+        println!(
+            "gril-sim: world seed {seed}, task {task}, start {start}; MAVLink tcp:{} camera http://{}/stream{}",
+            server.mavlink_addr(),
+            server.camera_addr(),
+            if lockstep { " (lockstep)" } else { "" }
+        );
+        let _ = std::io::stdout().flush();
+        let served = server.run(&stop);
+        let r = &served.report;
+        println!(
+            "gril-sim: outcome {} at t = {:.1} s, path {:.1} m, min distance to truck {:.1} m ({} frames, {:.1} s wall{})",
+            r.outcome_name(),
+            r.duration_s,
+            r.path_length_m,
+            r.min_truck_distance_m,
+            served.stats.frames,
+            served.stats.wall_s,
+            if served.stats.signing_rejects > 0 || signing_key.is_some() {
+                format!("; {} frames ignored, not validly signed", served.stats.signing_rejects)
+            } else {
+                String::new()
             }
-            if !(speedup > 0.0 && speedup <= 1000.0) {
-                bail!("--speedup {speedup}: must be in (0, 1000]");
-            }
-            if !(camera_hz > 0.0 && camera_hz <= 120.0) {
-                bail!("--camera-hz {camera_hz}: must be in (0, 120]");
-            }
-            if !(0.0..=3600.0).contains(&linger_s) {
-                bail!("--linger-s {linger_s}: must be in [0, 3600]");
-            }
-            let world = Arc::new(World::generate(seed));
-            let stop = AtomicBool::new(false);
-            loop {
-                let opts = ServeOptions {
-                    task,
-                    start,
-                    lockstep,
-                    speedup,
-                    compute_latency_s,
-                    camera_hz,
-                    mavlink_addr: mavlink.clone(),
-                    camera_addr: camera.clone(),
-                    episode: gril_sim::episode::EpisodeConfig { max_time_s, ..Default::default() },
-                    faults: gril_sim::server::Faults {
-                        camera_stop_s: fault_camera_stop_s,
-                        link_cut_s: fault_link_cut_s,
-                        garbage_bytes_per_frame: fault_garbage_bytes,
-                        camera_clock_back_s: fault_camera_clock_back_s,
-                        camera_repeat_parts: fault_camera_repeat,
-                        link_delay_s: fault_link_delay_ms / 1000.0,
-                        link_loss: fault_link_loss,
-                        fc_reboot_s: fault_fc_reboot_s,
-                    },
-                    linger_s,
-                    params: params.clone(),
-                    signing_key,
-                    ..ServeOptions::default()
-                };
-                let server = EpisodeServer::bind(world.clone(), opts)?;
-                use std::io::Write as _;
-                println!(
-                    "gril-sim: world seed {seed}, task {task}, start {start}; MAVLink tcp:{} camera http://{}/stream{}",
-                    server.mavlink_addr(),
-                    server.camera_addr(),
-                    if lockstep { " (lockstep)" } else { "" }
-                );
-                let _ = std::io::stdout().flush();
-                let served = server.run(&stop);
-                let r = &served.report;
-                println!(
-                    "gril-sim: outcome {} at t = {:.1} s, path {:.1} m, min distance to truck {:.1} m ({} frames, {:.1} s wall{})",
-                    r.outcome_name(),
-                    r.duration_s,
-                    r.path_length_m,
-                    r.min_truck_distance_m,
-                    served.stats.frames,
-                    served.stats.wall_s,
-                    if served.stats.signing_rejects > 0 || signing_key.is_some() {
-                        format!("; {} frames ignored, not validly signed", served.stats.signing_rejects)
-                    } else {
-                        String::new()
-                    }
-                );
-                let st = &served.stats;
-                if fault_link_loss > 0.0 || fault_link_delay_ms > 0.0 {
-                    println!(
-                        "gril-sim: link fault: {} ms delay, {} of messages lost: {} to the client, {} from it",
-                        fault_link_delay_ms, fault_link_loss, st.link_lost_out, st.link_lost_in
-                    );
-                }
-                if fault_fc_reboot_s.is_some() {
-                    match st.rebooted_at_s {
-                        Some(t) => println!(
-                            "gril-sim: flight controller rebooted at t = {t:.2} s; after that the client sent {} setpoints, {} arm/disarm commands, {} mode changes",
-                            st.after_reboot_setpoints, st.after_reboot_arm_commands, st.after_reboot_mode_commands
-                        ),
-                        None => println!("gril-sim: flight controller powered off, not yet booted again when the episode ended"),
-                    }
-                }
-                if let Some(p) = &report {
-                    std::fs::write(p, serde_json::to_string_pretty(r)?).with_context(|| format!("writing {}", p.display()))?;
-                }
-                if !repeat {
-                    break;
-                }
+        );
+        let st = &served.stats;
+        if fault_link_loss > 0.0 || fault_link_delay_ms > 0.0 {
+            println!(
+                "gril-sim: link fault: {} ms delay, {} of messages lost: {} to the client, {} from it",
+                fault_link_delay_ms, fault_link_loss, st.link_lost_out, st.link_lost_in
+            );
+        }
+        if fault_fc_reboot_s.is_some() {
+            match st.rebooted_at_s {
+                Some(t) => println!(
+                    "gril-sim: flight controller rebooted at t = {t:.2} s; after that the client sent {} setpoints, {} arm/disarm commands, {} mode changes",
+                    st.after_reboot_setpoints, st.after_reboot_arm_commands, st.after_reboot_mode_commands
+                ),
+                None => println!("gril-sim: flight controller powered off, not yet booted again when the episode ended"),
             }
         }
-        Cmd::JsonBackend { task, start, seed, fdm, camera, camera_hz, max_time_s, no_realtime, linger_s, keep_after_disarm, crash_after_s, report, print_params } => {
-            use gril_sim::ardupilot::{process, protocol::MotorCurve, JsonBackend, JsonBackendOptions};
-            if print_params {
-                for (k, v) in process::backend_params(&gril_sim::vehicle::AirframeParams::default(), &MotorCurve::default()) {
-                    println!("{k} {v}");
-                }
-                return Ok(());
-            }
-            if !(max_time_s > 0.0 && max_time_s <= 3600.0) {
-                bail!("--max-time-s {max_time_s}: must be in (0, 3600]");
-            }
-            if !(camera_hz > 0.0 && camera_hz <= 120.0) {
-                bail!("--camera-hz {camera_hz}: must be in (0, 120]");
-            }
-            let world = Arc::new(World::generate(seed));
-            let defaults = JsonBackendOptions::default();
-            let opts = JsonBackendOptions {
-                task,
-                start,
-                fdm_addr: fdm,
-                camera_addr: camera,
-                camera_hz,
-                episode: gril_sim::episode::EpisodeConfig { max_time_s, ..defaults.episode.clone() },
-                realtime_when_armed: !no_realtime,
-                linger_s,
-                stop_on_disarm: !keep_after_disarm,
-                crash_after_s,
-                ..defaults
-            };
-            let backend = JsonBackend::bind(world, opts)?;
-            println!(
-                "gril-sim: JSON backend for ArduCopter SITL on udp {}, camera http://{}/stream; world seed {seed}, task {task}, start {start}",
-                backend.fdm_addr(),
-                backend.camera_addr()
-            );
-            println!("  start SITL with: arducopter --model JSON:127.0.0.1 --defaults copter.parm,<gril-sim json-backend --print-params> ...");
-            let stop = AtomicBool::new(false);
-            let ep = backend.run(&stop);
-            let r = &ep.served.report;
-            println!(
-                "gril-sim: outcome {} at t = {:.1} s after arming, path {:.1} m, min distance to truck {:.1} m ({} servo frames, {} resent, {} lost, {} bad)",
-                r.outcome_name(),
-                r.duration_s,
-                r.path_length_m,
-                r.min_truck_distance_m,
-                ep.exchange.frames,
-                ep.exchange.resent,
-                ep.exchange.lost,
-                ep.exchange.bad_packets
-            );
-            if let Some(p) = &report {
-                std::fs::write(p, serde_json::to_string_pretty(r)?).with_context(|| format!("writing {}", p.display()))?;
-            }
+        if let Some(p) = &report {
+            std::fs::write(p, serde_json::to_string_pretty(r)?).with_context(|| format!("writing {}", p.display()))?;
         }
+        if !repeat {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// `gril-sim json-backend`: ArduCopter SITL flies our vehicle through ArduPilot's JSON physics
+/// interface.
+fn json_backend(a: JsonBackendArgs) -> Result<()> {
+    let JsonBackendArgs {
+        task, start, seed, fdm, camera, camera_hz, max_time_s, no_realtime, linger_s,
+        keep_after_disarm, crash_after_s, report, print_params,
+    } = a;
+    use gril_sim::ardupilot::{process, protocol::MotorCurve, JsonBackend, JsonBackendOptions};
+    if print_params {
+        for (k, v) in process::backend_params(&gril_sim::vehicle::AirframeParams::default(), &MotorCurve::default()) {
+            println!("{k} {v}");
+        }
+        return Ok(());
+    }
+    if !(max_time_s > 0.0 && max_time_s <= 3600.0) {
+        bail!("--max-time-s {max_time_s}: must be in (0, 3600]");
+    }
+    if !(camera_hz > 0.0 && camera_hz <= 120.0) {
+        bail!("--camera-hz {camera_hz}: must be in (0, 120]");
+    }
+    let world = Arc::new(World::generate(seed));
+    let defaults = JsonBackendOptions::default();
+    let opts = JsonBackendOptions {
+        task,
+        start,
+        fdm_addr: fdm,
+        camera_addr: camera,
+        camera_hz,
+        episode: gril_sim::episode::EpisodeConfig { max_time_s, ..defaults.episode.clone() },
+        realtime_when_armed: !no_realtime,
+        linger_s,
+        stop_on_disarm: !keep_after_disarm,
+        crash_after_s,
+        ..defaults
+    };
+    let backend = JsonBackend::bind(world, opts)?;
+    println!(
+        "gril-sim: JSON backend for ArduCopter SITL on udp {}, camera http://{}/stream; world seed {seed}, task {task}, start {start}",
+        backend.fdm_addr(),
+        backend.camera_addr()
+    );
+    println!("  start SITL with: arducopter --model JSON:127.0.0.1 --defaults copter.parm,<gril-sim json-backend --print-params> ...");
+    let stop = AtomicBool::new(false);
+    let ep = backend.run(&stop);
+    let r = &ep.served.report;
+    println!(
+        "gril-sim: outcome {} at t = {:.1} s after arming, path {:.1} m, min distance to truck {:.1} m ({} servo frames, {} resent, {} lost, {} bad)",
+        r.outcome_name(),
+        r.duration_s,
+        r.path_length_m,
+        r.min_truck_distance_m,
+        ep.exchange.frames,
+        ep.exchange.resent,
+        ep.exchange.lost,
+        ep.exchange.bad_packets
+    );
+    if let Some(p) = &report {
+        std::fs::write(p, serde_json::to_string_pretty(r)?).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Serve(a) => serve(a)?,
+        Cmd::JsonBackend(a) => json_backend(a)?,
         Cmd::Clearance { roots, seed, force } => {
             let world = World::generate(seed);
             let cfg = gril_sim::expert::perception::PerceptionConfig::default();
