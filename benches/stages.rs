@@ -85,6 +85,23 @@ fn stages(c: &mut Criterion) {
     }
     g.finish();
 
+    // The latency histogram the loop records four samples a tick into (HdrHistogram since
+    // issue 18: 16.2 ns a sample, exact count, mean and max included, against 28.8 ns for the
+    // hand-written 1024-log-bin one it replaced; p50/p90/p99 1.10 µs against 0.64 µs, once a flight;
+    // 2-core EPYC): one sample recorded, and the p50/p90/p99 a summary reads.
+    let mut g = c.benchmark_group("latency_histogram");
+    let samples_ms: Vec<f64> = (0..4096).map(|i| 0.2 + 30.0 * ((i * 7919) % 4096) as f64 / 4096.0).collect();
+    let mut h = gril_pilot::pilot::LatencyHistogram::new();
+    let mut i = 0usize;
+    g.bench_function("record_ms", |b| {
+        b.iter(|| {
+            i = (i + 1) & 4095;
+            h.record_ms(criterion::black_box(samples_ms[i]))
+        })
+    });
+    g.bench_function("stats", |b| b.iter(|| h.stats()));
+    g.finish();
+
     let mut g = c.benchmark_group("inference");
     for (name, policy) in &mut models {
         let (h, w) = policy.input_hw();

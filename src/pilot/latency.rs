@@ -1,18 +1,23 @@
-//! Latency statistics: fixed memory, no allocation per sample.
+//! Latency statistics: fixed memory, no allocation per sample. The quantiles come from an
+//! HdrHistogram (the `hdrhistogram` crate: 1 µs .. 100 s at 2 significant digits, one allocation
+//! of about 22 KB when made, none per sample); count, mean and max are kept exactly beside it.
 
 use super::*;
 
+use hdrhistogram::Histogram;
 
-const HIST_BINS: usize = 1024;
-const HIST_BINS_PER_DECADE: f64 = 128.0;
-/// Lowest bin edge, ms (1 µs).
-const HIST_MIN_LOG10_MS: f64 = -3.0;
+/// Lowest discernible value, µs.
+const HIST_LOWEST_US: u64 = 1;
+/// Highest trackable value, µs (100 s; larger samples are recorded as this).
+const HIST_HIGHEST_US: u64 = 100_000_000;
+/// Significant decimal digits kept (value resolution better than 1 %).
+const HIST_SIGFIG: u8 = 2;
 
-/// Log-spaced latency histogram: 1 µs .. 100 s in 1024 bins (1.8 % wide), exact count, mean and
-/// max. Percentiles are bin centres (clamped to the exact max).
+/// Latency histogram of one stage: exact count, mean and max; percentiles to 2 significant
+/// digits (the highest value equivalent to the quantile's bucket, clamped to the exact max).
 #[derive(Clone)]
 pub struct LatencyHistogram {
-    bins: Box<[u32; HIST_BINS]>,
+    hist: Histogram<u64>,
     count: u64,
     sum_ms: f64,
     max_ms: f64,
@@ -31,28 +36,26 @@ impl Default for LatencyHistogram {
 }
 
 impl LatencyHistogram {
-    /// An empty histogram (its one allocation).
+    /// An empty histogram (its one allocation; made before flight).
     pub fn new() -> Self {
         LatencyHistogram {
-            bins: Box::new([0; HIST_BINS]),
+            // Constant bounds that satisfy the crate's rules (1 <= low, 2 * low <= high, 0..=5 digits).
+            hist: Histogram::new_with_bounds(HIST_LOWEST_US, HIST_HIGHEST_US, HIST_SIGFIG)
+                .expect("1 µs .. 100 s at 2 digits is a valid HdrHistogram"),
             count: 0,
             sum_ms: 0.0,
             max_ms: 0.0,
         }
     }
 
-    /// Adds one sample in ms (non-finite or negative samples are ignored).
+    /// Adds one sample in ms (non-finite or negative samples are ignored; above 100 s counts as 100 s
+    /// in the percentiles, exactly in the mean and max).
     pub fn record_ms(&mut self, ms: f64) {
         if !ms.is_finite() || ms < 0.0 {
             return;
         }
-        let b = ((ms.max(1e-12).log10() - HIST_MIN_LOG10_MS) * HIST_BINS_PER_DECADE).floor();
-        let b = if b.is_finite() {
-            b.clamp(0.0, (HIST_BINS - 1) as f64) as usize
-        } else {
-            0
-        };
-        self.bins[b] = self.bins[b].saturating_add(1);
+        let us = (ms * 1000.0).round().min(HIST_HIGHEST_US as f64) as u64;
+        self.hist.saturating_record(us);
         self.count += 1;
         self.sum_ms += ms;
         self.max_ms = self.max_ms.max(ms);
@@ -63,17 +66,8 @@ impl LatencyHistogram {
         if self.count == 0 {
             return None;
         }
-        let rank = ((q.clamp(0.0, 1.0) * self.count as f64).ceil() as u64).max(1);
-        let mut acc = 0u64;
-        for (i, &n) in self.bins.iter().enumerate() {
-            acc += u64::from(n);
-            if acc >= rank {
-                let centre =
-                    10f64.powf((i as f64 + 0.5) / HIST_BINS_PER_DECADE + HIST_MIN_LOG10_MS);
-                return Some(centre.min(self.max_ms));
-            }
-        }
-        Some(self.max_ms)
+        let us = self.hist.value_at_quantile(q.clamp(0.0, 1.0));
+        Some((us as f64 / 1000.0).min(self.max_ms))
     }
 
     /// Count, mean, p50, p90, p99, max.
@@ -104,7 +98,7 @@ pub struct LatencyStats {
     pub count: u64,
     /// Mean.
     pub mean_ms: f64,
-    /// Median (bin resolution 1.8 %).
+    /// Median (resolution better than 1 %).
     pub p50_ms: f64,
     /// 90th percentile.
     pub p90_ms: f64,

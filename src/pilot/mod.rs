@@ -514,6 +514,27 @@ mod tests {
         assert!((s.p99_ms - 9.9).abs() / 9.9 < 0.02, "{s:?}");
         assert_eq!(s.max_ms, 10.0);
         assert!((s.mean_ms - 5.005).abs() < 1e-9);
+        for q in [0.1, 0.5, 0.9, 0.99] {
+            let exact = (q * 1000.0_f64).ceil() * 0.01;
+            let got = h.quantile_ms(q).unwrap();
+            assert!((got - exact).abs() / exact < 0.01, "q {q}: {got} vs {exact}");
+        }
+    }
+
+    #[test]
+    fn histogram_out_of_range_samples_keep_exact_mean_and_max() {
+        let mut h = LatencyHistogram::new();
+        h.record_ms(0.0001); // below 1 µs
+        h.record_ms(250_000.0); // above 100 s
+        h.record_ms(-1.0); // ignored
+        h.record_ms(f64::INFINITY); // ignored
+        let s = h.stats();
+        assert_eq!(s.count, 2);
+        assert_eq!(s.max_ms, 250_000.0);
+        assert!((s.mean_ms - 125_000.00005).abs() < 1e-6);
+        assert!(s.p50_ms < 0.002, "{s:?}");
+        // The top sample is tracked as 100 s in the percentiles.
+        assert!((s.p99_ms - 100_000.0).abs() / 100_000.0 < 0.01, "{s:?}");
     }
 
     #[test]
