@@ -128,9 +128,9 @@ enum Cmd {
     },
 }
 
-/// Options of `gril-sim serve`.
+/// The episode both `serve` and `json-backend` fly: task, start and world.
 #[derive(clap::Args)]
-struct ServeArgs {
+struct WorldArgs {
     /// stationary | moving
     #[arg(long, default_value = "stationary")]
     task: Task,
@@ -140,6 +140,13 @@ struct ServeArgs {
     /// World seed.
     #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
     seed: u64,
+}
+
+/// Options of `gril-sim serve`.
+#[derive(clap::Args)]
+struct ServeArgs {
+    #[command(flatten)]
+    world: WorldArgs,
     /// Lockstep: the world waits for the setpoint answering each frame.
     #[arg(long)]
     lockstep: bool,
@@ -209,15 +216,8 @@ struct ServeArgs {
 /// Options of `gril-sim json-backend`.
 #[derive(clap::Args)]
 struct JsonBackendArgs {
-    /// stationary | moving
-    #[arg(long, default_value = "stationary")]
-    task: Task,
-    /// Start point: train:N (0-23) or eval:N (0-9).
-    #[arg(long, default_value = "eval:0")]
-    start: StartRef,
-    /// World seed.
-    #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
-    seed: u64,
+    #[command(flatten)]
+    world: WorldArgs,
     /// UDP address SITL sends its servo packets to (9002 + 10 x its -I instance).
     #[arg(long, default_value = "127.0.0.1:9002")]
     fdm: String,
@@ -284,7 +284,8 @@ fn parse_param(s: &str) -> std::result::Result<(String, f32), String> {
 /// `--repeat`.
 fn serve(a: ServeArgs) -> Result<()> {
     let ServeArgs {
-        task, start, seed, lockstep, speedup, compute_latency_s, camera_hz, mavlink, camera, repeat,
+        world: WorldArgs { task, start, seed },
+        lockstep, speedup, compute_latency_s, camera_hz, mavlink, camera, repeat,
         report, max_time_s, fault_camera_stop_s, fault_link_cut_s, fault_garbage_bytes,
         fault_camera_clock_back_s, fault_camera_repeat, fault_link_delay_ms, fault_link_loss,
         fault_fc_reboot_s, linger_s, params, signing_key_file,
@@ -388,7 +389,8 @@ fn serve(a: ServeArgs) -> Result<()> {
 /// interface.
 fn json_backend(a: JsonBackendArgs) -> Result<()> {
     let JsonBackendArgs {
-        task, start, seed, fdm, camera, camera_hz, max_time_s, no_realtime, linger_s,
+        world: WorldArgs { task, start, seed },
+        fdm, camera, camera_hz, max_time_s, no_realtime, linger_s,
         keep_after_disarm, crash_after_s, report, print_params,
     } = a;
     use gril_sim::ardupilot::{process, protocol::MotorCurve, JsonBackend, JsonBackendOptions};
