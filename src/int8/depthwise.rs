@@ -15,7 +15,8 @@
 //! wrapped in two axis moves that the neighbouring matmuls absorb. A per-channel loop over a
 //! channel-first plane (the earlier design) spends most of its time on loop overhead in
 //! MobileNet's late layers, whose planes are 3x3 to 12x12 but have hundreds of channels.
-//! Without AVX-512, or for channel-first tensors, a portable loop computes the same over a
+//! With AVX2 but not AVX-512 the same kernel runs at 256 bits (two vectors of 8 channels).
+//! Without either, or for channel-first tensors, a portable loop computes the same over a
 //! zero-padded i16 copy of `x - zx`. Scratch buffers are per thread and reused, so the op
 //! allocates nothing per frame but its output tensor (as every tract op does).
 
@@ -239,7 +240,7 @@ impl QDepthWise {
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     unsafe fn compute_avx512_hwc(&self, g: &Geometry, x: &[u8], signed_in: bool, out: &mut [u8], signed_out: bool) {
         use std::arch::x86_64::*;
-        let Geometry { c_n, h, w, oh, ow, kh, kw, sy, sx, pt, pl, .. } = *g;
+        let Geometry { c_n, oh, ow, kh, kw, .. } = *g;
         let blocks = c_n.div_ceil(16);
         let c_pad = blocks * 16;
         let taps = kh * kw;
@@ -252,38 +253,10 @@ impl QDepthWise {
         let xp = x.as_ptr();
         let op = out.as_mut_ptr();
         let mut src = [zrow; 50];
-        let mut toff = [0usize; 49];
-        for ky in 0..kh {
-            for kx in 0..kw {
-                toff[ky * kw + kx] = (ky * w + kx) * c_n;
-            }
-        }
+        let toff = g.tap_offsets();
         for oy in 0..oh {
-            let iy0 = (oy * sy) as isize - pt as isize;
-            let rows_in = iy0 >= 0 && iy0 as usize + kh <= h;
             for ox in 0..ow {
-                // The input pixel of each tap, or the zero-point row; an odd tap count pairs
-                // the last tap with the zero-point row (its weight is 0).
-                let ix0 = (ox * sx) as isize - pl as isize;
-                if rows_in && ix0 >= 0 && ix0 as usize + kw <= w {
-                    let base = xp.add((iy0 as usize * w + ix0 as usize) * c_n);
-                    for (s, &o) in src.iter_mut().zip(&toff[..taps]) {
-                        *s = base.add(o);
-                    }
-                } else {
-                    for ky in 0..kh {
-                        let iy = iy0 + ky as isize;
-                        for kx in 0..kw {
-                            let ix = ix0 + kx as isize;
-                            src[ky * kw + kx] = if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
-                                xp.add((iy as usize * w + ix as usize) * c_n)
-                            } else {
-                                zrow
-                            };
-                        }
-                    }
-                }
-                src[taps] = zrow;
+                g.tap_sources(xp, zrow, &toff, oy, ox, &mut src);
                 let pix = oy * ow + ox;
                 for b in 0..blocks {
                     let c0 = b * 16;
@@ -310,27 +283,127 @@ impl QDepthWise {
         }
     }
 
+    /// AVX2 arithmetic straight from a channel-last input: the AVX-512 kernel at 256 bits.
+    /// 16 channels per step in two vectors of 8 i32 accumulators, two taps per `vpmaddwd` (the
+    /// taps' bytes interleaved by `vpunpck[lh]bw`, widened to i16, minus the zero point, times
+    /// the interleaved weights); a block of 8 channels loads 8 bytes a tap; fewer than 8 left
+    /// are summed in scalar code (the same integers). Requantized as the pointwise AVX2 kernel
+    /// does: f32 multiply, clamp, `vcvtps2dq` (round to nearest even), zero point, saturating
+    /// packs. Reads only inside the pixels' channels, the zero-point row and the padded weights.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn compute_avx2_hwc(&self, g: &Geometry, x: &[u8], signed_in: bool, out: &mut [u8], signed_out: bool) {
+        use std::arch::x86_64::*;
+        let Geometry { c_n, oh, ow, kh, kw, .. } = *g;
+        let c_pad = c_n.div_ceil(16) * 16;
+        let taps = kh * kw;
+        let pairs = taps.div_ceil(2);
+        let packed = self.packed();
+        let wts = packed.pairs.as_ptr();
+        let zrow = packed.zrow.as_ptr();
+        let zx = _mm256_set1_epi16(self.x_zero_point as i16);
+        let zy = _mm256_set1_epi32(self.y_zero_point);
+        let (lo, hi) = (_mm256_set1_ps(-4_000_000.0), _mm256_set1_ps(4_000_000.0));
+        let bias = self.bias.as_ptr();
+        let mult = self.multiplier.as_ptr();
+        // Macros, not closures, so that the intrinsics are compiled with this function's AVX2.
+        // 8 requantized i32 lanes of channels c0.. (before saturation).
+        macro_rules! requant8 {
+            ($acc:expr, $c0:expr) => {{
+                let v = _mm256_mul_ps(_mm256_cvtepi32_ps($acc), _mm256_loadu_ps(mult.add($c0)));
+                _mm256_add_epi32(_mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(v, lo), hi)), zy)
+            }};
+        }
+        // i32 lanes -> bytes, saturating (i32 -> i16 -> u8 / i8), in channel order.
+        macro_rules! pack16 {
+            ($q0:expr, $q1:expr) => {{
+                let w = _mm256_permute4x64_epi64::<0xD8>(_mm256_packs_epi32($q0, $q1));
+                let (wl, wh) = (_mm256_castsi256_si128(w), _mm256_extracti128_si256::<1>(w));
+                if signed_out { _mm_packs_epi16(wl, wh) } else { _mm_packus_epi16(wl, wh) }
+            }};
+        }
+        macro_rules! widen {
+            ($v:expr) => {
+                if signed_in { _mm256_cvtepi8_epi16($v) } else { _mm256_cvtepu8_epi16($v) }
+            };
+        }
+        let xp = x.as_ptr();
+        let op = out.as_mut_ptr();
+        let mut src = [zrow; 50];
+        let toff = g.tap_offsets();
+        for oy in 0..oh {
+            for ox in 0..ow {
+                g.tap_sources(xp, zrow, &toff, oy, ox, &mut src);
+                let dst = op.add((oy * ow + ox) * c_n);
+                let mut c0 = 0;
+                while c0 + 16 <= c_n {
+                    let mut acc0 = _mm256_loadu_si256(bias.add(c0) as *const __m256i);
+                    let mut acc1 = _mm256_loadu_si256(bias.add(c0 + 8) as *const __m256i);
+                    for pr in 0..pairs {
+                        let a = _mm_loadu_si128(src[2 * pr].add(c0) as *const __m128i);
+                        let b = _mm_loadu_si128(src[2 * pr + 1].add(c0) as *const __m128i);
+                        let vl = _mm256_sub_epi16(widen!(_mm_unpacklo_epi8(a, b)), zx);
+                        let vh = _mm256_sub_epi16(widen!(_mm_unpackhi_epi8(a, b)), zx);
+                        let k = wts.add((pr * c_pad + c0) * 2);
+                        acc0 = _mm256_add_epi32(acc0, _mm256_madd_epi16(vl, _mm256_loadu_si256(k as *const __m256i)));
+                        acc1 = _mm256_add_epi32(acc1, _mm256_madd_epi16(vh, _mm256_loadu_si256(k.add(16) as *const __m256i)));
+                    }
+                    _mm_storeu_si128(dst.add(c0) as *mut __m128i, pack16!(requant8!(acc0, c0), requant8!(acc1, c0 + 8)));
+                    c0 += 16;
+                }
+                if c0 + 8 <= c_n {
+                    let mut acc = _mm256_loadu_si256(bias.add(c0) as *const __m256i);
+                    for pr in 0..pairs {
+                        let a = _mm_loadl_epi64(src[2 * pr].add(c0) as *const __m128i);
+                        let b = _mm_loadl_epi64(src[2 * pr + 1].add(c0) as *const __m128i);
+                        let v = _mm256_sub_epi16(widen!(_mm_unpacklo_epi8(a, b)), zx);
+                        let k = _mm256_loadu_si256(wts.add((pr * c_pad + c0) * 2) as *const __m256i);
+                        acc = _mm256_add_epi32(acc, _mm256_madd_epi16(v, k));
+                    }
+                    let q = requant8!(acc, c0);
+                    _mm_storel_epi64(dst.add(c0) as *mut __m128i, pack16!(q, q));
+                    c0 += 8;
+                }
+                for c in c0..c_n {
+                    let mut acc = self.bias[c];
+                    for (t, s) in src[..taps].iter().enumerate() {
+                        let v = if signed_in { *s.add(c) as i8 as i32 } else { *s.add(c) as i32 };
+                        acc += (v - self.x_zero_point) * packed.by_tap[t * c_n + c] as i32;
+                    }
+                    let q = round_even(acc as f32 * self.multiplier[c]) + self.y_zero_point;
+                    *dst.add(c) = if signed_out { q.clamp(-128, 127) as i8 as u8 } else { q.clamp(0, 255) as u8 };
+                }
+            }
+        }
+    }
+
     fn dispatch<X: Copy + Into<i32>, Y: Copy>(&self, x: &[X], out: &mut [Y], sat: impl Fn(i32) -> Y, signed: (bool, bool)) {
         #[cfg(target_arch = "x86_64")]
-        if self.channels_last
-            && self.kernel_hw.0 * self.kernel_hw.1 < 50
-            && super::level_allowed(super::LEVEL_AVX512)
-            && std::is_x86_feature_detected!("avx512f")
-            && std::is_x86_feature_detected!("avx512bw")
-            && std::is_x86_feature_detected!("avx512vl")
-        {
-            debug_assert!(std::mem::size_of::<X>() == 1 && std::mem::size_of::<Y>() == 1);
-            let g = self.geometry();
-            // SAFETY: the CPU has the features; X and Y are u8 or i8 (one byte, any bit pattern
-            // valid), so their buffers may be read and written as bytes; every index read or
-            // written is inside them (pixels and channels in range, loads and stores masked to
-            // the channels left).
-            unsafe {
-                let xb = std::slice::from_raw_parts(x.as_ptr() as *const u8, x.len());
-                let ob = std::slice::from_raw_parts_mut(out.as_mut_ptr() as *mut u8, out.len());
-                self.compute_avx512_hwc(&g, xb, signed.0, ob, signed.1);
+        if self.channels_last && self.kernel_hw.0 * self.kernel_hw.1 < 50 {
+            let avx512 = super::level_allowed(super::LEVEL_AVX512)
+                && std::is_x86_feature_detected!("avx512f")
+                && std::is_x86_feature_detected!("avx512bw")
+                && std::is_x86_feature_detected!("avx512vl");
+            let avx2 = !avx512 && super::level_allowed(super::LEVEL_AVX2) && std::is_x86_feature_detected!("avx2");
+            if avx512 || avx2 {
+                debug_assert!(std::mem::size_of::<X>() == 1 && std::mem::size_of::<Y>() == 1);
+                let g = self.geometry();
+                // SAFETY: the CPU has the features; X and Y are u8 or i8 (one byte, any bit
+                // pattern valid), so their buffers may be read and written as bytes; every
+                // index read or written is inside them (pixels and channels in range; AVX-512
+                // loads and stores masked to the channels left, AVX2 full loads only where 16
+                // or 8 channels are left, scalar code for the rest).
+                unsafe {
+                    let xb = std::slice::from_raw_parts(x.as_ptr() as *const u8, x.len());
+                    let ob = std::slice::from_raw_parts_mut(out.as_mut_ptr() as *mut u8, out.len());
+                    if avx512 {
+                        self.compute_avx512_hwc(&g, xb, signed.0, ob, signed.1);
+                    } else {
+                        self.compute_avx2_hwc(&g, xb, signed.0, ob, signed.1);
+                    }
+                }
+                return;
             }
-            return;
         }
         SCRATCH.with(|cell| {
             let mut s = cell.borrow_mut();
@@ -363,6 +436,53 @@ struct Geometry {
     rows: usize,
     /// Columns of the padded plane.
     pw: usize,
+}
+
+impl Geometry {
+    /// Offset of each tap from its window's top-left input pixel, bytes of a channel-last input.
+    #[inline(always)]
+    fn tap_offsets(&self) -> [usize; 49] {
+        let mut toff = [0usize; 49];
+        for ky in 0..self.kh {
+            for kx in 0..self.kw {
+                toff[ky * self.kw + kx] = (ky * self.w + kx) * self.c_n;
+            }
+        }
+        toff
+    }
+
+    /// The input pixel each tap of output pixel (oy, ox) reads, or the zero-point row where
+    /// the tap is over the padding; `src[taps]` is the zero-point row too (an odd tap count
+    /// pairs its last tap with it; its weight is 0).
+    ///
+    /// # Safety
+    /// `xp` is a channel-last [h, w, c_n] input (the pointers made are inside it).
+    #[inline(always)]
+    unsafe fn tap_sources(&self, xp: *const u8, zrow: *const u8, toff: &[usize; 49], oy: usize, ox: usize, src: &mut [*const u8; 50]) {
+        let Geometry { c_n, h, w, kh, kw, sy, sx, pt, pl, .. } = *self;
+        let taps = kh * kw;
+        let iy0 = (oy * sy) as isize - pt as isize;
+        let ix0 = (ox * sx) as isize - pl as isize;
+        if iy0 >= 0 && iy0 as usize + kh <= h && ix0 >= 0 && ix0 as usize + kw <= w {
+            let base = xp.add((iy0 as usize * w + ix0 as usize) * c_n);
+            for (s, &o) in src.iter_mut().zip(&toff[..taps]) {
+                *s = base.add(o);
+            }
+        } else {
+            for ky in 0..kh {
+                let iy = iy0 + ky as isize;
+                for kx in 0..kw {
+                    let ix = ix0 + kx as isize;
+                    src[ky * kw + kx] = if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                        xp.add((iy as usize * w + ix as usize) * c_n)
+                    } else {
+                        zrow
+                    };
+                }
+            }
+        }
+        src[taps] = zrow;
+    }
 }
 
 impl Op for QDepthWise {

@@ -320,19 +320,23 @@ impl QPointwise {
             debug_assert_eq!(pairs.len(), self.hw * k2);
             let xp = pairs.as_ptr();
             let op = out.as_mut_ptr();
+            // Tiles of P pixels, then one tile of the pixels left (not one tile per pixel: a
+            // tile streams all the weights, and late MobileNet layers have 9 pixels and
+            // 200-400 KB of them).
             let mut p0 = 0;
             while p0 < self.hw {
-                let full = self.hw - p0 >= P;
+                let rest = (self.hw - p0).min(P);
                 for jb in 0..blocks {
-                    if full {
-                        self.tile_avx2::<P>(xp, p0, jb, op, signed);
-                    } else {
-                        for p in p0..self.hw {
-                            self.tile_avx2::<1>(xp, p, jb, op, signed);
-                        }
+                    match rest {
+                        1 => self.tile_avx2::<1>(xp, p0, jb, op, signed),
+                        2 => self.tile_avx2::<2>(xp, p0, jb, op, signed),
+                        3 => self.tile_avx2::<3>(xp, p0, jb, op, signed),
+                        4 => self.tile_avx2::<4>(xp, p0, jb, op, signed),
+                        5 => self.tile_avx2::<5>(xp, p0, jb, op, signed),
+                        _ => self.tile_avx2::<P>(xp, p0, jb, op, signed),
                     }
                 }
-                p0 += P;
+                p0 += rest;
             }
         })
     }

@@ -229,12 +229,13 @@ fn float_weights_are_left_alone() {
 
 #[test]
 fn depthwise_op_matches_reference_arithmetic() {
-    // Channel counts below, at and past a vector width; both layouts; strides 1 and 2; odd
+    // Channel counts below, at and past a vector width (AVX2: 16- and 8-channel blocks and a
+    // scalar rest: 2, 8, 19 = 16 + 3, 27 = 16 + 8 + 3, 40 = 2 x 16 + 8); both layouts; strides 1 and 2; odd
     // sizes so that stride 2 leaves a column of padding unused.
     for level in [super::LEVEL_AVX512, super::LEVEL_AVX2, super::LEVEL_PORTABLE] {
         for signed_out in [false, true] {
             for channels_last in [false, true] {
-                for c in [2usize, 16, 19, 40] {
+                for c in [2usize, 8, 16, 19, 27, 40] {
                     for stride in [1usize, 2] {
                         for hw in [5usize, 6] {
                             super::with_max_level(level, || depthwise_case(channels_last, c, hw, stride, signed_out));
@@ -409,11 +410,11 @@ fn depthwise_runs_channel_last_between_matmuls_without_transposes() {
 
 #[test]
 fn pointwise_op_matches_reference_arithmetic() {
-    // Pixel counts off the 6-pixel tile, channel counts off the 16-lane blocks (one, two and
+    // Pixel counts off the 6-pixel tile (rests of 1 to 5 pixels), channel counts off the 16-lane blocks (one, two and
     // three blocks), both layouts each side, u8 and i8 output, VNNI, AVX2 and portable paths
     // (each where this CPU has it; a level the CPU lacks runs the next one down).
     for level in [super::LEVEL_AVX512, super::LEVEL_AVX2, super::LEVEL_PORTABLE] {
-        for (hw, ci, co) in [(13usize, 12usize, 40usize), (6, 4, 16), (1, 8, 3), (50, 32, 20)] {
+        for (hw, ci, co) in [(13usize, 12usize, 40usize), (6, 4, 16), (1, 8, 3), (50, 32, 20), (9, 16, 33), (11, 8, 16), (4, 20, 48)] {
             for in_last in [false, true] {
                 for out_last in [false, true] {
                     for signed in [false, true] {
