@@ -12,7 +12,7 @@
 //!    ([`ChannelLut`]), computed by running the chain itself on all 256 bytes (exact).
 //! 2. [`rewrite_qdq`] replaces each `DequantizeLinear(u8/i8) -> Conv/EinSum(f32) [-> bias Add]
 //!    -> QuantizeLinear(u8/i8)` sandwich of the decluttered graph:
-//!    - depthwise convs by [`QDepthWise`] (AVX-512 channel-last, else portable; tract runs a
+//!    - depthwise convs by [`QDepthWise`] (AVX-512 or AVX2 channel-last, else portable; tract runs a
 //!      quantized depthwise conv as im2col + one matmul per channel: 440 ms at 224x224). A
 //!      channel-first conv is wrapped in two axis moves, which the next step folds into its
 //!      neighbours;
