@@ -128,6 +128,19 @@ struct Built {
     census: std::collections::BTreeMap<String, usize>,
 }
 
+/// One run's inputs: the frame, then zeros for any further input (a context model's context
+/// vector, e.g. the shipped GRIL's turn memory and body velocity).
+fn inputs_for(b: &Built, frame: &Tensor) -> Result<TVec<TValue>> {
+    let mut v: TVec<TValue> = tvec!(frame.clone().into());
+    let m = b.plan.model();
+    for i in 1..m.inputs.len() {
+        let fact = m.input_fact(i)?;
+        let shape = fact.shape.as_concrete().context("context input shape")?.to_vec();
+        v.push(Tensor::zero_dt(fact.datum_type, &shape)?.into());
+    }
+    Ok(v)
+}
+
 fn build(a: &Args, int8: bool) -> Result<Built> {
     let t0 = Instant::now();
     let typed = tract_onnx::onnx().model_for_path(&a.model)?.into_typed()?;
@@ -182,7 +195,7 @@ fn main() -> Result<()> {
         let mut state = b.plan.spawn()?;
         let mut outs = vec![];
         for f in &frames {
-            let o = state.run(tvec!(f.clone().into()))?;
+            let o = state.run(inputs_for(&b, f)?)?;
             outs.push(o.into_iter().map(|t| t.into_tensor()).collect());
         }
         first_outputs = Some(outs);
@@ -193,16 +206,16 @@ fn main() -> Result<()> {
         let mut state = b.plan.spawn()?;
         let mut outs: Vec<Vec<Tensor>> = vec![];
         for f in &frames {
-            let o = state.run(tvec!(f.clone().into()))?;
+            let o = state.run(inputs_for(&b, f)?)?;
             outs.push(o.into_iter().map(|t| t.into_tensor()).collect());
         }
         for i in 0..a.warmup {
-            state.run(tvec!(frames[i % frames.len()].clone().into()))?;
+            state.run(inputs_for(&b, &frames[i % frames.len()])?)?;
         }
         let mut times = Vec::with_capacity(a.runs);
         let mut prof: HashMap<usize, f64> = HashMap::new();
         for i in 0..a.runs {
-            let x = tvec!(frames[i % frames.len()].clone().into());
+            let x = inputs_for(&b, &frames[i % frames.len()])?;
             let t = Instant::now();
             if a.profile {
                 state.run_plan_with_eval(x, |ctx, st, node, inputs| {

@@ -155,8 +155,9 @@ pub struct RewriteOptions {
     pub weight_grid_tolerance: f32,
     /// Run pointwise convs, full convs (through [`QIm2col`]) and Gemms on u8 activations with
     /// this crate's kernel ([`QPointwise`]: AVX-512 VNNI, AVX2 or portable, one arithmetic with
-    /// the same results on every CPU) where k is a multiple of 4, instead of tract's quantized
-    /// matmul (whose requantization rounds differently). On by default.
+    /// the same results on every CPU; a k that is not a multiple of 4 is padded with zero
+    /// weights) instead of tract's quantized matmul (whose requantization rounds differently).
+    /// On by default.
     pub int8_pointwise: bool,
 }
 
@@ -176,7 +177,7 @@ impl Default for RewriteOptions {
 pub struct RewriteReport {
     /// DQ -> Conv/matmul -> Q sandwiches now running in int8: [`QPointwise`] (with [`QIm2col`]
     /// for full convs), or tract's quantized `Conv` / `EinSum` where that does not apply (i8
-    /// activations, k not a multiple of 4, or [`RewriteOptions::int8_pointwise`] off).
+    /// activations, or [`RewriteOptions::int8_pointwise`] off).
     pub convs_rewritten: usize,
     /// Depthwise sandwiches now running as [`QDepthWise`].
     pub depthwise_rewritten: usize,
@@ -948,7 +949,7 @@ fn rewrite_einsum(model: &mut TypedModel, id: usize, opts: &RewriteOptions) -> T
     };
     let x2 = patch.wire_node(format!("{name}.int8.flatten"), AxisOp::Reshape(0, from, flat), &[x])?[0];
     let x_dt = model.outlet_fact(x_outlet)?.datum_type.unquantized();
-    if opts.int8_pointwise && x_dt == u8::datum_type() && ci % 4 == 0 {
+    if opts.int8_pointwise && x_dt == u8::datum_type() {
         let mult: Vec<f32> = k_scales.iter().map(|k| x_scale * k / outq.scale).collect();
         let w = k_i8.try_as_plain_ram()?.as_slice::<i8>()?.to_vec();
         let op = QPointwise::new(

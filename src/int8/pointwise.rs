@@ -10,7 +10,9 @@
 //!
 //! Arithmetic (ONNX QLinearConv / onnxruntime QDQ): `acc = sum_k x * w + bias - zx * sum_k w`,
 //! `y = sat(round_half_even(acc * multiplier[o]) + zy)` with `multiplier = sx * sw[o] / sy`.
-//! u8 activations only (what the training pipeline's quantization writes); k a multiple of 4.
+//! u8 activations only (what the training pipeline's quantization writes). A k that is not a
+//! multiple of 4 (a head reading 576 features and a 3-value context: 579) is padded to one with
+//! zero weights, and the rows are copied into a padded scratch (the padding adds `0 * x`).
 //! Channel-first operands are transposed through a per-thread scratch buffer.
 
 use std::cell::RefCell;
@@ -45,9 +47,11 @@ pub struct QPointwise {
     pub y_zero_point: i32,
     /// Output type: u8 or i8.
     pub y_dt: DatumType,
-    /// Weights packed for `vpdpbusd`: [ci / 4][co_pad][4].
+    /// k rounded up to a multiple of 4: the row width the kernels read.
+    kp: usize,
+    /// Weights packed for `vpdpbusd`: [kp / 4][co_pad][4] (zero past `ci`).
     packed: Vec<i8>,
-    /// Weights packed for the AVX2 kernel's `vpmaddwd`: [ci / 2][co_pad][2], widened to i16.
+    /// Weights packed for the AVX2 kernel's `vpmaddwd`: [kp / 2][co_pad][2], widened to i16.
     packed16: Vec<i16>,
     /// `bias - zx * sum_k w`, padded to `co_pad`.
     bias_adj: Vec<i32>,
@@ -83,8 +87,7 @@ pub fn vnni_available() -> bool {
 const P: usize = 6;
 
 impl QPointwise {
-    /// Builds the op and its packed weights. `weights` is [co, ci] row-major; `ci` must be a
-    /// multiple of 4.
+    /// Builds the op and its packed weights. `weights` is [co, ci] row-major.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         hw: usize,
@@ -99,17 +102,18 @@ impl QPointwise {
         y_zero_point: i32,
         y_dt: DatumType,
     ) -> TractResult<Self> {
-        ensure!(ci % 4 == 0 && ci > 0, "QPointwise: k = {ci} is not a positive multiple of 4");
+        ensure!(ci > 0, "QPointwise: k = 0");
+        let kp = ci.div_ceil(4) * 4;
         ensure!(weights.len() == co * ci && bias.len() == co && multiplier.len() == co);
         ensure!((0..=255).contains(&x_zero_point), "QPointwise: u8 zero point {x_zero_point}");
         let co_pad = co.div_ceil(16) * 16;
-        let mut packed = vec![0i8; ci * co_pad];
+        let mut packed = vec![0i8; kp * co_pad];
         for o in 0..co {
             for k in 0..ci {
                 packed[((k / 4) * co_pad + o) * 4 + k % 4] = weights[o * ci + k];
             }
         }
-        let mut packed16 = vec![0i16; ci * co_pad];
+        let mut packed16 = vec![0i16; kp * co_pad];
         for o in 0..co {
             for k in 0..ci {
                 packed16[((k / 2) * co_pad + o) * 2 + k % 2] = i16::from(weights[o * ci + k]);
@@ -134,6 +138,7 @@ impl QPointwise {
             multiplier: multiplier.to_vec(),
             y_zero_point,
             y_dt,
+            kp,
             packed,
             packed16,
             bias_adj,
@@ -157,10 +162,10 @@ impl QPointwise {
         }
     }
 
-    /// Portable reference: the same integer arithmetic, one output at a time. `x` is [hw, ci].
+    /// Portable reference: the same integer arithmetic, one output at a time. `x` is [hw, kp].
     fn run_portable(&self, x: &[u8], out: &mut [u8], signed: bool) {
         for p in 0..self.hw {
-            let row = &x[p * self.ci..(p + 1) * self.ci];
+            let row = &x[p * self.kp..p * self.kp + self.ci];
             for o in 0..self.co {
                 let w = &self.weights[o * self.ci..(o + 1) * self.ci];
                 let dot: i32 = row.iter().zip(w).map(|(&a, &b)| a as i32 * b as i32).sum();
@@ -179,7 +184,7 @@ impl QPointwise {
     unsafe fn tile<const NP: usize, const NJ: usize>(&self, x: *const u8, p0: usize, jb: usize, out: *mut u8, signed: bool) {
         use std::arch::x86_64::*;
         let co_pad = self.bias_adj.len();
-        let k4 = self.ci / 4;
+        let k4 = self.kp / 4;
         let mut acc = [[_mm512_setzero_si512(); NJ]; NP];
         let wp = self.packed.as_ptr();
         for k in 0..k4 {
@@ -188,7 +193,7 @@ impl QPointwise {
                 *bj = _mm512_loadu_si512(wp.add((k * co_pad + (jb + j) * 16) * 4) as *const _);
             }
             for (p, accp) in acc.iter_mut().enumerate() {
-                let a = _mm512_set1_epi32(std::ptr::read_unaligned(x.add((p0 + p) * self.ci + 4 * k) as *const i32));
+                let a = _mm512_set1_epi32(std::ptr::read_unaligned(x.add((p0 + p) * self.kp + 4 * k) as *const i32));
                 for j in 0..NJ {
                     accp[j] = _mm512_dpbusd_epi32(accp[j], a, b[j]);
                 }
@@ -217,7 +222,7 @@ impl QPointwise {
         }
     }
 
-    /// The VNNI kernel over `x` ([hw, ci] u8).
+    /// The VNNI kernel over `x` ([hw, kp] u8).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
     unsafe fn run_vnni(&self, x: &[u8], out: &mut [u8], signed: bool) {
@@ -261,7 +266,7 @@ impl QPointwise {
     unsafe fn tile_avx2<const NP: usize>(&self, pairs: *const u32, p0: usize, jb: usize, out: *mut u8, signed: bool) {
         use std::arch::x86_64::*;
         let co_pad = self.bias_adj.len();
-        let k2 = self.ci / 2;
+        let k2 = self.kp / 2;
         let mut acc = [[_mm256_setzero_si256(); 2]; NP];
         let wp = self.packed16.as_ptr();
         for k in 0..k2 {
@@ -307,16 +312,16 @@ impl QPointwise {
         }
     }
 
-    /// The AVX2 kernel over `x` ([hw, ci] u8).
+    /// The AVX2 kernel over `x` ([hw, kp] u8).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn run_avx2(&self, x: &[u8], out: &mut [u8], signed: bool) {
         let blocks = self.co.div_ceil(16);
-        let k2 = self.ci / 2;
+        let k2 = self.kp / 2;
         PAIRS.with(|cell| {
             let mut pairs = cell.borrow_mut();
             pairs.clear();
-            pairs.extend(x[..self.hw * self.ci].chunks_exact(2).map(|b| u32::from(b[0]) | (u32::from(b[1]) << 16)));
+            pairs.extend(x[..self.hw * self.kp].chunks_exact(2).map(|b| u32::from(b[0]) | (u32::from(b[1]) << 16)));
             debug_assert_eq!(pairs.len(), self.hw * k2);
             let xp = pairs.as_ptr();
             let op = out.as_mut_ptr();
@@ -358,21 +363,28 @@ impl QPointwise {
             }
             self.run_portable(rows, out, signed)
         };
-        if self.in_last {
+        if self.in_last && self.kp == self.ci {
             return go(x, out);
         }
         SCRATCH.with(|cell| {
             let mut t = cell.borrow_mut();
             t.clear();
-            t.resize(self.hw * self.ci, 0);
-            // [ci, hw] -> [hw, ci], in blocks of pixels so that both sides stay in cache.
+            // Rows of kp bytes; the padding past ci meets zero weights.
+            t.resize(self.hw * self.kp, 0);
+            if self.in_last {
+                for (d, s) in t.chunks_exact_mut(self.kp).zip(x.chunks_exact(self.ci)) {
+                    d[..self.ci].copy_from_slice(s);
+                }
+                return go(&t, out);
+            }
+            // [ci, hw] -> [hw, kp], in blocks of pixels so that both sides stay in cache.
             const B: usize = 64;
             for p0 in (0..self.hw).step_by(B) {
                 let p1 = (p0 + B).min(self.hw);
                 for k in 0..self.ci {
                     let src = &x[k * self.hw + p0..k * self.hw + p1];
                     for (i, &v) in src.iter().enumerate() {
-                        t[(p0 + i) * self.ci + k] = v;
+                        t[(p0 + i) * self.kp + k] = v;
                     }
                 }
             }

@@ -410,11 +410,12 @@ fn depthwise_runs_channel_last_between_matmuls_without_transposes() {
 
 #[test]
 fn pointwise_op_matches_reference_arithmetic() {
-    // Pixel counts off the 6-pixel tile (rests of 1 to 5 pixels), channel counts off the 16-lane blocks (one, two and
+    // Pixel counts off the 6-pixel tile (rests of 1 to 5 pixels), k off a multiple of 4 (6, 19,
+    // 579: padded), channel counts off the 16-lane blocks (one, two and
     // three blocks), both layouts each side, u8 and i8 output, VNNI, AVX2 and portable paths
     // (each where this CPU has it; a level the CPU lacks runs the next one down).
     for level in [super::LEVEL_AVX512, super::LEVEL_AVX2, super::LEVEL_PORTABLE] {
-        for (hw, ci, co) in [(13usize, 12usize, 40usize), (6, 4, 16), (1, 8, 3), (50, 32, 20), (9, 16, 33), (11, 8, 16), (4, 20, 48)] {
+        for (hw, ci, co) in [(13usize, 12usize, 40usize), (6, 4, 16), (1, 8, 3), (50, 32, 20), (9, 16, 33), (11, 8, 16), (4, 20, 48), (1, 579, 33), (7, 6, 20), (5, 19, 16)] {
             for in_last in [false, true] {
                 for out_last in [false, true] {
                     for signed in [false, true] {
@@ -576,7 +577,7 @@ fn shipped_gril_int8_is_bit_identical_on_every_kernel_path() {
     assert!(census.contains_key("GrilQPointwise") && census.contains_key("GrilQDepthWise"), "{census:?}");
     for (op, n) in &census {
         assert!(
-            !op.contains("EinSum") && !op.contains("Conv") && !op.contains("Mmm") && !op.contains("Matmul"),
+            !op.contains("EinSum") && !op.contains("Conv") && !op.contains("Mmm") && !op.to_lowercase().contains("matmul"),
             "{op} x {n} left to tract: {census:?} ({report})"
         );
     }
