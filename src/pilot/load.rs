@@ -55,24 +55,32 @@ pub fn load_policy(
     path_override: Option<&Path>,
     sha256_override: Option<&str>,
 ) -> Result<Policy, PilotError> {
-    let (path, hash) = model_identity(cfg, path_override, sha256_override)?;
-    check_model_path(&path)?;
-    if hash.is_none() {
+    let (path, options) = checked_model_options(cfg, path_override, sha256_override)?;
+    if options.expected_sha256.is_none() {
         log::warn!(
             "model {}: hash NOT verified (model.allow_unverified = true)",
             path.display()
         );
     }
-    let policy = Policy::load(
-        &path,
-        PolicyOptions {
-            expected_sha256: hash,
-            expect_method: cfg.expect_method.clone(),
-            threads: cfg.threads as usize,
-            int8_rewrite: true,
-        },
-    )?;
-    Ok(policy)
+    Ok(Policy::load(&path, options)?)
+}
+
+/// The model file of `cfg` (or the override), checked to be readable, and the options it is
+/// loaded or inspected with.
+fn checked_model_options(
+    cfg: &ModelConfig,
+    path_override: Option<&Path>,
+    sha256_override: Option<&str>,
+) -> Result<(PathBuf, PolicyOptions), PilotError> {
+    let (path, hash) = model_identity(cfg, path_override, sha256_override)?;
+    check_model_path(&path)?;
+    let options = PolicyOptions {
+        expected_sha256: hash,
+        expect_method: cfg.expect_method.clone(),
+        threads: cfg.threads as usize,
+        int8_rewrite: true,
+    };
+    Ok((path, options))
 }
 
 /// [`load_policy`]'s checks without building the model ([`Policy::inspect`]): the sha256, the
@@ -82,14 +90,7 @@ pub fn inspect_policy(
     path_override: Option<&Path>,
     sha256_override: Option<&str>,
 ) -> Result<(String, crate::policy::ModelMetadata, bool), PilotError> {
-    let (path, hash) = model_identity(cfg, path_override, sha256_override)?;
-    check_model_path(&path)?;
-    let options = PolicyOptions {
-        expected_sha256: hash,
-        expect_method: cfg.expect_method.clone(),
-        threads: cfg.threads as usize,
-        int8_rewrite: true,
-    };
+    let (path, options) = checked_model_options(cfg, path_override, sha256_override)?;
     Ok(Policy::inspect(&path, &options)?)
 }
 

@@ -408,9 +408,7 @@ impl Policy {
     pub fn inspect(path: impl AsRef<Path>, options: &PolicyOptions) -> Result<(String, ModelMetadata, bool), PolicyError> {
         let path = path.as_ref();
         let bytes = std::fs::read(path).map_err(|source| PolicyError::Io { path: path.to_path_buf(), source })?;
-        let sha256 = verify_hash(&bytes, path, options)?;
-        let proto = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| PolicyError::Protobuf(e.to_string()))?;
-        let (_, outputs, metadata) = check_contract(&proto, options)?;
+        let (sha256, _, _, outputs, metadata) = checked_model(&bytes, path, options)?;
         Ok((sha256, metadata, outputs.gaze.is_some()))
     }
 
@@ -431,9 +429,7 @@ impl Policy {
         path: &Path,
         options: &PolicyOptions,
     ) -> Result<Policy, PolicyError> {
-        let sha256 = verify_hash(bytes, path, options)?;
-        let proto = pb::ModelProto::decode(bytes).map_err(|e| PolicyError::Protobuf(e.to_string()))?;
-        let (inputs, outputs, metadata) = check_contract(&proto, options)?;
+        let (sha256, proto, inputs, outputs, metadata) = checked_model(bytes, path, options)?;
         let (h, w) = (inputs.h, inputs.w);
         let context = metadata.context;
         // tract is a third-party importer of untrusted bytes: a panic inside it is a refusal
@@ -750,6 +746,19 @@ fn fmt_dims(dims: &[Option<i64>]) -> String {
 }
 
 /// The model's sha256, checked against the expected one when the config pins it.
+/// The checks every load makes before tract sees the model, in order: the hash against
+/// `options`, the protobuf decode, the contract. (Both [`Policy::load`] and [`Policy::inspect`].)
+fn checked_model(
+    bytes: &[u8],
+    path: &Path,
+    options: &PolicyOptions,
+) -> Result<(String, pb::ModelProto, InputSlots, OutputSlots, ModelMetadata), PolicyError> {
+    let sha256 = verify_hash(bytes, path, options)?;
+    let proto = pb::ModelProto::decode(bytes).map_err(|e| PolicyError::Protobuf(e.to_string()))?;
+    let (inputs, outputs, metadata) = check_contract(&proto, options)?;
+    Ok((sha256, proto, inputs, outputs, metadata))
+}
+
 fn verify_hash(bytes: &[u8], path: &Path, options: &PolicyOptions) -> Result<String, PolicyError> {
     let sha256 = sha256_hex(bytes);
     if let Some(expected) = &options.expected_sha256 {
