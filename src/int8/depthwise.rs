@@ -71,6 +71,13 @@ pub(crate) struct Packed {
     pairs: Vec<i16>,
     /// A row of zero points, C rounded up to 16: what taps over the padding read.
     zrow: Vec<u8>,
+    /// `bias - zx * sum_t w[c][t]`, C rounded up to 16 (AVX2 path: it sums raw inputs times
+    /// weights, so that no tap pays for subtracting the zero point; a padded tap reads `zx`
+    /// and adds `zx * w`, which this bias takes back, as the direct loop's `(zx - zx) * w`).
+    bias_adj: Vec<i32>,
+    /// Every channel's largest |accumulator| times its multiplier is below 2^30: the clamp
+    /// before `vcvtps2dq` cannot act (AVX2 path).
+    no_clamp: bool,
 }
 
 /// Per-thread scratch of the portable path: the padded plane, one pixel's accumulators.
@@ -99,10 +106,24 @@ impl QDepthWise {
                     pairs[((t / 2) * c_pad + c) * 2 + t % 2] = w;
                 }
             }
+            let mut bias_adj = vec![0i32; c_pad];
+            let mut no_clamp = true;
+            for c in 0..c_n {
+                let w = &self.weights[c * taps..(c + 1) * taps];
+                let wsum: i32 = w.iter().map(|&w| i32::from(w)).sum();
+                bias_adj[c] = self.bias[c] - self.x_zero_point * wsum;
+                let abs_sum: f64 = w.iter().map(|&w| f64::from(i32::from(w).abs())).sum();
+                // The AVX2 accumulator is bias_adj + sum of raw inputs (|x| <= 255, u8 or i8)
+                // times weights.
+                let worst = (255.0 * abs_sum + f64::from(bias_adj[c]).abs()) * f64::from(self.multiplier[c]).abs();
+                no_clamp &= self.multiplier[c].is_finite() && worst < (1u64 << 30) as f64;
+            }
             Packed {
                 by_tap,
                 pairs,
                 zrow: vec![self.x_zero_point as u8; c_pad],
+                bias_adj,
+                no_clamp,
             }
         })
     }
@@ -301,17 +322,18 @@ impl QDepthWise {
         let packed = self.packed();
         let wts = packed.pairs.as_ptr();
         let zrow = packed.zrow.as_ptr();
-        let zx = _mm256_set1_epi16(self.x_zero_point as i16);
         let zy = _mm256_set1_epi32(self.y_zero_point);
         let (lo, hi) = (_mm256_set1_ps(-4_000_000.0), _mm256_set1_ps(4_000_000.0));
-        let bias = self.bias.as_ptr();
+        let no_clamp = packed.no_clamp;
+        let bias = packed.bias_adj.as_ptr();
         let mult = self.multiplier.as_ptr();
         // Macros, not closures, so that the intrinsics are compiled with this function's AVX2.
         // 8 requantized i32 lanes of channels c0.. (before saturation).
         macro_rules! requant8 {
             ($acc:expr, $c0:expr) => {{
                 let v = _mm256_mul_ps(_mm256_cvtepi32_ps($acc), _mm256_loadu_ps(mult.add($c0)));
-                _mm256_add_epi32(_mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(v, lo), hi)), zy)
+                let v = if no_clamp { v } else { _mm256_min_ps(_mm256_max_ps(v, lo), hi) };
+                _mm256_add_epi32(_mm256_cvtps_epi32(v), zy)
             }};
         }
         // i32 lanes -> bytes, saturating (i32 -> i16 -> u8 / i8), in channel order.
@@ -342,8 +364,8 @@ impl QDepthWise {
                     for pr in 0..pairs {
                         let a = _mm_loadu_si128(src[2 * pr].add(c0) as *const __m128i);
                         let b = _mm_loadu_si128(src[2 * pr + 1].add(c0) as *const __m128i);
-                        let vl = _mm256_sub_epi16(widen!(_mm_unpacklo_epi8(a, b)), zx);
-                        let vh = _mm256_sub_epi16(widen!(_mm_unpackhi_epi8(a, b)), zx);
+                        let vl = widen!(_mm_unpacklo_epi8(a, b));
+                        let vh = widen!(_mm_unpackhi_epi8(a, b));
                         let k = wts.add((pr * c_pad + c0) * 2);
                         acc0 = _mm256_add_epi32(acc0, _mm256_madd_epi16(vl, _mm256_loadu_si256(k as *const __m256i)));
                         acc1 = _mm256_add_epi32(acc1, _mm256_madd_epi16(vh, _mm256_loadu_si256(k.add(16) as *const __m256i)));
@@ -356,7 +378,7 @@ impl QDepthWise {
                     for pr in 0..pairs {
                         let a = _mm_loadl_epi64(src[2 * pr].add(c0) as *const __m128i);
                         let b = _mm_loadl_epi64(src[2 * pr + 1].add(c0) as *const __m128i);
-                        let v = _mm256_sub_epi16(widen!(_mm_unpacklo_epi8(a, b)), zx);
+                        let v = widen!(_mm_unpacklo_epi8(a, b));
                         let k = _mm256_loadu_si256(wts.add((pr * c_pad + c0) * 2) as *const __m256i);
                         acc = _mm256_add_epi32(acc, _mm256_madd_epi16(v, k));
                     }

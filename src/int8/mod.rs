@@ -20,7 +20,9 @@
 //!      matmul (12 accumulator registers, weights packed at load), else AVX2 (`vpmaddwd` on
 //!      widened pairs), else portable, reading and writing channel-last where the depthwise op
 //!      next to it wants it;
-//!    - full convs (the 3x3 stem, the extra 3x3 conv) by [`QIm2col`] + [`QPointwise`].
+//!    - full convs (the 3x3 stem, the extra 3x3 conv) by [`QIm2col`] + [`QPointwise`];
+//!    - residual adds, `QuantizeLinear(DequantizeLinear(a) + DequantizeLinear(b))` on u8, by
+//!      [`QResidualAdd`] (the same f32 operations in one pass: the same bytes, no f32 tensors).
 //!
 //!    Every kernel path computes the same integer arithmetic and rounds the same way (tested
 //!    bit for bit against a direct loop), so a model's outputs are identical on every CPU. That
@@ -58,8 +60,11 @@ mod activation;
 mod depthwise;
 mod input_lut;
 mod pointwise;
+mod residual;
+mod transpose;
 
 pub use activation::{exact_activations, Activation, ExactActivation};
+pub use residual::{fuse_residual_adds, QResidualAdd};
 pub use depthwise::QDepthWise;
 pub use input_lut::{fold_input_lut, ChannelLut};
 pub use pointwise::{vnni_available, QIm2col, QPointwise};
@@ -159,6 +164,10 @@ pub struct RewriteOptions {
     /// weights) instead of tract's quantized matmul (whose requantization rounds differently).
     /// On by default.
     pub int8_pointwise: bool,
+    /// Run residual adds (`QuantizeLinear(DequantizeLinear(a) + DequantizeLinear(b))` on u8)
+    /// as one u8 op ([`QResidualAdd`], the same f32 arithmetic, bit-identical outputs) instead
+    /// of four f32 passes. On by default.
+    pub fuse_residual_adds: bool,
 }
 
 impl Default for RewriteOptions {
@@ -168,6 +177,7 @@ impl Default for RewriteOptions {
             int8_depthwise: true,
             weight_grid_tolerance: 1e-3,
             int8_pointwise: true,
+            fuse_residual_adds: true,
         }
     }
 }
@@ -191,20 +201,23 @@ pub struct RewriteReport {
     pub input_ops_folded: usize,
     /// f32 `Tanh` / `Sigmoid` ops replaced by [`ExactActivation`] (by [`optimize`]).
     pub activations_exact: usize,
+    /// Residual adds (`Q(DQ(a) + DQ(b))`) now running as one u8 op, [`QResidualAdd`].
+    pub adds_fused: usize,
 }
 
 impl fmt::Display for RewriteReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "{} conv/matmul(s) and {} depthwise rewritten to int8, {} grouped left in f32, {} with non-int8 weights, {} not in a QDQ sandwich, {} input ops folded into a table, {} activation(s) made machine-independent",
+            "{} conv/matmul(s) and {} depthwise rewritten to int8, {} grouped left in f32, {} with non-int8 weights, {} not in a QDQ sandwich, {} input ops folded into a table, {} activation(s) made machine-independent, {} residual add(s) fused",
             self.convs_rewritten,
             self.depthwise_rewritten,
             self.grouped_left_float,
             self.weights_not_int8,
             self.not_sandwiched,
             self.input_ops_folded,
-            self.activations_exact
+            self.activations_exact,
+            self.adds_fused
         )
     }
 }
@@ -347,6 +360,11 @@ pub fn rewrite_qdq(model: &mut TypedModel, opts: &RewriteOptions) -> TractResult
     // Drop the now dead float matmuls and quantize/dequantize nodes.
     let cleaned = model.clone().into_compact()?;
     *model = cleaned;
+    if opts.fuse_residual_adds {
+        report.adds_fused = fuse_residual_adds(model)?;
+        let cleaned = model.clone().into_compact()?;
+        *model = cleaned;
+    }
     Ok(report)
 }
 

@@ -21,6 +21,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
 use super::round_even;
+use super::transpose::transpose_u8;
 
 /// Quantized 2-D matmul of u8 activations by i8 weights, requantized to u8 or i8.
 #[derive(Debug, Clone, PartialEq)]
@@ -51,21 +52,27 @@ pub struct QPointwise {
     kp: usize,
     /// Weights packed for `vpdpbusd`: [kp / 4][co_pad][4] (zero past `ci`).
     packed: Vec<i8>,
-    /// Weights packed for the AVX2 kernel's `vpmaddwd`: [kp / 2][co_pad][2], widened to i16.
+    /// Weights packed for the AVX2 kernel's `vpmaddwd`, widened to i16 and block-major
+    /// (each block of 16 output channels contiguous, so that a block's weights stay in L1
+    /// while a chunk of pixels runs past them): [co_pad / 16][kp / 2][16][2].
     packed16: Vec<i16>,
     /// `bias - zx * sum_k w`, padded to `co_pad`.
     bias_adj: Vec<i32>,
     /// Multipliers padded to `co_pad`.
     mult_pad: Vec<f32>,
+    /// Every channel's largest possible |accumulator| times its multiplier is below 2^30, so
+    /// the AVX2 kernel's clamp before `vcvtps2dq` can never act (its packs saturate).
+    no_clamp: bool,
 }
 
 impl Eq for QPointwise {}
 
 thread_local! {
     static SCRATCH: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
-    /// The AVX2 kernel's activations as i16 pairs, one u32 per pair of k (grows to the largest
-    /// layer once, then reused).
-    static PAIRS: RefCell<Vec<u32>> = const { RefCell::new(Vec::new()) };
+    /// The AVX2 kernel's activations as i16 pairs, one u32 per pair of k, and its channel-last
+    /// output chunk when the op writes channel-first (each grows to the largest layer once,
+    /// then is reused).
+    static PAIRS: RefCell<(Vec<u32>, Vec<u8>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
 /// Whether this CPU runs [`QPointwise`]'s VNNI kernel (the rewrite uses the op only then).
@@ -85,6 +92,40 @@ pub fn vnni_available() -> bool {
 
 /// Pixels per register tile.
 const P: usize = 6;
+
+/// Bytes of widened activations per chunk of pixels in the AVX2 kernel (half of a 512 KB L2).
+const CHUNK_BYTES: usize = 256 * 1024;
+
+/// u8 activations `x` (an even count) as i16 pairs, one u32 per pair: `out[i] = x[2i] | x[2i+1] << 16`.
+fn widen_pairs(x: &[u8], out: &mut [std::mem::MaybeUninit<u32>]) {
+    let n = x.len() / 2;
+    assert!(out.len() >= n && x.len() % 2 == 0);
+    let mut i = 0;
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present; the slices' lengths are checked above.
+        i = unsafe { widen_pairs_avx2(x, out) };
+    }
+    for j in i..n {
+        out[j].write(u32::from(x[2 * j]) | (u32::from(x[2 * j + 1]) << 16));
+    }
+}
+
+/// [`widen_pairs`] 8 pairs at a time (one `vpmovzxbw` each); returns the pairs written.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn widen_pairs_avx2(x: &[u8], out: &mut [std::mem::MaybeUninit<u32>]) -> usize {
+    use std::arch::x86_64::*;
+    let n = (x.len() / 2).min(out.len());
+    let mut i = 0;
+    // 16-byte loads at 2i with i + 8 <= n end inside x; 32-byte stores of 8 pairs inside out.
+    while i + 8 <= n {
+        let b = _mm_loadu_si128(x.as_ptr().add(2 * i) as *const __m128i);
+        _mm256_storeu_si256(out.as_mut_ptr().add(i) as *mut __m256i, _mm256_cvtepu8_epi16(b));
+        i += 8;
+    }
+    i
+}
 
 impl QPointwise {
     /// Builds the op and its packed weights. `weights` is [co, ci] row-major.
@@ -114,17 +155,23 @@ impl QPointwise {
             }
         }
         let mut packed16 = vec![0i16; kp * co_pad];
+        let k2 = kp / 2;
         for o in 0..co {
             for k in 0..ci {
-                packed16[((k / 2) * co_pad + o) * 2 + k % 2] = i16::from(weights[o * ci + k]);
+                packed16[(((o / 16) * k2 + k / 2) * 16 + o % 16) * 2 + k % 2] = i16::from(weights[o * ci + k]);
             }
         }
         let mut bias_adj = vec![0i32; co_pad];
         let mut mult_pad = vec![0f32; co_pad];
+        let mut no_clamp = true;
         for o in 0..co {
-            let wsum: i32 = weights[o * ci..(o + 1) * ci].iter().map(|&w| w as i32).sum();
+            let w = &weights[o * ci..(o + 1) * ci];
+            let wsum: i32 = w.iter().map(|&w| w as i32).sum();
             bias_adj[o] = bias[o] - x_zero_point * wsum;
             mult_pad[o] = multiplier[o];
+            let abs_sum: f64 = w.iter().map(|&w| f64::from((w as i32).abs())).sum();
+            let worst = (255.0 * abs_sum + f64::from(bias_adj[o]).abs()) * f64::from(multiplier[o]).abs();
+            no_clamp &= multiplier[o].is_finite() && worst < (1u64 << 30) as f64;
         }
         Ok(QPointwise {
             hw,
@@ -143,6 +190,7 @@ impl QPointwise {
             packed16,
             bias_adj,
             mult_pad,
+            no_clamp,
         })
     }
 
@@ -255,93 +303,137 @@ impl QPointwise {
         }
     }
 
-    /// One AVX2 register tile: pixels `p0..p0 + NP`, the 16 output channels of block `jb`
-    /// (two vectors of 8 i32). Per pair of k: the two activations widened to i16 and broadcast,
+    /// One AVX2 register tile: pixels `p0..p0 + NP`, `8 * NV` output channels from `16 * jb`
+    /// (NV = 2: a whole block of 16; NV = 1: the block's first 8, for a last block with at
+    /// most 8 channels). Per pair of k: the two activations widened to i16 and broadcast,
     /// times the pair's i16 weights, summed by `vpmaddwd` (exact: |u8 x i8| pairs fit i32).
-    /// Requantized like the portable path: f32 multiply, clamp, `vcvtps2dq` (round to nearest
-    /// even), zero point, saturation.
+    /// The accumulators start at the adjusted bias. Requantized like the portable path: f32
+    /// multiply, clamp (skipped where [`Self::no_clamp`] proves it idle), `vcvtps2dq` (round to
+    /// nearest even), zero point, saturation. Output channel-last: pixel `p` at
+    /// `out + (p - base) * stride`.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     #[inline]
-    unsafe fn tile_avx2<const NP: usize>(&self, pairs: *const u32, p0: usize, jb: usize, out: *mut u8, signed: bool) {
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile_avx2<const NP: usize, const NV: usize>(&self, pairs: *const u32, p0: usize, jb: usize, out: *mut u8, base: usize, stride: usize, signed: bool) {
         use std::arch::x86_64::*;
-        let co_pad = self.bias_adj.len();
         let k2 = self.kp / 2;
-        let mut acc = [[_mm256_setzero_si256(); 2]; NP];
-        let wp = self.packed16.as_ptr();
+        let o0 = jb * 16;
+        let mut bias = [_mm256_setzero_si256(); NV];
+        let mut mult = [_mm256_setzero_ps(); NV];
+        for h in 0..NV {
+            bias[h] = _mm256_loadu_si256(self.bias_adj.as_ptr().add(o0 + 8 * h) as *const __m256i);
+            mult[h] = _mm256_loadu_ps(self.mult_pad.as_ptr().add(o0 + 8 * h));
+        }
+        let mut acc = [bias; NP];
+        let wp = self.packed16.as_ptr().add(jb * k2 * 32);
+        let xp = pairs.add(p0 * k2);
         for k in 0..k2 {
-            let b0 = _mm256_loadu_si256(wp.add((k * co_pad + jb * 16) * 2) as *const __m256i);
-            let b1 = _mm256_loadu_si256(wp.add((k * co_pad + jb * 16 + 8) * 2) as *const __m256i);
+            let mut w = [_mm256_setzero_si256(); NV];
+            for (h, wh) in w.iter_mut().enumerate() {
+                *wh = _mm256_loadu_si256(wp.add(k * 32 + 16 * h) as *const __m256i);
+            }
             for (p, accp) in acc.iter_mut().enumerate() {
-                let a = _mm256_set1_epi32(*pairs.add((p0 + p) * k2 + k) as i32);
-                accp[0] = _mm256_add_epi32(accp[0], _mm256_madd_epi16(a, b0));
-                accp[1] = _mm256_add_epi32(accp[1], _mm256_madd_epi16(a, b1));
+                let a = _mm256_set1_epi32(*xp.add(p * k2 + k) as i32);
+                for h in 0..NV {
+                    accp[h] = _mm256_add_epi32(accp[h], _mm256_madd_epi16(a, w[h]));
+                }
             }
         }
-        let o0 = jb * 16;
-        let n = (self.co - o0).min(16);
+        let n = (self.co - o0).min(8 * NV);
         let lo = _mm256_set1_ps(-4_000_000.0);
         let hi = _mm256_set1_ps(4_000_000.0);
         let zy = _mm256_set1_epi32(self.y_zero_point);
         let mut lane = [0i32; 16];
         for (p, accp) in acc.iter().enumerate() {
             let mut q = [_mm256_setzero_si256(); 2];
-            for (h, &a) in accp.iter().enumerate() {
-                let bias = _mm256_loadu_si256(self.bias_adj.as_ptr().add(o0 + 8 * h) as *const __m256i);
-                let mult = _mm256_loadu_ps(self.mult_pad.as_ptr().add(o0 + 8 * h));
-                let v = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_add_epi32(a, bias)), mult);
-                q[h] = _mm256_add_epi32(_mm256_cvtps_epi32(_mm256_min_ps(_mm256_max_ps(v, lo), hi)), zy);
+            for h in 0..NV {
+                let mut v = _mm256_mul_ps(_mm256_cvtepi32_ps(accp[h]), mult[h]);
+                if !self.no_clamp {
+                    v = _mm256_min_ps(_mm256_max_ps(v, lo), hi);
+                }
+                q[h] = _mm256_add_epi32(_mm256_cvtps_epi32(v), zy);
             }
-            let pix = p0 + p;
-            if self.out_last && n == 16 {
+            let dst = out.add((p0 + p - base) * stride + o0);
+            if n == 8 * NV {
                 // Saturating packs (i32 -> i16 -> u8 / i8) are the clamp; the permute undoes
                 // the per-lane interleave of `vpackssdw`.
-                let w = _mm256_permute4x64_epi64::<0xD8>(_mm256_packs_epi32(q[0], q[1]));
+                let w = _mm256_permute4x64_epi64::<0xD8>(_mm256_packs_epi32(q[0], if NV == 2 { q[1] } else { q[0] }));
                 let (wl, wh) = (_mm256_castsi256_si128(w), _mm256_extracti128_si256::<1>(w));
                 let b = if signed { _mm_packs_epi16(wl, wh) } else { _mm_packus_epi16(wl, wh) };
-                _mm_storeu_si128(out.add(pix * self.co + o0) as *mut __m128i, b);
+                if NV == 2 {
+                    _mm_storeu_si128(dst as *mut __m128i, b);
+                } else {
+                    _mm_storel_epi64(dst as *mut __m128i, b);
+                }
                 continue;
             }
             _mm256_storeu_si256(lane.as_mut_ptr() as *mut __m256i, q[0]);
             _mm256_storeu_si256(lane.as_mut_ptr().add(8) as *mut __m256i, q[1]);
             for (l, &q) in lane.iter().enumerate().take(n) {
-                let y = if signed { q.clamp(-128, 127) as i8 as u8 } else { q.clamp(0, 255) as u8 };
-                let at = if self.out_last { pix * self.co + o0 + l } else { (o0 + l) * self.hw + pix };
-                *out.add(at) = y;
+                *dst.add(l) = if signed { q.clamp(-128, 127) as i8 as u8 } else { q.clamp(0, 255) as u8 };
             }
         }
     }
 
-    /// The AVX2 kernel over `x` ([hw, kp] u8).
+    /// The AVX2 kernel over `x` ([hw, kp] u8): the activations widened to i16 pairs once, then
+    /// chunks of pixels whose pairs fit in L2 ([`CHUNK_BYTES`]); in a chunk, each block of 16
+    /// output channels (its weights, at most 32 KB at k = 1024, stay in L1) meets every tile of
+    /// [`P`] pixels, then one tile of the pixels left. (Not one tile per pixel: a tile streams
+    /// all its block's weights, and late MobileNet layers have 9 pixels and 200-400 KB of them.)
+    /// A channel-first output is written channel-last into a per-thread chunk buffer and
+    /// transposed into place (16 x 16 byte blocks), not stored one byte at a time.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn run_avx2(&self, x: &[u8], out: &mut [u8], signed: bool) {
         let blocks = self.co.div_ceil(16);
         let k2 = self.kp / 2;
         PAIRS.with(|cell| {
-            let mut pairs = cell.borrow_mut();
+            let (pairs, chunk_out) = &mut *cell.borrow_mut();
+            let n = self.hw * k2;
             pairs.clear();
-            pairs.extend(x[..self.hw * self.kp].chunks_exact(2).map(|b| u32::from(b[0]) | (u32::from(b[1]) << 16)));
-            debug_assert_eq!(pairs.len(), self.hw * k2);
+            pairs.reserve(n);
+            widen_pairs(&x[..self.hw * self.kp], pairs.spare_capacity_mut());
+            // SAFETY: `widen_pairs` wrote the first n elements.
+            pairs.set_len(n);
             let xp = pairs.as_ptr();
-            let op = out.as_mut_ptr();
-            // Tiles of P pixels, then one tile of the pixels left (not one tile per pixel: a
-            // tile streams all the weights, and late MobileNet layers have 9 pixels and
-            // 200-400 KB of them).
-            let mut p0 = 0;
-            while p0 < self.hw {
-                let rest = (self.hw - p0).min(P);
+            let chunk = (CHUNK_BYTES / (4 * k2) / P).max(1) * P;
+            if !self.out_last {
+                chunk_out.clear();
+                chunk_out.resize(chunk.min(self.hw) * self.co, 0);
+            }
+            let mut c0 = 0;
+            while c0 < self.hw {
+                let c1 = (c0 + chunk).min(self.hw);
+                let (op, base) = if self.out_last { (out.as_mut_ptr(), 0) } else { (chunk_out.as_mut_ptr(), c0) };
                 for jb in 0..blocks {
-                    match rest {
-                        1 => self.tile_avx2::<1>(xp, p0, jb, op, signed),
-                        2 => self.tile_avx2::<2>(xp, p0, jb, op, signed),
-                        3 => self.tile_avx2::<3>(xp, p0, jb, op, signed),
-                        4 => self.tile_avx2::<4>(xp, p0, jb, op, signed),
-                        5 => self.tile_avx2::<5>(xp, p0, jb, op, signed),
-                        _ => self.tile_avx2::<P>(xp, p0, jb, op, signed),
+                    // A last block of at most 8 channels runs half-width tiles.
+                    let half = self.co - 16 * jb <= 8;
+                    let mut p0 = c0;
+                    while p0 < c1 {
+                        let rest = (c1 - p0).min(P);
+                        let (op, b, st) = (op, base, self.co);
+                        match (rest, half) {
+                            (1, false) => self.tile_avx2::<1, 2>(xp, p0, jb, op, b, st, signed),
+                            (2, false) => self.tile_avx2::<2, 2>(xp, p0, jb, op, b, st, signed),
+                            (3, false) => self.tile_avx2::<3, 2>(xp, p0, jb, op, b, st, signed),
+                            (4, false) => self.tile_avx2::<4, 2>(xp, p0, jb, op, b, st, signed),
+                            (5, false) => self.tile_avx2::<5, 2>(xp, p0, jb, op, b, st, signed),
+                            (_, false) => self.tile_avx2::<P, 2>(xp, p0, jb, op, b, st, signed),
+                            (1, true) => self.tile_avx2::<1, 1>(xp, p0, jb, op, b, st, signed),
+                            (2, true) => self.tile_avx2::<2, 1>(xp, p0, jb, op, b, st, signed),
+                            (3, true) => self.tile_avx2::<3, 1>(xp, p0, jb, op, b, st, signed),
+                            (4, true) => self.tile_avx2::<4, 1>(xp, p0, jb, op, b, st, signed),
+                            (5, true) => self.tile_avx2::<5, 1>(xp, p0, jb, op, b, st, signed),
+                            (_, true) => self.tile_avx2::<P, 1>(xp, p0, jb, op, b, st, signed),
+                        }
+                        p0 += rest;
                     }
                 }
-                p0 += rest;
+                if !self.out_last {
+                    transpose_u8(chunk_out, c1 - c0, self.co, self.co, &mut out[c0..], self.hw);
+                }
+                c0 = c1;
             }
         })
     }
@@ -377,17 +469,8 @@ impl QPointwise {
                 }
                 return go(&t, out);
             }
-            // [ci, hw] -> [hw, kp], in blocks of pixels so that both sides stay in cache.
-            const B: usize = 64;
-            for p0 in (0..self.hw).step_by(B) {
-                let p1 = (p0 + B).min(self.hw);
-                for k in 0..self.ci {
-                    let src = &x[k * self.hw + p0..k * self.hw + p1];
-                    for (i, &v) in src.iter().enumerate() {
-                        t[(p0 + i) * self.kp + k] = v;
-                    }
-                }
-            }
+            // [ci, hw] -> [hw, kp]; the padding past ci stays zero.
+            transpose_u8(x, self.ci, self.hw, self.hw, &mut t, self.kp);
             go(&t, out)
         })
     }

@@ -238,22 +238,25 @@ fn depthwise_op_matches_reference_arithmetic() {
                 for c in [2usize, 8, 16, 19, 27, 40] {
                     for stride in [1usize, 2] {
                         for hw in [5usize, 6] {
-                            super::with_max_level(level, || depthwise_case(channels_last, c, hw, stride, signed_out));
+                            super::with_max_level(level, || depthwise_case(channels_last, c, hw, stride, signed_out, 1.0));
                         }
                     }
                 }
+                // Multipliers that take acc * multiplier out of the i32 range: the clamp
+                // before vcvtps2dq acts (below 2^30 it is proven idle and skipped).
+                super::with_max_level(level, || depthwise_case(channels_last, 27, 5, 1, signed_out, 1e9));
             }
         }
     }
 }
 
-fn depthwise_case(channels_last: bool, c_n: usize, hw: usize, stride: usize, signed_out: bool) {
+fn depthwise_case(channels_last: bool, c_n: usize, hw: usize, stride: usize, signed_out: bool, mult_scale: f32) {
     // c_n channels, hw x hw, 3x3 pad 1, against a direct loop over CHW indices.
     let o = (hw + 2 - 3) / stride + 1;
     let x_chw: Vec<u8> = (0..c_n * hw * hw).map(|i| (i * 37 % 256) as u8).collect();
     let weights: Vec<i8> = (0..c_n * 9).map(|i| (i * 29 % 255) as i8).collect();
     let bias: Vec<i32> = (0..c_n).map(|i| 100 - 37 * i as i32).collect();
-    let multiplier: Vec<f32> = (0..c_n).map(|i| 0.005 + 0.001 * (i % 7) as f32).collect();
+    let multiplier: Vec<f32> = (0..c_n).map(|i| (0.005 + 0.001 * (i % 7) as f32) * mult_scale).collect();
     // Signed cases: i8 input (the same bytes read as i8) and i8 output. Stride 2 on an even
     // size leaves the last padded column unused; 19 and 40 channels end in a partial vector.
     let x_val = |b: u8| if signed_out { b as i8 as i32 } else { b as i32 };
@@ -315,8 +318,8 @@ fn depthwise_case(channels_last: bool, c_n: usize, hw: usize, stride: usize, sig
                         }
                     }
                 }
-                let r = (acc as f32 * multiplier[c]).round_ties_even() as i32;
-                let v = if signed_out { r.clamp(-128, 127) } else { (r + 128).clamp(0, 255) };
+                let r = (acc as f32 * multiplier[c]).round_ties_even() as i64;
+                let v = if signed_out { r.clamp(-128, 127) } else { (r + 128).clamp(0, 255) } as i32;
                 let pix = oy as usize * o + ox as usize;
                 let at = if channels_last { pix * c_n + c } else { c * o * o + pix };
                 want[at] = v;
@@ -412,14 +415,14 @@ fn depthwise_runs_channel_last_between_matmuls_without_transposes() {
 fn pointwise_op_matches_reference_arithmetic() {
     // Pixel counts off the 6-pixel tile (rests of 1 to 5 pixels), k off a multiple of 4 (6, 19,
     // 579: padded), channel counts off the 16-lane blocks (one, two and
-    // three blocks), both layouts each side, u8 and i8 output, VNNI, AVX2 and portable paths
+    // three blocks), pixels split over AVX2 chunks with a rest (200 at k = 1024: 128 + 72), both layouts each side, u8 and i8 output, VNNI, AVX2 and portable paths
     // (each where this CPU has it; a level the CPU lacks runs the next one down).
     for level in [super::LEVEL_AVX512, super::LEVEL_AVX2, super::LEVEL_PORTABLE] {
-        for (hw, ci, co) in [(13usize, 12usize, 40usize), (6, 4, 16), (1, 8, 3), (50, 32, 20), (9, 16, 33), (11, 8, 16), (4, 20, 48), (1, 579, 33), (7, 6, 20), (5, 19, 16)] {
+        for (hw, ci, co) in [(13usize, 12usize, 40usize), (6, 4, 16), (1, 8, 3), (50, 32, 20), (9, 16, 33), (11, 8, 16), (4, 20, 48), (1, 579, 33), (7, 6, 20), (5, 19, 16), (200, 1024, 20)] {
             for in_last in [false, true] {
                 for out_last in [false, true] {
                     for signed in [false, true] {
-                        super::with_max_level(level, || pointwise_case(hw, ci, co, in_last, out_last, signed));
+                        super::with_max_level(level, || pointwise_case(hw, ci, co, in_last, out_last, signed, 1.0));
                     }
                 }
             }
@@ -427,11 +430,24 @@ fn pointwise_op_matches_reference_arithmetic() {
     }
 }
 
-fn pointwise_case(hw: usize, ci: usize, co: usize, in_last: bool, out_last: bool, signed: bool) {
+#[test]
+fn pointwise_op_saturates_huge_multipliers_on_every_path() {
+    // Multipliers large enough that acc * multiplier leaves the i32 range (the AVX2 kernel's
+    // clamp before vcvtps2dq then acts; below 2^30 it is proven idle and skipped).
+    for level in [super::LEVEL_AVX512, super::LEVEL_AVX2, super::LEVEL_PORTABLE] {
+        for out_last in [false, true] {
+            for signed in [false, true] {
+                super::with_max_level(level, || pointwise_case(13, 40, 20, true, out_last, signed, 1e9));
+            }
+        }
+    }
+}
+
+fn pointwise_case(hw: usize, ci: usize, co: usize, in_last: bool, out_last: bool, signed: bool, mult_scale: f32) {
     let x_pk: Vec<u8> = (0..hw * ci).map(|i| (i * 53 % 256) as u8).collect(); // [hw][ci]
     let w: Vec<i8> = (0..co * ci).map(|i| ((i * 71 % 255) as i32 - 127) as i8).collect();
     let bias: Vec<i32> = (0..co).map(|o| 500 - 97 * o as i32).collect();
-    let mult: Vec<f32> = (0..co).map(|o| 0.0004 + 0.00007 * (o % 5) as f32).collect();
+    let mult: Vec<f32> = (0..co).map(|o| (0.0004 + 0.00007 * (o % 5) as f32) * mult_scale).collect();
     let (zx, zy) = (117, if signed { -3 } else { 121 });
     let dt = if signed { i8::datum_type() } else { u8::datum_type() };
     let op = QPointwise::new(hw, ci, co, in_last, out_last, w.clone(), bias.clone(), zx, &mult, zy, dt).unwrap();
@@ -453,8 +469,8 @@ fn pointwise_case(hw: usize, ci: usize, co: usize, in_last: bool, out_last: bool
     for p in 0..hw {
         for o in 0..co {
             let acc: i32 = bias[o] + (0..ci).map(|k| (x_pk[p * ci + k] as i32 - zx) * w[o * ci + k] as i32).sum::<i32>();
-            let r = (acc as f32 * mult[o]).round_ties_even() as i32 + zy;
-            let v = if signed { r.clamp(-128, 127) } else { r.clamp(0, 255) };
+            let r = (acc as f32 * mult[o]).round_ties_even() as i64 + zy as i64;
+            let v = if signed { r.clamp(-128, 127) } else { r.clamp(0, 255) } as i32;
             want[if out_last { p * co + o } else { o * hw + p }] = v;
         }
     }
@@ -618,5 +634,85 @@ fn shipped_gril_int8_is_bit_identical_on_every_kernel_path() {
             .collect();
         assert_eq!(outs[0], outs[1], "AVX-512 vs AVX2, frame {frame}");
         assert_eq!(outs[1], outs[2], "AVX2 vs portable, frame {frame}");
+    }
+}
+
+/// The residual-add fusion changes no bit of the shipped model's outputs (it computes the same
+/// f32 operations as tract's DequantizeLinear + Add + QuantizeLinear, in one pass).
+#[test]
+fn shipped_gril_int8_outputs_are_the_same_with_and_without_the_add_fusion() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/gril_int8.onnx");
+    let (fused, report) = load_optimized(&path, &RewriteOptions::default()).unwrap();
+    assert!(report.adds_fused > 0, "{report}");
+    assert!(op_census(fused.model()).contains_key("GrilQResidualAdd"));
+    let (plain, report) = load_optimized(&path, &RewriteOptions { fuse_residual_adds: false, ..Default::default() }).unwrap();
+    assert_eq!(report.adds_fused, 0);
+    let shape = fused.model().input_fact(0).unwrap().shape.as_concrete().unwrap().to_vec();
+    let n: usize = shape.iter().product();
+    let cshape = (fused.model().inputs.len() > 1).then(|| fused.model().input_fact(1).unwrap().shape.as_concrete().unwrap().to_vec());
+    let mut rng = Lcg(11);
+    for frame in 0..4 {
+        let x: Vec<u8> = (0..n).map(|i| if frame % 2 == 0 { (rng.next() * 256.0) as u8 } else { ((i * (5 + frame)) % 253) as u8 }).collect();
+        let inputs = || {
+            let mut v = tvec!(Tensor::from_shape(&shape, &x).unwrap().into_tvalue());
+            if let Some(cs) = &cshape {
+                let w: usize = cs.iter().product();
+                let vals: Vec<f32> = (0..w).map(|i| (i as f32 * 0.37 + frame as f32 * 0.2).sin()).collect();
+                v.push(Tensor::from_shape(cs, &vals).unwrap().into_tvalue());
+            }
+            v
+        };
+        let bits = |plan: &std::sync::Arc<TypedRunnableModel>| -> Vec<Vec<u32>> {
+            plan.run(inputs())
+                .unwrap()
+                .iter()
+                .map(|t| t.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().map(|v| v.to_bits()).collect())
+                .collect()
+        };
+        assert_eq!(bits(&fused), bits(&plain), "frame {frame}");
+    }
+}
+
+/// Time per eval of the pointwise op on MobileNetV2-1.0@224 shapes, median of 7 rounds (not a
+/// timed assertion; run with `cargo test --release --lib pointwise_speed -- --ignored --nocapture`).
+#[test]
+#[ignore]
+fn pointwise_speed() {
+    for (hw, ci, co, in_last, out_last) in [
+        (12544usize, 16usize, 96usize, false, true),
+        (12544, 28, 32, true, true),
+        (12544, 32, 16, true, false),
+        (3136, 24, 144, false, true),
+        (3136, 144, 24, true, false),
+        (196, 576, 96, true, false),
+        (49, 320, 1280, false, false),
+    ] {
+        // PW_SHAPE=HWxCI: only that shape (for a profiler).
+        if std::env::var("PW_SHAPE").is_ok_and(|s| s != format!("{hw}x{ci}")) {
+            continue;
+        }
+        let w: Vec<i8> = (0..co * ci).map(|i| ((i * 71 % 255) as i32 - 127) as i8).collect();
+        let op = QPointwise::new(hw, ci, co, in_last, out_last, w, vec![9; co], 117, &vec![0.0004; co], 3, u8::datum_type()).unwrap();
+        let shape = if in_last { [hw, ci] } else { [ci, hw] };
+        let x: Vec<u8> = (0..hw * ci).map(|i| (i * 53 % 256) as u8).collect();
+        let input: TValue = Tensor::from_shape(&shape, &x).unwrap().into();
+        let n = (20_000_000 / (hw * ci * co)).clamp(20, 2000);
+        let mut rounds: Vec<f64> = (0..7)
+            .map(|_| {
+                let t0 = std::time::Instant::now();
+                for _ in 0..n {
+                    std::hint::black_box(op.eval(&EvalContext::out_of_plan(), tvec!(input.clone())).unwrap());
+                }
+                t0.elapsed().as_secs_f64() * 1e6 / n as f64
+            })
+            .collect();
+        rounds.sort_by(f64::total_cmp);
+        let us = rounds[3];
+        println!(
+            "pw {hw}x{ci} -> {co} ({} in, {} out): {us:.1} us, {:.1} GMAC/s",
+            if in_last { "HWC" } else { "CHW" },
+            if out_last { "HWC" } else { "CHW" },
+            (hw * ci * co) as f64 / us / 1e3
+        );
     }
 }
