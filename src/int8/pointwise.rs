@@ -344,6 +344,10 @@ impl QPointwise {
         let lo = _mm256_set1_ps(-4_000_000.0);
         let hi = _mm256_set1_ps(4_000_000.0);
         let zy = _mm256_set1_epi32(self.y_zero_point);
+        // The zero point added to the i16 packs, saturating: sat8(sat16(q) + zy) equals
+        // sat8(sat16(q + zy)) for |zy| <= 255 (a q past the i16 range stays past the u8 / i8
+        // range either way), one add per 16 outputs instead of two.
+        let zy16 = _mm256_set1_epi16(self.y_zero_point as i16);
         let mut lane = [0i32; 16];
         for (p, accp) in acc.iter().enumerate() {
             let mut q = [_mm256_setzero_si256(); 2];
@@ -352,13 +356,14 @@ impl QPointwise {
                 if !self.no_clamp {
                     v = _mm256_min_ps(_mm256_max_ps(v, lo), hi);
                 }
-                q[h] = _mm256_add_epi32(_mm256_cvtps_epi32(v), zy);
+                q[h] = _mm256_cvtps_epi32(v);
             }
             let dst = out.add((p0 + p - base) * stride + o0);
             if n == 8 * NV {
                 // Saturating packs (i32 -> i16 -> u8 / i8) are the clamp; the permute undoes
                 // the per-lane interleave of `vpackssdw`.
-                let w = _mm256_permute4x64_epi64::<0xD8>(_mm256_packs_epi32(q[0], if NV == 2 { q[1] } else { q[0] }));
+                let w16 = _mm256_adds_epi16(_mm256_packs_epi32(q[0], if NV == 2 { q[1] } else { q[0] }), zy16);
+                let w = _mm256_permute4x64_epi64::<0xD8>(w16);
                 let (wl, wh) = (_mm256_castsi256_si128(w), _mm256_extracti128_si256::<1>(w));
                 let b = if signed { _mm_packs_epi16(wl, wh) } else { _mm_packus_epi16(wl, wh) };
                 if NV == 2 {
@@ -368,8 +373,8 @@ impl QPointwise {
                 }
                 continue;
             }
-            _mm256_storeu_si256(lane.as_mut_ptr() as *mut __m256i, q[0]);
-            _mm256_storeu_si256(lane.as_mut_ptr().add(8) as *mut __m256i, q[1]);
+            _mm256_storeu_si256(lane.as_mut_ptr() as *mut __m256i, _mm256_add_epi32(q[0], zy));
+            _mm256_storeu_si256(lane.as_mut_ptr().add(8) as *mut __m256i, _mm256_add_epi32(q[1], zy));
             for (l, &q) in lane.iter().enumerate().take(n) {
                 *dst.add(l) = if signed { q.clamp(-128, 127) as i8 as u8 } else { q.clamp(0, 255) as u8 };
             }
