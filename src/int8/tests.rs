@@ -716,3 +716,42 @@ fn pointwise_speed() {
         );
     }
 }
+
+/// The shipped GRIL int8's outputs on fixed frames, as f32 bits recorded on x86_64 (AVX2 and
+/// AVX-512 VNNI machines give these bits). Every kernel path and every architecture must give
+/// them: this is the test that an aarch64 build (portable paths, run under `qemu-aarch64`, see
+/// docs/arm.md) and any future NEON kernel compute the same flight as x86. A new shipped model
+/// changes them (its sha256 in models/MODELS.md changes too): the failure prints the new bits.
+#[test]
+fn shipped_gril_int8_outputs_are_the_recorded_bits() {
+    const RECORDED: [[u32; 6]; 3] = [
+        [0x00000000, 0x3f1e695a, 0x3dfb8b4d, 0xbf374c43, 0x3f0860d1, 0x3ef4d1f8],
+        [0xbeb16fde, 0x3e06a7c2, 0xbc907437, 0xbe0f849a, 0x3f16d38a, 0x3ef207be],
+        [0x3dfb8b4d, 0xbc107717, 0x3dd7e5f4, 0xbdfb8b4d, 0x3f0deda4, 0x3ef6375a],
+    ];
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/gril_int8.onnx");
+    let (plan, _) = load_optimized(&path, &RewriteOptions::default()).unwrap();
+    let shape = plan.model().input_fact(0).unwrap().shape.as_concrete().unwrap().to_vec();
+    let n: usize = shape.iter().product();
+    let cshape = (plan.model().inputs.len() > 1).then(|| plan.model().input_fact(1).unwrap().shape.as_concrete().unwrap().to_vec());
+    let mut rng = Lcg(23);
+    let got: Vec<Vec<u32>> = (0..3)
+        .map(|frame| {
+            let x: Vec<u8> = (0..n).map(|i| if frame == 1 { ((i * 13) % 251) as u8 } else { (rng.next() * 256.0) as u8 }).collect();
+            let mut inputs = tvec!(Tensor::from_shape(&shape, &x).unwrap().into_tvalue());
+            if let Some(cs) = &cshape {
+                let w: usize = cs.iter().product();
+                let vals: Vec<f32> = (0..w).map(|i| [0.5f32, -1.0, 0.25, 1.5, 0.0][(i + frame) % 5]).collect();
+                inputs.push(Tensor::from_shape(cs, &vals).unwrap().into_tvalue());
+            }
+            plan.run(inputs)
+                .unwrap()
+                .iter()
+                .flat_map(|t| t.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>())
+                .collect()
+        })
+        .collect();
+    let want: Vec<Vec<u32>> = RECORDED.iter().map(|r| r.to_vec()).collect();
+    let hex: Vec<String> = got.iter().map(|r| format!("[{}]", r.iter().map(|b| format!("0x{b:08x}")).collect::<Vec<_>>().join(", "))).collect();
+    assert_eq!(got, want, "the shipped model's output bits changed; now: [{}]", hex.join(", "));
+}

@@ -103,12 +103,20 @@ fn nan_model_outputs_non_finite_values() {
 
 #[test]
 fn tract_activations_squash_nan() {
-    // A NaN before the output activations comes out finite (-1 for tanh, 0 for sigmoid) in
-    // tract 0.23: the failsafe cannot rely on NaN reaching the outputs. This pins the behaviour.
+    // A NaN before the output activations of a float model comes out finite (-1 for tanh, 0 for
+    // sigmoid) from tract 0.23's x86_64 kernels: the failsafe cannot rely on NaN reaching the
+    // outputs. tract's aarch64 kernels let it through instead (seen under qemu-aarch64,
+    // docs/arm.md), which the loop's non-finite check then catches. This pins both behaviours.
+    // (int8 models run the heads in `ExactActivation`, the same on every CPU.)
     let mut spec = mixed_spec(Method::Gril);
     spec.nan_before_activation = true;
     let mut p = load(&build_test_model(&spec)).unwrap();
     let out = p.infer(&frame(48, 64)).unwrap();
+    if cfg!(target_arch = "aarch64") {
+        assert!(out.action.iter().chain(out.gaze.iter().flatten()).all(|v| v.is_nan()), "{out:?}");
+        assert!(!out.is_finite());
+        return;
+    }
     assert!(out.is_finite(), "{out:?}");
     assert!(
         out.action.iter().all(|v| (*v + 1.0).abs() < 1e-5),
