@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The pilot's library tests built for aarch64 (the ARM companion computers' architecture) and run
-# under qemu-aarch64 user emulation, on an x86_64 machine: the portable int8 paths, the recorded
-# output bits of the shipped model (the same bits as on x86), every library test.
+# under qemu-aarch64 user emulation, on an x86_64 machine: the int8 kernels (the `sdot` pointwise
+# kernel and the portable paths), the recorded output bits of the shipped model (the same bits as
+# on x86), every library test.
 #   bash scripts/test_aarch64.sh [extra cargo test args]      (cold: about 13 min on 2 cores)
 # Installs what it needs when missing: Debian's gcc-aarch64-linux-gnu, libc6-dev-arm64-cross and
 # qemu-user (apt-get, as root) and the Rust target (rustup). Not part of .ci/run (too long cold).
@@ -19,6 +20,9 @@ export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc
 export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linux-gnu"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target/aarch64}"
 # A deployment build: no simulator; the DCT-scaled JPEG decoder (libjpeg-turbo, built by the
-# cross C compiler) included.
-cargo test --release --target aarch64-unknown-linux-gnu -p gril-pilot --no-default-features \
-    --features jpeg-dct-scaling --lib "$@"
+# cross C compiler) included. First on an emulated CPU with the dot-product extension (qemu's
+# "max": the int8 pointwise op's `sdot` kernel against the portable path and the recorded bits),
+# then the int8 tests again on a Cortex-A72 (Raspberry Pi 4: no dot product, portable paths).
+args=(--release --target aarch64-unknown-linux-gnu -p gril-pilot --no-default-features --features jpeg-dct-scaling --lib)
+QEMU_CPU=max cargo test "${args[@]}" "$@"
+QEMU_CPU=cortex-a72 cargo test "${args[@]}" -- int8::

@@ -400,6 +400,8 @@ impl QDepthWise {
     }
 
     fn dispatch<X: Copy + Into<i32>, Y: Copy>(&self, x: &[X], out: &mut [Y], sat: impl Fn(i32) -> Y, signed: (bool, bool)) {
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = signed;
         #[cfg(target_arch = "x86_64")]
         if self.channels_last && self.kernel_hw.0 * self.kernel_hw.1 < 50 {
             let avx512 = super::level_allowed(super::LEVEL_AVX512)

@@ -60,6 +60,9 @@ pub struct QPointwise {
     bias_adj: Vec<i32>,
     /// Multipliers padded to `co_pad`.
     mult_pad: Vec<f32>,
+    /// `bias_adj + 128 * sum_k w`, padded to `co_pad`: the bias of the aarch64 dot-product
+    /// kernel, which sums `(x - 128) * w`.
+    bias_s8: Vec<i32>,
     /// Every channel's largest possible |accumulator| times its multiplier is below 2^30, so
     /// the AVX2 kernel's clamp before `vcvtps2dq` can never act (its packs saturate).
     no_clamp: bool,
@@ -73,6 +76,9 @@ thread_local! {
     /// output chunk when the op writes channel-first (each grows to the largest layer once,
     /// then is reused).
     static PAIRS: RefCell<(Vec<u32>, Vec<u8>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+    /// The aarch64 dot-product kernel's activations as `x - 128` (signed bytes).
+    #[cfg(target_arch = "aarch64")]
+    static SCRATCH_S8: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Whether this CPU runs [`QPointwise`]'s VNNI kernel (the rewrite uses the op only then).
@@ -100,6 +106,7 @@ const CHUNK_BYTES: usize = 256 * 1024;
 fn widen_pairs(x: &[u8], out: &mut [std::mem::MaybeUninit<u32>]) {
     let n = x.len() / 2;
     assert!(out.len() >= n && x.len() % 2 == 0);
+    #[allow(unused_mut)]
     let mut i = 0;
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
@@ -125,6 +132,21 @@ unsafe fn widen_pairs_avx2(x: &[u8], out: &mut [std::mem::MaybeUninit<u32>]) -> 
         i += 8;
     }
     i
+}
+
+/// `acc[i] += sum_t a[4i + t] * b[4i + t]` on signed bytes (`sdot`; its intrinsic
+/// `vdotq_s32` is not stable Rust yet, so inline assembly).
+#[cfg(target_arch = "aarch64")]
+#[target_feature(enable = "neon,dotprod")]
+#[inline]
+unsafe fn sdot(
+    acc: std::arch::aarch64::int32x4_t,
+    a: std::arch::aarch64::int8x16_t,
+    b: std::arch::aarch64::int8x16_t,
+) -> std::arch::aarch64::int32x4_t {
+    let mut acc = acc;
+    std::arch::asm!("sdot {0:v}.4s, {1:v}.16b, {2:v}.16b", inout(vreg) acc, in(vreg) a, in(vreg) b, options(pure, nomem, nostack));
+    acc
 }
 
 impl QPointwise {
@@ -164,10 +186,12 @@ impl QPointwise {
         let mut bias_adj = vec![0i32; co_pad];
         let mut mult_pad = vec![0f32; co_pad];
         let mut no_clamp = true;
+        let mut bias_s8 = vec![0i32; co_pad];
         for o in 0..co {
             let w = &weights[o * ci..(o + 1) * ci];
             let wsum: i32 = w.iter().map(|&w| w as i32).sum();
             bias_adj[o] = bias[o] - x_zero_point * wsum;
+            bias_s8[o] = bias_adj[o] + 128 * wsum;
             mult_pad[o] = multiplier[o];
             let abs_sum: f64 = w.iter().map(|&w| f64::from((w as i32).abs())).sum();
             let worst = (255.0 * abs_sum + f64::from(bias_adj[o]).abs()) * f64::from(multiplier[o]).abs();
@@ -190,6 +214,7 @@ impl QPointwise {
             packed16,
             bias_adj,
             mult_pad,
+            bias_s8,
             no_clamp,
         })
     }
@@ -443,6 +468,79 @@ impl QPointwise {
         })
     }
 
+    /// The aarch64 dot-product kernel (ARMv8.2 FEAT_DotProd, `sdot`: Cortex-A76 / Raspberry Pi
+    /// 5 and later) over `x` ([hw, kp] u8). `sdot` multiplies signed bytes, so the activations
+    /// are shifted to `x - 128` (a byte XOR) and the bias takes back `128 * sum_k w`: the same
+    /// integer sums as the other paths. A tile is 4 pixels x 16 output channels (16 i32x4
+    /// accumulators); the weights are the VNNI layout ([kp / 4][co_pad][4]: one 16-byte vector
+    /// holds 4 channels x 4 k). Requantized like the x86 paths: f32 multiply, clamp,
+    /// `fcvtns` (round to nearest even, as `vcvtps2dq`), zero point, saturating narrows.
+    #[cfg(target_arch = "aarch64")]
+    #[target_feature(enable = "neon,dotprod")]
+    unsafe fn run_sdot(&self, x: &[u8], out: &mut [u8], signed: bool) {
+        use std::arch::aarch64::*;
+        const NP: usize = 4;
+        let co_pad = self.bias_adj.len();
+        let k4 = self.kp / 4;
+        let wp = self.packed.as_ptr();
+        let bias = &self.bias_s8;
+        SCRATCH_S8.with(|cell| {
+        let mut xs = cell.borrow_mut();
+        xs.clear();
+        xs.extend(x[..self.hw * self.kp].iter().map(|&v| v ^ 0x80));
+        let (lo, hi) = (vdupq_n_f32(-4_000_000.0), vdupq_n_f32(4_000_000.0));
+        let zy = vdupq_n_s32(self.y_zero_point);
+        let mut p0 = 0;
+        while p0 < self.hw {
+            let np = (self.hw - p0).min(NP);
+            for jb in 0..co_pad / 16 {
+                let o0 = jb * 16;
+                let mut acc = [[vdupq_n_s32(0); 4]; NP];
+                for accp in acc.iter_mut() {
+                    for (j, a) in accp.iter_mut().enumerate() {
+                        *a = vld1q_s32(bias.as_ptr().add(o0 + 4 * j));
+                    }
+                }
+                for k in 0..k4 {
+                    let mut w = [vdupq_n_s8(0); 4];
+                    for (j, wj) in w.iter_mut().enumerate() {
+                        *wj = vld1q_s8(wp.add((k * co_pad + o0 + 4 * j) * 4));
+                    }
+                    for (p, accp) in acc.iter_mut().enumerate().take(np) {
+                        let a = vreinterpretq_s8_s32(vdupq_n_s32(std::ptr::read_unaligned(xs.as_ptr().add((p0 + p) * self.kp + 4 * k) as *const i32)));
+                        for j in 0..4 {
+                            accp[j] = sdot(accp[j], w[j], a);
+                        }
+                    }
+                }
+                let n = (self.co - o0.min(self.co)).min(16);
+                for (p, accp) in acc.iter().enumerate().take(np) {
+                    let mut q = [vdupq_n_s32(0); 4];
+                    for j in 0..4 {
+                        let m = vld1q_f32(self.mult_pad.as_ptr().add(o0 + 4 * j));
+                        let v = vminq_f32(vmaxq_f32(vmulq_f32(vcvtq_f32_s32(accp[j]), m), lo), hi);
+                        q[j] = vaddq_s32(vcvtnq_s32_f32(v), zy);
+                    }
+                    let h0 = vcombine_s16(vqmovn_s32(q[0]), vqmovn_s32(q[1]));
+                    let h1 = vcombine_s16(vqmovn_s32(q[2]), vqmovn_s32(q[3]));
+                    let mut b = [0u8; 16];
+                    if signed {
+                        vst1q_s8(b.as_mut_ptr() as *mut i8, vcombine_s8(vqmovn_s16(h0), vqmovn_s16(h1)));
+                    } else {
+                        vst1q_u8(b.as_mut_ptr(), vcombine_u8(vqmovun_s16(h0), vqmovun_s16(h1)));
+                    }
+                    let pix = p0 + p;
+                    for (l, &v) in b.iter().enumerate().take(n) {
+                        let at = if self.out_last { pix * self.co + o0 + l } else { (o0 + l) * self.hw + pix };
+                        out[at] = v;
+                    }
+                }
+            }
+            p0 += np;
+        }
+        })
+    }
+
     fn run(&self, x: &[u8], out: &mut [u8], signed: bool) {
         let go = |rows: &[u8], out: &mut [u8]| {
             #[cfg(target_arch = "x86_64")]
@@ -456,6 +554,15 @@ impl QPointwise {
                 if super::level_allowed(super::LEVEL_AVX2) && std::is_x86_feature_detected!("avx2") {
                     // SAFETY: as above, for AVX2.
                     return unsafe { self.run_avx2(rows, out, signed) };
+                }
+            }
+            #[cfg(target_arch = "aarch64")]
+            {
+                // The dot-product kernel takes the top level's slot (tests compare it with the
+                // portable path exactly as VNNI on x86).
+                if super::level_allowed(super::LEVEL_AVX512) && std::arch::is_aarch64_feature_detected!("dotprod") {
+                    // SAFETY: the CPU has NEON and the dot-product extension; bounds as above.
+                    return unsafe { self.run_sdot(rows, out, signed) };
                 }
             }
             self.run_portable(rows, out, signed)

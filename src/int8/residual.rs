@@ -44,6 +44,7 @@ impl QResidualAdd {
     }
 
     fn run(&self, a: &[u8], b: &[u8], out: &mut [u8]) {
+        #[allow(unused_mut)]
         let mut i = 0;
         #[cfg(target_arch = "x86_64")]
         if super::level_allowed(super::LEVEL_AVX2) && std::is_x86_feature_detected!("avx2") && self.simd_ok() {
