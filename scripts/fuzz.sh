@@ -7,6 +7,7 @@
 #   bash scripts/fuzz.sh 3600 link_rx    # one target for an hour
 #   FUZZ_RUNS=10000000 bash scripts/fuzz.sh 3600   # each target for 10 M executions or an hour,
 #                                                  # whichever comes first
+#   FUZZ_TIMEOUT_S=30 ...                          # per-input hang limit (default 10 s)
 #
 # Needs a nightly toolchain (rustup) and cargo-fuzz (`cargo install cargo-fuzz`, installed here
 # when missing); without nightly it says so and exits 0. Seeds: fuzz/corpus/<target>/ (committed);
@@ -18,6 +19,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds="${1:-30}"
 runs="${FUZZ_RUNS:--1}"
+# Seconds one input may take before libFuzzer calls it a hang (raise it on a machine busy with
+# other work: a starved nice-19 fuzzer once timed out on an input that takes 0.9 s under ASan).
+timeout_s="${FUZZ_TIMEOUT_S:-10}"
 shift || true
 targets=("$@")
 [ ${#targets[@]} -eq 0 ] && targets=(link_rx mjpeg_frame config_toml model_onnx sim_fc_input)
@@ -44,7 +48,7 @@ for t in "${targets[@]}"; do
     set +e
     cargo +nightly fuzz run "$t" "$work" "$seeds" -- \
         -max_total_time="$seconds" -runs="$runs" -max_len="${max_len[$t]}" -rss_limit_mb=2048 -malloc_limit_mb=1024 \
-        -timeout=10 -print_final_stats=1 -artifact_prefix="fuzz/artifacts/$t/" >"$log" 2>&1
+        -timeout="$timeout_s" -print_final_stats=1 -artifact_prefix="fuzz/artifacts/$t/" >"$log" 2>&1
     rc=$?
     set -e
     execs=$(grep -o 'stat::number_of_executed_units: *[0-9]*' "$log" | grep -o '[0-9]*$' || echo "?")
