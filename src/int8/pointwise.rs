@@ -442,7 +442,7 @@ impl QPointwise {
                     let mut p0 = c0;
                     while p0 < c1 {
                         let rest = (c1 - p0).min(P);
-                        let (op, b, st) = (op, base, self.co);
+                        let (b, st) = (base, self.co);
                         match (rest, half) {
                             (1, false) => self.tile_avx2::<1, 2>(xp, p0, jb, op, b, st, signed),
                             (2, false) => self.tile_avx2::<2, 2>(xp, p0, jb, op, b, st, signed),
