@@ -129,6 +129,11 @@ class TrainConfig:
     # With a context input: probability that a training sample's context is replaced by 0 (the
     # value right after engage), so the policy cannot lean on its memory alone (copycat problem).
     context_dropout: float = 0.2
+    # Exponential moving average of the weights (Polyak averaging), 0 = off. With decay d > 0 the
+    # model that is validated, kept as best.pt and exported is the average, updated after every
+    # optimizer step as ema = d * ema + (1 - d) * weights (BatchNorm statistics: copied, not
+    # averaged); it smooths the step-to-step noise of the last steps of a short fine-tune.
+    ema_decay: float = 0.0
     progress: bool = True
 
 
@@ -191,6 +196,7 @@ class Config:
         _check(0.0 < m.context_threshold < 1.0, "model.context_threshold in (0, 1)")
         _check(0.0 < m.context_gain <= 100.0, "model.context_gain in (0, 100]")
         _check(0.0 <= t.context_dropout <= 1.0, "train.context_dropout in [0, 1]")
+        _check(0.0 <= t.ema_decay < 1.0, "train.ema_decay in [0, 1)")
         _check(len(lo.action_weights) == 4 and all(w >= 0 for w in lo.action_weights),
                "loss.action_weights: 4 non-negative numbers")
         _check(lo.action_lambda >= 0 and lo.gaze_lambda >= 0, "loss lambdas >= 0")

@@ -370,11 +370,42 @@ def effective_epochs(cfg: Config, n_train: int) -> int:
     return epochs
 
 
+class WeightEma:
+    """Exponential moving average of a model's state (``train.ema_decay``): floating-point
+    parameters and buffers (BatchNorm statistics) are averaged, integer buffers copied. The decay
+    warms up as min(d, (1 + n) / (10 + n)) after n updates, so a short run is not dominated by its
+    initial weights."""
+
+    def __init__(self, model: torch.nn.Module, decay: float) -> None:
+        self.decay = decay
+        self.updates = 0
+        self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        d = min(self.decay, (1.0 + self.updates) / (10.0 + self.updates))
+        self.updates += 1
+        for k, v in model.state_dict().items():
+            e = self.state[k]
+            if e.is_floating_point():
+                e.mul_(d).add_(v.detach(), alpha=1.0 - d)
+            else:
+                e.copy_(v)
+
+    def swap_into(self, model: torch.nn.Module) -> dict:
+        """Load the average into ``model``; returns the raw state to restore afterwards."""
+        raw = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        model.load_state_dict(self.state)
+        return raw
+
+
 def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: str, method: str, p: Prepared,
                cfg: Config, epochs: int, run_dir: Path, rows: list[dict], seed: int) -> dict:
-    """Train one stage; returns the best validation metrics; best weights are loaded into ``model``."""
+    """Train one stage; returns the best validation metrics; best weights are loaded into ``model``
+    (with ``train.ema_decay`` > 0: the weights' moving average is what is validated and kept)."""
     t = cfg.train
     opt = torch.optim.Adam(params, lr=t.lr)
+    ema = WeightEma(model, t.ema_decay) if t.ema_decay > 0 else None
     crit = MethodLoss(stage, cfg)
     n = len(p.train)
     n_steps = steps_per_epoch(cfg, n)
@@ -413,6 +444,8 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
                 raise TrainError(f"{method}:{stage}: non-finite loss at step {step}")
             loss.backward()
             opt.step()
+            if ema is not None:
+                ema.update(model)
             step += 1
             loss_sum += float(loss.detach()) * len(idx)
             seen += len(idx)
@@ -424,6 +457,7 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
                "train_loss": loss_sum / max(seen, 1), "train_s": round(train_s, 2),
                "samples_per_s": round(seen / train_s, 1) if train_s > 0 else 0.0}
         row.update({f"train_{k}": v / max(seen, 1) for k, v in comp_sum.items()})
+        raw = ema.swap_into(model) if ema is not None else None
         vm = evaluate(model, method, p, p.val, cfg, stage, t.max_val_samples) if len(p.val) else {}
         row["val_loss"] = vm.get("loss")
         row.update({f"val_{k}": v for k, v in vm.items() if k != "loss"})
@@ -437,6 +471,8 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
             if t.max_val_samples == 0 and vm:
                 best["_full_val"] = vm  # the whole split: train() need not evaluate it again
+        if raw is not None:
+            model.load_state_dict(raw)  # training goes on from the raw weights
     if best_state is not None:
         model.load_state_dict(best_state)
     best["steps"] = step
