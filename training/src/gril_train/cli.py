@@ -4,6 +4,9 @@
                [--run-name NAME] [--runs DIR] [--config FILE] [--set section.key=value ...]
     build      --method M --data DIR[@K] [--data ...] [--init RUN/best.pt] --out DIR [--run-name NAME]
                [--runs DIR]   (train or fine-tune, export, quantize: DIR/M_fp32.onnx, M_int8.onnx, M.json)
+    blend      --method M --member BEST_PT[@W] --member ... --data DIR[@K] [--data ...] --out DIR
+               [--bn-frames N] [--run-name NAME] [--runs DIR]   (weighted average of the members'
+               weights, exported and quantized like `build`: model soups / WiSE-FT)
     export     --run RUN_DIR --out FILE.onnx
     quantize   --run RUN_DIR --data DIR[@K] [--data ...] --float FILE.onnx --out FILE_int8.onnx
     regenerate --data DIR[@K] [--data ...] [--models DIR] [--methods gril,bc,agil,cgl]
@@ -78,6 +81,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="folder for METHOD_fp32.onnx, METHOD_int8.onnx, METHOD.json")
     p.add_argument("--run-name", default=None, help="run directory name (default METHOD_<timestamp>)")
     p.add_argument("--runs", default=str(TRAINING_DIR / "runs"))
+    p = sub.add_parser("blend", help="average the weights of checkpoints of one method and model config, "
+                                      "export and quantize into --out")
+    p.add_argument("--method", required=True, choices=METHODS)
+    p.add_argument("--member", required=True, action="append", metavar="BEST_PT[@W]",
+                   help="a best.pt (or run directory) and its weight (default 1); repeatable")
+    data_arg(p)
+    p.add_argument("--out", required=True, help="folder for METHOD_fp32.onnx, METHOD_int8.onnx, METHOD.json")
+    p.add_argument("--bn-frames", type=int, default=0,
+                   help="recompute the BatchNorm statistics on this many training frames (0: average them)")
+    p.add_argument("--run-name", default=None)
+    p.add_argument("--runs", default=str(TRAINING_DIR / "runs"))
+    p.add_argument("-v", "--verbose", action="store_true")
     p = sub.add_parser("export")
     common(p)
     p.add_argument("--run", required=True)
@@ -131,6 +146,14 @@ def main(argv: list[str] | None = None) -> int:
                 print(out / name)
             print(out / f"{args.method}.json")
             print(f"run {rec['run_dir']} (next round: --init {rec['checkpoint']})")
+        elif args.cmd == "blend":
+            from .blend import blend
+            rec = blend(args.method, args.member, args.data, args.out, args.runs, run_name=args.run_name,
+                        bn_frames=args.bn_frames)
+            out = Path(args.out)
+            for name in rec["files"]:
+                print(out / name)
+            print(out / f"{args.method}.json")
         elif args.cmd == "export":
             from .export import export_onnx
             from .train import load_run_model

@@ -55,18 +55,19 @@ def _gaze_err_px(pred: np.ndarray, gaze: np.ndarray, valid: np.ndarray) -> float
 
 def build_method(method: str, p: Prepared, cfg: Config, runs_dir: Path, models_dir: Path,
                  run_name: str | None = None, init: str | Path | None = None,
-                 ship_fp32: bool | None = None) -> dict:
+                 ship_fp32: bool | None = None, trained_run_dir: Path | None = None) -> dict:
     """Train (or, with ``init``, fine-tune) one method, export float ONNX, quantize to int8 into
     ``models_dir``; returns its record.
 
     ``ship_fp32``: also copy the float file to ``models_dir/<method>_fp32.onnx`` (default: GRIL
-    only, as shipped in models/)."""
+    only, as shipped in models/). ``trained_run_dir``: a run directory made otherwise (``blend``)
+    to export and quantize instead of training one."""
     t0 = time.perf_counter()
     models_dir = Path(models_dir)
     models_dir.mkdir(parents=True, exist_ok=True)
     if ship_fp32 is None:
         ship_fp32 = method == "gril"
-    run_dir = train(method, p, cfg, runs_dir, run_name=run_name, init=init)
+    run_dir = trained_run_dir or train(method, p, cfg, runs_dir, run_name=run_name, init=init)
     _, model, mcfg, record = load_run_model(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     fp32 = run_dir / f"{method}_fp32.onnx"
