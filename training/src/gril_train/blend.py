@@ -15,6 +15,7 @@ The run directory holds ``config.json`` (members, their sha256 and weights), ``b
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import time
@@ -23,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import METHODS, config_from_dict
+from .config import METHODS, Config, config_from_dict
 from .models import build_model
 from .train import TrainError, _sha256_file, batch_tensors, evaluate, prepare_data
 
@@ -105,9 +106,11 @@ def recalibrate_bn(model: torch.nn.Module, p, n_frames: int, seed: int, channels
 
 
 def blend(method: str, members: list[str], data, out_dir: str | Path, runs_dir: str | Path,
-          run_name: str | None = None, bn_frames: int = 0) -> dict:
+          run_name: str | None = None, bn_frames: int = 0, cfg: Config | None = None) -> dict:
     """Average ``members`` (``PATH[@W]``: best.pt files or run directories), validate, export and
-    quantize into ``out_dir`` like ``build``; returns the record."""
+    quantize into ``out_dir`` like ``build``; returns the record. The network (``model`` and the
+    input size) is the members'; everything else (data reading, validation, quantization) comes
+    from ``cfg`` (default: member 0's)."""
     from .pipeline import SHIPPED_MODELS_DIR, build_method
     if method not in METHODS:
         raise TrainError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -122,16 +125,23 @@ def blend(method: str, members: list[str], data, out_dir: str | Path, runs_dir: 
     for ck in cks:
         if ck["method"] != method:
             raise TrainError(f"blend member {ck['_path']} is a {ck['method']} checkpoint, not {method}")
-    cfg = config_from_dict(cks[0]["config"])
-    cfg.model.pretrained_path = ""
+    net = config_from_dict(cks[0]["config"])
     for ck in cks[1:]:
         other = config_from_dict(ck["config"])
-        for section in ("data", "model"):
-            a, b = getattr(cfg, section), getattr(other, section)
-            for field in vars(a):
+        for section, fields in (("data", ("height_px", "width_px")), ("model", tuple(vars(net.model)))):
+            a, b = getattr(net, section), getattr(other, section)
+            for field in fields:
                 if field != "pretrained_path" and getattr(a, field) != getattr(b, field):
                     raise TrainError(f"blend member {ck['_path']}: {section}.{field} is {getattr(b, field)!r}, "
                                      f"member 0 has {getattr(a, field)!r}")
+    if cfg is None:
+        cfg = net
+    else:
+        cfg = copy.deepcopy(cfg)
+        cfg.model = copy.deepcopy(net.model)
+        cfg.data.height_px, cfg.data.width_px = net.data.height_px, net.data.width_px
+    cfg.model.pretrained_path = ""
+    cfg.validate()
     t0 = time.perf_counter()
     torch.set_num_threads(cfg.train.threads)
     p = prepare_data(data, cfg)

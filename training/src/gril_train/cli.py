@@ -83,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", default=str(TRAINING_DIR / "runs"))
     p = sub.add_parser("blend", help="average the weights of checkpoints of one method and model config, "
                                       "export and quantize into --out")
+    common(p)
     p.add_argument("--method", required=True, choices=METHODS)
     p.add_argument("--member", required=True, action="append", metavar="BEST_PT[@W]",
                    help="a best.pt (or run directory) and its weight (default 1); repeatable")
@@ -92,7 +93,6 @@ def main(argv: list[str] | None = None) -> int:
                    help="recompute the BatchNorm statistics on this many training frames (0: average them)")
     p.add_argument("--run-name", default=None)
     p.add_argument("--runs", default=str(TRAINING_DIR / "runs"))
-    p.add_argument("-v", "--verbose", action="store_true")
     p = sub.add_parser("export")
     common(p)
     p.add_argument("--run", required=True)
@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.cmd == "blend":
             from .blend import blend
             rec = blend(args.method, args.member, args.data, args.out, args.runs, run_name=args.run_name,
-                        bn_frames=args.bn_frames)
+                        bn_frames=args.bn_frames, cfg=_cfg(args))
             out = Path(args.out)
             for name in rec["files"]:
                 print(out / name)

@@ -15,6 +15,11 @@ Round r >= 1:
    times), fine-tuned from the round r-1 weights (round 1: from scratch, or from ``--init``),
    exported and quantized (``gril_train build``).
 
+With ``--blend-previous A`` < 1 a round's model is not the fine-tune itself but the weighted
+average of its weights and the weights it started from, A of the fine-tune and 1 - A of the
+previous round (WiSE-FT, ``gril_train blend``): the fine-tune's step toward the new labels is
+taken only part of the way.
+
 ``--search-rule turn-memory`` makes the shadow expert label the search as a steady turn the way
 the pilot last turned (its turn-memory context), not the demonstrations' sweeps the short way.
 ``--round0-init`` takes a ``best.pt``; ``gril_train import-onnx`` makes one from a shipped
@@ -82,7 +87,8 @@ def fly(args, model: Path, sha: str, out: Path, data: Path, rollouts: int, headi
            "--start-set", "train", "--starts", str(args.starts), "--rollouts", str(rollouts),
            "--heading-seed", str(heading_seed), "--seed", str(args.world_seed), "--jobs", str(args.jobs),
            "--no-gaze-strips", "--out", str(out), "--collect", str(data), "--beta", str(beta),
-           "--takeover-clearance-m", str(takeover_m), "--collect-note", note, "--search-rule", args.search_rule]
+           "--takeover-clearance-m", str(takeover_m), "--collect-note", note, "--search-rule", args.search_rule,
+           "--max-time-s", str(args.max_time_s)]
     return run(cmd, log)
 
 
@@ -153,14 +159,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", type=int, default=40000, help="fine-tuning sample budget, rounds >= 2")
     ap.add_argument("--finetune-lr", type=float, default=1.5e-4, help="learning rate when fine-tuning")
     ap.add_argument("--world-seed", type=int, default=7)
+    ap.add_argument("--max-time-s", type=float, default=60.0, help="episode time limit of every flight, s")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 2)
     ap.add_argument("--pilot", default=str(ROOT / "target/release/gril-pilot"))
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="extra training config overrides (every round)")
+    ap.add_argument("--blend-previous", type=float, default=1.0, metavar="A",
+                    help="a round's model is A x the fine-tuned weights + (1 - A) x the previous round's "
+                         "(gril_train blend; 1 = the fine-tune itself; needs a previous checkpoint)")
     ap.add_argument("--extra-data", action="append", default=[], metavar="DIR[@K]",
                     help="on-policy data from an earlier loop, added to every round's training set "
                          "(default weight: --weight)")
     args = ap.parse_args(argv)
+    if not 0.0 < args.blend_previous <= 1.0:
+        ap.error("--blend-previous must be in (0, 1]")
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "dagger.csv"
@@ -232,6 +244,22 @@ def main(argv: list[str] | None = None) -> int:
             t_train = run(cmd, log)
         rec = json.loads(model_json.read_text())
         prev_model = rd / f"{m}_int8.onnx"
+        if args.blend_previous < 1.0 and prev_init:
+            bd = rd / "blend"
+            if not (bd / f"{m}.json").is_file():
+                a = args.blend_previous
+                cmd = [py, "-m", "gril_train", "blend", "--method", m, "--member", f"{prev_init}@{1.0 - a!r}",
+                       "--member", f"{rec['checkpoint']}@{a!r}", "--out", str(bd), "--runs", str(bd / "runs"),
+                       "--run-name", f"{m}_round{r}_blend", "--data", str(Path(args.demos).resolve())]
+                for p in onpolicy:
+                    cmd += ["--data", f"{p}@{args.weight}"]
+                for x in args.extra_data:
+                    cmd += ["--data", x if "@" in Path(x).name else f"{Path(x).resolve()}@{args.weight}"]
+                for s in args.set:
+                    cmd += ["--set", s]
+                t_train += run(cmd, log)
+            rec = json.loads((bd / f"{m}.json").read_text())
+            prev_model = bd / f"{m}_int8.onnx"
         prev_init = str(rec["checkpoint"])
         mixed_done = (mixed / "manifest.json").is_file()
         # The mixing as it was flown (a resumed loop may run with other options than the round's).
