@@ -6,9 +6,12 @@
 # seed 101), labelled by the default shadow expert; a fine-tune of the imported weights on the
 # demonstrations + both sets (x3), 40k samples, lr 1.5e-4; the 48 measurement rollouts of the
 # result (and 48 more on heading seed 9001). Variants: `ctl` (no average: must reproduce the
-# recorded ctl model, sha256 60bcc4a6...) and `emaD` (average with decay 0.D, e.g. ema999).
+# recorded ctl model's flights) and `emaD` (average with decay 0.D, e.g. ema999), and `wiseNN`:
+# no training, `gril_train blend` of NN % of ctl's weights and (100 - NN) % of the imported
+# shipped weights (WiSE-FT; needs ctl first). Then the loop: `loop` runs `gril_train dagger`
+# from wise50 with --blend-previous 0.5 for 3 rounds (LOOP_ROUNDS), the flights above as extra data.
 # The evaluation starts are not flown. Needs data/demos (README) and release binaries.
-# Usage: run.sh OUT_DIR [variants...]
+# Usage: run.sh OUT_DIR [variants...]   (this report: ctl ema999 wise30 wise50 wise70 loop)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT="${1:?OUT_DIR}"
@@ -50,6 +53,29 @@ for v in "$@"; do
   case $v in
     ctl) ;;
     ema*) ema=(--set "train.ema_decay=0.${v#ema}") ;;
+    wise*)
+      nn=${v#wise}
+      if [ ! -f "$M/gril_int8.onnx" ]; then
+        stamp "$v blend start"
+        $PY -m gril_train blend --method gril --member "$OUT/import/best.pt@$((100 - nn))" \
+          --member "$OUT/ctl/model/runs/gril_ctl/best.pt@$nn" --out "$M" --runs "$M/runs" --run-name "gril_$v" \
+          --data data/demos --data "$OUT/flights/onpolicy/data@3" --data "$OUT/flights/mixed/data@3" > "$M.log" 2>&1
+        stamp "$v blend done"
+      fi
+      measure "$M/gril_int8.onnx" "$OUT/$v/measure" 9000
+      [ "$nn" != 50 ] || measure "$M/gril_int8.onnx" "$OUT/$v/measure9001" 9001
+      continue ;;
+    loop)
+      CK=$(ls "$OUT/wise50/model/runs/gril_wise50/best.pt")
+      stamp "loop start"
+      $PY -m gril_train dagger --method gril --demos data/demos --out "$OUT/loop_w50" --rounds "${LOOP_ROUNDS:-3}" \
+        --round0-model "$OUT/wise50/model/gril_int8.onnx" --round0-init "$CK" --measure-rollouts 2 \
+        --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0 --search-rule turn-memory --blend-previous 0.5 \
+        --extra-data "$OUT/flights/onpolicy/data" --extra-data "$OUT/flights/mixed/data" \
+        --set model.context=turn_memory+body_velocity --set model.context_gain=8 --set train.threads=2 \
+        --set train.progress=false --jobs 2 > "$OUT/loop_w50.log" 2>&1
+      stamp "loop done"
+      continue ;;
     *) echo "unknown variant $v"; exit 2 ;;
   esac
   if [ ! -f "$M/gril_int8.onnx" ]; then
