@@ -957,7 +957,7 @@ mod sitl {
         /// World seed (default: sitl.seed of the config, 7).
         #[arg(long)]
         pub seed: Option<u64>,
-        /// Parallel rollouts (default: number of cores).
+        /// Parallel rollouts (default: one more than the cores, which fills the lockstep waits).
         #[arg(long)]
         pub jobs: Option<usize>,
         /// Episode time limit, s (the paper's 60).
@@ -1088,7 +1088,7 @@ mod sitl {
             starts: a.starts,
             rollouts: a.rollouts,
             world_seed: a.seed.unwrap_or_else(|| cfg.sitl.as_ref().map_or(7, |s| s.seed)),
-            jobs: a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            jobs: a.jobs.unwrap_or_else(|| eval::default_jobs(std::thread::available_parallelism().map_or(1, |n| n.get()))),
             max_time_s: a.max_time_s,
             plot_start: a.plot_start,
             out_dir: a

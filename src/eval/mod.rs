@@ -451,6 +451,16 @@ pub struct RolloutResult {
 }
 
 /// All rollouts, in a fixed order: model, task, start, rollout.
+/// Rollouts flown at once when `--jobs` is not given: one more than the cores. A lockstep
+/// rollout is a chain (render, encode, socket, decode, infer, socket, physics) whose two sides
+/// wait on each other, so one rollout per core leaves the cores idle part of the time (on 2 cores
+/// 82 % busy); one more fills the gaps. Measured on the 2-core AVX2 EPYC, 48 training-start
+/// rollouts (reports/2026-12-22-weight-ema): 2 jobs 13.1x real time, 3 jobs 15.5x, 4 jobs 15.4x,
+/// the same rows each time (a lockstep rollout does not depend on the host's speed).
+pub fn default_jobs(cores: usize) -> usize {
+    cores.max(1) + 1
+}
+
 pub fn rollout_plan(o: &EvalOptions) -> Vec<RolloutSpec> {
     let mut v = Vec::new();
     for model in 0..o.models.len() {
@@ -966,6 +976,13 @@ pub fn run_eval(
 mod tests {
     use super::bearing_rad;
     use std::f64::consts::{FRAC_PI_2, PI};
+
+    #[test]
+    fn default_jobs_is_one_more_than_the_cores() {
+        assert_eq!(super::default_jobs(2), 3);
+        assert_eq!(super::default_jobs(16), 17);
+        assert_eq!(super::default_jobs(0), 2); // no core count known: as for one core
+    }
 
     #[test]
     fn bearing_is_clockwise_from_north() {

@@ -160,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--finetune-lr", type=float, default=1.5e-4, help="learning rate when fine-tuning")
     ap.add_argument("--world-seed", type=int, default=7)
     ap.add_argument("--max-time-s", type=float, default=60.0, help="episode time limit of every flight, s")
-    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 2)
+    ap.add_argument("--jobs", type=int, default=(os.cpu_count() or 1) + 1,
+                    help="rollouts flown at once (default: one more than the cores, as gril-pilot eval)")
     ap.add_argument("--pilot", default=str(ROOT / "target/release/gril-pilot"))
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="extra training config overrides (every round)")
