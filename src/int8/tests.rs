@@ -755,3 +755,63 @@ fn shipped_gril_int8_outputs_are_the_recorded_bits() {
     let hex: Vec<String> = got.iter().map(|r| format!("[{}]", r.iter().map(|b| format!("0x{b:08x}")).collect::<Vec<_>>().join(", "))).collect();
     assert_eq!(got, want, "the shipped model's output bits changed; now: [{}]", hex.join(", "));
 }
+
+/// A lockstep flight must not depend on what ran before on the same thread: the kernels keep
+/// per-thread scratch buffers (pairs, chunk buffers, padded planes) that other layers, other
+/// frames and other models (other rollouts of an evaluation on the same worker) wrote. The
+/// shipped GRIL's outputs on six frames, in order on a fresh thread, must equal the same frames'
+/// outputs in reverse order on a thread that ran every other shipped model first, and again with
+/// two threads running at once.
+#[test]
+fn shipped_int8_outputs_do_not_depend_on_earlier_runs() {
+    fn run_all(name: &str, order: &[usize]) -> Vec<(usize, Vec<u32>)> {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+        let (plan, _) = load_optimized(&root.join(name), &RewriteOptions::default()).unwrap();
+        let shape = plan.model().input_fact(0).unwrap().shape.as_concrete().unwrap().to_vec();
+        let n: usize = shape.iter().product();
+        let cshape =
+            (plan.model().inputs.len() > 1).then(|| plan.model().input_fact(1).unwrap().shape.as_concrete().unwrap().to_vec());
+        order
+            .iter()
+            .map(|&frame| {
+                let mut rng = Lcg(101 + frame as u64);
+                let x: Vec<u8> = (0..n)
+                    .map(|i| match frame % 3 {
+                        0 => (rng.next() * 256.0) as u8,
+                        1 => ((i * (13 + frame)) % 251) as u8,
+                        _ => if (i / 97) % 2 == 0 { 250 } else { 3 },
+                    })
+                    .collect();
+                let mut inputs = tvec!(Tensor::from_shape(&shape, &x).unwrap().into_tvalue());
+                if let Some(cs) = &cshape {
+                    let w: usize = cs.iter().product();
+                    let vals: Vec<f32> = (0..w).map(|i| [0.5f32, -1.0, 0.25, 1.5, 0.0][(i + frame) % 5]).collect();
+                    inputs.push(Tensor::from_shape(cs, &vals).unwrap().into_tvalue());
+                }
+                let bits = plan
+                    .run(inputs)
+                    .unwrap()
+                    .iter()
+                    .flat_map(|t| t.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>())
+                    .collect();
+                (frame, bits)
+            })
+            .collect()
+    }
+    let fresh = std::thread::spawn(|| run_all("gril_int8.onnx", &[0, 1, 2, 3, 4, 5])).join().unwrap();
+    let dirty = std::thread::spawn(|| {
+        for other in ["bc_int8.onnx", "agil_int8.onnx", "cgl_int8.onnx"] {
+            run_all(other, &[5, 2, 0]);
+        }
+        let mut v = run_all("gril_int8.onnx", &[5, 4, 3, 2, 1, 0, 3]);
+        v.sort_by_key(|(f, _)| *f);
+        v.dedup_by(|a, b| a == b);
+        v
+    });
+    let beside = std::thread::spawn(|| run_all("gril_int8.onnx", &[2, 0, 4, 1, 5, 3]));
+    let dirty = dirty.join().unwrap();
+    let mut beside = beside.join().unwrap();
+    beside.sort_by_key(|(f, _)| *f);
+    assert_eq!(dirty, fresh, "outputs depend on what ran before on the thread");
+    assert_eq!(beside, fresh, "outputs depend on a second thread running at once");
+}
