@@ -206,3 +206,47 @@ fn shadow_labels_do_not_fly_on_into_a_tree_one_metre_ahead() {
         "the labels brake or steer away: {rows:?}"
     );
 }
+
+/// `--takeover-clearance-m 0` means the pilot flies every frame, even where the nearest
+/// obstacle's surface distance is negative (the vehicle inside a trunk's or canopy's radius):
+/// before this was fixed the expert flew such frames of a "pure" measurement flight
+/// (reports/2026-12-22-weight-ema). With a clearance > 0 the expert does take over there.
+#[test]
+fn no_takeover_means_the_pilot_flies_even_inside_an_obstacle_radius() {
+    let world = Arc::new(World::generate(7));
+    let renderer = Renderer::new(world.clone(), CameraConfig::default());
+    let p = approach_state(&world, &renderer).pos_ned;
+    let tree = world
+        .trees
+        .iter()
+        .min_by(|a, b| (a.north_m - p.x).hypot(a.east_m - p.y).total_cmp(&(b.north_m - p.x).hypot(b.east_m - p.y)))
+        .unwrap();
+    // 0.05 m from the trunk's axis, 2 m above the ground: the surface distance is negative.
+    let (n, e) = (tree.north_m + 0.05, tree.east_m);
+    let z = -(world.ground_height_m(n, e) + 2.0);
+    let state = VehicleState::at_rest(Vector3::new(n, e, z), 0.3);
+    // takeover 0 (label_with asserts that no frame is the expert's).
+    let rows = label_with(&world, &renderer, &state, 3, "inside_no_takeover", SearchRule::Human, None);
+    assert_eq!(rows.len(), 3);
+    // takeover 0.5 m: the expert flies.
+    let s = settings();
+    let map = Arc::new(ExpertPilot::route_map(&world, &s));
+    let dir = tmp("inside_takeover");
+    let opts = ShadowOptions {
+        dir: dir.join("stationary_l0/fly0"),
+        settings: s,
+        seed: 11,
+        beta: 0.0,
+        takeover_clearance_m: 0.5,
+        drop_before_collision_s: 1.0,
+        mix_after_agl_m: 0.0,
+        search_rule: SearchRule::Human,
+        meta: serde_json::json!({"test": "inside_takeover"}),
+    };
+    let mut rec = ShadowRecorder::new(opts, map).unwrap();
+    let cam = CameraConfig::default();
+    let mut rgb = vec![0u8; cam.frame_len()];
+    renderer.render(&state.pos_ned, &state.att, Task::Stationary, 10.0, &mut rgb);
+    let exec = rec.on_frame(&world, &renderer, Task::Stationary, 10.0, &state, &rgb, cam.width_px, cam.height_px, 1).unwrap();
+    assert!(exec.is_some(), "takeover 0.5 m: the expert flies inside an obstacle's radius");
+}

@@ -200,7 +200,10 @@ impl ShadowRecorder {
         let agl_m = -state.pos_ned.z - world.ground_height_m(state.pos_ned.x, state.pos_ned.y);
         self.mixing |= agl_m >= self.opts.mix_after_agl_m;
         let draw: f64 = self.rng.random();
-        let expert = self.mixing && (draw < self.opts.beta || near < self.opts.takeover_clearance_m);
+        // A takeover clearance of 0 means never: `near` (a surface distance) is negative inside
+        // an obstacle's radius, e.g. under a canopy, and `near < 0` must not hand the frame over.
+        let takeover = self.opts.takeover_clearance_m > 0.0 && near < self.opts.takeover_clearance_m;
+        let expert = self.mixing && (draw < self.opts.beta || takeover);
         let index = self.rows.len();
         let rel = format!("rgb/rgb_{index}.png");
         let png = encode_png(rgb, w, h).map_err(|source| DatasetError::Image { path: self.opts.dir.join(&rel), source })?;
