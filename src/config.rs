@@ -1029,6 +1029,11 @@ pub struct SitlConfig {
     pub mavlink_port: u16,
     /// MJPEG camera port. Default 5600, range [1, 65535].
     pub camera_port: u16,
+    /// Side of the square frames the simulated camera renders and serves (90 deg field of
+    /// view), px. Default 224 (the demonstrations', the shipped models' and every report's
+    /// frames), range [32, 1024]. A smaller camera renders fewer pixels (96 x 96 about 5x
+    /// faster than 224 x 224), but every frame differs, so its flights are not the reports'.
+    pub camera_px: u32,
 }
 
 impl Default for SitlConfig {
@@ -1042,6 +1047,7 @@ impl Default for SitlConfig {
             speedup: 1.0,
             mavlink_port: 5760,
             camera_port: 5600,
+            camera_px: 224,
         }
     }
 }
@@ -1103,7 +1109,19 @@ impl SitlConfig {
                 "must differ from sitl.mavlink_port",
             ));
         }
+        if !(32..=1024).contains(&self.camera_px) {
+            return Err(invalid("sitl.camera_px", self.camera_px, "must be in [32, 1024]"));
+        }
         Ok(())
+    }
+
+    /// The simulated camera: [`CameraConfig::default`] at `camera_px` x `camera_px`.
+    pub fn camera(&self) -> gril_sim::render::CameraConfig {
+        gril_sim::render::CameraConfig {
+            width_px: self.camera_px,
+            height_px: self.camera_px,
+            ..gril_sim::render::CameraConfig::default()
+        }
     }
 
     /// The parsed start point (valid after [`PilotConfig::validate`]).
@@ -1394,5 +1412,20 @@ mod tests {
         assert!(SitlStart::parse("test:1").is_err());
         let e = PilotConfig::from_toml_str(&with_hash("[sitl]\nstart = \"eval:x\"\n")).unwrap_err();
         assert_eq!(e.key(), Some("sitl.start"));
+    }
+
+    #[test]
+    fn sitl_camera_size_has_a_default_and_a_range() {
+        let c = PilotConfig::from_toml_str(&with_hash("[sitl]\n")).unwrap();
+        let cam = c.sitl.as_ref().unwrap().camera();
+        assert_eq!((cam.width_px, cam.height_px), (224, 224));
+        assert_eq!(cam, gril_sim::render::CameraConfig::default());
+        let c = PilotConfig::from_toml_str(&with_hash("[sitl]\ncamera_px = 112\n")).unwrap();
+        assert_eq!(c.sitl.as_ref().unwrap().camera().width_px, 112);
+        for bad in ["16", "2000"] {
+            let e = PilotConfig::from_toml_str(&with_hash(&format!("[sitl]\ncamera_px = {bad}\n"))).unwrap_err();
+            assert_eq!(e.key(), Some("sitl.camera_px"), "{e}");
+            assert!(e.to_string().contains("[32, 1024]"), "{e}");
+        }
     }
 }

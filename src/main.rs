@@ -779,6 +779,7 @@ mod sitl {
             lockstep: s.lockstep,
             compute_latency_s: s.compute_latency_s,
             speedup: s.speedup,
+            camera: s.camera(),
             // With link.signing_key_file, the built-in flight stack holds the same key (as if
             // `gril-pilot signing setup` had run): the flight is signed both ways.
             signing_key: cfg.link.signing_key()?.map(|k| k.0),
@@ -976,6 +977,11 @@ mod sitl {
         /// heading (measures the approach without the search; not Table 1).
         #[arg(long)]
         pub face_truck: bool,
+        /// Side of the simulated camera's square frames, px (overrides sitl.camera_px of the
+        /// config; default 224, the reports' frames). Every frame differs from the 224 px ones, so
+        /// the rollouts are not the reports'; 112 renders a quarter of the pixels.
+        #[arg(long)]
+        pub camera_px: Option<u32>,
         /// Flight stack: builtin (lockstep) or ardupilot (real ArduCopter SITL through the JSON
         /// backend, real time; use --jobs 1 on a small machine).
         #[arg(long, default_value = "builtin")]
@@ -1081,8 +1087,16 @@ mod sitl {
         {
             bail!("--rollout-gaze-s {:?}: times must be finite, >= 0 and ascending", a.rollout_gaze_s);
         }
+        let mut sitl = cfg.sitl.clone().unwrap_or_default();
+        if let Some(px) = a.camera_px {
+            if !(32..=1024).contains(&px) {
+                bail!("--camera-px {px}: must be in [32, 1024]");
+            }
+            sitl.camera_px = px;
+        }
         let models = eval_models(a, cfg)?;
         Ok(EvalOptions {
+            camera: sitl.camera(),
             models,
             tasks,
             starts: a.starts,

@@ -402,6 +402,55 @@ fn on_policy_collection_writes_the_shadow_experts_labels() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("holds a dataset already"));
 }
 
+/// `--camera-px`: the simulated camera renders and serves frames of that size (the pilot resizes
+/// them to the model's input), collection records them, `config.json` names the size, and a size
+/// outside [32, 1024] is refused by name before anything flies.
+#[test]
+fn camera_size_sets_the_frames_served_and_collected() {
+    let base = root().join("target/camera_px_test");
+    let _ = std::fs::remove_dir_all(&base);
+    let (model, _) = write_model(&base.join("models"));
+    let run = |px: &str, name: &str| {
+        Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
+            .current_dir(root())
+            .env("RUST_LOG", "warn")
+            .args(["eval", "--models"])
+            .arg(&model)
+            .args(["--task", "stationary", "--start-set", "train", "--starts", "1", "--rollouts", "1"])
+            .args(["--heading-seed", "3", "--jobs", "1", "--max-time-s", "6", "--no-gaze-strips"])
+            .args(["--camera-px", px, "--out"])
+            .arg(base.join(format!("{name}_report")))
+            .arg("--collect")
+            .arg(base.join(name))
+            .output()
+            .expect("run gril-pilot eval")
+    };
+    let o = run("112", "cam112");
+    let text = format!("{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success() && !text.contains("panicked"), "eval failed:\n{text}");
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(base.join("cam112_report/config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["camera_px"], serde_json::json!([112, 112]));
+    let results = std::fs::read_to_string(base.join("cam112_report/results.csv")).unwrap();
+    assert_eq!(results.lines().count(), 2, "{results}");
+    let data = base.join("cam112");
+    let man: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(data.join("manifest.json")).unwrap()).unwrap();
+    let dir = data.join(man["episodes"][0]["dir"].as_str().unwrap());
+    let log = std::fs::read_to_string(dir.join("log.csv")).unwrap();
+    let frames: Vec<String> = log.lines().skip(1).map(|l| split_csv(l).remove(0)).collect();
+    assert!(frames.len() > 20, "{} frames", frames.len());
+    for f in [&frames[0], &frames[frames.len() / 2], &frames[frames.len() - 1]] {
+        assert_eq!(image::image_dimensions(dir.join(f)).unwrap(), (112, 112), "{f}");
+    }
+    // Out of range: refused by name, nothing flown or written.
+    for bad in ["16", "2048"] {
+        let o = run(bad, &format!("bad{bad}"));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("--camera-px") && err.contains("[32, 1024]"), "{err}");
+        assert!(!base.join(format!("bad{bad}_report")).exists());
+    }
+}
+
 /// The turn-memory search rule through the real pilot and server: a model that always yaws one
 /// way (action +-0.5, beyond the 0.25 memory threshold) gets search labels that turn the same
 /// way, at the steady rate, wherever the truck is; the manifest records the rule.

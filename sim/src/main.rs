@@ -523,6 +523,9 @@ fn main() -> Result<()> {
             let world = Arc::new(World::generate(seed));
             let rb = gril_sim::render::bench_render(world.clone(), CameraConfig::default(), frames);
             println!("{rb}");
+            let half_px = CameraConfig { width_px: 112, height_px: 112, ..CameraConfig::default() };
+            let rb112 = gril_sim::render::bench_render(world.clone(), half_px, frames);
+            println!("{rb112} (the camera of `eval --camera-px 112`)");
             let model_px = CameraConfig { width_px: 96, height_px: 96, ..CameraConfig::default() };
             let rb96 = gril_sim::render::bench_render(world.clone(), model_px, frames);
             println!("{rb96} (the shipped model's input size)");

@@ -306,6 +306,9 @@ pub struct EvalOptions {
     /// the JSON backend (real time: the rollouts are not bit-reproducible, and the expert and
     /// on-policy collection are not available there).
     pub ardupilot: Option<ardupilot::ArduPilotStack>,
+    /// The simulated camera the pilot flies from (`sitl.camera_px` of the config, or
+    /// `--camera-px`): 224 x 224 for every report; on-policy collection records its frames.
+    pub camera: CameraConfig,
 }
 
 /// On-policy collection with the shadow expert ([`gril_sim::dataset::shadow`]).
@@ -579,6 +582,7 @@ pub fn fly_rollout(
     if let Some(s) = &cfg.sitl {
         serve.compute_latency_s = s.compute_latency_s;
     }
+    serve.camera = o.camera.clone();
     serve.episode.max_time_s = o.max_time_s;
     let fly = FlyOptions {
         clock: ClockChoice::Monotonic, // replaced by fly_episode (lockstep)
@@ -629,6 +633,7 @@ fn fly_ardupilot_rollout(
         start: o.start_ref(spec.start),
         heading_rad: Some(heading),
         wind,
+        camera: o.camera.clone(),
         ..Default::default()
     };
     backend.episode.max_time_s = o.max_time_s;

@@ -322,6 +322,7 @@ pub fn config_json(o: &EvalOptions, world: &World) -> serde_json::Value {
         "plot_start": o.plot_start,
         "wind_max_mps": o.wind_max_mps,
         "face_truck": o.face_truck,
+        "camera_px": [o.camera.width_px, o.camera.height_px],
         "wind": "per rollout: steady wind, speed uniform in [0, wind_max_mps], direction uniform; seeded by (world seed, task, start, rollout), the same for every model",
         "flight_stack": match &o.ardupilot {
             None => serde_json::json!("builtin (gril-sim's ArduCopter-like stack, lockstep)"),

@@ -88,7 +88,7 @@ def fly(args, model: Path, sha: str, out: Path, data: Path, rollouts: int, headi
            "--heading-seed", str(heading_seed), "--seed", str(args.world_seed), "--jobs", str(args.jobs),
            "--no-gaze-strips", "--out", str(out), "--collect", str(data), "--beta", str(beta),
            "--takeover-clearance-m", str(takeover_m), "--collect-note", note, "--search-rule", args.search_rule,
-           "--max-time-s", str(args.max_time_s)]
+           "--max-time-s", str(args.max_time_s), "--camera-px", str(args.camera_px)]
     return run(cmd, log)
 
 
@@ -160,6 +160,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--finetune-lr", type=float, default=1.5e-4, help="learning rate when fine-tuning")
     ap.add_argument("--world-seed", type=int, default=7)
     ap.add_argument("--max-time-s", type=float, default=60.0, help="episode time limit of every flight, s")
+    ap.add_argument("--camera-px", type=int, default=224,
+                    help="side of the simulated camera's frames every flight is flown and collected from, px "
+                         "(224: the demonstrations' and the reports'; 112 flies the shipped GRIL at the same "
+                         "rate, about 2x faster: reports/2026-12-22-camera-px)")
     ap.add_argument("--jobs", type=int, default=(os.cpu_count() or 1) + 1,
                     help="rollouts flown at once (default: one more than the cores, as gril-pilot eval)")
     ap.add_argument("--pilot", default=str(ROOT / "target/release/gril-pilot"))

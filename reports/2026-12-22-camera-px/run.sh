@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Regenerates this report's figures (about 20 minutes on 2 idle cores):
+#   reports/2026-12-22-camera-px/run.sh [OUT_DIR]
+# The shipped GRIL (int8) flown from the simulated camera at 224 (the reports' frames), 112 and
+# 96 px: 1. closed loop on the 24 training starts, 48 rollouts on each of two heading seeds
+# (9000, 9001); 2. the throughput benchmark (4 evaluation starts x 1 rollout, stationary) at
+# 2 and 3 jobs; 3. a perf profile of one 112 px rollout set.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
+out="${1:-/tmp/camera-px}"
+cd "$root"
+cargo build --release --workspace --bins
+mkdir -p "$out"
+export RUST_LOG=warn
+pilot="$root/target/release/gril-pilot"
+model=models/gril_int8.onnx
+{
+    grep -m1 "model name" /proc/cpuinfo
+    nproc
+    uptime
+} > "$out/machine.txt"
+"$root/target/release/gril-sim" bench --frames 300 --sim-seconds 20 > "$out/sim_bench.txt" 2>&1
+# 1. Closed loop on the training starts (every learning choice is judged there).
+for px in 224 112 96; do
+    for seed in 9000 9001; do
+        "$pilot" eval --models "$model" --task stationary --start-set train --starts 24 --rollouts 2 \
+            --heading-seed "$seed" --seed 7 --camera-px "$px" --no-gaze-strips \
+            --out "$out/train_${px}_$seed" > "$out/train_${px}_$seed.log" 2>&1
+    done
+done
+# 2. Throughput: the issue's rollout benchmark.
+for jobs in 2 3; do
+    for px in 224 112; do
+        /usr/bin/time -f "%e s wall, %U s user, %S s sys" -o "$out/time_${px}_j$jobs.txt" \
+            "$pilot" eval --models "$model" --task stationary --starts 4 --rollouts 1 --jobs "$jobs" \
+            --camera-px "$px" --no-gaze-strips --out "$out/bench_${px}_j$jobs" > "$out/bench_${px}_j$jobs.log" 2>&1
+    done
+done
+for d in "$out"/bench_*; do
+    [[ -d "$d" ]] && cut -d, -f1-17,19- "$d/results.csv" | md5sum | sed "s|-|$d rows without wall_s|"
+done | tee "$out/rows.txt"
+# 3. Where a 112 px rollout's CPU goes.
+if command -v perf > /dev/null; then
+    perf record -F 499 -o "$out/perf.data" "$pilot" eval --models "$model" --task stationary --starts 4 \
+        --rollouts 1 --jobs 1 --camera-px 112 --no-gaze-strips --out "$out/eval_perf" > /dev/null 2>&1
+    perf report -i "$out/perf.data" --no-children --sort comm,symbol --stdio 2>/dev/null \
+        | python3 "$root/reports/2026-12-19-throughput/profile_summary.py" > "$out/profile_112.txt"
+    rm -f "$out/perf.data"
+fi
+python3 "$root/reports/2026-12-22-camera-px/summary.py" "$out" | tee "$out/summary.md"
