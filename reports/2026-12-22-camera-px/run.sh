@@ -41,10 +41,13 @@ for d in "$out"/bench_*; do
 done | tee "$out/rows.txt"
 # 3. Where a 112 px rollout's CPU goes.
 if command -v perf > /dev/null; then
-    perf record -F 499 -o "$out/perf.data" "$pilot" eval --models "$model" --task stationary --starts 4 \
-        --rollouts 1 --jobs 1 --camera-px 112 --no-gaze-strips --out "$out/eval_perf" > /dev/null 2>&1
-    perf report -i "$out/perf.data" --no-children --sort comm,symbol --stdio 2>/dev/null \
-        | python3 "$root/reports/2026-12-19-throughput/profile_summary.py" > "$out/profile_112.txt"
+    if perf record -F 499 -o "$out/perf.data" "$pilot" eval --models "$model" --task stationary --starts 4 \
+        --rollouts 1 --jobs 1 --camera-px 112 --no-gaze-strips --out "$out/eval_perf" > "$out/perf.log" 2>&1; then
+        perf report -i "$out/perf.data" --no-children --sort comm,symbol --stdio 2>/dev/null \
+            | python3 "$root/reports/2026-12-19-throughput/profile_summary.py" > "$out/profile_112.txt"
+    else
+        echo "perf record failed, see $out/perf.log" >&2
+    fi
     rm -f "$out/perf.data"
 fi
 python3 "$root/reports/2026-12-22-camera-px/summary.py" "$out" | tee "$out/summary.md"
