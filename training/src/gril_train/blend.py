@@ -111,15 +111,13 @@ def blend(method: str, members: list[str], data, out_dir: str | Path, runs_dir: 
     quantize into ``out_dir`` like ``build``; returns the record. The network (``model`` and the
     input size) is the members'; everything else (data reading, validation, quantization) comes
     from ``cfg`` (default: member 0's)."""
-    from .pipeline import SHIPPED_MODELS_DIR, build_method
+    from .pipeline import build_method, refuse_shipped_out
     if method not in METHODS:
         raise TrainError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     if bn_frames < 0:
         raise TrainError("blend: bn_frames >= 0")
     out_dir = Path(out_dir)
-    shipped = SHIPPED_MODELS_DIR.resolve()
-    if out_dir.resolve() == shipped or shipped in out_dir.resolve().parents:
-        raise ValueError(f"blend writes outside the shipped models folder ({shipped}); give another --out")
+    refuse_shipped_out(out_dir, "blend", "give another --out")
     specs = [parse_member(m) for m in members]
     cks = [_load(path) for path, _ in specs]
     for ck in cks:

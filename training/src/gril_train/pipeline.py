@@ -238,6 +238,15 @@ def ship(record_path: str | Path, made_by: str, cfg: Config, models_dir: str | P
     return rec
 
 
+def refuse_shipped_out(out_dir: Path, verb: str, hint: str) -> None:
+    """Raises ValueError when ``out_dir`` is the shipped models folder or inside it (only
+    ``regenerate`` and ``ship`` write there)."""
+    shipped = SHIPPED_MODELS_DIR.resolve()
+    target = Path(out_dir).resolve()
+    if target == shipped or shipped in target.parents:
+        raise ValueError(f"{verb} writes outside the shipped models folder ({shipped}); {hint}")
+
+
 def build(method: str, data, cfg: Config, out_dir: str | Path, runs_dir: str | Path,
           run_name: str | None = None, init: str | Path | None = None) -> dict:
     """One method, outside models/ (DAgger rounds): train or fine-tune (``init``), export and
@@ -246,11 +255,7 @@ def build(method: str, data, cfg: Config, out_dir: str | Path, runs_dir: str | P
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     out_dir = Path(out_dir)
-    shipped = SHIPPED_MODELS_DIR.resolve()
-    target = out_dir.resolve()
-    if target == shipped or shipped in target.parents:
-        raise ValueError(f"build writes outside the shipped models folder ({shipped}); use `regenerate` to "
-                         "replace shipped models, or give another --out")
+    refuse_shipped_out(out_dir, "build", "use `regenerate` to replace shipped models, or give another --out")
     cfg.validate()
     if init is not None:
         load_init_checkpoint(init, method, cfg)  # refuse a mismatched checkpoint before any work
