@@ -1036,6 +1036,9 @@ pub struct SitlConfig {
     pub camera_px: u32,
 }
 
+/// The allowed range of [`SitlConfig::camera_px`] (and `eval --camera-px`), px.
+pub const SITL_CAMERA_PX: std::ops::RangeInclusive<u32> = 32..=1024;
+
 impl Default for SitlConfig {
     fn default() -> Self {
         SitlConfig {
@@ -1109,7 +1112,7 @@ impl SitlConfig {
                 "must differ from sitl.mavlink_port",
             ));
         }
-        if !(32..=1024).contains(&self.camera_px) {
+        if !SITL_CAMERA_PX.contains(&self.camera_px) {
             return Err(invalid("sitl.camera_px", self.camera_px, "must be in [32, 1024]"));
         }
         Ok(())

@@ -1089,7 +1089,7 @@ mod sitl {
         }
         let mut sitl = cfg.sitl.clone().unwrap_or_default();
         if let Some(px) = a.camera_px {
-            if !(32..=1024).contains(&px) {
+            if !gril_pilot::config::SITL_CAMERA_PX.contains(&px) {
                 bail!("--camera-px {px}: must be in [32, 1024]");
             }
             sitl.camera_px = px;

@@ -39,6 +39,14 @@ done
 for d in "$out"/bench_*; do
     [[ -d "$d" ]] && cut -d, -f1-17,19- "$d/results.csv" | md5sum | sed "s|-|$d rows without wall_s|"
 done | tee "$out/rows.txt"
+# Side measurement (issue 14): a slower mapping, mapping.max_tilt_deg 15 and 17.5 instead of 20,
+# from the 112 px camera, heading seed 9000 (compare train_112_9000).
+for tilt in 15 17.5; do
+    sed "s/^max_tilt_deg = 20.0/max_tilt_deg = $tilt/" config/sitl.toml > "$out/sitl_tilt_$tilt.toml"
+    "$pilot" eval --config "$out/sitl_tilt_$tilt.toml" --models "$model" --task stationary --start-set train \
+        --starts 24 --rollouts 2 --heading-seed 9000 --seed 7 --camera-px 112 --no-gaze-strips \
+        --out "$out/tilt_${tilt}_112_9000" > "$out/tilt_${tilt}_112_9000.log" 2>&1
+done
 # 3. Where a 112 px rollout's CPU goes.
 if command -v perf > /dev/null; then
     if perf record -F 499 -o "$out/perf.data" "$pilot" eval --models "$model" --task stationary --starts 4 \
