@@ -47,6 +47,14 @@ for tilt in 15 17.5; do
         --starts 24 --rollouts 2 --heading-seed 9000 --seed 7 --camera-px 112 --no-gaze-strips \
         --out "$out/tilt_${tilt}_112_9000" > "$out/tilt_${tilt}_112_9000.log" 2>&1
 done
+# The Ray campaign's local default (one more worker than the cores) against one per core: the
+# shipped GRIL, 24 training starts x 1 rollout, 224 px.
+for w in 2 3; do
+    rm -rf "$out/campaign_w$w"
+    training/.venv/bin/python -m gril_train campaign --out "$out/campaign_w$w" --workers "$w" --no-progress -- \
+        --models "$model" --task stationary --start-set train --starts 24 --rollouts 1 --heading-seed 9000 \
+        --no-gaze-strips > "$out/campaign_w$w.log" 2>&1
+done
 # 3. Where a 112 px rollout's CPU goes.
 if command -v perf > /dev/null; then
     if perf record -F 499 -o "$out/perf.data" "$pilot" eval --models "$model" --task stationary --starts 4 \

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from gril_train.campaign import ROOT, CampaignError, check_eval_args, stage
+from gril_train.campaign import ROOT, CampaignError, check_eval_args, default_workers, stage
 
 REQUIRED = os.environ.get("GRIL_CAMPAIGN_TEST") == "1"
 BIN = ROOT / "target" / "release" / "gril-pilot"
@@ -65,6 +65,8 @@ def test_campaign_rows_equal_eval_and_a_killed_worker_is_retried(reference, tmp_
     # Rollout #1's first attempt: its Ray worker is SIGKILLed 1.5 s into the flight.
     s = run_campaign(ARGS, out, workers=2, progress=False, kill_first_attempt_of={1}, kill_after_s=1.5)
     assert s["status"] == "assembled" and s["ray"]["cluster_cpus"] == 2
+    # Per-core figures count the cores the flights ran on: the workers, at most the machine's.
+    assert s["throughput"]["cores"] == min(2, os.cpu_count() or 1)
     assert [(f["index"], f["attempt"], f["error"]) for f in s["failures"]] == [(1, 0, "WorkerCrashedError")]
     assert (s["flown"], s["resumed"], s["lost"]) == (4, 0, [])
     # The workers ran the shipped copies (Ray's runtime env), not this checkout's files.
@@ -132,3 +134,9 @@ def test_reserved_options_and_staging(tmp_path):
     assert (dest / "models" / "a.onnx").read_bytes() == b"model"
     with pytest.raises(CampaignError, match="absolute path"):
         stage(exe, ["--models", str(root / "models" / "a.onnx")], root, tmp_path / "stage2")
+
+
+def test_local_default_flies_one_more_rollout_than_the_cores():
+    # As gril-pilot eval --jobs: 3 flights on 2 cores flew 15.5x real time against 13.1x with 2.
+    assert default_workers(2) == 3 and default_workers(16) == 17
+    assert default_workers() == (os.cpu_count() or 1) + 1

@@ -39,7 +39,8 @@ Where workers find the binary and the models (``--ship``):
   system or identical images); workers run there.
 
 Ray is the optional ``campaign`` extra of this package (``pip install -e 'training[campaign]'``);
-``ray.init()`` starts a local instance with ``--workers`` CPUs unless ``--address`` joins a cluster.
+``ray.init()`` starts a local instance with ``--workers`` CPUs (default: one more than the cores, as
+``gril-pilot eval --jobs``) unless ``--address`` joins a cluster.
 ``campaign.json`` in the report folder records the plan, the failures and the throughput.
 """
 
@@ -247,6 +248,14 @@ def simulated_s(out: Path, stems: set[str]) -> tuple[float, int]:
     return sim, frames
 
 
+def default_workers(cpus: int | None = None) -> int:
+    """Rollouts a local Ray flies at once: one more than the cores, as ``gril-pilot eval
+    --jobs`` (a lockstep flight waits on its two threads' hand-offs, so one per core leaves the
+    cores idle part of the time: 3 jobs on 2 cores flew 15.5x real time against 13.1x with 2,
+    reports/2026-12-22-weight-ema)."""
+    return (cpus if cpus is not None else (os.cpu_count() or 1)) + 1
+
+
 def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None, workers: int | None = None,
                  address: str | None = None, ship: str = "runtime-env", retries: int = 2,
                  binary: Path = DEFAULT_BIN, root: Path = ROOT, progress: bool = True,
@@ -282,7 +291,7 @@ def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None
     if address:
         init_kw["address"] = address
     else:
-        init_kw["num_cpus"] = workers or os.cpu_count() or 1
+        init_kw["num_cpus"] = workers or default_workers()
     stage_dir = None
     # This package goes with the job (Ray uploads it), so workers need Python and ray, not
     # gril_train installed.
@@ -353,7 +362,11 @@ def run_campaign(eval_args: list[str], out: Path, *, collect: Path | None = None
             shutil.rmtree(stage_dir, ignore_errors=True)
 
     sim_s, frames = simulated_s(out, flown_stems)
+    # Cores the flights ran on: a cluster's CPUs; a local instance's workers, but no more than
+    # the machine has (the default oversubscribes by one).
     cores = min(cluster_cpus or 1, max(len(todo), 1))
+    if not address:
+        cores = min(cores, os.cpu_count() or 1)
     summary = {
         "format": "gril-campaign/1",
         "key": key,
@@ -409,7 +422,8 @@ def main(argv: list[str] | None = None) -> int:
                                  epilog="EVAL OPTIONS follow `--`: those of `gril-pilot eval`.")
     ap.add_argument("--out", required=True, help="report folder (resumed when it holds this campaign)")
     ap.add_argument("--collect", default=None, help="on-policy collection: the dataset folder (as eval --collect)")
-    ap.add_argument("--workers", type=int, default=None, help="local Ray: CPUs (default: all cores)")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="local Ray: rollouts flown at once (default: one more than the cores)")
     ap.add_argument("--address", default=None, help="join this Ray cluster (e.g. ray://head:10001 or auto)")
     ap.add_argument("--ship", default="runtime-env", choices=["runtime-env", "shared"],
                     help="how workers get the binary and models (see the module docs)")
