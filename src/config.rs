@@ -1039,6 +1039,11 @@ pub struct SitlConfig {
 /// The allowed range of [`SitlConfig::camera_px`] (and `eval --camera-px`), px.
 pub const SITL_CAMERA_PX: std::ops::RangeInclusive<u32> = 32..=1024;
 
+/// Why a camera size outside [`SITL_CAMERA_PX`] is refused (the config key and `--camera-px`).
+pub fn camera_px_range_reason() -> String {
+    format!("must be in [{}, {}]", SITL_CAMERA_PX.start(), SITL_CAMERA_PX.end())
+}
+
 impl Default for SitlConfig {
     fn default() -> Self {
         SitlConfig {
@@ -1113,7 +1118,7 @@ impl SitlConfig {
             ));
         }
         if !SITL_CAMERA_PX.contains(&self.camera_px) {
-            return Err(invalid("sitl.camera_px", self.camera_px, "must be in [32, 1024]"));
+            return Err(invalid("sitl.camera_px", self.camera_px, camera_px_range_reason()));
         }
         Ok(())
     }

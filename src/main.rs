@@ -1090,7 +1090,7 @@ mod sitl {
         let mut sitl = cfg.sitl.clone().unwrap_or_default();
         if let Some(px) = a.camera_px {
             if !gril_pilot::config::SITL_CAMERA_PX.contains(&px) {
-                bail!("--camera-px {px}: must be in [32, 1024]");
+                bail!("--camera-px {px}: {}", gril_pilot::config::camera_px_range_reason());
             }
             sitl.camera_px = px;
         }
