@@ -19,7 +19,48 @@ echo "== build (release) =="
 cargo build --release --workspace --bins -j "$jobs"
 
 echo "== rust tests =="
-cargo test --release --workspace -j "$jobs" -- --test-threads=2
+# Every test binary is built once, then the scenarios against real ArduCopter SITL
+# (hil_tests/ardupilot.rs: three real-time processes per flight, mostly waiting on the wall
+# clock, about 7 minutes) run beside the rest of the suite instead of after it. Without an
+# ArduCopter SITL build they skip with a message, as before.
+cargo test --release --workspace -j "$jobs" --no-run
+ap_bin="$(cargo test --release -p gril-pilot --test ardupilot --no-run --message-format=json 2>/dev/null \
+    | "$GRIL_PYTHON" -c 'import json, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    t = m.get("target") or {}
+    if m.get("executable") and t.get("name") == "ardupilot" and t.get("kind") == ["test"]:
+        print(m["executable"])')"
+[[ -x "$ap_bin" ]] || { echo "test.sh: the ardupilot test binary was not found" >&2; exit 1; }
+ap_log="$(mktemp)"
+"$ap_bin" --test-threads=1 >"$ap_log" 2>&1 &
+ap_pid=$!
+trap 'kill "$ap_pid" 2>/dev/null || true' EXIT
+# The rest: every library, binary, integration and doc test of the workspace but that binary.
+mapfile -t others < <(cargo metadata --format-version 1 --no-deps \
+    | "$GRIL_PYTHON" -c 'import json, sys
+for p in json.load(sys.stdin)["packages"]:
+    for t in p["targets"]:
+        if t["kind"] == ["test"] and t["name"] != "ardupilot":
+            print("--test=" + t["name"])')
+rc=0
+cargo test --release --workspace -j "$jobs" --lib --bins "${others[@]}" -- --test-threads=2 || rc=$?
+cargo test --release --workspace -j "$jobs" --doc -- --test-threads=2 || rc=$?
+if (( rc != 0 )); then
+    echo "test.sh: rust tests failed (exit $rc)" >&2
+    exit 1
+fi
 
 echo "== python tests =="
 "$GRIL_PYTHON" -m pytest -p no:cacheprovider training/tests hil_tests
+
+ap_rc=0
+wait "$ap_pid" || ap_rc=$?
+trap - EXIT
+echo "== rust tests: real ArduCopter SITL (hil_tests/ardupilot.rs, run beside the above) =="
+cat "$ap_log"
+rm -f "$ap_log"
+if (( ap_rc != 0 )); then
+    echo "test.sh: the real ArduCopter SITL scenarios failed (exit $ap_rc)" >&2
+    exit 1
+fi
