@@ -53,6 +53,36 @@ fn stages(c: &mut Criterion) {
     });
     g.finish();
 
+    // Where the scaled decode's time goes (issue 15): libjpeg-turbo at 1/1, 1/2, 1/4 and 1/8
+    // scale, with and without its fancy (interpolating) chroma upsampling, at quality 85 (the
+    // camera frames above) and 70. At 1/8 the inverse DCT is one coefficient per block and the
+    // output is 80x60, so what is left is the entropy (Huffman) decoding of every coefficient,
+    // which no scale avoids: the floor of any baseline-JPEG frame path.
+    #[cfg(feature = "jpeg-dct-scaling")]
+    for q in [85u8, 70] {
+        let jq = encode_jpeg(&synthetic_scene(cw, ch, 3), cw, ch, q).expect("encode");
+        let mut g = c.benchmark_group(format!("libjpeg_turbo_640x480_q{q}"));
+        for denom in [1u32, 2, 4, 8] {
+            for fancy in [true, false] {
+                let (w, h) = (cw.div_ceil(denom) as usize, ch.div_ceil(denom) as usize);
+                let mut out = vec![0u8; w * h * 3];
+                let name = format!("1_{denom}{}", if fancy { "" } else { "_plain_upsampling" });
+                g.bench_function(name, |b| {
+                    b.iter(|| {
+                        let mut d = mozjpeg::Decompress::new_mem(&jq).expect("header");
+                        d.scale((8 / denom) as u8);
+                        d.do_fancy_upsampling(fancy);
+                        let mut s = d.rgb().expect("start");
+                        s.read_scanlines_into(&mut out).expect("rows");
+                        s.finish().expect("finish")
+                    })
+                });
+            }
+        }
+        g.finish();
+        eprintln!("libjpeg_turbo_640x480_q{q}: {} bytes", jq.len());
+    }
+
     let mut g = c.benchmark_group("resize");
     for side in [128u32, 224] {
         let mut pre = Preprocessor::new(cw, ch, side, side);

@@ -615,6 +615,35 @@ mod tests {
         assert_eq!((fast.last_dct_denominator(), fast.src_size()), (1, (200, 150)));
     }
 
+    /// libjpeg-turbo's scaled decode gives the same bits on its SIMD paths (NEON on ARM;
+    /// SSE2/AVX2 on x86 when built with nasm) as on its C code, so a build with or without nasm
+    /// flies the same flight. The digests were recorded on x86 with the SIMD paths and again with
+    /// `JSIMD_FORCENONE=1` (libjpeg-turbo's switch to its C code at run time): the same.
+    #[test]
+    fn scaled_decode_bits_are_the_recorded_ones_on_simd_and_c_paths() {
+        if !scaled::AVAILABLE {
+            return;
+        }
+        let (w, h) = (640u32, 480u32);
+        let jpeg = encode_jpeg(&synthetic_scene(w, h, 3), w, h, 85).unwrap();
+        let mut got = Vec::new();
+        for denom in [2u32, 4, 8] {
+            let (sw, sh) = (w.div_ceil(denom), h.div_ceil(denom));
+            let mut out = vec![0u8; (sw * sh * 3) as usize];
+            scaled::decode_into(&jpeg, denom, sw, sh, &mut out).unwrap();
+            got.push((denom, crate::policy::sha256_hex(&out)[..16].to_string()));
+        }
+        let want: Vec<(u32, String)> = RECORDED_SCALED_DECODE
+            .iter()
+            .map(|(d, h)| (*d, h.to_string()))
+            .collect();
+        assert_eq!(got, want, "the JPEG itself: {}", &crate::policy::sha256_hex(&jpeg)[..16]);
+    }
+
+    /// See [`scaled_decode_bits_are_the_recorded_ones_on_simd_and_c_paths`].
+    const RECORDED_SCALED_DECODE: [(u32, &str); 3] =
+        [(2, "db0601d206f7d7ef"), (4, "41abc296b45c22fd"), (8, "2b8cf0e2f662d610")];
+
     #[test]
     fn bad_jpegs_on_the_scaled_path_are_errors_not_panics() {
         let (w, h) = (320, 240);
