@@ -617,8 +617,9 @@ mod tests {
 
     /// libjpeg-turbo's scaled decode gives the same bits on its SIMD paths (NEON on ARM;
     /// SSE2/AVX2 on x86 when built with nasm) as on its C code, so a build with or without nasm
-    /// flies the same flight. The digests were recorded on x86 with the SIMD paths and again with
-    /// `JSIMD_FORCENONE=1` (libjpeg-turbo's switch to its C code at run time): the same.
+    /// flies the same flight. The digests were recorded on x86 with the SIMD paths, and the test
+    /// passes on a C-only build of the same code (mozjpeg-sys rebuilt without nasm;
+    /// reports/2026-12-23-frame-path/run.sh does both).
     #[test]
     fn scaled_decode_bits_are_the_recorded_ones_on_simd_and_c_paths() {
         if !scaled::AVAILABLE {
