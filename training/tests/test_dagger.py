@@ -146,11 +146,45 @@ def test_init_loads_the_weights_and_refuses_a_mismatch(roots, monkeypatch):
         train("bc", a, cfg, runs, run_name="bad1", init=run0 / "best.pt")
     with pytest.raises(TrainError, match="model.width_mult"):
         train("gril", a, _cfg(base, "model.width_mult=0.5"), runs, run_name="bad2", init=run0)
-    with pytest.raises(TrainError, match="data.height_px"):
-        train("gril", a, _cfg(base, "data.height_px=40"), runs, run_name="bad3", init=run0)
+    with pytest.raises(TrainError, match="model.head_hidden"):
+        train("gril", a, _cfg(base, "model.head_hidden=16"), runs, run_name="bad3", init=run0)
     with pytest.raises(TrainError, match="not found"):
         train("gril", a, cfg, runs, run_name="bad4", init=base / "missing.pt")
     assert not any((runs / n).exists() for n in ("bad1", "bad2", "bad3", "bad4"))
+
+
+def test_an_init_at_another_input_size_keeps_the_convs_and_resamples_the_heads():
+    from gril_train.models import build_model
+    from gril_train.train import build_run_model
+    small = load_config(None, TINY + ["model.context=turn_memory"])  # 32 px: a 1 x 1 feature map
+    big = load_config(None, TINY + ["model.context=turn_memory", "data.height_px=96", "data.width_px=64"])
+    torch.manual_seed(0)
+    old = build_model("gril", small).eval()
+    with torch.no_grad():  # a head weight that varies over the map, so the resampling is seen
+        old.action_head[0].weight.normal_()
+    ck = {"method": "gril", "state_dict": old.state_dict(), "config": small.to_dict()}
+    new = build_run_model("gril", big, ck).eval()
+    assert old.trunk.out_hw == (1, 1) and new.trunk.out_hw == (3, 2)
+    for k, v in old.state_dict().items():
+        if not k.endswith(("action_head.0.weight", "gaze_head.0.weight")):
+            assert torch.equal(new.state_dict()[k], v), k
+    c = new.trunk.out_channels
+    wa_old, wa_new = old.action_head[0].weight, new.action_head[0].weight
+    assert wa_new.shape == (wa_old.shape[0], c * 3 * 2 + 1)
+    torch.testing.assert_close(wa_new[:, -1], wa_old[:, -1])  # the context column is kept
+    # A feature map constant over space gets the old head's response, context included.
+    f = torch.rand(5, c)
+    ctx = torch.tensor([[-1.0], [0.0], [1.0], [1.0], [0.0]])
+    with torch.no_grad():
+        for head, w_old in ((new.action_head, old.action_head), (new.gaze_head, old.gaze_head)):
+            extra = [ctx * small.model.context_gain] if head is new.action_head else []
+            x_old = torch.cat([f] + extra, 1)
+            x_new = torch.cat([f[:, :, None].expand(5, c, 6).reshape(5, -1)] + extra, 1)
+            torch.testing.assert_close(head(x_new), w_old(x_old))
+    # The same input size: the state is loaded unchanged.
+    same = build_run_model("gril", small, ck).eval()
+    for k, v in old.state_dict().items():
+        assert torch.equal(same.state_dict()[k], v), k
 
 
 def test_max_train_samples_caps_epochs():

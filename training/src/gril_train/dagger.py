@@ -23,7 +23,9 @@ taken only part of the way.
 ``--search-rule turn-memory`` makes the shadow expert label the search as a steady turn the way
 the pilot last turned (its turn-memory context), not the demonstrations' sweeps the short way.
 ``--round0-init`` takes a ``best.pt``; ``gril_train import-onnx`` makes one from a shipped
-``*_fp32.onnx``.
+``*_fp32.onnx``. With ``--set data.height_px=H --set data.width_px=W`` the loop continues at another
+input size from a ``--round0-init`` of the old one (the heads' first layers resampled, see
+``train._resample_for_input``); ``--round1-budget`` gives that first fine-tune more steps.
 
 Every round's model, data size, stage wall times and training-start success go to
 ``<out>/dagger.csv`` (plotted to ``dagger.png``). The evaluation starts are never flown here.
@@ -157,6 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weight", type=int, default=3, help="repetition of each on-policy set in training")
     ap.add_argument("--first-budget", type=int, default=116000, help="round 1 sample budget (from scratch)")
     ap.add_argument("--budget", type=int, default=40000, help="fine-tuning sample budget, rounds >= 2")
+    ap.add_argument("--round1-budget", type=int, default=None,
+                    help="round 1 sample budget when it fine-tunes --round0-init (default: --budget); more "
+                         "steps for a first fine-tune that also adapts the weights to another input size")
     ap.add_argument("--finetune-lr", type=float, default=1.5e-4, help="learning rate when fine-tuning")
     ap.add_argument("--world-seed", type=int, default=7)
     ap.add_argument("--max-time-s", type=float, default=60.0, help="episode time limit of every flight, s")
@@ -229,7 +234,9 @@ def main(argv: list[str] | None = None) -> int:
         # 3. Train.
         model_json = rd / f"{m}.json"
         t_train = 0.0
-        budget = args.first_budget if (r == 1 and prev_init is None) else args.budget
+        budget = args.budget
+        if r == 1:
+            budget = args.first_budget if prev_init is None else (args.round1_budget or args.budget)
         if not model_json.is_file():
             cmd = [py, "-m", "gril_train", "build", "--method", m, "--out", str(rd), "--runs", str(rd / "runs"),
                    "--run-name", f"{m}_round{r}", "--data", str(Path(args.demos).resolve())]

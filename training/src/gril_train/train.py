@@ -494,13 +494,16 @@ def _write_metrics(rows: list[dict], path: Path) -> None:
 
 # Settings that change the shape of the weights or what they were trained to see: a checkpoint
 # given to ``--init`` must agree on all of them.
-_INIT_MUST_MATCH = (("model", "width_mult"), ("model", "extra_conv_channels"), ("model", "head_hidden"),
-                    ("data", "height_px"), ("data", "width_px"))
+_INIT_MUST_MATCH = (("model", "width_mult"), ("model", "extra_conv_channels"), ("model", "head_hidden"))
+# The input size may differ (``data.height_px`` / ``width_px``): the convolutions do not depend on
+# it, and the heads' first layers, which see the flattened feature map, are resampled to the new
+# map (``_resample_for_input``).
 
 
 def load_init_checkpoint(path: str | Path, method: str, cfg: Config) -> tuple[dict, Path]:
     """The checkpoint to fine-tune from (a run's ``best.pt``, or its run directory), refused with a
-    clear error unless it is of ``method`` and has the same model config and input size."""
+    clear error unless it is of ``method`` and has the same model config (the input size may
+    differ: see ``_resample_for_input``)."""
     p = Path(path)
     if p.is_dir():
         p = p / "best.pt"
@@ -532,7 +535,8 @@ def build_run_model(method: str, cfg: Config, init_ck: dict | None = None) -> to
         return build_model(method, cfg)
     # The weights come from the checkpoint: no ImageNet backbone file is needed or read.
     model = build_model(method, dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, pretrained_path="")))
-    state = _widen_for_context(init_ck["state_dict"], model.state_dict())
+    state = _resample_for_input(init_ck["state_dict"], init_ck.get("config"), model, cfg)
+    state = _widen_for_context(state, model.state_dict())
     fresh = [k for k in model.state_dict() if k.startswith("clearance_head.") and k not in state]
     for k in fresh:  # the training-only auxiliary head starts fresh on an init without one
         state[k] = model.state_dict()[k]
@@ -543,6 +547,53 @@ def build_run_model(method: str, cfg: Config, init_ck: dict | None = None) -> to
     except RuntimeError as e:
         raise TrainError(f"init checkpoint does not fit the {method} model: {e}") from e
     return model
+
+
+def _feature_hw(cfg_dict: dict | None, cfg: Config) -> tuple[int, int] | None:
+    """The trunk's feature-map size for the input size recorded in a checkpoint's config."""
+    if not isinstance(cfg_dict, dict):
+        return None
+    d = cfg_dict.get("data", {})
+    h, w = d.get("height_px"), d.get("width_px")
+    if not isinstance(h, int) or not isinstance(w, int):
+        return None
+    if (h, w) == (cfg.data.height_px, cfg.data.width_px):
+        return None
+    from .models import Trunk
+    old = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, height_px=h, width_px=w),
+                              model=dataclasses.replace(cfg.model, pretrained_path=""))
+    return Trunk(old).out_hw
+
+
+def _resample_for_input(old: dict, old_cfg: dict | None, model: torch.nn.Module, cfg: Config) -> dict:
+    """A checkpoint trained at another input size made to fit this one. Every convolution keeps
+    its weights (they do not depend on the input size); the first layer of each head sees the
+    flattened C x h x w feature map, so its weights are viewed as [hidden, C, h, w], resampled
+    bilinearly (corners aligned) to the new map h' x w' and scaled by (h w) / (h' w'), which keeps
+    a head's response to a map that is constant over space; the context columns after the map are
+    kept as they are. The fine-tune then adapts the rest. Same input size: the state unchanged."""
+    trunk = getattr(model, "trunk", None)
+    old_hw = _feature_hw(old_cfg, cfg) if trunk is not None else None
+    if old_hw is None or tuple(old_hw) == tuple(trunk.out_hw):
+        return old
+    c = trunk.out_channels
+    (h0, w0), (h1, w1) = old_hw, trunk.out_hw
+    new = model.state_dict()
+    out = dict(old)
+    for k, v in new.items():
+        wt = old.get(k)
+        if wt is None or not k.endswith("_head.0.weight") or wt.ndim != 2 or v.ndim != 2:
+            continue
+        extra = wt.shape[1] - c * h0 * w0
+        if extra < 0 or v.shape[1] != c * h1 * w1 + extra or wt.shape[0] != v.shape[0]:
+            continue
+        grid = wt[:, : c * h0 * w0].reshape(wt.shape[0], c, h0, w0).float()
+        res = torch.nn.functional.interpolate(grid, size=(h1, w1), mode="bilinear", align_corners=True)
+        res = res * (h0 * w0) / (h1 * w1)
+        out[k] = torch.cat([res.reshape(wt.shape[0], -1).to(wt.dtype), wt[:, c * h0 * w0:]], dim=1)
+        log.info("init: %s resampled from a %dx%d to a %dx%d feature map (input %dx%d)", k, h0, w0, h1, w1,
+                 cfg.data.height_px, cfg.data.width_px)
+    return out
 
 
 def _widen_for_context(old: dict, new: dict) -> dict:
