@@ -107,6 +107,7 @@ def plot(csv_path: Path, png_path: Path, method: str) -> None:
     ax.plot(r, [float(x["train_reached_pct"]) for x in rows], "o-", label="reached")
     ax.plot(r, [float(x["train_collision_pct"]) for x in rows], "s--", label="collision")
     ax.set_xlabel("DAgger round (model)")
+    ax.set_xticks(r)
     ax.set_ylabel("% of rollouts, training starts")
     ax.set_ylim(-2, 102)
     ax.set_title(f"{method}: closed loop on the training starts")
