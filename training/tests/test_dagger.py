@@ -153,7 +153,7 @@ def test_init_loads_the_weights_and_refuses_a_mismatch(roots, monkeypatch):
     assert not any((runs / n).exists() for n in ("bad1", "bad2", "bad3", "bad4"))
 
 
-def test_an_init_at_another_input_size_keeps_the_convs_and_resamples_the_heads():
+def test_an_init_at_another_input_size_keeps_the_convs_and_resamples_the_heads(tmp_path):
     from gril_train.models import build_model
     from gril_train.train import build_run_model
     small = load_config(None, TINY + ["model.context=turn_memory"])  # 32 px: a 1 x 1 feature map
@@ -185,6 +185,14 @@ def test_an_init_at_another_input_size_keeps_the_convs_and_resamples_the_heads()
     same = build_run_model("gril", small, ck).eval()
     for k, v in old.state_dict().items():
         assert torch.equal(same.state_dict()[k], v), k
+
+    # AGIL (its gaze network decodes a heatmap of the input's size) is refused by name, before any work.
+    from gril_train.train import load_init_checkpoint
+    path = tmp_path / "agil.pt"
+    torch.save({"method": "agil", "state_dict": {}, "config": small.to_dict()}, path)
+    load_init_checkpoint(path, "agil", small)
+    with pytest.raises(TrainError, match="data.height_px.*AGIL model keeps its input size"):
+        load_init_checkpoint(path, "agil", big)
 
 
 def test_max_train_samples_caps_epochs():

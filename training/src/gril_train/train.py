@@ -524,6 +524,11 @@ def load_init_checkpoint(path: str | Path, method: str, cfg: Config) -> tuple[di
         now = getattr(getattr(cfg, section), key)
         if was != now:
             diffs.append(f"{section}.{key} {was!r} in the checkpoint, {now!r} in this run")
+    d = old.get("data", {})
+    if method == "agil" and (d.get("height_px"), d.get("width_px")) != (cfg.data.height_px, cfg.data.width_px):
+        # AGIL's gaze network decodes a heatmap of the input's size: no resampling for it.
+        diffs.append(f"data.height_px/width_px {d.get('height_px')!r}x{d.get('width_px')!r} in the checkpoint, "
+                     f"{cfg.data.height_px}x{cfg.data.width_px} in this run (an AGIL model keeps its input size)")
     if diffs:
         raise TrainError(f"init checkpoint {p} does not match this run's model config: " + "; ".join(diffs))
     return ck, p
