@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Regenerates this report's flights (about 1 h on 2 cores):
+# Regenerates this report's flights (about 1 h 40 min on 2 cores):
 #   reports/2026-12-23-input-128/run.sh [RUNS_DIR]     (default /tmp/input-128)
 # The shipped GRIL (round 3 of dagger_mem, sha256 92982de6..., git 1b473ef) continued at a
 # 128 x 128 input: its weights imported from its fp32 ONNX initialise a 128 px network (every conv
