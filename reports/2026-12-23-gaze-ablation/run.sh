@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Regenerates this report's flights (about 1 h 5 min on 2 cores):
+# Regenerates this report's flights (about 1 h 20 min on 2 cores):
 #   reports/2026-12-23-gaze-ablation/run.sh [RUNS_DIR]     (default /tmp/gaze-ablation)
 # The shipped GRIL's last lineage step (training/regenerate_onpolicy_gril.sh step 8: 3 DAgger
 # rounds from the 2026-12-16 model with the turn-memory search labels) run again with the gaze
@@ -44,5 +44,14 @@ for seed in 9001 9002 9003; do
       --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task stationary --start-set train --starts 24 --rollouts 2 \
       --heading-seed $seed --seed 7 --jobs 3 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
       --out "$runs/nogaze_seed$seed"
+done
+# 4. The paired round 1 (same data, gaze loss on / off) on three more heading sets.
+for seed in 9001 9002 9003; do
+  for m in "$runs/gril_r1_paired/gril_int8.onnx" "$runs/dagger_mem_nogaze/round1/gril_int8.onnx"; do
+    o="$runs/r1_$(basename "$(dirname "$m")")_seed$seed"
+    [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+        --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task stationary --start-set train --starts 24 --rollouts 2 \
+        --heading-seed $seed --seed 7 --jobs 3 --no-gaze-strips --max-time-s 60 --search-rule turn-memory --out "$o"
+  done
 done
 echo "rows: $runs/dagger_mem_nogaze/dagger.csv, $runs/dagger_mem_nogaze/round*/measure/results.csv, $runs/gril_r1_paired/measure/results.csv"
