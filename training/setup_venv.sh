@@ -13,12 +13,22 @@ if [[ -x "$venv/bin/python" && -f "$stamp" && "$(cat "$stamp")" == "$want" ]]; t
     echo "training venv up to date ($venv)"
     exit 0
 fi
+# PyPI's torch is the CUDA build: the installed venv is about 6 GB, and pip needs room for the
+# wheels it unpacks beside it. Say so before starting rather than failing half-way with ENOSPC.
+need_kib=$((9 * 1024 * 1024))
+free_kib="$(df -Pk "$here" | awk 'NR == 2 { print $4 }')"
+if [[ -n "$free_kib" ]] && (( free_kib < need_kib )); then
+    echo "setup_venv.sh: the training venv needs about 9 GB free on the disk holding $here;" \
+         "$((free_kib / 1024)) MB are free. Free some space (target/, training/cache/) and rerun." >&2
+    exit 1
+fi
 if [[ ! -x "$venv/bin/python" ]]; then
     echo "creating $venv"
     "$python" -m venv "$venv"
-    "$venv/bin/pip" install --quiet --upgrade pip
+    "$venv/bin/pip" install --quiet --no-cache-dir --upgrade pip
 fi
 echo "installing gril_train and its pinned dependencies (torch is a large download, once)"
-"$venv/bin/pip" install -e "$here[dev,campaign]"
+# --no-cache-dir: a second copy of the wheels in ~/.cache/pip would double the disk it takes.
+"$venv/bin/pip" install --no-cache-dir -e "$here[dev,campaign]"
 echo "$want" > "$stamp"
 echo "training venv ready ($venv)"
