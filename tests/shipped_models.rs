@@ -1,4 +1,4 @@
-//! Every model shipped in models/ loads in the pilot's policy module with the hash MODELS.md
+//! Every model shipped in models/ (and in each folder under it) loads in the pilot's policy module with the hash MODELS.md
 //! lists, satisfies the model contract, and gives finite, in-range outputs on a camera frame of
 //! the SITL world; the shipped configs name the hash of the model they fly.
 
@@ -12,19 +12,44 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn shipped() -> Vec<(PathBuf, String)> {
-    let card = std::fs::read_to_string(root().join("models/MODELS.md")).expect("models/MODELS.md");
+/// The models of one folder with the hashes of its MODELS.md (every `.onnx` must be listed).
+fn shipped_in(dir: &Path) -> Vec<(PathBuf, String)> {
+    let card = std::fs::read_to_string(dir.join("MODELS.md"))
+        .unwrap_or_else(|e| panic!("{}/MODELS.md: {e}", dir.display()));
     let mut out = Vec::new();
-    for entry in std::fs::read_dir(root().join("models")).unwrap() {
+    for entry in std::fs::read_dir(dir).unwrap() {
         let p = entry.unwrap().path();
         if p.extension().is_some_and(|e| e == "onnx") {
             let name = p.file_name().unwrap().to_string_lossy().into_owned();
-            let sha = hash_from_model_card(&card, &name).unwrap_or_else(|| panic!("{name} is not listed in MODELS.md"));
+            let sha = hash_from_model_card(&card, &name)
+                .unwrap_or_else(|| panic!("{name} is not listed in {}/MODELS.md", dir.display()));
             out.push((p, sha));
         }
     }
     out.sort();
-    assert!(!out.is_empty(), "models/ ships no model");
+    assert!(!out.is_empty(), "{} ships no model", dir.display());
+    out
+}
+
+/// The models the pilot flies by default: `models/`.
+fn shipped() -> Vec<(PathBuf, String)> {
+    shipped_in(&root().join("models"))
+}
+
+/// Every model in the repository: `models/` and each folder under it (`models/offline/`: the
+/// paper-protocol group of Table 1), each with its own MODELS.md.
+fn every_model() -> Vec<(PathBuf, String)> {
+    let mut out = shipped();
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(root().join("models"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_dir())
+        .collect();
+    dirs.sort();
+    assert!(dirs.iter().any(|d| d.ends_with("offline")), "models/offline/ is missing");
+    for d in dirs {
+        out.extend(shipped_in(&d));
+    }
     out
 }
 
@@ -44,7 +69,7 @@ fn frame(h: u32, w: u32) -> Vec<u8> {
 
 #[test]
 fn every_shipped_model_loads_and_runs_in_the_policy_module() {
-    for (path, sha) in shipped() {
+    for (path, sha) in every_model() {
         let mut p = Policy::load(&path, PolicyOptions { expected_sha256: Some(sha.clone()), ..Default::default() })
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let (h, w) = p.input_hw();
@@ -58,7 +83,8 @@ fn every_shipped_model_loads_and_runs_in_the_policy_module() {
         if name.contains("int8") {
             assert_eq!(p.quantization(), Quantization::Int8, "{name}");
         }
-        println!("{name}: {} {:?} input {h}x{w}, action {:?} gaze {:?}", p.method(), p.quantization(), inf.action, inf.gaze);
+        let shown = path.strip_prefix(root()).unwrap_or(&path).display();
+        println!("{shown}: {} {:?} input {h}x{w}, action {:?} gaze {:?}", p.method(), p.quantization(), inf.action, inf.gaze);
         // A wrong hash is refused.
         let bad = "0".repeat(64);
         assert!(Policy::load(&path, PolicyOptions { expected_sha256: Some(bad), ..Default::default() }).is_err());
