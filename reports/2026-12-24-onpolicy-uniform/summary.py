@@ -35,7 +35,8 @@ for k in range(rounds + 1):
         cells.append(f"**{100 * p:.1f}** ± {se:.1f} / {row['train_collision_pct']} / {row['train_timeout_pct']}")
     print(f"| {k} | " + " | ".join(cells) + " |")
 
-print("\n| method | round | on-policy frames (new / total) | expert frames | measure s | mixed s | train s |")
+print("\n| method | round k | on-policy frames from round k's flights / all so far | expert frames | "
+      "measuring round k, s | mixed flights, s | training round k + 1, s |")
 print("|---|---|---|---|---|---|---|")
 for m, name in METHODS:
     for r in loops[m]:
@@ -43,3 +44,28 @@ for m, name in METHODS:
             continue
         print(f"| {name} | {r['round']} | {r['onpolicy_frames']} / {r['onpolicy_frames_total']} | "
               f"{r['expert_frames'] or '-'} | {r['measure_s'] or '-'} | {r['collect_s'] or '-'} | {r['train_s'] or '-'} |")
+
+try:  # the figure needs matplotlib (training/.venv); the tables above do not
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+except ImportError:
+    sys.exit(0)
+fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+for m, name in METHODS:
+    rows = [r for r in loops[m] if r["train_reached_pct"]]
+    if not rows:
+        continue
+    k = [int(r["round"]) for r in rows]
+    axes[0].plot(k, [float(r["train_reached_pct"]) for r in rows], "o-", label=name)
+    axes[1].plot(k, [float(r["train_collision_pct"]) for r in rows], "o-", label=name)
+for ax, what in zip(axes, ("reached", "collisions")):
+    ax.set_xlabel("DAgger round (0 = offline model)")
+    ax.set_ylabel(f"{what}, % of 48 training-start flights")
+    ax.set_xticks(range(rounds + 1))
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+axes[0].legend()
+fig.suptitle("The same on-policy protocol for every method (training starts, heading seed 9000)")
+fig.tight_layout()
+fig.savefig(here / "loops.png", dpi=110)
