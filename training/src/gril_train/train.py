@@ -426,8 +426,9 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
         loss_sum, comp_sum, seen = 0.0, {}, 0
         if cap and step >= cap:
             break
+        # The bar counts the steps this epoch will take: with train.max_train_samples, the cap.
         bar = tqdm(range(n_steps), desc=f"{method}:{stage} epoch {epoch}/{epochs}", unit="step",
-                   disable=not t.progress, leave=False)
+                   total=min(n_steps, cap - step) if cap else n_steps, disable=not t.progress, leave=False)
         for si in bar:
             idx = perm[si * t.batch_size:(si + 1) * t.batch_size]
             if len(idx) == 0 or (cap and step >= cap):
