@@ -4,8 +4,9 @@
 # before any starts round r + 1, so wherever it stops the four rows are comparable):
 #   reports/2026-12-24-onpolicy-uniform/run.sh [RUNS_DIR] [ROUNDS]
 # Round 0 of each method is its offline model of Table 1's paper-protocol group, all four trained
-# at a03d204 with the same recipe on the same 270-episode demonstrations (models/offline/, copied
-# into RUNS_DIR/round0 and checked against their hashes). Every round then uses the final recipe
+# at a03d204 with the same recipe on the same 270-episode demonstrations: models/offline/, whose
+# hashes tests/shipped_models.rs checks against its MODELS.md (the loops record each round's
+# hash in dagger.csv). Every round then uses the final recipe
 # of the shipped GRIL's lineage (training/regenerate_onpolicy_gril.sh step 8), unchanged per method:
 #   48 measurement flights (24 training starts x 2, heading seed 9000), 24 mixed flights with the
 #   expert taking over within 2 m of a tree (beta 0), the shadow expert's turn-memory search labels,
@@ -24,22 +25,13 @@ py=training/.venv/bin/python
 export RUST_LOG="${RUST_LOG:-warn}"
 [[ -f data/demos/manifest.json ]] || target/release/gril-sim demos --task stationary --starts train \
     --episodes 270 --seed 2 --out data/demos
-mkdir -p "$runs/round0"
-for m in gril bc agil cgl; do cp -n "models/offline/${m}_int8.onnx" "$runs/round0/${m}_int8.onnx"; done
-# The offline models of models/offline/MODELS.md; a different file is refused.
-sha256sum -c - <<SUMS
-e0ae5df336bbf9d2cfb227049c4bf6c2cbe551e9ceecceced431dba4aefee2f3  $runs/round0/gril_int8.onnx
-48a3065b513284150021f91cd6e31b42cb921caf9ca275892785cbebeba17e33  $runs/round0/bc_int8.onnx
-d244e7495d8cb8a7c6f40d429485b35cca3301d3c1ad2007c59f082d562d366d  $runs/round0/agil_int8.onnx
-76c8be4eeac711a8dc67e176511f0d6abcb5c5d1bf762aa8d24cee4b5bcba5b1  $runs/round0/cgl_int8.onnx
-SUMS
 recipe=(--measure-rollouts 2 --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0
         --search-rule turn-memory --set model.context=turn_memory+body_velocity --set model.context_gain=8)
 for r in $(seq 1 "$rounds"); do
     for m in gril bc cgl agil; do
         echo "== $(date -u +%H:%M:%S) $m: rounds 1-$r =="
         "$py" -m gril_train dagger --method "$m" --demos data/demos --out "$runs/$m" --rounds "$r" \
-            --round0-model "$runs/round0/${m}_int8.onnx" "${recipe[@]}"
+            --round0-model "models/offline/${m}_int8.onnx" "${recipe[@]}"
     done
 done
 echo "loops: $runs/{gril,bc,cgl,agil}/dagger.csv"
