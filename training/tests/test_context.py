@@ -132,6 +132,15 @@ def test_velocity_context_round_trips(tmp_path, monkeypatch):
     m = onnx.load(str(out / "bc_int8.onnx"))
     ins = {i.name: [d.dim_value for d in i.type.tensor_type.shape.dim] for i in m.graph.input}
     assert ins["context"] == [1, 3]
+    # Shipping a baseline's round copies its int8 model only (as `regenerate` does); --fp32 both.
+    from gril_train.pipeline import ship
+    cfg = load_config(None, TINY)
+    rec = ship(out / "bc.json", "bash make_it.sh", cfg, tmp_path / "shipped")
+    assert list(rec["files"]) == ["bc_int8.onnx"]
+    assert sorted(p.name for p in (tmp_path / "shipped").glob("*.onnx")) == ["bc_int8.onnx"]
+    assert [list(r["files"]) for r in json.loads((tmp_path / "shipped" / "models.json").read_text())] == [["bc_int8.onnx"]]
+    rec = ship(out / "bc.json", "bash make_it.sh", cfg, tmp_path / "shipped2", ship_fp32=True)
+    assert sorted(rec["files"]) == ["bc_fp32.onnx", "bc_int8.onnx"]
 
 
 def test_ship_copies_a_build_into_models_with_its_provenance(tmp_path, monkeypatch):

@@ -114,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--record", required=True, help="the METHOD.json that `build` wrote")
     p.add_argument("--made-by", required=True, help="the command that regenerates the model (for MODELS.md)")
     p.add_argument("--models", default=str(TRAINING_DIR.parent / "models"))
+    p.add_argument("--fp32", action=argparse.BooleanOptionalAction, default=None,
+                   help="also ship the float model (default: GRIL only, for Table 1's int8-against-float row)")
     p = sub.add_parser("import-onnx", help="a float ONNX model (e.g. a shipped *_fp32.onnx) back into a best.pt for --init")
     p.add_argument("onnx")
     data_arg(p)
@@ -184,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{r['method']}: {', '.join(r['files'])} ({r['total_time_s']:.0f} s)")
         elif args.cmd == "ship":
             from .pipeline import ship
-            rec = ship(args.record, args.made_by, _cfg(args), args.models)
+            rec = ship(args.record, args.made_by, _cfg(args), args.models, ship_fp32=args.fp32)
             print(f"{rec['method']}: shipped {', '.join(rec['files'])} into {args.models}")
         elif args.cmd == "diagnose":
             from .diagnose import diagnose

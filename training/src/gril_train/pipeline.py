@@ -206,11 +206,15 @@ def _config_diff(base: dict, other: dict) -> list[tuple[str, object]]:
 SHIPPED_MODELS_DIR = TRAINING_DIR.parent / "models"
 
 
-def ship(record_path: str | Path, made_by: str, cfg: Config, models_dir: str | Path | None = None) -> dict:
+def ship(record_path: str | Path, made_by: str, cfg: Config, models_dir: str | Path | None = None,
+         ship_fp32: bool | None = None) -> dict:
     """Makes a `build` output (an on-policy round) the shipped model of its method: copies its
     ``<method>_int8.onnx`` (and ``_fp32``) into models/, checking each file's sha256 against the
     record, replaces the method's entry in models.json with the record plus ``made_by`` (the
-    command that regenerates it), and rewrites MODELS.md. The other methods' entries stay."""
+    command that regenerates it), and rewrites MODELS.md. The other methods' entries stay.
+
+    ``ship_fp32``: also ship the float file (default: GRIL only, as ``regenerate`` does: Table 1's
+    int8-against-float row is GRIL's; a baseline's float file stays in its build folder)."""
     record_path = Path(record_path)
     rec = json.loads(record_path.read_text())
     method = rec.get("method")
@@ -218,6 +222,12 @@ def ship(record_path: str | Path, made_by: str, cfg: Config, models_dir: str | P
         raise ValueError(f"{record_path}: not a gril_train build record (method {method!r})")
     if not made_by.strip():
         raise ValueError("ship needs --made-by: the command that regenerates the model")
+    if ship_fp32 is None:
+        ship_fp32 = method == "gril"
+    files = {n: h for n, h in rec["files"].items() if ship_fp32 or not n.endswith("_fp32.onnx")}
+    if not any(n.endswith("_int8.onnx") for n in files):
+        raise ValueError(f"{record_path}: lists no int8 model to ship")
+    rec = {**rec, "files": files}
     models_dir = Path(models_dir) if models_dir is not None else SHIPPED_MODELS_DIR
     src_dir = record_path.parent
     for name, sha in rec["files"].items():
