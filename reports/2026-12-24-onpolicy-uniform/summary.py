@@ -45,6 +45,35 @@ for m, name in METHODS:
         print(f"| {name} | {r['round']} | {r['onpolicy_frames']} / {r['onpolicy_frames_total']} | "
               f"{r['expert_frames'] or '-'} | {r['measure_s'] or '-'} | {r['collect_s'] or '-'} | {r['train_s'] or '-'} |")
 
+# The last round's models on more heading sets (headings.sh writes headings.csv), pooled with
+# the loop's own seed-9000 measurement of the same model (same hash).
+hp = here / "headings.csv"
+if hp.is_file():
+    hrows = list(csv.DictReader(open(hp)))
+    print("\n| method | round | seed 9000 (loop) | " + " | ".join(f"seed {s}" for s in (9001, 9002, 9003))
+          + " | pooled: flights, reached ± SE / collisions / timeouts (%) |")
+    print("|---|---|---|---|---|---|---|")
+    for m, name in METHODS:
+        mine = [r for r in hrows if r["method"] == m]
+        if not mine:
+            continue
+        k = int(mine[0]["round"])
+        sets = []
+        loop = next((r for r in loops[m] if int(r["round"]) == k and r["train_reached_pct"]), None)
+        if loop is not None and loop["model_sha256"] == mine[0]["model_sha256"]:
+            n = int(loop["train_rollouts"])
+            sets.append((9000, n, round(float(loop["train_reached_pct"]) * n / 100),
+                         round(float(loop["train_collision_pct"]) * n / 100), round(float(loop["train_timeout_pct"]) * n / 100)))
+        for r in mine:
+            assert r["model_sha256"] == mine[0]["model_sha256"], f"{m}: two models in headings.csv"
+            sets.append((int(r["heading_seed"]), int(r["rollouts"]), int(r["reached"]), int(r["collision"]), int(r["timeout"])))
+        by = {s[0]: s for s in sets}
+        cell = lambda s: f"{100 * s[2] / s[1]:.1f} / {100 * s[3] / s[1]:.1f} / {100 * s[4] / s[1]:.1f}" if s else "-"
+        n, a, c, t = (sum(s[i] for s in sets) for i in range(1, 5))
+        se = 100 * math.sqrt((a / n) * (1 - a / n) / n)
+        print(f"| {name} | {k} | " + " | ".join(cell(by.get(s)) for s in (9000, 9001, 9002, 9003))
+              + f" | {n}: **{100 * a / n:.1f}** ± {se:.1f} / {100 * c / n:.1f} / {100 * t / n:.1f} |")
+
 try:  # the figure needs matplotlib (training/.venv); the tables above do not
     import matplotlib
     matplotlib.use("Agg")
