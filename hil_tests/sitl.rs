@@ -1164,12 +1164,22 @@ fn a_full_disk_does_not_stop_the_flight_and_is_said_once() {
 
 /// Runs a real-time scenario from eval start 2 with the constant forward model; returns the outputs.
 fn realtime(name: &str, sim_args: &[&str]) -> Outputs {
+    realtime_with(name, sim_args, &[])
+}
+
+/// [`realtime`] with `extra` lines appended to the pilot's `[link]` section.
+fn realtime_with(name: &str, sim_args: &[&str], extra_link: &[&str]) -> Outputs {
     let _serial = serial();
     let dir = tmpdir(name);
     let mut args = vec!["--start", "eval:2"];
     args.extend_from_slice(sim_args);
     let sim = start_sim(&dir, &args);
     let (cfg, _, _) = pilot_config(&dir, &sim, &forward_model(), false);
+    if !extra_link.is_empty() {
+        let text = std::fs::read_to_string(&cfg).unwrap();
+        let text = text.replacen("[link]\n", &format!("[link]\n{}\n", extra_link.join("\n")), 1);
+        std::fs::write(&cfg, text).unwrap();
+    }
     let pilot = start_pilot(&cfg);
     let o = collect(&dir, sim, pilot, Duration::from_secs(120));
     // The figures of the scenario (shown with --nocapture, and with a failure).
@@ -1260,7 +1270,16 @@ fn a_slow_lossy_link_200_ms_and_20_percent_loss_keeps_the_policy_flying() {
     // Every message, both ways, 200 ms late and lost with probability 0.2: heartbeats (1 Hz)
     // are lost twice in a row now and then, the telemetry (20 Hz) keeps arriving, so the link
     // is alive; the setpoint stream reaches the flight stack at about 40 Hz, late.
-    let o = realtime("link_slow_lossy", &["--max-time-s", "14", "--fault-link-delay-ms", "200", "--fault-link-loss", "0.2"]);
+    // A command and its COMMAND_ACK both get through with probability 0.8^2 = 0.64, so the
+    // default 3 retries lose a command 0.36^4 = 1.7 % of the time, and the handshake sends
+    // several (modes, arming, takeoff, message intervals): a CI run of 2026-12-24 failed to
+    // arm that way (no COMMAND_ACK after 4 attempts). On a link this lossy an engineer raises
+    // the retries: with 10, 0.36^11 is 1e-5 per command.
+    let o = realtime_with(
+        "link_slow_lossy",
+        &["--max-time-s", "14", "--fault-link-delay-ms", "200", "--fault-link-loss", "0.2"],
+        &["command_retries = 10"],
+    );
     no_panic(&o);
     let line = o.sim_out.lines().find(|l| l.contains("link fault")).unwrap_or_else(|| panic!("{}", o.sim_out));
     let lost: Vec<u64> = line.rsplit(':').next().unwrap().split(|c: char| !c.is_ascii_digit()).filter(|w| !w.is_empty()).map(|w| w.parse().unwrap()).collect();
