@@ -30,6 +30,10 @@ pub enum FrameSet {
     /// Every `.jpg`/`.png` of a folder (PNGs are re-encoded to JPEG at quality 85 first, so the
     /// decode stage always measures JPEG, as from an MJPEG camera).
     Dir(PathBuf),
+    /// The frames of the inner set as raw packed YUYV (BT.601), as from a V4L2 camera in YUYV:
+    /// the decode stage is the colour conversion with its box reduction
+    /// ([`Preprocessor::decode_yuyv`]). The width must be even.
+    Yuyv(Box<FrameSet>),
 }
 
 impl Default for FrameSet {
@@ -194,8 +198,11 @@ pub struct BenchReport {
     pub frame_size: (u32, u32),
     /// `camera.jpeg_dct_min_ratio` used (0 = full decode).
     pub jpeg_dct_min_ratio: f64,
-    /// DCT scale denominator of the first frame's decode (1 = full, 2, 4 or 8).
+    /// DCT scale denominator of the first frame's decode (1 = full, 2, 4 or 8); for YUYV
+    /// input, the box reduction factor.
     pub dct_denominator: u32,
+    /// `JPEG` or `YUYV`: what the decode stage was given.
+    pub input: &'static str,
     /// Distinct frames cycled through.
     pub distinct_frames: usize,
     /// Timed iterations (after warm-up).
@@ -251,14 +258,19 @@ impl fmt::Display for BenchReport {
         )?;
         writeln!(
             f,
-            "  frames     {} distinct, {}x{} JPEG, {} timed iterations",
-            self.distinct_frames, self.frame_size.0, self.frame_size.1, self.iterations
+            "  frames     {} distinct, {}x{} {}, {} timed iterations",
+            self.distinct_frames, self.frame_size.0, self.frame_size.1, self.input, self.iterations
         )?;
         let (fw, fh) = self.frame_size;
         let k = self.dct_denominator.max(1);
+        let how = if self.input == "YUYV" {
+            format!("colour conversion with a {k}x{k} box")
+        } else {
+            format!("at 1/{k} DCT scale")
+        };
         writeln!(
             f,
-            "  decode     at 1/{k} DCT scale ({}x{}; camera.jpeg_dct_min_ratio = {})",
+            "  decode     {how} ({}x{}; camera.jpeg_dct_min_ratio = {})",
             fw.div_ceil(k),
             fh.div_ceil(k),
             self.jpeg_dct_min_ratio
@@ -292,9 +304,10 @@ impl fmt::Display for BenchReport {
     }
 }
 
-/// JPEG frames of a [`FrameSet`].
+/// JPEG frames of a [`FrameSet`] (for [`FrameSet::Yuyv`], of its inner set).
 pub fn prepare_frames(frames: &FrameSet) -> Result<Vec<Vec<u8>>, BenchError> {
     match frames {
+        FrameSet::Yuyv(inner) => prepare_frames(inner),
         FrameSet::Synthetic {
             width,
             height,
@@ -396,6 +409,25 @@ pub fn run_bench_with_mapping(
     mut map: impl FnMut(&Inference) -> SET_ATTITUDE_TARGET_DATA,
 ) -> Result<BenchReport, BenchError> {
     let jpegs = prepare_frames(&frames)?;
+    // Raw YUYV input: every JPEG decoded in full and converted, before the timing.
+    let raw: Option<Vec<(Vec<u8>, u32, u32)>> = match &frames {
+        FrameSet::Yuyv(_) => Some(
+            jpegs
+                .iter()
+                .map(|j| {
+                    let img = image::load_from_memory(j)
+                        .map_err(|e| BenchError::Frames(e.to_string()))?
+                        .into_rgb8();
+                    let (w, h) = img.dimensions();
+                    if w % 2 != 0 {
+                        return Err(BenchError::Frames(format!("YUYV needs an even width, not {w}")));
+                    }
+                    Ok((crate::camera::yuyv::rgb_to_yuyv(img.as_raw(), w, h), w, h))
+                })
+                .collect::<Result<_, _>>()?,
+        ),
+        _ => None,
+    };
     let policy = Policy::load(
         model,
         PolicyOptions {
@@ -412,7 +444,10 @@ pub fn run_bench_with_mapping(
         .map_err(|e| BenchError::Frames(e.to_string()))?;
     let mut pre = Preprocessor::new(first.0, first.1, w, h);
     pre.set_dct_min_ratio(jpeg_dct_min_ratio);
-    let dct_denominator = pre.dct_denominator(first.0, first.1);
+    let dct_denominator = match raw {
+        Some(_) => crate::camera::yuyv::box_factor(first.0, first.1, w, h, jpeg_dct_min_ratio),
+        None => pre.dct_denominator(first.0, first.1),
+    };
     let mut rgb = vec![0u8; policy.frame_len()];
     let mut wire: Vec<u8> = Vec::with_capacity(300);
     let header = mavlink::MavHeader {
@@ -433,8 +468,14 @@ pub fn run_bench_with_mapping(
     for i in 0..warmup + n {
         let jpeg = &jpegs[i % jpegs.len()];
         let t0 = Instant::now();
-        pre.decode(jpeg)
-            .map_err(|e| stage("decode")(e.to_string()))?;
+        match &raw {
+            Some(frames) => {
+                let (yuyv, fw, fh) = &frames[i % frames.len()];
+                pre.decode_yuyv(yuyv, *fw, *fh, 0)
+            }
+            None => pre.decode(jpeg),
+        }
+        .map_err(|e| stage("decode")(e.to_string()))?;
         let t1 = Instant::now();
         pre.resize_decoded(&mut rgb)
             .map_err(|e| stage("resize")(e.to_string()))?;
@@ -477,6 +518,7 @@ pub fn run_bench_with_mapping(
         frame_size: first,
         jpeg_dct_min_ratio,
         dct_denominator,
+        input: if raw.is_some() { "YUYV" } else { "JPEG" },
         distinct_frames: jpegs.len(),
         iterations: n,
         decode: StageStats::from_samples(&mut s_dec),
@@ -655,6 +697,12 @@ mod tests {
         assert_eq!(p.nodes.len(), p.by_op.iter().map(|o| o.1).sum::<usize>());
         assert!(p.total_ms > 0.0);
         assert!(p.to_string().contains("by operator"));
+        // A raw YUYV camera: 640x480 for the 64 x 64 model, box-reduced by 4 (160 x 120).
+        let set = FrameSet::Synthetic { width: 640, height: 480, count: 2 };
+        let y = run_bench(&path, FrameSet::Yuyv(Box::new(set)), 10, 1, 3.0).unwrap();
+        assert_eq!((y.input, y.dct_denominator, y.frame_size), ("YUYV", 4, (640, 480)));
+        assert!(y.to_string().contains("colour conversion with a 4x4 box (160x120"), "{y}");
+        assert!(y.decode.p50_ms > 0.0);
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -547,7 +547,9 @@ pub struct CameraConfig {
     /// then resized: a 640x480 camera for a 96x96 model decodes at 160x120, several times
     /// cheaper. Frames nearer the model's size decode in full (the simulator's 224x224 for a
     /// 96 px model is 2.33x, decoded as in training). 0 = always decode in full. Default 3.0,
-    /// range 0 or [1, 64]. Needs the `jpeg-dct-scaling` build feature (default on).
+    /// range 0 or [1, 64]. Needs the `jpeg-dct-scaling` build feature (default on). A raw
+    /// YUYV V4L2 camera follows the same rule in any build: its frame is averaged in 2x2, 4x4
+    /// or 8x8 boxes in the colour-conversion pass (`camera::yuyv`).
     pub jpeg_dct_min_ratio: f64,
 }
 

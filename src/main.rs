@@ -2,7 +2,7 @@
 //!
 //! - `fly --config F`: fly (a real vehicle, or any MAVLink + MJPEG endpoint the config names);
 //! - `check --config F [--model M]`: validate the config and the model without flying;
-//! - `bench --model M [--frames N] [--frames-dir D]`: per-stage latency of the pipeline;
+//! - `bench --model M [--frames N] [--frames-dir D] [--input jpeg|yuyv]`: per-stage latency of the pipeline;
 //! - `signing keygen --out F`, `signing setup --config F`: MAVLink 2 signing key, given to the FC;
 //! - `gaze-view --tlog F --out D` or `gaze-view --link URL --camera URL --out D`: the pilot's
 //!   attention telemetry, as a trace or drawn on the camera stream;
@@ -80,6 +80,11 @@ enum Cmd {
         /// reduced DCT scale (0 = always in full; default: the config default).
         #[arg(long, default_value_t = gril_pilot::config::CameraConfig::default().jpeg_dct_min_ratio)]
         jpeg_dct_min_ratio: f64,
+        /// What the camera delivers: `jpeg` (MJPEG, the default) or `yuyv` (raw V4L2 frames: the
+        /// same frames converted to packed YUYV; decode is then the colour conversion with its
+        /// box reduction).
+        #[arg(long, default_value = "jpeg", value_parser = ["jpeg", "yuyv"])]
+        input: String,
     },
     /// MAVLink 2 signing: make a key, give it to the flight controller.
     Signing {
@@ -304,7 +309,8 @@ fn main() -> ExitCode {
             frames_dir,
             threads,
             jpeg_dct_min_ratio,
-        } => cmd_bench(&model, frames, frames_dir, threads, jpeg_dct_min_ratio),
+            input,
+        } => cmd_bench(&model, frames, frames_dir, threads, jpeg_dct_min_ratio, &input),
         Cmd::Signing { cmd: SigningCmd::Keygen { out, force } } => cmd_signing_keygen(&out, force),
         Cmd::Signing { cmd: SigningCmd::Setup { config, key_file, timeout_s } } => {
             cmd_signing_setup(&config, key_file.as_deref(), timeout_s)
@@ -694,11 +700,15 @@ fn cmd_bench(
     frames_dir: Option<PathBuf>,
     threads: usize,
     jpeg_dct_min_ratio: f64,
+    input: &str,
 ) -> Result<()> {
-    let set = match frames_dir {
+    let mut set = match frames_dir {
         Some(d) => FrameSet::Dir(d),
         None => FrameSet::default(),
     };
+    if input == "yuyv" {
+        set = FrameSet::Yuyv(Box::new(set));
+    }
     let report = run_bench(model, set, frames, threads, jpeg_dct_min_ratio)?;
     println!("{report}");
     Ok(())

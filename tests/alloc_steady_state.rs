@@ -318,3 +318,25 @@ fn shipped_models_allocate_the_same_every_inference() {
         );
     }
 }
+
+#[test]
+fn a_raw_yuyv_camera_frame_path_allocates_nothing_per_frame() {
+    // The V4L2 YUYV source's per-frame work: the 4x4 box colour conversion of a 640x480 frame
+    // (camera.jpeg_dct_min_ratio = 3) and the resize to a 96 x 96 model input.
+    use gril_pilot::camera::preprocess::Preprocessor;
+    use gril_pilot::camera::yuyv::rgb_to_yuyv;
+    let frames: Vec<Vec<u8>> = (0..4).map(|v| rgb_to_yuyv(&synthetic_scene(640, 480, v), 640, 480)).collect();
+    let mut pre = Preprocessor::new(640, 480, 96, 96);
+    pre.set_dct_min_ratio(3.0);
+    let mut out = vec![0u8; 96 * 96 * 3];
+    pre.process_yuyv(&frames[0], 640, 480, 0, &mut out).unwrap();
+    assert_eq!(pre.last_dct_denominator(), 4);
+    let (a0, b0) = counts();
+    for i in 0..200 {
+        pre.process_yuyv(&frames[i % frames.len()], 640, 480, 0, &mut out).unwrap();
+    }
+    let (a1, b1) = counts();
+    println!("YUYV 640x480 -> 96 x 96, 200 frames: {} allocations, {} bytes", a1 - a0, b1 - b0);
+    assert_eq!((a1 - a0, b1 - b0), (0, 0));
+    assert!(out.iter().any(|&v| v != out[0]), "the frame is not blank");
+}

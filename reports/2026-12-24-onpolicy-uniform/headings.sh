@@ -4,7 +4,8 @@
 # so the comparison of the last round rests on 192 flights per method instead of 48:
 #   reports/2026-12-24-onpolicy-uniform/headings.sh [RUNS_DIR] [ROUND]
 # (SEEDS="9001" flies a subset of the sets.)
-# Appends one row per (method, set) to headings.csv next to this script (resumable: a finished
+# The flights are the loop's measurement flights (its recorded loop.json options) with another
+# heading seed. Appends one row per (method, set) to headings.csv next to this script (resumable: a finished
 # flight folder is not flown again); the flights themselves stay in RUNS_DIR/headings/.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -24,9 +25,17 @@ for seed in ${SEEDS:-9001 9002 9003}; do
         out="$runs/headings/${m}_round${round}_seed$seed"
         if [[ ! -f "$out/results.csv" ]]; then
             mkdir -p "$out"
-            target/release/gril-pilot eval --models "$model" --sha256 "$sha" --task stationary \
-                --start-set train --starts 24 --rollouts 2 --heading-seed "$seed" --seed 7 --jobs 3 \
-                --no-gaze-strips --max-time-s 60 --search-rule turn-memory --out "$out" > "$out.log" 2>&1
+            # The loop's own measurement (task, starts, rollouts, world seed, jobs, search rule, time
+            # limit, camera), read from the options it recorded, with only the heading seed changed.
+            mapfile -t flags < <(python3 -c '
+import json, sys
+a = json.load(open(sys.argv[1]))
+for f in ["--task", a["task"], "--starts", a["starts"], "--rollouts", a["measure_rollouts"],
+          "--seed", a["world_seed"], "--jobs", a["jobs"], "--search-rule", a["search_rule"],
+          "--max-time-s", a["max_time_s"], "--camera-px", a["camera_px"]]:
+    print(f)' "$runs/$m/loop.json")
+            target/release/gril-pilot eval --models "$model" --sha256 "$sha" --start-set train \
+                --heading-seed "$seed" --no-gaze-strips "${flags[@]}" --out "$out" > "$out.log" 2>&1
         fi
         grep -q "^$m,$round,$sha,$seed," "$csv" && continue
         count() { tail -n +2 "$out/results.csv" | cut -d, -f7 | grep -cx "$1" || true; }

@@ -10,6 +10,7 @@ pub mod mjpeg;
 pub mod preprocess;
 pub mod replay;
 pub mod resize;
+pub mod yuyv;
 #[cfg(feature = "v4l2")]
 pub mod v4l2;
 

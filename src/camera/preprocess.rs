@@ -54,6 +54,9 @@ pub enum PreprocessError {
     /// The resizer refused the images.
     #[error("resize failed: {0}")]
     Resize(String),
+    /// A raw YUYV frame does not fit its stated size.
+    #[error("YUYV frame: {0}")]
+    Yuyv(#[from] super::yuyv::YuyvError),
 }
 
 /// Decodes JPEG (or takes raw RGB) and resizes it to `dst_w x dst_h` RGB.
@@ -67,8 +70,10 @@ pub struct Preprocessor {
     /// Sources at least this many times the output on both sides decode at a reduced DCT scale
     /// (0 = never); see the module docs.
     dct_min_ratio: f64,
-    /// The DCT scale denominator of the last decode (1 = full).
+    /// The DCT scale denominator (or YUYV box factor) of the last decode (1 = full).
     last_dct_denom: u32,
+    /// Per-byte column sums of [`Preprocessor::decode_yuyv`]'s box reduction.
+    yuyv_sums: Vec<u16>,
 }
 
 impl std::fmt::Debug for Preprocessor {
@@ -102,16 +107,19 @@ impl Preprocessor {
                 .then(|| RgbResizer::new(src_w, src_h, dst_w, dst_h)),
             dct_min_ratio: 0.0,
             last_dct_denom: 1,
+            yuyv_sums: Vec::new(),
         }
     }
 
     /// Enables DCT-domain downscaling for sources at least `ratio` times the output on both
     /// sides (0 or a non-finite value: never). Without the `jpeg-dct-scaling` feature every
-    /// frame decodes in full.
+    /// JPEG decodes in full. Raw YUYV frames ([`Preprocessor::decode_yuyv`]) are box-reduced by
+    /// the same rule, with or without the feature.
     pub fn set_dct_min_ratio(&mut self, ratio: f64) {
         self.dct_min_ratio = if ratio.is_finite() && ratio > 0.0 { ratio.max(1.0) } else { 0.0 };
         // Size the buffers for the expected camera's scaled decode now, not on the first frame.
         let denom = self.dct_denominator(self.src_w, self.src_h);
+        self.yuyv_sums.resize(self.src_w as usize * 2, 0);
         if denom > 1 {
             let (w, h) = (self.src_w.div_ceil(denom), self.src_h.div_ceil(denom));
             self.decoded.resize(w as usize * h as usize * 3, 0);
@@ -204,6 +212,56 @@ impl Preprocessor {
         resize(&mut self.resizer, src, w, h, out, self.dst_w, self.dst_h)
     }
 
+    /// Converts a packed YUYV `width x height` frame (rows of `stride` bytes, 0 = `width * 2`)
+    /// into the internal buffer, box-reduced by 2, 4 or 8 in the same pass where the frame is
+    /// large enough (the JPEG path's rule and ratio, [`super::yuyv::box_factor`]; without the
+    /// `jpeg-dct-scaling` feature too); returns the converted `(width, height)`. The buffers are
+    /// resized only when the frame size changes.
+    pub fn decode_yuyv(
+        &mut self,
+        yuyv: &[u8],
+        width: u32,
+        height: u32,
+        stride: usize,
+    ) -> Result<(u32, u32), PreprocessError> {
+        if width == 0 || height == 0 || width > MAX_SOURCE_SIDE_PX || height > MAX_SOURCE_SIDE_PX {
+            return Err(PreprocessError::BadSize { width, height });
+        }
+        let k = super::yuyv::box_factor(width, height, self.dst_w, self.dst_h, self.dct_min_ratio);
+        let (w, h) = super::yuyv::reduced_size(width, height, k);
+        let len = w as usize * h as usize * 3;
+        if self.decoded.len() != len {
+            self.decoded.resize(len, 0);
+        }
+        if self.yuyv_sums.len() < width as usize * 2 {
+            self.yuyv_sums.resize(width as usize * 2, 0);
+        }
+        super::yuyv::yuyv_to_rgb_box(yuyv, width, height, stride, k, &mut self.yuyv_sums, &mut self.decoded)
+?;
+        self.last_dct_denom = k;
+        self.src_w = w;
+        self.src_h = h;
+        Ok((w, h))
+    }
+
+    /// [`Preprocessor::decode_yuyv`], then the resize into `out`.
+    pub fn process_yuyv(
+        &mut self,
+        yuyv: &[u8],
+        width: u32,
+        height: u32,
+        stride: usize,
+        out: &mut [u8],
+    ) -> Result<(), PreprocessError> {
+        self.check_out(out)?;
+        let (w, h) = self.decode_yuyv(yuyv, width, height, stride)?;
+        if (w, h) == (self.dst_w, self.dst_h) {
+            out.copy_from_slice(&self.decoded);
+            return Ok(());
+        }
+        self.resize_decoded(out)
+    }
+
     /// Resizes a raw `width x height` RGB image into `out` (copies when sizes match).
     pub fn process_rgb(
         &mut self,
@@ -292,16 +350,10 @@ fn decode_into(jpeg: &[u8], out: &mut [u8]) -> Result<(), PreprocessError> {
 /// the decoded `ceil(sw / k) x ceil(sh / k)` must still cover the output. Always 1 when
 /// `min_ratio` is 0 or the `jpeg-dct-scaling` feature is off.
 pub fn dct_denominator(sw: u32, sh: u32, dw: u32, dh: u32, min_ratio: f64) -> u32 {
-    if !scaled::AVAILABLE || !(min_ratio > 0.0) || dw == 0 || dh == 0 {
+    if !scaled::AVAILABLE {
         return 1;
     }
-    if f64::from(sw) < min_ratio * f64::from(dw) || f64::from(sh) < min_ratio * f64::from(dh) {
-        return 1;
-    }
-    [8u32, 4, 2]
-        .into_iter()
-        .find(|&k| sw.div_ceil(k) >= dw && sh.div_ceil(k) >= dh)
-        .unwrap_or(1)
+    super::yuyv::box_factor(sw, sh, dw, dh, min_ratio)
 }
 
 #[cfg(feature = "jpeg-dct-scaling")]

@@ -40,7 +40,8 @@ pub struct V4l2Source {
     format: V4l2Format,
     width: u32,
     height: u32,
-    rgb: Vec<u8>,
+    /// Bytes per YUYV row (the driver's `bytesperline`).
+    stride: usize,
     pre: Preprocessor,
 }
 
@@ -99,7 +100,7 @@ impl V4l2Source {
             format: actual,
             width: got.width,
             height: got.height,
-            rgb: vec![0; got.width as usize * got.height as usize * 3],
+            stride: got.stride as usize,
             pre: Preprocessor::new(got.width, got.height, dst_w, dst_h),
         })
     }
@@ -108,47 +109,6 @@ impl V4l2Source {
     pub fn format(&self) -> V4l2Format {
         self.format
     }
-}
-
-/// Converts packed YUYV (BT.601, limited range) to RGB8. `yuyv` is `width * height * 2` bytes
-/// (rows may be longer: `stride` bytes each), `rgb` is `width * height * 3`.
-pub fn yuyv_to_rgb(
-    yuyv: &[u8],
-    width: u32,
-    height: u32,
-    stride: usize,
-    rgb: &mut [u8],
-) -> Result<(), CameraError> {
-    let (w, h) = (width as usize, height as usize);
-    if w % 2 != 0
-        || stride < w * 2
-        || yuyv.len() < stride * h.saturating_sub(1) + w * 2
-        || rgb.len() != w * h * 3
-    {
-        return Err(CameraError::Decode(format!(
-            "YUYV buffer of {} bytes does not hold {w}x{h}",
-            yuyv.len()
-        )));
-    }
-    #[inline]
-    fn px(y: i32, u: i32, v: i32, out: &mut [u8]) {
-        let c = (y - 16).max(0) * 298;
-        let d = u - 128;
-        let e = v - 128;
-        out[0] = ((c + 409 * e + 128) >> 8).clamp(0, 255) as u8;
-        out[1] = ((c - 100 * d - 208 * e + 128) >> 8).clamp(0, 255) as u8;
-        out[2] = ((c + 516 * d + 128) >> 8).clamp(0, 255) as u8;
-    }
-    for row in 0..h {
-        let src = &yuyv[row * stride..row * stride + w * 2];
-        let dst = &mut rgb[row * w * 3..(row + 1) * w * 3];
-        for (q, o) in src.chunks_exact(4).zip(dst.chunks_exact_mut(6)) {
-            let (y0, u, y1, v) = (q[0] as i32, q[1] as i32, q[2] as i32, q[3] as i32);
-            px(y0, u, v, &mut o[0..3]);
-            px(y1, u, v, &mut o[3..6]);
-        }
-    }
-    Ok(())
 }
 
 impl FrameSource for V4l2Source {
@@ -170,45 +130,18 @@ impl FrameSource for V4l2Source {
         let data = &buf[..used];
         match self.format {
             V4l2Format::Mjpeg => self.pre.process(data, &mut out.rgb)?,
-            V4l2Format::Yuyv => {
-                yuyv_to_rgb(
-                    data,
-                    self.width,
-                    self.height,
-                    self.width as usize * 2,
-                    &mut self.rgb,
-                )?;
-                self.pre
-                    .process_rgb(&self.rgb, self.width, self.height, &mut out.rgb)?;
-            }
+            // Converted and box-reduced in one pass (camera::yuyv), then resized.
+            V4l2Format::Yuyv => self.pre.process_yuyv(
+                data,
+                self.width,
+                self.height,
+                self.stride,
+                &mut out.rgb,
+            )?,
         }
         out.seq = meta.sequence as u64;
         out.capture_time_s = meta.timestamp.sec as f64 + meta.timestamp.usec as f64 * 1e-6;
         out.received_mono_s = mono_now_s();
         Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn yuyv_converts_known_colours() {
-        // White, black, and mid grey pairs; then a saturated red-ish chroma.
-        let yuyv = [
-            235u8, 128, 235, 128, 16, 128, 16, 128, 126, 128, 126, 128, 81, 90, 81, 240,
-        ];
-        let mut rgb = [0u8; 8 * 3];
-        yuyv_to_rgb(&yuyv, 8, 1, 16, &mut rgb).unwrap();
-        assert_eq!(&rgb[0..6], &[255, 255, 255, 255, 255, 255]);
-        assert_eq!(&rgb[6..12], &[0, 0, 0, 0, 0, 0]);
-        assert!(rgb[12..18].iter().all(|&v| (v as i32 - 128).abs() <= 2));
-        assert!(
-            rgb[18] > 200 && rgb[19] < 40 && rgb[20] < 40,
-            "{:?}",
-            &rgb[18..21]
-        );
-        assert!(yuyv_to_rgb(&yuyv[..10], 8, 1, 16, &mut rgb).is_err());
     }
 }
