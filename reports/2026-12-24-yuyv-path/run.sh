@@ -17,7 +17,8 @@ for i in 1 2 3; do
     bench --frames 1000 --input yuyv > "$out/yuyv_box_$i.txt" 2>&1
     bench --frames 300 --input yuyv --jpeg-dct-min-ratio 0 > "$out/yuyv_full_$i.txt" 2>&1
 done
-for f in "$out"/*.txt; do
+rm -f "$out/summary.txt"
+for f in "$out"/{jpeg,yuyv_box,yuyv_full}_*.txt; do
     printf '%-16s' "$(basename "$f" .txt)"
     grep -E '^  (decode|resize|inference) +[0-9]' "$f" | awk '{printf "  %s p50 %s ms", $1, $3}'
     echo

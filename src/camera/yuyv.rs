@@ -177,6 +177,18 @@ pub fn yuyv_to_rgb_box(
         }
         let rows = (y1 - y0) as u32;
         let out = &mut rgb[oy * ow * 3..(oy + 1) * ow * 3];
+        // Whole blocks of a whole band: unrolled for the factor, shifts for the means.
+        let (cols, out) = if rows as usize == k {
+            let whole = w / k;
+            match k {
+                2 => band_whole::<2>(&cols[..whole * 4], &mut out[..whole * 3]),
+                4 => band_whole::<4>(&cols[..whole * 8], &mut out[..whole * 3]),
+                _ => band_whole::<8>(&cols[..whole * 16], &mut out[..whole * 3]),
+            }
+            (&cols[whole * block_bytes..], &mut out[whole * 3..])
+        } else {
+            (&cols[..], &mut out[..])
+        };
         for (blk, o) in cols.chunks(block_bytes).zip(out.chunks_exact_mut(3)) {
             let (mut sy, mut su, mut sv) = (0u32, 0u32, 0u32);
             for q in blk.chunks_exact(4) {
@@ -198,6 +210,24 @@ pub fn yuyv_to_rgb_box(
         }
     }
     Ok(())
+}
+
+/// One band's whole `K x K` blocks: `cols` holds the band's column sums of `K` rows, `2 * K`
+/// per block; `out` one RGB pixel per block.
+#[inline(always)]
+fn band_whole<const K: usize>(cols: &[u16], out: &mut [u8]) {
+    let sh_y = (K * K).trailing_zeros();
+    let sh_c = sh_y - 1;
+    let (half_y, half_c) = ((K * K / 2) as u32, (K * K / 4) as u32);
+    for (blk, o) in cols.chunks_exact(2 * K).zip(out.chunks_exact_mut(3)) {
+        let (mut sy, mut su, mut sv) = (0u32, 0u32, 0u32);
+        for q in 0..K / 2 {
+            sy += blk[4 * q] as u32 + blk[4 * q + 2] as u32;
+            su += blk[4 * q + 1] as u32;
+            sv += blk[4 * q + 3] as u32;
+        }
+        px(((sy + half_y) >> sh_y) as i32, ((su + half_c) >> sh_c) as i32, ((sv + half_c) >> sh_c) as i32, o);
+    }
 }
 
 /// RGB8 to packed YUYV (BT.601 limited range; each pixel pair's chroma is the mean of the two),
@@ -327,6 +357,46 @@ mod tests {
         let mean: f64 = a.iter().zip(&b).map(|(x, y)| (*x as f64 - *y as f64).abs()).sum::<f64>() / a.len() as f64;
         println!("96 x 96 from box 4 against the full path: mean abs difference {mean:.3}");
         assert!(mean < 1.0, "mean abs difference {mean}");
+    }
+
+    /// The box reduction written plainly: every block's samples summed in nested loops, the
+    /// rounded means by division.
+    fn reference_box(yuyv: &[u8], w: usize, h: usize, k: usize) -> Vec<u8> {
+        let (ow, oh) = (w.div_ceil(k), h.div_ceil(k));
+        let mut out = vec![0u8; ow * oh * 3];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let (mut sy, mut su, mut sv, mut n) = (0u32, 0u32, 0u32, 0u32);
+                for y in oy * k..((oy + 1) * k).min(h) {
+                    for x in (ox * k..((ox + 1) * k).min(w)).step_by(2) {
+                        let q = &yuyv[y * w * 2 + x * 2..y * w * 2 + x * 2 + 4];
+                        sy += q[0] as u32 + q[2] as u32;
+                        su += q[1] as u32;
+                        sv += q[3] as u32;
+                        n += 1;
+                    }
+                }
+                let (ny, nc) = (2 * n, n);
+                let o = &mut out[(oy * ow + ox) * 3..(oy * ow + ox) * 3 + 3];
+                px(((sy + ny / 2) / ny) as i32, ((su + nc / 2) / nc) as i32, ((sv + nc / 2) / nc) as i32, o);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_unrolled_box_gives_the_plain_reference_bits_with_partial_blocks_too() {
+        for (w, h) in [(640u32, 480u32), (44, 30), (642, 482), (20, 3)] {
+            let rgb = crate::camera::preprocess::synthetic_scene(w, h, 2);
+            let yuyv = rgb_to_yuyv(&rgb, w, h);
+            for k in [2u32, 4, 8] {
+                let (ow, oh) = reduced_size(w, h, k);
+                let mut out = vec![0u8; (ow * oh * 3) as usize];
+                let mut sums = vec![0u16; w as usize * 2];
+                yuyv_to_rgb_box(&yuyv, w, h, 0, k, &mut sums, &mut out).unwrap();
+                assert!(out == reference_box(&yuyv, w as usize, h as usize, k as usize), "{w}x{h}, k = {k}");
+            }
+        }
     }
 
     #[test]
