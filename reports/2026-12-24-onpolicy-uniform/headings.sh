@@ -3,7 +3,7 @@
 # more heading sets (seeds 9001-9003; the loops' own measurement is seed 9000), 48 flights per set,
 # so the comparison of the last round rests on 192 flights per method instead of 48:
 #   reports/2026-12-24-onpolicy-uniform/headings.sh [RUNS_DIR] [ROUND]
-# (SEEDS="9001" flies a subset of the sets.)
+# (SEEDS="9001" flies a subset of the sets, METHODS="gril bc" a subset of the methods.)
 # The flights are the loop's measurement flights (its recorded loop.json options) with another
 # heading seed. Appends one row per (method, set) to headings.csv next to this script (resumable: a finished
 # flight folder is not flown again); the flights themselves stay in RUNS_DIR/headings/.
@@ -18,7 +18,7 @@ export RUST_LOG="${RUST_LOG:-warn}"
 csv="$here/headings.csv"
 [[ -f "$csv" ]] || echo "method,round,model_sha256,heading_seed,rollouts,reached,collision,timeout" > "$csv"
 for seed in ${SEEDS:-9001 9002 9003}; do
-    for m in gril bc cgl agil; do
+    for m in ${METHODS:-gril bc cgl agil}; do
         model="$runs/$m/round$round/${m}_int8.onnx"
         [[ -f "$model" ]] || { echo "headings.sh: $model missing (run.sh $runs $round first)" >&2; exit 1; }
         sha="$(sha256sum "$model" | cut -d' ' -f1)"

@@ -54,10 +54,8 @@ if hp.is_file():
           + " | pooled: flights, reached ± SE / collisions / timeouts (%) |")
     print("|---|---|---|---|---|---|---|")
     for m, name in METHODS:
-        mine = [r for r in hrows if r["method"] == m]
-        if not mine:
-            continue
-        k = int(mine[0]["round"])
+      for k in sorted({int(r["round"]) for r in hrows if r["method"] == m}):
+        mine = [r for r in hrows if r["method"] == m and int(r["round"]) == k]
         sets = []
         loop = next((r for r in loops[m] if int(r["round"]) == k and r["train_reached_pct"]), None)
         if loop is not None and loop["model_sha256"] == mine[0]["model_sha256"]:
@@ -65,7 +63,7 @@ if hp.is_file():
             sets.append((9000, n, round(float(loop["train_reached_pct"]) * n / 100),
                          round(float(loop["train_collision_pct"]) * n / 100), round(float(loop["train_timeout_pct"]) * n / 100)))
         for r in mine:
-            assert r["model_sha256"] == mine[0]["model_sha256"], f"{m}: two models in headings.csv"
+            assert r["model_sha256"] == mine[0]["model_sha256"], f"{m}: two round-{k} models in headings.csv"
             sets.append((int(r["heading_seed"]), int(r["rollouts"]), int(r["reached"]), int(r["collision"]), int(r["timeout"])))
         by = {s[0]: s for s in sets}
         cell = lambda s: f"{100 * s[2] / s[1]:.1f} / {100 * s[3] / s[1]:.1f} / {100 * s[4] / s[1]:.1f}" if s else "-"
