@@ -236,8 +236,8 @@ impl Preprocessor {
         if self.yuyv_sums.len() < width as usize * 2 {
             self.yuyv_sums.resize(width as usize * 2, 0);
         }
-        super::yuyv::yuyv_to_rgb_box(yuyv, width, height, stride, k, &mut self.yuyv_sums, &mut self.decoded)
-?;
+        let (sums, rgb) = (&mut self.yuyv_sums, &mut self.decoded);
+        super::yuyv::yuyv_to_rgb_box(yuyv, width, height, stride, k, sums, rgb)?;
         self.last_dct_denom = k;
         self.src_w = w;
         self.src_h = h;
