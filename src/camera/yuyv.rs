@@ -196,16 +196,10 @@ pub fn yuyv_to_rgb_box(
                 su += q[1] as u32;
                 sv += q[3] as u32;
             }
+            // Rounded means (only edge blocks come here: a division each is cheap enough).
             let n_y = (blk.len() / 2) as u32 * rows;
             let n_c = n_y / 2;
-            // Rounded means. A whole block has k^2 (and k^2 / 2) samples, a power of two: the
-            // shift gives the same value as the division, at a fraction of its cost.
-            let (y, u, v) = if n_y.is_power_of_two() {
-                let (sh_y, sh_c) = (n_y.trailing_zeros(), n_c.trailing_zeros());
-                ((sy + n_y / 2) >> sh_y, (su + n_c / 2) >> sh_c, (sv + n_c / 2) >> sh_c)
-            } else {
-                ((sy + n_y / 2) / n_y, (su + n_c / 2) / n_c, (sv + n_c / 2) / n_c)
-            };
+            let (y, u, v) = ((sy + n_y / 2) / n_y, (su + n_c / 2) / n_c, (sv + n_c / 2) / n_c);
             px(y as i32, u as i32, v as i32, o);
         }
     }
