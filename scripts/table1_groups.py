@@ -42,10 +42,13 @@ def read_group(md: Path):
 def row_name(group: str, label: str, files: dict) -> str:
     method = label.split(" ")[0]
     name = NAMES.get(method, method)
-    path = files.get(label, ("", ""))[0]
-    if group == "onpolicy" and method == "gril" and path and "/onpolicy/" not in path.replace("\\", "/"):
+    path = files.get(label, ("", ""))[0].replace("\\", "/")
+    if group != "onpolicy" or method != "gril" or not path or "/onpolicy/" in path:
+        return name
+    if path == "models/gril_int8.onnx" or path.endswith("/models/gril_int8.onnx"):
         return f"{name}, shipped (its own longer lineage)"
-    return name
+    # Any other GRIL file flown with the group (e.g. a candidate from a report's loop).
+    return f"{name}, {'/'.join(path.split('/')[-2:])}"
 
 
 def main(report: Path) -> int:

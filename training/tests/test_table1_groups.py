@@ -34,7 +34,8 @@ def test_the_two_groups_are_joined_and_the_two_gril_files_told_apart(tmp_path):
     (tmp_path / "onpolicy" / "table.md").write_text(eval_table([
         ("gril (gril_int8) #1", "60.0 ± 12.6", "26.0 ± 8.5", "models/gril_int8.onnx"),
         ("gril (gril_int8) #2", "30.0 ± 9.0", "40.0 ± 9.0", "models/onpolicy/gril_int8.onnx"),
-        ("bc", "20.0 ± 7.0", "50.0 ± 9.0", "models/onpolicy/bc_int8.onnx")]))
+        ("bc", "20.0 ± 7.0", "50.0 ± 9.0", "models/onpolicy/bc_int8.onnx"),
+        ("gril (gril_int8) #4", "70.0 ± 12.0", "24.0 ± 8.8", "/runs/both/loop/round2/gril_int8.onnx")]))
     mod = runpy.run_path(str(SCRIPT))
     assert mod["main"](tmp_path) == 0
     lines = (tmp_path / "table.md").read_text().splitlines()
@@ -49,6 +50,8 @@ def test_the_two_groups_are_joined_and_the_two_gril_files_told_apart(tmp_path):
         "| GRIL | 30.0 ± 9.0 | 40.0 ± 9.0 |",
         "| BC | 20.0 ± 7.0 | 50.0 ± 9.0 |",
     ]
+    # A third GRIL file (a candidate from some loop) is neither the shipped one nor models/onpolicy's.
+    assert body[8] == "| GRIL, round2/gril_int8.onnx | 70.0 ± 12.0 | 24.0 ± 8.8 |"
     assert "| onpolicy | GRIL | `models/onpolicy/gril_int8.onnx` | `bbbbbbbbbbbbbbbb...` |" in lines
     assert "| offline | expert (demonstrator) | `expert` | - |" in lines
 
