@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Regenerates this report's flights (about 10 min per round on 2 cores, plus 2.5 min per model for
+# the second heading set):
+#   reports/2026-12-24-both-tasks/run.sh [RUNS_DIR] [ROUNDS]     (default ../exp/both, 4 rounds)
+# Issue 14's "both tasks" lever: the shipped GRIL (models/gril_int8.onnx, sha256 92982de6...,
+# round 3 of training/regenerate_onpolicy_gril.sh step 8) continued with DAgger rounds whose
+# measurement and collection flights fly BOTH tasks from the 24 training starts (stationary and
+# moving truck, 1 rollout each), with step 8's recipe otherwise unchanged: turn-memory search
+# labels, expert takeover within 2 m of a tree, beta 0, context turn_memory+body_velocity at gain
+# 8, 40,000 fine-tuning samples a round at lr 1.5e-4, the demonstrations + this loop's on-policy
+# sets (each repeated 3 times). Round 0's weights are imported from the shipped fp32 ONNX.
+# Then every round's model on a second heading set (9001), both tasks.
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+root="$(cd "$here/../.." && pwd)"
+cd "$root"
+runs="$(realpath -m "${1:-$root/../exp/both}")"
+rounds="${2:-4}"
+py=training/.venv/bin/python
+bash training/setup_venv.sh
+cargo build --release --workspace --bins
+export RUST_LOG="${RUST_LOG:-warn}"
+[[ -f data/demos/manifest.json ]] || target/release/gril-sim demos --task stationary --starts train \
+    --episodes 270 --seed 2 --out data/demos
+imp="$runs/shipped_import"
+[[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx models/gril_fp32.onnx --data data/demos --out "$imp"
+"$py" -m gril_train dagger --method gril --demos data/demos --out "$runs/loop" --rounds "$rounds" --task both \
+    --round0-model models/gril_int8.onnx --round0-init "$imp/best.pt" \
+    --measure-rollouts 1 --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0 --search-rule turn-memory \
+    --set model.context=turn_memory+body_velocity --set model.context_gain=8
+for r in $(seq 0 "$rounds"); do
+  if [[ $r == 0 ]]; then m=models/gril_int8.onnx; else m="$runs/loop/round$r/gril_int8.onnx"; fi
+  [[ -f "$runs/seed9001_round$r/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+      --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task both --start-set train --starts 24 --rollouts 1 \
+      --heading-seed 9001 --seed 7 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
+      --out "$runs/seed9001_round$r"
+done
+python3 "$here/summary.py" "$runs"
