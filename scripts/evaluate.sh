@@ -8,7 +8,7 @@
 # 2. onpolicy/: the on-policy protocol: the four methods after the same DAgger rounds
 #    (ONPOLICY_DIR, default models/onpolicy/, when it holds them; see
 #    reports/2026-12-24-onpolicy-uniform), and the shipped GRIL (models/gril_int8.onnx, the longer
-#    on-policy lineage of training/regenerate_onpolicy_gril.sh);
+#    on-policy lineage of training/regenerate_onpolicy_gril.sh + reports/2026-12-24-both-tasks);
 # then table.md joins the two groups;
 # 3. the float GRIL model on the stationary task (the cost of int8 in flight), in int8_vs_fp32/;
 # 4. the offline per-phase diagnosis on the validation episodes, when the dataset is present

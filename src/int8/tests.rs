@@ -725,9 +725,9 @@ fn pointwise_speed() {
 #[test]
 fn shipped_gril_int8_outputs_are_the_recorded_bits() {
     const RECORDED: [[u32; 6]; 3] = [
-        [0x00000000, 0x3f1e695a, 0x3dfb8b4d, 0xbf374c43, 0x3f0860d1, 0x3ef4d1f8],
-        [0xbeb16fde, 0x3e06a7c2, 0xbc907437, 0xbe0f849a, 0x3f16d38a, 0x3ef207be],
-        [0x3dfb8b4d, 0xbc107717, 0x3dd7e5f4, 0xbdfb8b4d, 0x3f0deda4, 0x3ef6375a],
+        [0xbd46cbbe, 0x3f127f48, 0xbe0a6a07, 0xbf2ae42f, 0x3f0439d5, 0x3eef1d63],
+        [0xbf2c42d8, 0x3dc65425, 0xbdb29a24, 0xbd6e78fd, 0x3f065603, 0x3ef4bbee],
+        [0x3d6e78fd, 0xbe8c8ab2, 0xbd6e78fd, 0xbd6e78fd, 0x3f065603, 0x3ee6b7d1],
     ];
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/gril_int8.onnx");
     let (plan, _) = load_optimized(&path, &RewriteOptions::default()).unwrap();
