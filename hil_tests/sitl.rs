@@ -691,10 +691,10 @@ fn flight_ticks(text: &str) -> Vec<String> {
 /// same flight, tick for tick: same images, same model outputs, same setpoints, same outcome.
 #[test]
 fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exactly_with_the_model_file_replaced_in_flight() {
-    // The shipped GRIL (DAgger round 3 with the turn-memory search labels,
-    // reports/2026-12-18-memory-rule) reaches the truck from eval start 8 in the windless `sitl`
-    // flight (25.7 s); windless it reaches from 7 of eval starts 0 and 2-9 (eval:0 times out,
-    // eval:9 hits a tree), and 60 % of the seeded-wind evaluation rollouts.
+    // The shipped GRIL (round 6 of reports/2026-12-24-both-tasks) reaches the truck from eval
+    // start 8 in the windless `sitl` flight (32.3 s); windless it reaches from 8 of the 10 eval
+    // starts (eval:0 and eval:5 time out), and 54 % of the seeded-wind stationary evaluation
+    // rollouts.
     let _serial = serial();
     let first = run_sitl("eval:8");
     // Issue 17: the second flight flies a copy of the shipped file, and that file is overwritten

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates this report's flights (about 10 min per round on 2 cores, plus 2.5 min per model for
 # the second heading set):
-#   reports/2026-12-24-both-tasks/run.sh [RUNS_DIR] [ROUNDS]     (default ../exp/both, 4 rounds)
+#   reports/2026-12-24-both-tasks/run.sh [RUNS_DIR] [ROUNDS]     (default ../exp/both, 8 rounds; round 6 is shipped)
 # Issue 14's "both tasks" lever: the GRIL shipped before it (sha256 92982de6..., git 1b473ef,
 # round 3 of training/regenerate_onpolicy_gril.sh step 8) continued with DAgger rounds whose
 # measurement and collection flights fly BOTH tasks from the 24 training starts (stationary and
@@ -15,7 +15,7 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
 cd "$root"
 runs="$(realpath -m "${1:-$root/../exp/both}")"
-rounds="${2:-4}"
+rounds="${2:-8}"
 py=training/.venv/bin/python
 bash training/setup_venv.sh
 cargo build --release --workspace --bins

@@ -725,9 +725,9 @@ fn pointwise_speed() {
 #[test]
 fn shipped_gril_int8_outputs_are_the_recorded_bits() {
     const RECORDED: [[u32; 6]; 3] = [
-        [0xbd46cbbe, 0x3f127f48, 0xbe0a6a07, 0xbf2ae42f, 0x3f0439d5, 0x3eef1d63],
-        [0xbf2c42d8, 0x3dc65425, 0xbdb29a24, 0xbd6e78fd, 0x3f065603, 0x3ef4bbee],
-        [0x3d6e78fd, 0xbe8c8ab2, 0xbd6e78fd, 0xbd6e78fd, 0x3f065603, 0x3ee6b7d1],
+        [0xbd8458d3, 0x3f30fb63, 0x3eec4968, 0xbf2e7ab0, 0x3f106897, 0x3edaf57f],
+        [0xbf349e2d, 0x3e8a7753, 0xbc1775df, 0x3c1775df, 0x3f149f4b, 0x3edc5d62],
+        [0x3c97728f, 0xbd176550, 0x3daa0178, 0xbe445648, 0x3f17681c, 0x3ed6c16a],
     ];
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/gril_int8.onnx");
     let (plan, _) = load_optimized(&path, &RewriteOptions::default()).unwrap();
