@@ -15,6 +15,11 @@ export GRIL_PYTHON="$PWD/training/.venv/bin/python"
 # The Ray campaign tests (training/tests/test_campaign.py) must run here, not skip.
 export GRIL_CAMPAIGN_TEST=1
 
+echo "== deployment build (release, no simulator: what a companion computer runs) =="
+# Built first: the workspace build below then links the simulator build of the same binary, which
+# the tests use (the dependencies are shared; this costs about a minute for gril-pilot itself).
+cargo build --release -p gril-pilot --no-default-features --features jpeg-dct-scaling --bin gril-pilot -j "$jobs"
+
 echo "== build (release) =="
 cargo build --release --workspace --bins -j "$jobs"
 

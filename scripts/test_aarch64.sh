@@ -24,5 +24,10 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target/aarch64}"
 # "max": the int8 pointwise op's `sdot` kernel against the portable path and the recorded bits),
 # then the int8 tests again on a Cortex-A72 (Raspberry Pi 4: no dot product, portable paths).
 args=(--release --target aarch64-unknown-linux-gnu -p gril-pilot --no-default-features --features jpeg-dct-scaling --lib)
+# The deployment binary itself (what a companion computer runs), built without the simulator.
+cargo build --release --target aarch64-unknown-linux-gnu -p gril-pilot --no-default-features \
+    --features jpeg-dct-scaling --bin gril-pilot
+target_bin="$CARGO_TARGET_DIR/aarch64-unknown-linux-gnu/release/gril-pilot"
+QEMU_CPU=max qemu-aarch64 -L /usr/aarch64-linux-gnu "$target_bin" --version
 QEMU_CPU=max cargo test "${args[@]}" "$@"
 QEMU_CPU=cortex-a72 cargo test "${args[@]}" -- int8::

@@ -1125,7 +1125,9 @@ impl SitlConfig {
         Ok(())
     }
 
-    /// The simulated camera: [`CameraConfig::default`] at `camera_px` x `camera_px`.
+    /// The simulated camera: [`CameraConfig::default`] at `camera_px` x `camera_px`. Only in a
+    /// build with the simulator (feature `sitl`); the section itself parses in every build.
+    #[cfg(feature = "sitl")]
     pub fn camera(&self) -> gril_sim::render::CameraConfig {
         gril_sim::render::CameraConfig {
             width_px: self.camera_px,
@@ -1425,6 +1427,7 @@ mod tests {
     }
 
     #[test]
+    #[cfg(feature = "sitl")]
     fn sitl_camera_size_has_a_default_and_a_range() {
         let c = PilotConfig::from_toml_str(&with_hash("[sitl]\n")).unwrap();
         let cam = c.sitl.as_ref().unwrap().camera();

@@ -217,6 +217,7 @@ fn parse_ap_param(s: &str) -> std::result::Result<(String, f64), String> {
 }
 
 /// `KEY=VALUE` with a dotted lower-case settings path (`expert.cruise_speed_mps`) and a finite number.
+#[cfg(feature = "sitl")]
 fn parse_setting(s: &str) -> std::result::Result<(String, f64), String> {
     let (k, v) = s.split_once('=').ok_or_else(|| format!("{s:?}: expected KEY=VALUE"))?;
     let v: f64 = v.trim().parse().map_err(|_| format!("{s:?}: {v:?} is not a number"))?;
