@@ -40,4 +40,12 @@ for r in $(seq 0 "$rounds"); do
       --heading-seed 9001 --seed 7 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
       --out "$runs/seed9001_round$r"
 done
+# For the record, after round 6 was chosen: a third heading set (9002) for rounds 4, 6 and 8.
+for r in 4 6 8; do
+  m="$runs/loop/round$r/gril_int8.onnx"
+  [[ ! -f "$m" || -f "$runs/seed9002_round$r/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+      --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task both --start-set train --starts 24 --rollouts 1 \
+      --heading-seed 9002 --seed 7 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
+      --out "$runs/seed9002_round$r"
+done
 python3 "$here/summary.py" "$runs"

@@ -3,7 +3,8 @@
     python3 reports/2026-12-24-both-tasks/summary.py [RUNS_DIR]
 With RUNS_DIR (run.sh's), first copies the flights' results.csv there into results/:
 measure_round{r}.csv is the loop's measurement of round r's model (heading seed 9000, flown in the
-loop's round r+1 folder), seed9001_round{r}.csv the second heading set; dagger.csv is the loop's."""
+loop's round r+1 folder), seed9001_round{r}.csv the second heading set, seed9002_round{r}.csv a third
+one (rounds 4, 6 and 8, flown after round 6 was chosen); dagger.csv is the loop's."""
 from __future__ import annotations
 
 import csv
@@ -24,9 +25,10 @@ def copy(runs: Path) -> None:
         m = runs / "loop" / f"round{r + 1}" / "measure" / "results.csv"
         if m.is_file():
             shutil.copy(m, res / f"measure_round{r}.csv")
-        s = runs / f"seed9001_round{r}" / "results.csv"
-        if s.is_file():
-            shutil.copy(s, res / f"seed9001_round{r}.csv")
+        for seed in (9001, 9002):
+            s = runs / f"seed{seed}_round{r}" / "results.csv"
+            if s.is_file():
+                shutil.copy(s, res / f"seed{seed}_round{r}.csv")
 
 
 def rows(path: Path) -> list[dict]:
@@ -60,6 +62,11 @@ def main() -> None:
                 sets.append((label, rows(f)))
         if len(sets) > 1:
             sets.append(("both sets", [x for _, rs in sets for x in rs]))
+        third = res / f"seed9002_round{r}.csv"
+        if third.is_file() and len(sets) == 3:
+            extra = rows(third)
+            sets.append(("9002 (after the choice)", extra))
+            sets.append(("three sets", sets[2][1] + extra))
         for label, rs in sets:
             by = lambda t: [x for x in rs if x["task"] == t]  # noqa: E731
             print(f"| {name} | {label} | {cell(by('stationary'))} | {cell(by('moving'))} | {cell(rs)} |")
