@@ -33,19 +33,17 @@ imp="$runs/shipped_import"
     --round0-model "$runs/r0/gril_int8.onnx" --round0-init "$imp/best.pt" \
     --measure-rollouts 1 --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0 --search-rule turn-memory \
     --set model.context=turn_memory+body_velocity --set model.context_gain=8
-for r in $(seq 0 "$rounds"); do
+# Round R's model on the 24 training starts, both tasks, heading set SEED -> $runs/seedSEED_roundR
+# (skipped when already flown).
+fly_heading_set() {
+  local r=$1 seed=$2 m out="$runs/seed$2_round$1"
   if [[ $r == 0 ]]; then m="$runs/r0/gril_int8.onnx"; else m="$runs/loop/round$r/gril_int8.onnx"; fi
-  [[ -f "$runs/seed9001_round$r/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+  [[ -f "$out/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
       --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task both --start-set train --starts 24 --rollouts 1 \
-      --heading-seed 9001 --seed 7 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
-      --out "$runs/seed9001_round$r"
-done
+      --heading-seed "$seed" --seed 7 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
+      --out "$out"
+}
+for r in $(seq 0 "$rounds"); do fly_heading_set "$r" 9001; done
 # For the record, after round 6 was chosen: a third heading set (9002) for rounds 4, 6 and 8.
-for r in 4 6 8; do
-  m="$runs/loop/round$r/gril_int8.onnx"
-  [[ ! -f "$m" || -f "$runs/seed9002_round$r/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
-      --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task both --start-set train --starts 24 --rollouts 1 \
-      --heading-seed 9002 --seed 7 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
-      --out "$runs/seed9002_round$r"
-done
+for r in 4 6 8; do if (( r <= rounds )); then fly_heading_set "$r" 9002; fi; done
 python3 "$here/summary.py" "$runs"

@@ -60,13 +60,13 @@ def main() -> None:
         for label, f in (("9000 (loop)", res / f"measure_round{r}.csv"), ("9001", res / f"seed9001_round{r}.csv")):
             if f.is_file():
                 sets.append((label, rows(f)))
+        both = [x for _, rs in sets for x in rs]
         if len(sets) > 1:
-            sets.append(("both sets", [x for _, rs in sets for x in rs]))
-        third = res / f"seed9002_round{r}.csv"
-        if third.is_file() and len(sets) == 3:
-            extra = rows(third)
-            sets.append(("9002 (after the choice)", extra))
-            sets.append(("three sets", sets[2][1] + extra))
+            sets.append(("both sets", both))
+            third = res / f"seed9002_round{r}.csv"
+            if third.is_file():
+                extra = rows(third)
+                sets += [("9002 (after the choice)", extra), ("three sets", both + extra)]
         for label, rs in sets:
             by = lambda t: [x for x in rs if x["task"] == t]  # noqa: E731
             print(f"| {name} | {label} | {cell(by('stationary'))} | {cell(by('moving'))} | {cell(rs)} |")
