@@ -103,7 +103,7 @@ enum Cmd {
         /// Task: stationary or moving (default: sitl.task).
         #[arg(long)]
         task: Option<String>,
-        /// Start point eval:N or train:N (default: sitl.start).
+        /// Start point eval:N, train:N, extra:N or holdout:N (default: sitl.start).
         #[arg(long)]
         start: Option<String>,
         /// World seed (default: sitl.seed).
@@ -925,11 +925,13 @@ mod sitl {
         /// stationary, moving or both.
         #[arg(long, default_value = "both")]
         pub task: String,
-        /// Starts 0..N of --start-set (at most 10 eval or 24 train).
+        /// Starts 0..N of --start-set (at most 10 eval, 24 train, 48 extra or 24 holdout in the default world).
         #[arg(long, default_value_t = 10)]
         pub starts: usize,
-        /// eval (the 10 held-out starts, Table 1) or train (the 24 training starts: every
-        /// learning choice is judged on these).
+        /// eval (the 10 held-out starts, Table 1), train (the 24 training starts: every
+        /// learning choice is judged on these), extra (48 more training-region starts in
+        /// clearings, for on-policy collection) or holdout (24 training-region starts that judge
+        /// a choice made with the extra ones).
         #[arg(long, default_value = "eval")]
         pub start_set: String,
         /// Seeded random heading per (start, rollout) instead of each start's own heading.

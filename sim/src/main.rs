@@ -58,10 +58,13 @@ enum Cmd {
         /// Picture size, pixels.
         #[arg(long, default_value_t = 800)]
         px: u32,
+        /// Also draw the extra (cyan) and held-out (orange) training-region starts.
+        #[arg(long)]
+        all_starts: bool,
     },
     /// The forward camera's view from a start point.
     Render {
-        /// Start point: N (training start), train:N or eval:N.
+        /// Start point: N (training start), train:N, eval:N, extra:N or holdout:N.
         #[arg(long, default_value = "train:0")]
         start: String,
         #[arg(long, default_value = "frame.png")]
@@ -134,7 +137,7 @@ struct WorldArgs {
     /// stationary | moving
     #[arg(long, default_value = "stationary")]
     task: Task,
-    /// Start point: train:N (0-23) or eval:N (0-9).
+    /// Start point: train:N (0-23), eval:N (0-9), extra:N (0-47) or holdout:N (0-23).
     #[arg(long, default_value = "eval:0")]
     start: StartRef,
     /// World seed.
@@ -468,9 +471,9 @@ fn main() -> Result<()> {
                 t0.elapsed().as_secs_f64()
             );
         }
-        Cmd::Map { out, seed, task, px } => {
+        Cmd::Map { out, seed, task, px, all_starts } => {
             let world = World::generate(seed);
-            let img = gril_sim::world::render_map(&world, task, px);
+            let img = gril_sim::world::render_map_with(&world, task, px, all_starts);
             img.save(&out).with_context(|| format!("writing {}", out.display()))?;
             println!("map of world {seed} written to {}", out.display());
         }

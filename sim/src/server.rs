@@ -47,6 +47,10 @@ pub enum StartRef {
     Train(usize),
     /// One of the 10 evaluation starts.
     Eval(usize),
+    /// One of the extra training-region starts (`World::extra_starts`).
+    Extra(usize),
+    /// One of the held-out training-region starts (`World::holdout_starts`).
+    Holdout(usize),
 }
 
 impl std::str::FromStr for StartRef {
@@ -54,12 +58,14 @@ impl std::str::FromStr for StartRef {
     fn from_str(s: &str) -> Result<Self, String> {
         let (kind, n) = s
             .split_once(':')
-            .ok_or_else(|| format!("start '{s}': expected train:N or eval:N"))?;
+            .ok_or_else(|| format!("start '{s}': expected train:N, eval:N, extra:N or holdout:N"))?;
         let n: usize = n.parse().map_err(|_| format!("start '{s}': '{n}' is not an index"))?;
         match kind {
             "train" => Ok(StartRef::Train(n)),
             "eval" => Ok(StartRef::Eval(n)),
-            _ => Err(format!("start '{s}': expected train:N or eval:N")),
+            "extra" => Ok(StartRef::Extra(n)),
+            "holdout" => Ok(StartRef::Holdout(n)),
+            _ => Err(format!("start '{s}': expected train:N, eval:N, extra:N or holdout:N")),
         }
     }
 }
@@ -69,16 +75,27 @@ impl std::fmt::Display for StartRef {
         match self {
             StartRef::Train(n) => write!(f, "train:{n}"),
             StartRef::Eval(n) => write!(f, "eval:{n}"),
+            StartRef::Extra(n) => write!(f, "extra:{n}"),
+            StartRef::Holdout(n) => write!(f, "holdout:{n}"),
         }
     }
 }
 
 impl StartRef {
+    /// The start's index within its set.
+    pub fn index(&self) -> usize {
+        match *self {
+            StartRef::Train(n) | StartRef::Eval(n) | StartRef::Extra(n) | StartRef::Holdout(n) => n,
+        }
+    }
+
     /// Looks the start point up in `world`.
     pub fn resolve(&self, world: &World) -> Result<StartPoint, ServeError> {
         let (list, n) = match *self {
             StartRef::Train(n) => (world.train_starts(), n),
             StartRef::Eval(n) => (world.eval_starts(), n),
+            StartRef::Extra(n) => (world.extra_starts(), n),
+            StartRef::Holdout(n) => (world.holdout_starts(), n),
         };
         list.get(n).cloned().ok_or(ServeError::NoSuchStart { start: *self, count: list.len() })
     }

@@ -81,9 +81,7 @@ pub struct StripFrame {
 /// Frames of the expert's stationary-task flight from `start_ref`: `n` frames evenly spaced over
 /// the flight after take-off.
 pub fn strip_frames(world: &Arc<World>, start_ref: StartRef, world_seed: u64, n: usize) -> Result<Vec<StripFrame>, EvalError> {
-    let start = match start_ref {
-        StartRef::Eval(i) | StartRef::Train(i) => i,
-    };
+    let start = start_ref.index();
     // First flight: how long it lasts (the expert is deterministic for a seed).
     let seed = expert_seed(world_seed, Task::Stationary, start, 0);
     let heading_rad = start_ref.resolve(world)?.heading_rad;

@@ -260,7 +260,7 @@ pub struct EvalOptions {
     pub models: Vec<ModelEntry>,
     /// Tasks.
     pub tasks: Vec<Task>,
-    /// Starts `0..starts` of `start_set` (at most 10 evaluation or 24 training starts).
+    /// Starts `0..starts` of `start_set` (at most the set's size: 10 eval, 24 train, 48 extra, 24 holdout).
     pub starts: usize,
     /// Which start points: the evaluation starts (Table 1) or the training starts (every
     /// learning choice is judged on these; the evaluation starts are for the final table only).
@@ -336,18 +336,12 @@ pub struct CollectOptions {
 impl EvalOptions {
     /// The start reference of start index `i` in the chosen set.
     pub fn start_ref(&self, i: usize) -> StartRef {
-        match self.start_set {
-            StartSet::Eval => StartRef::Eval(i),
-            StartSet::Train => StartRef::Train(i),
-        }
+        self.start_set.start_ref(i)
     }
 
     /// How many starts the chosen set has.
     pub fn set_size(&self, world: &World) -> usize {
-        match self.start_set {
-            StartSet::Eval => world.eval_starts().len(),
-            StartSet::Train => world.train_starts().len(),
-        }
+        self.start_set.starts(world).len()
     }
 }
 

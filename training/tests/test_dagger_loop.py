@@ -1,6 +1,6 @@
 """The on-policy loop as one command (`gril_train dagger`, issue 14), reduced: the shipped GRIL
-(its weights imported from models/gril_fp32.onnx) flies 2 training starts in lockstep SITL with
-the shadow expert labelling, is fine-tuned a few steps on the tiny demonstrations + those flights,
+(its weights imported from models/gril_fp32.onnx) flies 2 training starts and 2 extra
+training-region starts (--collect-start-set extra) in lockstep SITL with the shadow expert labelling, is fine-tuned a few steps on the tiny demonstrations + those flights,
 blended half way back to its starting weights (--blend-previous), and the blend flies the next
 measurement. Needs the release binary (scripts/test.sh builds it first and sets
 GRIL_CAMPAIGN_TEST=1, which turns a missing one into a failure instead of a skip)."""
@@ -36,7 +36,8 @@ def test_one_round_with_a_blend_back_to_the_previous_weights(tmp_path, monkeypat
             "model.context=turn_memory+body_velocity", "model.context_gain=8"]
     assert main(["dagger", "--demos", str(demos), "--out", str(loop), "--rounds", "1",
                  "--round0-model", str(ROOT / "models" / "gril_int8.onnx"), "--round0-init", str(imp / "best.pt"),
-                 "--starts", "2", "--measure-rollouts", "1", "--mixed-rollouts", "0", "--budget", "16",
+                 "--starts", "2", "--measure-rollouts", "1", "--mixed-rollouts", "1", "--collect-start-set", "extra",
+                 "--collect-starts", "2", "--budget", "16",
                  "--jobs", "2", "--search-rule", "turn-memory", "--max-time-s", "12", "--blend-previous", "0.5",
                  *[x for s in sets for x in ("--set", s)]]) == 0
     with open(loop / "dagger.csv", newline="") as f:
@@ -45,7 +46,13 @@ def test_one_round_with_a_blend_back_to_the_previous_weights(tmp_path, monkeypat
     for r in rows.values():
         assert r["train_rollouts"] == "2"
         assert 0.0 <= float(r["train_reached_pct"]) <= 100.0
-    assert int(rows["0"]["onpolicy_frames"]) > 50  # two flights of up to 12 s at 15 Hz
+    assert int(rows["0"]["onpolicy_frames"]) > 100  # 2 + 2 flights of up to 12 s at 15 Hz
+    # The mixed collection flew the world's extra training-region starts, not the training ones.
+    mixed = json.loads((loop / "round1" / "mixed" / "manifest.json").read_text())
+    assert mixed["collection"]["start_set"] == "extra" and mixed["collection"]["starts"] == 2
+    assert len(mixed["episodes"]) == 2
+    report = json.loads((loop / "round1" / "mixed_report" / "config.json").read_text())
+    assert report["start_set"] == "extra"
     blend = json.loads((loop / "round1" / "blend" / "gril.json").read_text())
     members = blend["init"]["blend"]
     assert [m["weight"] for m in members] == [0.5, 0.5]

@@ -89,6 +89,35 @@ pub enum StartSet {
     Train,
     /// The 10 evaluation starts.
     Eval,
+    /// The extra training-region starts (`World::extra_starts`): on-policy collection from more
+    /// start geometries.
+    Extra,
+    /// The held-out training-region starts (`World::holdout_starts`): judging a choice made with
+    /// the extra starts.
+    Holdout,
+}
+
+impl StartSet {
+    /// The set's start points in `world`.
+    pub fn starts<'w>(&self, world: &'w World) -> &'w [StartPoint] {
+        match self {
+            StartSet::Train => world.train_starts(),
+            StartSet::Eval => world.eval_starts(),
+            StartSet::Extra => world.extra_starts(),
+            StartSet::Holdout => world.holdout_starts(),
+        }
+    }
+
+    /// The reference of start `i` of this set.
+    pub fn start_ref(&self, i: usize) -> crate::server::StartRef {
+        use crate::server::StartRef;
+        match self {
+            StartSet::Train => StartRef::Train(i),
+            StartSet::Eval => StartRef::Eval(i),
+            StartSet::Extra => StartRef::Extra(i),
+            StartSet::Holdout => StartRef::Holdout(i),
+        }
+    }
 }
 
 impl std::str::FromStr for StartSet {
@@ -97,8 +126,10 @@ impl std::str::FromStr for StartSet {
         match s.trim().to_ascii_lowercase().as_str() {
             "train" => Ok(StartSet::Train),
             "eval" => Ok(StartSet::Eval),
+            "extra" => Ok(StartSet::Extra),
+            "holdout" => Ok(StartSet::Holdout),
             _ => Err(DatasetError::Options(format!(
-                "unknown start set {s:?} (expected \"train\" or \"eval\")"
+                "unknown start set {s:?} (expected train, eval, extra or holdout)"
             ))),
         }
     }
@@ -109,6 +140,8 @@ impl std::fmt::Display for StartSet {
         f.write_str(match self {
             StartSet::Train => "train",
             StartSet::Eval => "eval",
+            StartSet::Extra => "extra",
+            StartSet::Holdout => "holdout",
         })
     }
 }
@@ -667,10 +700,7 @@ pub fn write_demos(opts: &DemosOptions) -> Result<DemosSummary, DatasetError> {
     let t0 = Instant::now();
     prepare_out_dir(opts)?;
     let world = Arc::new(World::generate(opts.world_seed));
-    let starts: Vec<StartPoint> = match opts.starts {
-        StartSet::Train => world.train_starts().to_vec(),
-        StartSet::Eval => world.eval_starts().to_vec(),
-    };
+    let starts: Vec<StartPoint> = opts.starts.starts(&world).to_vec();
     if starts.is_empty() {
         return Err(DatasetError::Options(
             "the world has no start points in that set".into(),

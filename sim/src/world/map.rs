@@ -1,6 +1,7 @@
 //! Bird's-eye map of the world, like the paper's map figure: hill-shaded terrain, tree canopies,
 //! rocks, the yellow truck (and its path for the moving task), training starts (magenta, numbered)
-//! and evaluation starts (green, numbered), each with a tick along its initial heading.
+//! and evaluation starts (green, numbered), each with a tick along its initial heading; on request
+//! also the extra (cyan) and held-out (orange) training-region starts.
 
 use super::{Task, TreeKind, World, TRUCK_LENGTH_M, TRUCK_WIDTH_M};
 use image::{Rgb, RgbImage};
@@ -9,6 +10,10 @@ use image::{Rgb, RgbImage};
 pub const TRAIN_START_RGB: [u8; 3] = [230, 30, 230];
 /// Colour of the evaluation starts (green, as in the paper's figure).
 pub const EVAL_START_RGB: [u8; 3] = [20, 210, 70];
+/// Colour of the extra training-region starts ([`render_map_with`]): cyan.
+pub const EXTRA_START_RGB: [u8; 3] = [0, 200, 255];
+/// Colour of the held-out training-region starts ([`render_map_with`]): orange.
+pub const HOLDOUT_START_RGB: [u8; 3] = [255, 140, 0];
 
 const DIGITS: [[u8; 5]; 10] = [
     [0b111, 0b101, 0b101, 0b101, 0b111],
@@ -130,6 +135,12 @@ impl MapCanvas {
 /// dashed in orange; training starts: magenta discs; evaluation starts: green discs; every start
 /// is numbered by its index and has a white tick along its initial heading.
 pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
+    render_map_with(world, task, px, false)
+}
+
+/// [`render_map`], and with `clearing_starts` also the extra and held-out training-region start
+/// points (smaller discs, [`EXTRA_START_RGB`] and [`HOLDOUT_START_RGB`], labelled by index).
+pub fn render_map_with(world: &World, task: Task, px: u32, clearing_starts: bool) -> RgbImage {
     let px = px.clamp(64, 8192);
     let half = world.config.half_extent_m;
     let mut cv = MapCanvas {
@@ -142,6 +153,9 @@ pub fn render_map(world: &World, task: Task, px: u32) -> RgbImage {
     draw_rocks(&mut cv, world);
     draw_trees(&mut cv, world);
     draw_truck(&mut cv, world, task);
+    if clearing_starts {
+        draw_clearing_starts(&mut cv, world);
+    }
     draw_starts(&mut cv, world);
     draw_scale_bar(&mut cv);
     cv.img
@@ -295,6 +309,27 @@ fn draw_starts(cv: &mut MapCanvas, world: &World) {
             let tick = dot * 2.6;
             let (hx, hy) = (s.heading_rad.sin() * tick, -s.heading_rad.cos() * tick);
             cv.line(x, y, x + hx, y + hy, (dot * 0.45).max(1.0), [255, 255, 255]);
+            cv.disc(x, y, dot, rgb, Some([0, 0, 0]));
+            cv.label(
+                (x + dot + 1.0) as i64,
+                (y - dot - 5.0 * scale as f64) as i64,
+                &s.index.to_string(),
+                scale,
+            );
+        }
+    }
+}
+
+/// Extra and held-out start points: small discs with their index.
+fn draw_clearing_starts(cv: &mut MapCanvas, world: &World) {
+    let dot = (cv.px as f64 / 200.0).max(2.0);
+    let scale = ((cv.px as f64) / 420.0).round().max(1.0) as i64;
+    for (set, rgb) in [
+        (world.extra_starts(), EXTRA_START_RGB),
+        (world.holdout_starts(), HOLDOUT_START_RGB),
+    ] {
+        for s in set {
+            let (x, y) = cv.to_px(s.north_m, s.east_m);
             cv.disc(x, y, dot, rgb, Some([0, 0, 0]));
             cv.label(
                 (x + dot + 1.0) as i64,

@@ -11,7 +11,10 @@ pub(crate) mod geom;
 mod map;
 pub(crate) mod terrain;
 
-pub use map::{render_map, MapCanvas, EVAL_START_RGB, TRAIN_START_RGB};
+pub use map::{
+    render_map, render_map_with, MapCanvas, EVAL_START_RGB, EXTRA_START_RGB, HOLDOUT_START_RGB,
+    TRAIN_START_RGB,
+};
 
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
@@ -145,6 +148,15 @@ pub struct WorldConfig {
     pub train_starts: usize,
     /// Number of evaluation start points. Default 10, range 1..=200.
     pub eval_starts: usize,
+    /// Number of extra training-region start points, for on-policy collection from more start
+    /// geometries than the 24 training starts. They are placed after the trees and rocks (in
+    /// clearings, on their own random stream), so adding them changes nothing else in the world.
+    /// Default 48, range 0..=200.
+    pub extra_starts: usize,
+    /// Number of held-out training-region start points, placed like `extra_starts` (after them,
+    /// apart from every other start): a learning choice made with the extra starts is judged on
+    /// these, never on the evaluation starts. Default 24, range 0..=200.
+    pub holdout_starts: usize,
     /// Success radius around the truck's centre (m). Default 5.
     pub reach_radius_m: f64,
     /// Episode time limit (s). Default 60.
@@ -184,6 +196,8 @@ impl Default for WorldConfig {
             start_clearance_m: 3.0,
             train_starts: 24,
             eval_starts: 10,
+            extra_starts: 48,
+            holdout_starts: 24,
             reach_radius_m: 5.0,
             episode_timeout_s: 60.0,
             vehicle_radius_m: 0.3,
@@ -278,6 +292,16 @@ impl WorldConfig {
                 });
             }
         }
+        for (field, n) in [("extra_starts", self.extra_starts), ("holdout_starts", self.holdout_starts)] {
+            if n > 200 {
+                return Err(WorldConfigError {
+                    field,
+                    value: n as f64,
+                    lo: 0.0,
+                    hi: 200.0,
+                });
+            }
+        }
         let pairs = [
             (
                 "tree_height_max_m",
@@ -319,6 +343,8 @@ impl WorldConfig {
         }
         c.train_starts = c.train_starts.clamp(1, 200);
         c.eval_starts = c.eval_starts.clamp(1, 200);
+        c.extra_starts = c.extra_starts.min(200);
+        c.holdout_starts = c.holdout_starts.min(200);
         c.tree_height_max_m = c.tree_height_max_m.max(c.tree_height_min_m);
         c.trunk_radius_max_m = c.trunk_radius_max_m.max(c.trunk_radius_min_m);
         c.start_max_dist_m = c.start_max_dist_m.max(c.start_min_dist_m);
@@ -575,6 +601,8 @@ pub struct World {
     pub rocks: Vec<Rock>,
     train: Vec<StartPoint>,
     eval: Vec<StartPoint>,
+    extra: Vec<StartPoint>,
+    holdout: Vec<StartPoint>,
     pub(crate) terrain: Terrain,
     pub(crate) grid: ObstacleGrid,
     truck_base_h: f64,
@@ -786,6 +814,79 @@ fn place_starts(
     (train, eval, all)
 }
 
+/// `count` start points in the finished world (trees and rocks placed), spread around the truck
+/// like [`place_starts`]' sets (one per sector of `count` equal sectors, same distance range, off
+/// the path, on moderate slopes), at least 8 m from every point in `taken` (which they join), and
+/// in a clearing: no tree or rock footprint within `start_clearance_m` + 0.5 m, the margin
+/// [`plant_trees`] keeps around the other starts.
+fn place_clearing_starts(
+    w: &World,
+    lay: &Layout,
+    count: usize,
+    rng: &mut ChaCha8Rng,
+    taken: &mut Vec<(f64, f64)>,
+) -> Vec<StartPoint> {
+    let cfg = &w.config;
+    let lim = cfg.half_extent_m - cfg.start_clearance_m;
+    let path_excl = lay.radius + TRUCK_WIDTH_M + cfg.path_clearance_m + cfg.start_clearance_m;
+    let offset = rng.random::<f64>() * TAU;
+    let (d2lo, d2hi) = (cfg.start_min_dist_m.powi(2), cfg.start_max_dist_m.powi(2));
+    let mut out = Vec::with_capacity(count);
+    for k in 0..count {
+        let mut chosen = None;
+        for attempt in 0..20_000 {
+            // Within the point's own sector first, then anywhere on the ring.
+            let frac = if attempt < 10_000 {
+                0.1 + 0.8 * rng.random::<f64>()
+            } else {
+                rng.random::<f64>() * count as f64
+            };
+            let ang = offset + TAU * (k as f64 + frac) / count as f64;
+            let dist = (d2lo + (d2hi - d2lo) * rng.random::<f64>()).sqrt();
+            let (x, y) = (lay.tn + dist * ang.cos(), lay.te + dist * ang.sin());
+            if x.abs() > lim
+                || y.abs() > lim
+                || (x - lay.path_center.0).hypot(y - lay.path_center.1) < path_excl
+                || taken.iter().any(|&(ax, ay)| (ax - x).hypot(ay - y) < 8.0)
+            {
+                continue;
+            }
+            let c = cfg.start_clearance_m;
+            let hs = [
+                w.ground_height_m(x + c, y),
+                w.ground_height_m(x - c, y),
+                w.ground_height_m(x, y + c),
+                w.ground_height_m(x, y - c),
+            ];
+            let (lo, hi) = hs
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+            if hi - lo > 1.2 {
+                continue;
+            }
+            let ground = Vector3::new(x, y, -w.ground_height_m(x, y));
+            if !w.obstacles_near(&ground, c + 0.5).is_empty() {
+                continue;
+            }
+            chosen = Some((x, y));
+            break;
+        }
+        // A dense forest may have no clearing left: the set is then shorter than `count`.
+        let Some((x, y)) = chosen else {
+            log::warn!("only {} of {count} clearing start points found", out.len());
+            break;
+        };
+        taken.push((x, y));
+        out.push(StartPoint {
+            index: out.len(),
+            north_m: x,
+            east_m: y,
+            heading_rad: rng.random::<f64>() * TAU,
+        });
+    }
+    out
+}
+
 /// Trees (random stream 3): conifers and broadleaves at `tree_area_m2` per tree, off the truck's
 /// path and the start points, trunks apart.
 fn plant_trees(seed: u64, cfg: &WorldConfig, lay: &Layout, terrain: &Terrain, starts: &[(f64, f64)]) -> Vec<Tree> {
@@ -984,7 +1085,8 @@ impl World {
     /// Generates a world for `seed` with `cfg`. Out-of-range fields are clamped (see
     /// [`WorldConfig::validate`] to reject them instead). The phases run in order, each on its
     /// own random stream of `seed` (so a phase's change leaves the others' draws alone): terrain,
-    /// start points, trees, rocks, then the obstacle grid over trees and rocks.
+    /// start points, trees, rocks, the obstacle grid over trees and rocks, then the extra and
+    /// held-out start points in the clearings that are left.
     pub fn with_config(seed: u64, cfg: WorldConfig) -> World {
         if let Err(e) = cfg.validate() {
             log::warn!("{e}; clamping");
@@ -1005,20 +1107,28 @@ impl World {
             - 0.01;
 
         let truck_base_h = terrain.height(lay.tn, lay.te);
-        World {
+        let mut w = World {
             seed,
             config: cfg,
             trees,
             rocks,
             train,
             eval,
+            extra: Vec::new(),
+            holdout: Vec::new(),
             terrain,
             grid,
             truck_base_h,
             path_center: lay.path_center,
             max_top_h,
             min_obstacle_h,
-        }
+        };
+        // Extra and held-out starts (random stream 5), in the clearings of the finished world.
+        let mut rng = stream_rng(seed, 5);
+        let mut taken = starts;
+        w.extra = place_clearing_starts(&w, &lay, w.config.extra_starts, &mut rng, &mut taken);
+        w.holdout = place_clearing_starts(&w, &lay, w.config.holdout_starts, &mut rng, &mut taken);
+        w
     }
 
     /// Terrain elevation (up-positive, m) at (north, east); the ground is at NED z = -this.
@@ -1077,6 +1187,18 @@ impl World {
     /// Evaluation start points (distinct from the training ones).
     pub fn eval_starts(&self) -> &[StartPoint] {
         &self.eval
+    }
+
+    /// Extra training-region start points (`extra_starts`, in clearings, apart from every other
+    /// start): more start geometries for on-policy collection.
+    pub fn extra_starts(&self) -> &[StartPoint] {
+        &self.extra
+    }
+
+    /// Held-out training-region start points (`holdout_starts`, placed like the extra ones):
+    /// what a choice made with the extra starts is judged on.
+    pub fn holdout_starts(&self) -> &[StartPoint] {
+        &self.holdout
     }
 
     /// The start point's position on the ground (NED).

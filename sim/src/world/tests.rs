@@ -400,4 +400,74 @@ fn map_renders_truck_and_starts() {
     assert!(count(map::TRAIN_START_RGB) > 24 * 10);
     assert!(count(map::EVAL_START_RGB) > 10 * 10);
     assert!(count([255, 215, 0]) > 10);
+    assert_eq!(count(map::EXTRA_START_RGB), 0);
+    let all = render_map_with(w, Task::Moving, 400, true);
+    let count_all = |rgb: [u8; 3]| all.pixels().filter(|p| p.0 == rgb).count();
+    assert!(count_all(map::EXTRA_START_RGB) > 48);
+    assert!(count_all(map::HOLDOUT_START_RGB) > 24);
+}
+
+#[test]
+fn extra_and_holdout_starts_are_clear_apart_and_leave_the_world_alone() {
+    let w = world();
+    assert_eq!(w.extra_starts().len(), 48);
+    assert_eq!(w.holdout_starts().len(), 24);
+    let truck = w.truck_pose(Task::Stationary, 0.0).center_ned;
+    let all: Vec<&StartPoint> = w
+        .train_starts()
+        .iter()
+        .chain(w.eval_starts())
+        .chain(w.extra_starts())
+        .chain(w.holdout_starts())
+        .collect();
+    let mut sectors = std::collections::HashSet::new();
+    for (set, list) in [("extra", w.extra_starts()), ("holdout", w.holdout_starts())] {
+        for (i, s) in list.iter().enumerate() {
+            assert_eq!(s.index, i);
+            let d = (s.north_m - truck.x).hypot(s.east_m - truck.y);
+            assert!((30.0..=80.0).contains(&d), "{set} {i} at {d} m");
+            let p = w.start_pose_ned(s);
+            for k in 0..12 {
+                let q = p - Vector3::new(0.0, 0.0, 0.5 + 0.5 * k as f64);
+                assert_eq!(w.static_hit(&q, w.config.start_clearance_m), None, "{set} {i} blocked");
+            }
+            // At least 8 m from every other start of any set.
+            for o in &all {
+                if std::ptr::eq(*o, s) {
+                    continue;
+                }
+                let gap = (o.north_m - s.north_m).hypot(o.east_m - s.east_m);
+                assert!(gap >= 8.0, "{set} {i} is {gap} m from another start");
+            }
+            sectors.insert(((s.east_m - truck.y).atan2(s.north_m - truck.x) / (PI / 4.0)).floor() as i32);
+        }
+    }
+    assert_eq!(sectors.len(), 8, "extra starts should surround the truck");
+    // Placed last, on their own stream: without them the world is the same.
+    let none = World::with_config(
+        7,
+        WorldConfig {
+            extra_starts: 0,
+            holdout_starts: 0,
+            ..WorldConfig::default()
+        },
+    );
+    assert!(none.extra_starts().is_empty() && none.holdout_starts().is_empty());
+    assert_eq!(none.train_starts(), w.train_starts());
+    assert_eq!(none.eval_starts(), w.eval_starts());
+    assert_eq!(none.trees, w.trees);
+    assert_eq!(none.rocks, w.rocks);
+    // Deterministic, and a start reference finds them.
+    let again = World::generate(7);
+    assert_eq!(again.extra_starts(), w.extra_starts());
+    assert_eq!(again.holdout_starts(), w.holdout_starts());
+    let r: crate::server::StartRef = "holdout:3".parse().unwrap();
+    assert_eq!(r.resolve(w).unwrap(), w.holdout_starts()[3]);
+    assert_eq!(r.to_string(), "holdout:3");
+    assert!("extra:48".parse::<crate::server::StartRef>().unwrap().resolve(w).is_err());
+    let bad = WorldConfig {
+        extra_starts: 201,
+        ..WorldConfig::default()
+    };
+    assert_eq!(bad.validate().unwrap_err().field, "extra_starts");
 }

@@ -9,8 +9,9 @@ Round r >= 1:
    (``--collect``): these flights give both the closed-loop figure of the round r-1 model and
    on-policy data;
 2. **collect** (when ``--mixed-rollouts`` > 0): more flights of the same model from the training
-   starts at other headings, the expert flying a frame with probability ``beta0 ** r`` and
-   whenever a tree is closer than ``--takeover-clearance-m``;
+   starts at other headings (or, with ``--collect-start-set extra``, from the world's extra
+   training-region starts: more start geometries), the expert flying a frame with probability
+   ``beta0 ** r`` and whenever a tree is closer than ``--takeover-clearance-m``;
 3. **train**: the demonstrations plus every on-policy set so far (each repeated ``--weight``
    times), fine-tuned from the round r-1 weights (round 1: from scratch, or from ``--init``),
    exported and quantized (``gril_train build``).
@@ -83,10 +84,12 @@ def run(cmd: list[str], log_path: Path) -> float:
 
 
 def fly(args, model: Path, sha: str, out: Path, data: Path, rollouts: int, heading_seed: int, beta: float,
-        takeover_m: float, note: str, log: Path) -> float:
-    """Flies ``model`` from the training starts with the shadow expert collecting into ``data``."""
+        takeover_m: float, note: str, log: Path, start_set: str = "train", starts: int | None = None) -> float:
+    """Flies ``model`` from starts ``0..starts`` of ``start_set`` (default: the ``--starts``
+    training starts) with the shadow expert collecting into ``data``."""
     cmd = [str(args.pilot), "eval", "--models", str(model), "--sha256", sha, "--task", args.task,
-           "--start-set", "train", "--starts", str(args.starts), "--rollouts", str(rollouts),
+           "--start-set", start_set, "--starts", str(args.starts if starts is None else starts),
+           "--rollouts", str(rollouts),
            "--heading-seed", str(heading_seed), "--seed", str(args.world_seed), "--jobs", str(args.jobs),
            "--no-gaze-strips", "--out", str(out), "--collect", str(data), "--beta", str(beta),
            "--takeover-clearance-m", str(takeover_m), "--collect-note", note, "--search-rule", args.search_rule,
@@ -152,6 +155,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--measure-rollouts", type=int, default=1)
     ap.add_argument("--measure-heading-seed", type=int, default=9000)
     ap.add_argument("--mixed-rollouts", type=int, default=1)
+    ap.add_argument("--collect-start-set", default="train", choices=["train", "extra"],
+                    help="start points of the mixed collection flights: the 24 training starts, or the "
+                         "world's extra training-region starts (more start geometries; the measurement "
+                         "flights stay on the training starts)")
+    ap.add_argument("--collect-starts", type=int, default=None,
+                    help="mixed collection from starts 0..N of --collect-start-set (default: --starts)")
     ap.add_argument("--beta0", type=float, default=0.5, help="round r mixes with beta = beta0 ** r")
     ap.add_argument("--takeover-clearance-m", type=float, default=1.0)
     ap.add_argument("--search-rule", default="human", choices=["human", "turn-memory", "turn-memory-detour"],
@@ -227,7 +236,9 @@ def main(argv: list[str] | None = None) -> int:
         mixed = rd / "mixed"
         if args.mixed_rollouts > 0 and not (mixed / "manifest.json").is_file():
             t_collect = fly(args, prev_model, sha, rd / "mixed_report", mixed, args.mixed_rollouts, 100 + r,
-                            beta, args.takeover_clearance_m, f"round {r}: mixed, beta {beta}", log)
+                            beta, args.takeover_clearance_m,
+                            f"round {r}: mixed, beta {beta}, {args.collect_start_set} starts", log,
+                            start_set=args.collect_start_set, starts=args.collect_starts)
         if (mixed / "manifest.json").is_file():  # also one collected before a resume without mixing
             f2, expert_frames = manifest_frames(mixed)
             frames += f2
