@@ -2,7 +2,7 @@
 # Regenerates this report's flights (about 25 min per round on 2 cores: the loop's round, then
 # the judging flights of its model):
 #   reports/2026-12-24-extra-starts/run.sh [RUNS_DIR] [ROUNDS] [BOTH_RUNS]
-# (defaults ../exp/extra, 4 rounds, ../exp/both).
+# (defaults ../exp/extra, 3 rounds, ../exp/both).
 # Issue 14's "new start points" lever: the shipped GRIL (round 6 of
 # reports/2026-12-24-both-tasks, sha256 7befc877...) continued with DAgger rounds whose mixed
 # collection flights fly from the world's 48 EXTRA training-region start points (gril-sim's
@@ -21,7 +21,7 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
 cd "$root"
 runs="$(realpath -m "${1:-$root/../exp/extra}")"
-rounds="${2:-4}"
+rounds="${2:-3}"
 both="$(realpath -m "${3:-$root/../exp/both}")"
 py=training/.venv/bin/python
 bash training/setup_venv.sh
