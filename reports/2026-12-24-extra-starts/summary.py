@@ -5,7 +5,9 @@ With RUNS_DIR (run.sh's), first copies the flights' results.csv there into resul
 measure_round{r}.csv is the loop's measurement of round r's model (training starts, heading seed
 9000, flown in the loop's round r+1 folder; round 0's is the loop's round 1 measurement),
 seed9001_round{r}.csv the second heading set on the training starts, holdout_round{r}.csv the 24
-held-out training-region starts (2 rollouts, heading seed 9100); dagger.csv is the loop's.
+held-out training-region starts (2 rollouts, heading seed 9100), mixedflights_loop{r}.csv the mixed
+collection flights from the extra starts of loop round r (round r-1's model, expert takeover);
+dagger.csv is the loop's.
 The choice's score is the stationary arrivals over all three sets (96 flights), ties broken by
 the moving arrivals over the same sets, then by the earlier round."""
 from __future__ import annotations
@@ -29,6 +31,9 @@ def copy(runs: Path) -> None:
         m = runs / "loop" / f"round{r + 1}" / "measure" / "results.csv"
         if m.is_file():
             shutil.copy(m, res / f"measure_round{r}.csv")
+        mixed = runs / "loop" / f"round{r + 1}" / "mixed_report" / "results.csv"
+        if mixed.is_file():  # the mixed flights from the extra starts of loop round r+1 (round r's model)
+            shutil.copy(mixed, res / f"mixedflights_loop{r + 1}.csv")
         for name in ("seed9001", "holdout"):
             s = runs / f"{name}_round{r}" / "results.csv"
             if s.is_file():

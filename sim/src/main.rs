@@ -47,6 +47,15 @@ enum Cmd {
         #[arg(long)]
         force: bool,
     },
+    /// The start points of a set as CSV: position, seeded heading, and where the stationary
+    /// truck and the sun lie from it (distance, bearing off the heading).
+    Starts {
+        /// train, eval, extra or holdout.
+        #[arg(long, default_value = "eval")]
+        set: String,
+        #[arg(long, default_value_t = DEFAULT_WORLD_SEED)]
+        seed: u64,
+    },
     /// Bird's-eye map of the world with the truck and the start points.
     Map {
         #[arg(long, default_value = "map.png")]
@@ -470,6 +479,26 @@ fn main() -> Result<()> {
                 s.up_to_date,
                 t0.elapsed().as_secs_f64()
             );
+        }
+        Cmd::Starts { set, seed } => {
+            let set: gril_sim::dataset::StartSet = set
+                .parse()
+                .map_err(|_| anyhow::anyhow!("--set {set:?}: expected train, eval, extra or holdout"))?;
+            let world = World::generate(seed);
+            println!("set,index,north_m,east_m,heading_deg,truck_dist_m,truck_off_heading_deg,sun_off_heading_deg");
+            for s in set.starts(&world) {
+                let g = world.start_geometry(s, s.heading_rad);
+                println!(
+                    "{set},{},{:.3},{:.3},{:.1},{:.2},{:.1},{:.1}",
+                    s.index,
+                    s.north_m,
+                    s.east_m,
+                    s.heading_rad.to_degrees(),
+                    g.truck_dist_m,
+                    g.truck_off_heading_rad.to_degrees(),
+                    g.sun_off_heading_rad.to_degrees()
+                );
+            }
         }
         Cmd::Map { out, seed, task, px, all_starts } => {
             let world = World::generate(seed);

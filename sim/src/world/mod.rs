@@ -413,6 +413,17 @@ pub struct StartPoint {
     pub heading_rad: f64,
 }
 
+/// A start's geometry ([`World::start_geometry`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StartGeometry {
+    /// Horizontal distance to the stationary truck's centre, m.
+    pub truck_dist_m: f64,
+    /// Bearing of the truck minus the heading, rad in [-pi, pi) (0: ahead, positive: right).
+    pub truck_off_heading_rad: f64,
+    /// Sun azimuth minus the heading, rad in [-pi, pi) (0: flying into the sun).
+    pub sun_off_heading_rad: f64,
+}
+
 /// Pose of the truck: centre of its bounding box and heading.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TruckPose {
@@ -775,19 +786,7 @@ fn place_starts(
                     continue;
                 }
                 // Moderate slope for take-off.
-                let c = cfg.start_clearance_m;
-                let hs = [
-                    terrain.height(x + c, y),
-                    terrain.height(x - c, y),
-                    terrain.height(x, y + c),
-                    terrain.height(x, y - c),
-                ];
-                let (lo, hi) = hs
-                    .iter()
-                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
-                        (l.min(v), h.max(v))
-                    });
-                if hi - lo > 1.2 && attempt < 3500 {
+                if takeoff_relief_m(terrain, x, y, cfg.start_clearance_m) > 1.2 && attempt < 3500 {
                     continue;
                 }
                 chosen = Some((x, y));
@@ -812,6 +811,21 @@ fn place_starts(
     let train = make_set(cfg.train_starts, &mut rng, &mut all);
     let eval = make_set(cfg.eval_starts, &mut rng, &mut all);
     (train, eval, all)
+}
+
+/// Height difference (m) between the highest and lowest of the four ground points `c` m north,
+/// south, east and west of (x, y): a start's take-off slope.
+fn takeoff_relief_m(terrain: &Terrain, x: f64, y: f64, c: f64) -> f64 {
+    let hs = [
+        terrain.height(x + c, y),
+        terrain.height(x - c, y),
+        terrain.height(x, y + c),
+        terrain.height(x, y - c),
+    ];
+    let (lo, hi) = hs
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+    hi - lo
 }
 
 /// `count` start points in the finished world (trees and rocks placed), spread around the truck
@@ -852,16 +866,7 @@ fn place_clearing_starts(
                 continue;
             }
             let c = cfg.start_clearance_m;
-            let hs = [
-                w.ground_height_m(x + c, y),
-                w.ground_height_m(x - c, y),
-                w.ground_height_m(x, y + c),
-                w.ground_height_m(x, y - c),
-            ];
-            let (lo, hi) = hs
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
-            if hi - lo > 1.2 {
+            if takeoff_relief_m(&w.terrain, x, y, c) > 1.2 {
                 continue;
             }
             let ground = Vector3::new(x, y, -w.ground_height_m(x, y));
@@ -1199,6 +1204,19 @@ impl World {
     /// what a choice made with the extra starts is judged on.
     pub fn holdout_starts(&self) -> &[StartPoint] {
         &self.holdout
+    }
+
+    /// Where the stationary truck and the sun lie as seen from start `s` at `heading_rad`
+    /// (the start's own heading, or a rollout's): the diagnostics of a start's difficulty.
+    pub fn start_geometry(&self, s: &StartPoint, heading_rad: f64) -> StartGeometry {
+        let c = self.truck_pose(Task::Stationary, 0.0).center_ned;
+        let (dn, de) = (c.x - s.north_m, c.y - s.east_m);
+        let wrap = |a: f64| (a + PI).rem_euclid(TAU) - PI;
+        StartGeometry {
+            truck_dist_m: dn.hypot(de),
+            truck_off_heading_rad: wrap(de.atan2(dn) - heading_rad),
+            sun_off_heading_rad: wrap(self.config.sun_azimuth_deg.to_radians() - heading_rad),
+        }
     }
 
     /// The start point's position on the ground (NED).

@@ -471,3 +471,24 @@ fn extra_and_holdout_starts_are_clear_apart_and_leave_the_world_alone() {
     };
     assert_eq!(bad.validate().unwrap_err().field, "extra_starts");
 }
+
+#[test]
+fn start_geometry_gives_distance_and_bearings_off_the_heading() {
+    let w = world();
+    let c = w.truck_pose(Task::Stationary, 0.0).center_ned;
+    // A start 40 m south of the truck, facing north: the truck dead ahead.
+    let s = StartPoint { index: 0, north_m: c.x - 40.0, east_m: c.y, heading_rad: 0.0 };
+    let g = w.start_geometry(&s, 0.0);
+    assert!((g.truck_dist_m - 40.0).abs() < 1e-9);
+    assert!(g.truck_off_heading_rad.abs() < 1e-9);
+    // The sun (azimuth 120 deg) is 120 deg to the right of north.
+    assert!((g.sun_off_heading_rad.to_degrees() - 120.0).abs() < 1e-9);
+    // Facing east: the truck 90 deg to the left, the sun 30 deg to the right.
+    let g = w.start_geometry(&s, PI / 2.0);
+    assert!((g.truck_off_heading_rad.to_degrees() + 90.0).abs() < 1e-9);
+    assert!((g.sun_off_heading_rad.to_degrees() - 30.0).abs() < 1e-9);
+    // Facing south: the truck behind, wrapped into [-pi, pi).
+    let g = w.start_geometry(&s, PI);
+    assert!((g.truck_off_heading_rad.abs() - PI).abs() < 1e-9);
+    assert!((-PI..PI).contains(&g.truck_off_heading_rad));
+}
