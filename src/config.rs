@@ -1017,7 +1017,8 @@ pub enum SitlTask {
 pub struct SitlConfig {
     /// `stationary` (default) or `moving`.
     pub task: SitlTask,
-    /// Start point: `eval:<n>` (n in [0, 9]) or `train:<n>` (n in [0, 23]). Default `eval:0`.
+    /// Start point: `eval:<n>` (n in [0, 9]), `train:<n>` (n in [0, 23]), or the training-region
+    /// `extra:<n>` (n in [0, 47]) and `holdout:<n>` (n in [0, 23]). Default `eval:0`.
     pub start: String,
     /// World and rollout seed. Default 7 (the world of the shipped dataset, models and reports).
     pub seed: u64,
@@ -1069,34 +1070,40 @@ pub enum SitlStart {
     Eval(u32),
     /// Training start point n (0-based).
     Train(u32),
+    /// Extra training-region start point n (0-based; the simulator's `extra` set).
+    Extra(u32),
+    /// Held-out training-region start point n (0-based; the simulator's `holdout` set).
+    Holdout(u32),
 }
 
 /// Number of evaluation start points.
 pub const SITL_EVAL_STARTS: u32 = 10;
 /// Number of training start points.
 pub const SITL_TRAIN_STARTS: u32 = 24;
+/// Number of extra training-region start points (the default world's).
+pub const SITL_EXTRA_STARTS: u32 = 48;
+/// Number of held-out training-region start points (the default world's).
+pub const SITL_HOLDOUT_STARTS: u32 = 24;
 
 impl SitlStart {
-    /// Parses `eval:<n>` / `train:<n>`.
+    /// Parses `eval:<n>` / `train:<n>` / `extra:<n>` / `holdout:<n>`.
     pub fn parse(s: &str) -> Result<SitlStart, String> {
-        let (kind, n) = s
-            .split_once(':')
-            .ok_or_else(|| "must be eval:<n> or train:<n>".to_string())?;
+        const EXPECTED: &str = "must be eval:<n>, train:<n>, extra:<n> or holdout:<n>";
+        let (kind, n) = s.split_once(':').ok_or_else(|| EXPECTED.to_string())?;
         let n: u32 = n
             .parse()
             .map_err(|_| format!("'{n}' is not a start index"))?;
-        match kind {
-            "eval" if n < SITL_EVAL_STARTS => Ok(SitlStart::Eval(n)),
-            "train" if n < SITL_TRAIN_STARTS => Ok(SitlStart::Train(n)),
-            "eval" => Err(format!(
-                "eval start must be in [0, {}]",
-                SITL_EVAL_STARTS - 1
-            )),
-            "train" => Err(format!(
-                "train start must be in [0, {}]",
-                SITL_TRAIN_STARTS - 1
-            )),
-            _ => Err("must be eval:<n> or train:<n>".to_string()),
+        let (count, start): (u32, fn(u32) -> SitlStart) = match kind {
+            "eval" => (SITL_EVAL_STARTS, SitlStart::Eval),
+            "train" => (SITL_TRAIN_STARTS, SitlStart::Train),
+            "extra" => (SITL_EXTRA_STARTS, SitlStart::Extra),
+            "holdout" => (SITL_HOLDOUT_STARTS, SitlStart::Holdout),
+            _ => return Err(EXPECTED.to_string()),
+        };
+        if n < count {
+            Ok(start(n))
+        } else {
+            Err(format!("{kind} start must be in [0, {}]", count - 1))
         }
     }
 }
@@ -1422,6 +1429,9 @@ mod tests {
         assert!(SitlStart::parse("eval:10").is_err());
         assert!(SitlStart::parse("train:24").is_err());
         assert!(SitlStart::parse("test:1").is_err());
+        assert_eq!(SitlStart::parse("extra:47"), Ok(SitlStart::Extra(47)));
+        assert_eq!(SitlStart::parse("holdout:23"), Ok(SitlStart::Holdout(23)));
+        assert_eq!(SitlStart::parse("holdout:24").unwrap_err(), "holdout start must be in [0, 23]");
         let e = PilotConfig::from_toml_str(&with_hash("[sitl]\nstart = \"eval:x\"\n")).unwrap_err();
         assert_eq!(e.key(), Some("sitl.start"));
     }
