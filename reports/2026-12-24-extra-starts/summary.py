@@ -12,14 +12,17 @@ The choice's score is the stationary arrivals over all three sets (96 flights), 
 the moving arrivals over the same sets, then by the earlier round."""
 from __future__ import annotations
 
-import csv
-import math
+import importlib.util
 import shutil
 import sys
-from collections import Counter
 from pathlib import Path
 
 here = Path(__file__).resolve().parent
+# The table cells are the both-tasks report's (reached ± SE / collisions / timeouts).
+_spec = importlib.util.spec_from_file_location("both_tasks_summary", here.parent / "2026-12-24-both-tasks" / "summary.py")
+_both = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_both)
+rows, cell = _both.rows, _both.cell
 res = here / "results"
 SETS = (("train 9000 (loop)", "measure"), ("train 9001", "seed9001"), ("holdout 9100 (x2)", "holdout"))
 
@@ -38,22 +41,6 @@ def copy(runs: Path) -> None:
             s = runs / f"{name}_round{r}" / "results.csv"
             if s.is_file():
                 shutil.copy(s, res / f"{name}_round{r}.csv")
-
-
-def rows(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def cell(rs: list[dict]) -> str:
-    n = len(rs)
-    if n == 0:
-        return "-"
-    c = Counter(r["outcome"] for r in rs)
-    p = c["reached"] / n
-    se = 100 * math.sqrt(p * (1 - p) / n)
-    return (f"{100 * p:.1f} ± {se:.1f} / {100 * c['collision'] / n:.1f} / "
-            f"{100 * c['timeout'] / n:.1f} ({n})")
 
 
 def reached(rs: list[dict], task: str) -> int:

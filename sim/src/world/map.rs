@@ -3,7 +3,7 @@
 //! and evaluation starts (green, numbered), each with a tick along its initial heading; on request
 //! also the extra (cyan) and held-out (orange) training-region starts.
 
-use super::{Task, TreeKind, World, TRUCK_LENGTH_M, TRUCK_WIDTH_M};
+use super::{StartPoint, Task, TreeKind, World, TRUCK_LENGTH_M, TRUCK_WIDTH_M};
 use image::{Rgb, RgbImage};
 
 /// Colour of the training starts (magenta, as in the paper's figure).
@@ -295,49 +295,38 @@ fn draw_truck(cv: &mut MapCanvas, world: &World, task: Task) {
     }
 }
 
-/// Start points: discs, heading ticks, index labels.
+/// Training and evaluation start points: discs, heading ticks, index labels.
 fn draw_starts(cv: &mut MapCanvas, world: &World) {
-    // Starts.
     let dot = (cv.px as f64 / 140.0).max(3.0);
+    draw_start_set(cv, world.train_starts(), TRAIN_START_RGB, dot, true);
+    draw_start_set(cv, world.eval_starts(), EVAL_START_RGB, dot, true);
+}
+
+/// Extra and held-out start points: smaller discs with their index, no heading ticks.
+fn draw_clearing_starts(cv: &mut MapCanvas, world: &World) {
+    let dot = (cv.px as f64 / 200.0).max(2.0);
+    draw_start_set(cv, world.extra_starts(), EXTRA_START_RGB, dot, false);
+    draw_start_set(cv, world.holdout_starts(), HOLDOUT_START_RGB, dot, false);
+}
+
+/// One set of start points: discs of radius `dot` px in `rgb`, index labels, and with
+/// `heading_ticks` a tick along each start's heading.
+fn draw_start_set(cv: &mut MapCanvas, set: &[StartPoint], rgb: [u8; 3], dot: f64, heading_ticks: bool) {
     let scale = ((cv.px as f64) / 420.0).round().max(1.0) as i64;
-    for (set, rgb) in [
-        (world.train_starts(), TRAIN_START_RGB),
-        (world.eval_starts(), EVAL_START_RGB),
-    ] {
-        for s in set {
-            let (x, y) = cv.to_px(s.north_m, s.east_m);
+    for s in set {
+        let (x, y) = cv.to_px(s.north_m, s.east_m);
+        if heading_ticks {
             let tick = dot * 2.6;
             let (hx, hy) = (s.heading_rad.sin() * tick, -s.heading_rad.cos() * tick);
             cv.line(x, y, x + hx, y + hy, (dot * 0.45).max(1.0), [255, 255, 255]);
-            cv.disc(x, y, dot, rgb, Some([0, 0, 0]));
-            cv.label(
-                (x + dot + 1.0) as i64,
-                (y - dot - 5.0 * scale as f64) as i64,
-                &s.index.to_string(),
-                scale,
-            );
         }
-    }
-}
-
-/// Extra and held-out start points: small discs with their index.
-fn draw_clearing_starts(cv: &mut MapCanvas, world: &World) {
-    let dot = (cv.px as f64 / 200.0).max(2.0);
-    let scale = ((cv.px as f64) / 420.0).round().max(1.0) as i64;
-    for (set, rgb) in [
-        (world.extra_starts(), EXTRA_START_RGB),
-        (world.holdout_starts(), HOLDOUT_START_RGB),
-    ] {
-        for s in set {
-            let (x, y) = cv.to_px(s.north_m, s.east_m);
-            cv.disc(x, y, dot, rgb, Some([0, 0, 0]));
-            cv.label(
-                (x + dot + 1.0) as i64,
-                (y - dot - 5.0 * scale as f64) as i64,
-                &s.index.to_string(),
-                scale,
-            );
-        }
+        cv.disc(x, y, dot, rgb, Some([0, 0, 0]));
+        cv.label(
+            (x + dot + 1.0) as i64,
+            (y - dot - 5.0 * scale as f64) as i64,
+            &s.index.to_string(),
+            scale,
+        );
     }
 }
 
