@@ -9,8 +9,25 @@ cd "$(dirname "$0")/.."
 export CARGO_TERM_COLOR=never
 jobs="${CARGO_BUILD_JOBS:-$(nproc)}"
 
-echo "== python venv (training + pymavlink), installed once and reused =="
-bash training/setup_venv.sh
+# The venv install (pip: mostly download and unpacking, about 2 minutes cold) runs beside the
+# Rust builds below, which need all the CPU; nothing before the tests uses it. Its output is
+# printed when it is waited for.
+echo "== python venv (training + pymavlink), installed once and reused: beside the builds =="
+venv_log="$(mktemp)"
+bash training/setup_venv.sh >"$venv_log" 2>&1 &
+venv_pid=$!
+trap 'kill "$venv_pid" 2>/dev/null || true' EXIT
+wait_venv() {
+    local rc=0
+    wait "$venv_pid" || rc=$?
+    echo "== python venv (training + pymavlink): its install log =="
+    cat "$venv_log"
+    rm -f "$venv_log"
+    if (( rc != 0 )); then
+        echo "test.sh: the training venv could not be set up (exit $rc)" >&2
+        exit 1
+    fi
+}
 export GRIL_PYTHON="$PWD/training/.venv/bin/python"
 # The Ray campaign tests (training/tests/test_campaign.py) must run here, not skip.
 export GRIL_CAMPAIGN_TEST=1
@@ -22,6 +39,9 @@ cargo build --release -p gril-pilot --no-default-features --features jpeg-dct-sc
 
 echo "== build (release) =="
 cargo build --release --workspace --bins -j "$jobs"
+
+wait_venv
+trap - EXIT
 
 echo "== rust tests =="
 # Every test binary is built once, then the scenarios against real ArduCopter SITL
