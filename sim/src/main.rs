@@ -12,7 +12,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
-use gril_sim::render::{CameraConfig, Renderer};
+use gril_sim::render::{CameraConfig, RenderIsa, Renderer};
 use gril_sim::server::{EpisodeServer, ServeOptions, StartRef};
 use gril_sim::world::{Task, World};
 
@@ -555,6 +555,11 @@ fn main() -> Result<()> {
             let world = Arc::new(World::generate(seed));
             let rb = gril_sim::render::bench_render(world.clone(), CameraConfig::default(), frames);
             println!("{rb}");
+            if rb.isa != RenderIsa::Baseline {
+                // The same frames without the run-time instruction set (equal digests: same bits).
+                let base = gril_sim::render::bench_render_isa(world.clone(), CameraConfig::default(), frames, RenderIsa::Baseline);
+                println!("{base} ({:.2}x with {})", rb.single_thread_fps / base.single_thread_fps, rb.isa);
+            }
             let half_px = CameraConfig { width_px: 112, height_px: 112, ..CameraConfig::default() };
             let rb112 = gril_sim::render::bench_render(world.clone(), half_px, frames);
             println!("{rb112} (the camera of `eval --camera-px 112`)");

@@ -173,6 +173,51 @@ pub struct Renderer {
     gtex: Arc<GroundTex>,
     /// The same at coarser texels for distant ground (fewer cache misses, less aliasing).
     gtex_far: Arc<GroundTex>,
+    /// The instruction set of the per-pixel loop.
+    isa: RenderIsa,
+}
+
+/// The instruction set the per-pixel loop runs with. Both give the same frames, bit for bit
+/// (tested): the choice changes the speed only.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RenderIsa {
+    /// The build's baseline target (x86-64: SSE2).
+    Baseline,
+    /// x86-64 with AVX2 and SSE4.1 (no FMA), chosen at run time where the CPU has them.
+    Avx2,
+}
+
+impl RenderIsa {
+    /// The fastest one this CPU has.
+    pub fn detect() -> RenderIsa {
+        if RenderIsa::Avx2.available() {
+            RenderIsa::Avx2
+        } else {
+            RenderIsa::Baseline
+        }
+    }
+
+    /// Whether this CPU can run it.
+    pub fn available(self) -> bool {
+        match self {
+            RenderIsa::Baseline => true,
+            #[cfg(target_arch = "x86_64")]
+            RenderIsa::Avx2 => {
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("sse4.1")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            RenderIsa::Avx2 => false,
+        }
+    }
+}
+
+impl std::fmt::Display for RenderIsa {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            RenderIsa::Baseline => "baseline",
+            RenderIsa::Avx2 => "avx2",
+        })
+    }
 }
 
 thread_local! {
@@ -197,14 +242,20 @@ pub struct RenderBench {
     pub parallel_fps: f64,
     /// Rayon worker threads used for `parallel_fps`.
     pub threads: usize,
+    /// The per-pixel loop's instruction set.
+    pub isa: RenderIsa,
+    /// FNV-1a 64 of every [`bench_poses`] frame, rendered once outside the timed loops: equal
+    /// digests mean a change to the renderer changed its speed only, not one bit of its frames
+    /// (on one machine: libm's trigonometry may differ in the last bit between machines).
+    pub digest: u64,
 }
 
 impl std::fmt::Display for RenderBench {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "render {}x{}: {:.1} frames/s on one core ({} frames in {:.3} s), {:.1} frames/s on {} threads",
-            self.width_px, self.height_px, self.single_thread_fps, self.frames, self.single_thread_s, self.parallel_fps, self.threads
+            "render {}x{} ({}): {:.1} frames/s on one core ({} frames in {:.3} s), {:.1} frames/s on {} threads, frame digest {:016x}",
+            self.width_px, self.height_px, self.isa, self.single_thread_fps, self.frames, self.single_thread_s, self.parallel_fps, self.threads, self.digest
         )
     }
 }
@@ -269,6 +320,7 @@ impl Renderer {
             samples: Arc::new(accel::profile_samples(MAX_DIST_M)),
             gtex: Arc::new(GroundTex::default()),
             gtex_far: Arc::new(GroundTex::default()),
+            isa: RenderIsa::detect(),
         };
         let (x0, y0, ext) = {
             let t = &r.world.terrain;
@@ -279,6 +331,21 @@ impl Renderer {
         }));
         r.gtex_far = Arc::new(r.gtex.downsampled());
         r
+    }
+
+    /// Runs the per-pixel loop with `isa` (tests and benchmarks: the frames are the same bits
+    /// either way). Returns false, and changes nothing, when this CPU lacks it.
+    pub fn set_isa(&mut self, isa: RenderIsa) -> bool {
+        if !isa.available() {
+            return false;
+        }
+        self.isa = isa;
+        true
+    }
+
+    /// The instruction set of the per-pixel loop.
+    pub fn isa(&self) -> RenderIsa {
+        self.isa
     }
 
     /// The camera configuration in use.
@@ -361,14 +428,7 @@ impl Renderer {
         let f = self.frame(pos_ned, att, task, t_s);
         let mut go = |acc: &mut Accel| {
             acc.build(&self.view(&f));
-            let row_len = self.cam.width_px as usize * 3;
-            for (r, row) in out_rgb
-                .chunks_mut(row_len)
-                .take(self.cam.height_px as usize)
-                .enumerate()
-            {
-                self.render_row(&f, acc, r, row);
-            }
+            self.render_rows(&f, acc, out_rgb);
             self.flare(&f, out_rgb);
         };
         SCRATCH.with(|cell| match cell.try_borrow_mut() {
@@ -437,7 +497,40 @@ impl Renderer {
         self.render_image(&p, &att, task, 0.0)
     }
 
+    /// Every row of the frame, on the calling thread, with the instruction set chosen in
+    /// [`Renderer::new`] (or [`Renderer::set_isa`]).
+    fn render_rows(&self, f: &Frame, acc: &Accel, out_rgb: &mut [u8]) {
+        let row_len = self.cam.width_px as usize * 3;
+        for (r, row) in out_rgb
+            .chunks_mut(row_len)
+            .take(self.cam.height_px as usize)
+            .enumerate()
+        {
+            self.render_row(f, acc, r, row);
+        }
+    }
+
+    /// One row with the renderer's instruction set.
     fn render_row(&self, f: &Frame, acc: &Accel, r: usize, row: &mut [u8]) {
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `isa` is `Avx2` only where the CPU has AVX2 and SSE4.1 (`set_isa` checks).
+            RenderIsa::Avx2 => unsafe { self.render_row_avx2(f, acc, r, row) },
+            _ => self.render_row_body(f, acc, r, row),
+        }
+    }
+
+    /// The row loop compiled for AVX2 and SSE4.1, without FMA: every operation rounds as in the
+    /// baseline build (IEEE, no contraction), so the frame is the same bytes, and the
+    /// conversions, floors and compares take fewer instructions.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,sse4.1,sse4.2,popcnt")]
+    unsafe fn render_row_avx2(&self, f: &Frame, acc: &Accel, r: usize, row: &mut [u8]) {
+        self.render_row_body(f, acc, r, row);
+    }
+
+    #[inline(always)]
+    fn render_row_body(&self, f: &Frame, acc: &Accel, r: usize, row: &mut [u8]) {
         let w = self.cam.width_px as usize;
         let inv_f = 1.0 / self.focal_px;
         let yc = (r as f64 + 0.5 - 0.5 * self.cam.height_px as f64) * inv_f;
@@ -445,12 +538,33 @@ impl Renderer {
         let right = f.m.column(1) * inv_f;
         let x0 = 0.5 - 0.5 * w as f64;
         let mut hint = 0usize;
-        for (c, px) in row.chunks_exact_mut(3).take(w).enumerate() {
-            let d = (base + right * (x0 + c as f64)).normalize();
-            let col = add(self.shade(f, acc, &d, c, r, &mut hint), f.veil);
-            px[0] = to_u8(col[0]);
-            px[1] = to_u8(col[1]);
-            px[2] = to_u8(col[2]);
+        // The pixel rays in blocks of ROW_BLOCK, computed first in straight-line loops that
+        // vectorize (the same operations in the same order as `normalize`: the same bits).
+        const ROW_BLOCK: usize = 16;
+        let (mut dx, mut dy, mut dz) = ([0f64; ROW_BLOCK], [0f64; ROW_BLOCK], [0f64; ROW_BLOCK]);
+        let len = 3 * w.min(row.len() / 3);
+        for (b, block) in row[..len].chunks_mut(3 * ROW_BLOCK).enumerate() {
+            let c0 = b * ROW_BLOCK;
+            let n = block.len() / 3;
+            for i in 0..ROW_BLOCK {
+                let u = x0 + (c0 + i) as f64;
+                let (x, y, z) = (
+                    base.x + right.x * u,
+                    base.y + right.y * u,
+                    base.z + right.z * u,
+                );
+                let norm = (x * x + y * y + z * z).sqrt();
+                dx[i] = x / norm;
+                dy[i] = y / norm;
+                dz[i] = z / norm;
+            }
+            for (i, px) in block.chunks_exact_mut(3).take(n).enumerate() {
+                let d = Vector3::new(dx[i], dy[i], dz[i]);
+                let col = add(self.shade(f, acc, &d, c0 + i, r, &mut hint), f.veil);
+                px[0] = to_u8(col[0]);
+                px[1] = to_u8(col[1]);
+                px[2] = to_u8(col[2]);
+            }
         }
     }
 
@@ -790,7 +904,18 @@ pub fn bench_poses(world: &World) -> Vec<(Vector3<f64>, UnitQuaternion<f64>)> {
 /// Measures render speed: `frames` frames over [`bench_poses`] on the calling thread, then the
 /// same with [`Renderer::render_par`].
 pub fn bench_render(world: Arc<World>, cam: CameraConfig, frames: usize) -> RenderBench {
-    let r = Renderer::new(world.clone(), cam);
+    bench_render_isa(world, cam, frames, RenderIsa::detect())
+}
+
+/// [`bench_render`] with the per-pixel loop on `isa` (the detected one where this CPU lacks it).
+pub fn bench_render_isa(
+    world: Arc<World>,
+    cam: CameraConfig,
+    frames: usize,
+    isa: RenderIsa,
+) -> RenderBench {
+    let mut r = Renderer::new(world.clone(), cam);
+    r.set_isa(isa);
     let poses = bench_poses(&world);
     let frames = frames.max(1);
     let mut buf = vec![0u8; r.camera().frame_len()];
@@ -808,6 +933,11 @@ pub fn bench_render(world: Arc<World>, cam: CameraConfig, frames: usize) -> Rend
         r.render_par(p, a, Task::Stationary, 0.0, &mut buf);
     }
     let par = t1.elapsed().as_secs_f64();
+    let mut digest = FNV_OFFSET;
+    for (p, a) in &poses {
+        r.render(p, a, Task::Stationary, 0.0, &mut buf);
+        digest = fnv1a(digest, &buf);
+    }
     RenderBench {
         frames,
         width_px: r.camera().width_px,
@@ -816,7 +946,19 @@ pub fn bench_render(world: Arc<World>, cam: CameraConfig, frames: usize) -> Rend
         single_thread_fps: frames as f64 / single,
         parallel_fps: frames as f64 / par,
         threads: rayon::current_num_threads(),
+        isa: r.isa(),
+        digest,
     }
+}
+
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// FNV-1a 64 of `bytes`, continued from `h`.
+fn fnv1a(mut h: u64, bytes: &[u8]) -> u64 {
+    for &b in bytes {
+        h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
 }
 
 #[cfg(test)]

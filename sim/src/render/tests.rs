@@ -52,6 +52,55 @@ fn pose_looking_at_truck(
     None
 }
 
+/// The run-time instruction set changes the speed only: every bench pose (trees, ground, sky,
+/// the sun in view, rolled and pitched) renders to the same bytes with either, serial and
+/// parallel, at the camera's size and at an odd one (partial tiles).
+#[test]
+fn the_avx2_row_loop_gives_the_baseline_bytes() {
+    if !RenderIsa::Avx2.available() {
+        eprintln!("skipped: this CPU has no AVX2 + SSE4.1 (only the baseline loop runs here)");
+        return;
+    }
+    let w = renderer().world().clone();
+    let poses = bench_poses(&w);
+    let sun = w.config.sun_dir_ned();
+    let p0 = poses[0].0;
+    let into_sun = UnitQuaternion::from_euler_angles(0.1, 0.15, sun.y.atan2(sun.x));
+    for cam in [
+        CameraConfig::default(),
+        CameraConfig {
+            width_px: 97,
+            height_px: 61,
+            ..CameraConfig::default()
+        },
+    ] {
+        let mut base = Renderer::new(w.clone(), cam.clone());
+        assert!(base.set_isa(RenderIsa::Baseline));
+        let mut fast = base.clone();
+        assert!(fast.set_isa(RenderIsa::Avx2));
+        assert_eq!(
+            (base.isa(), fast.isa()),
+            (RenderIsa::Baseline, RenderIsa::Avx2)
+        );
+        let mut a = vec![0u8; cam.frame_len()];
+        let mut b = vec![1u8; cam.frame_len()];
+        let mut c = vec![2u8; cam.frame_len()];
+        let mut differing = 0;
+        let picks = poses.iter().step_by(7).copied().chain([(p0, into_sun)]);
+        for (k, (p, att)) in picks.enumerate() {
+            base.render(&p, &att, Task::Moving, 3.0 * k as f64, &mut a);
+            fast.render(&p, &att, Task::Moving, 3.0 * k as f64, &mut b);
+            fast.render_par(&p, &att, Task::Moving, 3.0 * k as f64, &mut c);
+            differing += (a != b) as usize + (a != c) as usize;
+        }
+        assert_eq!(
+            differing, 0,
+            "{}x{}: frames differ between the loops",
+            cam.width_px, cam.height_px
+        );
+    }
+}
+
 #[test]
 fn same_pose_gives_identical_bytes() {
     let r = renderer();
