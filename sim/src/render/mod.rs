@@ -183,7 +183,8 @@ pub struct Renderer {
 pub enum RenderIsa {
     /// The build's baseline target (x86-64: SSE2).
     Baseline,
-    /// x86-64 with AVX2 and SSE4.1 (no FMA), chosen at run time where the CPU has them.
+    /// x86-64 with AVX2, SSE4.1, SSE4.2 and POPCNT (no FMA), chosen at run time where the CPU
+    /// has them.
     Avx2,
 }
 
@@ -203,7 +204,10 @@ impl RenderIsa {
             RenderIsa::Baseline => true,
             #[cfg(target_arch = "x86_64")]
             RenderIsa::Avx2 => {
-                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("sse4.1")
+                std::is_x86_feature_detected!("avx2")
+                    && std::is_x86_feature_detected!("sse4.1")
+                    && std::is_x86_feature_detected!("sse4.2")
+                    && std::is_x86_feature_detected!("popcnt")
             }
             #[cfg(not(target_arch = "x86_64"))]
             RenderIsa::Avx2 => false,
@@ -514,7 +518,8 @@ impl Renderer {
     fn render_row(&self, f: &Frame, acc: &Accel, r: usize, row: &mut [u8]) {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `isa` is `Avx2` only where the CPU has AVX2 and SSE4.1 (`set_isa` checks).
+            // SAFETY: `isa` is `Avx2` only where the CPU has every feature `render_row_avx2` is
+            // compiled for (`RenderIsa::available`, checked by `detect` and `set_isa`).
             RenderIsa::Avx2 => unsafe { self.render_row_avx2(f, acc, r, row) },
             _ => self.render_row_body(f, acc, r, row),
         }
