@@ -180,8 +180,7 @@ impl Projector {
     /// The box `lo`..`hi` (NED) as a primitive: its nearest distance and its screen rectangle
     /// (with margin); `None` when it is out of range or out of view.
     fn prim(&self, lo: [f64; 3], hi: [f64; 3], kind: u8, id: u32) -> Option<Prim> {
-        let Projector { mt, pos, f, w, h, maxd, cos_edge } = *self;
-        let (wf, hf) = (w as f32, h as f32);
+        let (pos, maxd) = (self.pos, self.maxd);
         // Nearest point of the box.
         let q = Vector3::new(
             pos.x.clamp(lo[0], hi[0]),
@@ -189,9 +188,34 @@ impl Projector {
             pos.z.clamp(lo[2], hi[2]),
         );
         let t_near = (q - pos).norm();
-        if t_near > maxd {
+        if t_near > maxd || self.behind(lo, hi, t_near) {
             return None;
         }
+        self.prim_in_front(lo, hi, t_near, kind, id)
+    }
+
+    /// Whether the box is behind the clip plane as a whole: every corner's forward coordinate
+    /// is at most the centre's plus the half-diagonal, so when that is below
+    /// `t_near * cos_edge` (less a slack far above the rounding of the corner transforms) no
+    /// corner is in front, and [`Projector::prim_in_front`] would refuse the box too. It skips
+    /// the 8 corner transforms for the boxes behind the camera: the same primitives, the same
+    /// frames (tested).
+    #[inline(always)]
+    fn behind(&self, lo: [f64; 3], hi: [f64; 3], t_near: f64) -> bool {
+        let centre = Vector3::new(0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2]));
+        let half_diag = 0.5 * Vector3::new(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]).norm();
+        let rel = centre - self.pos;
+        let mt = &self.mt;
+        let fwd = mt[(0, 0)] * rel.x + mt[(0, 1)] * rel.y + mt[(0, 2)] * rel.z;
+        let slack = 1e-6 * (rel.norm() + half_diag) + 1e-9;
+        fwd + half_diag + slack < t_near * self.cos_edge
+    }
+
+    /// [`Projector::prim`] after the range and `behind` tests: the box's screen rectangle
+    /// from its corners clipped at the plane `t_near * cos_edge`.
+    fn prim_in_front(&self, lo: [f64; 3], hi: [f64; 3], t_near: f64, kind: u8, id: u32) -> Option<Prim> {
+        let Projector { mt, pos, f, w, h, maxd: _, cos_edge } = *self;
+        let (wf, hf) = (w as f32, h as f32);
         let mut x0 = f32::INFINITY;
         let mut x1 = f32::NEG_INFINITY;
         let mut y0 = f32::INFINITY;
@@ -783,7 +807,58 @@ pub(super) fn trace(
 
 #[cfg(test)]
 mod tests {
-    use super::search_from;
+    use super::{search_from, Projector};
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    /// The `behind` pre-test only refuses boxes that the corner test refuses too: random
+    /// cameras (any attitude) and boxes of every size around them, inside them included.
+    #[test]
+    fn the_behind_test_refuses_only_boxes_the_corner_test_refuses() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut uniform = move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (mut behind, mut visible, mut boxes) = (0usize, 0usize, 0usize);
+        for _ in 0..400 {
+            let pos = Vector3::new(200.0 * uniform() - 100.0, 200.0 * uniform() - 100.0, -30.0 * uniform());
+            let att = UnitQuaternion::from_euler_angles(
+                (uniform() - 0.5) * 1.2,
+                (uniform() - 0.5) * 1.2,
+                uniform() * std::f64::consts::TAU,
+            );
+            let m = *att.to_rotation_matrix().matrix();
+            for (w, focal) in [(112usize, 56.0f64), (224, 112.0), (97, 48.5)] {
+                let (hw, hh) = (0.5 * w as f64 / focal, 0.5 * w as f64 / focal);
+                let proj = Projector {
+                    mt: m.transpose(),
+                    pos,
+                    f: focal,
+                    w,
+                    h: w,
+                    maxd: 120.0,
+                    cos_edge: 0.99 / (1.0 + hw * hw + hh * hh).sqrt(),
+                };
+                for _ in 0..60 {
+                    let r = 40.0 * uniform() * uniform();
+                    let c = pos + Vector3::new(uniform() - 0.5, uniform() - 0.5, uniform() - 0.5) * (2.0 * r + 1.0);
+                    let half = Vector3::new(uniform(), uniform(), uniform()) * (0.05 + 6.0 * uniform());
+                    let (lo, hi): ([f64; 3], [f64; 3]) = ((c - half).into(), (c + half).into());
+                    let q = Vector3::new(pos.x.clamp(lo[0], hi[0]), pos.y.clamp(lo[1], hi[1]), pos.z.clamp(lo[2], hi[2]));
+                    let t_near = (q - pos).norm();
+                    boxes += 1;
+                    let exact = proj.prim_in_front(lo, hi, t_near, 1, 0);
+                    visible += exact.is_some() as usize;
+                    if proj.behind(lo, hi, t_near) {
+                        behind += 1;
+                        assert!(exact.is_none(), "refused a box in view: {lo:?}..{hi:?} from {pos:?}");
+                    }
+                }
+            }
+        }
+        // Both cases occur often, so the check means something.
+        assert!(behind > boxes / 5 && visible > boxes / 10, "{behind} behind, {visible} visible of {boxes}");
+    }
 
     #[test]
     fn galloping_search_matches_partition_point() {
