@@ -692,9 +692,10 @@ fn flight_ticks(text: &str) -> Vec<String> {
 #[test]
 fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exactly_with_the_model_file_replaced_in_flight() {
     // The shipped GRIL (round 6 of reports/2026-12-24-both-tasks) reaches the truck from eval
-    // start 8 in the windless `sitl` flight (32.3 s); windless it reaches from 8 of the 10 eval
-    // starts (eval:0 and eval:5 time out), and 54 % of the seeded-wind stationary evaluation
-    // rollouts.
+    // start 8 in the windless `sitl` flight at the default 112 px camera (28.3 s; 32.3 s at
+    // 224 px); windless it reaches from 5 of the 10 eval starts there (1, 3, 4, 7, 8; 8 of 10 at
+    // 224 px), and 70 % of Table 1's seeded-wind stationary rollouts
+    // (reports/2026-12-25-table1-112).
     let _serial = serial();
     let first = run_sitl("eval:8");
     // Issue 17: the second flight flies a copy of the shipped file, and that file is overwritten
@@ -742,7 +743,7 @@ fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exa
         assert_eq!(summary_field(&first, field), summary_field(&second, field), "{field} differs");
     }
     let (a, b) = (flight_ticks(&first), flight_ticks(&second));
-    // Take-off to the truck: the shipped model reaches it in 25.7 s, about 390 ticks at 15 Hz.
+    // Take-off to the truck: the shipped model reaches it in 28.3 s, about 420 ticks at 15 Hz.
     assert!(a.len() > 350, "a whole flight: {} ticks", a.len());
     assert_eq!(a.len(), b.len(), "tick count differs");
     if let Some((i, (x, y))) = a.iter().zip(&b).enumerate().find(|(_, (x, y))| x != y) {

@@ -1033,9 +1033,11 @@ pub struct SitlConfig {
     /// MJPEG camera port. Default 5600, range [1, 65535].
     pub camera_port: u16,
     /// Side of the square frames the simulated camera renders and serves (90 deg field of
-    /// view), px. Default 224 (the demonstrations', the shipped models' and every report's
-    /// frames), range [32, 1024]. A smaller camera renders fewer pixels (96 x 96 about 5x
-    /// faster than 224 x 224), but every frame differs, so its flights are not the reports'.
+    /// view), px. Default 112: a quarter of the demonstrations' 224 x 224 pixels, still above
+    /// the shipped models' 96 x 96 input; it flies the shipped GRIL as well as 224 does
+    /// (reports/2026-12-22-camera-px) at about twice the rollout rate. Range [32, 1024]. Every
+    /// frame differs from another size's, so flights at 224 (every report before 2026-12-25,
+    /// whose scripts pin `--camera-px 224`) are not these.
     pub camera_px: u32,
 }
 
@@ -1058,7 +1060,7 @@ impl Default for SitlConfig {
             speedup: 1.0,
             mavlink_port: 5760,
             camera_port: 5600,
-            camera_px: 224,
+            camera_px: 112,
         }
     }
 }
@@ -1441,10 +1443,11 @@ mod tests {
     fn sitl_camera_size_has_a_default_and_a_range() {
         let c = PilotConfig::from_toml_str(&with_hash("[sitl]\n")).unwrap();
         let cam = c.sitl.as_ref().unwrap().camera();
-        assert_eq!((cam.width_px, cam.height_px), (224, 224));
-        assert_eq!(cam, gril_sim::render::CameraConfig::default());
-        let c = PilotConfig::from_toml_str(&with_hash("[sitl]\ncamera_px = 112\n")).unwrap();
-        assert_eq!(c.sitl.as_ref().unwrap().camera().width_px, 112);
+        assert_eq!((cam.width_px, cam.height_px), (112, 112));
+        // The rest of the camera is the simulator's (90 deg field of view, level mount), and
+        // 224 is the simulator's own camera, the demonstrations'.
+        let c = PilotConfig::from_toml_str(&with_hash("[sitl]\ncamera_px = 224\n")).unwrap();
+        assert_eq!(c.sitl.as_ref().unwrap().camera(), gril_sim::render::CameraConfig::default());
         for bad in ["16", "2000"] {
             let e = PilotConfig::from_toml_str(&with_hash(&format!("[sitl]\ncamera_px = {bad}\n"))).unwrap_err();
             assert_eq!(e.key(), Some("sitl.camera_px"), "{e}");

@@ -991,8 +991,8 @@ mod sitl {
         #[arg(long)]
         pub face_truck: bool,
         /// Side of the simulated camera's square frames, px (overrides sitl.camera_px of the
-        /// config; default 224, the reports' frames). Every frame differs from the 224 px ones, so
-        /// the rollouts are not the reports'; 112 renders a quarter of the pixels.
+        /// config, default 112). Every frame differs from another size's: the reports before
+        /// 2026-12-25 flew 224, the demonstrations' camera (four times the pixels).
         #[arg(long)]
         pub camera_px: Option<u32>,
         /// Flight stack: builtin (lockstep) or ardupilot (real ArduCopter SITL through the JSON

@@ -209,11 +209,13 @@ fn reduced_evaluation_writes_consistent_report() {
     assert!(has([0, 255, 255]), "no predicted-gaze (cyan) pixels");
     assert!(has([255, 0, 255]), "no expert-gaze (magenta) pixels");
     // The plotted start's rollout keeps the frames served at 2, 6, 12, 20 s after the first
-    // command (those it lived to) with the predicted gaze; start 1 keeps none.
+    // command (those it lived to) with the predicted gaze; start 1 keeps none. They are the
+    // served frames: the SITL camera's default 112 px (the strip above renders the
+    // demonstrations' 224 px camera).
     let rg = out.join("gaze_rollouts/m0_test_gril_stationary_s0_r0.png");
     let rs = image::open(&rg).unwrap_or_else(|e| panic!("{}: {e}", rg.display())).to_rgb8();
     assert!(
-        (1..=4).any(|k| rs.width() == k * 228 - 4) && rs.height() == 224,
+        (1..=4).any(|k| rs.width() == k * 116 - 4) && rs.height() == 112,
         "{}x{}",
         rs.width(),
         rs.height()
@@ -425,22 +427,23 @@ fn camera_size_sets_the_frames_served_and_collected() {
             .output()
             .expect("run gril-pilot eval")
     };
-    let o = run("112", "cam112");
+    // 160: neither the default (112) nor the demonstrations' 224.
+    let o = run("160", "cam160");
     let text = format!("{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
     assert!(o.status.success() && !text.contains("panicked"), "eval failed:\n{text}");
     let cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(base.join("cam112_report/config.json")).unwrap()).unwrap();
-    assert_eq!(cfg["camera_px"], serde_json::json!([112, 112]));
-    let results = std::fs::read_to_string(base.join("cam112_report/results.csv")).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(base.join("cam160_report/config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["camera_px"], serde_json::json!([160, 160]));
+    let results = std::fs::read_to_string(base.join("cam160_report/results.csv")).unwrap();
     assert_eq!(results.lines().count(), 2, "{results}");
-    let data = base.join("cam112");
+    let data = base.join("cam160");
     let man: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(data.join("manifest.json")).unwrap()).unwrap();
     let dir = data.join(man["episodes"][0]["dir"].as_str().unwrap());
     let log = std::fs::read_to_string(dir.join("log.csv")).unwrap();
     let frames: Vec<String> = log.lines().skip(1).map(|l| split_csv(l).remove(0)).collect();
     assert!(frames.len() > 20, "{} frames", frames.len());
     for f in [&frames[0], &frames[frames.len() / 2], &frames[frames.len() - 1]] {
-        assert_eq!(image::image_dimensions(dir.join(f)).unwrap(), (112, 112), "{f}");
+        assert_eq!(image::image_dimensions(dir.join(f)).unwrap(), (160, 160), "{f}");
     }
     // Out of range: refused by name, nothing flown or written.
     for bad in ["16", "2048"] {

@@ -43,8 +43,8 @@ O="$runs/offline_gril"
     --run-name gril_offline
 D="$runs/dagger_gril"
 r0=(--round0-model "$O/gril_int8.onnx")
-"$py" -m gril_train dagger --demos data/demos --out "$D" --rounds 1 --jobs 2 "${r0[@]}"
-"$py" -m gril_train dagger --demos data/demos --out "$D" --rounds 3 --mixed-rollouts 0 --jobs 2 "${r0[@]}"
+"$py" -m gril_train dagger --camera-px 224 --demos data/demos --out "$D" --rounds 1 --jobs 2 "${r0[@]}"
+"$py" -m gril_train dagger --camera-px 224 --demos data/demos --out "$D" --rounds 3 --mixed-rollouts 0 --jobs 2 "${r0[@]}"
 
 ft=(--set train.epochs=1 --set train.sample_budget=0 --set train.max_train_samples=40000 --set train.lr=0.00015)
 base=(--data data/demos --data "$D/round1/onpolicy@3" --data "$D/round1/mixed@3" --data "$D/round2/onpolicy@3"
@@ -62,7 +62,7 @@ fly() {  # MODEL OUT DATA ROLLOUT_HEADING_SEED BETA TAKEOVER_M NOTE
     [[ -f "$3/manifest.json" ]] && return 0
     local sha
     sha="$(sha256sum "$1" | cut -d' ' -f1)"
-    "$pilot" eval --models "$(realpath "$1")" --sha256 "$sha" --task stationary --start-set train --starts 24 \
+    "$pilot" eval --camera-px 224 --models "$(realpath "$1")" --sha256 "$sha" --task stationary --start-set train --starts 24 \
         --rollouts 1 --heading-seed "$4" --seed 7 --jobs 2 --no-gaze-strips --out "$(realpath -m "$2")" \
         --collect "$(realpath -m "$3")" --beta "$5" --takeover-clearance-m "$6" --collect-note "$7"
 }
@@ -84,7 +84,7 @@ build r5vel "$runs/ctx/r4ctx8/runs/gril_r4ctx8/best.pt" "${base[@]}" --data "$C/
     --data "$C8/onpolicy@3" --data "$C8/mixed@3" --set model.context=turn_memory+body_velocity --set model.context_gain=8
 
 # 7. DAgger from r5vel.
-"$py" -m gril_train dagger --method gril --demos data/demos --out "$runs/dagger_vel" --rounds 2 \
+"$py" -m gril_train dagger --camera-px 224 --method gril --demos data/demos --out "$runs/dagger_vel" --rounds 2 \
     --round0-model "$runs/ctx/r5vel/gril_int8.onnx" --round0-init "$runs/ctx/r5vel/runs/gril_r5vel/best.pt" \
     --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0 \
     --set model.context=turn_memory+body_velocity --set model.context_gain=8 \
@@ -94,7 +94,7 @@ build r5vel "$runs/ctx/r4ctx8/runs/gril_r4ctx8/best.pt" "${base[@]}" --data "$C/
 # 8. Turn-memory search labels from the 2026-12-16 shipped model on.
 [[ -f "$runs/shipped_gril_import/best.pt" ]] || "$py" -m gril_train import-onnx "$runs/dagger_vel/round1/gril_fp32.onnx" \
     --data data/demos --out "$runs/shipped_gril_import"
-"$py" -m gril_train dagger --method gril --demos data/demos --out "$runs/dagger_mem" --rounds 3 \
+"$py" -m gril_train dagger --camera-px 224 --method gril --demos data/demos --out "$runs/dagger_mem" --rounds 3 \
     --round0-model "$runs/dagger_vel/round1/gril_int8.onnx" --round0-init "$runs/shipped_gril_import/best.pt" \
     --measure-rollouts 2 --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0 --search-rule turn-memory \
     --set model.context=turn_memory+body_velocity --set model.context_gain=8 --jobs 2

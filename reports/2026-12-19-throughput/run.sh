@@ -32,7 +32,7 @@ for rep in 1 2; do
     for b in "${bins[@]}"; do
         tag="$(basename "$(dirname "$b")")_$(basename "$b")_$rep"
         /usr/bin/time -f "%e s wall, %U s user, %S s sys" -o "$out/time_$tag.txt" \
-            "$b/gril-pilot" eval --models models/gril_int8.onnx --task stationary --starts 4 \
+            "$b/gril-pilot" eval --camera-px 224 --models models/gril_int8.onnx --task stationary --starts 4 \
             --rollouts 1 --jobs 2 --no-gaze-strips --out "$out/eval_$tag" > "$out/eval_$tag.log" 2>&1
     done
 done
@@ -41,7 +41,7 @@ for d in "$out"/eval_*_1 "$out"/eval_*_2; do
 done | tee "$out/rows.txt"
 # One profile of the current build (perf, if installed): where the CPU time of a rollout goes.
 if command -v perf > /dev/null; then
-    perf record -F 499 -o "$out/perf.data" target/release/gril-pilot eval --models models/gril_int8.onnx \
+    perf record -F 499 -o "$out/perf.data" target/release/gril-pilot eval --camera-px 224 --models models/gril_int8.onnx \
         --task stationary --starts 4 --rollouts 1 --jobs 1 --no-gaze-strips --out "$out/eval_perf" > /dev/null 2>&1
     perf report -i "$out/perf.data" --no-children --sort comm,symbol --stdio 2>/dev/null \
         | python3 "$root/reports/2026-12-19-throughput/profile_summary.py" > "$out/profile.txt"

@@ -52,7 +52,7 @@ done
 for w in 2 3; do
     rm -rf "$out/campaign_w$w"
     training/.venv/bin/python -m gril_train campaign --out "$out/campaign_w$w" --workers "$w" --no-progress -- \
-        --models "$model" --task stationary --start-set train --starts 24 --rollouts 1 --heading-seed 9000 \
+        --camera-px 224 --models "$model" --task stationary --start-set train --starts 24 --rollouts 1 --heading-seed 9000 \
         --no-gaze-strips > "$out/campaign_w$w.log" 2>&1
 done
 # 3. Where a 112 px rollout's CPU goes.

@@ -36,7 +36,7 @@ fly() {  # VARIANT KIND HEADING_SEED ROLLOUTS TAKEOVER_M
   [ -f "$dir/data/manifest.json" ] && return 0
   rm -rf "$dir"; mkdir -p "$OUT/$v"
   stamp "$v $kind flights start"
-  $PILOT eval --models "$(realpath models/gril_int8.onnx)" --sha256 "$SHIP_SHA" --task stationary --start-set train \
+  $PILOT eval --camera-px 224 --models "$(realpath models/gril_int8.onnx)" --sha256 "$SHIP_SHA" --task stationary --start-set train \
     --starts 24 --rollouts "$4" --heading-seed "$3" --seed 7 --jobs 2 --no-gaze-strips --out "$(realpath -m "$dir/report")" \
     --collect "$(realpath -m "$dir/data")" --search-rule turn-memory --takeover-clearance-m "$5" \
     --collect-note "2026-12-22 conservative-expert study: $v $kind" "${extra[@]}" > "$dir.log" 2>&1

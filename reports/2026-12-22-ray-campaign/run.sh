@@ -11,7 +11,7 @@ out="$(cd "${1:-$(dirname "$0")}" && pwd)"
 cd "$root"
 bash training/setup_venv.sh >/dev/null
 cargo build --release --bins -q
-args=(--models models/gril_int8.onnx,models/bc_int8.onnx,models/agil_int8.onnx,models/cgl_int8.onnx --expert
+args=(--camera-px 224 --models models/gril_int8.onnx,models/bc_int8.onnx,models/agil_int8.onnx,models/cgl_int8.onnx --expert
       --task both --starts 3 --rollouts 1 --max-time-s 60)
 rm -rf "$out/local" "$out/ray"
 ./target/release/gril-pilot eval "${args[@]}" --jobs 2 --out "$out/local" > "$out/local.log" 2>&1

@@ -26,7 +26,7 @@ measure() {  # MODEL OUT_DIR HEADING_SEED
   [ -f "$out/results.csv" ] && return 0
   stamp "measure $model $3 start"
   sha=$(sha256sum "$model" | cut -d' ' -f1)
-  $PILOT eval --models "$(realpath "$model")" --sha256 "$sha" --task stationary --start-set train \
+  $PILOT eval --camera-px 224 --models "$(realpath "$model")" --sha256 "$sha" --task stationary --start-set train \
     --starts 24 --rollouts 2 --heading-seed "$3" --seed 7 --jobs 2 --no-gaze-strips --out "$(realpath -m "$out")" \
     --search-rule turn-memory > "$out.log" 2>&1
   stamp "measure $model $3 done"
@@ -37,7 +37,7 @@ fly() {  # KIND HEADING_SEED ROLLOUTS TAKEOVER_M
   [ -f "$dir/data/manifest.json" ] && return 0
   rm -rf "$dir"; mkdir -p "$OUT/flights"
   stamp "$1 flights start"
-  $PILOT eval --models "$(realpath models/gril_int8.onnx)" --sha256 "$SHIP_SHA" --task stationary --start-set train \
+  $PILOT eval --camera-px 224 --models "$(realpath models/gril_int8.onnx)" --sha256 "$SHIP_SHA" --task stationary --start-set train \
     --starts 24 --rollouts "$3" --heading-seed "$2" --seed 7 --jobs 2 --no-gaze-strips --out "$(realpath -m "$dir/report")" \
     --collect "$(realpath -m "$dir/data")" --search-rule turn-memory --takeover-clearance-m "$4" \
     --collect-note "2026-12-22 conservative-expert study: ctl $1" > "$dir.log" 2>&1
@@ -68,7 +68,7 @@ for v in "$@"; do
     loop)
       CK=$(ls "$OUT/wise50/model/runs/gril_wise50/best.pt")
       stamp "loop start"
-      $PY -m gril_train dagger --method gril --demos data/demos --out "$OUT/loop_w50" --rounds "${LOOP_ROUNDS:-3}" \
+      $PY -m gril_train dagger --camera-px 224 --method gril --demos data/demos --out "$OUT/loop_w50" --rounds "${LOOP_ROUNDS:-3}" \
         --round0-model "$OUT/wise50/model/gril_int8.onnx" --round0-init "$CK" --measure-rollouts 2 \
         --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0 --search-rule turn-memory --blend-previous 0.5 \
         --extra-data "$OUT/flights/onpolicy/data" --extra-data "$OUT/flights/mixed/data" \

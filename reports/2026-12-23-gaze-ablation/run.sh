@@ -23,7 +23,7 @@ git show ef9ed20:models/gril_fp32.onnx > "$runs/r0/gril_fp32.onnx"
     --data data/demos --out "$runs/shipped_gril_import"
 common=(--set model.context=turn_memory+body_velocity --set model.context_gain=8)
 # 1. No gaze loss, 3 rounds (step 8's command plus loss.gaze_lambda=0).
-"$py" -m gril_train dagger --method gril --demos data/demos --out "$runs/dagger_mem_nogaze" --rounds 3 \
+"$py" -m gril_train dagger --camera-px 224 --method gril --demos data/demos --out "$runs/dagger_mem_nogaze" --rounds 3 \
     --round0-model "$runs/r0/gril_int8.onnx" --round0-init "$runs/shipped_gril_import/best.pt" \
     --measure-rollouts 2 --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0 --search-rule turn-memory \
     "${common[@]}" --set loss.gaze_lambda=0 --jobs 3
@@ -34,13 +34,13 @@ R="$runs/dagger_mem_nogaze/round1"
     --data "$R/mixed@3" --init "$runs/shipped_gril_import/best.pt" --set train.epochs=1 \
     --set train.sample_budget=0 --set train.max_train_samples=40000 --set train.lr=0.00015 "${common[@]}"
 m="$runs/gril_r1_paired/gril_int8.onnx"
-[[ -f "$runs/gril_r1_paired/measure/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+[[ -f "$runs/gril_r1_paired/measure/results.csv" ]] || target/release/gril-pilot eval --camera-px 224 --models "$m" \
     --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task stationary --start-set train --starts 24 --rollouts 2 \
     --heading-seed 9000 --seed 7 --jobs 3 --no-gaze-strips --max-time-s 60 --out "$runs/gril_r1_paired/measure"
 # 3. The no-gaze round 3 on three more heading sets.
 m="$runs/dagger_mem_nogaze/round3/gril_int8.onnx"
 for seed in 9001 9002 9003; do
-  [[ -f "$runs/nogaze_seed$seed/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+  [[ -f "$runs/nogaze_seed$seed/results.csv" ]] || target/release/gril-pilot eval --camera-px 224 --models "$m" \
       --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task stationary --start-set train --starts 24 --rollouts 2 \
       --heading-seed $seed --seed 7 --jobs 3 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
       --out "$runs/nogaze_seed$seed"
@@ -49,7 +49,7 @@ done
 for seed in 9001 9002 9003; do
   for m in "$runs/gril_r1_paired/gril_int8.onnx" "$runs/dagger_mem_nogaze/round1/gril_int8.onnx"; do
     o="$runs/r1_$(basename "$(dirname "$m")")_seed$seed"
-    [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+    [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --camera-px 224 --models "$m" \
         --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task stationary --start-set train --starts 24 --rollouts 2 \
         --heading-seed $seed --seed 7 --jobs 3 --no-gaze-strips --max-time-s 60 --search-rule turn-memory --out "$o"
   done

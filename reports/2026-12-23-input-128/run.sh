@@ -23,7 +23,7 @@ git show 1b473ef:models/gril_fp32.onnx > "$runs/r0/gril_fp32.onnx"
     --episodes 270 --seed 2 --out data/demos
 [[ -f "$runs/shipped_r3_import/best.pt" ]] || "$py" -m gril_train import-onnx "$runs/r0/gril_fp32.onnx" \
     --data data/demos --out "$runs/shipped_r3_import"
-"$py" -m gril_train dagger --method gril --demos data/demos --out "$runs/loop" --rounds 5 \
+"$py" -m gril_train dagger --camera-px 224 --method gril --demos data/demos --out "$runs/loop" --rounds 5 \
     --round0-model "$runs/r0/gril_int8.onnx" --round0-init "$runs/shipped_r3_import/best.pt" \
     --measure-rollouts 2 --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0 --search-rule turn-memory \
     --round1-budget 80000 --set model.context=turn_memory+body_velocity --set model.context_gain=8 \
@@ -31,7 +31,7 @@ git show 1b473ef:models/gril_fp32.onnx > "$runs/r0/gril_fp32.onnx"
 # The second heading set (the shipped model's rows on it: reports/2026-12-18-loss-weights/paired_seed9001).
 for r in 3 4 5; do
   m="$runs/loop/round$r/gril_int8.onnx"
-  [[ -f "$runs/seed9001_round$r/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+  [[ -f "$runs/seed9001_round$r/results.csv" ]] || target/release/gril-pilot eval --camera-px 224 --models "$m" \
       --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task stationary --start-set train --starts 24 --rollouts 2 \
       --heading-seed 9001 --seed 7 --jobs 3 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
       --out "$runs/seed9001_round$r"
@@ -40,7 +40,7 @@ done
 for seed in 9002 9003; do
   for name in shipped round3 round4; do
     case $name in shipped) m="$runs/r0/gril_int8.onnx";; *) m="$runs/loop/$name/gril_int8.onnx";; esac
-    [[ -f "$runs/seed${seed}_$name/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+    [[ -f "$runs/seed${seed}_$name/results.csv" ]] || target/release/gril-pilot eval --camera-px 224 --models "$m" \
         --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task stationary --start-set train --starts 24 --rollouts 2 \
         --heading-seed $seed --seed 7 --jobs 3 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
         --out "$runs/seed${seed}_$name"
@@ -49,7 +49,7 @@ done
 # The evaluation starts, flown once for the round chosen on the training starts (round 3).
 m="$runs/loop/round3/gril_int8.onnx"
 for task in stationary moving; do
-  [[ -f "$runs/eval_round3_$task/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+  [[ -f "$runs/eval_round3_$task/results.csv" ]] || target/release/gril-pilot eval --camera-px 224 --models "$m" \
       --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task $task --starts 10 --rollouts 5 --seed 7 --jobs 3 \
       --no-gaze-strips --out "$runs/eval_round3_$task"
 done

@@ -29,7 +29,7 @@ git show 1b473ef:models/gril_fp32.onnx > "$runs/r0/gril_fp32.onnx"
 echo "92982de6e43a6c05be850c27aae4f6dec4800ebb17b72c275600e0973266f5b3  $runs/r0/gril_int8.onnx" | sha256sum -c -
 imp="$runs/shipped_import"
 [[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx "$runs/r0/gril_fp32.onnx" --data data/demos --out "$imp"
-"$py" -m gril_train dagger --method gril --demos data/demos --out "$runs/loop" --rounds "$rounds" --task both \
+"$py" -m gril_train dagger --camera-px 224 --method gril --demos data/demos --out "$runs/loop" --rounds "$rounds" --task both \
     --round0-model "$runs/r0/gril_int8.onnx" --round0-init "$imp/best.pt" \
     --measure-rollouts 1 --mixed-rollouts 1 --beta0 0.0 --takeover-clearance-m 2.0 --search-rule turn-memory \
     --set model.context=turn_memory+body_velocity --set model.context_gain=8
@@ -38,7 +38,7 @@ imp="$runs/shipped_import"
 fly_heading_set() {
   local r=$1 seed=$2 m out="$runs/seed$2_round$1"
   if [[ $r == 0 ]]; then m="$runs/r0/gril_int8.onnx"; else m="$runs/loop/round$r/gril_int8.onnx"; fi
-  [[ -f "$out/results.csv" ]] || target/release/gril-pilot eval --models "$m" \
+  [[ -f "$out/results.csv" ]] || target/release/gril-pilot eval --camera-px 224 --models "$m" \
       --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task both --start-set train --starts 24 --rollouts 1 \
       --heading-seed "$seed" --seed 7 --no-gaze-strips --max-time-s 60 --search-rule turn-memory \
       --out "$out"

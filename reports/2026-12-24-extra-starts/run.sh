@@ -39,7 +39,7 @@ model_of() { if [[ $1 == 0 ]]; then echo "$both/loop/round6/gril_int8.onnx"; els
 judge() {
   local r=$1 m
   m="$(model_of "$r")"
-  local common=(--models "$m" --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task both --seed 7
+  local common=(--camera-px 224 --models "$m" --sha256 "$(sha256sum "$m" | cut -d' ' -f1)" --task both --seed 7
                 --no-gaze-strips --max-time-s 60 --search-rule turn-memory)
   [[ -f "$runs/seed9001_round$r/results.csv" ]] || target/release/gril-pilot eval "${common[@]}" \
       --start-set train --starts 24 --rollouts 1 --heading-seed 9001 --out "$runs/seed9001_round$r"
@@ -48,7 +48,7 @@ judge() {
 }
 judge 0
 for r in $(seq 1 "$rounds"); do
-  "$py" -m gril_train dagger --method gril --demos data/demos --out "$runs/loop" --rounds "$r" --task both \
+  "$py" -m gril_train dagger --camera-px 224 --method gril --demos data/demos --out "$runs/loop" --rounds "$r" --task both \
       --round0-model "$both/loop/round6/gril_int8.onnx" --round0-init "$both/loop/round6/runs/gril_round6/best.pt" \
       --measure-rollouts 1 --mixed-rollouts 1 --collect-start-set extra --collect-starts 48 \
       --beta0 0.0 --takeover-clearance-m 2.0 --search-rule turn-memory "${extra[@]}" \

@@ -30,7 +30,7 @@ recipe=(--measure-rollouts 2 --mixed-rollouts 1 --beta0 0.0 --takeover-clearance
 for r in $(seq 1 "$rounds"); do
     for m in gril bc cgl agil; do
         echo "== $(date -u +%H:%M:%S) $m: rounds 1-$r =="
-        "$py" -m gril_train dagger --method "$m" --demos data/demos --out "$runs/$m" --rounds "$r" \
+        "$py" -m gril_train dagger --camera-px 224 --method "$m" --demos data/demos --out "$runs/$m" --rounds "$r" \
             --round0-model "models/offline/${m}_int8.onnx" "${recipe[@]}"
     done
 done

@@ -31,7 +31,7 @@ for k in $(seq "$pairs"); do
     for b in "${bins[@]}"; do
         d="$out/eval_$(tag "$b")_$k"
         rm -rf "$d"
-        "$b/gril-pilot" eval --models models/gril_int8.onnx --task stationary --starts 4 --rollouts 1 \
+        "$b/gril-pilot" eval --camera-px 224 --models models/gril_int8.onnx --task stationary --starts 4 --rollouts 1 \
             --jobs 2 --no-gaze-strips --out "$d" > "$d.log" 2>&1
     done
 done

@@ -562,7 +562,7 @@ fn main() -> Result<()> {
             }
             let half_px = CameraConfig { width_px: 112, height_px: 112, ..CameraConfig::default() };
             let rb112 = gril_sim::render::bench_render(world.clone(), half_px, frames);
-            println!("{rb112} (the camera of `eval --camera-px 112`)");
+            println!("{rb112} (gril-pilot's SITL camera, `sitl.camera_px` default)");
             let model_px = CameraConfig { width_px: 96, height_px: 96, ..CameraConfig::default() };
             let rb96 = gril_sim::render::bench_render(world.clone(), model_px, frames);
             println!("{rb96} (the shipped model's input size)");

@@ -307,7 +307,8 @@ pub struct EvalOptions {
     /// on-policy collection are not available there).
     pub ardupilot: Option<ardupilot::ArduPilotStack>,
     /// The simulated camera the pilot flies from (`sitl.camera_px` of the config, or
-    /// `--camera-px`): 224 x 224 for every report; on-policy collection records its frames.
+    /// `--camera-px`): 112 x 112 by default (224 x 224 in the reports before 2026-12-25);
+    /// on-policy collection records its frames.
     pub camera: CameraConfig,
 }
 

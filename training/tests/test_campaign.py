@@ -62,8 +62,10 @@ def reference(tmp_path_factory):
 def test_campaign_rows_equal_eval_and_a_killed_worker_is_retried(reference, tmp_path):
     from gril_train.campaign import run_campaign
     out = tmp_path / "ray"
-    # Rollout #1's first attempt: its Ray worker is SIGKILLed 1.5 s into the flight.
-    s = run_campaign(ARGS, out, workers=2, progress=False, kill_first_attempt_of={1}, kill_after_s=1.5)
+    # Rollout #1's first attempt: its Ray worker is SIGKILLed 0.5 s after its gril-pilot started.
+    # That one rollout's process takes about 1.4 s here at the 112 px camera (model load, world,
+    # the 10 s flight), so the kill lands while it runs.
+    s = run_campaign(ARGS, out, workers=2, progress=False, kill_first_attempt_of={1}, kill_after_s=0.5)
     assert s["status"] == "assembled" and s["ray"]["cluster_cpus"] == 2
     # Per-core figures count the cores the flights ran on: the workers, at most the machine's.
     assert s["throughput"]["cores"] == min(2, os.cpu_count() or 1)

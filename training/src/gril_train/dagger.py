@@ -175,10 +175,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--finetune-lr", type=float, default=1.5e-4, help="learning rate when fine-tuning")
     ap.add_argument("--world-seed", type=int, default=7)
     ap.add_argument("--max-time-s", type=float, default=60.0, help="episode time limit of every flight, s")
-    ap.add_argument("--camera-px", type=int, default=224,
+    ap.add_argument("--camera-px", type=int, default=112,
                     help="side of the simulated camera's frames every flight is flown and collected from, px "
-                         "(224: the demonstrations' and the reports'; 112 flies the shipped GRIL at the same "
-                         "rate, about 2x faster: reports/2026-12-22-camera-px)")
+                         "(112: gril-pilot's SITL default, which flies the shipped GRIL as 224 does at about "
+                         "2x the rate, reports/2026-12-22-camera-px; 224: the demonstrations' camera and "
+                         "that of every loop before 2026-12-25)")
     ap.add_argument("--jobs", type=int, default=(os.cpu_count() or 1) + 1,
                     help="rollouts flown at once (default: one more than the cores, as gril-pilot eval)")
     ap.add_argument("--pilot", default=str(ROOT / "target/release/gril-pilot"))
