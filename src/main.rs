@@ -928,6 +928,11 @@ mod sitl {
         /// Starts 0..N of --start-set (at most 10 eval, 24 train, 48 extra or 24 holdout in the default world).
         #[arg(long, default_value_t = 10)]
         pub starts: usize,
+        /// Only these starts of --start-set, comma-separated indices, ascending (e.g. 0,3,5: the
+        /// far ones, to weight a collection); replaces --starts. Each start keeps its index, so
+        /// its headings and winds are those of a full run.
+        #[arg(long, value_delimiter = ',')]
+        pub start_indices: Option<Vec<usize>>,
         /// eval (the 10 held-out starts, Table 1), train (the 24 training starts: every
         /// learning choice is judged on these), extra (48 more training-region starts in
         /// clearings, for on-policy collection) or holdout (24 training-region starts that judge
@@ -977,9 +982,10 @@ mod sitl {
         /// Episode time limit, s (the paper's 60).
         #[arg(long, default_value_t = 60.0)]
         pub max_time_s: f64,
-        /// Start drawn in the trajectory figures.
-        #[arg(long, default_value_t = 0)]
-        pub plot_start: usize,
+        /// Start drawn in the trajectory figures (default 0, or with --start-indices the first
+        /// of them).
+        #[arg(long)]
+        pub plot_start: Option<usize>,
         /// Report folder (default reports/<UTC date>-eval).
         #[arg(long)]
         pub out: Option<PathBuf>,
@@ -1112,12 +1118,13 @@ mod sitl {
             camera: sitl.camera(),
             models,
             tasks,
-            starts: a.starts,
+            starts: a.start_indices.as_ref().map_or(a.starts, |v| v.len()),
+            start_indices: a.start_indices.clone(),
             rollouts: a.rollouts,
             world_seed: a.seed.unwrap_or_else(|| cfg.sitl.as_ref().map_or(7, |s| s.seed)),
             jobs: a.jobs.unwrap_or_else(|| eval::default_jobs(std::thread::available_parallelism().map_or(1, |n| n.get()))),
             max_time_s: a.max_time_s,
-            plot_start: a.plot_start,
+            plot_start: a.plot_start.unwrap_or_else(|| a.start_indices.as_ref().and_then(|v| v.first().copied()).unwrap_or(0)),
             out_dir: a
                 .out
                 .clone()

@@ -604,3 +604,59 @@ fn sharded_evaluation_assembles_the_same_report() {
     let text = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && text.contains("flown by another plan"), "{text}");
 }
+
+/// `--start-indices`: only the listed starts fly, each with its own index, so a subset run gives
+/// the same rows as those starts in a full run (headings and winds are seeded per start index);
+/// `config.json` names the subset; a list that is not ascending, repeats a start or leaves the
+/// set is refused by name before anything flies.
+#[test]
+fn start_indices_fly_those_starts_as_a_full_run_does() {
+    let base = root().join("target/start_indices_test");
+    let _ = std::fs::remove_dir_all(&base);
+    let (model, _) = write_model(&base.join("models"));
+    let run = |starts: &[&str], name: &str| {
+        Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
+            .current_dir(root())
+            .env("RUST_LOG", "warn")
+            .args(["eval", "--models"])
+            .arg(&model)
+            .args(["--task", "stationary", "--start-set", "train", "--rollouts", "1", "--heading-seed", "5"])
+            .args(["--jobs", "2", "--max-time-s", "5", "--no-gaze-strips"])
+            .args(starts)
+            .arg("--out")
+            .arg(base.join(name))
+            .output()
+            .expect("run gril-pilot eval")
+    };
+    let rows = |name: &str| -> Vec<Vec<String>> {
+        let csv = std::fs::read_to_string(base.join(name).join("results.csv")).unwrap();
+        let mut lines = csv.lines();
+        let header = split_csv(lines.next().unwrap());
+        let skip: Vec<usize> = ["wall_s", "trajectory"].iter().map(|c| header.iter().position(|h| h == c).unwrap()).collect();
+        lines
+            .map(|l| split_csv(l).into_iter().enumerate().filter(|(i, _)| !skip.contains(i)).map(|(_, v)| v).collect())
+            .collect()
+    };
+    let ok = |o: &std::process::Output| {
+        let text = format!("{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(o.status.success() && !text.contains("panicked"), "eval failed:\n{text}");
+    };
+    ok(&run(&["--starts", "4"], "full"));
+    ok(&run(&["--start-indices", "1,3"], "subset"));
+    let (full, subset) = (rows("full"), rows("subset"));
+    let header = split_csv(std::fs::read_to_string(base.join("full/results.csv")).unwrap().lines().next().unwrap());
+    let start_col = header.iter().position(|h| h == "start").unwrap();
+    let picked: Vec<Vec<String>> = full.iter().filter(|r| r[start_col] == "1" || r[start_col] == "3").cloned().collect();
+    assert_eq!(picked.len(), 2);
+    assert_eq!(subset, picked, "the subset's rows are the full run's rows of those starts");
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(base.join("subset/config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["start_indices"], serde_json::json!([1, 3]));
+    assert_eq!(cfg["starts"].as_array().map(|a| a.len()), Some(2));
+    for (bad, name) in [("3,1", "bad_order"), ("1,1", "bad_repeat"), ("1,24", "bad_range")] {
+        let o = run(&["--start-indices", bad], name);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("start indices"), "{bad}: {err}");
+        assert!(!base.join(name).join("results.csv").exists(), "{bad}");
+    }
+}

@@ -262,6 +262,10 @@ pub struct EvalOptions {
     pub tasks: Vec<Task>,
     /// Starts `0..starts` of `start_set` (at most the set's size: 10 eval, 24 train, 48 extra, 24 holdout).
     pub starts: usize,
+    /// `Some(list)`: only these starts of `start_set` (`--start-indices`: ascending, no repeats,
+    /// each below the set's size), instead of `0..starts`; `starts` is then the list's length.
+    /// A start keeps its own index, so its heading and winds are those of a full run.
+    pub start_indices: Option<Vec<usize>>,
     /// Which start points: the evaluation starts (Table 1) or the training starts (every
     /// learning choice is judged on these; the evaluation starts are for the final table only).
     pub start_set: StartSet,
@@ -343,6 +347,14 @@ impl EvalOptions {
     /// How many starts the chosen set has.
     pub fn set_size(&self, world: &World) -> usize {
         self.start_set.starts(world).len()
+    }
+
+    /// The start indices flown, ascending: `start_indices`, or `0..starts`.
+    pub fn start_list(&self) -> Vec<usize> {
+        match &self.start_indices {
+            Some(v) => v.clone(),
+            None => (0..self.starts).collect(),
+        }
     }
 }
 
@@ -461,9 +473,10 @@ pub fn default_jobs(cores: usize) -> usize {
 
 pub fn rollout_plan(o: &EvalOptions) -> Vec<RolloutSpec> {
     let mut v = Vec::new();
+    let starts = o.start_list();
     for model in 0..o.models.len() {
         for &task in &o.tasks {
-            for start in 0..o.starts {
+            for &start in &starts {
                 for rollout in 0..o.rollouts {
                     v.push(RolloutSpec {
                         model,
@@ -803,6 +816,14 @@ pub fn prepare_eval(cfg: &PilotConfig, o: &EvalOptions, fly: Option<&[usize]>) -
             o.starts, o.start_set, o.rollouts, o.jobs
         )));
     }
+    if let Some(v) = &o.start_indices {
+        if v.is_empty() || v.len() != o.starts || v.windows(2).any(|w| w[1] <= w[0]) || v.iter().any(|&i| i >= n_set) {
+            return Err(EvalError::BadOptions(format!(
+                "start indices {v:?}: must be ascending, without repeats, each in 0..{n_set} ({} starts)",
+                o.start_set
+            )));
+        }
+    }
     let route = match &o.collect {
         Some(c) => {
             if o.models.iter().any(|m| m.expert) {
@@ -822,10 +843,11 @@ pub fn prepare_eval(cfg: &PilotConfig, o: &EvalOptions, fly: Option<&[usize]>) -
             o.max_time_s
         )));
     }
-    if o.plot_start >= o.starts {
+    if !o.start_list().contains(&o.plot_start) {
         return Err(EvalError::BadOptions(format!(
-            "plot start {} is not among the {} starts",
-            o.plot_start, o.starts
+            "plot start {} is not among the starts flown {:?}",
+            o.plot_start,
+            o.start_list()
         )));
     }
     std::fs::create_dir_all(&o.out_dir).map_err(io_err(&o.out_dir))?;
@@ -932,6 +954,11 @@ pub fn finish_eval(world: &Arc<World>, o: &EvalOptions, out: &[RolloutResult]) -
             "models": o.models.iter().map(|m| serde_json::json!({"path": m.path.display().to_string(), "sha256": m.sha256})).collect::<Vec<_>>(),
             "info": c.meta,
         });
+        // Only a subset run says which starts (the collections of full runs keep their ids).
+        let mut collection = collection;
+        if let Some(v) = &o.start_indices {
+            collection["start_indices"] = serde_json::json!(v);
+        }
         let id = write_collection_manifest(&c.out_dir, &eps, collection)
             .map_err(|e| EvalError::BadOptions(format!("on-policy collection: {e}")))?;
         let frames: usize = eps.iter().map(|e| e.frames).sum();

@@ -306,7 +306,8 @@ pub fn config_json(o: &EvalOptions, world: &World) -> serde_json::Value {
         "tasks": o.tasks.iter().map(|t| t.to_string()).collect::<Vec<_>>(),
         "start_set": o.start_set,
         "heading_seed": o.heading_seed,
-        "starts": (0..o.starts).map(|i| {
+        "start_indices": o.start_indices,
+        "starts": o.start_list().into_iter().map(|i| {
             let s = o.start_ref(i).resolve(world).ok();
             let s = s.as_ref();
             serde_json::json!({

@@ -104,6 +104,11 @@ pub fn campaign_key(o: &EvalOptions, config_bytes: &[u8]) -> String {
         "fc": o.ardupilot.as_ref().map(|a| serde_json::json!({"params": a.params})),
         "collect": collect,
     });
+    // Only a subset plan names its starts (the records of full plans keep their hash).
+    let mut what = what;
+    if let Some(v) = &o.start_indices {
+        what["start_indices"] = serde_json::json!(v);
+    }
     let mut h = Sha256::new();
     h.update(what.to_string().as_bytes());
     format!("{:x}", h.finalize())
