@@ -16,6 +16,14 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// `gril-pilot eval --models MODEL` from the repository root, warnings only; the caller adds
+/// the rest of the command line.
+fn eval_command(model: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_gril-pilot"));
+    c.current_dir(root()).env("RUST_LOG", "warn").args(["eval", "--models"]).arg(model);
+    c
+}
+
 fn report(outcome: &str, hit: Option<&str>, flight_time_s: Option<f64>) -> EpisodeReport {
     EpisodeReport {
         task: "stationary".into(),
@@ -326,11 +334,7 @@ fn on_policy_collection_writes_the_shadow_experts_labels() {
     let (model, _) = write_model(&base.join("models"));
     let collect = |name: &str, beta: &str| -> (PathBuf, String) {
         let data = base.join(name);
-        let o = Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
-            .current_dir(root())
-            .env("RUST_LOG", "warn")
-            .args(["eval", "--models"])
-            .arg(&model)
+        let o = eval_command(&model)
             .args(["--task", "stationary", "--start-set", "train", "--starts", "2", "--rollouts", "1"])
             .args(["--heading-seed", "3", "--jobs", "2", "--max-time-s", "8", "--no-gaze-strips"])
             .args(["--beta", beta, "--collect-note", "test round 0", "--out"])
@@ -413,11 +417,7 @@ fn camera_size_sets_the_frames_served_and_collected() {
     let _ = std::fs::remove_dir_all(&base);
     let (model, _) = write_model(&base.join("models"));
     let run = |px: &str, name: &str| {
-        Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
-            .current_dir(root())
-            .env("RUST_LOG", "warn")
-            .args(["eval", "--models"])
-            .arg(&model)
+        eval_command(&model)
             .args(["--task", "stationary", "--start-set", "train", "--starts", "1", "--rollouts", "1"])
             .args(["--heading-seed", "3", "--jobs", "1", "--max-time-s", "6", "--no-gaze-strips"])
             .args(["--camera-px", px, "--out"])
@@ -468,11 +468,7 @@ fn turn_memory_search_labels_follow_the_pilots_own_turn() {
         let model = base.join(format!("yaw_{name}.onnx"));
         std::fs::write(&model, &bytes).unwrap();
         let data = base.join(name);
-        let o = Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
-            .current_dir(root())
-            .env("RUST_LOG", "warn")
-            .args(["eval", "--models"])
-            .arg(&model)
+        let o = eval_command(&model)
             .args(["--sha256", &sha256_hex(&bytes)])
             .args(["--task", "stationary", "--start-set", "train", "--starts", "2", "--rollouts", "1"])
             .args(["--heading-seed", "5", "--jobs", "2", "--max-time-s", "14", "--no-gaze-strips"])
@@ -615,11 +611,7 @@ fn start_indices_fly_those_starts_as_a_full_run_does() {
     let _ = std::fs::remove_dir_all(&base);
     let (model, _) = write_model(&base.join("models"));
     let run = |starts: &[&str], name: &str| {
-        Command::new(env!("CARGO_BIN_EXE_gril-pilot"))
-            .current_dir(root())
-            .env("RUST_LOG", "warn")
-            .args(["eval", "--models"])
-            .arg(&model)
+        eval_command(&model)
             .args(["--task", "stationary", "--start-set", "train", "--rollouts", "1", "--heading-seed", "5"])
             .args(["--jobs", "2", "--max-time-s", "5", "--no-gaze-strips"])
             .args(starts)

@@ -399,32 +399,38 @@ impl<'a> BitSink<'a> {
         self.acc &= (1u64 << self.nbits) - 1;
     }
 
-    /// One block in zigzag order; returns its DC for the next block's prediction.
+    /// One block in zigzag order; returns its DC for the next block's prediction. The AC
+    /// coefficients are visited through a mask of the non-zero ones (zero runs are the gaps
+    /// between its set bits), not one branch per coefficient: the same symbols, the same bytes.
     #[inline(always)]
     fn block(&mut self, q: &[i32; 64], prev_dc: i32, dc: &HuffLut, ac: &HuffLut) -> i32 {
         let (size, value) = magnitude(q[0] - prev_dc);
         let (l, c) = dc[usize::from(size)];
         self.put(c, l);
         self.put(value, size);
-        let mut run = 0u8;
-        for &k in &UNZIGZAG[1..] {
-            let v = q[usize::from(k)];
-            if v == 0 {
-                run += 1;
-                continue;
-            }
+        let mut zz = [0i32; 64];
+        let mut nonzero = 0u64;
+        for (k, z) in zz.iter_mut().enumerate().skip(1) {
+            *z = q[usize::from(UNZIGZAG[k])];
+            nonzero |= u64::from(*z != 0) << k;
+        }
+        let mut last = 0u32;
+        while nonzero != 0 {
+            let k = nonzero.trailing_zeros();
+            nonzero &= nonzero - 1;
+            let mut run = k - last - 1;
             while run > 15 {
                 let (l, c) = ac[0xF0];
                 self.put(c, l);
                 run -= 16;
             }
-            let (size, value) = magnitude(v);
-            let (l, c) = ac[usize::from((run << 4) | size)];
+            let (size, value) = magnitude(zz[k as usize]);
+            let (l, c) = ac[((run as usize) << 4) | usize::from(size)];
             self.put(c, l);
             self.put(value, size);
-            run = 0;
+            last = k;
         }
-        if q[usize::from(UNZIGZAG[63])] == 0 {
+        if last != 63 {
             let (l, c) = ac[0x00];
             self.put(c, l);
         }

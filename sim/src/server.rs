@@ -172,6 +172,11 @@ pub struct ServeOptions {
     /// A MAVLink 2 signing key the flight stack already holds (as if set by SETUP_SIGNING
     /// before): frames sent are signed, frames received must be (default none).
     pub signing_key: Option<[u8; 32]>,
+    /// A renderer already built for this episode's world and camera, shared with other
+    /// episodes (an evaluation's rollouts): building one (the ground shadow map and texture)
+    /// costs about 70 ms of CPU, as much as 25 frames. It renders the same frames as a new one;
+    /// one for another world or camera is not used, and `None` (default) builds one.
+    pub renderer: Option<Arc<Renderer>>,
 }
 
 /// The pilot's last setpoint as the server saw it: its stamp (lockstep repeat filter) and a yaw
@@ -309,6 +314,7 @@ impl Default for ServeOptions {
             shadow: None,
             snapshot_times_s: Vec::new(),
             signing_key: None,
+            renderer: None,
         }
     }
 }
@@ -317,7 +323,7 @@ impl Default for ServeOptions {
 pub struct EpisodeServer {
     opts: ServeOptions,
     world: Arc<World>,
-    renderer: Renderer,
+    renderer: Arc<Renderer>,
     fc: FcServer,
     camera: CameraServer,
     start: StartPoint,
@@ -433,7 +439,7 @@ pub struct ServedEpisode {
 
 impl EpisodeServer {
     /// Binds the MAVLink and camera sockets for one episode in `world`.
-    pub fn bind(world: Arc<World>, opts: ServeOptions) -> Result<EpisodeServer, ServeError> {
+    pub fn bind(world: Arc<World>, mut opts: ServeOptions) -> Result<EpisodeServer, ServeError> {
         if !(0.0..1.0).contains(&opts.compute_latency_s) {
             return Err(ServeError::BadLatency(opts.compute_latency_s));
         }
@@ -470,8 +476,17 @@ impl EpisodeServer {
             source,
         })?;
         camera.set_repeat_parts(opts.faults.camera_repeat_parts);
-        let renderer = Renderer::new(world.clone(), opts.camera.clone());
+        let renderer = match opts.renderer.take() {
+            Some(r) if Arc::ptr_eq(r.world(), &world) && *r.camera() == opts.camera.sanitized() => r,
+            _ => Arc::new(Renderer::new(world.clone(), opts.camera.clone())),
+        };
         Ok(EpisodeServer { opts, world, renderer, fc, camera, start })
+    }
+
+    /// The renderer of this episode's camera (the one given in [`ServeOptions::renderer`] when
+    /// it was built for this world and camera).
+    pub fn renderer(&self) -> &Arc<Renderer> {
+        &self.renderer
     }
 
     /// The MAVLink address clients connect to.
@@ -819,7 +834,9 @@ impl EpisodeRun {
                 }
             }
         }
-        if !answered {
+        // A stop while waiting is not a missing answer: the episode ends here, and counting it
+        // would make the count depend on when the stop came.
+        if !answered && !stop.load(Ordering::Relaxed) {
             self.stats.guard_trips += 1;
             log::debug!("lockstep guard: no answer to frame at {frame_ms} ms");
             self.pending.pop_front();

@@ -11,13 +11,14 @@ use std::thread;
 use std::time::Duration;
 
 use gril_sim::episode::EpisodeConfig;
+use gril_sim::render::{CameraConfig, Renderer};
 use gril_sim::server::{EpisodeServer, ServeOptions, ServedEpisode, StartRef};
 use gril_sim::world::{Task, World};
 use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::{MavConnection, MavHeader};
 
-/// Reads one multipart part; returns (X-Timestamp seconds, X-Frame-Seq, jpeg length).
-fn read_part(r: &mut BufReader<TcpStream>) -> Option<(f64, u64, usize)> {
+/// Reads one multipart part; returns (X-Timestamp seconds, X-Frame-Seq, FNV-1a of the JPEG).
+fn read_part(r: &mut BufReader<TcpStream>) -> Option<(f64, u64, u64)> {
     let mut ts = None;
     let mut seq = None;
     let mut len = None;
@@ -45,7 +46,8 @@ fn read_part(r: &mut BufReader<TcpStream>) -> Option<(f64, u64, usize)> {
     let n: usize = len?;
     let mut body = vec![0u8; n];
     r.read_exact(&mut body).ok()?;
-    Some((ts?, seq?, n))
+    let digest = body.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+    Some((ts?, seq?, digest))
 }
 
 fn command(conn: &impl MavConnection<MavMessage>, hdr: MavHeader, cmd: apm::MavCmd, p1: f32, p2: f32) {
@@ -65,8 +67,10 @@ fn command(conn: &impl MavConnection<MavMessage>, hdr: MavHeader, cmd: apm::MavC
     conn.send(&hdr, &msg).expect("send command");
 }
 
-/// Flies one lockstep episode: climb for `frames` frames, then stop answering.
-fn fly(world: Arc<World>, frames: usize) -> (ServedEpisode, Vec<(u64, f64)>) {
+/// Flies one lockstep episode: climb for `frames` frames, then stop answering. Returns the
+/// episode and each frame's (sequence number, stamp, JPEG digest). `renderer`: one to share
+/// (`ServeOptions::renderer`).
+fn fly(world: Arc<World>, frames: usize, renderer: Option<Arc<Renderer>>) -> (ServedEpisode, Vec<(u64, f64, u64)>) {
     let opts = ServeOptions {
         task: Task::Stationary,
         start: StartRef::Eval(1),
@@ -76,6 +80,7 @@ fn fly(world: Arc<World>, frames: usize) -> (ServedEpisode, Vec<(u64, f64)>) {
         episode: EpisodeConfig { max_time_s: 8.0, ..EpisodeConfig::default() },
         linger_s: 0.0,
         lockstep_guard_s: 5.0,
+        renderer,
         ..ServeOptions::default()
     };
     let server = EpisodeServer::bind(world, opts).expect("bind");
@@ -117,8 +122,8 @@ fn fly(world: Arc<World>, frames: usize) -> (ServedEpisode, Vec<(u64, f64)>) {
 
     let mut stamps = Vec::new();
     while stamps.len() < frames {
-        let Some((ts, seq, _)) = read_part(&mut reader) else { break };
-        stamps.push((seq, ts));
+        let Some((ts, seq, digest)) = read_part(&mut reader) else { break };
+        stamps.push((seq, ts, digest));
         let sp = MavMessage::SET_ATTITUDE_TARGET(apm::SET_ATTITUDE_TARGET_DATA {
             time_boot_ms: (ts * 1000.0).round() as u32,
             target_system: 1,
@@ -141,11 +146,11 @@ fn fly(world: Arc<World>, frames: usize) -> (ServedEpisode, Vec<(u64, f64)>) {
 #[test]
 fn lockstep_waits_for_every_answer() {
     let world = Arc::new(World::generate(7));
-    let (a, stamps) = fly(world, 90);
+    let (a, stamps) = fly(world, 90, None);
     assert_eq!(stamps.len(), 90);
     // The start hold serves the frame at t = 0 and releases the clock on the client's first
     // answer while armed; from there every frame is delivered, one per 1/15 s of simulated time.
-    assert_eq!(stamps[0], (0, 0.0), "the first frame is the start hold's, at t = 0");
+    assert_eq!((stamps[0].0, stamps[0].1), (0, 0.0), "the first frame is the start hold's, at t = 0");
     for w in stamps.windows(2) {
         assert_eq!(w[1].0, w[0].0 + 1, "lockstep must deliver every frame: {w:?}");
         let gap = w[1].1 - w[0].1;
@@ -162,13 +167,28 @@ fn lockstep_waits_for_every_answer() {
 }
 
 /// Lockstep is a function of the seeds and of what the client answers: two clients that answer
-/// alike fly the same trajectory, however the host schedules them.
+/// alike fly the same trajectory and see the same frames, however the host schedules them, and
+/// whether the episode builds its renderer or is given one built for its world and camera.
 #[test]
 fn lockstep_episode_is_reproducible() {
     let world = Arc::new(World::generate(7));
-    let (a, sa) = fly(world.clone(), 60);
-    let (b, sb) = fly(world, 60);
-    assert_eq!(sa, sb, "frame stamps");
+    let shared = Arc::new(Renderer::new(Arc::clone(&world), CameraConfig::default()));
+    let bind = |renderer: Option<Arc<Renderer>>, camera: CameraConfig| {
+        let opts = ServeOptions { lockstep: true, mavlink_addr: "127.0.0.1:0".into(), camera_addr: "127.0.0.1:0".into(), renderer, camera, ..ServeOptions::default() };
+        EpisodeServer::bind(Arc::clone(&world), opts).expect("bind")
+    };
+    let used = bind(Some(Arc::clone(&shared)), CameraConfig::default());
+    assert!(Arc::ptr_eq(used.renderer(), &shared), "the shared renderer is used");
+    let other = bind(Some(Arc::clone(&shared)), CameraConfig { width_px: 64, ..CameraConfig::default() });
+    assert!(!Arc::ptr_eq(other.renderer(), &shared) && other.renderer().camera().width_px == 64);
+    drop((used, other));
+    let (a, sa) = fly(world.clone(), 60, None);
+    let (b, sb) = fly(world.clone(), 60, Some(shared));
+    assert_eq!(sa, sb, "frame stamps and bytes");
+    // A renderer for another camera is not used: the episode renders its own camera's frames.
+    let small = CameraConfig { width_px: 64, height_px: 48, ..CameraConfig::default() };
+    let (_, sc) = fly(world.clone(), 3, Some(Arc::new(Renderer::new(Arc::clone(&world), small))));
+    assert_eq!(sc, sa[..3], "a renderer for another camera is not used");
     // The client stops on the wall clock after its last answer, so whether the world had
     // already stepped on to the next frame when it saw the stop is a race: the episodes may end
     // one frame apart. Up to the last answered frame they must be the same, sample for sample.

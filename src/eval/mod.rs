@@ -31,7 +31,7 @@ use gril_sim::dataset::shadow::{write_collection_manifest, SearchRule, ShadowEpi
 pub use gril_sim::dataset::StartSet;
 use gril_sim::expert::route::RouteMap;
 use gril_sim::expert::{DisturbanceConfig, ExpertSettings};
-use gril_sim::render::CameraConfig;
+use gril_sim::render::{CameraConfig, Renderer};
 use gril_sim::server::ShadowServe;
 use gril_sim::world::{Task, World};
 
@@ -260,12 +260,8 @@ pub struct EvalOptions {
     pub models: Vec<ModelEntry>,
     /// Tasks.
     pub tasks: Vec<Task>,
-    /// Starts `0..starts` of `start_set` (at most the set's size: 10 eval, 24 train, 48 extra, 24 holdout).
-    pub starts: usize,
-    /// `Some(list)`: only these starts of `start_set` (`--start-indices`: ascending, no repeats,
-    /// each below the set's size), instead of `0..starts`; `starts` is then the list's length.
-    /// A start keeps its own index, so its heading and winds are those of a full run.
-    pub start_indices: Option<Vec<usize>>,
+    /// Which starts of `start_set` are flown (the first N, or a list).
+    pub starts: Starts,
     /// Which start points: the evaluation starts (Table 1) or the training starts (every
     /// learning choice is judged on these; the evaluation starts are for the final table only).
     pub start_set: StartSet,
@@ -349,11 +345,57 @@ impl EvalOptions {
         self.start_set.starts(world).len()
     }
 
-    /// The start indices flown, ascending: `start_indices`, or `0..starts`.
+    /// The start indices flown, ascending.
     pub fn start_list(&self) -> Vec<usize> {
-        match &self.start_indices {
-            Some(v) => v.clone(),
-            None => (0..self.starts).collect(),
+        self.starts.list()
+    }
+}
+
+/// The starts of a set that an evaluation flies.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Starts {
+    /// Starts `0..N` (`--starts N`: at most the set's size, 10 eval, 24 train, 48 extra, 24
+    /// holdout).
+    First(usize),
+    /// Only these starts (`--start-indices`: ascending, no repeats, each below the set's size).
+    /// A start keeps its own index, so its heading and winds are those of a full run.
+    Only(Vec<usize>),
+}
+
+impl Starts {
+    /// How many starts are flown.
+    pub fn count(&self) -> usize {
+        match self {
+            Starts::First(n) => *n,
+            Starts::Only(v) => v.len(),
+        }
+    }
+
+    /// The start indices flown, ascending.
+    pub fn list(&self) -> Vec<usize> {
+        match self {
+            Starts::First(n) => (0..*n).collect(),
+            Starts::Only(v) => v.clone(),
+        }
+    }
+
+    /// The list of a subset run (`None` for the first N: the records of full runs do not name
+    /// their starts, so their hashes and dataset ids stay as they were).
+    pub fn only(&self) -> Option<&[usize]> {
+        match self {
+            Starts::First(_) => None,
+            Starts::Only(v) => Some(v),
+        }
+    }
+
+    /// Checks the starts against a set of `n_set` starts.
+    fn check(&self, n_set: usize, set: StartSet) -> Result<(), String> {
+        match self {
+            Starts::First(n) if !(1..=n_set).contains(n) => Err(format!("starts {n}: must be in 1..={n_set} ({set} starts)")),
+            Starts::Only(v) if v.is_empty() || v.windows(2).any(|w| w[1] <= w[0]) || v.iter().any(|&i| i >= n_set) => Err(format!(
+                "start indices {v:?}: must be ascending, without repeats, each in 0..{n_set} ({set} starts)"
+            )),
+            _ => Ok(()),
         }
     }
 }
@@ -526,14 +568,13 @@ pub fn shadow_settings_with(overrides: &[(String, f64)]) -> Result<ExpertSetting
 
 /// Flies one rollout.
 pub fn fly_rollout(
-    cfg: &PilotConfig,
-    world: &Arc<World>,
+    p: &PreparedEval,
     o: &EvalOptions,
     spec: &RolloutSpec,
     stop: &Arc<AtomicBool>,
-    route: Option<&Arc<RouteMap>>,
-    preloaded: Option<&PolicyPrototype>,
 ) -> Result<RolloutResult, EvalError> {
+    let (cfg, world, route) = (&p.cfg, &p.world, p.route.as_ref());
+    let preloaded = p.protos.get(spec.model).and_then(Option::as_ref);
     let m = &o.models[spec.model];
     let wind = rollout_wind(o, spec);
     if m.expert {
@@ -585,6 +626,7 @@ pub fn fly_rollout(
         } else {
             Vec::new()
         },
+        renderer: p.renderer.clone(),
         ..ServeOptions::default()
     };
     if let Some(s) = &cfg.sitl {
@@ -797,6 +839,9 @@ pub struct PreparedEval {
     route: Option<Arc<RouteMap>>,
     cfg: PilotConfig,
     protos: Vec<Option<PolicyPrototype>>,
+    /// The camera renderer every built-in-stack rollout shares (built once: it renders the
+    /// same frames as one built per rollout).
+    renderer: Option<Arc<Renderer>>,
 }
 
 /// Checks `o` and makes what its rollouts share ([`PreparedEval`]) for flying the plan indices
@@ -810,19 +855,12 @@ pub fn prepare_eval(cfg: &PilotConfig, o: &EvalOptions, fly: Option<&[usize]>) -
     }
     let world = Arc::new(World::generate(o.world_seed));
     let n_set = o.set_size(&world);
-    if !(1..=n_set).contains(&o.starts) || o.rollouts == 0 || o.jobs == 0 {
+    o.starts.check(n_set, o.start_set).map_err(EvalError::BadOptions)?;
+    if o.rollouts == 0 || o.jobs == 0 {
         return Err(EvalError::BadOptions(format!(
-            "starts {} (1..={n_set} {} starts), rollouts {} and jobs {} (>= 1)",
-            o.starts, o.start_set, o.rollouts, o.jobs
+            "rollouts {} and jobs {}: must be >= 1",
+            o.rollouts, o.jobs
         )));
-    }
-    if let Some(v) = &o.start_indices {
-        if v.is_empty() || v.len() != o.starts || v.windows(2).any(|w| w[1] <= w[0]) || v.iter().any(|&i| i >= n_set) {
-            return Err(EvalError::BadOptions(format!(
-                "start indices {v:?}: must be ascending, without repeats, each in 0..{n_set} ({} starts)",
-                o.start_set
-            )));
-        }
     }
     let route = match &o.collect {
         Some(c) => {
@@ -871,7 +909,9 @@ pub fn prepare_eval(cfg: &PilotConfig, o: &EvalOptions, fly: Option<&[usize]>) -
             })
         })
         .collect();
-    Ok(PreparedEval { world, route, cfg, protos })
+    let renderer = (o.ardupilot.is_none() && (0..o.models.len()).any(|k| flown(k) && !o.models[k].expert))
+        .then(|| Arc::new(Renderer::new(Arc::clone(&world), o.camera.clone())));
+    Ok(PreparedEval { world, route, cfg, protos, renderer })
 }
 
 /// Flies the rollouts of the plan ([`rollout_plan`]) whose indices are in `indices` over
@@ -900,8 +940,7 @@ pub fn fly_plan(
                 }
                 let i = next.fetch_add(1, Ordering::SeqCst);
                 let Some(spec) = indices.get(i).map(|&k| &plan[k]) else { return };
-                let proto = p.protos.get(spec.model).and_then(Option::as_ref);
-                let r = fly_rollout(&p.cfg, &p.world, o, spec, stop, p.route.as_ref(), proto);
+                let r = fly_rollout(p, o, spec, stop);
                 let k = done.fetch_add(1, Ordering::SeqCst) + 1;
                 if o.progress {
                     let what = match &r {
@@ -946,17 +985,16 @@ pub fn fly_plan(
 pub fn finish_eval(world: &Arc<World>, o: &EvalOptions, out: &[RolloutResult]) -> Result<(), EvalError> {
     if let Some(c) = &o.collect {
         let eps: Vec<ShadowEpisode> = out.iter().filter_map(|r| r.shadow.clone()).collect();
-        let collection = serde_json::json!({
+        let mut collection = serde_json::json!({
             "command": o.command, "beta": c.beta, "takeover_clearance_m": c.takeover_clearance_m,
             "drop_before_collision_s": c.drop_before_collision_s, "search_rule": c.search_rule, "start_set": o.start_set,
-            "starts": o.starts, "rollouts": o.rollouts, "heading_seed": o.heading_seed,
+            "starts": o.starts.count(), "rollouts": o.rollouts, "heading_seed": o.heading_seed,
             "world_seed": o.world_seed, "wind_max_mps": o.wind_max_mps,
             "models": o.models.iter().map(|m| serde_json::json!({"path": m.path.display().to_string(), "sha256": m.sha256})).collect::<Vec<_>>(),
             "info": c.meta,
         });
         // Only a subset run says which starts (the collections of full runs keep their ids).
-        let mut collection = collection;
-        if let Some(v) = &o.start_indices {
+        if let Some(v) = o.starts.only() {
             collection["start_indices"] = serde_json::json!(v);
         }
         let id = write_collection_manifest(&c.out_dir, &eps, collection)

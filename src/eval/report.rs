@@ -160,7 +160,7 @@ pub fn table_markdown(o: &EvalOptions, results: &[RolloutResult]) -> String {
         "{} start(s) x {} rollout(s) per method and task, time limit {} s. TCR: task completion rate, \
          CR: collision rate, in %, mean ± standard error over the starts (per start the rate over its \
          rollouts; SE = sample std / sqrt(n_starts)).\n",
-        o.starts, o.rollouts, o.max_time_s
+        o.starts.count(), o.rollouts, o.max_time_s
     );
     let _ = write!(s, "| Method |");
     for t in &o.tasks {
@@ -306,7 +306,7 @@ pub fn config_json(o: &EvalOptions, world: &World) -> serde_json::Value {
         "tasks": o.tasks.iter().map(|t| t.to_string()).collect::<Vec<_>>(),
         "start_set": o.start_set,
         "heading_seed": o.heading_seed,
-        "start_indices": o.start_indices,
+        "start_indices": o.starts.only(),
         "starts": o.start_list().into_iter().map(|i| {
             let s = o.start_ref(i).resolve(world).ok();
             let s = s.as_ref();

@@ -92,12 +92,12 @@ pub fn campaign_key(o: &EvalOptions, config_bytes: &[u8]) -> String {
             "settings": c.settings, "meta": c.meta,
         })
     });
-    let what = serde_json::json!({
+    let mut what = serde_json::json!({
         "format": RECORD_FORMAT,
         "config_sha256": super::sha256_hex(config_bytes),
         "models": o.models.iter().map(|m| serde_json::json!([m.path.display().to_string(), m.sha256, m.label, m.expert])).collect::<Vec<_>>(),
         "tasks": o.tasks.iter().map(|t| t.to_string()).collect::<Vec<_>>(),
-        "starts": o.starts, "start_set": o.start_set, "heading_seed": o.heading_seed,
+        "starts": o.starts.count(), "start_set": o.start_set, "heading_seed": o.heading_seed,
         "rollouts": o.rollouts, "world_seed": o.world_seed, "max_time_s": o.max_time_s,
         "plot_start": o.plot_start, "wind_max_mps": o.wind_max_mps,
         "rollout_gaze_times_s": o.rollout_gaze_times_s, "face_truck": o.face_truck,
@@ -105,8 +105,7 @@ pub fn campaign_key(o: &EvalOptions, config_bytes: &[u8]) -> String {
         "collect": collect,
     });
     // Only a subset plan names its starts (the records of full plans keep their hash).
-    let mut what = what;
-    if let Some(v) = &o.start_indices {
+    if let Some(v) = o.starts.only() {
         what["start_indices"] = serde_json::json!(v);
     }
     let mut h = Sha256::new();

@@ -7,7 +7,7 @@
 //!   rays that hit right below the camera) fall back to the world's exact terrain ray march.
 //! * Trees and rocks: every primitive (trunk cylinder, canopy, rock sphere) within the ray range
 //!   is projected to a screen rectangle, sorted by its nearest possible distance and binned into
-//!   16 x 16 pixel tiles. A pixel tests only the primitives of its tile whose rectangle covers it,
+//!   8 x 8 pixel tiles. A pixel tests only the primitives of its tile whose rectangle covers it,
 //!   near to far, and stops at the first one that cannot be closer than the best hit so far
 //!   (which starts at the ground hit). Intersections are exact (same shapes as the world's).
 
@@ -15,8 +15,11 @@ use super::prims;
 use crate::world::{HitKind, SurfHit, TreeKind, TruckFrame, World};
 use nalgebra::{Matrix3, Vector3};
 
-/// Tile size of the primitive bins (px).
-const TILE: usize = 16;
+/// Tile size of the primitive bins (px). A pixel's candidates are the primitives whose
+/// rectangle covers it, near to far, whatever the tile size: the size changes the speed only,
+/// not one bit of a frame. 8 px gives 3.7 % fewer instructions per 112 px frame than 16 px
+/// (callgrind, 144 bench poses), 0.8 % fewer at 224 px; 4 px saves nothing more.
+const TILE: usize = 8;
 /// Most profiles per frame (azimuth fan resolution cap).
 const MAX_PROFILES: usize = 2048;
 /// Pixel margin around projected primitive rectangles (covers rounding).
@@ -165,14 +168,20 @@ struct Projector {
 
 impl Projector {
     fn new(v: &View) -> Projector {
-        let (hw, hh) = (0.5 * v.width_px as f64 / v.focal_px, 0.5 * v.height_px as f64 / v.focal_px);
+        Projector::with(v.m, v.pos, v.focal_px, v.width_px, v.height_px, v.max_dist_m)
+    }
+
+    /// A camera with rotation `m` (camera -> NED) at `pos`, focal length `f` (px), a `w` x `h`
+    /// image, and primitives out to `maxd` (m).
+    fn with(m: Matrix3<f64>, pos: Vector3<f64>, f: f64, w: usize, h: usize, maxd: f64) -> Projector {
+        let (hw, hh) = (0.5 * w as f64 / f, 0.5 * h as f64 / f);
         Projector {
-            mt: v.m.transpose(),
-            pos: v.pos,
-            f: v.focal_px,
-            w: v.width_px,
-            h: v.height_px,
-            maxd: v.max_dist_m,
+            mt: m.transpose(),
+            pos,
+            f,
+            w,
+            h,
+            maxd,
             cos_edge: 0.99 / (1.0 + hw * hw + hh * hh).sqrt(),
         }
     }
@@ -829,16 +838,7 @@ mod tests {
             );
             let m = *att.to_rotation_matrix().matrix();
             for (w, focal) in [(112usize, 56.0f64), (224, 112.0), (97, 48.5)] {
-                let (hw, hh) = (0.5 * w as f64 / focal, 0.5 * w as f64 / focal);
-                let proj = Projector {
-                    mt: m.transpose(),
-                    pos,
-                    f: focal,
-                    w,
-                    h: w,
-                    maxd: 120.0,
-                    cos_edge: 0.99 / (1.0 + hw * hw + hh * hh).sqrt(),
-                };
+                let proj = Projector::with(m, pos, focal, w, w, 120.0);
                 for _ in 0..60 {
                     let r = 40.0 * uniform() * uniform();
                     let c = pos + Vector3::new(uniform() - 0.5, uniform() - 0.5, uniform() - 0.5) * (2.0 * r + 1.0);
