@@ -815,6 +815,26 @@ fn place_starts(
 
 /// Height difference (m) between the highest and lowest of the four ground points `c` m north,
 /// south, east and west of (x, y): a start's take-off slope.
+/// A distance test `exact` (on the horizontal distance `hypot(dx, dy)` against about `lim_m`)
+/// decided by the squared distance where it is far from the limit, and by `exact` itself within
+/// a relative 1e-9 of it: the same answer as `exact` (whose hypot and rounding are far inside
+/// that margin), for a multiply-add instead of a libm call on most points.
+#[inline(always)]
+fn within(dx: f64, dy: f64, lim_m: f64, exact: impl FnOnce() -> bool) -> bool {
+    let d2 = dx * dx + dy * dy;
+    let l2 = lim_m * lim_m;
+    if !(d2.is_finite() && l2.is_finite()) {
+        return exact();
+    }
+    if d2 < l2 * (1.0 - 1e-9) {
+        true
+    } else if d2 > l2 * (1.0 + 1e-9) {
+        false
+    } else {
+        exact()
+    }
+}
+
 fn takeoff_relief_m(terrain: &Terrain, x: f64, y: f64, c: f64) -> f64 {
     let hs = [
         terrain.height(x + c, y),
@@ -861,7 +881,7 @@ fn place_clearing_starts(
             if x.abs() > lim
                 || y.abs() > lim
                 || (x - lay.path_center.0).hypot(y - lay.path_center.1) < path_excl
-                || taken.iter().any(|&(ax, ay)| (ax - x).hypot(ay - y) < 8.0)
+                || taken.iter().any(|&(ax, ay)| within(ax - x, ay - y, 8.0, || (ax - x).hypot(ay - y) < 8.0))
             {
                 continue;
             }
@@ -870,7 +890,7 @@ fn place_clearing_starts(
                 continue;
             }
             let ground = Vector3::new(x, y, -w.ground_height_m(x, y));
-            if !w.obstacles_near(&ground, c + 0.5).is_empty() {
+            if w.any_obstacle_near(&ground, c + 0.5) {
                 continue;
             }
             chosen = Some((x, y));
@@ -1319,26 +1339,42 @@ impl World {
         None
     }
 
-    /// Trees and rocks whose footprint comes within `range_m` (horizontally) of `pos_ned`.
+    /// Trees and rocks whose footprint comes within `range_m` (horizontally) of `pos_ned`,
+    /// trees first, each kind by index.
     pub fn obstacles_near(&self, pos_ned: &Vector3<f64>, range_m: f64) -> Vec<Obstacle> {
         let mut out = Vec::new();
+        self.visit_obstacles_near(pos_ned, range_m, |o| {
+            out.push(o);
+            false
+        });
+        // The grid lists an obstacle in every cell its footprint overlaps: sorted, then once.
+        out.sort_by_key(|o| (o.kind == HitKind::Rock, o.index));
+        out.dedup_by_key(|o| (o.kind == HitKind::Rock, o.index));
+        out
+    }
+
+    /// Whether [`World::obstacles_near`] would list any obstacle (stops at the first).
+    pub fn any_obstacle_near(&self, pos_ned: &Vector3<f64>, range_m: f64) -> bool {
+        self.visit_obstacles_near(pos_ned, range_m, |_| true)
+    }
+
+    /// Calls `f` with every obstacle of the grid cells around `pos_ned` whose footprint comes
+    /// within `range_m`, an obstacle once per cell that lists it, until `f` returns true;
+    /// returns whether it did.
+    fn visit_obstacles_near(&self, pos_ned: &Vector3<f64>, range_m: f64, mut f: impl FnMut(Obstacle) -> bool) -> bool {
         let range = if range_m.is_finite() {
             range_m.max(0.0)
         } else {
-            return out;
+            return false;
         };
         let max_r = 6.0_f64.max(self.config.tree_height_max_m * 0.3);
         let Some((i0, i1, j0, j1)) = self.grid.range(pos_ned.x, pos_ned.y, range + max_r) else {
-            return out;
+            return false;
         };
-        let mut seen = std::collections::HashSet::new();
         let nt = self.trees.len() as u32;
         for i in i0..=i1 {
             for j in j0..=j1 {
                 for &id in self.grid.cell(i, j) {
-                    if !seen.insert(id) {
-                        continue;
-                    }
                     let o = if id < nt {
                         let t = &self.trees[id as usize];
                         let half = 0.5 * (t.canopy_top_m - t.base_height_m);
@@ -1363,15 +1399,14 @@ impl World {
                             half_height_m: r.radius_m,
                         }
                     };
-                    let dh = (o.center_ned.x - pos_ned.x).hypot(o.center_ned.y - pos_ned.y);
-                    if dh - o.radius_m <= range {
-                        out.push(o);
+                    let (dx, dy) = (o.center_ned.x - pos_ned.x, o.center_ned.y - pos_ned.y);
+                    if within(dx, dy, range + o.radius_m, || dx.hypot(dy) - o.radius_m <= range) && f(o) {
+                        return true;
                     }
                 }
             }
         }
-        out.sort_by_key(|o| (o.kind == HitKind::Rock, o.index));
-        out
+        false
     }
 
     /// Casts a ray from `origin` along `dir` (any length) up to `max_m`; first hit of ground,

@@ -344,6 +344,51 @@ fn straight_lines_to_the_truck_often_blocked() {
     assert!(blocked >= 6, "only {blocked}/24 lines of sight blocked");
 }
 
+/// `obstacles_near` lists exactly the trees and rocks whose footprint comes within the range
+/// (a brute-force pass over all of them, with the exact hypot test), each once, trees first and
+/// by index; `any_obstacle_near` agrees with it. Points on the limit itself are included, so
+/// the squared-distance shortcut is checked where it matters.
+#[test]
+fn obstacles_near_lists_each_obstacle_in_range_once_as_brute_force_does() {
+    let w = world();
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut uniform = move || {
+        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let all: Vec<(HitKind, usize, Vector3<f64>, f64)> = w
+        .trees
+        .iter()
+        .enumerate()
+        .map(|(k, t)| (HitKind::Tree, k, Vector3::new(t.north_m, t.east_m, 0.0), t.canopy_radius_m.max(t.trunk_radius_m)))
+        .chain(w.rocks.iter().enumerate().map(|(k, r)| (HitKind::Rock, k, r.center_ned, r.radius_m)))
+        .collect();
+    let (mut hits, mut empty) = (0usize, 0usize);
+    for q in 0..600 {
+        let range = [0.0, 0.5, 3.0, 22.0][q % 4];
+        let h = 0.9 * w.config.half_extent_m;
+        let mut p = Vector3::new((2.0 * uniform() - 1.0) * h, (2.0 * uniform() - 1.0) * h, -3.0);
+        if q % 3 == 0 {
+            // Exactly on an obstacle's limit, in a random direction.
+            let (_, _, c, r) = all[(uniform() * all.len() as f64) as usize];
+            let a = uniform() * std::f64::consts::TAU;
+            p.x = c.x + (range + r) * a.cos();
+            p.y = c.y + (range + r) * a.sin();
+        }
+        let want: Vec<(HitKind, usize)> = all
+            .iter()
+            .filter(|(_, _, c, r)| (c.x - p.x).hypot(c.y - p.y) - r <= range)
+            .map(|&(k, i, _, _)| (k, i))
+            .collect();
+        let got: Vec<(HitKind, usize)> = w.obstacles_near(&p, range).iter().map(|o| (o.kind, o.index)).collect();
+        assert_eq!(got, want, "at {p:?}, range {range}");
+        assert_eq!(w.any_obstacle_near(&p, range), !want.is_empty());
+        hits += want.len();
+        empty += want.is_empty() as usize;
+    }
+    assert!(hits > 1000 && empty > 50, "{hits} listed, {empty} empty queries");
+}
+
 #[test]
 fn obstacles_near_and_task_parsing() {
     let w = world();
