@@ -134,6 +134,13 @@ class TrainConfig:
     # optimizer step as ema = d * ema + (1 - d) * weights (BatchNorm statistics: copied, not
     # averaged); it smooths the step-to-step noise of the last steps of a short fine-tune.
     ema_decay: float = 0.0
+    # Fine-tuning with the BatchNorm layers frozen: they normalize with their running statistics
+    # (eval mode) and do not update them, so a fine-tune changes the weights (BatchNorm's scale and
+    # shift included) and not the statistics the model flew with. Off by default (training from
+    # scratch needs the statistics learned). In reports/2026-12-25-onpolicy-share a fine-tune at
+    # lr 1e-12, where only the statistics moved, lost 13 of the shipped GRIL's 90 stationary
+    # arrivals.
+    freeze_bn: bool = False
     progress: bool = True
 
 

@@ -370,6 +370,18 @@ def effective_epochs(cfg: Config, n_train: int) -> int:
     return epochs
 
 
+def freeze_batchnorm(model: torch.nn.Module) -> int:
+    """Puts every BatchNorm layer of `model` in eval mode (train.freeze_bn): it normalizes with its
+    running statistics and leaves them as they are, while its scale and shift still train.
+    Returns how many layers it froze."""
+    n = 0
+    for mod in model.modules():
+        if isinstance(mod, torch.nn.modules.batchnorm._BatchNorm):
+            mod.eval()
+            n += 1
+    return n
+
+
 class WeightEma:
     """Exponential moving average of a model's state (``train.ema_decay``): floating-point
     parameters and buffers (BatchNorm statistics) are averaged, integer buffers copied. The decay
@@ -421,6 +433,8 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
         model.train()
         if stage == "agil":
             model.gaze_net.eval()  # frozen: BN statistics and weights stay as trained
+        if t.freeze_bn:
+            freeze_batchnorm(model)
         perm = rng.permutation(n)
         t0 = time.perf_counter()
         loss_sum, comp_sum, seen = 0.0, {}, 0
