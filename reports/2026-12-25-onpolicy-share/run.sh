@@ -1,0 +1,121 @@
+#!/usr/bin/env bash
+# Issue 14's on-policy share lever (RULE.md): fine-tunes of the shipped GRIL on the
+# demonstrations plus six on-policy sets (`big`) and on the six sets alone (`nodemos`), training
+# seeds 42 and 43, each judged on 240 flights; then the addenda's diagnostic `bnonly` (lr 1e-12)
+# and lever `frozen` (train.freeze_bn, seeds 42 and 43), and the control `frozen0` (both).
+#   bash reports/2026-12-25-onpolicy-share/run.sh [RUNS_DIR]     (default ../exp/share; resumable)
+# then python3 reports/2026-12-25-onpolicy-share/summary.py RUNS_DIR. The sets `onpolicy` and
+# `mixed_all` are reports/2026-12-25-far-starts' (made here the same way when missing, or link
+# that report's RUNS_DIR/onpolicy and RUNS_DIR/mixed_all into this one). About 45 min on 2 cores.
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+root="$(cd "$here/../.." && pwd)"
+cd "$root"
+runs="$(realpath -m "${1:-$root/../exp/share}")"
+py=training/.venv/bin/python
+bash training/setup_venv.sh > /dev/null
+cargo build --release --workspace --bins -q
+export RUST_LOG="${RUST_LOG:-warn}"
+[[ -f data/demos/manifest.json ]] || target/release/gril-sim demos --task stationary --starts train \
+    --episodes 270 --seed 2 --out data/demos
+m="$root/models/gril_int8.onnx"
+sha="$(sha256sum "$m" | cut -d' ' -f1)"
+mkdir -p "$runs"
+imp="$runs/shipped_import"
+[[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx models/gril_fp32.onnx --data data/demos --out "$imp"
+common=(--camera-px 112 --task both --seed 7 --no-gaze-strips --max-time-s 60
+        --search-rule turn-memory --jobs 3)
+# The far report's two sets (the same commands).
+[[ -f "$runs/onpolicy/manifest.json" ]] || target/release/gril-pilot eval --models "$m" --sha256 "$sha" \
+    "${common[@]}" --start-set train --starts 24 --rollouts 1 --heading-seed 9000 --beta 0 --takeover-clearance-m 0 \
+    --collect "$runs/onpolicy" --collect-note "far-starts: measure the shipped GRIL" --out "$runs/onpolicy_report"
+sets=(onpolicy mixed_all)
+for hs in 101 102 103 104 105; do
+  name="mixed_all"; [[ $hs != 101 ]] && name="mixed_$hs"
+  note="on-policy share: mixed, all 24 starts, heading seed $hs"
+  [[ $hs == 101 ]] && note="far-starts: mixed, all 24 starts"
+  [[ -f "$runs/$name/manifest.json" ]] || target/release/gril-pilot eval --models "$m" --sha256 "$sha" \
+      "${common[@]}" --start-set train --starts 24 --rollouts 1 --heading-seed "$hs" --beta 0 --takeover-clearance-m 2.0 \
+      --collect "$runs/$name" --collect-note "$note" --out "$runs/${name}_report"
+  [[ $hs != 101 ]] && sets+=("$name")
+done
+data=()
+for s in "${sets[@]}"; do data+=(--data "$runs/$s@3"); done
+for name in big nodemos big_s43 nodemos_s43; do
+  arm="${name%_s43}"
+  tseed=42; [[ $name == *_s43 ]] && tseed=43
+  demos=(--data "$root/data/demos"); [[ $arm == nodemos ]] && demos=()
+  d="$runs/$name"
+  [[ -f "$d/gril.json" ]] || "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
+      --run-name "gril_onpolicy_share_$name" "${demos[@]}" "${data[@]}" \
+      --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
+      --set train.max_train_samples=40000 --set train.lr=0.00015 --set "train.seed=$tseed" \
+      --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
+  am="$d/gril_int8.onnx"
+  asha="$(sha256sum "$am" | cut -d' ' -f1)"
+  for seed in 9000 9001 9002; do
+    o="$runs/judge_${name}_train$seed"
+    [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" \
+        --start-set train --starts 24 --rollouts 1 --heading-seed "$seed" --out "$o" > "$o.log" 2>&1
+  done
+  o="$runs/judge_${name}_holdout9100"
+  [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
+      --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
+done
+# Addendum (RULE.md): `bnonly`, the `big` fine-tune at lr 1e-12: only the BatchNorm running
+# statistics move.
+d="$runs/bnonly"
+[[ -f "$d/gril.json" ]] || "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
+    --run-name "gril_onpolicy_share_bnonly" --data "$root/data/demos" "${data[@]}" \
+    --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
+    --set train.max_train_samples=40000 --set train.lr=1e-12 --set train.seed=42 \
+    --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
+am="$d/gril_int8.onnx"
+asha="$(sha256sum "$am" | cut -d' ' -f1)"
+for seed in 9000 9001 9002; do
+  o="$runs/judge_bnonly_train$seed"
+  [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" \
+      --start-set train --starts 24 --rollouts 1 --heading-seed "$seed" --out "$o" > "$o.log" 2>&1
+done
+o="$runs/judge_bnonly_holdout9100"
+[[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
+    --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
+# Addendum 2 (RULE.md): `frozen`, the `big` fine-tune with train.freeze_bn=true, seeds 42 and 43.
+for name in frozen frozen_s43; do
+  tseed=42; [[ $name == *_s43 ]] && tseed=43
+  d="$runs/$name"
+  [[ -f "$d/gril.json" ]] || "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
+      --run-name "gril_onpolicy_share_$name" --data "$root/data/demos" "${data[@]}" \
+      --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
+      --set train.max_train_samples=40000 --set train.lr=0.00015 --set "train.seed=$tseed" --set train.freeze_bn=true \
+      --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
+  am="$d/gril_int8.onnx"
+  asha="$(sha256sum "$am" | cut -d' ' -f1)"
+  for seed in 9000 9001 9002; do
+    o="$runs/judge_${name}_train$seed"
+    [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" \
+        --start-set train --starts 24 --rollouts 1 --heading-seed "$seed" --out "$o" > "$o.log" 2>&1
+  done
+  o="$runs/judge_${name}_holdout9100"
+  [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
+      --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
+done
+# Addendum 3 (RULE.md): `frozen0`, lr 1e-12 with train.freeze_bn=true: only the int8 calibration
+# differs from the shipped model.
+d="$runs/frozen0"
+[[ -f "$d/gril.json" ]] || "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
+    --run-name "gril_onpolicy_share_frozen0" --data "$root/data/demos" "${data[@]}" \
+    --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
+    --set train.max_train_samples=40000 --set train.lr=1e-12 --set train.seed=42 --set train.freeze_bn=true \
+    --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
+am="$d/gril_int8.onnx"
+asha="$(sha256sum "$am" | cut -d' ' -f1)"
+for seed in 9000 9001 9002; do
+  o="$runs/judge_frozen0_train$seed"
+  [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" \
+      --start-set train --starts 24 --rollouts 1 --heading-seed "$seed" --out "$o" > "$o.log" 2>&1
+done
+o="$runs/judge_frozen0_holdout9100"
+[[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
+    --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
+python3 "$here/summary.py" "$runs"
