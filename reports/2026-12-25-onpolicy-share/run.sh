@@ -2,7 +2,8 @@
 # Issue 14's on-policy share lever (RULE.md): fine-tunes of the shipped GRIL on the
 # demonstrations plus six on-policy sets (`big`) and on the six sets alone (`nodemos`), training
 # seeds 42 and 43, each judged on 240 flights; then the addenda's diagnostic `bnonly` (lr 1e-12)
-# and lever `frozen` (train.freeze_bn, seeds 42 and 43), and the control `frozen0` (both).
+# and lever `frozen` (train.freeze_bn, seeds 42 and 43), the control `frozen0` (both),
+# and lever `small` (lr 3e-5, seeds 42 and 43).
 #   bash reports/2026-12-25-onpolicy-share/run.sh [RUNS_DIR]     (default ../exp/share; resumable)
 # then python3 reports/2026-12-25-onpolicy-share/summary.py RUNS_DIR. The sets `onpolicy` and
 # `mixed_all` are reports/2026-12-25-far-starts' (made here the same way when missing, or link
@@ -118,4 +119,24 @@ done
 o="$runs/judge_frozen0_holdout9100"
 [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
     --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
+# Addendum 4 (RULE.md): `small`, the `big` fine-tune at lr 3e-5, seeds 42 and 43.
+for name in small small_s43; do
+  tseed=42; [[ $name == *_s43 ]] && tseed=43
+  d="$runs/$name"
+  [[ -f "$d/gril.json" ]] || "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
+      --run-name "gril_onpolicy_share_$name" --data "$root/data/demos" "${data[@]}" \
+      --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
+      --set train.max_train_samples=40000 --set train.lr=0.00003 --set "train.seed=$tseed" \
+      --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
+  am="$d/gril_int8.onnx"
+  asha="$(sha256sum "$am" | cut -d' ' -f1)"
+  for seed in 9000 9001 9002; do
+    o="$runs/judge_${name}_train$seed"
+    [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" \
+        --start-set train --starts 24 --rollouts 1 --heading-seed "$seed" --out "$o" > "$o.log" 2>&1
+  done
+  o="$runs/judge_${name}_holdout9100"
+  [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
+      --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
+done
 python3 "$here/summary.py" "$runs"

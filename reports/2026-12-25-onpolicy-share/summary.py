@@ -15,13 +15,17 @@ SHIPPED = HERE.parent / "2026-12-25-camera-112" / "results"
 FAR = HERE.parent / "2026-12-25-far-starts" / "results"
 SETS = ["train9000", "train9001", "train9002", "holdout9100"]
 ARMS = ["big", "nodemos", "big_s43", "nodemos_s43"]
-# The addendum's diagnostic (RULE.md): the `big` fine-tune at lr 1e-12.
+# The diagnostics (RULE.md): addendum 1's bnonly (lr 1e-12) and addendum 3's frozen0 (lr 1e-12,
+# BatchNorm frozen).
 DIAG = ["bnonly", "frozen0"]
-# The models the rule applies to (RULE.md): the two arms, addendum 1's bnonly and addendum 2's
-# frozen; addendum 3's frozen0 is a control (the shipped model's own function, re-quantized).
-RULED = ARMS + ["bnonly", "frozen", "frozen_s43"]
 # The second addendum's lever: the `big` fine-tune with train.freeze_bn.
 FROZEN = ["frozen", "frozen_s43"]
+# The fourth addendum's lever: the `big` fine-tune at lr 3e-5.
+SMALL = ["small", "small_s43"]
+# The models the rule applies to (RULE.md): the two arms, addendum 1's bnonly, addendum 2's
+# frozen and addendum 4's small; addendum 3's frozen0 is a control (the shipped model's own
+# function, re-quantized).
+RULED = ARMS + ["bnonly"] + FROZEN + SMALL
 
 
 def rows(p):
@@ -43,7 +47,7 @@ def main():
     data = {"shipped": {s: rows(SHIPPED / f"px112_{s}.csv") for s in SETS}}
     for arm in ("all", "all_s43"):
         data[arm] = {s: rows(FAR / f"judge_{arm}_{s}.csv") for s in SETS}
-    for arm in ARMS + DIAG + FROZEN:
+    for arm in ARMS + DIAG + FROZEN + SMALL:
         got = {s: rows(res / f"judge_{arm}_{s}.csv") for s in SETS if (res / f"judge_{arm}_{s}.csv").is_file()}
         if got:
             data[arm] = got
@@ -73,7 +77,7 @@ def main():
             print(f"\nmixed flights, heading seed {hs}: {len(m)} flights, reached {st} stationary, {mv} moving")
     print()
     for sfx, seed in (("", 42), ("_s43", 43)):
-        for a, b in (("big", "all"), ("nodemos", "big"), ("frozen", "big")):
+        for a, b in (("big", "all"), ("nodemos", "big"), ("frozen", "big"), ("small", "big")):
             if (a + sfx, "stationary") in score and (b + sfx, "stationary") in score:
                 print(f"Seed {seed}, {a} - {b}: stationary {score[(a + sfx, 'stationary')] - score[(b + sfx, 'stationary')]:+d}, "
                       f"moving {score[(a + sfx, 'moving')] - score[(b + sfx, 'moving')]:+d}")
