@@ -42,17 +42,20 @@ for hs in 101 102 103 104 105; do
 done
 data=()
 for s in "${sets[@]}"; do data+=(--data "$runs/$s@3"); done
-for name in big nodemos big_s43 nodemos_s43; do
-  arm="${name%_s43}"
-  tseed=42; [[ $name == *_s43 ]] && tseed=43
-  demos=(--data "$root/data/demos"); [[ $arm == nodemos ]] && demos=()
-  d="$runs/$name"
+# One model: fine-tune NAME from the shipped weights with training seed TSEED and lr LR on DATA
+# (--data ... arguments), extra --set arguments after a "--", then judge it on 240 flights.
+finetune_and_judge() {
+  local name="$1" tseed="$2" lr="$3"; shift 3
+  local args=() extra=()
+  while (($#)) && [[ $1 != -- ]]; do args+=("$1"); shift; done
+  (($#)) && shift && extra=("$@")
+  local d="$runs/$name"
   [[ -f "$d/gril.json" ]] || "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
-      --run-name "gril_onpolicy_share_$name" "${demos[@]}" "${data[@]}" \
+      --run-name "gril_onpolicy_share_$name" "${args[@]}" \
       --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
-      --set train.max_train_samples=40000 --set train.lr=0.00015 --set "train.seed=$tseed" \
+      --set train.max_train_samples=40000 --set "train.lr=$lr" --set "train.seed=$tseed" "${extra[@]}" \
       --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
-  am="$d/gril_int8.onnx"
+  local am="$d/gril_int8.onnx" asha o seed
   asha="$(sha256sum "$am" | cut -d' ' -f1)"
   for seed in 9000 9001 9002; do
     o="$runs/judge_${name}_train$seed"
@@ -62,81 +65,21 @@ for name in big nodemos big_s43 nodemos_s43; do
   o="$runs/judge_${name}_holdout9100"
   [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
       --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
-done
-# Addendum (RULE.md): `bnonly`, the `big` fine-tune at lr 1e-12: only the BatchNorm running
-# statistics move.
-d="$runs/bnonly"
-[[ -f "$d/gril.json" ]] || "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
-    --run-name "gril_onpolicy_share_bnonly" --data "$root/data/demos" "${data[@]}" \
-    --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
-    --set train.max_train_samples=40000 --set train.lr=1e-12 --set train.seed=42 \
-    --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
-am="$d/gril_int8.onnx"
-asha="$(sha256sum "$am" | cut -d' ' -f1)"
-for seed in 9000 9001 9002; do
-  o="$runs/judge_bnonly_train$seed"
-  [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" \
-      --start-set train --starts 24 --rollouts 1 --heading-seed "$seed" --out "$o" > "$o.log" 2>&1
-done
-o="$runs/judge_bnonly_holdout9100"
-[[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
-    --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
-# Addendum 2 (RULE.md): `frozen`, the `big` fine-tune with train.freeze_bn=true, seeds 42 and 43.
-for name in frozen frozen_s43; do
-  tseed=42; [[ $name == *_s43 ]] && tseed=43
-  d="$runs/$name"
-  [[ -f "$d/gril.json" ]] || "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
-      --run-name "gril_onpolicy_share_$name" --data "$root/data/demos" "${data[@]}" \
-      --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
-      --set train.max_train_samples=40000 --set train.lr=0.00015 --set "train.seed=$tseed" --set train.freeze_bn=true \
-      --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
-  am="$d/gril_int8.onnx"
-  asha="$(sha256sum "$am" | cut -d' ' -f1)"
-  for seed in 9000 9001 9002; do
-    o="$runs/judge_${name}_train$seed"
-    [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" \
-        --start-set train --starts 24 --rollouts 1 --heading-seed "$seed" --out "$o" > "$o.log" 2>&1
-  done
-  o="$runs/judge_${name}_holdout9100"
-  [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
-      --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
-done
-# Addendum 3 (RULE.md): `frozen0`, lr 1e-12 with train.freeze_bn=true: only the int8 calibration
-# differs from the shipped model.
-d="$runs/frozen0"
-[[ -f "$d/gril.json" ]] || "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
-    --run-name "gril_onpolicy_share_frozen0" --data "$root/data/demos" "${data[@]}" \
-    --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
-    --set train.max_train_samples=40000 --set train.lr=1e-12 --set train.seed=42 --set train.freeze_bn=true \
-    --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
-am="$d/gril_int8.onnx"
-asha="$(sha256sum "$am" | cut -d' ' -f1)"
-for seed in 9000 9001 9002; do
-  o="$runs/judge_frozen0_train$seed"
-  [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" \
-      --start-set train --starts 24 --rollouts 1 --heading-seed "$seed" --out "$o" > "$o.log" 2>&1
-done
-o="$runs/judge_frozen0_holdout9100"
-[[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
-    --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
-# Addendum 4 (RULE.md): `small`, the `big` fine-tune at lr 3e-5, seeds 42 and 43.
-for name in small small_s43; do
-  tseed=42; [[ $name == *_s43 ]] && tseed=43
-  d="$runs/$name"
-  [[ -f "$d/gril.json" ]] || "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
-      --run-name "gril_onpolicy_share_$name" --data "$root/data/demos" "${data[@]}" \
-      --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
-      --set train.max_train_samples=40000 --set train.lr=0.00003 --set "train.seed=$tseed" \
-      --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
-  am="$d/gril_int8.onnx"
-  asha="$(sha256sum "$am" | cut -d' ' -f1)"
-  for seed in 9000 9001 9002; do
-    o="$runs/judge_${name}_train$seed"
-    [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" \
-        --start-set train --starts 24 --rollouts 1 --heading-seed "$seed" --out "$o" > "$o.log" 2>&1
-  done
-  o="$runs/judge_${name}_holdout9100"
-  [[ -f "$o/results.csv" ]] || target/release/gril-pilot eval --models "$am" --sha256 "$asha" "${common[@]}" --start-set holdout \
-      --starts 24 --rollouts 2 --heading-seed 9100 --out "$o" > "$o.log" 2>&1
-done
+}
+demos=(--data "$root/data/demos")
+# The rule's two arms, training seeds 42 and 43.
+finetune_and_judge big 42 0.00015 "${demos[@]}" "${data[@]}"
+finetune_and_judge nodemos 42 0.00015 "${data[@]}"
+finetune_and_judge big_s43 43 0.00015 "${demos[@]}" "${data[@]}"
+finetune_and_judge nodemos_s43 43 0.00015 "${data[@]}"
+# Addendum 1: `bnonly`, lr 1e-12: only the BatchNorm running statistics move.
+finetune_and_judge bnonly 42 1e-12 "${demos[@]}" "${data[@]}"
+# Addendum 2: `frozen`, train.freeze_bn=true, seeds 42 and 43.
+finetune_and_judge frozen 42 0.00015 "${demos[@]}" "${data[@]}" -- --set train.freeze_bn=true
+finetune_and_judge frozen_s43 43 0.00015 "${demos[@]}" "${data[@]}" -- --set train.freeze_bn=true
+# Addendum 3: `frozen0`, lr 1e-12 and frozen: only the int8 calibration differs.
+finetune_and_judge frozen0 42 1e-12 "${demos[@]}" "${data[@]}" -- --set train.freeze_bn=true
+# Addendum 4: `small`, lr 3e-5, seeds 42 and 43.
+finetune_and_judge small 42 0.00003 "${demos[@]}" "${data[@]}"
+finetune_and_judge small_s43 43 0.00003 "${demos[@]}" "${data[@]}"
 python3 "$here/summary.py" "$runs"
