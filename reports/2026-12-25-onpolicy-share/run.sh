@@ -83,3 +83,21 @@ finetune_and_judge frozen0 42 1e-12 "${demos[@]}" "${data[@]}" -- --set train.fr
 finetune_and_judge small 42 0.00003 "${demos[@]}" "${data[@]}"
 finetune_and_judge small_s43 43 0.00003 "${demos[@]}" "${data[@]}"
 python3 "$here/summary.py" "$runs"
+# Addendum 5: the six sets collected again at the 224 px camera; `big224` and `small224`.
+c224=(--camera-px 224 --task both --seed 7 --no-gaze-strips --max-time-s 60 --search-rule turn-memory --jobs 3)
+[[ -f "$runs/onpolicy224/manifest.json" ]] || target/release/gril-pilot eval --models "$m" --sha256 "$sha" \
+    "${c224[@]}" --start-set train --starts 24 --rollouts 1 --heading-seed 9000 --beta 0 --takeover-clearance-m 0 \
+    --collect "$runs/onpolicy224" --collect-note "on-policy share: measure the shipped GRIL, 224 px" \
+    --out "$runs/onpolicy224_report" > "$runs/onpolicy224.log" 2>&1
+data224=(--data "$runs/onpolicy224@3")
+for hs in 101 102 103 104 105; do
+  name="mixed224_$hs"
+  [[ -f "$runs/$name/manifest.json" ]] || target/release/gril-pilot eval --models "$m" --sha256 "$sha" \
+      "${c224[@]}" --start-set train --starts 24 --rollouts 1 --heading-seed "$hs" --beta 0 --takeover-clearance-m 2.0 \
+      --collect "$runs/$name" --collect-note "on-policy share: mixed, all 24 starts, heading seed $hs, 224 px" \
+      --out "$runs/${name}_report" > "$runs/$name.log" 2>&1
+  data224+=(--data "$runs/$name@3")
+done
+finetune_and_judge big224 42 0.00015 "${demos[@]}" "${data224[@]}"
+finetune_and_judge small224 42 0.00003 "${demos[@]}" "${data224[@]}"
+python3 "$here/summary.py" "$runs"
