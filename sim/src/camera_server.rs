@@ -235,6 +235,22 @@ impl Drop for ClientCount<'_> {
     }
 }
 
+/// Writes every slice, in order, in as few `writev` calls as the socket takes (one for a part
+/// that fits its buffer): with TCP_NODELAY, one write per part instead of three keeps the
+/// client's wake-ups to one per frame.
+fn write_all_vectored(out: &mut impl Write, mut bufs: &mut [io::IoSlice<'_>]) -> io::Result<()> {
+    io::IoSlice::advance_slices(&mut bufs, 0);
+    while !bufs.is_empty() {
+        match out.write_vectored(bufs) {
+            Ok(0) => return Err(io::Error::new(io::ErrorKind::WriteZero, "failed to write the whole part")),
+            Ok(n) => io::IoSlice::advance_slices(&mut bufs, n),
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}
+
 fn stream_frames(out: &mut TcpStream, sh: &Shared) -> io::Result<()> {
     sh.clients.fetch_add(1, Ordering::Relaxed);
     let _guard = ClientCount(&sh.clients);
@@ -266,9 +282,11 @@ fn stream_frames(out: &mut TcpStream, sh: &Shared) -> io::Result<()> {
         );
         let times = if sh.repeat_parts.load(Ordering::Relaxed) { 2 } else { 1 };
         for _ in 0..times {
-            out.write_all(part_head.as_bytes())?;
-            out.write_all(&f.jpeg)?;
-            out.write_all(b"\r\n")?;
+            write_all_vectored(out, &mut [
+                io::IoSlice::new(part_head.as_bytes()),
+                io::IoSlice::new(&f.jpeg),
+                io::IoSlice::new(b"\r\n"),
+            ])?;
         }
         out.flush()?;
     }
@@ -278,6 +296,49 @@ fn stream_frames(out: &mut TcpStream, sh: &Shared) -> io::Result<()> {
 mod tests {
     use super::*;
     use std::io::Read;
+
+    /// Takes at most 5 bytes per call (the slices' own boundaries ignored), interrupted once.
+    struct Trickle {
+        got: Vec<u8>,
+        calls: usize,
+    }
+    impl Write for Trickle {
+        fn write(&mut self, b: &[u8]) -> io::Result<usize> {
+            self.write_vectored(&[io::IoSlice::new(b)])
+        }
+        fn write_vectored(&mut self, bufs: &[io::IoSlice<'_>]) -> io::Result<usize> {
+            self.calls += 1;
+            if self.calls == 2 {
+                return Err(io::Error::from(io::ErrorKind::Interrupted));
+            }
+            let mut n = 0;
+            for b in bufs {
+                let take = (5 - n).min(b.len());
+                self.got.extend_from_slice(&b[..take]);
+                n += take;
+                if n == 5 {
+                    break;
+                }
+            }
+            Ok(n)
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_part_is_written_whole_and_in_order_through_short_and_interrupted_writes() {
+        let mut w = Trickle { got: Vec::new(), calls: 0 };
+        let (head, body) = (b"--head\r\n".to_vec(), (0..=255u8).cycle().take(1000).collect::<Vec<u8>>());
+        write_all_vectored(&mut w, &mut [io::IoSlice::new(&head), io::IoSlice::new(&body), io::IoSlice::new(b"\r\n")])
+            .expect("written");
+        let mut want = head.clone();
+        want.extend_from_slice(&body);
+        want.extend_from_slice(b"\r\n");
+        assert_eq!(w.got, want);
+        assert!(w.calls > 200, "{} calls", w.calls);
+    }
 
     fn frame(seq: u64, t_s: f64) -> EncodedFrame {
         let mut enc = JpegEncoder::new(85);

@@ -503,6 +503,9 @@ impl EpisodeServer {
     /// ([`EpisodeRun::start`]: the episode, the wait for a client, the shadow expert, the lockstep
     /// start hold), then one physics step per pass of [`EpisodeRun::step`], the linger, the report.
     pub fn run(self, stop: &AtomicBool) -> ServedEpisode {
+        // Lockstep: a frame interval's telemetry goes out as one write at the frame marker
+        // (and before every wait), the same bytes in the same order (`FcServer::set_coalescing`).
+        self.fc.set_coalescing(self.opts.lockstep);
         let mut run = EpisodeRun::start(self, stop);
         while !stop.load(Ordering::Relaxed) {
             if run.step(stop) == Step::Ended {
@@ -510,6 +513,7 @@ impl EpisodeServer {
             }
         }
         run.linger(stop);
+        run.srv.fc.set_coalescing(false);
         run.finish()
     }
 }
@@ -755,6 +759,11 @@ impl EpisodeRun {
                 self.camera_frame(t_s, faults);
             }
         }
+        // Not gated, the world paces itself (or runs behind the wall clock): what this pass
+        // sent goes out now, as without coalescing. Gated, it goes at the next frame marker.
+        if !gated {
+            self.srv.fc.flush();
+        }
         // 8. Outcome: the episode's time stops there.
         if self.ep.outcome().is_some() {
             Step::Ended
@@ -889,6 +898,8 @@ impl EpisodeRun {
                 self.srv.fc.send(&m);
             }
         }
+        // The interval's telemetry and the marker, one write, before the frame is encoded.
+        self.srv.fc.flush();
         self.serve_frame(t_s, lockstep_pending, faults.camera_clock_back);
         self.shadow_label(t_s);
         if let Some(since_command_s) = snapshot_since_s {

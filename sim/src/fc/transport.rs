@@ -95,6 +95,15 @@ pub struct FcServer {
     shared: Arc<Shared>,
     rx: Receiver<(MavHeader, MavMessage)>,
     accept_thread: Option<JoinHandle<()>>,
+    /// Frames held back while coalescing ([`FcServer::set_coalescing`]), in order.
+    held: Mutex<Held>,
+}
+
+/// The outgoing bytes held back while coalescing.
+#[derive(Default)]
+struct Held {
+    on: bool,
+    bytes: Vec<u8>,
 }
 
 impl FcServer {
@@ -142,6 +151,7 @@ impl FcServer {
             shared,
             rx,
             accept_thread,
+            held: Mutex::new(Held::default()),
         })
     }
 
@@ -162,9 +172,36 @@ impl FcServer {
         self.rx.try_recv().ok()
     }
 
-    /// Next received message, waiting at most `timeout`.
+    /// Next received message, waiting at most `timeout`. The frames held back while coalescing
+    /// are sent first: nothing outgoing waits while the caller does.
     pub fn recv_timeout(&self, timeout: Duration) -> Option<(MavHeader, MavMessage)> {
+        self.flush();
         self.rx.recv_timeout(timeout).ok()
+    }
+
+    /// Coalescing: while on, [`Self::send`] and [`Self::send_raw`] append their frames to one
+    /// buffer, and [`Self::flush`] (or a [`Self::recv_timeout`], which flushes first) hands it
+    /// to the clients as one write, the frames in the order they were sent. A lockstep world
+    /// emits a frame interval's telemetry in a burst of physics steps that takes microseconds
+    /// of wall time: sent as one write at the frame marker, the client gets the same bytes in
+    /// the same order with one wake-up instead of one per message. Turning it off flushes.
+    pub fn set_coalescing(&self, on: bool) {
+        lock(&self.held).on = on;
+        if !on {
+            self.flush();
+        }
+    }
+
+    /// Sends the frames held back while coalescing, as one write (nothing when none are held).
+    pub fn flush(&self) {
+        let bytes = {
+            let mut h = lock(&self.held);
+            if h.bytes.is_empty() {
+                return;
+            }
+            std::mem::take(&mut h.bytes)
+        };
+        self.broadcast(Arc::new(bytes));
     }
 
     /// Sets the MAVLink 2 signing key (ArduPilot's SETUP_SIGNING): from now on every frame
@@ -209,7 +246,18 @@ impl FcServer {
     /// Send raw bytes (a frame built elsewhere, or deliberate garbage for fault injection) to
     /// every connected client.
     pub fn send_raw(&self, bytes: &[u8]) {
-        let frame = Arc::new(bytes.to_vec());
+        {
+            let mut h = lock(&self.held);
+            if h.on {
+                h.bytes.extend_from_slice(bytes);
+                return;
+            }
+        }
+        self.broadcast(Arc::new(bytes.to_vec()));
+    }
+
+    /// Queues `frame` (one or more MAVLink frames) to every connected client's writer.
+    fn broadcast(&self, frame: Arc<Vec<u8>>) {
         let mut clients = match self.shared.clients.lock() {
             Ok(c) => c,
             Err(p) => p.into_inner(),
@@ -400,5 +448,76 @@ fn read_loop(id: u64, stream: TcpStream, shared: &Shared, tx: Sender<(MavHeader,
                 return;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::ardupilotmega::{SYSTEM_TIME_DATA, MavMessage};
+    use std::io::Read;
+
+    fn time_msg(ms: u32) -> MavMessage {
+        MavMessage::SYSTEM_TIME(SYSTEM_TIME_DATA { time_unix_usec: 0, time_boot_ms: ms })
+    }
+
+    /// A connected raw client (after the server has registered it).
+    fn client(server: &FcServer) -> TcpStream {
+        let s = TcpStream::connect(server.local_addr()).expect("connect");
+        let t0 = std::time::Instant::now();
+        while server.client_count() == 0 {
+            assert!(t0.elapsed() < Duration::from_secs(5), "client not registered");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        s
+    }
+
+    /// Every SYSTEM_TIME stamp readable within `wait`.
+    fn stamps(s: &TcpStream, wait: Duration) -> Vec<u32> {
+        s.set_read_timeout(Some(wait)).unwrap();
+        let mut bytes = Vec::new();
+        let mut buf = [0u8; 4096];
+        let mut r = s;
+        while let Ok(n) = r.read(&mut buf) {
+            if n == 0 {
+                break;
+            }
+            bytes.extend_from_slice(&buf[..n]);
+        }
+        let mut reader = MavlinkReader::new(std::io::Cursor::new(bytes));
+        let mut out = Vec::new();
+        while let Ok((_, m)) = reader.read_any_message::<MavMessage>() {
+            if let MavMessage::SYSTEM_TIME(d) = m {
+                out.push(d.time_boot_ms);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn coalesced_frames_are_held_until_a_flush_or_a_wait_and_keep_their_order() {
+        let server = FcServer::bind("127.0.0.1:0").expect("bind");
+        let c = client(&server);
+        let short = Duration::from_millis(150);
+        // Off (the default): each frame goes out at once.
+        server.send(&time_msg(1));
+        assert_eq!(stamps(&c, short), vec![1]);
+        // On: held, garbage bytes included, in order, until the flush.
+        server.set_coalescing(true);
+        server.send(&time_msg(2));
+        server.send_raw(b"\x01\x02garbage");
+        server.send(&time_msg(3));
+        assert_eq!(stamps(&c, short), Vec::<u32>::new(), "nothing goes out before the flush");
+        server.flush();
+        assert_eq!(stamps(&c, short), vec![2, 3]);
+        // A wait for a message flushes first.
+        server.send(&time_msg(4));
+        assert!(server.recv_timeout(Duration::from_millis(1)).is_none());
+        assert_eq!(stamps(&c, short), vec![4]);
+        // Turning it off flushes, and then frames go out at once again.
+        server.send(&time_msg(5));
+        server.set_coalescing(false);
+        server.send(&time_msg(6));
+        assert_eq!(stamps(&c, short), vec![5, 6]);
     }
 }

@@ -11,6 +11,7 @@
 //!   near to far, and stops at the first one that cannot be closer than the best hit so far
 //!   (which starts at the ground hit). Intersections are exact (same shapes as the world's).
 
+use super::noise::{index_f32, index_f64};
 use super::prims;
 use crate::world::{HitKind, SurfHit, TreeKind, TruckFrame, World};
 use nalgebra::{Matrix3, Vector3};
@@ -64,8 +65,8 @@ impl HeightGrid {
         let nf = self.n as f32;
         let gx = ((x - self.x0) * self.inv_cell).clamp(0.0, nf);
         let gy = ((y - self.y0) * self.inv_cell).clamp(0.0, nf);
-        let i = (gx as usize).min(self.n - 1);
-        let j = (gy as usize).min(self.n - 1);
+        let i = index_f32(gx).min(self.n - 1);
+        let j = index_f32(gy).min(self.n - 1);
         let s = gx - i as f32;
         let r = gy - j as f32;
         let w = self.n + 1;
@@ -77,6 +78,73 @@ impl HeightGrid {
         let b = h10 + (h11 - h10) * r;
         a + (b - a) * s
     }
+}
+
+/// The profile loop's body for the first `8 * (n / 8)` directions, 8 at a time with AVX2
+/// gathers; returns how many it did (the caller does the rest). The same operations in the same
+/// order as [`HeightGrid::height`] and the loop (IEEE single precision, no FMA; the clamps as
+/// max/min, the same for every finite position): the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn profile_row_avx2(
+    g: &HeightGrid,
+    px: f32,
+    py: f32,
+    hcam: f32,
+    s: f32,
+    inv_s: f32,
+    dirs: &mut [[f32; 3]],
+    row: &mut [[f32; 2]],
+) -> usize {
+    use std::arch::x86_64::*;
+    let n = dirs.len().min(row.len()) / 8 * 8;
+    let w = g.n + 1;
+    // Every gathered index is below (n_grid + 1)^2 = h.len() (i, j <= n_grid - 1), which fits i32.
+    assert!(g.h.len() == w * w && g.h.len() < i32::MAX as usize);
+    let (vs, vinv) = (_mm256_set1_ps(s), _mm256_set1_ps(inv_s));
+    let (vpx, vpy, vhcam) = (_mm256_set1_ps(px), _mm256_set1_ps(py), _mm256_set1_ps(hcam));
+    let (vx0, vy0, vic) = (_mm256_set1_ps(g.x0), _mm256_set1_ps(g.y0), _mm256_set1_ps(g.inv_cell));
+    let (zero, nf) = (_mm256_setzero_ps(), _mm256_set1_ps(g.n as f32));
+    let nm1 = _mm256_set1_epi32(g.n as i32 - 1);
+    let (vw, one, vw1) = (_mm256_set1_epi32(w as i32), _mm256_set1_epi32(1), _mm256_set1_epi32(w as i32 + 1));
+    let h = g.h.as_ptr();
+    let mut k = 0;
+    while k < n {
+        let d = &mut dirs[k..k + 8];
+        let dx = _mm256_setr_ps(d[0][0], d[1][0], d[2][0], d[3][0], d[4][0], d[5][0], d[6][0], d[7][0]);
+        let dy = _mm256_setr_ps(d[0][1], d[1][1], d[2][1], d[3][1], d[4][1], d[5][1], d[6][1], d[7][1]);
+        let run = _mm256_setr_ps(d[0][2], d[1][2], d[2][2], d[3][2], d[4][2], d[5][2], d[6][2], d[7][2]);
+        let x = _mm256_add_ps(vpx, _mm256_mul_ps(dx, vs));
+        let y = _mm256_add_ps(vpy, _mm256_mul_ps(dy, vs));
+        let gx = _mm256_max_ps(_mm256_min_ps(_mm256_mul_ps(_mm256_sub_ps(x, vx0), vic), nf), zero);
+        let gy = _mm256_max_ps(_mm256_min_ps(_mm256_mul_ps(_mm256_sub_ps(y, vy0), vic), nf), zero);
+        let i = _mm256_min_epi32(_mm256_cvttps_epi32(gx), nm1);
+        let j = _mm256_min_epi32(_mm256_cvttps_epi32(gy), nm1);
+        let fs = _mm256_sub_ps(gx, _mm256_cvtepi32_ps(i));
+        let fr = _mm256_sub_ps(gy, _mm256_cvtepi32_ps(j));
+        let kk = _mm256_add_epi32(_mm256_mullo_epi32(i, vw), j);
+        let h00 = _mm256_i32gather_ps::<4>(h, kk);
+        let h01 = _mm256_i32gather_ps::<4>(h, _mm256_add_epi32(kk, one));
+        let h10 = _mm256_i32gather_ps::<4>(h, _mm256_add_epi32(kk, vw));
+        let h11 = _mm256_i32gather_ps::<4>(h, _mm256_add_epi32(kk, vw1));
+        let a = _mm256_add_ps(h00, _mm256_mul_ps(_mm256_sub_ps(h01, h00), fr));
+        let b = _mm256_add_ps(h10, _mm256_mul_ps(_mm256_sub_ps(h11, h10), fr));
+        let hgt = _mm256_add_ps(a, _mm256_mul_ps(_mm256_sub_ps(b, a), fs));
+        let dh = _mm256_sub_ps(hgt, vhcam);
+        // f32::max(run, v) for finite values; maxps returns its second operand on NaN.
+        let run = _mm256_max_ps(_mm256_mul_ps(dh, vinv), run);
+        let mut rs = [0f32; 8];
+        let mut ds = [0f32; 8];
+        _mm256_storeu_ps(rs.as_mut_ptr(), run);
+        _mm256_storeu_ps(ds.as_mut_ptr(), dh);
+        for l in 0..8 {
+            d[l][2] = rs[l];
+            row[k + l] = [rs[l], ds[l]];
+        }
+        k += 8;
+    }
+    n
 }
 
 /// Horizontal sample distances along a profile (m): fine near the camera, growing with range.
@@ -152,6 +220,8 @@ pub(super) struct View<'a> {
     pub height_px: usize,
     pub max_dist_m: f64,
     pub truck: TruckFrame,
+    /// The CPU has AVX2 and the renderer uses it ([`super::RenderIsa::Avx2`]).
+    pub avx2: bool,
 }
 
 /// The camera as the binning sees it: where an axis-aligned box lands on the screen.
@@ -188,6 +258,7 @@ impl Projector {
 
     /// The box `lo`..`hi` (NED) as a primitive: its nearest distance and its screen rectangle
     /// (with margin); `None` when it is out of range or out of view.
+    #[inline(always)]
     fn prim(&self, lo: [f64; 3], hi: [f64; 3], kind: u8, id: u32) -> Option<Prim> {
         let (pos, maxd) = (self.pos, self.maxd);
         // Nearest point of the box.
@@ -222,6 +293,7 @@ impl Projector {
 
     /// [`Projector::prim`] after the range and `behind` tests: the box's screen rectangle
     /// from its corners clipped at the plane `t_near * cos_edge`.
+    #[inline(always)]
     fn prim_in_front(&self, lo: [f64; 3], hi: [f64; 3], t_near: f64, kind: u8, id: u32) -> Option<Prim> {
         let Projector { mt, pos, f, w, h, maxd: _, cos_edge } = *self;
         let (wf, hf) = (w as f32, h as f32);
@@ -307,6 +379,7 @@ impl Projector {
 
 impl Accel {
     /// Rebuilds everything for one frame.
+    #[inline(always)]
     pub(super) fn build(&mut self, v: &View) {
         self.build_profiles(v);
         self.build_bins(v);
@@ -321,6 +394,7 @@ impl Accel {
         v.m * c
     }
 
+    #[inline(always)]
     fn build_profiles(&mut self, v: &View) {
         self.profiles_ok = false;
         let f = v.m.column(0);
@@ -369,7 +443,13 @@ impl Accel {
         // Sample-major so the table is written contiguously.
         for (j, (&s, &inv_s)) in v.samples.iter().zip(inv_samples).enumerate() {
             let row = &mut self.prof[j * n..(j + 1) * n];
-            for (cell, dir) in row.iter_mut().zip(self.dirs.iter_mut()) {
+            let mut done = 0;
+            #[cfg(target_arch = "x86_64")]
+            if v.avx2 {
+                // SAFETY: `avx2` is set only where the CPU has AVX2 (`RenderIsa::available`).
+                done = unsafe { profile_row_avx2(v.grid, px, py, hcam, s, inv_s, &mut self.dirs, row) };
+            }
+            for (cell, dir) in row[done..].iter_mut().zip(self.dirs[done..].iter_mut()) {
                 let dh = v.grid.height(px + dir[0] * s, py + dir[1] * s) - hcam;
                 dir[2] = dir[2].max(dh * inv_s);
                 *cell = [dir[2], dh];
@@ -420,7 +500,7 @@ impl Accel {
         if !(kf >= -0.5 && kf < self.n_prof as f64 + 0.5) {
             return Ground::Exact;
         }
-        let k = (kf.max(0.0) as usize).min(self.n_prof - 1);
+        let k = index_f64(kf.max(0.0)).min(self.n_prof - 1);
         let ns = samples.len();
         let np = self.n_prof;
         let at = |j: usize| self.prof[j * np + k];
@@ -450,6 +530,7 @@ impl Accel {
         }
     }
 
+    #[inline(always)]
     fn build_bins(&mut self, v: &View) {
         let proj = Projector::new(v);
         self.prims.clear();
@@ -459,6 +540,7 @@ impl Accel {
         self.bin_tiles(v.width_px, v.height_px);
     }
 
+    #[inline(always)]
     fn push_prim(&mut self, proj: &Projector, lo: [f64; 3], hi: [f64; 3], kind: u8, id: u32) {
         if let Some(p) = proj.prim(lo, hi, kind, id) {
             self.prims.push(p);
@@ -467,6 +549,7 @@ impl Accel {
 
     /// The boxes in view: each tree's trunk and canopy, each rock, the truck (by its bounding
     /// sphere, as the world's truck test).
+    #[inline(always)]
     fn collect_prims(&mut self, v: &View, proj: &Projector) {
         let (world, pos, maxd) = (v.world, v.pos, v.max_dist_m);
         for (k, t) in world.trees.iter().enumerate() {
@@ -535,16 +618,17 @@ impl Accel {
     }
 
     /// Per screen tile, the primitives whose rectangle touches it, near to far.
+    #[inline(always)]
     fn bin_tiles(&mut self, w: usize, h: usize) {
         let (wf, hf) = (w as f32, h as f32);
         let tx = w.div_ceil(TILE);
         let ty = h.div_ceil(TILE);
         self.tiles_x = tx;
         let tile_range = |p: &Prim| -> (usize, usize, usize, usize) {
-            let c0 = (p.x0.max(0.0) as usize / TILE).min(tx - 1);
-            let c1 = (p.x1.min(wf - 1.0).max(0.0) as usize / TILE).min(tx - 1);
-            let r0 = (p.y0.max(0.0) as usize / TILE).min(ty - 1);
-            let r1 = (p.y1.min(hf - 1.0).max(0.0) as usize / TILE).min(ty - 1);
+            let c0 = (index_f32(p.x0.max(0.0)) / TILE).min(tx - 1);
+            let c1 = (index_f32(p.x1.min(wf - 1.0).max(0.0)) / TILE).min(tx - 1);
+            let r0 = (index_f32(p.y0.max(0.0)) / TILE).min(ty - 1);
+            let r1 = (index_f32(p.y1.min(hf - 1.0).max(0.0)) / TILE).min(ty - 1);
             (c0, c1, r0, r1)
         };
         self.tile_start.clear();

@@ -2,6 +2,8 @@
 //! dirt track, sun with tree shadows, sky ambient) on a regular texel grid, sampled bilinearly.
 //! Everything baked depends on the ground position only, never on the view.
 
+use super::noise::index_f32;
+
 /// RGB8 texture over a square of the world (x north, y east), edge texels continued outside.
 #[derive(Debug, Clone, Default)]
 pub(super) struct GroundTex {
@@ -85,8 +87,8 @@ impl GroundTex {
         let nf = self.n as f32;
         let gx = (((x - self.x0) * self.inv_texel) as f32).clamp(0.0, nf);
         let gy = (((y - self.y0) * self.inv_texel) as f32).clamp(0.0, nf);
-        let i = (gx as usize).min(self.n - 1);
-        let j = (gy as usize).min(self.n - 1);
+        let i = index_f32(gx).min(self.n - 1);
+        let j = index_f32(gy).min(self.n - 1);
         let s = gx - i as f32;
         let r = gy - j as f32;
         let w = self.n + 1;

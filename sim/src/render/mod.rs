@@ -20,7 +20,7 @@ use crate::world::{
 use accel::{Accel, HeightGrid, View};
 use ground::GroundTex;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
-use noise::{hash3, vnoise2, vnoise3};
+use noise::{hash3, index_f32, index_f64, vnoise2, vnoise3};
 use std::cell::RefCell;
 use std::sync::Arc;
 use std::time::Instant;
@@ -177,7 +177,8 @@ pub struct Renderer {
     isa: RenderIsa,
 }
 
-/// The instruction set the per-pixel loop runs with. Both give the same frames, bit for bit
+/// The instruction set the per-pixel loop and the per-frame build (ground profiles,
+/// primitive bins) run with. Both give the same frames, bit for bit
 /// (tested): the choice changes the speed only.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RenderIsa {
@@ -431,7 +432,7 @@ impl Renderer {
     ) {
         let f = self.frame(pos_ned, att, task, t_s);
         let mut go = |acc: &mut Accel| {
-            acc.build(&self.view(&f));
+            self.build(acc, &self.view(&f));
             self.render_rows(&f, acc, out_rgb);
             self.flare(&f, out_rgb);
         };
@@ -454,7 +455,7 @@ impl Renderer {
         use rayon::prelude::*;
         let f = self.frame(pos_ned, att, task, t_s);
         let mut acc = Accel::default();
-        acc.build(&self.view(&f));
+        self.build(&mut acc, &self.view(&f));
         let row_len = self.cam.width_px as usize * 3;
         let n = self.cam.frame_len().min(out_rgb.len() / row_len * row_len);
         out_rgb[..n]
@@ -476,6 +477,7 @@ impl Renderer {
             height_px: self.cam.height_px as usize,
             max_dist_m: MAX_DIST_M,
             truck: f.truck,
+            avx2: self.isa == RenderIsa::Avx2,
         }
     }
 
@@ -511,6 +513,17 @@ impl Renderer {
             .enumerate()
         {
             self.render_row(f, acc, r, row);
+        }
+    }
+
+    /// The per-frame acceleration structures ([`Accel::build`]) with the renderer's
+    /// instruction set.
+    fn build(&self, acc: &mut Accel, v: &View) {
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as in `render_row`.
+            RenderIsa::Avx2 => unsafe { build_avx2(acc, v) },
+            _ => acc.build(v),
         }
     }
 
@@ -719,8 +732,8 @@ impl Renderer {
         let n = self.shadow_n;
         let gx = ((x - self.shadow_x0) / SHADOW_CELL_M).clamp(0.0, (n - 1) as f64 - 1e-9);
         let gy = ((y - self.shadow_x0) / SHADOW_CELL_M).clamp(0.0, (n - 1) as f64 - 1e-9);
-        let i = gx as usize;
-        let j = gy as usize;
+        let i = index_f64(gx).min(n - 1);
+        let j = index_f64(gy).min(n - 1);
         let s = (gx - i as f64) as f32;
         let r = (gy - j as f64) as f32;
         let i1 = (i + 1).min(n - 1);
@@ -872,10 +885,18 @@ impl Renderer {
     }
 }
 
+/// [`Accel::build`] compiled as `render_row_avx2` is (the same operations: the same bits).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,sse4.1,sse4.2,popcnt")]
+unsafe fn build_avx2(acc: &mut Accel, v: &View) {
+    acc.build(v);
+}
+
 #[inline(always)]
 fn to_u8(v: f32) -> u8 {
     // max/min (not clamp): plain minss/maxss, NaN maps to 0 as before.
-    (v.max(0.0).min(1.0) * 255.0 + 0.5) as u8
+    // In [0.5, 255.5]: the one-instruction truncation gives what `as u8` does.
+    index_f32(v.max(0.0).min(1.0) * 255.0 + 0.5) as u8
 }
 
 fn orthonormal(v: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {

@@ -15,6 +15,57 @@ pub(crate) fn hash3(ix: i32, iy: i32, iz: i32) -> f32 {
     (h >> 8) as f32 * (1.0 / 16_777_216.0)
 }
 
+/// `x as usize` for an `x` in [0, 2^31), by one truncating conversion (x86-64: `cvttss2si`),
+/// where Rust's saturating `as usize` is a branchy sequence: the same value for every such `x`.
+/// NaN and larger values give 2^31 (not 0): callers bound the index (`min`) before use.
+#[inline(always)]
+pub(crate) fn index_f32(x: f32) -> usize {
+    debug_assert!(!(x < 0.0), "{x}");
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_cvttss_si32, _mm_set_ss};
+        // SAFETY: SSE is part of the x86-64 baseline.
+        unsafe { _mm_cvttss_si32(_mm_set_ss(x)) as u32 as usize }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        if x < 2_147_483_648.0 { x as u32 as usize } else { 1 << 31 }
+    }
+}
+
+/// `x as i32` for an `x` in (-2^31, 2^31), by one truncating conversion (x86-64:
+/// `cvttss2si`): the same value there; NaN and values beyond give `i32::MIN` (where `as`
+/// saturates, and gives 0 for NaN).
+#[inline(always)]
+pub(crate) fn trunc_i32(x: f32) -> i32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_cvttss_si32, _mm_set_ss};
+        // SAFETY: SSE is part of the x86-64 baseline.
+        unsafe { _mm_cvttss_si32(_mm_set_ss(x)) }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        x as i32
+    }
+}
+
+/// [`index_f32`] for an f64 (`cvttsd2si`).
+#[inline(always)]
+pub(crate) fn index_f64(x: f64) -> usize {
+    debug_assert!(!(x < 0.0), "{x}");
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_cvttsd_si32, _mm_set_sd};
+        // SAFETY: SSE2 is part of the x86-64 baseline.
+        unsafe { _mm_cvttsd_si32(_mm_set_sd(x)) as u32 as usize }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        if x < 2_147_483_648.0 { x as u32 as usize } else { 1 << 31 }
+    }
+}
+
 /// floor() without a libm call (the baseline x86-64 target has no SSE4.1 round instruction).
 #[inline(always)]
 pub(crate) fn ffloor(x: f64) -> f64 {
@@ -100,7 +151,7 @@ fn val(i: usize) -> f32 {
 #[inline(always)]
 fn split(x: f64) -> (usize, f32) {
     let xf = x as f32;
-    let t = xf as i32;
+    let t = trunc_i32(xf);
     let i = t - ((t as f32) > xf) as i32;
     ((i as usize) & (PERIOD - 1), xf - i as f32)
 }
@@ -146,6 +197,30 @@ pub(crate) fn vnoise3(x: f64, y: f64, z: f64) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_one_instruction_conversions_give_what_as_gives_in_their_ranges() {
+        let mut x = 0.0f64;
+        let mut vals = vec![0.0, 0.5, 0.999_999, 1.0, 255.5, 1e6 + 0.25, 2_147_483_520.0];
+        while x < 3e9 {
+            vals.push(x);
+            x = x * 1.37 + 0.113;
+        }
+        for &v in &vals {
+            if v < 2_147_483_648.0 {
+                assert_eq!(index_f64(v), v as usize, "{v}");
+                assert_eq!(index_f32(v as f32), v as f32 as usize, "{v}");
+                assert_eq!(trunc_i32(v as f32), v as f32 as i32, "{v}");
+                assert_eq!(trunc_i32(-v as f32), -v as f32 as i32, "{v}");
+            } else {
+                // Beyond the range: 2^31, which every caller bounds with `min`.
+                assert_eq!(index_f64(v), 1 << 31, "{v}");
+                assert_eq!(index_f32(v as f32), 1 << 31, "{v}");
+            }
+        }
+        assert_eq!(index_f32(f32::NAN), 1 << 31);
+        assert_eq!(index_f64(f64::NAN), 1 << 31);
+    }
 
     #[test]
     fn noise_is_bounded_continuous_and_varied() {
