@@ -115,12 +115,6 @@ impl FcServer {
             addr: addr_s.clone(),
             source,
         })?;
-        listener
-            .set_nonblocking(true)
-            .map_err(|source| TransportError::Bind {
-                addr: addr_s.clone(),
-                source,
-            })?;
         let local = listener
             .local_addr()
             .map_err(|source| TransportError::Bind {
@@ -307,8 +301,20 @@ impl Drop for FcServer {
                 let _ = c.stream.shutdown(Shutdown::Both);
             }
         }
+        // The accept thread blocks in accept(): one connection of our own wakes it to see the
+        // shutdown (no polling while it waits). If that cannot connect, it is left to end with
+        // the process rather than joined.
         if let Some(t) = self.accept_thread.take() {
-            let _ = t.join();
+            let mut wake = self.local;
+            if wake.ip().is_unspecified() {
+                wake.set_ip(match wake {
+                    SocketAddr::V4(_) => std::net::Ipv4Addr::LOCALHOST.into(),
+                    SocketAddr::V6(_) => std::net::Ipv6Addr::LOCALHOST.into(),
+                });
+            }
+            if TcpStream::connect_timeout(&wake, Duration::from_secs(1)).is_ok() {
+                let _ = t.join();
+            }
         }
     }
 }
@@ -318,13 +324,13 @@ fn accept_loop(listener: TcpListener, shared: Arc<Shared>, tx: Sender<(MavHeader
     while !shared.shutdown.load(Ordering::Relaxed) {
         match listener.accept() {
             Ok((stream, peer)) => {
+                if shared.shutdown.load(Ordering::Relaxed) {
+                    return; // the server's own wake-up connection (Drop)
+                }
                 next_id += 1;
                 if let Err(e) = add_client(next_id, stream, peer, &shared, tx.clone()) {
                     log::warn!("client {peer} rejected: {e}");
                 }
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                std::thread::sleep(Duration::from_millis(10))
             }
             Err(e) => {
                 log::warn!("accept failed: {e}");
