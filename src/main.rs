@@ -970,6 +970,11 @@ mod sitl {
         /// Collection: a note recorded in meta.json and the manifest (e.g. the DAgger round).
         #[arg(long, default_value = "")]
         pub collect_note: String,
+        /// Collection: which image of each frame the dataset keeps: `render` (the frame before
+        /// the camera's JPEG coding, lossless PNG, as the demonstrations) or `served` (the
+        /// camera's JPEG as the pilot received it, byte for byte, `rgb_<i>.jpg`).
+        #[arg(long, default_value = "render", value_parser = ["render", "served"])]
+        pub collect_frames: String,
         /// Rollouts per start.
         #[arg(long, default_value_t = 5)]
         pub rollouts: usize,
@@ -1053,6 +1058,10 @@ mod sitl {
                 _ => gril_sim::dataset::shadow::SearchRule::Human,
             },
             settings: eval::shadow_settings_with(&a.shadow_set)?,
+            frames: match a.collect_frames.as_str() {
+                "served" => gril_sim::dataset::shadow::FrameSource::Served,
+                _ => gril_sim::dataset::shadow::FrameSource::Render,
+            },
             meta: serde_json::json!({ "note": a.collect_note, "shadow_set": a.shadow_set }),
         }))
     }

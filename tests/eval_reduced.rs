@@ -408,6 +408,57 @@ fn on_policy_collection_writes_the_shadow_experts_labels() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("holds a dataset already"));
 }
 
+/// `--collect-frames served`: each frame of the dataset is the camera's JPEG as the pilot
+/// received it, byte for byte: the camera's coding of the very render that `render` (the
+/// default) keeps as PNG. The flights are the same either way (what is kept does not change
+/// what flies), and meta.json says which was kept.
+#[test]
+fn served_frames_are_the_cameras_jpeg_of_the_same_flights() {
+    let base = root().join("target/served_frames_test");
+    let _ = std::fs::remove_dir_all(&base);
+    let (model, _) = write_model(&base.join("models"));
+    let run = |frames: &str| {
+        let o = eval_command(&model)
+            .args(["--task", "stationary", "--start-set", "train", "--starts", "1", "--rollouts", "1"])
+            .args(["--heading-seed", "3", "--jobs", "1", "--max-time-s", "5", "--no-gaze-strips"])
+            .args(["--collect-frames", frames, "--out"])
+            .arg(base.join(format!("{frames}_report")))
+            .arg("--collect")
+            .arg(base.join(frames))
+            .output()
+            .expect("run gril-pilot eval --collect");
+        let text = format!("{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(o.status.success() && !text.contains("panicked"), "collect failed:\n{text}");
+        let results = std::fs::read_to_string(base.join(format!("{frames}_report/results.csv"))).unwrap();
+        // Every field but the wall time (column 18).
+        let rows: Vec<Vec<String>> = results.lines().map(|l| {
+            let mut f = split_csv(l);
+            f.remove(17);
+            f
+        }).collect();
+        let ep = base.join(frames).join("stationary_l0/fly0");
+        let log = std::fs::read_to_string(ep.join("log.csv")).unwrap();
+        let files: Vec<String> = log.lines().skip(1).map(|l| split_csv(l).remove(0)).collect();
+        let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ep.join("meta.json")).unwrap()).unwrap();
+        (rows, ep, files, meta)
+    };
+    let (rows_r, ep_r, files_r, meta_r) = run("render");
+    let (rows_s, ep_s, files_s, meta_s) = run("served");
+    assert_eq!(rows_r, rows_s, "the same flight whichever image is kept");
+    assert_eq!(meta_r["collection"].get("frames"), None, "the default is not written (files as before)");
+    assert_eq!(meta_s["collection"]["frames"], "served");
+    assert!(files_r.len() > 20 && files_r.len() == files_s.len(), "{} / {}", files_r.len(), files_s.len());
+    let quality = gril_sim::server::ServeOptions::default().jpeg_quality;
+    let mut enc = gril_sim::jpeg::FrameEncoder::new();
+    for (r, s) in files_r.iter().zip(&files_s) {
+        assert!(r.ends_with(".png") && s.ends_with(".jpg"), "{r} {s}");
+        let rgb = image::open(ep_r.join(r)).unwrap().to_rgb8();
+        let mut want = Vec::new();
+        enc.encode(rgb.as_raw(), rgb.width(), rgb.height(), quality, &mut want).unwrap();
+        assert_eq!(std::fs::read(ep_s.join(s)).unwrap(), want, "{s}: not the camera's JPEG of {r}");
+    }
+}
+
 /// `--camera-px`: the simulated camera renders and serves frames of that size (the pilot resizes
 /// them to the model's input), collection records them, `config.json` names the size, and a size
 /// outside [32, 1024] is refused by name before anything flies.

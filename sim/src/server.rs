@@ -33,7 +33,7 @@ use crate::fc::mode;
 use crate::world::Outcome;
 use crate::fc::{FcServer, FlightStack};
 use crate::render::{CameraConfig, Renderer};
-use crate::dataset::shadow::{ShadowEpisode, ShadowOptions, ShadowRecorder};
+use crate::dataset::shadow::{FrameImage, ShadowEpisode, ShadowOptions, ShadowRecorder};
 use crate::expert::route::RouteMap;
 use crate::vehicle::PHYSICS_HZ;
 use rand::{Rng, SeedableRng};
@@ -547,6 +547,8 @@ struct EpisodeRun {
     dt_s: f64,
     frame_period_s: f64,
     rgb: Vec<u8>,
+    /// The last served frame's JPEG, kept while a shadow expert records (else empty).
+    served: Vec<u8>,
     encoder: JpegEncoder,
     stats: ServeStats,
     wall0: Instant,
@@ -626,6 +628,7 @@ impl EpisodeRun {
             dt_s: 1.0 / PHYSICS_HZ as f64,
             frame_period_s: 1.0 / o.camera_hz.max(0.1),
             rgb: vec![0u8; (w * h * 3) as usize],
+            served: Vec::new(),
             encoder: JpegEncoder::new(o.jpeg_quality),
             stats: ServeStats::default(),
             wall0,
@@ -921,8 +924,8 @@ impl EpisodeRun {
             rec.on_pilot_yaw_rate(y);
         }
         let sysid = self.ep.flight_stack().sysid();
-        let (w, h) = (o.camera.width_px, o.camera.height_px);
-        match rec.on_frame(&self.srv.world, &self.srv.renderer, o.task, t_s, self.ep.state(), &self.rgb, w, h, sysid) {
+        let frame = FrameImage { rgb: &self.rgb, jpeg: &self.served, width: o.camera.width_px, height: o.camera.height_px };
+        match rec.on_frame(&self.srv.world, &self.srv.renderer, o.task, t_s, self.ep.state(), &frame, sysid) {
             Ok(Some(msg)) => {
                 let t_ms = FlightStack::time_boot_ms(t_s);
                 let at_s = if o.lockstep { t_ms as f64 / 1000.0 + o.compute_latency_s } else { t_s };
@@ -1006,9 +1009,14 @@ impl EpisodeRun {
         let st = self.ep.state();
         srv.renderer.render(&st.pos_ned, &st.att, srv.opts.task, t_s, &mut self.rgb);
         let mut jpeg = Vec::with_capacity(24 * 1024);
+        self.served.clear();
         if let Err(e) = self.encoder.encode(&self.rgb, w, h, &mut jpeg) {
             log::error!("JPEG encode failed: {e}");
             return;
+        }
+        if self.shadow.is_some() {
+            // What the pilot will decode, for the shadow expert's episode.
+            self.served.extend_from_slice(&jpeg);
         }
         let t_ms = FlightStack::time_boot_ms(t_s);
         // The camera's own clock: the flight stack's, or run back by the fault.

@@ -7,7 +7,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use gril_sim::dataset::read_log;
-use gril_sim::dataset::shadow::{update_turn_memory, write_collection_manifest, SearchRule, ShadowOptions, ShadowRecorder};
+use gril_sim::dataset::shadow::{
+    update_turn_memory, write_collection_manifest, FrameImage, FrameSource, SearchRule, ShadowOptions, ShadowRecorder,
+};
 use gril_sim::episode::{Episode, EpisodeConfig};
 use gril_sim::expert::{fly_expert, DisturbanceConfig, ExpertPilot, ExpertSettings, Phase};
 use gril_sim::render::{CameraConfig, Renderer};
@@ -77,6 +79,7 @@ fn label_with(
         drop_before_collision_s: 1.0,
         mix_after_agl_m: 0.0,
         search_rule,
+        frames: FrameSource::Render,
         meta: serde_json::json!({"test": name}),
     };
     let mut rec = ShadowRecorder::new(opts, map).unwrap();
@@ -85,7 +88,8 @@ fn label_with(
     for k in 0..frames {
         let t = 10.0 + k as f64 / 15.0;
         renderer.render(&state.pos_ned, &state.att, Task::Stationary, t, &mut rgb);
-        let exec = rec.on_frame(world, renderer, Task::Stationary, t, state, &rgb, cam.width_px, cam.height_px, 1).unwrap();
+        let frame = FrameImage { rgb: &rgb, jpeg: &[], width: cam.width_px, height: cam.height_px };
+        let exec = rec.on_frame(world, renderer, Task::Stationary, t, state, &frame, 1).unwrap();
         assert!(exec.is_none(), "beta 0 and no takeover: the pilot flies every frame");
         if let Some(y) = pilot_yaw_rate_rads {
             rec.on_pilot_yaw_rate(y);
@@ -241,12 +245,58 @@ fn no_takeover_means_the_pilot_flies_even_inside_an_obstacle_radius() {
         drop_before_collision_s: 1.0,
         mix_after_agl_m: 0.0,
         search_rule: SearchRule::Human,
+        frames: FrameSource::Render,
         meta: serde_json::json!({"test": "inside_takeover"}),
     };
     let mut rec = ShadowRecorder::new(opts, map).unwrap();
     let cam = CameraConfig::default();
     let mut rgb = vec![0u8; cam.frame_len()];
     renderer.render(&state.pos_ned, &state.att, Task::Stationary, 10.0, &mut rgb);
-    let exec = rec.on_frame(&world, &renderer, Task::Stationary, 10.0, &state, &rgb, cam.width_px, cam.height_px, 1).unwrap();
+    let frame = FrameImage { rgb: &rgb, jpeg: &[], width: cam.width_px, height: cam.height_px };
+    let exec = rec.on_frame(&world, &renderer, Task::Stationary, 10.0, &state, &frame, 1).unwrap();
     assert!(exec.is_some(), "takeover 0.5 m: the expert flies inside an obstacle's radius");
+}
+
+/// With `FrameSource::Served` the episode keeps the bytes it is given as the frame (`.jpg`),
+/// and a frame the camera did not serve is a clear error, not a silent gap or a re-encoding.
+#[test]
+fn served_frames_are_kept_byte_for_byte_and_a_missing_one_is_refused() {
+    let world = Arc::new(World::generate(7));
+    let renderer = Renderer::new(world.clone(), CameraConfig::default());
+    let state = approach_state(&world, &renderer);
+    let s = settings();
+    let map = Arc::new(ExpertPilot::route_map(&world, &s));
+    let dir = tmp("served_frames");
+    let opts = ShadowOptions {
+        dir: dir.join("stationary_l0/fly0"),
+        settings: s,
+        seed: 11,
+        beta: 0.0,
+        takeover_clearance_m: 0.0,
+        drop_before_collision_s: 1.0,
+        mix_after_agl_m: 0.0,
+        search_rule: SearchRule::Human,
+        frames: FrameSource::Served,
+        meta: serde_json::json!({"test": "served_frames"}),
+    };
+    let mut rec = ShadowRecorder::new(opts, map).unwrap();
+    let cam = CameraConfig::default();
+    let rgb = vec![0u8; cam.frame_len()];
+    let jpeg = b"\xff\xd8 not really a jpeg, kept as given \xff\xd9".to_vec();
+    let frame = FrameImage { rgb: &rgb, jpeg: &jpeg, width: cam.width_px, height: cam.height_px };
+    rec.on_frame(&world, &renderer, Task::Stationary, 10.0, &state, &frame, 1).unwrap();
+    let none = FrameImage { jpeg: &[], ..frame };
+    let err = rec.on_frame(&world, &renderer, Task::Stationary, 10.1, &state, &none, 1).unwrap_err();
+    assert!(err.to_string().contains("served no JPEG"), "{err}");
+    let ep = rec.finish(None, 10.2, serde_json::json!({})).unwrap();
+    assert_eq!(ep.frames, 1);
+    let rows = read_log(&dir.join("stationary_l0/fly0/log.csv")).unwrap();
+    assert_eq!(rows.len(), 1);
+    let log = std::fs::read_to_string(dir.join("stationary_l0/fly0/log.csv")).unwrap();
+    let rel = log.lines().nth(1).unwrap().split(',').next().unwrap().to_string();
+    assert_eq!(rel, "rgb/rgb_0.jpg");
+    assert_eq!(std::fs::read(dir.join("stationary_l0/fly0").join(&rel)).unwrap(), jpeg);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("stationary_l0/fly0/meta.json")).unwrap()).unwrap();
+    assert_eq!(meta["collection"]["frames"], "served");
 }

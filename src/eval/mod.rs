@@ -27,7 +27,7 @@ use gril_sim::episode::TrajectorySample;
 use gril_sim::server::{
     EpisodeReport, EpisodeServer, ServeError, ServeOptions, ServedEpisode, Snapshot, StartRef, Wind,
 };
-use gril_sim::dataset::shadow::{write_collection_manifest, SearchRule, ShadowEpisode, ShadowOptions};
+use gril_sim::dataset::shadow::{write_collection_manifest, FrameSource, SearchRule, ShadowEpisode, ShadowOptions};
 pub use gril_sim::dataset::StartSet;
 use gril_sim::expert::route::RouteMap;
 use gril_sim::expert::{DisturbanceConfig, ExpertSettings};
@@ -330,6 +330,9 @@ pub struct CollectOptions {
     /// The shadow expert's settings ([`shadow_settings`], or those with overrides from
     /// [`shadow_settings_with`]); recorded in every episode's `meta.json`.
     pub settings: ExpertSettings,
+    /// Which image of each frame the episodes keep: the render (PNG, the default) or the
+    /// camera's JPEG as the pilot received it.
+    pub frames: FrameSource,
     /// Recorded in every `meta.json` and the manifest (round, what produced the data).
     pub meta: serde_json::Value,
 }
@@ -603,6 +606,7 @@ pub fn fly_rollout(
                     // The pilot's own take-off is never taken over.
                     mix_after_agl_m: (cfg.link.takeoff_alt_m - 0.3).max(0.0),
                     search_rule: c.search_rule,
+                    frames: c.frames,
                     meta: serde_json::json!({
                         "model": m.path.display().to_string(), "model_sha256": m.sha256,
                         "start_set": o.start_set, "rollout": spec.rollout, "heading_seed": o.heading_seed,
@@ -993,6 +997,9 @@ pub fn finish_eval(world: &Arc<World>, o: &EvalOptions, out: &[RolloutResult]) -
             "models": o.models.iter().map(|m| serde_json::json!({"path": m.path.display().to_string(), "sha256": m.sha256})).collect::<Vec<_>>(),
             "info": c.meta,
         });
+        if c.frames != FrameSource::Render {
+            collection["frames"] = serde_json::json!(c.frames);
+        }
         // Only a subset run says which starts (the collections of full runs keep their ids).
         if let Some(v) = o.starts.only() {
             collection["start_indices"] = serde_json::json!(v);

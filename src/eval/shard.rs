@@ -86,11 +86,16 @@ pub struct RolloutRecord {
 /// `jobs`, progress and the command line.
 pub fn campaign_key(o: &EvalOptions, config_bytes: &[u8]) -> String {
     let collect = o.collect.as_ref().map(|c| {
-        serde_json::json!({
+        let mut k = serde_json::json!({
             "beta": c.beta, "takeover_clearance_m": c.takeover_clearance_m,
             "drop_before_collision_s": c.drop_before_collision_s, "search_rule": c.search_rule,
             "settings": c.settings, "meta": c.meta,
-        })
+        });
+        // Only when not the default: the keys of render-frame campaigns stay as they were.
+        if c.frames != gril_sim::dataset::shadow::FrameSource::Render {
+            k["frames"] = serde_json::json!(c.frames);
+        }
+        k
     });
     let mut what = serde_json::json!({
         "format": RECORD_FORMAT,

@@ -179,6 +179,12 @@ pub enum DatasetError {
         #[source]
         source: serde_json::Error,
     },
+    /// The episode keeps the served frames, and the camera served none for this one.
+    #[error("{path}: the camera served no JPEG for this frame (its encoding failed)")]
+    NotServed {
+        /// The frame's path.
+        path: PathBuf,
+    },
     /// A malformed log file.
     #[error("demos: {path}: line {line}: {msg}")]
     Log {

@@ -2,7 +2,9 @@
 //! expert flies in shadow on the true vehicle state and labels every frame the pilot was served
 //! with the sticks and gaze it would have given there. The episode is written in the reference
 //! dataset layout (`rgb/rgb_<i>.png`, `log.csv` with [`LOG_COLUMNS`] plus `executed`,
-//! `meta.json`), so the training pipeline reads it like a demonstration.
+//! `meta.json`), so the training pipeline reads it like a demonstration. With
+//! [`FrameSource::Served`] each frame is the camera's JPEG as the pilot received it,
+//! `rgb/rgb_<i>.jpg`, byte for byte, instead of the render before the camera's coding.
 //!
 //! Mixing: at each frame the expert's own command is executed instead of the pilot's with
 //! probability `beta`, and always while an obstacle is closer than `takeover_clearance_m` (an
@@ -53,8 +55,35 @@ pub struct ShadowOptions {
     pub mix_after_agl_m: f64,
     /// How the shadow expert labels the search (truck out of view).
     pub search_rule: SearchRule,
+    /// Which image of each frame the episode keeps.
+    pub frames: FrameSource,
     /// Extra metadata written under `meta.json`'s `"collection"` (model, round, mixing).
     pub meta: serde_json::Value,
+}
+
+/// Which image of a frame an on-policy episode keeps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameSource {
+    /// The rendered frame before the camera's JPEG coding, lossless (`rgb_<i>.png`), as the
+    /// demonstrations keep theirs.
+    #[default]
+    Render,
+    /// The camera's JPEG as served (`rgb_<i>.jpg`): byte for byte what the pilot decoded.
+    Served,
+}
+
+/// One served frame: the render and the camera's JPEG of it.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameImage<'a> {
+    /// RGB8, `width * height * 3` bytes.
+    pub rgb: &'a [u8],
+    /// The JPEG the camera served (empty if it served none).
+    pub jpeg: &'a [u8],
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
 }
 
 /// The shadow expert's search rule.
@@ -185,9 +214,7 @@ impl ShadowRecorder {
         task: Task,
         t_s: f64,
         state: &VehicleState,
-        rgb: &[u8],
-        w: u32,
-        h: u32,
+        frame: &FrameImage<'_>,
         sysid: u8,
     ) -> Result<Option<MavMessage>, DatasetError> {
         let view = VehicleView { pos_ned: state.pos_ned, vel_ned: state.vel_ned, att: state.att, landed: state.landed };
@@ -205,9 +232,23 @@ impl ShadowRecorder {
         let takeover = self.opts.takeover_clearance_m > 0.0 && near < self.opts.takeover_clearance_m;
         let expert = self.mixing && (draw < self.opts.beta || takeover);
         let index = self.rows.len();
-        let rel = format!("rgb/rgb_{index}.png");
-        let png = encode_png(rgb, w, h).map_err(|source| DatasetError::Image { path: self.opts.dir.join(&rel), source })?;
-        put(&self.opts.dir, &rel, &png, &mut self.files)?;
+        let rel = match self.opts.frames {
+            FrameSource::Render => {
+                let rel = format!("rgb/rgb_{index}.png");
+                let png = encode_png(frame.rgb, frame.width, frame.height)
+                    .map_err(|source| DatasetError::Image { path: self.opts.dir.join(&rel), source })?;
+                put(&self.opts.dir, &rel, &png, &mut self.files)?;
+                rel
+            }
+            FrameSource::Served => {
+                let rel = format!("rgb/rgb_{index}.jpg");
+                if frame.jpeg.is_empty() {
+                    return Err(DatasetError::NotServed { path: self.opts.dir.join(&rel) });
+                }
+                put(&self.opts.dir, &rel, frame.jpeg, &mut self.files)?;
+                rel
+            }
+        };
         let truck = world.truck_pose(task, t_s).center_ned;
         let rec = FrameRecord { index, t_s, tick: &tick, state };
         let mut row = log_row(&rec, &rel, &truck);
@@ -270,6 +311,11 @@ impl ShadowRecorder {
             },
             "expert": self.opts.settings,
         });
+        // Recorded when not the default, so that a render-frame episode's files (and the
+        // dataset id over them) stay what they were before the choice existed.
+        if self.opts.frames != FrameSource::Render {
+            meta["collection"]["frames"] = serde_json::json!(self.opts.frames);
+        }
         if let (Some(m), serde_json::Value::Object(extra)) = (meta.as_object_mut(), episode_meta) {
             for (k, v) in extra {
                 m.insert(k, v);
