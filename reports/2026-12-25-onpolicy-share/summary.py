@@ -22,10 +22,12 @@ DIAG = ["bnonly", "frozen0"]
 FROZEN = ["frozen", "frozen_s43"]
 # The fourth addendum's lever: the `big` fine-tune at lr 3e-5.
 SMALL = ["small", "small_s43"]
+# The fifth addendum's lever: `big` and `small` on the six sets collected at the 224 px camera.
+CAM224 = ["big224", "small224"]
 # The models the rule applies to (RULE.md): the two arms, addendum 1's bnonly, addendum 2's
 # frozen and addendum 4's small; addendum 3's frozen0 is a control (the shipped model's own
 # function, re-quantized).
-RULED = ARMS + ["bnonly"] + FROZEN + SMALL
+RULED = ARMS + ["bnonly"] + FROZEN + SMALL + CAM224
 
 
 def rows(p):
@@ -47,7 +49,7 @@ def main():
     data = {"shipped": {s: rows(SHIPPED / f"px112_{s}.csv") for s in SETS}}
     for arm in ("all", "all_s43"):
         data[arm] = {s: rows(FAR / f"judge_{arm}_{s}.csv") for s in SETS}
-    for arm in ARMS + DIAG + FROZEN + SMALL:
+    for arm in ARMS + DIAG + FROZEN + SMALL + CAM224:
         got = {s: rows(res / f"judge_{arm}_{s}.csv") for s in SETS if (res / f"judge_{arm}_{s}.csv").is_file()}
         if got:
             data[arm] = got
@@ -77,7 +79,8 @@ def main():
             print(f"\nmixed flights, heading seed {hs}: {len(m)} flights, reached {st} stationary, {mv} moving")
     print()
     for sfx, seed in (("", 42), ("_s43", 43)):
-        for a, b in (("big", "all"), ("nodemos", "big"), ("frozen", "big"), ("small", "big")):
+        for a, b in (("big", "all"), ("nodemos", "big"), ("frozen", "big"), ("small", "big"),
+                     ("big224", "big"), ("small224", "small")):
             if (a + sfx, "stationary") in score and (b + sfx, "stationary") in score:
                 print(f"Seed {seed}, {a} - {b}: stationary {score[(a + sfx, 'stationary')] - score[(b + sfx, 'stationary')]:+d}, "
                       f"moving {score[(a + sfx, 'moving')] - score[(b + sfx, 'moving')]:+d}")
