@@ -100,6 +100,25 @@ impl FrameEncoder {
             return Err(JpegError::Buffer { width, height, expected, got: rgb.len() });
         }
         let quality = quality.clamp(1, 100);
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { self.encode_avx2(rgb, width, height, quality, out) };
+        }
+        self.encode_body(rgb, width, height, quality, out)
+    }
+
+    /// [`Self::encode_body`] compiled for AVX2 (no FMA): the same integer and IEEE operations,
+    /// the same bytes (the identity tests run whichever the CPU takes), in fewer instructions.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn encode_avx2(&mut self, rgb: &[u8], width: u32, height: u32, quality: u8, out: &mut Vec<u8>) -> Result<(), JpegError> {
+        self.encode_body(rgb, width, height, quality, out)
+    }
+
+    /// [`Self::encode`] after the size checks.
+    #[inline(always)]
+    fn encode_body(&mut self, rgb: &[u8], width: u32, height: u32, quality: u8, out: &mut Vec<u8>) -> Result<(), JpegError> {
         let layout = match &mut self.layout {
             Some(l) if (l.width, l.height, l.quality) == (width, height, quality) => l,
             slot => slot.insert(Layout::new(width, height, quality)?),
@@ -331,6 +350,7 @@ fn dct8(v: [i32; 8], dc_level: i32, dc_bias: i32, dc_shift: i32, dc_left: bool, 
 }
 
 /// The reference's forward DCT: rows, then columns; outputs scaled by 8.
+#[inline(always)]
 fn fdct(samples: &[u8; 64], coeffs: &mut [i32; 64]) {
     let row_shift = CONST_BITS - PASS1_BITS;
     let row_round = 1 << (CONST_BITS - PASS1_BITS - 1);

@@ -97,6 +97,8 @@ pub struct RgbResizer {
     yt: Taps,
     tmp: Vec<u8>,
     acc: Vec<i32>,
+    /// The CPU has AVX2: the passes run compiled for it ([`RgbResizer::resize`]).
+    avx2: bool,
 }
 
 #[inline]
@@ -117,6 +119,10 @@ impl RgbResizer {
             yt: Taps::new(src_h, dst_h),
             tmp: vec![0; src_w as usize * 3 * dst_h as usize],
             acc: vec![0; src_w as usize * 3],
+            #[cfg(target_arch = "x86_64")]
+            avx2: std::is_x86_feature_detected!("avx2"),
+            #[cfg(not(target_arch = "x86_64"))]
+            avx2: false,
         }
     }
 
@@ -127,7 +133,26 @@ impl RgbResizer {
 
     /// Resizes `src` (`src_w * src_h * 3`) into `dst` (`dst_w * dst_h * 3`). Returns false (and
     /// writes nothing) when a buffer has the wrong length.
+    ///
+    /// Where the CPU has AVX2 the same passes run compiled for it: integer arithmetic, so the
+    /// same bytes (tested), with 8-lane 32-bit multiplies where the x86-64 baseline has none.
     pub fn resize(&mut self, src: &[u8], dst: &mut [u8]) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: `avx2` is set only where the CPU has AVX2 (`new`).
+            return unsafe { self.resize_avx2(src, dst) };
+        }
+        self.resize_body(src, dst)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn resize_avx2(&mut self, src: &[u8], dst: &mut [u8]) -> bool {
+        self.resize_body(src, dst)
+    }
+
+    #[inline(always)]
+    fn resize_body(&mut self, src: &[u8], dst: &mut [u8]) -> bool {
         let (sw, dw, dh) = (
             self.src_w as usize,
             self.dst_w as usize,
@@ -172,6 +197,7 @@ impl RgbResizer {
     }
 }
 
+#[inline(always)]
 fn horizontal_any(tmp: &[u8], dst: &mut [u8], xt: &Taps, row_len: usize, dw: usize, dh: usize) {
     let xw = xt.window;
     for oy in 0..dh {
@@ -196,6 +222,7 @@ fn horizontal_any(tmp: &[u8], dst: &mut [u8], xt: &Taps, row_len: usize, dw: usi
 }
 
 /// Horizontal pass where every output reads exactly `W` inputs (unrolled by the compiler).
+#[inline(always)]
 fn horizontal_fixed<const W: usize>(
     tmp: &[u8],
     dst: &mut [u8],
@@ -232,6 +259,27 @@ fn horizontal_fixed<const W: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_avx2_passes_give_the_baseline_bytes() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        for (sw, sh, dw, dh) in [(112, 112, 96, 96), (640, 480, 96, 96), (224, 224, 96, 96), (97, 61, 128, 40), (5, 3, 96, 96)] {
+            let src: Vec<u8> = (0..sw * sh * 3)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    (state >> 24) as u8
+                })
+                .collect();
+            let mut base = RgbResizer::new(sw, sh, dw, dh);
+            base.avx2 = false;
+            let mut fast = RgbResizer::new(sw, sh, dw, dh);
+            let (mut a, mut b) = (vec![0u8; (dw * dh * 3) as usize], vec![1u8; (dw * dh * 3) as usize]);
+            assert!(base.resize(&src, &mut a) && fast.resize(&src, &mut b));
+            assert_eq!(a, b, "{sw}x{sh} -> {dw}x{dh} (AVX2 here: {})", fast.avx2);
+        }
+    }
 
     #[test]
     fn weights_sum_to_one_and_stay_in_range() {
