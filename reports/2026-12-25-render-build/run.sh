@@ -2,34 +2,31 @@
 # Issue 15: this build against 2763092 (the commit before): the render's and the camera JPEG
 # encoder's instructions per frame, the rollout benchmark alternating the two builds, and where
 # a rollout's CPU goes now. Usage:
-#   bash reports/2026-12-25-render-build/run.sh [OUT] [PAIRS]        (about 20 min on 2 cores)
-# It builds the baselines itself in git worktrees under OUT, into this checkout's target/ (only
-# gril-sim and gril-pilot recompile), then this tree again.
+#   bash reports/2026-12-25-render-build/run.sh BASELINE_DIR [OUT] [PAIRS]     (about 15 min)
+# BASELINE_DIR holds three binaries, each built in a git worktree with a target dir other than
+# this checkout's, after `find src sim -name '*.rs' -exec touch {} +` there (cargo records a
+# workspace member's sources by relative path and mtime: a fresh checkout's older files next to
+# a target dir built from another tree look fresh, and its binaries would not be rebuilt):
+#   gril-pilot, render_frames   at 2763092: `cargo build --release -p gril-pilot --bin gril-pilot`,
+#                               `cargo build --release -p gril-sim --example render_frames`
+#   render_frames.oldenc        at 7ac3744 with sim/src/jpeg.rs from 2763092 (the example's `jpeg`
+#                               argument is new in 7ac3744): `git show 2763092:sim/src/jpeg.rs >
+#                               sim/src/jpeg.rs`, then the render_frames build above
 set -euo pipefail
 root="$(cd "$(dirname "$0")/../.." && pwd)"
 cd "$root"
-out="$(realpath -m "${1:-/tmp/render-build}")"
-pairs="${2:-8}"
-base_rev=2763092
+base="$(realpath "${1:?usage: run.sh BASELINE_DIR [OUT] [PAIRS]}")"
+out="$(realpath -m "${2:-/tmp/render-build}")"
+pairs="${3:-8}"
 fig="$root/reports/2026-12-25-render-build/figures"
 mkdir -p "$out" "$fig"
-export CARGO_TARGET_DIR="$root/target"
-# Baselines: gril-pilot and render_frames at base_rev; render_frames of this tree with
-# base_rev's JPEG encoder (the example's `jpeg` argument is new here).
-wt="$out/wt_base"; wt2="$out/wt_enc"
-[ -d "$wt" ] || git worktree add -q --detach "$wt" "$base_rev"
-[ -d "$wt2" ] || git worktree add -q --detach "$wt2" HEAD
-git show "$base_rev:sim/src/jpeg.rs" > "$wt2/sim/src/jpeg.rs"
-(cd "$wt" && cargo build --release -q -p gril-pilot --bin gril-pilot && cargo build --release -q -p gril-sim --example render_frames)
-cp target/release/gril-pilot "$out/gril-pilot.base"
-cp target/release/examples/render_frames "$out/render_frames.base"
-(cd "$wt2" && cargo build --release -q -p gril-sim --example render_frames)
-cp target/release/examples/render_frames "$out/render_frames.oldenc"
 cargo build --release -q --workspace --bins
 cargo build --release -q -p gril-sim --example render_frames
+cp "$base/gril-pilot" "$out/gril-pilot.base"
+cp "$base/render_frames" "$out/render_frames.base"
+cp "$base/render_frames.oldenc" "$out/render_frames.oldenc"
 cp target/release/gril-pilot "$out/gril-pilot.new"
 cp target/release/examples/render_frames "$out/render_frames.new"
-git worktree remove --force "$wt"; git worktree remove --force "$wt2"
 # Instructions (callgrind Ir) per frame: (REPS r) - (REPS 0) over r x 144 bench poses; the
 # digest is FNV-1a over every frame (RGB, or the JPEG bytes with `jpeg`).
 if command -v valgrind > /dev/null; then
