@@ -101,3 +101,7 @@ done
 finetune_and_judge big224 42 0.00015 "${demos[@]}" "${data224[@]}"
 finetune_and_judge small224 42 0.00003 "${demos[@]}" "${data224[@]}"
 python3 "$here/summary.py" "$runs"
+# Addendum 6: `cosine`, the `big` fine-tune with a warm-up and a cosine decay, seeds 42 and 43.
+finetune_and_judge cosine 42 0.00015 "${demos[@]}" "${data[@]}" -- --set train.lr_schedule=cosine --set train.lr_warmup_steps=125
+finetune_and_judge cosine_s43 43 0.00015 "${demos[@]}" "${data[@]}" -- --set train.lr_schedule=cosine --set train.lr_warmup_steps=125
+python3 "$here/summary.py" "$runs"

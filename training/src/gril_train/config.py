@@ -108,6 +108,13 @@ class TrainConfig:
     lr: float = 3e-4
     lr_decay_rate: float = 0.9
     lr_decay_steps: int = 10_000
+    # "staircase" (lr * lr_decay_rate ** floor(step / lr_decay_steps), the paper's recipe) or
+    # "cosine" (lr * (1 + cos(pi * step / total)) / 2 over the stage's total steps: a fine-tune's
+    # last weights come from small steps, not from a full-size one).
+    lr_schedule: str = "staircase"
+    # Linear warm-up from lr / lr_warmup_steps to lr over the first lr_warmup_steps (0 = off):
+    # a fresh Adam's first steps move every weight by about lr whatever its gradient's size.
+    lr_warmup_steps: int = 0
     seed: int = 42
     threads: int = 2
     # Training samples seen per method (epochs x train samples), 0 = off. When set, the epoch count
@@ -217,6 +224,8 @@ class Config:
         _check(0 < t.lr < 1, "train.lr in (0, 1)")
         _check(0 < t.lr_decay_rate <= 1, "train.lr_decay_rate in (0, 1]")
         _check(t.lr_decay_steps >= 1, "train.lr_decay_steps >= 1")
+        _check(t.lr_schedule in ("staircase", "cosine"), "train.lr_schedule is staircase or cosine")
+        _check(0 <= t.lr_warmup_steps <= 1_000_000, "train.lr_warmup_steps in [0, 1000000]")
         _check(t.threads >= 1, "train.threads >= 1")
         _check(t.max_steps_per_epoch >= 0 and t.max_val_samples >= 0 and t.agil_gaze_epochs >= 0
                and t.max_train_samples >= 0, "train caps >= 0")

@@ -200,10 +200,19 @@ def drop_context(b: dict[str, torch.Tensor], p_drop: float, rng: np.random.Gener
     b["ctx"] = b["ctx"] * keep  # the whole context of a dropped sample: memory and velocity
 
 
-def lr_at(step: int, cfg: Config) -> float:
-    """Staircase exponential decay: lr * rate ** floor(step / decay_steps)."""
+def lr_at(step: int, cfg: Config, total_steps: int = 0) -> float:
+    """The learning rate at optimizer step ``step`` (0-based) of a stage of ``total_steps``:
+    ``train.lr_schedule`` "staircase" (lr * rate ** floor(step / decay_steps)) or "cosine"
+    (lr * (1 + cos(pi * step / total_steps)) / 2; without a total, the staircase), times the linear
+    warm-up (step + 1) / lr_warmup_steps during the first ``train.lr_warmup_steps``."""
     t = cfg.train
-    return t.lr * t.lr_decay_rate ** (step // t.lr_decay_steps)
+    if t.lr_schedule == "cosine" and total_steps > 0:
+        lr = t.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps))
+    else:
+        lr = t.lr * t.lr_decay_rate ** (step // t.lr_decay_steps)
+    if t.lr_warmup_steps > 0 and step < t.lr_warmup_steps:
+        lr *= (step + 1) / t.lr_warmup_steps
+    return lr
 
 
 class MethodLoss:
@@ -422,6 +431,8 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
     n = len(p.train)
     n_steps = steps_per_epoch(cfg, n)
     cap = max_steps(cfg)
+    # The stage's optimizer steps, for the cosine schedule (the cap may end it part way).
+    total_steps = min(cap, epochs * n_steps) if cap else epochs * n_steps
     best = {"val_loss": math.inf}
     best_state = None
     step = 0
@@ -452,7 +463,7 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
             if stage == "agil_gaze" and not bool(b["valid"].any()):
                 continue  # no gaze in this batch: nothing to learn for the gaze network
             for g in opt.param_groups:
-                g["lr"] = lr_at(step, cfg)
+                g["lr"] = lr_at(step, cfg, total_steps)
             opt.zero_grad(set_to_none=True)
             loss, comps = crit(model, b)
             if not torch.isfinite(loss):
@@ -468,7 +479,7 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
                 comp_sum[k] = comp_sum.get(k, 0.0) + v * len(idx)
             bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
         train_s = time.perf_counter() - t0
-        row = {"stage": stage, "epoch": epoch, "step": step, "lr": lr_at(step, cfg),
+        row = {"stage": stage, "epoch": epoch, "step": step, "lr": lr_at(step, cfg, total_steps),
                "train_loss": loss_sum / max(seen, 1), "train_s": round(train_s, 2),
                "samples_per_s": round(seen / train_s, 1) if train_s > 0 else 0.0}
         row.update({f"train_{k}": v / max(seen, 1) for k, v in comp_sum.items()})
