@@ -408,6 +408,21 @@ fn on_policy_collection_writes_the_shadow_experts_labels() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("holds a dataset already"));
 }
 
+/// `gril-pilot eval` of `model` from training start 0 (heading seed 3, 1 rollout, 1 job) for
+/// `max_time_s`, with `extra` arguments, collected into `base/name` (report `base/name_report`).
+fn collect_one(model: &Path, base: &Path, name: &str, max_time_s: &str, extra: &[&str]) -> std::process::Output {
+    eval_command(model)
+        .args(["--task", "stationary", "--start-set", "train", "--starts", "1", "--rollouts", "1"])
+        .args(["--heading-seed", "3", "--jobs", "1", "--max-time-s", max_time_s, "--no-gaze-strips"])
+        .args(extra)
+        .arg("--out")
+        .arg(base.join(format!("{name}_report")))
+        .arg("--collect")
+        .arg(base.join(name))
+        .output()
+        .expect("run gril-pilot eval --collect")
+}
+
 /// `--collect-frames served`: each frame of the dataset is the camera's JPEG as the pilot
 /// received it, byte for byte: the camera's coding of the very render that `render` (the
 /// default) keeps as PNG. The flights are the same either way (what is kept does not change
@@ -418,15 +433,7 @@ fn served_frames_are_the_cameras_jpeg_of_the_same_flights() {
     let _ = std::fs::remove_dir_all(&base);
     let (model, _) = write_model(&base.join("models"));
     let run = |frames: &str| {
-        let o = eval_command(&model)
-            .args(["--task", "stationary", "--start-set", "train", "--starts", "1", "--rollouts", "1"])
-            .args(["--heading-seed", "3", "--jobs", "1", "--max-time-s", "5", "--no-gaze-strips"])
-            .args(["--collect-frames", frames, "--out"])
-            .arg(base.join(format!("{frames}_report")))
-            .arg("--collect")
-            .arg(base.join(frames))
-            .output()
-            .expect("run gril-pilot eval --collect");
+        let o = collect_one(&model, &base, frames, "5", &["--collect-frames", frames]);
         let text = format!("{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
         assert!(o.status.success() && !text.contains("panicked"), "collect failed:\n{text}");
         let results = std::fs::read_to_string(base.join(format!("{frames}_report/results.csv"))).unwrap();
@@ -467,17 +474,7 @@ fn camera_size_sets_the_frames_served_and_collected() {
     let base = root().join("target/camera_px_test");
     let _ = std::fs::remove_dir_all(&base);
     let (model, _) = write_model(&base.join("models"));
-    let run = |px: &str, name: &str| {
-        eval_command(&model)
-            .args(["--task", "stationary", "--start-set", "train", "--starts", "1", "--rollouts", "1"])
-            .args(["--heading-seed", "3", "--jobs", "1", "--max-time-s", "6", "--no-gaze-strips"])
-            .args(["--camera-px", px, "--out"])
-            .arg(base.join(format!("{name}_report")))
-            .arg("--collect")
-            .arg(base.join(name))
-            .output()
-            .expect("run gril-pilot eval")
-    };
+    let run = |px: &str, name: &str| collect_one(&model, &base, name, "6", &["--camera-px", px]);
     // 160: neither the default (112) nor the demonstrations' 224.
     let o = run("160", "cam160");
     let text = format!("{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));

@@ -30,6 +30,23 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 /// A state of the expert's own flight from training start 3: in its approach, the truck in view.
+/// A shadow recorder's options for the episode `stationary_l0/fly0` under `dir`: beta 0, the
+/// given takeover clearance, search rule and frames, the rest as the collection's defaults.
+fn shadow_opts(dir: &std::path::Path, name: &str, takeover_clearance_m: f64, search_rule: SearchRule, frames: FrameSource) -> ShadowOptions {
+    ShadowOptions {
+        dir: dir.join("stationary_l0/fly0"),
+        settings: settings(),
+        seed: 11,
+        beta: 0.0,
+        takeover_clearance_m,
+        drop_before_collision_s: 1.0,
+        mix_after_agl_m: 0.0,
+        search_rule,
+        frames,
+        meta: serde_json::json!({"test": name}),
+    }
+}
+
 fn approach_state(world: &Arc<World>, renderer: &Renderer) -> VehicleState {
     let start = world.train_starts()[3];
     let s = settings();
@@ -70,18 +87,7 @@ fn label_with(
     let s = settings();
     let map = Arc::new(ExpertPilot::route_map(world, &s));
     let dir = tmp(name);
-    let opts = ShadowOptions {
-        dir: dir.join("stationary_l0/fly0"),
-        settings: s,
-        seed: 11,
-        beta: 0.0,
-        takeover_clearance_m: 0.0,
-        drop_before_collision_s: 1.0,
-        mix_after_agl_m: 0.0,
-        search_rule,
-        frames: FrameSource::Render,
-        meta: serde_json::json!({"test": name}),
-    };
+    let opts = shadow_opts(&dir, name, 0.0, search_rule, FrameSource::Render);
     let mut rec = ShadowRecorder::new(opts, map).unwrap();
     let cam = CameraConfig::default();
     let mut rgb = vec![0u8; cam.frame_len()];
@@ -236,18 +242,7 @@ fn no_takeover_means_the_pilot_flies_even_inside_an_obstacle_radius() {
     let s = settings();
     let map = Arc::new(ExpertPilot::route_map(&world, &s));
     let dir = tmp("inside_takeover");
-    let opts = ShadowOptions {
-        dir: dir.join("stationary_l0/fly0"),
-        settings: s,
-        seed: 11,
-        beta: 0.0,
-        takeover_clearance_m: 0.5,
-        drop_before_collision_s: 1.0,
-        mix_after_agl_m: 0.0,
-        search_rule: SearchRule::Human,
-        frames: FrameSource::Render,
-        meta: serde_json::json!({"test": "inside_takeover"}),
-    };
+    let opts = shadow_opts(&dir, "inside_takeover", 0.5, SearchRule::Human, FrameSource::Render);
     let mut rec = ShadowRecorder::new(opts, map).unwrap();
     let cam = CameraConfig::default();
     let mut rgb = vec![0u8; cam.frame_len()];
@@ -267,18 +262,7 @@ fn served_frames_are_kept_byte_for_byte_and_a_missing_one_is_refused() {
     let s = settings();
     let map = Arc::new(ExpertPilot::route_map(&world, &s));
     let dir = tmp("served_frames");
-    let opts = ShadowOptions {
-        dir: dir.join("stationary_l0/fly0"),
-        settings: s,
-        seed: 11,
-        beta: 0.0,
-        takeover_clearance_m: 0.0,
-        drop_before_collision_s: 1.0,
-        mix_after_agl_m: 0.0,
-        search_rule: SearchRule::Human,
-        frames: FrameSource::Served,
-        meta: serde_json::json!({"test": "served_frames"}),
-    };
+    let opts = shadow_opts(&dir, "served_frames", 0.0, SearchRule::Human, FrameSource::Served);
     let mut rec = ShadowRecorder::new(opts, map).unwrap();
     let cam = CameraConfig::default();
     let rgb = vec![0u8; cam.frame_len()];
