@@ -105,3 +105,11 @@ python3 "$here/summary.py" "$runs"
 finetune_and_judge cosine 42 0.00015 "${demos[@]}" "${data[@]}" -- --set train.lr_schedule=cosine --set train.lr_warmup_steps=125
 finetune_and_judge cosine_s43 43 0.00015 "${demos[@]}" "${data[@]}" -- --set train.lr_schedule=cosine --set train.lr_warmup_steps=125
 python3 "$here/summary.py" "$runs"
+# Addendum 7: `failcos`, the `cosine` fine-tune on the six sets' failed flights only.
+faildata=()
+for s in "${sets[@]}"; do
+  [[ -d "$runs/failed_$s" ]] || bash "$here/failed_subset.sh" "$runs/$s" "$runs/failed_$s"
+  faildata+=(--data "$runs/failed_$s@3")
+done
+finetune_and_judge failcos 42 0.00015 "${demos[@]}" "${faildata[@]}" -- --set train.lr_schedule=cosine --set train.lr_warmup_steps=125
+python3 "$here/summary.py" "$runs"
