@@ -26,10 +26,12 @@ SMALL = ["small", "small_s43"]
 CAM224 = ["big224", "small224"]
 # The sixth addendum's lever: `big` with a 125-step warm-up and a cosine decay.
 COSINE = ["cosine", "cosine_s43"]
+# The seventh addendum's lever: `cosine` on the six sets' failed flights only.
+FAILED = ["failcos"]
 # The models the rule applies to (RULE.md): the two arms, addendum 1's bnonly, addendum 2's
 # frozen and addendum 4's small; addendum 3's frozen0 is a control (the shipped model's own
 # function, re-quantized).
-RULED = ARMS + ["bnonly"] + FROZEN + SMALL + CAM224 + COSINE
+RULED = ARMS + ["bnonly"] + FROZEN + SMALL + CAM224 + COSINE + FAILED
 
 
 def rows(p):
@@ -51,7 +53,7 @@ def main():
     data = {"shipped": {s: rows(SHIPPED / f"px112_{s}.csv") for s in SETS}}
     for arm in ("all", "all_s43"):
         data[arm] = {s: rows(FAR / f"judge_{arm}_{s}.csv") for s in SETS}
-    for arm in ARMS + DIAG + FROZEN + SMALL + CAM224 + COSINE:
+    for arm in ARMS + DIAG + FROZEN + SMALL + CAM224 + COSINE + FAILED:
         got = {s: rows(res / f"judge_{arm}_{s}.csv") for s in SETS if (res / f"judge_{arm}_{s}.csv").is_file()}
         if got:
             data[arm] = got
@@ -82,7 +84,8 @@ def main():
     print()
     for sfx, seed in (("", 42), ("_s43", 43)):
         for a, b in (("big", "all"), ("nodemos", "big"), ("frozen", "big"), ("small", "big"),
-                     ("big224", "big"), ("small224", "small"), ("cosine", "big")):
+                     ("big224", "big"), ("small224", "small"), ("cosine", "big"),
+                     ("failcos", "cosine")):
             if (a + sfx, "stationary") in score and (b + sfx, "stationary") in score:
                 print(f"Seed {seed}, {a} - {b}: stationary {score[(a + sfx, 'stationary')] - score[(b + sfx, 'stationary')]:+d}, "
                       f"moving {score[(a + sfx, 'moving')] - score[(b + sfx, 'moving')]:+d}")
