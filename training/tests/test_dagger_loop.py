@@ -2,7 +2,7 @@
 (its weights imported from models/gril_fp32.onnx) flies 2 training starts and 2 extra
 training-region starts (--collect-start-set extra) in lockstep SITL with the shadow expert labelling, is fine-tuned a few steps on the tiny demonstrations + those flights,
 blended half way back to its starting weights (--blend-previous), and the blend flies the next
-measurement. Needs the release binary (scripts/test.sh builds it first and sets
+measurement; the collections' labeller takes a --shadow-set setting. Needs the release binary (scripts/test.sh builds it first and sets
 GRIL_CAMPAIGN_TEST=1, which turns a missing one into a failure instead of a skip)."""
 
 import csv
@@ -39,6 +39,7 @@ def test_one_round_with_a_blend_back_to_the_previous_weights(tmp_path, monkeypat
                  "--starts", "2", "--measure-rollouts", "1", "--mixed-rollouts", "1", "--collect-start-set", "extra",
                  "--collect-starts", "2", "--budget", "16",
                  "--jobs", "2", "--search-rule", "turn-memory", "--max-time-s", "12", "--blend-previous", "0.5",
+                 "--shadow-set", "expert.cruise_speed_mps=3.5",
                  *[x for s in sets for x in ("--set", s)]]) == 0
     with open(loop / "dagger.csv", newline="") as f:
         rows = {r["round"]: r for r in csv.DictReader(f)}
@@ -51,6 +52,13 @@ def test_one_round_with_a_blend_back_to_the_previous_weights(tmp_path, monkeypat
     mixed = json.loads((loop / "round1" / "mixed" / "manifest.json").read_text())
     assert mixed["collection"]["start_set"] == "extra" and mixed["collection"]["starts"] == 2
     assert len(mixed["episodes"]) == 2
+    # --shadow-set reaches every collection's labeller, and its episodes record it.
+    for kind in ("onpolicy", "mixed"):
+        d = loop / "round1" / kind
+        ep = json.loads((d / "manifest.json").read_text())["episodes"][0]["dir"]
+        meta = json.loads((d / ep / "meta.json").read_text())
+        assert meta["expert"]["expert"]["cruise_speed_mps"] == 3.5
+        assert meta["collection"]["extra"]["info"]["shadow_set"] == [["expert.cruise_speed_mps", 3.5]]
     report = json.loads((loop / "round1" / "mixed_report" / "config.json").read_text())
     assert report["start_set"] == "extra"
     blend = json.loads((loop / "round1" / "blend" / "gril.json").read_text())

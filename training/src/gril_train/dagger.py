@@ -94,6 +94,8 @@ def fly(args, model: Path, sha: str, out: Path, data: Path, rollouts: int, headi
            "--no-gaze-strips", "--out", str(out), "--collect", str(data), "--beta", str(beta),
            "--takeover-clearance-m", str(takeover_m), "--collect-note", note, "--search-rule", args.search_rule,
            "--max-time-s", str(args.max_time_s), "--camera-px", str(args.camera_px)]
+    for kv in args.shadow_set:
+        cmd += ["--shadow-set", kv]
     return run(cmd, log)
 
 
@@ -188,6 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--blend-previous", type=float, default=1.0, metavar="A",
                     help="a round's model is A x the fine-tuned weights + (1 - A) x the previous round's "
                          "(gril_train blend; 1 = the fine-tune itself; needs a previous checkpoint)")
+    ap.add_argument("--shadow-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a shadow-expert setting for every collection flight (gril-pilot eval --shadow-set, "
+                         "e.g. expert.cruise_speed_mps=3.5: a more conservative labeller); repeatable")
     ap.add_argument("--extra-data", action="append", default=[], metavar="DIR[@K]",
                     help="on-policy data from an earlier loop, added to every round's training set "
                          "(default weight: --weight)")
