@@ -73,3 +73,23 @@ finetune_and_judge conscos 42 --data "$root/data/demos" "${data[@]}"
 python3 "$here/summary.py" "$runs"
 finetune_and_judge conscos_s43 43 --data "$root/data/demos" "${data[@]}"
 python3 "$here/summary.py" "$runs"
+# Addendum 1: the diagnostic collection (the shipped model on the holdout starts, stationary,
+# pure policy; lost_truck.py reads it), then `memcos`: the six sets labelled with a 6 s memory of
+# the truck (expert.memory_s, default 2), the same cosine fine-tune, seeds 42 and 43.
+[[ -f "$runs/diag_holdout/manifest.json" ]] || target/release/gril-pilot eval --models "$m" --sha256 "$sha" \
+    --camera-px 112 --task stationary --seed 7 --no-gaze-strips --max-time-s 60 --search-rule turn-memory --jobs 2 \
+    --start-set holdout --starts 24 --rollouts 2 --heading-seed 9100 --beta 0 --takeover-clearance-m 0 \
+    --collect "$runs/diag_holdout" --collect-note "diagnostic: the shipped model on holdout 9100" \
+    --out "$runs/diag_holdout_report" > "$runs/diag_holdout.log" 2>&1
+python3 "$here/lost_truck.py" "$runs/diag_holdout" > "$here/lost_truck.md"
+cons=(--shadow-set expert.memory_s=6)
+collect mem_onpolicy 9000 0 "memory labels: measure the shipped GRIL"
+memdata=(--data "$runs/mem_onpolicy@3")
+for hs in 101 102 103 104 105; do
+  collect "mem_mixed_$hs" "$hs" 2.0 "memory labels: mixed, all 24 starts, heading seed $hs"
+  memdata+=(--data "$runs/mem_mixed_$hs@3")
+done
+finetune_and_judge memcos 42 --data "$root/data/demos" "${memdata[@]}"
+python3 "$here/summary.py" "$runs"
+finetune_and_judge memcos_s43 43 --data "$root/data/demos" "${memdata[@]}"
+python3 "$here/summary.py" "$runs"

@@ -15,8 +15,9 @@ SHIPPED = HERE.parent / "2026-12-25-camera-112" / "results"
 SHARE = HERE.parent / "2026-12-25-onpolicy-share" / "results"
 SETS = ["train9000", "train9001", "train9002", "holdout9100"]
 CONTROLS = ["cosine", "cosine_s43"]
-ARMS = ["conscos", "conscos_s43"]
-COLLECTIONS = ["cons_onpolicy"] + [f"cons_mixed_{hs}" for hs in (101, 102, 103, 104, 105)]
+ARMS = ["conscos", "conscos_s43", "memcos", "memcos_s43"]
+COLLECTIONS = [f"{p}_onpolicy" for p in ("cons", "mem")] + [f"{p}_mixed_{hs}" for p in ("cons", "mem")
+                                                             for hs in (101, 102, 103, 104, 105)]
 
 
 def rows(p):
@@ -74,7 +75,7 @@ def main():
             print(f"collection {name}: {len(m)} flights; stationary {st['reached']} / {st['collision']} / "
                   f"{st['timeout']}, moving {mv['reached']} / {mv['collision']} / {mv['timeout']}")
     print()
-    for arm, ctl in zip(ARMS, CONTROLS):
+    for arm, ctl in zip(ARMS, CONTROLS * 2):
         if (arm, "stationary") in score:
             print(f"{arm} - {ctl}: stationary {score[(arm, 'stationary')] - score[(ctl, 'stationary')]:+d}, "
                   f"moving {score[(arm, 'moving')] - score[(ctl, 'moving')]:+d}")
