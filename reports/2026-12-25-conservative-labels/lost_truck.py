@@ -4,7 +4,9 @@ lost_truck.py COLLECTION_DIR prints, for every episode of a labelled collection 
 --collect`, pure policy), its outcome, the share of frames with the truck in view, the distance at
 the start and the closest, when it was first seen, and the shadow expert's phases over time; then
 how many failures had seen the truck before losing it for good. The collection of this report:
-run.sh's `diag_holdout` (the shipped model, holdout starts, heading seed 9100, stationary)."""
+run.sh's `diag_holdout` (the shipped model, holdout starts, heading seed 9100, stationary).
+With a second argument PNG (needs matplotlib: training/.venv/bin/python) it also plots the failed
+flights' tracks, coloured by the shadow expert's phase, thick where the truck is in view."""
 import collections
 import csv
 import json
@@ -39,6 +41,43 @@ def main():
     print()
     for (kind, seen), n in sorted(fails.items()):
         print(f"{kind}, truck {seen}: {n}")
+    if len(sys.argv) > 2:
+        plot(d, [e for e in man["episodes"] if e["outcome"] != "reached"], Path(sys.argv[2]))
+
+
+def plot(d, episodes, png):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    colour = {"takeoff": "k", "search": "tab:blue", "explore": "tab:purple", "approach": "tab:green",
+              "final": "tab:cyan"}
+    cols = 4
+    rows_n = (len(episodes) + cols - 1) // cols
+    fig, axs = plt.subplots(rows_n, cols, figsize=(4 * cols, 4 * rows_n), squeeze=False)
+    for ax in axs.flat:
+        ax.axis("off")
+    for ax, e in zip(axs.flat, episodes):
+        ax.axis("on")
+        with open(d / e["dir"] / "log.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        east = [float(r["y"]) for r in rows]
+        north = [float(r["x"]) for r in rows]
+        for i in range(len(rows) - 1):
+            ax.plot(east[i:i + 2], north[i:i + 2], color=colour.get(rows[i]["phase"], "grey"),
+                    lw=2.5 if rows[i]["target_visible"] == "1" else 0.8)
+        for i in range(0, len(rows), 150):
+            ax.annotate(f"{float(rows[i]['t_s']):.0f} s", (east[i], north[i]), fontsize=7)
+        ax.plot(float(rows[0]["truck_y"]), float(rows[0]["truck_x"]), "*", color="gold", ms=14, mec="k")
+        ax.plot(east[0], north[0], "ko")
+        ax.set_title(f"{e['dir']}: {e['outcome']}", fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("east, m")
+        ax.set_ylabel("north, m")
+    handles = [plt.Line2D([], [], color=c, label=k) for k, c in colour.items()]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles),
+               title="shadow expert's phase (thick: truck in view; star: truck; dot: start)")
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    fig.savefig(png, dpi=70)
 
 
 if __name__ == "__main__":
