@@ -60,3 +60,33 @@ def test_import_refuses_an_int8_or_foreign_file(tmp_path, demo_root, monkeypatch
         import_onnx(bad, [demo_root], tmp_path / "o")
     monkeypatch.chdir(tmp_path)
     assert main(["import-onnx", str(bad), "--data", str(demo_root), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_calibration_draws_follow_the_roots_weights(tmp_path):
+    """`import-onnx --data A --data B@K`: B's frames are drawn K times as often as A's (the mix a
+    fine-tune on A + B@K normalizes its batches with); all weights 1 keeps the uniform draw."""
+    from demo_fixture import make_dataset
+    from gril_train.onnx_import import calibration_paths
+    from gril_train.data import DatasetError
+    a = make_dataset(tmp_path / "a", n_episodes=4, n_frames=25, size=32, seed=0, with_failed=False)
+    b = make_dataset(tmp_path / "b", n_episodes=4, n_frames=25, size=32, seed=1, with_failed=False)
+
+    def share_b(weights):
+        got = calibration_paths([a, b], 20, seed=0, weights=weights)
+        assert len(got) == len(set(got)) == 20
+        return sum(str(p).startswith(str(b)) for p in got) / len(got)
+
+    assert calibration_paths([a, b], 20, seed=0, weights=[1, 1]) == calibration_paths([a, b], 20, seed=0)
+    assert 0.3 <= share_b([1, 1]) <= 0.7
+    assert share_b([1, 20]) >= 0.7  # about 0.95 expected: 20 of 21 of the weight
+    assert share_b([20, 1]) <= 0.3
+    with pytest.raises(DatasetError, match="one integer >= 1 per root"):
+        calibration_paths([a, b], 20, weights=[1])
+    # The CLI passes the DIR@K weights through and records them.
+    from gril_train.config import load_config
+    cfg = load_config(None, TINY)
+    onnx_path = export_onnx(_trained_like(cfg), "gril", cfg, "testdemo", "0" * 64, tmp_path / "gril_fp32.onnx")
+    assert main(["import-onnx", str(onnx_path), "--data", str(a), "--data", f"{b}@3", "--out", str(tmp_path / "imp"),
+                 "--calib-frames", "16"]) == 0
+    ck = torch.load(tmp_path / "imp" / "best.pt", weights_only=False)
+    assert ck["imported_from"]["calibration_data"] == [f"{a}@1", f"{b}@3"]

@@ -120,7 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("onnx")
     data_arg(p)
     p.add_argument("--out", required=True, help="folder for best.pt")
-    p.add_argument("--calib-frames", type=int, default=1024, help="frames for the BatchNorm recalibration")
+    p.add_argument("--calib-frames", type=int, default=1024,
+                   help="frames for the BatchNorm recalibration, drawn from the --data roots as their DIR@K "
+                        "weights say (pass the fine-tune's own aggregate so that its batches match the statistics)")
     p.add_argument("-v", "--verbose", action="store_true")
     p = sub.add_parser("check")
     p.add_argument("model")
@@ -195,8 +197,9 @@ def main(argv: list[str] | None = None) -> int:
         elif args.cmd == "import-onnx":
             from .data import parse_data_specs
             from .onnx_import import import_onnx
-            roots = [d.path for d in parse_data_specs(args.data)]
-            print(import_onnx(args.onnx, roots, args.out, calib_frames=args.calib_frames))
+            specs = parse_data_specs(args.data)
+            print(import_onnx(args.onnx, [d.path for d in specs], args.out, calib_frames=args.calib_frames,
+                              weights=[d.weight for d in specs]))
         elif args.cmd == "check":
             from .export import check_contract
             meta = check_contract(args.model, args.method)

@@ -75,18 +75,36 @@ def _bn_after(modules: dict[str, torch.nn.Module], conv_name: str) -> torch.nn.B
     return bn if isinstance(bn, torch.nn.BatchNorm2d) else None
 
 
-def calibration_images(roots: list[str | Path], n: int, height_px: int, width_px: int, seed: int = 0) -> np.ndarray:
-    """``n`` frames drawn (seeded) from the datasets under ``roots``, uint8 [n, H, W, 3]."""
+def calibration_paths(roots: list[str | Path], n: int, seed: int = 0,
+                      weights: list[int] | None = None) -> list[Path]:
+    """``n`` frame paths drawn (seeded, without replacement) from the datasets under ``roots``. With ``weights`` (one per root, e.g. the ``DIR@K`` of a fine-tune's aggregate) a
+    root's frames are drawn ``K`` times as often as a weight-1 root's, so the BatchNorm statistics
+    match the batches that the fine-tune will normalize with; all 1 (or None): uniform over frames
+    (the draw of every import before weights existed)."""
+    if weights is not None and (len(weights) != len(roots) or any(w < 1 for w in weights)):
+        raise DatasetError(f"calibration weights {weights}: one integer >= 1 per root")
     paths: list[Path] = []
-    for r in roots:
+    frame_w: list[float] = []
+    for k, r in enumerate(roots):
         ds = load_dataset(r)
         for ep in ds.episodes:
             paths.extend(ep.frames)
+            frame_w.extend([float(weights[k]) if weights else 1.0] * len(ep.frames))
     if not paths:
         raise DatasetError("no frames for the BatchNorm calibration")
     rng = np.random.default_rng(seed)
-    pick = rng.choice(len(paths), size=min(n, len(paths)), replace=False)
-    return np.stack([decode_frame(paths[i], height_px, width_px) for i in sorted(pick)])
+    probs = None
+    if weights is not None and any(w != 1 for w in weights):
+        w = np.asarray(frame_w)
+        probs = w / w.sum()
+    pick = rng.choice(len(paths), size=min(n, len(paths)), replace=False, p=probs)
+    return [paths[i] for i in sorted(pick)]
+
+
+def calibration_images(roots: list[str | Path], n: int, height_px: int, width_px: int, seed: int = 0,
+                       weights: list[int] | None = None) -> np.ndarray:
+    """The frames of :func:`calibration_paths` decoded at the training size, uint8 [n, H, W, 3]."""
+    return np.stack([decode_frame(p, height_px, width_px) for p in calibration_paths(roots, n, seed, weights)])
 
 
 def _max_diff(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> float:
@@ -94,7 +112,8 @@ def _max_diff(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> float:
 
 
 def import_onnx(onnx_path: str | Path, data_roots: list[str | Path], out_dir: str | Path,
-                calib_frames: int = 1024, tol: float = 2e-4, seed: int = 0) -> Path:
+                calib_frames: int = 1024, tol: float = 2e-4, seed: int = 0,
+                weights: list[int] | None = None) -> Path:
     """Writes ``out_dir/best.pt`` (method, state_dict, config, imported_from) from a float ONNX
     model of this pipeline; returns its path."""
     onnx_path = Path(onnx_path)
@@ -152,7 +171,7 @@ def import_onnx(onnx_path: str | Path, data_roots: list[str | Path], out_dir: st
             for k in sd:
                 if k.startswith(head) and f"model.{k}" not in inits:
                     raise ImportError_(f"{onnx_path}: initializer model.{k} missing")
-    images = calibration_images(data_roots, calib_frames, cfg.data.height_px, cfg.data.width_px, seed)
+    images = calibration_images(data_roots, calib_frames, cfg.data.height_px, cfg.data.width_px, seed, weights)
     probe = images[: min(64, len(images))]
     want = ort_outputs(onnx_path, probe)
     d0 = _max_diff(torch_outputs(model, method, probe), want)
@@ -197,7 +216,9 @@ def import_onnx(onnx_path: str | Path, data_roots: list[str | Path], out_dir: st
     path = out_dir / "best.pt"
     torch.save({"method": method, "state_dict": model.state_dict(), "config": cfg.to_dict(),
                 "imported_from": {"path": str(onnx_path.resolve()), "sha256": sha256_file(onnx_path),
-                                  "calibration_frames": int(len(images)), "max_abs_diff": d1}}, path)
+                                  "calibration_frames": int(len(images)), "max_abs_diff": d1,
+                                  "calibration_data": [f"{r}@{w}" for r, w in
+                                                       zip(data_roots, weights or [1] * len(data_roots))]}}, path)
     log.info("imported %s (%s, %d convs, %d BatchNorms recalibrated on %d frames; max |torch - ort| %.1e) -> %s",
              onnx_path, method, len(order), len(bns), len(images), d1, path)
     return path
