@@ -42,7 +42,7 @@ for hs in 101 102 103 104 105; do
   data+=(--data "$runs/cons_mixed_$hs@3")
 done
 # One model: fine-tune NAME from the shipped weights with training seed TSEED (the onpolicy-share
-# report's `cosine` recipe) on DATA, then judge it on 240 flights.
+# report's `cosine` recipe; peak lr FT_LR, default 1.5e-4) on DATA, then judge it on 240 flights.
 finetune_and_judge() {
   local name="$1" tseed="$2"; shift 2
   local d="$runs/$name"
@@ -51,7 +51,7 @@ finetune_and_judge() {
     "$py" -m gril_train build --method gril --out "$d" --runs "$d/runs" \
         --run-name "gril_conservative_labels_$name" "$@" \
         --init "$imp/best.pt" --set train.epochs=1 --set train.sample_budget=0 \
-        --set train.max_train_samples=40000 --set train.lr=0.00015 --set "train.seed=$tseed" \
+        --set train.max_train_samples=40000 --set "train.lr=${FT_LR:-0.00015}" --set "train.seed=$tseed" \
         --set train.lr_schedule=cosine --set train.lr_warmup_steps=125 \
         --set model.context=turn_memory+body_velocity --set model.context_gain=8 > "$d.build.log" 2>&1
     stamp "train $name done"
@@ -92,4 +92,17 @@ done
 finetune_and_judge memcos 42 --data "$root/data/demos" "${memdata[@]}"
 python3 "$here/summary.py" "$runs"
 finetune_and_judge memcos_s43 43 --data "$root/data/demos" "${memdata[@]}"
+python3 "$here/summary.py" "$runs"
+# Addendum 3: the import calibrated on the cosine fine-tune's own aggregate (demos + the six
+# default sets of the onpolicy-share report, each weighing 3), then `calcos` (the cosine
+# fine-tune) and `calbn` (lr 1e-12) from it.
+share="$(realpath -m "${SHARE_RUNS:-$root/../exp/share}")"
+agg=(--data "$root/data/demos")
+for s in onpolicy mixed_all mixed_102 mixed_103 mixed_104 mixed_105; do agg+=(--data "$share/$s@3"); done
+imp="$runs/agg_import"
+[[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx models/gril_fp32.onnx "${agg[@]}" --calib-frames 4096 \
+    --out "$imp" > "$runs/agg_import.log" 2>&1
+finetune_and_judge calcos 42 "${agg[@]}"
+python3 "$here/summary.py" "$runs"
+FT_LR=1e-12 finetune_and_judge calbn 42 "${agg[@]}"
 python3 "$here/summary.py" "$runs"
