@@ -16,12 +16,20 @@ cargo build --release --workspace --bins -q
 export RUST_LOG="${RUST_LOG:-warn}"
 [[ -f data/demos/manifest.json ]] || target/release/gril-sim demos --task stationary --starts train \
     --episodes 270 --seed 2 --out data/demos
-m="$root/models/gril_int8.onnx"
+# The GRIL these flights fly and fine-tune: the one shipped until 2026-12-25 (git 7ce8a91; later
+# replaced by this report's calbn), taken from git so that a re-run after the change is the same.
+r0="$runs/r0"
+mkdir -p "$r0"
+for f in gril_int8.onnx gril_fp32.onnx; do
+  [[ -f "$r0/$f" ]] || git show "7ce8a91:models/$f" > "$r0/$f"
+done
+echo "7befc8776689f45a98aca4fea6eba692e3bf225ebfa1be94692869ae47386c8e  $r0/gril_int8.onnx" | sha256sum -c --quiet -
+m="$r0/gril_int8.onnx"
 sha="$(sha256sum "$m" | cut -d' ' -f1)"
 mkdir -p "$runs"
 stamp() { echo "$(date -u +%FT%TZ) $*" >> "$runs/times.log"; }
 imp="$runs/shipped_import"
-[[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx models/gril_fp32.onnx --data data/demos --out "$imp"
+[[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx "$r0/gril_fp32.onnx" --data data/demos --out "$imp"
 common=(--camera-px 112 --task both --seed 7 --no-gaze-strips --max-time-s 60
         --search-rule turn-memory --jobs 3)
 # The conservative labeller (reports/2026-12-22-conservative-expert).
@@ -100,7 +108,7 @@ share="$(realpath -m "${SHARE_RUNS:-$root/../exp/share}")"
 agg=(--data "$root/data/demos")
 for s in onpolicy mixed_all mixed_102 mixed_103 mixed_104 mixed_105; do agg+=(--data "$share/$s@3"); done
 imp="$runs/agg_import"
-[[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx models/gril_fp32.onnx "${agg[@]}" --calib-frames 4096 \
+[[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx "$r0/gril_fp32.onnx" "${agg[@]}" --calib-frames 4096 \
     --out "$imp" > "$runs/agg_import.log" 2>&1
 finetune_and_judge calcos 42 "${agg[@]}"
 python3 "$here/summary.py" "$runs"

@@ -19,11 +19,19 @@ cargo build --release --workspace --bins -q
 export RUST_LOG="${RUST_LOG:-warn}"
 [[ -f data/demos/manifest.json ]] || target/release/gril-sim demos --task stationary --starts train \
     --episodes 270 --seed 2 --out data/demos
-m="$root/models/gril_int8.onnx"
+# The GRIL these flights fly and fine-tune: the one shipped until 2026-12-25 (git 7ce8a91; later
+# replaced by reports/2026-12-25-conservative-labels' calbn), taken from git so that a re-run after the change is the same.
+r0="$runs/r0"
+mkdir -p "$r0"
+for f in gril_int8.onnx gril_fp32.onnx; do
+  [[ -f "$r0/$f" ]] || git show "7ce8a91:models/$f" > "$r0/$f"
+done
+echo "7befc8776689f45a98aca4fea6eba692e3bf225ebfa1be94692869ae47386c8e  $r0/gril_int8.onnx" | sha256sum -c --quiet -
+m="$r0/gril_int8.onnx"
 sha="$(sha256sum "$m" | cut -d' ' -f1)"
 mkdir -p "$runs"
 imp="$runs/shipped_import"
-[[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx models/gril_fp32.onnx --data data/demos --out "$imp"
+[[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx "$r0/gril_fp32.onnx" --data data/demos --out "$imp"
 common=(--camera-px 112 --task both --seed 7 --no-gaze-strips --max-time-s 60
         --search-rule turn-memory --jobs 3)
 # The far report's two sets (the same commands).
