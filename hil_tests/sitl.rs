@@ -690,14 +690,14 @@ fn flight_ticks(text: &str) -> Vec<String> {
 /// time, the frame marker, link repeats filtered), so the flight is flown twice and must be the
 /// same flight, tick for tick: same images, same model outputs, same setpoints, same outcome.
 #[test]
-fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exactly_with_the_model_file_replaced_in_flight() {
-    // The shipped GRIL (round 6 of reports/2026-12-24-both-tasks) reaches the truck from eval
-    // start 8 in the windless `sitl` flight at the default 112 px camera (28.3 s; 32.3 s at
-    // 224 px); windless it reaches from 5 of the 10 eval starts there (1, 3, 4, 7, 8; 8 of 10 at
-    // 224 px), and 70 % of Table 1's seeded-wind stationary rollouts
-    // (reports/2026-12-25-table1-112).
+fn shipped_gril_flies_to_the_truck_from_eval_start_1_and_lockstep_repeats_it_exactly_with_the_model_file_replaced_in_flight() {
+    // The shipped GRIL (`calbn` of reports/2026-12-25-conservative-labels) reaches the truck
+    // from eval start 1 in the windless `sitl` flight at the default 112 px camera (24.0 s);
+    // windless it reaches from 6 of the 10 eval starts there (1, 2, 3, 4, 6, 7), and 68 % of
+    // Table 1's seeded-wind stationary rollouts (reports/2026-12-25-table1-calbn). The GRIL
+    // shipped before it flew this test from eval start 8, which this one ends at a tree.
     let _serial = serial();
-    let first = run_sitl("eval:8");
+    let first = run_sitl("eval:1");
     // Issue 17: the second flight flies a copy of the shipped file, and that file is overwritten
     // with garbage as soon as the policy is engaged. The pilot verified and loaded the model at
     // startup (read once into memory, sha256 checked on those bytes), so the flight must be the
@@ -710,7 +710,7 @@ fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exa
     let model_s = model.display().to_string();
     let args = ["--model", model_s.as_str(), "--sha256", sha.as_str()];
     let mut replaced = false;
-    let second = run_sitl_with("eval:8", &args, |line| {
+    let second = run_sitl_with("eval:1", &args, |line| {
         if !replaced && line.contains("engaged, policy flying") {
             // In place (same inode, truncated and rewritten), the harsher case for a reader
             // that kept the file open or mapped.
@@ -721,7 +721,7 @@ fn shipped_gril_flies_to_the_truck_from_eval_start_8_and_lockstep_repeats_it_exa
     assert!(replaced, "the policy never engaged:\n{second}");
     let refused = Command::new(bin("gril-pilot"))
         .current_dir(root())
-        .args(["sitl", "--task", "stationary", "--start", "eval:8"])
+        .args(["sitl", "--task", "stationary", "--start", "eval:1"])
         .args(args)
         .env("RUST_LOG", "warn")
         .output()

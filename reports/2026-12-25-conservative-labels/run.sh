@@ -43,12 +43,18 @@ collect() {  # NAME HEADING_SEED TAKEOVER_M NOTE
       --collect "$runs/$1" --collect-note "$4" --out "$runs/$1_report" > "$runs/$1.log" 2>&1
   stamp "collect $1 done"
 }
-collect cons_onpolicy 9000 0 "conservative labels: measure the shipped GRIL"
-data=(--data "$runs/cons_onpolicy@3")
-for hs in 101 102 103 104 105; do
-  collect "cons_mixed_$hs" "$hs" 2.0 "conservative labels: mixed, all 24 starts, heading seed $hs"
-  data+=(--data "$runs/cons_mixed_$hs@3")
-done
+# The six sets with the labeller of "${cons[@]}": PREFIX_onpolicy (heading seed 9000, pure policy)
+# and PREFIX_mixed_101 ... _105 (expert takeover within 2 m); their --data arguments (x3) in `data`.
+collect_six() {  # PREFIX NOTE
+  collect "$1_onpolicy" 9000 0 "$2: measure the shipped GRIL"
+  data=(--data "$runs/$1_onpolicy@3")
+  local hs
+  for hs in 101 102 103 104 105; do
+    collect "$1_mixed_$hs" "$hs" 2.0 "$2: mixed, all 24 starts, heading seed $hs"
+    data+=(--data "$runs/$1_mixed_$hs@3")
+  done
+}
+collect_six cons "conservative labels"
 # One model: fine-tune NAME from the shipped weights with training seed TSEED (the onpolicy-share
 # report's `cosine` recipe; peak lr FT_LR, default 1.5e-4) on DATA, then judge it on 240 flights.
 finetune_and_judge() {
@@ -91,15 +97,10 @@ python3 "$here/summary.py" "$runs"
     --out "$runs/diag_holdout_report" > "$runs/diag_holdout.log" 2>&1
 python3 "$here/lost_truck.py" "$runs/diag_holdout" > "$here/lost_truck.md"
 cons=(--shadow-set expert.memory_s=6)
-collect mem_onpolicy 9000 0 "memory labels: measure the shipped GRIL"
-memdata=(--data "$runs/mem_onpolicy@3")
-for hs in 101 102 103 104 105; do
-  collect "mem_mixed_$hs" "$hs" 2.0 "memory labels: mixed, all 24 starts, heading seed $hs"
-  memdata+=(--data "$runs/mem_mixed_$hs@3")
-done
-finetune_and_judge memcos 42 --data "$root/data/demos" "${memdata[@]}"
+collect_six mem "memory labels"
+finetune_and_judge memcos 42 --data "$root/data/demos" "${data[@]}"
 python3 "$here/summary.py" "$runs"
-finetune_and_judge memcos_s43 43 --data "$root/data/demos" "${memdata[@]}"
+finetune_and_judge memcos_s43 43 --data "$root/data/demos" "${data[@]}"
 python3 "$here/summary.py" "$runs"
 # Addendum 3: the import calibrated on the cosine fine-tune's own aggregate (demos + the six
 # default sets of the onpolicy-share report, each weighing 3), then `calcos` (the cosine

@@ -725,9 +725,9 @@ fn pointwise_speed() {
 #[test]
 fn shipped_gril_int8_outputs_are_the_recorded_bits() {
     const RECORDED: [[u32; 6]; 3] = [
-        [0xbd8458d3, 0x3f30fb63, 0x3eec4968, 0xbf2e7ab0, 0x3f106897, 0x3edaf57f],
-        [0xbf349e2d, 0x3e8a7753, 0xbc1775df, 0x3c1775df, 0x3f149f4b, 0x3edc5d62],
-        [0x3c97728f, 0xbd176550, 0x3daa0178, 0xbe445648, 0x3f17681c, 0x3ed6c16a],
+        [0xbdb71b8b, 0x3f2d7a7b, 0x3ee62735, 0xbf3c5e8f, 0x3f10f26b, 0x3edb10e6],
+        [0xbf3a3c94, 0x3ea7f857, 0x3d12d0bb, 0x3c12dfd5, 0x3f1ab8ba, 0x3ed98cc5],
+        [0x00000000, 0x00000000, 0x3d92a082, 0xbe7320a3, 0x3f17be24, 0x3ed80958],
     ];
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/gril_int8.onnx");
     let (plan, _) = load_optimized(&path, &RewriteOptions::default()).unwrap();
