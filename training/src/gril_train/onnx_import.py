@@ -77,10 +77,12 @@ def _bn_after(modules: dict[str, torch.nn.Module], conv_name: str) -> torch.nn.B
 
 def calibration_paths(roots: list[str | Path], n: int, seed: int = 0,
                       weights: list[int] | None = None) -> list[Path]:
-    """``n`` frame paths drawn (seeded, without replacement) from the datasets under ``roots``. With ``weights`` (one per root, e.g. the ``DIR@K`` of a fine-tune's aggregate) a
-    root's frames are drawn ``K`` times as often as a weight-1 root's, so the BatchNorm statistics
-    match the batches that the fine-tune will normalize with; all 1 (or None): uniform over frames
-    (the draw of every import before weights existed)."""
+    """``n`` frame paths drawn (seeded, without replacement) from the datasets under ``roots``.
+
+    With ``weights`` (one per root, e.g. the ``DIR@K`` of a fine-tune's aggregate) a root's frames
+    are drawn ``K`` times as often as a weight-1 root's, so the BatchNorm statistics match the
+    batches that the fine-tune will normalize with; all 1 (or None): uniform over frames (the draw
+    of every import before weights existed)."""
     if weights is not None and (len(weights) != len(roots) or any(w < 1 for w in weights)):
         raise DatasetError(f"calibration weights {weights}: one integer >= 1 per root")
     paths: list[Path] = []
