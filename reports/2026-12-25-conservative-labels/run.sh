@@ -19,12 +19,7 @@ export RUST_LOG="${RUST_LOG:-warn}"
 # The GRIL these flights fly and fine-tune: the one shipped until 2026-12-25 (git 7ce8a91; later
 # replaced by this report's calbn), taken from git so that a re-run after the change is the same.
 r0="$runs/r0"
-mkdir -p "$r0"
-for f in gril_int8.onnx gril_fp32.onnx; do
-  [[ -f "$r0/$f" ]] || git show "7ce8a91:models/$f" > "$r0/$f"
-done
-echo "7befc8776689f45a98aca4fea6eba692e3bf225ebfa1be94692869ae47386c8e  $r0/gril_int8.onnx" | sha256sum -c --quiet -
-m="$r0/gril_int8.onnx"
+m="$(bash scripts/shipped_at.sh 7ce8a91 "$r0" 7befc8776689f45a98aca4fea6eba692e3bf225ebfa1be94692869ae47386c8e)"
 sha="$(sha256sum "$m" | cut -d' ' -f1)"
 mkdir -p "$runs"
 stamp() { echo "$(date -u +%FT%TZ) $*" >> "$runs/times.log"; }
