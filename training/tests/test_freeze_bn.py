@@ -48,3 +48,37 @@ def _build_initial_state():
     from gril_train.models import build_model
     cfg = load_config(None, overrides=TINY)
     return build_model("bc", cfg).state_dict()
+
+
+def test_a_head_only_fine_tune_keeps_the_trunk_and_its_statistics_and_moves_the_heads(tmp_path):
+    """train.freeze_trunk: from an init, the trunk's weights and BatchNorm statistics come out
+    bit for bit as they went in; the heads train."""
+    init = _train(tmp_path, "init", [])
+    init_pt = tmp_path / "runs" / "init" / "best.pt"
+    data = tmp_path / "demos"
+    sets = [x for kv in TINY + [f"data.cache_dir={tmp_path / 'cache'}", "train.freeze_trunk=true", "train.lr=0.01"]
+            for x in ("--set", kv)]
+    assert main(["train", "--method", "bc", "--data", str(data), "--runs", str(tmp_path / "runs"),
+                 "--run-name", "heads", "--init", str(init_pt), *sets]) == 0
+    heads = torch.load(tmp_path / "runs" / "heads" / "best.pt", map_location="cpu", weights_only=True)
+    assert heads["config"]["train"]["freeze_trunk"] is True
+    trunk = [k for k in heads["state_dict"] if k.startswith("trunk.")]
+    assert any(k.endswith("running_var") for k in trunk) and len(trunk) > 20
+    for k in trunk:
+        torch.testing.assert_close(heads["state_dict"][k], init["state_dict"][k], rtol=0, atol=0)
+    moved = [k for k in heads["state_dict"] if k.startswith("action_head.")
+             and not torch.equal(heads["state_dict"][k], init["state_dict"][k])]
+    assert moved, "the action head trained"
+
+
+def test_freezing_the_trunk_of_a_stage_with_only_trunk_weights_is_refused():
+    import pytest
+    from gril_train.config import load_config
+    from gril_train.models import build_model
+    from gril_train.train import TrainError, freeze_trunks
+    model = build_model("bc", load_config(None, overrides=TINY))
+    with pytest.raises(TrainError, match="freeze_trunk"):
+        freeze_trunks(model, list(model.trunk.parameters()))
+    _, left = freeze_trunks(model, list(model.parameters()))
+    assert left and all(q.requires_grad for q in left)
+    assert not any(q.requires_grad for q in model.trunk.parameters())

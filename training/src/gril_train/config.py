@@ -148,6 +148,11 @@ class TrainConfig:
     # lr 1e-12, where only the statistics moved, lost 13 of the shipped GRIL's 90 stationary
     # arrivals.
     freeze_bn: bool = False
+    # Fine-tuning the heads only: every convolutional trunk (the MobileNetV2 backbone and the
+    # extra convs; AGIL's streams too) keeps its weights and BatchNorm statistics (eval mode, no
+    # gradient), and only the heads after it train. A fine-tune then changes how the features the
+    # model flew with map to sticks (and gaze), not the features. Off by default.
+    freeze_trunk: bool = False
     progress: bool = True
 
 

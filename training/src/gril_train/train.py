@@ -391,6 +391,23 @@ def freeze_batchnorm(model: torch.nn.Module) -> int:
     return n
 
 
+def freeze_trunks(model: torch.nn.Module, params: list[torch.nn.Parameter]) -> tuple[list[torch.nn.Module],
+                                                                                     list[torch.nn.Parameter]]:
+    """``train.freeze_trunk``: the model's convolutional trunks stop learning (no gradient; the
+    caller keeps them in eval mode, so their BatchNorm statistics stay too). Returns the trunks and
+    what is left of ``params`` to train; refuses a model with nothing left."""
+    from .models import Trunk
+    trunks = [m for m in model.modules() if isinstance(m, Trunk)]
+    held = {id(q) for m in trunks for q in m.parameters()}
+    for m in trunks:
+        for q in m.parameters():
+            q.requires_grad_(False)
+    left = [q for q in params if id(q) not in held]
+    if not left:
+        raise TrainError("train.freeze_trunk: nothing left to train (this stage has only trunk weights)")
+    return trunks, left
+
+
 class WeightEma:
     """Exponential moving average of a model's state (``train.ema_decay``): floating-point
     parameters and buffers (BatchNorm statistics) are averaged, integer buffers copied. The decay
@@ -425,6 +442,10 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
     """Train one stage; returns the best validation metrics; best weights are loaded into ``model``
     (with ``train.ema_decay`` > 0: the weights' moving average is what is validated and kept)."""
     t = cfg.train
+    trunks: list[torch.nn.Module] = []
+    if t.freeze_trunk:
+        trunks, params = freeze_trunks(model, params)
+        log.info("%s:%s: trunks frozen, %d parameters train", method, stage, sum(q.numel() for q in params))
     opt = torch.optim.Adam(params, lr=t.lr)
     ema = WeightEma(model, t.ema_decay) if t.ema_decay > 0 else None
     crit = MethodLoss(stage, cfg)
@@ -446,6 +467,8 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
             model.gaze_net.eval()  # frozen: BN statistics and weights stay as trained
         if t.freeze_bn:
             freeze_batchnorm(model)
+        for m in trunks:
+            m.eval()
         perm = rng.permutation(n)
         t0 = time.perf_counter()
         loss_sum, comp_sum, seen = 0.0, {}, 0
