@@ -2,16 +2,19 @@
 # Issue 14's head-only fine-tune lever (RULE.md): the shipped GRIL (calbn, git 12637b9) imported
 # from its float ONNX, its heads fine-tuned on its own aggregate with the trunk frozen
 # (train.freeze_trunk), two peak learning rates; calbn and both arms judged on fresh flights.
-#   bash reports/2026-12-25-head-finetune/run.sh [RUNS_DIR] [SHARE_DIR]   (resumable)
+#   bash reports/2026-12-25-head-finetune/run.sh [RUNS_DIR] [SHARE_DIR] [CONS_DIR]   (resumable)
 # RUNS_DIR defaults to ../exp/heads; SHARE_DIR holds reports/2026-12-25-onpolicy-share's six
-# on-policy sets (its run.sh makes them; default ../exp/share). Then
-# python3 reports/2026-12-25-head-finetune/summary.py RUNS_DIR. About 25 min on 2 cores.
+# on-policy sets (its run.sh makes them; default ../exp/share); CONS_DIR the six sets of the
+# conservative labeller (reports/2026-12-25-conservative-labels/run.sh makes them as cons_*;
+# default ../exp/cons; addendum 1). Then
+# python3 reports/2026-12-25-head-finetune/summary.py RUNS_DIR. About 30 min on 2 cores.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
 cd "$root"
 runs="$(realpath -m "${1:-$root/../exp/heads}")"
 share="$(realpath -m "${2:-$root/../exp/share}")"
+cons="$(realpath -m "${3:-$root/../exp/cons}")"
 py=training/.venv/bin/python
 bash training/setup_venv.sh > /dev/null
 cargo build --release --workspace --bins -q
@@ -62,4 +65,13 @@ judge calbn "$m"
 heads heads 42 0.00015
 python3 "$here/summary.py" "$runs"
 heads heads_hi 42 0.0006
+python3 "$here/summary.py" "$runs"
+# Addendum 1: heads only on the conservative labeller's six sets, with and without the demonstrations.
+csets=()
+for s in onpolicy mixed_101 mixed_102 mixed_103 mixed_104 mixed_105; do csets+=(--data "$cons/cons_$s@3"); done
+agg=(--data "$root/data/demos" "${csets[@]}")
+heads heads_cons 42 0.00015
+python3 "$here/summary.py" "$runs"
+agg=("${csets[@]}")
+heads heads_cons_nd 42 0.00015
 python3 "$here/summary.py" "$runs"
