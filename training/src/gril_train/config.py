@@ -153,6 +153,12 @@ class TrainConfig:
     # gradient), and only the heads after it train. A fine-tune then changes how the features the
     # model flew with map to sticks (and gaze), not the features. Off by default.
     freeze_trunk: bool = False
+    # Conservative fine-tune: on the on-policy episodes that the policy flew to the truck with no
+    # expert takeover (meta.json on_policy, success, expert_frames 0), the action targets are the
+    # starting model's own outputs (a frozen copy of the init in eval mode, on the same image and
+    # context) instead of the shadow labels, so the fine-tune keeps what already works and the
+    # labels act only through the flights that failed or needed the expert. GRIL, BC and BC+CGL.
+    anchor_successes: bool = False
     progress: bool = True
 
 

@@ -408,6 +408,39 @@ def freeze_trunks(model: torch.nn.Module, params: list[torch.nn.Parameter]) -> t
     return trunks, left
 
 
+def anchored_episodes(ds: Dataset) -> np.ndarray:
+    """``train.anchor_successes``: per episode of ``ds``, whether it is an on-policy flight that
+    reached the truck with no frame flown by the expert."""
+    return np.array([e.meta.get("on_policy") is True and e.meta.get("success") is True
+                     and e.meta.get("expert_frames") == 0 for e in ds.episodes], dtype=bool)
+
+
+def _anchor_teacher(model: torch.nn.Module, method: str, p: Prepared) -> tuple[torch.nn.Module, np.ndarray]:
+    """The frozen copy of the starting model and the per-training-sample anchor mask."""
+    import copy
+    if method not in ("gril", "bc", "cgl"):
+        raise TrainError(f"train.anchor_successes: not for {method} (GRIL, BC and BC+CGL only)")
+    teacher = copy.deepcopy(model).eval()
+    for q in teacher.parameters():
+        q.requires_grad_(False)
+    per_episode = anchored_episodes(p.ds)
+    mask = per_episode[p.train.episode] if len(per_episode) else np.zeros(len(p.train), dtype=bool)
+    log.info("anchor_successes: %d of %d episodes, %d of %d training samples take the starting model's actions",
+             int(per_episode.sum()), len(per_episode), int(mask.sum()), len(mask))
+    return teacher, mask
+
+
+def anchor_targets(b: dict[str, torch.Tensor], teacher: torch.nn.Module, mask: np.ndarray) -> None:
+    """Replaces, in place, the action targets of the batch's anchored samples by the teacher's
+    outputs on the same image and (already dropped-out) context."""
+    a = torch.from_numpy(np.ascontiguousarray(mask))
+    if not bool(a.any()):
+        return
+    with torch.no_grad():
+        ta = teacher(b["x"], b.get("ctx"))["action"].to(b["action"].dtype)
+    b["action"] = torch.where(a.unsqueeze(1), ta, b["action"])
+
+
 class WeightEma:
     """Exponential moving average of a model's state (``train.ema_decay``): floating-point
     parameters and buffers (BatchNorm statistics) are averaged, integer buffers copied. The decay
@@ -446,6 +479,7 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
     if t.freeze_trunk:
         trunks, params = freeze_trunks(model, params)
         log.info("%s:%s: trunks frozen, %d parameters train", method, stage, sum(q.numel() for q in params))
+    teacher, anchor = _anchor_teacher(model, method, p) if t.anchor_successes else (None, None)
     opt = torch.optim.Adam(params, lr=t.lr)
     ema = WeightEma(model, t.ema_decay) if t.ema_decay > 0 else None
     crit = MethodLoss(stage, cfg)
@@ -483,6 +517,8 @@ def _fit_stage(model: torch.nn.Module, params: list[torch.nn.Parameter], stage: 
                 break
             b = batch_tensors(p, p.train, idx, t.channels_last)
             drop_context(b, p_ctx_drop, ctx_rng)
+            if teacher is not None:
+                anchor_targets(b, teacher, anchor[idx])
             if stage == "agil_gaze" and not bool(b["valid"].any()):
                 continue  # no gaze in this batch: nothing to learn for the gaze network
             for g in opt.param_groups:
