@@ -76,3 +76,13 @@ def test_a_run_with_anchors_trains_through_the_cli(tmp_path):
                  *sets(["train.anchor_successes=true", "train.freeze_trunk=true"])]) == 0
     ck = torch.load(tmp_path / "runs" / "anchored" / "best.pt", map_location="cpu", weights_only=True)
     assert ck["config"]["train"]["anchor_successes"] is True
+
+
+@pytest.mark.parametrize("flag", ["train.anchor_successes=true", "train.freeze_trunk=true"])
+def test_the_fine_tune_options_are_refused_without_an_init(tmp_path, flag):
+    from demo_fixture import make_dataset
+    from gril_train.train import train
+    data = make_dataset(tmp_path / "demos", n_episodes=4, n_frames=6, size=32, seed=0, with_failed=False)
+    cfg = load_config(None, overrides=TINY + [f"data.cache_dir={tmp_path / 'cache'}", flag])
+    with pytest.raises(TrainError, match="give --init"):
+        train("bc", data, cfg, tmp_path / "runs", "x")

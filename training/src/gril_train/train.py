@@ -719,6 +719,8 @@ def train(method: str, data, cfg: Config, runs_dir: str | Path, run_name: str | 
     if method not in METHODS:
         raise TrainError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     cfg.validate()
+    if init is None and (cfg.train.anchor_successes or cfg.train.freeze_trunk):
+        raise TrainError("train.anchor_successes and train.freeze_trunk are for fine-tunes: give --init")
     init_ck, init_path = load_init_checkpoint(init, method, cfg) if init is not None else (None, None)
     torch.set_num_threads(cfg.train.threads)
     torch.manual_seed(cfg.train.seed)
