@@ -7,7 +7,7 @@
 # on-policy sets (its run.sh makes them; default ../exp/share); CONS_DIR the six sets of the
 # conservative labeller (reports/2026-12-25-conservative-labels/run.sh makes them as cons_*;
 # default ../exp/cons; addendum 1). Then
-# python3 reports/2026-12-25-head-finetune/summary.py RUNS_DIR. About 40 min on 2 cores.
+# python3 reports/2026-12-25-head-finetune/summary.py RUNS_DIR. About 45 min on 2 cores.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
@@ -83,4 +83,9 @@ python3 "$here/summary.py" "$runs"
 # Addendum 3: the GRIL shipped before calbn (git 7ce8a91) on the same fresh flights.
 prev="$(bash scripts/shipped_at.sh 7ce8a91 "$runs/prev" 7befc8776689f45a98aca4fea6eba692e3bf225ebfa1be94692869ae47386c8e)"
 judge prev "$prev"
+python3 "$here/summary.py" "$runs"
+# Addendum 4: `heads` with training seed 43.
+agg=(--data "$root/data/demos")
+for s in onpolicy mixed_all mixed_102 mixed_103 mixed_104 mixed_105; do agg+=(--data "$share/$s@3"); done
+heads heads_s43 43 0.00015
 python3 "$here/summary.py" "$runs"

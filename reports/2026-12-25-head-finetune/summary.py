@@ -8,7 +8,7 @@ import shutil
 import sys
 from pathlib import Path
 
-MODELS = ["prev", "calbn", "heads", "heads_hi", "heads_cons", "heads_cons_nd", "heads_anchor"]
+MODELS = ["prev", "calbn", "heads", "heads_s43", "heads_hi", "heads_cons", "heads_cons_nd", "heads_anchor"]
 SETS = ["train9003", "train9004", "train9005", "holdout9101"]
 here = Path(__file__).resolve().parent
 runs = Path(sys.argv[1] if len(sys.argv) > 1 else here.parents[2] / "exp" / "heads")
