@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Issue 14's head-only fine-tune lever (RULE.md): the shipped GRIL (calbn, git 12637b9) imported
-# from its float ONNX, its heads fine-tuned on its own aggregate with the trunk frozen
-# (train.freeze_trunk), two peak learning rates; calbn and both arms judged on fresh flights.
+# from its float ONNX, its heads fine-tuned with the trunk frozen (train.freeze_trunk): on its own
+# aggregate at two peak learning rates and a second seed, on the conservative labeller's sets,
+# and with the unaided arrivals anchored (train.anchor_successes); every arm, calbn and the GRIL
+# calbn replaced judged on fresh flights.
 #   bash reports/2026-12-25-head-finetune/run.sh [RUNS_DIR] [SHARE_DIR] [CONS_DIR]   (resumable)
 # RUNS_DIR defaults to ../exp/heads; SHARE_DIR holds reports/2026-12-25-onpolicy-share's six
 # on-policy sets (its run.sh makes them; default ../exp/share); CONS_DIR the six sets of the
@@ -26,8 +28,10 @@ stamp() { echo "$(date -u +%FT%TZ) $*" >> "$runs/times.log"; }
 # calbn, taken from git so that a re-run after the shipped model changes is the same.
 base="$runs/calbn"
 m="$(bash scripts/shipped_at.sh 12637b9 "$base" 0f34354fe3ee4c2489adedb939820bf38e52755c52a7b42cc6abaf1e645818a3)"
-agg=(--data "$root/data/demos")
-for s in onpolicy mixed_all mixed_102 mixed_103 mixed_104 mixed_105; do agg+=(--data "$share/$s@3"); done
+# calbn's aggregate: the demonstrations + the six default on-policy sets x3. `heads` trains on "${agg[@]}".
+default_agg=(--data "$root/data/demos")
+for s in onpolicy mixed_all mixed_102 mixed_103 mixed_104 mixed_105; do default_agg+=(--data "$share/$s@3"); done
+agg=("${default_agg[@]}")
 imp="$runs/import"
 [[ -f "$imp/best.pt" ]] || "$py" -m gril_train import-onnx "$base/gril_fp32.onnx" "${agg[@]}" --calib-frames 4096 \
     --out "$imp" > "$runs/import.log" 2>&1
@@ -76,8 +80,7 @@ agg=("${csets[@]}")
 heads heads_cons_nd 42 0.00015
 python3 "$here/summary.py" "$runs"
 # Addendum 2: heads only with the unaided on-policy arrivals anchored to the starting model.
-agg=(--data "$root/data/demos")
-for s in onpolicy mixed_all mixed_102 mixed_103 mixed_104 mixed_105; do agg+=(--data "$share/$s@3"); done
+agg=("${default_agg[@]}")
 heads heads_anchor 42 0.00015 --set train.anchor_successes=true
 python3 "$here/summary.py" "$runs"
 # Addendum 3: the GRIL shipped before calbn (git 7ce8a91) on the same fresh flights.
@@ -85,7 +88,6 @@ prev="$(bash scripts/shipped_at.sh 7ce8a91 "$runs/prev" 7befc8776689f45a98aca4fe
 judge prev "$prev"
 python3 "$here/summary.py" "$runs"
 # Addendum 4: `heads` with training seed 43.
-agg=(--data "$root/data/demos")
-for s in onpolicy mixed_all mixed_102 mixed_103 mixed_104 mixed_105; do agg+=(--data "$share/$s@3"); done
+agg=("${default_agg[@]}")
 heads heads_s43 43 0.00015
 python3 "$here/summary.py" "$runs"

@@ -424,7 +424,7 @@ def _anchor_teacher(model: torch.nn.Module, method: str, p: Prepared) -> tuple[t
     for q in teacher.parameters():
         q.requires_grad_(False)
     per_episode = anchored_episodes(p.ds)
-    mask = per_episode[p.train.episode] if len(per_episode) else np.zeros(len(p.train), dtype=bool)
+    mask = per_episode[p.train.episode]
     log.info("anchor_successes: %d of %d episodes, %d of %d training samples take the starting model's actions",
              int(per_episode.sum()), len(per_episode), int(mask.sum()), len(mask))
     return teacher, mask
@@ -433,7 +433,7 @@ def _anchor_teacher(model: torch.nn.Module, method: str, p: Prepared) -> tuple[t
 def anchor_targets(b: dict[str, torch.Tensor], teacher: torch.nn.Module, mask: np.ndarray) -> None:
     """Replaces, in place, the action targets of the batch's anchored samples by the teacher's
     outputs on the same image and (already dropped-out) context."""
-    a = torch.from_numpy(np.ascontiguousarray(mask))
+    a = torch.from_numpy(mask)
     if not bool(a.any()):
         return
     with torch.no_grad():
